@@ -1,0 +1,405 @@
+//! Diffusion: the `squaredcos_cap_v2` schedule, DDPM forward noising with the epsilon-prediction
+//! loss, and two samplers whose formulas follow diffusers' `DDIMScheduler` (eta = 0) and
+//! `DDPMScheduler` (fixed_small variance) exactly, including their timestep quirks.
+
+use candle_core::{DType, Device, Result, Tensor};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Cumulative signal levels abar_t of a training schedule.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NoiseSchedule {
+    betas: Vec<f32>,
+    alphas_cumprod: Vec<f32>,
+}
+
+impl NoiseSchedule {
+    /// diffusers' `betas_for_alpha_bar` with the cosine alpha-bar (Nichol & Dhariwal 2021):
+    /// betas and abar = cumprod(1 - beta) in f64, both stored as f32. This reproduces the reference
+    /// values in baselines.md (abar_999 = 2.428767e-9); a cumprod over f32-rounded betas (torch's
+    /// float32 path) gives 2.428735e-9: 1.3e-5 relative at t = 999, at most 1.4e-6 elsewhere.
+    pub fn squaredcos_cap_v2(num_train_timesteps: usize) -> Self {
+        let n = num_train_timesteps as f64;
+        let abar = |s: f64| ((s + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let betas64: Vec<f64> =
+            (0..num_train_timesteps).map(|i| (1.0 - abar((i + 1) as f64 / n) / abar(i as f64 / n)).min(0.999)).collect();
+        let betas = betas64.iter().map(|&b| b as f32).collect();
+        let mut acc = 1f64;
+        let alphas_cumprod = betas64
+            .iter()
+            .map(|b| {
+                acc *= 1.0 - b;
+                acc as f32
+            })
+            .collect();
+        Self { betas, alphas_cumprod }
+    }
+
+    pub fn num_train_timesteps(&self) -> usize {
+        self.betas.len()
+    }
+
+    pub fn betas(&self) -> &[f32] {
+        &self.betas
+    }
+
+    pub fn alphas_cumprod(&self) -> &[f32] {
+        &self.alphas_cumprod
+    }
+
+    /// Forward process q(x_t | x_0): sqrt(abar_t) x0 + sqrt(1 - abar_t) noise, one timestep per
+    /// batch element (`x0`, `noise`: [B, ...]).
+    pub fn add_noise(&self, x0: &Tensor, noise: &Tensor, timesteps: &[usize]) -> Result<Tensor> {
+        let b = x0.dim(0)?;
+        if timesteps.len() != b {
+            candle_core::bail!("add_noise: {} timesteps for a batch of {b}", timesteps.len());
+        }
+        let mut shape = vec![1; x0.rank()];
+        shape[0] = b;
+        let coef = |f: fn(f32) -> f32| -> Result<Tensor> {
+            let v: Vec<f32> = timesteps.iter().map(|&t| f(self.alphas_cumprod[t])).collect();
+            Tensor::from_vec(v, shape.as_slice(), x0.device())?.to_dtype(x0.dtype())
+        };
+        x0.broadcast_mul(&coef(f32::sqrt)?)? + noise.broadcast_mul(&coef(|a| (1.0 - a).sqrt())?)?
+    }
+
+    /// Uniformly drawn training timesteps in [0, N).
+    pub fn sample_timesteps<R: Rng + ?Sized>(&self, rng: &mut R, batch: usize) -> Vec<usize> {
+        (0..batch).map(|_| rng.random_range(0..self.num_train_timesteps())).collect()
+    }
+}
+
+/// Epsilon-prediction MSE, averaged over the entries where `weight` (broadcastable to `pred`,
+/// e.g. an action padding mask [B, n, 1]) is non-zero.
+pub fn epsilon_loss(pred: &Tensor, noise: &Tensor, weight: Option<&Tensor>) -> Result<Tensor> {
+    let sq = (pred - noise)?.sqr()?;
+    match weight {
+        None => sq.mean_all(),
+        Some(w) => {
+            let w = w.to_dtype(sq.dtype())?.broadcast_as(sq.shape())?;
+            (sq * &w)?.sum_all()? / w.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64
+        }
+    }
+}
+
+/// How inference timesteps are chosen among the training timesteps (diffusers' names).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Spacing {
+    Leading,
+    Trailing,
+    Linspace,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DdimConfig {
+    pub num_inference_steps: usize,
+    pub spacing: Spacing,
+    pub steps_offset: usize,
+    pub clip_sample: bool,
+    pub clip_sample_range: f32,
+    pub set_alpha_to_one: bool,
+}
+
+/// Deterministic DDIM (eta = 0).
+#[derive(Debug, Clone)]
+pub struct Ddim {
+    alphas_cumprod: Vec<f32>,
+    timesteps: Vec<usize>,
+    final_alpha_cumprod: f32,
+    step_stride: usize,
+    cfg: DdimConfig,
+}
+
+/// diffusers' `set_timesteps` for N training and S inference steps.
+fn inference_timesteps(n: usize, s: usize, spacing: Spacing, steps_offset: usize) -> Vec<usize> {
+    match spacing {
+        Spacing::Leading => (0..s).rev().map(|j| j * (n / s) + steps_offset).collect(),
+        Spacing::Trailing => {
+            let ratio = n as f64 / s as f64;
+            // np.round(np.arange(N, 0, -N/S)) - 1
+            (0..s).map(|j| round_half_even(n as f64 - j as f64 * ratio) as usize - 1).collect()
+        }
+        Spacing::Linspace => {
+            (0..s).rev().map(|j| round_half_even(j as f64 * (n - 1) as f64 / (s - 1).max(1) as f64) as usize).collect()
+        }
+    }
+}
+
+/// numpy's round (half to even).
+fn round_half_even(x: f64) -> f64 {
+    let r = x.round();
+    if (x - x.trunc()).abs() == 0.5 { 2.0 * (x / 2.0).round() } else { r }
+}
+
+impl Ddim {
+    pub fn new(schedule: &NoiseSchedule, cfg: DdimConfig) -> Result<Self> {
+        let n = schedule.num_train_timesteps();
+        if cfg.num_inference_steps == 0 || cfg.num_inference_steps > n {
+            candle_core::bail!("DDIM: {} inference steps for {n} training steps", cfg.num_inference_steps);
+        }
+        let timesteps = inference_timesteps(n, cfg.num_inference_steps, cfg.spacing, cfg.steps_offset);
+        if let Some(&t) = timesteps.iter().find(|&&t| t >= n) {
+            candle_core::bail!("DDIM: timestep {t} out of range for {n} training steps (steps_offset too large)");
+        }
+        let abar = schedule.alphas_cumprod();
+        Ok(Self {
+            alphas_cumprod: abar.to_vec(),
+            final_alpha_cumprod: if cfg.set_alpha_to_one { 1.0 } else { abar[0] },
+            step_stride: n / cfg.num_inference_steps,
+            timesteps,
+            cfg,
+        })
+    }
+
+    /// The inference timesteps, from noisiest to cleanest.
+    pub fn timesteps(&self) -> &[usize] {
+        &self.timesteps
+    }
+
+    /// abar at the step after `t`: diffusers takes prev = t - N // S for every spacing.
+    pub fn alpha_cumprod_prev(&self, t: usize) -> f32 {
+        match t.checked_sub(self.step_stride) {
+            Some(prev) => self.alphas_cumprod[prev],
+            None => self.final_alpha_cumprod,
+        }
+    }
+
+    /// One step x_t -> x_prev given the predicted noise.
+    pub fn step(&self, eps: &Tensor, t: usize, x: &Tensor) -> Result<Tensor> {
+        let a_t = self.alphas_cumprod[t] as f64;
+        let a_prev = self.alpha_cumprod_prev(t) as f64;
+        let mut x0 = ((x - (eps * (1.0 - a_t).sqrt())?)? / a_t.sqrt())?;
+        if self.cfg.clip_sample {
+            let c = self.cfg.clip_sample_range as f64;
+            x0 = x0.clamp(-c, c)?;
+        }
+        // eta = 0: sigma = 0, and eps is not recomputed from the clipped x0 (as diffusers).
+        (x0 * a_prev.sqrt())? + (eps * (1.0 - a_prev).sqrt())?
+    }
+
+    /// Runs the full chain from `x` (pure noise); `eps_fn(x_t, t)` predicts the noise.
+    pub fn sample(&self, mut x: Tensor, mut eps_fn: impl FnMut(&Tensor, usize) -> Result<Tensor>) -> Result<Tensor> {
+        for &t in &self.timesteps {
+            let eps = eps_fn(&x, t)?;
+            x = self.step(&eps, t, &x)?;
+        }
+        Ok(x)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DdpmConfig {
+    pub num_inference_steps: usize,
+    pub clip_sample: bool,
+    pub clip_sample_range: f32,
+    /// Octo clips the running sample to +-c after every step.
+    pub clip_x: Option<f32>,
+}
+
+/// Ancestral DDPM sampling with the fixed_small (posterior) variance, "leading" timesteps.
+#[derive(Debug, Clone)]
+pub struct Ddpm {
+    alphas_cumprod: Vec<f32>,
+    timesteps: Vec<usize>,
+    step_stride: usize,
+    cfg: DdpmConfig,
+}
+
+impl Ddpm {
+    pub fn new(schedule: &NoiseSchedule, cfg: DdpmConfig) -> Result<Self> {
+        let n = schedule.num_train_timesteps();
+        if cfg.num_inference_steps == 0 || cfg.num_inference_steps > n {
+            candle_core::bail!("DDPM: {} inference steps for {n} training steps", cfg.num_inference_steps);
+        }
+        Ok(Self {
+            alphas_cumprod: schedule.alphas_cumprod().to_vec(),
+            timesteps: inference_timesteps(n, cfg.num_inference_steps, Spacing::Leading, 0),
+            step_stride: n / cfg.num_inference_steps,
+            cfg,
+        })
+    }
+
+    pub fn timesteps(&self) -> &[usize] {
+        &self.timesteps
+    }
+
+    /// One ancestral step; `noise` ~ N(0, I) is used only when t > 0.
+    pub fn step(&self, eps: &Tensor, t: usize, x: &Tensor, noise: &Tensor) -> Result<Tensor> {
+        let a_t = self.alphas_cumprod[t] as f64;
+        let a_prev = t.checked_sub(self.step_stride).map_or(1.0, |p| self.alphas_cumprod[p] as f64);
+        let (b_t, b_prev) = (1.0 - a_t, 1.0 - a_prev);
+        let cur_alpha = a_t / a_prev;
+        let cur_beta = 1.0 - cur_alpha;
+        let mut x0 = ((x - (eps * b_t.sqrt())?)? / a_t.sqrt())?;
+        if self.cfg.clip_sample {
+            let c = self.cfg.clip_sample_range as f64;
+            x0 = x0.clamp(-c, c)?;
+        }
+        let mean = ((x0 * (a_prev.sqrt() * cur_beta / b_t))? + (x * (cur_alpha.sqrt() * b_prev / b_t))?)?;
+        let mut out = if t > 0 {
+            let variance = (b_prev / b_t * cur_beta).max(1e-20);
+            (mean + (noise * variance.sqrt())?)?
+        } else {
+            mean
+        };
+        if let Some(c) = self.cfg.clip_x {
+            out = out.clamp(-c as f64, c as f64)?;
+        }
+        Ok(out)
+    }
+
+    pub fn sample<R: Rng + ?Sized>(
+        &self,
+        mut x: Tensor,
+        rng: &mut R,
+        mut eps_fn: impl FnMut(&Tensor, usize) -> Result<Tensor>,
+    ) -> Result<Tensor> {
+        for &t in &self.timesteps {
+            let eps = eps_fn(&x, t)?;
+            let noise = crate::rng::randn(rng, x.shape(), x.device())?.to_dtype(x.dtype())?;
+            x = self.step(&eps, t, &x, &noise)?;
+        }
+        Ok(x)
+    }
+}
+
+/// The per-sample timestep tensor [B] fed to a noise network.
+pub fn timestep_tensor(t: usize, batch: usize, dev: &Device) -> Result<Tensor> {
+    Tensor::full(t as f32, batch, dev)?.to_dtype(DType::F32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rel(a: f64, b: f64) -> f64 {
+        (a - b).abs() / b.abs()
+    }
+
+    fn ddim(s: usize, spacing: Spacing) -> Ddim {
+        let cfg = DdimConfig {
+            num_inference_steps: s,
+            spacing,
+            steps_offset: 0,
+            clip_sample: true,
+            clip_sample_range: 1.0,
+            set_alpha_to_one: true,
+        };
+        Ddim::new(&NoiseSchedule::squaredcos_cap_v2(1000), cfg).unwrap()
+    }
+
+    #[test]
+    fn cosine_schedule_matches_reference_values() {
+        let s = NoiseSchedule::squaredcos_cap_v2(1000);
+        let (b, a) = (s.betas(), s.alphas_cumprod());
+        for (got, want) in [(b[0], 4.128422e-5), (b[999], 0.999), (a[0], 0.99995872), (a[999], 2.428767e-9)] {
+            assert!(rel(got as f64, want) < 1e-6, "{got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn ddim_leading_timesteps_and_alphas() {
+        let d = ddim(7, Spacing::Leading);
+        assert_eq!(d.timesteps(), &[852, 710, 568, 426, 284, 142, 0]);
+        let want = [5.157164e-2, 1.895044e-1, 3.872810e-1, 6.067922e-1, 8.057408e-1, 9.457917e-1, 0.99995872];
+        for (&t, w) in d.timesteps().iter().zip(want) {
+            assert!(rel(d.alphas_cumprod[t] as f64, w) < 1e-6, "abar[{t}] = {} vs {w}", d.alphas_cumprod[t]);
+        }
+        // prev = t - N // S: each step lands on the next inference timestep, the last on abar = 1.
+        for w in d.timesteps().windows(2) {
+            assert_eq!(d.alpha_cumprod_prev(w[0]), d.alphas_cumprod[w[1]]);
+        }
+        assert_eq!(d.alpha_cumprod_prev(0), 1.0);
+    }
+
+    #[test]
+    fn other_spacings_and_offsets() {
+        assert_eq!(ddim(7, Spacing::Trailing).timesteps(), &[999, 856, 713, 570, 428, 285, 142]);
+        // DiT-Policy: 100 train steps, 8 eval steps, leading.
+        let cfg = DdimConfig {
+            num_inference_steps: 8,
+            spacing: Spacing::Leading,
+            steps_offset: 0,
+            clip_sample: true,
+            clip_sample_range: 1.0,
+            set_alpha_to_one: true,
+        };
+        let d = Ddim::new(&NoiseSchedule::squaredcos_cap_v2(100), cfg).unwrap();
+        assert_eq!(d.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
+        let d = Ddim::new(&NoiseSchedule::squaredcos_cap_v2(100), DdimConfig { steps_offset: 1, ..cfg }).unwrap();
+        assert_eq!(d.timesteps(), &[85, 73, 61, 49, 37, 25, 13, 1]);
+        // np.round(np.linspace(0, 999, 7))[::-1]: 0, 166.5 -> 166, 333, 499.5 -> 500, 666, 832.5 -> 832, 999
+        assert_eq!(ddim(7, Spacing::Linspace).timesteps(), &[999, 832, 666, 500, 333, 166, 0]);
+        let unset = DdimConfig { set_alpha_to_one: false, ..cfg };
+        let d = Ddim::new(&NoiseSchedule::squaredcos_cap_v2(100), unset).unwrap();
+        assert_eq!(d.alpha_cumprod_prev(0), d.alphas_cumprod[0]);
+    }
+
+    #[test]
+    fn ddim_step_formula_and_final_clipped_x0() -> Result<()> {
+        let dev = Device::Cpu;
+        let d = ddim(7, Spacing::Leading);
+        let x = Tensor::new(&[0.3f32, -2.0, 1.5], &dev)?;
+        let eps = Tensor::new(&[0.5f32, -0.1, -1.0], &dev)?;
+        // t = 852 -> prev 710.
+        let (a, ap) = (5.157164e-2f64, 1.895044e-1f64);
+        let got = d.step(&eps, 852, &x)?.to_vec1::<f32>()?;
+        for i in 0..3 {
+            let (xv, ev) = (x.to_vec1::<f32>()?[i] as f64, eps.to_vec1::<f32>()?[i] as f64);
+            let x0 = ((xv - (1.0 - a).sqrt() * ev) / a.sqrt()).clamp(-1.0, 1.0);
+            let want = ap.sqrt() * x0 + (1.0 - ap).sqrt() * ev;
+            assert!((got[i] as f64 - want).abs() < 1e-5, "{} vs {want}", got[i]);
+        }
+        // The last step (t = 0, abar_prev = 1) returns the clipped x0.
+        let got = d.step(&eps, 0, &x)?.to_vec1::<f32>()?;
+        let a0 = d.alphas_cumprod[0] as f64;
+        for i in 0..3 {
+            let (xv, ev) = (x.to_vec1::<f32>()?[i] as f64, eps.to_vec1::<f32>()?[i] as f64);
+            let want = ((xv - (1.0 - a0).sqrt() * ev) / a0.sqrt()).clamp(-1.0, 1.0);
+            assert!((got[i] as f64 - want).abs() < 1e-6);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn add_noise_and_loss() -> Result<()> {
+        let dev = Device::Cpu;
+        let s = NoiseSchedule::squaredcos_cap_v2(1000);
+        let x0 = Tensor::ones((2, 3), DType::F32, &dev)?;
+        let noise = Tensor::full(2f32, (2, 3), &dev)?;
+        let xt = s.add_noise(&x0, &noise, &[0, 999])?.to_vec2::<f32>()?;
+        let a = s.alphas_cumprod();
+        let want0 = a[0].sqrt() + 2.0 * (1.0 - a[0]).sqrt();
+        let want1 = a[999].sqrt() + 2.0 * (1.0 - a[999]).sqrt();
+        assert!((xt[0][1] - want0).abs() < 1e-6 && (xt[1][2] - want1).abs() < 1e-6);
+        let pred = Tensor::new(&[[1f32, 1.0, 1.0], [3.0, 0.0, 0.0]], &dev)?;
+        let target = Tensor::zeros((2, 3), DType::F32, &dev)?;
+        assert_eq!(epsilon_loss(&pred, &target, None)?.to_scalar::<f32>()?, 12.0 / 6.0);
+        let w = Tensor::new(&[[1f32], [0.0]], &dev)?;
+        assert_eq!(epsilon_loss(&pred, &target, Some(&w))?.to_scalar::<f32>()?, 1.0);
+        Ok(())
+    }
+
+    #[test]
+    fn ddpm_with_perfect_eps_recovers_x0() -> Result<()> {
+        // With the exact noise as the model output and clipping, DDPM must land near x0.
+        let dev = Device::Cpu;
+        let s = NoiseSchedule::squaredcos_cap_v2(100);
+        let cfg = DdpmConfig { num_inference_steps: 100, clip_sample: true, clip_sample_range: 1.0, clip_x: Some(5.0) };
+        let ddpm = Ddpm::new(&s, cfg)?;
+        assert_eq!(ddpm.timesteps().first(), Some(&99));
+        assert_eq!(ddpm.timesteps().last(), Some(&0));
+        let x0 = Tensor::new(&[0.5f32, -0.25, 0.9], &dev)?;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(3);
+        let x_t = crate::rng::randn(&mut rng, 3, &dev)?;
+        let abar = s.alphas_cumprod().to_vec();
+        let out = ddpm.sample(x_t, &mut rng, |x, t| {
+            // eps implied by x and the true x0.
+            (x - (&x0 * (abar[t] as f64).sqrt())?)? / (1.0 - abar[t] as f64).sqrt()
+        })?;
+        let err = (out - &x0)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(err < 1e-4, "DDPM error {err}");
+        Ok(())
+    }
+}

@@ -1,0 +1,9 @@
+//! Candle models for Tenma-sim: shared blocks, diffusion, the cross-embodiment standardizer, the
+//! `Policy` trait and the Tenma model.
+
+pub mod diffusion;
+pub mod error;
+pub mod nn;
+pub mod rng;
+
+pub use error::{Error, Result};

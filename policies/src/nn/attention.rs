@@ -1,0 +1,113 @@
+//! Multi-head attention with QK-norm (RMSNorm over each head's queries and keys, Dehghani et al.
+//! 2023), used for self-attention (`context = None`) and cross-attention.
+
+use candle_core::{DType, Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder, linear};
+use serde::{Deserialize, Serialize};
+
+use super::{RmsNorm, softmax_last_dim};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AttentionConfig {
+    pub dim: usize,
+    pub num_heads: usize,
+    pub qk_norm: bool,
+    pub norm_eps: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    qk_norm: Option<(RmsNorm, RmsNorm)>,
+    num_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    pub fn new(cfg: &AttentionConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.num_heads == 0 || cfg.dim % cfg.num_heads != 0 {
+            candle_core::bail!("attention: dim {} is not divisible by {} heads", cfg.dim, cfg.num_heads);
+        }
+        let head_dim = cfg.dim / cfg.num_heads;
+        let qk_norm = if cfg.qk_norm {
+            Some((
+                RmsNorm::new(head_dim, cfg.norm_eps, vb.pp("q_norm"))?,
+                RmsNorm::new(head_dim, cfg.norm_eps, vb.pp("k_norm"))?,
+            ))
+        } else {
+            None
+        };
+        Ok(Self {
+            q: linear(cfg.dim, cfg.dim, vb.pp("q"))?,
+            k: linear(cfg.dim, cfg.dim, vb.pp("k"))?,
+            v: linear(cfg.dim, cfg.dim, vb.pp("v"))?,
+            o: linear(cfg.dim, cfg.dim, vb.pp("o"))?,
+            qk_norm,
+            num_heads: cfg.num_heads,
+            head_dim,
+        })
+    }
+
+    /// `x`: [B, Nq, D]; `context`: [B, Nk, D] (None: self-attention); `mask`: additive, any shape
+    /// that broadcasts to [B, heads, Nq, Nk] (see [`additive_mask`]).
+    pub fn forward(&self, x: &Tensor, context: Option<&Tensor>, mask: Option<&Tensor>) -> Result<Tensor> {
+        let (b, nq, d) = x.dims3()?;
+        let ctx = context.unwrap_or(x);
+        let nk = ctx.dim(1)?;
+        let heads = |t: Tensor, n: usize| t.reshape((b, n, self.num_heads, self.head_dim));
+        let mut q = heads(self.q.forward(x)?, nq)?;
+        let mut k = heads(self.k.forward(ctx)?, nk)?;
+        let v = heads(self.v.forward(ctx)?, nk)?;
+        if let Some((qn, kn)) = &self.qk_norm {
+            q = qn.forward(&q)?;
+            k = kn.forward(&k)?;
+        }
+        let q = q.transpose(1, 2)?.contiguous()?;
+        let k = k.transpose(1, 2)?.contiguous()?;
+        let v = v.transpose(1, 2)?.contiguous()?;
+        let mut scores = (q.matmul(&k.t()?)? * (1.0 / (self.head_dim as f64).sqrt()))?;
+        if let Some(mask) = mask {
+            scores = scores.broadcast_add(mask)?;
+        }
+        let out = softmax_last_dim(&scores)?.matmul(&v)?;
+        self.o.forward(&out.transpose(1, 2)?.reshape((b, nq, d))?)
+    }
+}
+
+/// Converts a 0/1 "may attend" tensor (any dtype) into an additive mask: 0 where allowed, a large
+/// negative number elsewhere (finite, so a fully masked row stays a valid distribution).
+pub fn additive_mask(allowed: &Tensor) -> Result<Tensor> {
+    (allowed.to_dtype(DType::F32)? - 1.0)? * 1e9
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, IndexOp};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn masked_keys_have_no_influence() -> Result<()> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = crate::nn::seeded_var_builder(&vm, 0, DType::F32, &dev);
+        let cfg = AttentionConfig { dim: 8, num_heads: 2, qk_norm: true, norm_eps: 1e-6 };
+        let attn = Attention::new(&cfg, vb)?;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(1);
+        let x = crate::rng::randn(&mut rng, (1, 3, 8), &dev)?;
+        // Query 0 may only see key 0.
+        let allowed = Tensor::new(&[[1f32, 0., 0.], [1., 1., 1.], [1., 1., 1.]], &dev)?;
+        let mask = additive_mask(&allowed)?;
+        let y1 = attn.forward(&x, None, Some(&mask))?;
+        let x2 = x.slice_assign(&[0..1, 1..3, 0..8], &Tensor::zeros((1, 2, 8), DType::F32, &dev)?)?;
+        let y2 = attn.forward(&x2, None, Some(&mask))?;
+        let d0 = (y1.i((.., 0))? - y2.i((.., 0))?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let d1 = (y1.i((.., 1))? - y2.i((.., 1))?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d0 < 1e-6, "masked keys changed query 0 by {d0}");
+        assert!(d1 > 1e-4, "unmasked query did not react ({d1})");
+        Ok(())
+    }
+}

@@ -1,0 +1,20 @@
+//! Shared building blocks. Every policy in the crate uses these, so each concept has exactly one
+//! implementation. All of them are written with ops that have a backward pass: candle 0.11's
+//! fused CPU kernels (`candle_nn::ops::rms_norm`, `softmax_last_dim`, `layer_norm`) silently drop
+//! gradients.
+
+pub mod adaln;
+pub mod attention;
+pub mod embedding;
+pub mod init;
+pub mod mlp;
+pub mod norm;
+pub mod ops;
+
+pub use adaln::{AdaLnZero, modulate};
+pub use attention::{Attention, AttentionConfig, additive_mask};
+pub use embedding::{TimestepEmbedder, sinusoidal, sinusoidal_range};
+pub use init::seeded_var_builder;
+pub use mlp::{Mlp, Tokenizer};
+pub use norm::RmsNorm;
+pub use ops::softmax_last_dim;
