@@ -5,5 +5,6 @@ pub mod diffusion;
 pub mod error;
 pub mod nn;
 pub mod rng;
+pub mod standardizer;
 
 pub use error::{Error, Result};
