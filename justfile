@@ -1,0 +1,31 @@
+# Tenma-sim entry points. `just` with no argument lists them.
+
+set shell := ["bash", "-euo", "pipefail", "-c"]
+
+default:
+    @just --list
+
+# Install system packages, the MuJoCo 3.17.0 library and `just` (idempotent, quick when done).
+setup:
+    @bash scripts/setup.sh
+
+# Run every test: unit tests and integration tests against the real MuJoCo and renderer.
+test: setup
+    cargo test --workspace
+
+# Build the release binary.
+build: setup
+    cargo build --release -p harness
+
+# Render the four cameras of a scene into one PNG.
+render out="results/scene.png" seed="0": build
+    ./target/release/tenma render --scene bimanual --seed {{seed}} --out {{out}}
+
+# Benchmarks: `just bench env` (more to come: `policy`). Ratios are measured in one run.
+bench what="env": build
+    ./target/release/tenma bench {{what}}
+
+# The main job: demos -> train -> eval -> report for a profile (see README for what exists today).
+eval-all profile="quick": build
+    @echo "eval-all ({{profile}}): the driver stages (demos, train, eval, report) are not built yet; see README 'Status'." >&2
+    @exit 2

@@ -1,0 +1,161 @@
+//! Damped least-squares inverse kinematics on the tool site's Jacobian.
+//!
+//! dq = J^T (J J^T + lambda^2 I)^-1 e, with e the stacked position and rotation-vector error,
+//! iterated on a scratch copy of the kinematics so the simulated state is never touched.
+
+use crate::arm::DOF;
+use crate::rotation::{Mat3, norm, rotation_error, sub};
+use crate::sim::{ArmIndex, Data, Pose};
+
+#[derive(Clone, Debug)]
+pub struct IkParams {
+    pub damping: f64,
+    pub max_iterations: usize,
+    /// Converged when the position error is below this (metres) ...
+    pub pos_tolerance: f64,
+    /// ... and the orientation error below this (radians).
+    pub rot_tolerance: f64,
+    /// Largest joint change per iteration (radians), which keeps far targets from overshooting.
+    pub max_step: f64,
+}
+
+impl Default for IkParams {
+    fn default() -> Self {
+        IkParams { damping: 0.03, max_iterations: 200, pos_tolerance: 5e-4, rot_tolerance: 2e-3, max_step: 0.25 }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct IkSolution {
+    pub q: [f64; DOF],
+    pub pos_error: f64,
+    pub rot_error: f64,
+    pub iterations: usize,
+    pub converged: bool,
+}
+
+/// Forward kinematics of the tool site for joint angles `q` (other joints as in `kin`).
+pub fn forward(kin: &mut Data, arm: &ArmIndex, q: &[f64; DOF]) -> Pose {
+    for i in 0..DOF {
+        kin.qpos_mut()[arm.qpos[i]] = q[i];
+    }
+    kin.kinematics();
+    Pose { pos: kin.site_xpos()[arm.tcp_site], rot: kin.site_xmat()[arm.tcp_site] }
+}
+
+pub fn solve(kin: &mut Data, arm: &ArmIndex, target: &Pose, q_init: &[f64; DOF], params: &IkParams) -> IkSolution {
+    let mut q = *q_init;
+    let mut iterations = 0;
+    loop {
+        let pose = forward(kin, arm, &q);
+        let ep = sub(target.pos, pose.pos);
+        let er = rotation_error(&target.rot, &pose.rot);
+        let (pos_error, rot_error) = (norm(ep), norm(er));
+        let converged = pos_error < params.pos_tolerance && rot_error < params.rot_tolerance;
+        if converged || iterations == params.max_iterations {
+            return IkSolution { q, pos_error, rot_error, iterations, converged };
+        }
+        iterations += 1;
+        kin.com_pos(); // mj_jacSite reads cdof and subtree_com, which mj_comPos computes.
+        let jac = arm_jacobian(kin, arm);
+        let err = [ep[0], ep[1], ep[2], er[0], er[1], er[2]];
+        let dq = damped_step(&jac, &err, params.damping);
+        let largest = dq.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let scale = if largest > params.max_step { params.max_step / largest } else { 1.0 };
+        for i in 0..DOF {
+            q[i] = (q[i] + scale * dq[i]).clamp(arm.range[i][0], arm.range[i][1]);
+        }
+    }
+}
+
+/// The 6 x DOF Jacobian (rows: linear xyz, angular xyz) restricted to the arm's joints.
+fn arm_jacobian(kin: &Data, arm: &ArmIndex) -> [[f64; DOF]; 6] {
+    let (jacp, jacr) = kin.jac_site(true, true, arm.tcp_site);
+    let nv = kin.model().ffi().nv as usize;
+    let mut jac = [[0.0; DOF]; 6];
+    for row in 0..3 {
+        for (col, &dof) in arm.dof.iter().enumerate() {
+            jac[row][col] = jacp[row * nv + dof];
+            jac[row + 3][col] = jacr[row * nv + dof];
+        }
+    }
+    jac
+}
+
+/// J^T (J J^T + lambda^2 I)^-1 e.
+fn damped_step(jac: &[[f64; DOF]; 6], err: &[f64; 6], damping: f64) -> [f64; DOF] {
+    let mut a = [[0.0; 6]; 6];
+    for i in 0..6 {
+        for j in 0..6 {
+            a[i][j] = (0..DOF).map(|k| jac[i][k] * jac[j][k]).sum();
+        }
+        a[i][i] += damping * damping;
+    }
+    let y = solve_symmetric_positive(a, *err);
+    let mut dq = [0.0; DOF];
+    for (k, out) in dq.iter_mut().enumerate() {
+        *out = (0..6).map(|i| jac[i][k] * y[i]).sum();
+    }
+    dq
+}
+
+/// Cholesky solve of a symmetric positive definite 6x6 system (the damping guarantees SPD).
+fn solve_symmetric_positive(a: [[f64; 6]; 6], b: [f64; 6]) -> [f64; 6] {
+    let mut l = [[0.0; 6]; 6];
+    for i in 0..6 {
+        for j in 0..=i {
+            let s: f64 = a[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
+            l[i][j] = if i == j { s.max(1e-12).sqrt() } else { s / l[j][j] };
+        }
+    }
+    let mut y = [0.0; 6];
+    for i in 0..6 {
+        y[i] = (b[i] - (0..i).map(|k| l[i][k] * y[k]).sum::<f64>()) / l[i][i];
+    }
+    let mut x = [0.0; 6];
+    for i in (0..6).rev() {
+        x[i] = (y[i] - (i + 1..6).map(|k| l[k][i] * x[k]).sum::<f64>()) / l[i][i];
+    }
+    x
+}
+
+/// Tool-down orientation in the world: the tool axis (site z) points to -z.
+pub fn tool_down(yaw: f64) -> Mat3 {
+    let (s, c) = yaw.sin_cos();
+    // Columns: x = (c, s, 0), y = (s, -c, 0), z = (0, 0, -1).
+    [c, s, 0.0, s, -c, 0.0, 0.0, 0.0, -1.0]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cholesky_solves_a_known_system() {
+        let mut a = [[0.0; 6]; 6];
+        for i in 0..6 {
+            for j in 0..6 {
+                a[i][j] = 1.0 / (1.0 + (i as f64 - j as f64).abs());
+            }
+            a[i][i] += 1.0;
+        }
+        let x_true = [1.0, -2.0, 0.5, 3.0, 0.0, -1.0];
+        let mut b = [0.0; 6];
+        for i in 0..6 {
+            b[i] = (0..6).map(|j| a[i][j] * x_true[j]).sum();
+        }
+        let x = solve_symmetric_positive(a, b);
+        for i in 0..6 {
+            assert!((x[i] - x_true[i]).abs() < 1e-10);
+        }
+    }
+
+    #[test]
+    fn tool_down_is_a_rotation_pointing_down() {
+        let m = tool_down(0.7);
+        let det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6])
+            + m[2] * (m[3] * m[7] - m[4] * m[6]);
+        assert!((det - 1.0).abs() < 1e-12);
+        assert_eq!(crate::rotation::column(&m, 2), [0.0, 0.0, -1.0]);
+    }
+}
