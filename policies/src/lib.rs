@@ -4,7 +4,9 @@
 pub mod diffusion;
 pub mod error;
 pub mod nn;
+pub mod policy;
 pub mod rng;
 pub mod standardizer;
+pub mod train;
 
 pub use error::{Error, Result};

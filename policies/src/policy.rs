@@ -1,0 +1,174 @@
+//! The interface every policy implements, the tensors it consumes, and checkpoints
+//! (`config.json` + `model.safetensors` in one directory).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::error::{Error, Result};
+
+/// One camera's input over the observation window.
+#[derive(Debug, Clone)]
+pub enum Camera {
+    /// RGB frames [B, h, 3, H, W] with values in [0, 1].
+    Pixels(Tensor),
+    /// Tokens of a frozen image encoder, precomputed: [B, h, N, D].
+    Tokens(Tensor),
+}
+
+/// The h-step observation window o_t.
+#[derive(Debug, Clone)]
+pub struct ObsWindow {
+    /// One entry per camera; the count may differ between embodiments.
+    pub cameras: Vec<Camera>,
+    /// Standardized proprioception [B, h, P] (see `standardizer`).
+    pub proprio: Tensor,
+    /// Active proprio slots [P] (1 active, 0 inactive).
+    pub proprio_mask: Tensor,
+}
+
+/// The language instruction.
+#[derive(Debug, Clone)]
+pub enum Prompt {
+    /// Token ids [B, L] (u32) for the learned-embedding path, with a [B, L] mask (1 = real token).
+    Tokens { ids: Tensor, mask: Tensor },
+    /// Precomputed frozen-encoder embeddings [B, L, D] with a [B, L] mask.
+    Embeddings { embeddings: Tensor, mask: Tensor },
+}
+
+impl Prompt {
+    pub fn mask(&self) -> &Tensor {
+        match self {
+            Prompt::Tokens { mask, .. } | Prompt::Embeddings { mask, .. } => mask,
+        }
+    }
+}
+
+/// A training batch.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub obs: ObsWindow,
+    pub prompt: Prompt,
+    /// Standardized action chunk [B, n, A].
+    pub action: Tensor,
+    /// [B, n]: 1 for real steps, 0 for padding past the episode end.
+    pub action_pad: Tensor,
+    /// Active action slots [A]; `None` trains on every dimension.
+    pub action_mask: Option<Tensor>,
+}
+
+/// Every policy: a diffusion loss for training and an action chunk for acting.
+pub trait Policy {
+    /// Name written into checkpoints, e.g. "tenma".
+    fn kind(&self) -> &'static str;
+    /// The resolved configuration as JSON.
+    fn config_json(&self) -> serde_json::Value;
+    /// All trainable variables.
+    fn varmap(&self) -> &VarMap;
+    /// Scalar training loss on a batch.
+    fn loss(&self, batch: &Batch) -> Result<Tensor>;
+    /// A standardized action chunk [B, n, A] for the observation window and prompt.
+    fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor>;
+
+    fn num_params(&self) -> usize {
+        self.varmap().all_vars().iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// Writes `dir/config.json` and `dir/model.safetensors`.
+    fn save(&self, dir: &Path) -> Result<()> {
+        save_checkpoint(dir, self.kind(), &self.config_json(), self.varmap())
+    }
+}
+
+/// Policies that can be built from their configuration, hence loaded from a checkpoint.
+pub trait LoadablePolicy: Policy + Sized {
+    type Config: Serialize + DeserializeOwned + PartialEq + std::fmt::Debug;
+    const KIND: &'static str;
+
+    fn new(cfg: Self::Config, dev: &Device) -> Result<Self>;
+    fn config(&self) -> &Self::Config;
+
+    /// Rebuilds the policy from `dir`; every variable must be present in the checkpoint with
+    /// the shape the configuration implies, and the checkpoint may hold nothing else.
+    fn load(dir: &Path, dev: &Device) -> Result<Self> {
+        let cfg = read_config::<Self::Config>(dir, Self::KIND)?;
+        let policy = Self::new(cfg, dev)?;
+        load_weights(&dir.join(WEIGHTS_FILE), policy.varmap())?;
+        Ok(policy)
+    }
+
+    /// As [`Self::load`], but also refuses a checkpoint whose configuration differs from
+    /// `expected` (e.g. the profile the caller resolved).
+    fn load_expecting(dir: &Path, dev: &Device, expected: &Self::Config) -> Result<Self> {
+        let cfg = read_config::<Self::Config>(dir, Self::KIND)?;
+        if &cfg != expected {
+            return Err(Error::Checkpoint {
+                file: dir.join(CONFIG_FILE),
+                message: format!("configuration differs from the expected one:\n  file:     {cfg:?}\n  expected: {expected:?}"),
+            });
+        }
+        let policy = Self::new(cfg, dev)?;
+        load_weights(&dir.join(WEIGHTS_FILE), policy.varmap())?;
+        Ok(policy)
+    }
+}
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+
+fn save_checkpoint(dir: &Path, kind: &str, config: &serde_json::Value, varmap: &VarMap) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_path_buf(), source })?;
+    let doc = serde_json::json!({ "policy": kind, "config": config });
+    let path = dir.join(CONFIG_FILE);
+    let text = serde_json::to_string_pretty(&doc).map_err(|source| Error::Json { path: path.clone(), source })?;
+    std::fs::write(&path, text).map_err(|source| Error::Io { path, source })?;
+    varmap.save(dir.join(WEIGHTS_FILE))?;
+    Ok(())
+}
+
+fn read_config<C: DeserializeOwned>(dir: &Path, kind: &str) -> Result<C> {
+    let path = dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
+    let doc: serde_json::Value = serde_json::from_str(&text).map_err(|source| Error::Json { path: path.clone(), source })?;
+    let found = doc.get("policy").and_then(|p| p.as_str()).unwrap_or("<none>");
+    if found != kind {
+        return Err(Error::Checkpoint { file: path, message: format!("holds policy {found:?}, not {kind:?}") });
+    }
+    let cfg = doc.get("config").cloned().unwrap_or(serde_json::Value::Null);
+    serde_json::from_value(cfg).map_err(|source| Error::Json { path, source })
+}
+
+/// Copies every tensor of `file` into the variable of the same name, refusing missing,
+/// surplus and mis-shaped tensors.
+pub fn load_weights(file: &Path, varmap: &VarMap) -> Result<()> {
+    if !file.exists() {
+        return Err(Error::Checkpoint { file: file.to_path_buf(), message: "weights file not found".into() });
+    }
+    let vars = varmap.data().lock().expect("varmap poisoned");
+    let dev = vars.values().next().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
+    let tensors: HashMap<String, Tensor> = candle_core::safetensors::load(file, &dev)?;
+    let err = |message: String| Error::Checkpoint { file: file.to_path_buf(), message };
+    let mut names: Vec<&String> = vars.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &vars[name];
+        let t = tensors.get(name).ok_or_else(|| err(format!("tensor {name:?} is missing")))?;
+        if t.dims() != var.dims() {
+            return Err(err(format!("tensor {name:?} has shape {:?}, the model expects {:?}", t.dims(), var.dims())));
+        }
+        var.set(&t.to_dtype(var.dtype())?)?;
+    }
+    if let Some(extra) = tensors.keys().filter(|k| !vars.contains_key(*k)).min() {
+        return Err(err(format!("tensor {extra:?} is not part of the model")));
+    }
+    Ok(())
+}
+
+/// An all-ones action padding mask [B, n].
+pub fn full_action_pad(batch: usize, horizon: usize, dev: &Device) -> Result<Tensor> {
+    Ok(Tensor::ones((batch, horizon), DType::F32, dev)?)
+}

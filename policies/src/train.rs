@@ -1,0 +1,212 @@
+//! Training utilities: AdamW with linear warmup, optional global-norm clipping, gradient-norm
+//! reporting, and an exponential moving average of the weights.
+
+use std::collections::BTreeMap;
+
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::error::Result;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OptimConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+    /// The learning rate rises linearly over this many steps.
+    pub warmup_steps: usize,
+    /// Clip the global gradient norm to this value (the paper: none).
+    pub grad_clip: Option<f64>,
+    /// EMA decay (the paper: 0.9999); `None` keeps no EMA.
+    pub ema_decay: Option<f64>,
+}
+
+impl OptimConfig {
+    /// The paper's Table "Training hyperparameters".
+    pub fn paper() -> Self {
+        Self {
+            lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+            warmup_steps: 500,
+            grad_clip: None,
+            ema_decay: Some(0.9999),
+        }
+    }
+
+    /// Learning rate at (0-based) `step`.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if self.warmup_steps == 0 { self.lr } else { self.lr * ((step + 1) as f64 / self.warmup_steps as f64).min(1.0) }
+    }
+}
+
+/// What one optimisation step saw.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepStats {
+    pub loss: f32,
+    /// Global L2 norm of the gradients before clipping.
+    pub grad_norm: f32,
+    pub lr: f64,
+}
+
+pub struct Trainer {
+    cfg: OptimConfig,
+    opt: AdamW,
+    vars: Vec<Var>,
+    varmap: VarMap,
+    ema: Option<Ema>,
+    step: usize,
+}
+
+impl Trainer {
+    pub fn new(varmap: &VarMap, cfg: OptimConfig) -> Result<Self> {
+        let vars = varmap.all_vars();
+        let params = ParamsAdamW { lr: cfg.lr_at(0), beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, weight_decay: cfg.weight_decay };
+        let opt = AdamW::new(vars.clone(), params)?;
+        let ema = cfg.ema_decay.map(|d| Ema::new(varmap, d)).transpose()?;
+        Ok(Self { cfg, opt, vars, varmap: varmap.clone(), ema, step: 0 })
+    }
+
+    /// Backpropagates `loss`, updates the weights and the EMA.
+    pub fn step(&mut self, loss: &Tensor) -> Result<StepStats> {
+        let mut grads = loss.backward()?;
+        let grad_norm = grad_norm(&grads, &self.vars)?;
+        if let Some(max) = self.cfg.grad_clip {
+            if grad_norm as f64 > max {
+                let scale = max / (grad_norm as f64 + 1e-6);
+                for v in &self.vars {
+                    if let Some(g) = grads.remove(v.as_tensor()) {
+                        grads.insert(v.as_tensor(), (g * scale)?);
+                    }
+                }
+            }
+        }
+        let lr = self.cfg.lr_at(self.step);
+        self.opt.set_learning_rate(lr);
+        self.opt.step(&grads)?;
+        self.step += 1;
+        if let Some(ema) = &mut self.ema {
+            ema.update(&self.varmap)?;
+        }
+        Ok(StepStats { loss: loss.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?, grad_norm, lr })
+    }
+
+    pub fn steps_done(&self) -> usize {
+        self.step
+    }
+
+    pub fn ema(&self) -> Option<&Ema> {
+        self.ema.as_ref()
+    }
+}
+
+/// Global L2 norm of the gradients of `vars` (variables without a gradient count as zero).
+pub fn grad_norm(grads: &GradStore, vars: &[Var]) -> Result<f32> {
+    let mut sum = 0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            sum += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+        }
+    }
+    Ok(sum.sqrt() as f32)
+}
+
+/// A detached copy of every variable of a `VarMap`, by name.
+#[derive(Debug, Clone)]
+pub struct Weights(BTreeMap<String, Tensor>);
+
+impl Weights {
+    pub fn capture(varmap: &VarMap) -> Result<Self> {
+        let vars = varmap.data().lock().expect("varmap poisoned");
+        let copy = vars.iter().map(|(k, v)| Ok((k.clone(), v.as_tensor().detach().copy()?))).collect::<Result<_>>()?;
+        Ok(Self(copy))
+    }
+
+    /// Writes these values into the variables of `varmap` (e.g. EMA weights before evaluation).
+    pub fn apply(&self, varmap: &VarMap) -> Result<()> {
+        let vars = varmap.data().lock().expect("varmap poisoned");
+        for (k, t) in &self.0 {
+            if let Some(v) = vars.get(k) {
+                v.set(t)?;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn get(&self, name: &str) -> Option<&Tensor> {
+        self.0.get(name)
+    }
+}
+
+/// Exponential moving average of the weights, with diffusers' default warmup of the decay:
+/// decay_t = min(decay, (1 + t) / (10 + t)), so short runs are not dominated by the init.
+#[derive(Debug, Clone)]
+pub struct Ema {
+    decay: f64,
+    updates: usize,
+    weights: Weights,
+}
+
+impl Ema {
+    pub fn new(varmap: &VarMap, decay: f64) -> Result<Self> {
+        Ok(Self { decay, updates: 0, weights: Weights::capture(varmap)? })
+    }
+
+    pub fn current_decay(&self) -> f64 {
+        self.decay.min((1 + self.updates) as f64 / (10 + self.updates) as f64)
+    }
+
+    pub fn update(&mut self, varmap: &VarMap) -> Result<()> {
+        let d = self.current_decay();
+        let vars = varmap.data().lock().expect("varmap poisoned");
+        for (k, shadow) in self.weights.0.iter_mut() {
+            if let Some(v) = vars.get(k) {
+                *shadow = ((&*shadow * d)? + (v.as_tensor().detach() * (1.0 - d))?)?;
+            }
+        }
+        self.updates += 1;
+        Ok(())
+    }
+
+    pub fn weights(&self) -> &Weights {
+        &self.weights
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn warmup_adamw_ema_and_grad_norm() -> Result<()> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let w = vm.get((2,), "w", candle_nn::init::ONE, DType::F32, &dev)?;
+        let cfg = OptimConfig { lr: 0.1, warmup_steps: 4, grad_clip: None, ema_decay: Some(0.5), ..OptimConfig::paper() };
+        assert_eq!(cfg.lr_at(0), 0.025);
+        assert_eq!(cfg.lr_at(10), 0.1);
+        let mut tr = Trainer::new(&vm, cfg)?;
+        // loss = sum(3 w): gradient 3 per entry, norm 3 sqrt(2).
+        let s = tr.step(&(&w * 3.0)?.sum_all()?)?;
+        assert!((s.grad_norm - 3.0 * 2f32.sqrt()).abs() < 1e-5);
+        assert_eq!(s.lr, 0.025);
+        // First Adam step moves each weight by lr.
+        let now = w.to_vec1::<f32>()?;
+        assert!((now[0] - 0.975).abs() < 1e-5, "{now:?}");
+        // EMA after one update with decay min(0.5, 1/10) = 0.1: 0.1 * 1 + 0.9 * 0.975.
+        let e = tr.ema().unwrap().weights().get("w").unwrap().to_vec1::<f32>()?;
+        assert!((e[0] - (0.1 + 0.9 * 0.975)).abs() < 1e-5, "{e:?}");
+        // Clipping bounds the step's gradient.
+        let mut clipped = Trainer::new(&vm, OptimConfig { grad_clip: Some(1.0), ..cfg })?;
+        let s = clipped.step(&(&w * 3.0)?.sum_all()?)?;
+        assert!(s.grad_norm > 4.0, "reported norm is before clipping");
+        Ok(())
+    }
+}
