@@ -2,7 +2,7 @@
 //! loss, and two samplers whose formulas follow diffusers' `DDIMScheduler` (eta = 0) and
 //! `DDPMScheduler` (fixed_small variance) exactly, including their timestep quirks.
 
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{Device, Result, Tensor};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -179,7 +179,11 @@ impl Ddim {
     }
 
     /// Runs the full chain from `x` (pure noise); `eps_fn(x_t, t)` predicts the noise.
-    pub fn sample(&self, mut x: Tensor, mut eps_fn: impl FnMut(&Tensor, usize) -> Result<Tensor>) -> Result<Tensor> {
+    pub fn sample<E: From<candle_core::Error>>(
+        &self,
+        mut x: Tensor,
+        mut eps_fn: impl FnMut(&Tensor, usize) -> std::result::Result<Tensor, E>,
+    ) -> std::result::Result<Tensor, E> {
         for &t in &self.timesteps {
             let eps = eps_fn(&x, t)?;
             x = self.step(&eps, t, &x)?;
@@ -249,12 +253,12 @@ impl Ddpm {
         Ok(out)
     }
 
-    pub fn sample<R: Rng + ?Sized>(
+    pub fn sample<R: Rng + ?Sized, E: From<candle_core::Error>>(
         &self,
         mut x: Tensor,
         rng: &mut R,
-        mut eps_fn: impl FnMut(&Tensor, usize) -> Result<Tensor>,
-    ) -> Result<Tensor> {
+        mut eps_fn: impl FnMut(&Tensor, usize) -> std::result::Result<Tensor, E>,
+    ) -> std::result::Result<Tensor, E> {
         for &t in &self.timesteps {
             let eps = eps_fn(&x, t)?;
             let noise = crate::rng::randn(rng, x.shape(), x.device())?.to_dtype(x.dtype())?;
@@ -266,12 +270,13 @@ impl Ddpm {
 
 /// The per-sample timestep tensor [B] fed to a noise network.
 pub fn timestep_tensor(t: usize, batch: usize, dev: &Device) -> Result<Tensor> {
-    Tensor::full(t as f32, batch, dev)?.to_dtype(DType::F32)
+    Tensor::full(t as f32, batch, dev)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::DType;
 
     fn rel(a: f64, b: f64) -> f64 {
         (a - b).abs() / b.abs()
@@ -394,7 +399,7 @@ mod tests {
         let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(3);
         let x_t = crate::rng::randn(&mut rng, 3, &dev)?;
         let abar = s.alphas_cumprod().to_vec();
-        let out = ddpm.sample(x_t, &mut rng, |x, t| {
+        let out = ddpm.sample(x_t, &mut rng, |x, t| -> Result<Tensor> {
             // eps implied by x and the true x0.
             (x - (&x0 * (abar[t] as f64).sqrt())?)? / (1.0 - abar[t] as f64).sqrt()
         })?;

@@ -7,6 +7,7 @@ pub mod nn;
 pub mod policy;
 pub mod rng;
 pub mod standardizer;
+pub mod tenma;
 pub mod train;
 
 pub use error::{Error, Result};

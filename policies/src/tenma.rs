@@ -1,0 +1,799 @@
+//! Tenma (paper, "Tenma Model"): modality tokenizers, a Joint State-Time encoder and a DiT
+//! decoder that denoises an action chunk with DDPM training and DDIM sampling.
+//!
+//! Token layout per observation timestep (S tokens): for each camera its image tokens followed
+//! by the shared learnable modality token, then one proprioception token. Sinusoidal spatial
+//! embeddings index the position within the timestep, sinusoidal temporal embeddings the
+//! timestep, so camera counts and resolutions vary without padding.
+//!
+//! Decoder alignment ("cross-attention to observation tokens is applied within corresponding
+//! timesteps"): with h observation steps and n action steps, `ObsAlignment::Chunked` (default)
+//! splits the chunk into h equal contiguous segments in time order, and action step j attends
+//! only to the encoder tokens of observation step floor(j h / n): a_t..a_{t+n/2-1} to o_{t-1}, the
+//! rest to o_t for h = 2. Because the encoder is causal in time, o_t's tokens already summarise
+//! the whole window, and bidirectional self-attention among action tokens passes it on to the
+//! first segment. `ObsAlignment::Latest` lets every action step attend to the last observation
+//! step only.
+
+use std::sync::Mutex;
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{Embedding, VarBuilder, VarMap, embedding};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use serde::{Deserialize, Serialize};
+
+use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Spacing, epsilon_loss, timestep_tensor};
+use crate::error::{Result, invalid};
+use crate::nn::{
+    AdaLnZero, Attention, AttentionConfig, Mlp, RmsNorm, TimestepEmbedder, Tokenizer, additive_mask, modulate,
+    seeded_var_builder, sinusoidal_range,
+};
+use crate::policy::{Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
+use crate::standardizer::NUM_SLOTS;
+
+/// Where the image features come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum VisionInput {
+    /// Weight-free: raw RGB patches of `patch_size`² pixels are the tokens' features.
+    Patch { patch_size: usize },
+    /// Precomputed tokens of a frozen encoder (DINOv2-S: 384 wide).
+    Tokens { dim: usize },
+}
+
+/// Where the prompt features come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LanguageInput {
+    /// Weight-free: learned token embeddings.
+    Learned { vocab_size: usize, dim: usize },
+    /// Precomputed embeddings of a frozen encoder (T5-small: 512 wide).
+    Embeddings { dim: usize },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderAttention {
+    /// Joint State-Time attention: causal temporal, per-timestep state, language cross-attention.
+    Factorized,
+    /// One block-causal self-attention over [language; all observation tokens] (the ablation).
+    Full,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObsAlignment {
+    Chunked,
+    Latest,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TenmaConfig {
+    pub dim: usize,
+    pub num_heads: usize,
+    pub encoder_layers: usize,
+    pub decoder_layers: usize,
+    /// MLP hidden width = mlp_ratio * dim.
+    pub mlp_ratio: usize,
+    /// h, observation timesteps.
+    pub obs_horizon: usize,
+    /// n, predicted action steps.
+    pub action_horizon: usize,
+    pub proprio_dim: usize,
+    pub action_dim: usize,
+    pub vision: VisionInput,
+    pub language: LanguageInput,
+    pub encoder_attention: EncoderAttention,
+    pub obs_alignment: ObsAlignment,
+    pub train_timesteps: usize,
+    pub sampler: DdimConfig,
+    /// Width of the sinusoidal features of the diffusion timestep.
+    pub timestep_freq_dim: usize,
+    pub norm_eps: f64,
+    /// Seeds the initial weights and the diffusion noise.
+    pub seed: u64,
+}
+
+impl TenmaConfig {
+    /// The paper's sizes: d = 384, 6 heads, h = 2, n = 16, DINOv2-S image tokens, T5-small prompt
+    /// embeddings, canonical state/action slots, 1000 training steps, 7 DDIM steps.
+    pub fn paper() -> Self {
+        Self {
+            dim: 384,
+            num_heads: 6,
+            encoder_layers: 6,
+            decoder_layers: 6,
+            mlp_ratio: 4,
+            obs_horizon: 2,
+            action_horizon: 16,
+            proprio_dim: NUM_SLOTS,
+            action_dim: NUM_SLOTS,
+            vision: VisionInput::Tokens { dim: 384 },
+            language: LanguageInput::Embeddings { dim: 512 },
+            encoder_attention: EncoderAttention::Factorized,
+            obs_alignment: ObsAlignment::Chunked,
+            train_timesteps: 1000,
+            sampler: DdimConfig {
+                num_inference_steps: 7,
+                spacing: Spacing::Leading,
+                steps_offset: 0,
+                clip_sample: true,
+                clip_sample_range: 1.0,
+                set_alpha_to_one: true,
+            },
+            timestep_freq_dim: 256,
+            norm_eps: 1e-6,
+            seed: 0,
+        }
+    }
+}
+
+fn attn_cfg(cfg: &TenmaConfig) -> AttentionConfig {
+    AttentionConfig { dim: cfg.dim, num_heads: cfg.num_heads, qk_norm: true, norm_eps: cfg.norm_eps }
+}
+
+/// Residual pre-norm attention sub-layer.
+#[derive(Debug, Clone)]
+struct AttnLayer {
+    norm: RmsNorm,
+    attn: Attention,
+}
+
+impl AttnLayer {
+    fn new(cfg: &TenmaConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { norm: RmsNorm::new(cfg.dim, cfg.norm_eps, vb.pp("norm"))?, attn: Attention::new(&attn_cfg(cfg), vb.pp("attn"))? })
+    }
+
+    fn forward(&self, x: &Tensor, context: Option<&Tensor>, mask: Option<&Tensor>) -> Result<Tensor> {
+        Ok((x + self.attn.forward(&self.norm.forward(x)?, context, mask)?)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct MlpLayer {
+    norm: RmsNorm,
+    mlp: Mlp,
+}
+
+impl MlpLayer {
+    fn new(cfg: &TenmaConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            norm: RmsNorm::new(cfg.dim, cfg.norm_eps, vb.pp("norm"))?,
+            mlp: Mlp::new(cfg.dim, cfg.mlp_ratio * cfg.dim, cfg.dim, vb.pp("mlp"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok((x + self.mlp.forward(&self.norm.forward(x)?)?)?)
+    }
+}
+
+/// One Joint State-Time block.
+#[derive(Debug, Clone)]
+struct FactorizedBlock {
+    temporal: AttnLayer,
+    state: AttnLayer,
+    language: AttnLayer,
+    mlp: MlpLayer,
+}
+
+impl FactorizedBlock {
+    /// `x`: [B, T, S, d]; `lang`: [B, L, d]; `lang_mask`: additive [B, 1, 1, L]; `causal`: [T, T].
+    fn forward(&self, x: &Tensor, lang: &Tensor, lang_mask: &Tensor, causal: &Tensor) -> Result<Tensor> {
+        let (b, t, s, d) = x.dims4()?;
+        // Temporal: each spatial position attends to itself at the same or earlier timesteps.
+        let xt = x.transpose(1, 2)?.contiguous()?.reshape((b * s, t, d))?;
+        let xt = self.temporal.forward(&xt, None, Some(causal))?;
+        // State: all tokens of one timestep, bidirectional.
+        let xs = xt.reshape((b, s, t, d))?.transpose(1, 2)?.contiguous()?.reshape((b * t, s, d))?;
+        let xs = self.state.forward(&xs, None, None)?;
+        // Language: every observation token attends to the prompt.
+        let xf = self.language.forward(&xs.reshape((b, t * s, d))?, Some(lang), Some(lang_mask))?;
+        self.mlp.forward(&xf)?.reshape((b, t, s, d)).map_err(Into::into)
+    }
+}
+
+/// One full-attention block over [language; observation tokens].
+#[derive(Debug, Clone)]
+struct FullBlock {
+    attn: AttnLayer,
+    mlp: MlpLayer,
+}
+
+#[derive(Debug, Clone)]
+enum Encoder {
+    Factorized(Vec<FactorizedBlock>),
+    Full(Vec<FullBlock>),
+}
+
+/// Block-causal mask of the full-attention encoder, [B, 1, N, N] with N = L + T S: prompt tokens
+/// see (valid) prompt tokens; observation tokens see valid prompt tokens and observation tokens
+/// of the same or earlier timesteps.
+fn full_attention_mask(lang_mask: &Tensor, t: usize, s: usize) -> Result<Tensor> {
+    let (b, l) = lang_mask.dims2()?;
+    let n = l + t * s;
+    let mut structural = vec![0f32; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            let ok = j < l || (i >= l && (j - l) / s <= (i - l) / s);
+            structural[i * n + j] = ok as u8 as f32;
+        }
+    }
+    let dev = lang_mask.device();
+    let structural = Tensor::from_vec(structural, (1, 1, n, n), dev)?;
+    let keys = Tensor::cat(&[lang_mask.to_dtype(DType::F32)?, Tensor::ones((b, t * s), DType::F32, dev)?], 1)?;
+    Ok(additive_mask(&structural.broadcast_mul(&keys.reshape((b, 1, 1, n))?)?)?)
+}
+
+/// Causal mask over T timesteps, additive [T, T].
+fn causal_mask(t: usize, dev: &Device) -> Result<Tensor> {
+    let allowed: Vec<f32> = (0..t * t).map(|k| (k % t <= k / t) as u8 as f32).collect();
+    Ok(additive_mask(&Tensor::from_vec(allowed, (t, t), dev)?)?)
+}
+
+/// The observation timestep each action step cross-attends to.
+pub fn action_obs_timestep(alignment: ObsAlignment, j: usize, n: usize, h: usize) -> usize {
+    match alignment {
+        ObsAlignment::Chunked => j * h / n,
+        ObsAlignment::Latest => h - 1,
+    }
+}
+
+/// Decoder cross-attention mask, additive [n, T S].
+fn alignment_mask(cfg: &TenmaConfig, s: usize, dev: &Device) -> Result<Tensor> {
+    let (n, t) = (cfg.action_horizon, cfg.obs_horizon);
+    let mut allowed = vec![0f32; n * t * s];
+    for j in 0..n {
+        let tau = action_obs_timestep(cfg.obs_alignment, j, n, t);
+        allowed[j * t * s + tau * s..j * t * s + (tau + 1) * s].fill(1.0);
+    }
+    Ok(additive_mask(&Tensor::from_vec(allowed, (n, t * s), dev)?)?)
+}
+
+/// DiT block with cross-attention: AdaLN-zero modulates and gates self-attention and the MLP;
+/// cross-attention to the aligned observation tokens is a plain pre-norm residual.
+#[derive(Debug, Clone)]
+struct DecoderBlock {
+    ada: AdaLnZero,
+    norm1: RmsNorm,
+    self_attn: Attention,
+    cross: AttnLayer,
+    norm2: RmsNorm,
+    mlp: Mlp,
+}
+
+impl DecoderBlock {
+    fn new(cfg: &TenmaConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.dim;
+        Ok(Self {
+            ada: AdaLnZero::new(d, d, 6, vb.pp("ada"))?,
+            norm1: RmsNorm::new(d, cfg.norm_eps, vb.pp("norm1"))?,
+            self_attn: Attention::new(&attn_cfg(cfg), vb.pp("self_attn"))?,
+            cross: AttnLayer::new(cfg, vb.pp("cross"))?,
+            norm2: RmsNorm::new(d, cfg.norm_eps, vb.pp("norm2"))?,
+            mlp: Mlp::new(d, cfg.mlp_ratio * d, d, vb.pp("mlp"))?,
+        })
+    }
+
+    /// `x`: [B, n, d]; `c`: [B, d]; `ctx`: [B, T S, d]; `mask`: [n, T S].
+    fn forward(&self, x: &Tensor, c: &Tensor, ctx: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let m = self.ada.forward(c)?;
+        let h = self.self_attn.forward(&modulate(&self.norm1.forward(x)?, &m[0], &m[1])?, None, None)?;
+        let x = (x + h.broadcast_mul(&m[2])?)?;
+        let x = self.cross.forward(&x, Some(ctx), Some(mask))?;
+        let h = self.mlp.forward(&modulate(&self.norm2.forward(&x)?, &m[3], &m[4])?)?;
+        Ok((x + h.broadcast_mul(&m[5])?)?)
+    }
+}
+
+pub struct Tenma {
+    cfg: TenmaConfig,
+    varmap: VarMap,
+    device: Device,
+    vision_tokenizer: Tokenizer,
+    modality_token: Tensor,
+    proprio_tokenizer: Tokenizer,
+    language_embedding: Option<Embedding>,
+    language_tokenizer: Tokenizer,
+    encoder: Encoder,
+    encoder_norm: RmsNorm,
+    action_tokenizer: Tokenizer,
+    timestep_embedder: TimestepEmbedder,
+    decoder: Vec<DecoderBlock>,
+    final_ada: AdaLnZero,
+    final_norm: RmsNorm,
+    head: Mlp,
+    schedule: NoiseSchedule,
+    sampler: Ddim,
+    rng: Mutex<SmallRng>,
+}
+
+impl Tenma {
+    fn build(cfg: TenmaConfig, dev: &Device) -> Result<Self> {
+        if cfg.obs_horizon == 0 || cfg.action_horizon < cfg.obs_horizon {
+            return Err(invalid("Tenma config", format!("need 1 <= h <= n, got h = {}, n = {}", cfg.obs_horizon, cfg.action_horizon)));
+        }
+        let varmap = VarMap::new();
+        let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, dev);
+        let (d, eps) = (cfg.dim, cfg.norm_eps);
+        let vision_in = match cfg.vision {
+            VisionInput::Patch { patch_size } => 3 * patch_size * patch_size,
+            VisionInput::Tokens { dim } => dim,
+        };
+        let (language_embedding, language_in) = match cfg.language {
+            LanguageInput::Learned { vocab_size, dim } => (Some(embedding(vocab_size, dim, vb.pp("language_embedding"))?), dim),
+            LanguageInput::Embeddings { dim } => (None, dim),
+        };
+        let encoder = match cfg.encoder_attention {
+            EncoderAttention::Factorized => Encoder::Factorized(
+                (0..cfg.encoder_layers)
+                    .map(|i| {
+                        let vb = vb.pp(format!("encoder.{i}"));
+                        Ok(FactorizedBlock {
+                            temporal: AttnLayer::new(&cfg, vb.pp("temporal"))?,
+                            state: AttnLayer::new(&cfg, vb.pp("state"))?,
+                            language: AttnLayer::new(&cfg, vb.pp("language"))?,
+                            mlp: MlpLayer::new(&cfg, vb.pp("mlp"))?,
+                        })
+                    })
+                    .collect::<Result<_>>()?,
+            ),
+            EncoderAttention::Full => Encoder::Full(
+                (0..cfg.encoder_layers)
+                    .map(|i| {
+                        let vb = vb.pp(format!("encoder.{i}"));
+                        Ok(FullBlock { attn: AttnLayer::new(&cfg, vb.pp("attn"))?, mlp: MlpLayer::new(&cfg, vb.pp("mlp"))? })
+                    })
+                    .collect::<Result<_>>()?,
+            ),
+        };
+        let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
+        let sampler = Ddim::new(&schedule, cfg.sampler)?;
+        let modality_token = vb.get_with_hints(d, "modality_token", candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 })?;
+        Ok(Self {
+            vision_tokenizer: Tokenizer::new(vision_in, d, eps, vb.pp("vision_tokenizer"))?,
+            modality_token,
+            proprio_tokenizer: Tokenizer::new(2 * cfg.proprio_dim, d, eps, vb.pp("proprio_tokenizer"))?,
+            language_embedding,
+            language_tokenizer: Tokenizer::new(language_in, d, eps, vb.pp("language_tokenizer"))?,
+            encoder,
+            encoder_norm: RmsNorm::new(d, eps, vb.pp("encoder_norm"))?,
+            action_tokenizer: Tokenizer::new(cfg.action_dim, d, eps, vb.pp("action_tokenizer"))?,
+            timestep_embedder: TimestepEmbedder::new(cfg.timestep_freq_dim, d, vb.pp("timestep_embedder"))?,
+            decoder: (0..cfg.decoder_layers).map(|i| DecoderBlock::new(&cfg, vb.pp(format!("decoder.{i}")))).collect::<Result<_>>()?,
+            final_ada: AdaLnZero::new(d, d, 2, vb.pp("final_ada"))?,
+            final_norm: RmsNorm::new(d, eps, vb.pp("final_norm"))?,
+            head: Mlp::new(d, d, cfg.action_dim, vb.pp("head"))?,
+            schedule,
+            sampler,
+            rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
+            device: dev.clone(),
+            varmap,
+            cfg,
+        })
+    }
+
+    /// Restarts the diffusion-noise generator (for reproducible `act` and `loss`).
+    pub fn reseed(&self, seed: u64) {
+        *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Observation tokens per timestep for the given cameras' token counts.
+    pub fn tokens_per_timestep(camera_tokens: &[usize]) -> usize {
+        camera_tokens.iter().map(|n| n + 1).sum::<usize>() + 1
+    }
+
+    fn camera_tokens(&self, cam: &Camera) -> Result<Tensor> {
+        match (cam, self.cfg.vision) {
+            (Camera::Pixels(px), VisionInput::Patch { patch_size }) => {
+                let (b, t, c, h, w) = px.dims5()?;
+                let p = patch_size;
+                if c != 3 || h % p != 0 || w % p != 0 {
+                    return Err(invalid("camera", format!("[{b}, {t}, {c}, {h}, {w}] is not RGB in {p}-pixel patches")));
+                }
+                // [B, T, 3, H, W] -> [B, T, (H/p)(W/p), 3 p p], pixels centred to [-1, 1].
+                let patches = px
+                    .reshape((b * t, c, h / p, p, w / p, p))?
+                    .permute((0, 2, 4, 1, 3, 5))?
+                    .reshape((b, t, (h / p) * (w / p), c * p * p))?;
+                Ok(self.vision_tokenizer.forward(&patches.affine(2.0, -1.0)?)?)
+            }
+            (Camera::Tokens(tok), VisionInput::Tokens { .. }) => Ok(self.vision_tokenizer.forward(tok)?),
+            (cam, vision) => {
+                let got = if matches!(cam, Camera::Pixels(_)) { "pixels" } else { "tokens" };
+                Err(invalid("camera", format!("got {got}, the model is configured for {vision:?}")))
+            }
+        }
+    }
+
+    fn language_tokens(&self, prompt: &Prompt) -> Result<Tensor> {
+        let feats = match (prompt, &self.language_embedding) {
+            (Prompt::Tokens { ids, .. }, Some(emb)) => emb.forward(ids)?,
+            (Prompt::Embeddings { embeddings, .. }, None) => embeddings.clone(),
+            _ => return Err(invalid("prompt", format!("does not match the configured {:?}", self.cfg.language))),
+        };
+        let x = self.language_tokenizer.forward(&feats)?;
+        let l = x.dim(1)?;
+        Ok(x.broadcast_add(&sinusoidal_range(l, self.cfg.dim, &self.device)?)?)
+    }
+
+    /// Encoder output [B, T, S, d].
+    pub fn encode(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor> {
+        let (b, t, p) = obs.proprio.dims3()?;
+        if t != self.cfg.obs_horizon || p != self.cfg.proprio_dim {
+            return Err(invalid("proprio", format!("[{b}, {t}, {p}], expected [B, {}, {}]", self.cfg.obs_horizon, self.cfg.proprio_dim)));
+        }
+        let d = self.cfg.dim;
+        let modality = self.modality_token.reshape((1, 1, 1, d))?.broadcast_as((b, t, 1, d))?;
+        let mut parts = Vec::with_capacity(2 * obs.cameras.len() + 1);
+        for cam in &obs.cameras {
+            parts.push(self.camera_tokens(cam)?);
+            parts.push(modality.clone());
+        }
+        let mask = obs.proprio_mask.reshape((1, 1, p))?.broadcast_as((b, t, p))?;
+        let proprio = Tensor::cat(&[obs.proprio.broadcast_mul(&mask)?, mask.contiguous()?], 2)?;
+        parts.push(self.proprio_tokenizer.forward(&proprio)?.unsqueeze(2)?);
+        let x = Tensor::cat(&parts, 2)?;
+        let s = x.dim(2)?;
+        let spatial = sinusoidal_range(s, d, &self.device)?.reshape((1, 1, s, d))?;
+        let temporal = sinusoidal_range(t, d, &self.device)?.reshape((1, t, 1, d))?;
+        let mut x = x.broadcast_add(&spatial)?.broadcast_add(&temporal)?;
+
+        let lang = self.language_tokens(prompt)?;
+        let lang_mask = prompt.mask();
+        match &self.encoder {
+            Encoder::Factorized(blocks) => {
+                let l = lang.dim(1)?;
+                let lmask = additive_mask(&lang_mask.reshape((b, 1, 1, l))?)?;
+                let causal = causal_mask(t, &self.device)?;
+                for blk in blocks {
+                    x = blk.forward(&x, &lang, &lmask, &causal)?;
+                }
+            }
+            Encoder::Full(blocks) => {
+                let l = lang.dim(1)?;
+                let mask = full_attention_mask(lang_mask, t, s)?;
+                let mut seq = Tensor::cat(&[lang, x.reshape((b, t * s, d))?], 1)?;
+                for blk in blocks {
+                    seq = blk.mlp.forward(&blk.attn.forward(&seq, None, Some(&mask))?)?;
+                }
+                x = seq.narrow(1, l, t * s)?.reshape((b, t, s, d))?;
+            }
+        }
+        Ok(self.encoder_norm.forward(&x)?)
+    }
+
+    /// The noise prediction eps(x_t, t | encoded observations): `encoded` [B, T, S, d],
+    /// `x_t` [B, n, A], `t` [B] -> [B, n, A].
+    pub fn predict_noise(&self, encoded: &Tensor, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
+        let (b, tt, s, d) = encoded.dims4()?;
+        let ctx = encoded.reshape((b, tt * s, d))?;
+        let mask = alignment_mask(&self.cfg, s, &self.device)?;
+        let n = x_t.dim(1)?;
+        let mut x = self.action_tokenizer.forward(x_t)?.broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
+        let c = self.timestep_embedder.forward(t)?;
+        for blk in &self.decoder {
+            x = blk.forward(&x, &c, &ctx, &mask)?;
+        }
+        let m = self.final_ada.forward(&c)?;
+        Ok(self.head.forward(&modulate(&self.final_norm.forward(&x)?, &m[0], &m[1])?)?)
+    }
+
+    fn check_actions(&self, action: &Tensor) -> Result<(usize, usize, usize)> {
+        let (b, n, a) = action.dims3()?;
+        if n != self.cfg.action_horizon || a != self.cfg.action_dim {
+            return Err(invalid("action", format!("[{b}, {n}, {a}], expected [B, {}, {}]", self.cfg.action_horizon, self.cfg.action_dim)));
+        }
+        Ok((b, n, a))
+    }
+}
+
+impl Policy for Tenma {
+    fn kind(&self) -> &'static str {
+        Self::KIND
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(self.cfg).expect("TenmaConfig serialises")
+    }
+
+    fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// DDPM epsilon-prediction loss at uniformly drawn timesteps, over real (unpadded) steps and
+    /// active action slots.
+    fn loss(&self, batch: &crate::policy::Batch) -> Result<Tensor> {
+        let (b, n, a) = self.check_actions(&batch.action)?;
+        let encoded = self.encode(&batch.obs, &batch.prompt)?;
+        let (ts, noise) = {
+            let mut rng = self.rng.lock().expect("rng poisoned");
+            (self.schedule.sample_timesteps(&mut *rng, b), crate::rng::randn(&mut *rng, (b, n, a), &self.device)?)
+        };
+        let x_t = self.schedule.add_noise(&batch.action, &noise, &ts)?;
+        let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), b, &self.device)?;
+        let pred = self.predict_noise(&encoded, &x_t, &t)?;
+        let mut weight = batch.action_pad.to_dtype(DType::F32)?.reshape((b, n, 1))?;
+        if let Some(m) = &batch.action_mask {
+            weight = weight.broadcast_mul(&m.to_dtype(DType::F32)?.reshape((1, 1, a))?)?;
+        }
+        Ok(epsilon_loss(&pred, &noise, Some(&weight))?)
+    }
+
+    /// Encodes once, then runs the DDIM chain from Gaussian noise.
+    fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor> {
+        let encoded = self.encode(obs, prompt)?.detach();
+        let b = encoded.dim(0)?;
+        let x = {
+            let mut rng = self.rng.lock().expect("rng poisoned");
+            crate::rng::randn(&mut *rng, (b, self.cfg.action_horizon, self.cfg.action_dim), &self.device)?
+        };
+        self.sampler.sample(x, |x, t| Ok(self.predict_noise(&encoded, x, &timestep_tensor(t, b, &self.device)?)?.detach()))
+    }
+}
+
+impl LoadablePolicy for Tenma {
+    type Config = TenmaConfig;
+    const KIND: &'static str = "tenma";
+
+    fn new(cfg: TenmaConfig, dev: &Device) -> Result<Self> {
+        Self::build(cfg, dev)
+    }
+
+    fn config(&self) -> &TenmaConfig {
+        &self.cfg
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::{Batch, full_action_pad};
+    use crate::rng::randn;
+    use crate::train::{OptimConfig, Trainer};
+
+    fn tiny(attention: EncoderAttention) -> TenmaConfig {
+        TenmaConfig {
+            dim: 16,
+            num_heads: 2,
+            encoder_layers: 1,
+            decoder_layers: 1,
+            mlp_ratio: 2,
+            obs_horizon: 2,
+            action_horizon: 4,
+            proprio_dim: 6,
+            action_dim: 3,
+            vision: VisionInput::Patch { patch_size: 4 },
+            language: LanguageInput::Learned { vocab_size: 11, dim: 8 },
+            encoder_attention: attention,
+            obs_alignment: ObsAlignment::Chunked,
+            train_timesteps: 1000,
+            sampler: TenmaConfig::paper().sampler,
+            timestep_freq_dim: 16,
+            norm_eps: 1e-6,
+            seed: 0,
+        }
+    }
+
+    /// Random observations for `b` samples with cameras of the given (H, W).
+    fn inputs(cfg: &TenmaConfig, b: usize, cams: &[(usize, usize)], seed: u64) -> Result<(ObsWindow, Prompt)> {
+        let dev = Device::Cpu;
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let t = cfg.obs_horizon;
+        let cameras = cams
+            .iter()
+            .map(|&(h, w)| Ok(Camera::Pixels(randn(&mut rng, (b, t, 3, h, w), &dev)?.affine(0.25, 0.5)?.clamp(0f32, 1f32)?)))
+            .collect::<Result<_>>()?;
+        let proprio = (randn(&mut rng, (b, t, cfg.proprio_dim), &dev)? * 0.5)?;
+        let mut mask = vec![1f32; cfg.proprio_dim];
+        mask[cfg.proprio_dim - 1] = 0.0;
+        let proprio_mask = Tensor::from_vec(mask, cfg.proprio_dim, &dev)?;
+        let ids: Vec<u32> = (0..b * 3).map(|i| ((i as u64 * 7 + seed) % 11) as u32).collect();
+        let mut pmask = vec![1f32; b * 3];
+        pmask[2] = 0.0; // sample 0 has a padded prompt
+        let prompt = Prompt::Tokens { ids: Tensor::from_vec(ids, (b, 3), &dev)?, mask: Tensor::from_vec(pmask, (b, 3), &dev)? };
+        Ok((ObsWindow { cameras, proprio, proprio_mask }, prompt))
+    }
+
+    fn batch(cfg: &TenmaConfig, b: usize, cams: &[(usize, usize)], seed: u64) -> Result<Batch> {
+        let (obs, prompt) = inputs(cfg, b, cams, seed)?;
+        let mut rng = SmallRng::seed_from_u64(seed + 100);
+        let action = (randn(&mut rng, (b, cfg.action_horizon, cfg.action_dim), &Device::Cpu)? * 0.3)?;
+        let action_pad = full_action_pad(b, cfg.action_horizon, &Device::Cpu)?;
+        Ok(Batch { obs, prompt, action, action_pad, action_mask: None })
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// Replaces timestep 1 of every camera and of the proprioception with other values.
+    fn change_timestep_1(obs: &ObsWindow, other: &ObsWindow) -> Result<ObsWindow> {
+        let mix = |a: &Tensor, b: &Tensor| -> Result<Tensor> { Ok(Tensor::cat(&[a.narrow(1, 0, 1)?, b.narrow(1, 1, 1)?], 1)?) };
+        let cameras = obs
+            .cameras
+            .iter()
+            .zip(&other.cameras)
+            .map(|(a, b)| match (a, b) {
+                (Camera::Pixels(a), Camera::Pixels(b)) => Ok(Camera::Pixels(mix(a, b)?)),
+                _ => unreachable!("tests use pixels"),
+            })
+            .collect::<Result<_>>()?;
+        Ok(ObsWindow { cameras, proprio: mix(&obs.proprio, &other.proprio)?, proprio_mask: obs.proprio_mask.clone() })
+    }
+
+    #[test]
+    fn shapes_for_1_2_and_4_cameras() -> Result<()> {
+        for attention in [EncoderAttention::Factorized, EncoderAttention::Full] {
+            let cfg = tiny(attention);
+            let model = Tenma::new(cfg, &Device::Cpu)?;
+            for cams in [vec![(8, 8)], vec![(8, 8), (8, 12)], vec![(8, 8); 4]] {
+                let b = batch(&cfg, 2, &cams, 1)?;
+                let tokens: Vec<usize> = cams.iter().map(|(h, w)| (h / 4) * (w / 4)).collect();
+                let enc = model.encode(&b.obs, &b.prompt)?;
+                assert_eq!(enc.dims(), &[2, 2, Tenma::tokens_per_timestep(&tokens), 16]);
+                let act = model.act(&b.obs, &b.prompt)?;
+                assert_eq!(act.dims(), &[2, 4, 3]);
+                let loss = model.loss(&b)?.to_scalar::<f32>()?;
+                assert!(loss.is_finite() && loss > 0.0, "{attention:?} {} cameras: loss {loss}", cams.len());
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn encoder_is_causal_in_time() -> Result<()> {
+        for attention in [EncoderAttention::Factorized, EncoderAttention::Full] {
+            let cfg = TenmaConfig { encoder_layers: 2, ..tiny(attention) };
+            let model = Tenma::new(cfg, &Device::Cpu)?;
+            let cams = [(8, 8), (4, 8)];
+            let (obs, prompt) = inputs(&cfg, 2, &cams, 3)?;
+            let (other, _) = inputs(&cfg, 2, &cams, 4)?;
+            let changed = change_timestep_1(&obs, &other)?;
+            let (a, b) = (model.encode(&obs, &prompt)?, model.encode(&changed, &prompt)?);
+            let past = max_diff(&a.narrow(1, 0, 1)?, &b.narrow(1, 0, 1)?);
+            let present = max_diff(&a.narrow(1, 1, 1)?, &b.narrow(1, 1, 1)?);
+            assert!(past < 1e-6, "{attention:?}: a later timestep changed an earlier output by {past}");
+            assert!(present > 1e-3, "{attention:?}: the changed timestep did not change ({present})");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn decoder_cross_attention_sees_only_its_timestep() -> Result<()> {
+        assert_eq!((0..16).map(|j| action_obs_timestep(ObsAlignment::Chunked, j, 16, 2)).sum::<usize>(), 8);
+        assert_eq!(action_obs_timestep(ObsAlignment::Chunked, 7, 16, 2), 0);
+        assert_eq!(action_obs_timestep(ObsAlignment::Chunked, 8, 16, 2), 1);
+        for (alignment, sees) in [(ObsAlignment::Chunked, [0, 0, 1, 1]), (ObsAlignment::Latest, [1, 1, 1, 1])] {
+            let cfg = TenmaConfig { obs_alignment: alignment, ..tiny(EncoderAttention::Factorized) };
+            let model = Tenma::new(cfg, &Device::Cpu)?;
+            let s = 3;
+            let mut rng = SmallRng::seed_from_u64(5);
+            let dev = Device::Cpu;
+            let x = randn(&mut rng, (1, 4, 16), &dev)?;
+            let ctx = randn(&mut rng, (1, 2 * s, 16), &dev)?;
+            let mask = alignment_mask(&cfg, s, &dev)?;
+            let cross = &model.decoder[0].cross;
+            let base = cross.forward(&x, Some(&ctx), Some(&mask))?;
+            for changed_t in 0..2 {
+                let noise = randn(&mut rng, (1, s, 16), &dev)?;
+                let parts = (0..2).map(|t| if t == changed_t { Ok(noise.clone()) } else { ctx.narrow(1, t * s, s) });
+                let ctx2 = Tensor::cat(&parts.collect::<candle_core::Result<Vec<_>>>()?, 1)?;
+                let out = cross.forward(&x, Some(&ctx2), Some(&mask))?;
+                for (j, &tau) in sees.iter().enumerate() {
+                    let d = max_diff(&base.narrow(1, j, 1)?, &out.narrow(1, j, 1)?);
+                    if tau == changed_t {
+                        assert!(d > 1e-4, "{alignment:?}: action {j} ignores its timestep {tau}");
+                    } else {
+                        assert!(d < 1e-6, "{alignment:?}: action {j} saw timestep {changed_t} ({d})");
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn every_variable_receives_a_gradient() -> Result<()> {
+        for attention in [EncoderAttention::Factorized, EncoderAttention::Full] {
+            let cfg = TenmaConfig { encoder_layers: 2, decoder_layers: 2, ..tiny(attention) };
+            let model = Tenma::new(cfg, &Device::Cpu)?;
+            let b = batch(&cfg, 3, &[(8, 8), (4, 4)], 7)?;
+            // AdaLN-zero gates are zero at init, which zeroes the gradients of the branches they
+            // gate; one update opens them, after which every variable must learn.
+            let opt = OptimConfig { lr: 1e-2, warmup_steps: 0, ema_decay: None, ..OptimConfig::paper() };
+            let mut trainer = Trainer::new(model.varmap(), opt)?;
+            trainer.step(&model.loss(&b)?)?;
+            let grads = model.loss(&b)?.backward()?;
+            let vars = model.varmap().data().lock().unwrap();
+            let mut dead: Vec<&String> = vars
+                .iter()
+                .filter(|(_, v)| grads.get(v.as_tensor()).is_none_or(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0))
+                .map(|(k, _)| k)
+                .collect();
+            dead.sort();
+            assert!(vars.len() > 50, "{} variables", vars.len());
+            assert!(dead.is_empty(), "{attention:?}: {} of {} variables got no gradient: {dead:?}", dead.len(), vars.len());
+        }
+        Ok(())
+    }
+
+    fn temp_dir(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("tenma-test-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir
+    }
+
+    #[test]
+    fn save_and_load_give_identical_outputs() -> Result<()> {
+        let cfg = tiny(EncoderAttention::Factorized);
+        let dev = Device::Cpu;
+        let model = Tenma::new(cfg, &dev)?;
+        // Move the weights away from the seeded init so a silently fresh model would differ.
+        let b = batch(&cfg, 2, &[(8, 8)], 2)?;
+        let mut trainer = Trainer::new(model.varmap(), OptimConfig { lr: 1e-2, warmup_steps: 0, ..OptimConfig::paper() })?;
+        for _ in 0..3 {
+            trainer.step(&model.loss(&b)?)?;
+        }
+        let dir = temp_dir("roundtrip");
+        model.save(&dir)?;
+        let loaded = Tenma::load(&dir, &dev)?;
+        assert_eq!(loaded.config(), model.config());
+        assert_eq!(loaded.num_params(), model.num_params());
+        let fresh = Tenma::new(cfg, &dev)?;
+        let t = Tensor::new(&[500f32, 3.0], &dev)?;
+        let x = (b.action.clone() * 2.0)?;
+        let out = |m: &Tenma| m.predict_noise(&m.encode(&b.obs, &b.prompt).unwrap(), &x, &t).unwrap();
+        assert_eq!(max_diff(&out(&model), &out(&loaded)), 0.0);
+        assert!(max_diff(&out(&model), &out(&fresh)) > 1e-4, "training did not change the weights");
+        model.reseed(9);
+        loaded.reseed(9);
+        assert_eq!(max_diff(&model.act(&b.obs, &b.prompt)?, &loaded.act(&b.obs, &b.prompt)?), 0.0);
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    #[test]
+    fn mismatched_checkpoints_are_refused() -> Result<()> {
+        let cfg = tiny(EncoderAttention::Factorized);
+        let dev = Device::Cpu;
+        let dir = temp_dir("mismatch");
+        Tenma::new(cfg, &dev)?.save(&dir)?;
+        let write_cfg = |c: &TenmaConfig| {
+            let doc = serde_json::json!({ "policy": "tenma", "config": c });
+            std::fs::write(dir.join("config.json"), doc.to_string()).unwrap();
+        };
+        let msg = |r: Result<Tenma>| r.err().expect("load must fail").to_string();
+
+        let other = TenmaConfig { decoder_layers: 2, ..cfg };
+        let m = msg(Tenma::load_expecting(&dir, &dev, &other));
+        assert!(m.contains("config.json") && m.contains("differs"), "{m}");
+
+        write_cfg(&TenmaConfig { dim: 32, num_heads: 2, ..cfg });
+        let m = msg(Tenma::load(&dir, &dev));
+        assert!(m.contains("model.safetensors") && m.contains("shape") && m.contains("expects [32"), "{m}");
+
+        write_cfg(&other);
+        let m = msg(Tenma::load(&dir, &dev));
+        assert!(m.contains("model.safetensors") && m.contains("decoder.1.") && m.contains("missing"), "{m}");
+
+        write_cfg(&TenmaConfig { decoder_layers: 0, ..cfg });
+        let m = msg(Tenma::load(&dir, &dev));
+        assert!(m.contains("decoder.0.") && m.contains("not part of the model"), "{m}");
+
+        std::fs::write(dir.join("config.json"), r#"{"policy": "dit", "config": {}}"#).unwrap();
+        assert!(msg(Tenma::load(&dir, &dev)).contains("\"dit\""));
+
+        write_cfg(&cfg);
+        std::fs::remove_file(dir.join("model.safetensors")).unwrap();
+        let m = msg(Tenma::load(&dir, &dev));
+        assert!(m.contains("model.safetensors") && m.contains("not found"), "{m}");
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+}
