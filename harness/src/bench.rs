@@ -39,42 +39,57 @@ fn sway_action(env: &Env, t: usize) -> Vec<f32> {
     a
 }
 
+/// Wall time of `f`, in seconds per control step.
+fn time_per_step(steps: usize, f: impl FnOnce() -> Result<()>) -> Result<f64> {
+    let start = Instant::now();
+    f()?;
+    Ok(start.elapsed().as_secs_f64() / steps as f64)
+}
+
 fn env(steps: usize, size: usize) -> Result<()> {
+    const REPS: usize = 5;
     let substeps = EnvConfig::default().substeps();
     let cameras = tasks::CAMERAS.len();
-
     let mut blind = Env::new(EnvConfig { cameras: vec![], ..EnvConfig::default() })?;
-    blind.reset(0)?;
-    let start = Instant::now();
-    for t in 0..steps {
-        let a = sway_action(&blind, t);
-        blind.step(&a)?;
-    }
-    let blind_s = start.elapsed().as_secs_f64() / steps as f64;
-
     let mut seeing = Env::new(EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() })?;
-    seeing.reset(0)?;
-    let start = Instant::now();
-    for t in 0..steps {
-        let a = sway_action(&seeing, t);
-        seeing.step(&a)?;
+    let episode = |env: &mut Env| -> Result<()> {
+        env.reset(0)?;
+        for t in 0..steps {
+            let a = sway_action(env, t);
+            env.step(&a)?;
+        }
+        Ok(())
+    };
+    // Interleave the measurements so that drift in machine load hits all of them alike.
+    let mut blind_s = Vec::new();
+    let mut seeing_s = Vec::new();
+    let mut physics_s = Vec::new();
+    let mut render_s = Vec::new();
+    for _ in 0..REPS {
+        blind_s.push(time_per_step(steps, || episode(&mut blind))?);
+        seeing_s.push(time_per_step(steps, || episode(&mut seeing))?);
+        // Raw cost: the same number of bare mj_step calls and camera renders, nothing else.
+        physics_s.push(time_per_step(steps, || {
+            for _ in 0..steps * substeps {
+                seeing.sim_mut().step();
+            }
+            Ok(())
+        })?);
+        render_s.push(time_per_step(steps, || {
+            for _ in 0..steps {
+                seeing.render()?;
+            }
+            Ok(())
+        })?);
     }
-    let seeing_s = start.elapsed().as_secs_f64() / steps as f64;
-
-    // Raw cost: the same number of bare mj_step calls and camera renders, without IK or copies.
-    let start = Instant::now();
-    for _ in 0..steps * substeps {
-        seeing.sim_mut().step();
-    }
-    let physics_s = start.elapsed().as_secs_f64() / steps as f64;
-    let start = Instant::now();
-    for _ in 0..steps {
-        seeing.render()?;
-    }
-    let render_s = start.elapsed().as_secs_f64() / steps as f64;
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (blind_s, seeing_s, physics_s, render_s) = (median(blind_s), median(seeing_s), median(physics_s), median(render_s));
     let raw_s = physics_s + render_s;
 
-    println!("env benchmark: {steps} control steps, {substeps} physics steps each, {cameras} cameras at {size}x{size}");
+    println!("env benchmark: {steps} control steps x {REPS} interleaved repetitions (medians), {substeps} physics steps per control step, {cameras} cameras at {size}x{size}");
     println!("| measurement | ms / control step | control steps/s |");
     println!("|---|---|---|");
     let row = |name: &str, s: f64| println!("| {name} | {:.2} | {:.1} |", s * 1e3, 1.0 / s);
@@ -85,7 +100,7 @@ fn env(steps: usize, size: usize) -> Result<()> {
     row("raw total (physics + renders)", raw_s);
     println!("physics steps/s (raw mj_step): {:.0}", substeps as f64 / physics_s);
     println!("ms per camera image: {:.2}", render_s * 1e3 / cameras as f64);
-    println!("overhead of env.step over raw cost (4 cameras): {:.2}x", seeing_s / raw_s);
-    println!("overhead of env.step over raw physics (no rendering): {:.2}x", blind_s / physics_s);
+    println!("env.step (4 cameras) / raw cost: {:.2}x", seeing_s / raw_s);
+    println!("env.step (no rendering) / raw physics: {:.2}x", blind_s / physics_s);
     Ok(())
 }
