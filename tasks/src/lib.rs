@@ -13,6 +13,7 @@ pub mod ik;
 pub mod image;
 pub mod layout;
 pub mod rotation;
+pub mod record;
 pub mod scene;
 pub mod sim;
 
@@ -20,5 +21,6 @@ pub use env::{ArmCommand, Env, EnvConfig, Observation, StepInfo, StepType, TimeS
 pub use error::SimError;
 pub use image::Image;
 pub use layout::ActionMode;
+pub use record::{EpisodeMeta, EpisodeRecord, Frame};
 pub use scene::{CAMERAS, SceneParams, SceneXml};
 pub use sim::{Pose, Sim};
