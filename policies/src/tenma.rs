@@ -298,7 +298,9 @@ pub struct Tenma {
     language_tokenizer: Tokenizer,
     encoder: Encoder,
     encoder_norm: RmsNorm,
-    action_tokenizer: Tokenizer,
+    /// Noisy actions enter through Linear -> GELU -> Linear without a norm (as DiT-Policy's
+    /// action projection): an RMSNorm would discard the magnitude of x_t.
+    action_embedder: Mlp,
     timestep_embedder: TimestepEmbedder,
     decoder: Vec<DecoderBlock>,
     final_ada: AdaLnZero,
@@ -359,7 +361,7 @@ impl Tenma {
             language_tokenizer: Tokenizer::new(language_in, d, eps, vb.pp("language_tokenizer"))?,
             encoder,
             encoder_norm: RmsNorm::new(d, eps, vb.pp("encoder_norm"))?,
-            action_tokenizer: Tokenizer::new(cfg.action_dim, d, eps, vb.pp("action_tokenizer"))?,
+            action_embedder: Mlp::new(cfg.action_dim, d, d, vb.pp("action_embedder"))?,
             timestep_embedder: TimestepEmbedder::new(cfg.timestep_freq_dim, d, vb.pp("timestep_embedder"))?,
             decoder: (0..cfg.decoder_layers).map(|i| DecoderBlock::new(&cfg, vb.pp(format!("decoder.{i}")))).collect::<Result<_>>()?,
             final_ada: AdaLnZero::new(d, d, 2, vb.pp("final_ada"))?,
@@ -475,7 +477,7 @@ impl Tenma {
         let ctx = encoded.reshape((b, tt * s, d))?;
         let mask = alignment_mask(&self.cfg, s, &self.device)?;
         let n = x_t.dim(1)?;
-        let mut x = self.action_tokenizer.forward(x_t)?.broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
+        let mut x = self.action_embedder.forward(x_t)?.broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
         let c = self.timestep_embedder.forward(t)?;
         for blk in &self.decoder {
             x = blk.forward(&x, &c, &ctx, &mask)?;

@@ -19,6 +19,8 @@ pub struct OptimConfig {
     pub weight_decay: f64,
     /// The learning rate rises linearly over this many steps.
     pub warmup_steps: usize,
+    /// After warmup: constant (the paper) or cosine decay to zero (the baselines).
+    pub decay: LrDecay,
     /// Clip the global gradient norm to this value (the paper: none).
     pub grad_clip: Option<f64>,
     /// EMA decay (the paper: 0.9999); `None` keeps no EMA.
@@ -35,6 +37,7 @@ impl OptimConfig {
             eps: 1e-8,
             weight_decay: 0.0,
             warmup_steps: 500,
+            decay: LrDecay::Constant,
             grad_clip: None,
             ema_decay: Some(0.9999),
         }
@@ -42,8 +45,26 @@ impl OptimConfig {
 
     /// Learning rate at (0-based) `step`.
     pub fn lr_at(&self, step: usize) -> f64 {
-        if self.warmup_steps == 0 { self.lr } else { self.lr * ((step + 1) as f64 / self.warmup_steps as f64).min(1.0) }
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        match self.decay {
+            LrDecay::Constant => self.lr,
+            LrDecay::Cosine { total_steps } => {
+                let span = total_steps.saturating_sub(self.warmup_steps).max(1) as f64;
+                let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
+                self.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LrDecay {
+    Constant,
+    /// diffusers' `get_cosine_schedule_with_warmup`, reaching zero at `total_steps`.
+    Cosine { total_steps: usize },
 }
 
 /// What one optimisation step saw.
@@ -192,6 +213,10 @@ mod tests {
         let cfg = OptimConfig { lr: 0.1, warmup_steps: 4, grad_clip: None, ema_decay: Some(0.5), ..OptimConfig::paper() };
         assert_eq!(cfg.lr_at(0), 0.025);
         assert_eq!(cfg.lr_at(10), 0.1);
+        let cosine = OptimConfig { decay: LrDecay::Cosine { total_steps: 14 }, ..cfg };
+        assert_eq!(cosine.lr_at(4), 0.1);
+        assert!((cosine.lr_at(9) - 0.05).abs() < 1e-12);
+        assert!(cosine.lr_at(14).abs() < 1e-12 && cosine.lr_at(20).abs() < 1e-12);
         let mut tr = Trainer::new(&vm, cfg)?;
         // loss = sum(3 w): gradient 3 per entry, norm 3 sqrt(2).
         let s = tr.step(&(&w * 3.0)?.sum_all()?)?;
