@@ -1,23 +1,44 @@
-//! `tenma render`: a picture of a scene, for people to look at.
+//! `tenma render`: pictures of scenes and tasks, for people to look at.
 
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{Env, EnvConfig, Image};
 
-#[derive(Clone, Copy, Debug, clap::ValueEnum)]
-pub enum SceneName {
-    /// The bare bimanual robot at its kitchen table.
-    Bimanual,
+fn camera_config(size: usize) -> EnvConfig {
+    EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() }
 }
 
-pub fn run(scene: SceneName, seed: u64, size: usize, out: &Path) -> Result<()> {
-    let SceneName::Bimanual = scene;
-    let cfg = EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() };
-    let mut env = Env::new(cfg).context("building the bimanual scene")?;
-    let ts = env.reset(seed)?;
-    let sheet = Image::grid(&[ts.observation.images]);
+fn save(sheet: &Image, out: &Path) -> Result<()> {
     sheet.save_png(out).with_context(|| format!("writing {}", out.display()))?;
-    tracing::info!("wrote {} ({}x{}: {})", out.display(), sheet.width, sheet.height, tasks::CAMERAS.join(", "));
+    tracing::info!("wrote {} ({}x{})", out.display(), sheet.width, sheet.height);
     Ok(())
+}
+
+/// The four camera views of the bare bimanual robot, side by side.
+pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
+    let mut env = Env::new(camera_config(size)).context("building the bimanual scene")?;
+    let ts = env.reset(seed)?;
+    save(&Image::grid(&[ts.observation.images]), out)
+}
+
+/// A contact sheet of a task episode: one row per moment (reset, then three moments of the
+/// expert's episode), one column per camera.
+pub fn task(task: TaskName, variant: Variant, seed: u64, size: usize, out: &Path) -> Result<()> {
+    let mut env = TaskEnv::new(task, variant, camera_config(size), Catalog::builtin())?;
+    let mut frames: Vec<Vec<Image>> = Vec::new();
+    let outcome = env.run_expert(seed, |ts, _| frames.push(ts.observation.images.clone()))?;
+    let last = env.env_mut().render()?;
+    let n = frames.len();
+    let rows = vec![frames[0].clone(), frames[n / 3].clone(), frames[2 * n / 3].clone(), last];
+    tracing::info!(
+        "{} / {} seed {seed}: expert {} after {} steps ({:?})",
+        task.name(),
+        variant.name(),
+        if outcome.success { "succeeded" } else { "failed" },
+        outcome.steps,
+        outcome.failed_stage
+    );
+    save(&Image::grid(&rows), out)
 }

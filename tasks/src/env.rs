@@ -121,6 +121,13 @@ pub enum ArmCommand {
     Joint { q: [f64; DOF], gripper: f64 },
 }
 
+fn compile(scene: &SceneXml, physics_dt: f64) -> Result<Sim> {
+    let mut sim = Sim::from_xml(&scene.to_xml())?;
+    // SAFETY: the timestep is a scalar option; no size changes.
+    unsafe { sim.data_mut().model_mut() }.opt_mut().timestep = physics_dt;
+    Ok(sim)
+}
+
 pub struct Env {
     cfg: EnvConfig,
     sim: Sim,
@@ -140,9 +147,7 @@ impl Env {
     /// An environment over a scene that a task has added objects to.
     pub fn with_scene(cfg: EnvConfig, scene: SceneXml) -> Result<Self> {
         cfg.validate()?;
-        let mut sim = Sim::from_xml(&scene.to_xml())?;
-        // SAFETY: the timestep is a scalar option; no size changes.
-        unsafe { sim.data_mut().model_mut() }.opt_mut().timestep = cfg.physics_dt;
+        let sim = compile(&scene, cfg.physics_dt)?;
         let rig = if cfg.cameras.is_empty() {
             None
         } else {
@@ -150,6 +155,13 @@ impl Env {
             Some(CameraRig::new(&sim, &names, cfg.image_width, cfg.image_height)?)
         };
         Ok(Env { cfg, sim, rig, ik: IkParams::default(), targets: [arm::HOME; 2], step: 0, running: false })
+    }
+
+    /// Swaps in a new scene (a task's objects for the next episode), keeping the renderer.
+    pub fn load_scene(&mut self, scene: &SceneXml) -> Result<()> {
+        self.sim = compile(scene, self.cfg.physics_dt)?;
+        self.running = false;
+        Ok(())
     }
 
     pub fn config(&self) -> &EnvConfig {

@@ -15,6 +15,7 @@ pub mod layout;
 pub mod rotation;
 pub mod record;
 pub mod scene;
+pub mod task;
 pub mod sim;
 
 pub use env::{ArmCommand, Env, EnvConfig, Observation, StepInfo, StepType, TimeStep};

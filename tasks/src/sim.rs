@@ -23,6 +23,7 @@ pub struct ArmIndex {
     pub finger_dof: [usize; 2],
     pub grip_actuators: [usize; 2],
     pub tcp_site: usize,
+    pub finger_bodies: [usize; 2],
     pub range: [[f64; 2]; DOF],
 }
 
@@ -60,6 +61,7 @@ impl ArmIndex {
             grip_actuators: [0; 2],
             tcp_site: lookup(model, MjtObjBase::mjOBJ_SITE, "site", &arm::tcp_site(side))?,
             range: [[0.0; 2]; DOF],
+            finger_bodies: [0; 2],
         };
         for (i, name) in arm::JOINTS.iter().enumerate() {
             let full = arm::joint_name(side, name);
@@ -74,6 +76,7 @@ impl ArmIndex {
             index.finger_qpos[finger] = model.jnt_qposadr()[id] as usize;
             index.finger_dof[finger] = model.jnt_dofadr()[id] as usize;
             index.grip_actuators[finger] = actuator(&arm::gripper_actuator(side, finger))?;
+            index.finger_bodies[finger] = model.jnt_bodyid()[id] as usize;
         }
         Ok(index)
     }
@@ -245,6 +248,35 @@ impl Sim {
         self.data.set_time(time);
         self.data.forward();
         Ok(())
+    }
+
+    /// World position and orientation of a body's frame.
+    pub fn body_pose(&self, body: usize) -> Pose {
+        Pose { pos: self.data.xpos()[body], rot: self.data.xmat()[body] }
+    }
+
+    /// Whether any contact touches both a geom of body `a` and a geom of body `b`.
+    pub fn bodies_touch(&self, a: usize, b: usize) -> bool {
+        let geom_body = self.model().geom_bodyid();
+        self.data.contact().iter().any(|c| {
+            let (b1, b2) = (geom_body[c.geom1 as usize] as usize, geom_body[c.geom2 as usize] as usize);
+            (b1 == a && b2 == b) || (b1 == b && b2 == a)
+        })
+    }
+
+    /// Whether each of an arm's two finger pads touches body `body`: a two-sided grasp.
+    pub fn pads_touch(&self, side: Side, body: usize) -> bool {
+        self.arm(side).finger_bodies.iter().all(|&f| self.bodies_touch(f, body))
+    }
+
+    /// Puts a free-jointed body at `pos` with orientation `quat` (w, x, y, z), at rest.
+    pub fn place_free_body(&mut self, body: usize, pos: Vec3, quat: [f64; 4]) {
+        let joint = self.model().body_jntadr()[body] as usize;
+        let (qadr, dadr) = (self.model().jnt_qposadr()[joint] as usize, self.model().jnt_dofadr()[joint] as usize);
+        let qpos = self.data.qpos_mut();
+        qpos[qadr..qadr + 3].copy_from_slice(&pos);
+        qpos[qadr + 3..qadr + 7].copy_from_slice(&quat);
+        self.data.qvel_mut()[dadr..dadr + 6].fill(0.0);
     }
 
     /// Whether every entry of the physics state is finite.
