@@ -1,0 +1,5 @@
+//! Recorded episodes on disk: what `tenma demos` writes and training reads back.
+
+mod mcap;
+
+pub use self::mcap::{read_episode, write_episode};
