@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Spacing, epsilon_loss, timestep_tensor};
 use crate::error::{Result, invalid};
 use crate::nn::{
-    AdaLnZero, Attention, AttentionConfig, Mlp, RmsNorm, TimestepEmbedder, Tokenizer, additive_mask, modulate,
+    AdaLnZero, Attention, AttentionConfig, KeyValue, Mlp, RmsNorm, TimestepEmbedder, Tokenizer, additive_mask, modulate,
     seeded_var_builder, sinusoidal_range,
 };
 use crate::policy::{Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
@@ -97,13 +97,15 @@ pub struct TenmaConfig {
 
 impl TenmaConfig {
     /// The paper's sizes: d = 384, 6 heads, h = 2, n = 16, DINOv2-S image tokens, T5-small prompt
-    /// embeddings, canonical state/action slots, 1000 training steps, 7 DDIM steps.
+    /// embeddings, canonical state/action slots, 1000 training steps, 7 DDIM steps. The paper
+    /// gives no layer counts; 8 encoder + 8 decoder blocks make 51.4M trainable parameters, which
+    /// with the frozen DINOv2-S (22M) and T5-small encoder (35M) matches its ~110M total.
     pub fn paper() -> Self {
         Self {
             dim: 384,
             num_heads: 6,
-            encoder_layers: 6,
-            decoder_layers: 6,
+            encoder_layers: 8,
+            decoder_layers: 8,
             mlp_ratio: 4,
             obs_horizon: 2,
             action_horizon: 16,
@@ -147,6 +149,10 @@ impl AttnLayer {
 
     fn forward(&self, x: &Tensor, context: Option<&Tensor>, mask: Option<&Tensor>) -> Result<Tensor> {
         Ok((x + self.attn.forward(&self.norm.forward(x)?, context, mask)?)?)
+    }
+
+    fn forward_kv(&self, x: &Tensor, kv: &KeyValue, mask: &Tensor) -> Result<Tensor> {
+        Ok((x + self.attn.forward_kv(&self.norm.forward(x)?, kv, Some(mask))?)?)
     }
 }
 
@@ -276,15 +282,23 @@ impl DecoderBlock {
         })
     }
 
-    /// `x`: [B, n, d]; `c`: [B, d]; `ctx`: [B, T S, d]; `mask`: [n, T S].
-    fn forward(&self, x: &Tensor, c: &Tensor, ctx: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    /// `x`: [B, n, d]; `c`: [B, d]; `kv`: this block's keys/values of the observation tokens;
+    /// `mask`: [n, T S].
+    fn forward(&self, x: &Tensor, c: &Tensor, kv: &KeyValue, mask: &Tensor) -> Result<Tensor> {
         let m = self.ada.forward(c)?;
         let h = self.self_attn.forward(&modulate(&self.norm1.forward(x)?, &m[0], &m[1])?, None, None)?;
         let x = (x + h.broadcast_mul(&m[2])?)?;
-        let x = self.cross.forward(&x, Some(ctx), Some(mask))?;
+        let x = self.cross.forward_kv(&x, kv, mask)?;
         let h = self.mlp.forward(&modulate(&self.norm2.forward(&x)?, &m[3], &m[4])?)?;
         Ok((x + h.broadcast_mul(&m[5])?)?)
     }
+}
+
+/// Encoded observations, ready for any number of denoising steps.
+pub struct ObsContext {
+    kv: Vec<KeyValue>,
+    mask: Tensor,
+    batch: usize,
 }
 
 pub struct Tenma {
@@ -470,17 +484,26 @@ impl Tenma {
         Ok(self.encoder_norm.forward(&x)?)
     }
 
-    /// The noise prediction eps(x_t, t | encoded observations): `encoded` [B, T, S, d],
-    /// `x_t` [B, n, A], `t` [B] -> [B, n, A].
-    pub fn predict_noise(&self, encoded: &Tensor, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
-        let (b, tt, s, d) = encoded.dims4()?;
-        let ctx = encoded.reshape((b, tt * s, d))?;
-        let mask = alignment_mask(&self.cfg, s, &self.device)?;
-        let n = x_t.dim(1)?;
+    /// Prepares encoder output [B, T, S, d] for the decoder: each block's cross-attention keys
+    /// and values, computed once per observation and reused by every denoising step.
+    pub fn context(&self, encoded: &Tensor) -> Result<ObsContext> {
+        let (b, t, s, d) = encoded.dims4()?;
+        let ctx = encoded.reshape((b, t * s, d))?;
+        let kv = self.decoder.iter().map(|blk| blk.cross.attn.key_value(&ctx)).collect::<candle_core::Result<_>>()?;
+        Ok(ObsContext { kv, mask: alignment_mask(&self.cfg, s, &self.device)?, batch: b })
+    }
+
+    /// The noise prediction eps(x_t, t | observations): `x_t` [B, n, A], `t` [B] -> [B, n, A].
+    pub fn predict_noise(&self, ctx: &ObsContext, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
+        let (b, n, _) = x_t.dims3()?;
+        if b != ctx.batch {
+            return Err(invalid("noisy actions", format!("batch {b} for a context of batch {}", ctx.batch)));
+        }
+        let d = self.cfg.dim;
         let mut x = self.action_embedder.forward(x_t)?.broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
         let c = self.timestep_embedder.forward(t)?;
-        for blk in &self.decoder {
-            x = blk.forward(&x, &c, &ctx, &mask)?;
+        for (blk, kv) in self.decoder.iter().zip(&ctx.kv) {
+            x = blk.forward(&x, &c, kv, &ctx.mask)?;
         }
         let m = self.final_ada.forward(&c)?;
         Ok(self.head.forward(&modulate(&self.final_norm.forward(&x)?, &m[0], &m[1])?)?)
@@ -512,14 +535,14 @@ impl Policy for Tenma {
     /// active action slots.
     fn loss(&self, batch: &crate::policy::Batch) -> Result<Tensor> {
         let (b, n, a) = self.check_actions(&batch.action)?;
-        let encoded = self.encode(&batch.obs, &batch.prompt)?;
+        let ctx = self.context(&self.encode(&batch.obs, &batch.prompt)?)?;
         let (ts, noise) = {
             let mut rng = self.rng.lock().expect("rng poisoned");
             (self.schedule.sample_timesteps(&mut *rng, b), crate::rng::randn(&mut *rng, (b, n, a), &self.device)?)
         };
         let x_t = self.schedule.add_noise(&batch.action, &noise, &ts)?;
         let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), b, &self.device)?;
-        let pred = self.predict_noise(&encoded, &x_t, &t)?;
+        let pred = self.predict_noise(&ctx, &x_t, &t)?;
         let mut weight = batch.action_pad.to_dtype(DType::F32)?.reshape((b, n, 1))?;
         if let Some(m) = &batch.action_mask {
             weight = weight.broadcast_mul(&m.to_dtype(DType::F32)?.reshape((1, 1, a))?)?;
@@ -529,13 +552,13 @@ impl Policy for Tenma {
 
     /// Encodes once, then runs the DDIM chain from Gaussian noise.
     fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor> {
-        let encoded = self.encode(obs, prompt)?.detach();
-        let b = encoded.dim(0)?;
+        let ctx = self.context(&self.encode(obs, prompt)?)?;
+        let b = ctx.batch;
         let x = {
             let mut rng = self.rng.lock().expect("rng poisoned");
             crate::rng::randn(&mut *rng, (b, self.cfg.action_horizon, self.cfg.action_dim), &self.device)?
         };
-        self.sampler.sample(x, |x, t| Ok(self.predict_noise(&encoded, x, &timestep_tensor(t, b, &self.device)?)?.detach()))
+        self.sampler.sample(x, |x, t| Ok(self.predict_noise(&ctx, x, &timestep_tensor(t, b, &self.device)?)?.detach()))
     }
 }
 
@@ -750,7 +773,7 @@ mod tests {
         let fresh = Tenma::new(cfg, &dev)?;
         let t = Tensor::new(&[500f32, 3.0], &dev)?;
         let x = (b.action.clone() * 2.0)?;
-        let out = |m: &Tenma| m.predict_noise(&m.encode(&b.obs, &b.prompt).unwrap(), &x, &t).unwrap();
+        let out = |m: &Tenma| m.predict_noise(&m.context(&m.encode(&b.obs, &b.prompt).unwrap()).unwrap(), &x, &t).unwrap();
         assert_eq!(max_diff(&out(&model), &out(&loaded)), 0.0);
         assert!(max_diff(&out(&model), &out(&fresh)) > 1e-4, "training did not change the weights");
         model.reseed(9);

@@ -54,27 +54,46 @@ impl Attention {
     /// `x`: [B, Nq, D]; `context`: [B, Nk, D] (None: self-attention); `mask`: additive, any shape
     /// that broadcasts to [B, heads, Nq, Nk] (see [`additive_mask`]).
     pub fn forward(&self, x: &Tensor, context: Option<&Tensor>, mask: Option<&Tensor>) -> Result<Tensor> {
-        let (b, nq, d) = x.dims3()?;
-        let ctx = context.unwrap_or(x);
-        let nk = ctx.dim(1)?;
-        let heads = |t: Tensor, n: usize| t.reshape((b, n, self.num_heads, self.head_dim));
-        let mut q = heads(self.q.forward(x)?, nq)?;
-        let mut k = heads(self.k.forward(ctx)?, nk)?;
-        let v = heads(self.v.forward(ctx)?, nk)?;
-        if let Some((qn, kn)) = &self.qk_norm {
-            q = qn.forward(&q)?;
+        self.forward_kv(x, &self.key_value(context.unwrap_or(x))?, mask)
+    }
+
+    /// Keys and values of a context, reusable across queries (e.g. every denoising step).
+    pub fn key_value(&self, context: &Tensor) -> Result<KeyValue> {
+        let (b, nk, _) = context.dims3()?;
+        let mut k = self.heads(self.k.forward(context)?, b, nk)?;
+        if let Some((_, kn)) = &self.qk_norm {
             k = kn.forward(&k)?;
         }
+        let v = self.heads(self.v.forward(context)?, b, nk)?;
+        Ok(KeyValue { k: k.transpose(1, 2)?.contiguous()?, v: v.transpose(1, 2)?.contiguous()? })
+    }
+
+    /// Attention of `x` to precomputed keys and values.
+    pub fn forward_kv(&self, x: &Tensor, kv: &KeyValue, mask: Option<&Tensor>) -> Result<Tensor> {
+        let (b, nq, d) = x.dims3()?;
+        let mut q = self.heads(self.q.forward(x)?, b, nq)?;
+        if let Some((qn, _)) = &self.qk_norm {
+            q = qn.forward(&q)?;
+        }
         let q = q.transpose(1, 2)?.contiguous()?;
-        let k = k.transpose(1, 2)?.contiguous()?;
-        let v = v.transpose(1, 2)?.contiguous()?;
-        let mut scores = (q.matmul(&k.t()?)? * (1.0 / (self.head_dim as f64).sqrt()))?;
+        let mut scores = (q.matmul(&kv.k.t()?)? * (1.0 / (self.head_dim as f64).sqrt()))?;
         if let Some(mask) = mask {
             scores = scores.broadcast_add(mask)?;
         }
-        let out = softmax_last_dim(&scores)?.matmul(&v)?;
+        let out = softmax_last_dim(&scores)?.matmul(&kv.v)?;
         self.o.forward(&out.transpose(1, 2)?.reshape((b, nq, d))?)
     }
+
+    fn heads(&self, t: Tensor, b: usize, n: usize) -> Result<Tensor> {
+        t.reshape((b, n, self.num_heads, self.head_dim))
+    }
+}
+
+/// Per-head keys and values [B, heads, Nk, head_dim].
+#[derive(Debug, Clone)]
+pub struct KeyValue {
+    k: Tensor,
+    v: Tensor,
 }
 
 /// Converts a 0/1 "may attend" tensor (any dtype) into an additive mask: 0 where allowed, a large

@@ -12,7 +12,7 @@ pub mod norm;
 pub mod ops;
 
 pub use adaln::{AdaLnZero, modulate};
-pub use attention::{Attention, AttentionConfig, additive_mask};
+pub use attention::{Attention, AttentionConfig, KeyValue, additive_mask};
 pub use embedding::{TimestepEmbedder, sinusoidal, sinusoidal_range};
 pub use init::seeded_var_builder;
 pub use mlp::{Mlp, Tokenizer};
