@@ -20,9 +20,14 @@ impl NoiseSchedule {
     /// float32 path) gives 2.428735e-9: 1.3e-5 relative at t = 999, at most 1.4e-6 elsewhere.
     pub fn squaredcos_cap_v2(num_train_timesteps: usize) -> Self {
         let n = num_train_timesteps as f64;
-        let abar = |s: f64| ((s + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
-        let betas64: Vec<f64> =
-            (0..num_train_timesteps).map(|i| (1.0 - abar((i + 1) as f64 / n) / abar(i as f64 / n)).min(0.999)).collect();
+        let abar = |s: f64| {
+            ((s + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2)
+                .cos()
+                .powi(2)
+        };
+        let betas64: Vec<f64> = (0..num_train_timesteps)
+            .map(|i| (1.0 - abar((i + 1) as f64 / n) / abar(i as f64 / n)).min(0.999))
+            .collect();
         let betas = betas64.iter().map(|&b| b as f32).collect();
         let mut acc = 1f64;
         let alphas_cumprod = betas64
@@ -32,7 +37,10 @@ impl NoiseSchedule {
                 acc as f32
             })
             .collect();
-        Self { betas, alphas_cumprod }
+        Self {
+            betas,
+            alphas_cumprod,
+        }
     }
 
     pub fn num_train_timesteps(&self) -> usize {
@@ -52,12 +60,18 @@ impl NoiseSchedule {
     pub fn add_noise(&self, x0: &Tensor, noise: &Tensor, timesteps: &[usize]) -> Result<Tensor> {
         let b = x0.dim(0)?;
         if timesteps.len() != b {
-            candle_core::bail!("add_noise: {} timesteps for a batch of {b}", timesteps.len());
+            candle_core::bail!(
+                "add_noise: {} timesteps for a batch of {b}",
+                timesteps.len()
+            );
         }
         let mut shape = vec![1; x0.rank()];
         shape[0] = b;
         let coef = |f: fn(f32) -> f32| -> Result<Tensor> {
-            let v: Vec<f32> = timesteps.iter().map(|&t| f(self.alphas_cumprod[t])).collect();
+            let v: Vec<f32> = timesteps
+                .iter()
+                .map(|&t| f(self.alphas_cumprod[t]))
+                .collect();
             Tensor::from_vec(v, shape.as_slice(), x0.device())?.to_dtype(x0.dtype())
         };
         x0.broadcast_mul(&coef(f32::sqrt)?)? + noise.broadcast_mul(&coef(|a| (1.0 - a).sqrt())?)?
@@ -65,7 +79,9 @@ impl NoiseSchedule {
 
     /// Uniformly drawn training timesteps in [0, N).
     pub fn sample_timesteps<R: Rng + ?Sized>(&self, rng: &mut R, batch: usize) -> Vec<usize> {
-        (0..batch).map(|_| rng.random_range(0..self.num_train_timesteps())).collect()
+        (0..batch)
+            .map(|_| rng.random_range(0..self.num_train_timesteps()))
+            .collect()
     }
 }
 
@@ -118,29 +134,42 @@ fn inference_timesteps(n: usize, s: usize, spacing: Spacing, steps_offset: usize
         Spacing::Trailing => {
             let ratio = n as f64 / s as f64;
             // np.round(np.arange(N, 0, -N/S)) - 1
-            (0..s).map(|j| round_half_even(n as f64 - j as f64 * ratio) as usize - 1).collect()
+            (0..s)
+                .map(|j| round_half_even(n as f64 - j as f64 * ratio) as usize - 1)
+                .collect()
         }
-        Spacing::Linspace => {
-            (0..s).rev().map(|j| round_half_even(j as f64 * (n - 1) as f64 / (s - 1).max(1) as f64) as usize).collect()
-        }
+        Spacing::Linspace => (0..s)
+            .rev()
+            .map(|j| round_half_even(j as f64 * (n - 1) as f64 / (s - 1).max(1) as f64) as usize)
+            .collect(),
     }
 }
 
 /// numpy's round (half to even).
 fn round_half_even(x: f64) -> f64 {
     let r = x.round();
-    if (x - x.trunc()).abs() == 0.5 { 2.0 * (x / 2.0).round() } else { r }
+    if (x - x.trunc()).abs() == 0.5 {
+        2.0 * (x / 2.0).round()
+    } else {
+        r
+    }
 }
 
 impl Ddim {
     pub fn new(schedule: &NoiseSchedule, cfg: DdimConfig) -> Result<Self> {
         let n = schedule.num_train_timesteps();
         if cfg.num_inference_steps == 0 || cfg.num_inference_steps > n {
-            candle_core::bail!("DDIM: {} inference steps for {n} training steps", cfg.num_inference_steps);
+            candle_core::bail!(
+                "DDIM: {} inference steps for {n} training steps",
+                cfg.num_inference_steps
+            );
         }
-        let timesteps = inference_timesteps(n, cfg.num_inference_steps, cfg.spacing, cfg.steps_offset);
+        let timesteps =
+            inference_timesteps(n, cfg.num_inference_steps, cfg.spacing, cfg.steps_offset);
         if let Some(&t) = timesteps.iter().find(|&&t| t >= n) {
-            candle_core::bail!("DDIM: timestep {t} out of range for {n} training steps (steps_offset too large)");
+            candle_core::bail!(
+                "DDIM: timestep {t} out of range for {n} training steps (steps_offset too large)"
+            );
         }
         let abar = schedule.alphas_cumprod();
         Ok(Self {
@@ -214,7 +243,10 @@ impl Ddpm {
     pub fn new(schedule: &NoiseSchedule, cfg: DdpmConfig) -> Result<Self> {
         let n = schedule.num_train_timesteps();
         if cfg.num_inference_steps == 0 || cfg.num_inference_steps > n {
-            candle_core::bail!("DDPM: {} inference steps for {n} training steps", cfg.num_inference_steps);
+            candle_core::bail!(
+                "DDPM: {} inference steps for {n} training steps",
+                cfg.num_inference_steps
+            );
         }
         Ok(Self {
             alphas_cumprod: schedule.alphas_cumprod().to_vec(),
@@ -231,7 +263,9 @@ impl Ddpm {
     /// One ancestral step; `noise` ~ N(0, I) is used only when t > 0.
     pub fn step(&self, eps: &Tensor, t: usize, x: &Tensor, noise: &Tensor) -> Result<Tensor> {
         let a_t = self.alphas_cumprod[t] as f64;
-        let a_prev = t.checked_sub(self.step_stride).map_or(1.0, |p| self.alphas_cumprod[p] as f64);
+        let a_prev = t
+            .checked_sub(self.step_stride)
+            .map_or(1.0, |p| self.alphas_cumprod[p] as f64);
         let (b_t, b_prev) = (1.0 - a_t, 1.0 - a_prev);
         let cur_alpha = a_t / a_prev;
         let cur_beta = 1.0 - cur_alpha;
@@ -240,7 +274,8 @@ impl Ddpm {
             let c = self.cfg.clip_sample_range as f64;
             x0 = x0.clamp(-c, c)?;
         }
-        let mean = ((x0 * (a_prev.sqrt() * cur_beta / b_t))? + (x * (cur_alpha.sqrt() * b_prev / b_t))?)?;
+        let mean =
+            ((x0 * (a_prev.sqrt() * cur_beta / b_t))? + (x * (cur_alpha.sqrt() * b_prev / b_t))?)?;
         let mut out = if t > 0 {
             let variance = (b_prev / b_t * cur_beta).max(1e-20);
             (mean + (noise * variance.sqrt())?)?
@@ -298,7 +333,12 @@ mod tests {
     fn cosine_schedule_matches_reference_values() {
         let s = NoiseSchedule::squaredcos_cap_v2(1000);
         let (b, a) = (s.betas(), s.alphas_cumprod());
-        for (got, want) in [(b[0], 4.128422e-5), (b[999], 0.999), (a[0], 0.99995872), (a[999], 2.428767e-9)] {
+        for (got, want) in [
+            (b[0], 4.128422e-5),
+            (b[999], 0.999),
+            (a[0], 0.99995872),
+            (a[999], 2.428767e-9),
+        ] {
             assert!(rel(got as f64, want) < 1e-6, "{got} vs {want}");
         }
     }
@@ -307,9 +347,21 @@ mod tests {
     fn ddim_leading_timesteps_and_alphas() {
         let d = ddim(7, Spacing::Leading);
         assert_eq!(d.timesteps(), &[852, 710, 568, 426, 284, 142, 0]);
-        let want = [5.157164e-2, 1.895044e-1, 3.872810e-1, 6.067922e-1, 8.057408e-1, 9.457917e-1, 0.99995872];
+        let want = [
+            5.157164e-2,
+            1.895044e-1,
+            3.872810e-1,
+            6.067922e-1,
+            8.057408e-1,
+            9.457917e-1,
+            0.99995872,
+        ];
         for (&t, w) in d.timesteps().iter().zip(want) {
-            assert!(rel(d.alphas_cumprod[t] as f64, w) < 1e-6, "abar[{t}] = {} vs {w}", d.alphas_cumprod[t]);
+            assert!(
+                rel(d.alphas_cumprod[t] as f64, w) < 1e-6,
+                "abar[{t}] = {} vs {w}",
+                d.alphas_cumprod[t]
+            );
         }
         // prev = t - N // S: each step lands on the next inference timestep, the last on abar = 1.
         for w in d.timesteps().windows(2) {
@@ -320,7 +372,10 @@ mod tests {
 
     #[test]
     fn other_spacings_and_offsets() {
-        assert_eq!(ddim(7, Spacing::Trailing).timesteps(), &[999, 856, 713, 570, 428, 285, 142]);
+        assert_eq!(
+            ddim(7, Spacing::Trailing).timesteps(),
+            &[999, 856, 713, 570, 428, 285, 142]
+        );
         // DiT-Policy: 100 train steps, 8 eval steps, leading.
         let cfg = DdimConfig {
             num_inference_steps: 8,
@@ -332,11 +387,24 @@ mod tests {
         };
         let d = Ddim::new(&NoiseSchedule::squaredcos_cap_v2(100), cfg).unwrap();
         assert_eq!(d.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
-        let d = Ddim::new(&NoiseSchedule::squaredcos_cap_v2(100), DdimConfig { steps_offset: 1, ..cfg }).unwrap();
+        let d = Ddim::new(
+            &NoiseSchedule::squaredcos_cap_v2(100),
+            DdimConfig {
+                steps_offset: 1,
+                ..cfg
+            },
+        )
+        .unwrap();
         assert_eq!(d.timesteps(), &[85, 73, 61, 49, 37, 25, 13, 1]);
         // np.round(np.linspace(0, 999, 7))[::-1]: 0, 166.5 -> 166, 333, 499.5 -> 500, 666, 832.5 -> 832, 999
-        assert_eq!(ddim(7, Spacing::Linspace).timesteps(), &[999, 832, 666, 500, 333, 166, 0]);
-        let unset = DdimConfig { set_alpha_to_one: false, ..cfg };
+        assert_eq!(
+            ddim(7, Spacing::Linspace).timesteps(),
+            &[999, 832, 666, 500, 333, 166, 0]
+        );
+        let unset = DdimConfig {
+            set_alpha_to_one: false,
+            ..cfg
+        };
         let d = Ddim::new(&NoiseSchedule::squaredcos_cap_v2(100), unset).unwrap();
         assert_eq!(d.alpha_cumprod_prev(0), d.alphas_cumprod[0]);
     }
@@ -349,20 +417,21 @@ mod tests {
         let eps = Tensor::new(&[0.5f32, -0.1, -1.0], &dev)?;
         // t = 852 -> prev 710.
         let (a, ap) = (5.157164e-2f64, 1.895044e-1f64);
+        let (xs, es) = (x.to_vec1::<f32>()?, eps.to_vec1::<f32>()?);
         let got = d.step(&eps, 852, &x)?.to_vec1::<f32>()?;
-        for i in 0..3 {
-            let (xv, ev) = (x.to_vec1::<f32>()?[i] as f64, eps.to_vec1::<f32>()?[i] as f64);
+        for ((g, xv), ev) in got.iter().zip(&xs).zip(&es) {
+            let (xv, ev) = (*xv as f64, *ev as f64);
             let x0 = ((xv - (1.0 - a).sqrt() * ev) / a.sqrt()).clamp(-1.0, 1.0);
             let want = ap.sqrt() * x0 + (1.0 - ap).sqrt() * ev;
-            assert!((got[i] as f64 - want).abs() < 1e-5, "{} vs {want}", got[i]);
+            assert!((*g as f64 - want).abs() < 1e-5, "{g} vs {want}");
         }
         // The last step (t = 0, abar_prev = 1) returns the clipped x0.
         let got = d.step(&eps, 0, &x)?.to_vec1::<f32>()?;
         let a0 = d.alphas_cumprod[0] as f64;
-        for i in 0..3 {
-            let (xv, ev) = (x.to_vec1::<f32>()?[i] as f64, eps.to_vec1::<f32>()?[i] as f64);
+        for ((g, xv), ev) in got.iter().zip(&xs).zip(&es) {
+            let (xv, ev) = (*xv as f64, *ev as f64);
             let want = ((xv - (1.0 - a0).sqrt() * ev) / a0.sqrt()).clamp(-1.0, 1.0);
-            assert!((got[i] as f64 - want).abs() < 1e-6);
+            assert!((*g as f64 - want).abs() < 1e-6, "{g} vs {want}");
         }
         Ok(())
     }
@@ -380,9 +449,15 @@ mod tests {
         assert!((xt[0][1] - want0).abs() < 1e-6 && (xt[1][2] - want1).abs() < 1e-6);
         let pred = Tensor::new(&[[1f32, 1.0, 1.0], [3.0, 0.0, 0.0]], &dev)?;
         let target = Tensor::zeros((2, 3), DType::F32, &dev)?;
-        assert_eq!(epsilon_loss(&pred, &target, None)?.to_scalar::<f32>()?, 12.0 / 6.0);
+        assert_eq!(
+            epsilon_loss(&pred, &target, None)?.to_scalar::<f32>()?,
+            12.0 / 6.0
+        );
         let w = Tensor::new(&[[1f32], [0.0]], &dev)?;
-        assert_eq!(epsilon_loss(&pred, &target, Some(&w))?.to_scalar::<f32>()?, 1.0);
+        assert_eq!(
+            epsilon_loss(&pred, &target, Some(&w))?.to_scalar::<f32>()?,
+            1.0
+        );
         Ok(())
     }
 
@@ -391,7 +466,12 @@ mod tests {
         // With the exact noise as the model output and clipping, DDPM must land near x0.
         let dev = Device::Cpu;
         let s = NoiseSchedule::squaredcos_cap_v2(100);
-        let cfg = DdpmConfig { num_inference_steps: 100, clip_sample: true, clip_sample_range: 1.0, clip_x: Some(5.0) };
+        let cfg = DdpmConfig {
+            num_inference_steps: 100,
+            clip_sample: true,
+            clip_sample_range: 1.0,
+            clip_x: Some(5.0),
+        };
         let ddpm = Ddpm::new(&s, cfg)?;
         assert_eq!(ddpm.timesteps().first(), Some(&99));
         assert_eq!(ddpm.timesteps().last(), Some(&0));

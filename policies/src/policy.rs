@@ -75,7 +75,11 @@ pub trait Policy {
     fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor>;
 
     fn num_params(&self) -> usize {
-        self.varmap().all_vars().iter().map(|v| v.elem_count()).sum()
+        self.varmap()
+            .all_vars()
+            .iter()
+            .map(|v| v.elem_count())
+            .sum()
     }
 
     /// Writes `dir/config.json` and `dir/model.safetensors`.
@@ -108,7 +112,9 @@ pub trait LoadablePolicy: Policy + Sized {
         if &cfg != expected {
             return Err(Error::Checkpoint {
                 file: dir.join(CONFIG_FILE),
-                message: format!("configuration differs from the expected one:\n  file:     {cfg:?}\n  expected: {expected:?}"),
+                message: format!(
+                    "configuration differs from the expected one:\n  file:     {cfg:?}\n  expected: {expected:?}"
+                ),
             });
         }
         let policy = Self::new(cfg, dev)?;
@@ -120,11 +126,22 @@ pub trait LoadablePolicy: Policy + Sized {
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 
-fn save_checkpoint(dir: &Path, kind: &str, config: &serde_json::Value, varmap: &VarMap) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_path_buf(), source })?;
+fn save_checkpoint(
+    dir: &Path,
+    kind: &str,
+    config: &serde_json::Value,
+    varmap: &VarMap,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|source| Error::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
     let doc = serde_json::json!({ "policy": kind, "config": config });
     let path = dir.join(CONFIG_FILE);
-    let text = serde_json::to_string_pretty(&doc).map_err(|source| Error::Json { path: path.clone(), source })?;
+    let text = serde_json::to_string_pretty(&doc).map_err(|source| Error::Json {
+        path: path.clone(),
+        source,
+    })?;
     std::fs::write(&path, text).map_err(|source| Error::Io { path, source })?;
     varmap.save(dir.join(WEIGHTS_FILE))?;
     Ok(())
@@ -132,13 +149,28 @@ fn save_checkpoint(dir: &Path, kind: &str, config: &serde_json::Value, varmap: &
 
 fn read_config<C: DeserializeOwned>(dir: &Path, kind: &str) -> Result<C> {
     let path = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
-    let doc: serde_json::Value = serde_json::from_str(&text).map_err(|source| Error::Json { path: path.clone(), source })?;
-    let found = doc.get("policy").and_then(|p| p.as_str()).unwrap_or("<none>");
+    let text = std::fs::read_to_string(&path).map_err(|source| Error::Io {
+        path: path.clone(),
+        source,
+    })?;
+    let doc: serde_json::Value = serde_json::from_str(&text).map_err(|source| Error::Json {
+        path: path.clone(),
+        source,
+    })?;
+    let found = doc
+        .get("policy")
+        .and_then(|p| p.as_str())
+        .unwrap_or("<none>");
     if found != kind {
-        return Err(Error::Checkpoint { file: path, message: format!("holds policy {found:?}, not {kind:?}") });
+        return Err(Error::Checkpoint {
+            file: path,
+            message: format!("holds policy {found:?}, not {kind:?}"),
+        });
     }
-    let cfg = doc.get("config").cloned().unwrap_or(serde_json::Value::Null);
+    let cfg = doc
+        .get("config")
+        .cloned()
+        .unwrap_or(serde_json::Value::Null);
     serde_json::from_value(cfg).map_err(|source| Error::Json { path, source })
 }
 
@@ -146,19 +178,35 @@ fn read_config<C: DeserializeOwned>(dir: &Path, kind: &str) -> Result<C> {
 /// surplus and mis-shaped tensors.
 pub fn load_weights(file: &Path, varmap: &VarMap) -> Result<()> {
     if !file.exists() {
-        return Err(Error::Checkpoint { file: file.to_path_buf(), message: "weights file not found".into() });
+        return Err(Error::Checkpoint {
+            file: file.to_path_buf(),
+            message: "weights file not found".into(),
+        });
     }
     let vars = varmap.data().lock().expect("varmap poisoned");
-    let dev = vars.values().next().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
+    let dev = vars
+        .values()
+        .next()
+        .map(|v| v.device().clone())
+        .unwrap_or(Device::Cpu);
     let tensors: HashMap<String, Tensor> = candle_core::safetensors::load(file, &dev)?;
-    let err = |message: String| Error::Checkpoint { file: file.to_path_buf(), message };
+    let err = |message: String| Error::Checkpoint {
+        file: file.to_path_buf(),
+        message,
+    };
     let mut names: Vec<&String> = vars.keys().collect();
     names.sort();
     for name in names {
         let var = &vars[name];
-        let t = tensors.get(name).ok_or_else(|| err(format!("tensor {name:?} is missing")))?;
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| err(format!("tensor {name:?} is missing")))?;
         if t.dims() != var.dims() {
-            return Err(err(format!("tensor {name:?} has shape {:?}, the model expects {:?}", t.dims(), var.dims())));
+            return Err(err(format!(
+                "tensor {name:?} has shape {:?}, the model expects {:?}",
+                t.dims(),
+                var.dims()
+            )));
         }
         var.set(&t.to_dtype(var.dtype())?)?;
     }

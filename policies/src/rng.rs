@@ -11,7 +11,11 @@ pub fn normal_f32<R: Rng + ?Sized>(rng: &mut R) -> f32 {
 }
 
 /// A tensor of i.i.d. standard normal f32 values.
-pub fn randn<R: Rng + ?Sized, S: Into<Shape>>(rng: &mut R, shape: S, dev: &Device) -> Result<Tensor> {
+pub fn randn<R: Rng + ?Sized, S: Into<Shape>>(
+    rng: &mut R,
+    shape: S,
+    dev: &Device,
+) -> Result<Tensor> {
     let shape = shape.into();
     let values: Vec<f32> = (0..shape.elem_count()).map(|_| normal_f32(rng)).collect();
     Tensor::from_vec(values, shape, dev)

@@ -27,7 +27,13 @@ pub enum SlotKind {
     EeRot6d,
 }
 
-const KINDS: [SlotKind; 5] = [SlotKind::JointPos, SlotKind::JointVel, SlotKind::Gripper, SlotKind::EePos, SlotKind::EeRot6d];
+const KINDS: [SlotKind; 5] = [
+    SlotKind::JointPos,
+    SlotKind::JointVel,
+    SlotKind::Gripper,
+    SlotKind::EePos,
+    SlotKind::EeRot6d,
+];
 
 impl SlotKind {
     pub fn capacity(self) -> usize {
@@ -40,7 +46,11 @@ impl SlotKind {
     }
 
     fn offset_in_arm(self) -> usize {
-        KINDS.iter().take_while(|&&k| k != self).map(|k| k.capacity()).sum()
+        KINDS
+            .iter()
+            .take_while(|&&k| k != self)
+            .map(|k| k.capacity())
+            .sum()
     }
 }
 
@@ -74,7 +84,13 @@ fn slots_of(fields: &[Field], what: &'static str) -> Result<Vec<usize>> {
     let mut slots = Vec::new();
     for f in fields {
         if f.count > f.kind.capacity() || f.arm >= MAX_ARMS {
-            return Err(invalid(what, format!("{f:?} exceeds the table ({MAX_ARMS} arms, {} slots)", f.kind.capacity())));
+            return Err(invalid(
+                what,
+                format!(
+                    "{f:?} exceeds the table ({MAX_ARMS} arms, {} slots)",
+                    f.kind.capacity()
+                ),
+            ));
         }
         for k in 0..f.count {
             let s = slot_index(f.arm, f.kind, k).expect("checked above");
@@ -102,7 +118,11 @@ pub struct Scaler {
 const RANGE_EPS: f32 = 1e-4;
 
 impl Scaler {
-    fn fit<'a>(slots: Vec<usize>, rows: impl IntoIterator<Item = &'a [f32]>, what: &'static str) -> Result<Self> {
+    fn fit<'a>(
+        slots: Vec<usize>,
+        rows: impl IntoIterator<Item = &'a [f32]>,
+        what: &'static str,
+    ) -> Result<Self> {
         let dim = slots.len();
         let (mut min, mut max) = (vec![f32::INFINITY; dim], vec![f32::NEG_INFINITY; dim]);
         let mut count = 0;
@@ -110,7 +130,10 @@ impl Scaler {
             check_len(row.len(), dim, what)?;
             for (i, &x) in row.iter().enumerate() {
                 if !x.is_finite() {
-                    return Err(invalid(what, format!("non-finite value {x} in dimension {i}")));
+                    return Err(invalid(
+                        what,
+                        format!("non-finite value {x} in dimension {i}"),
+                    ));
                 }
                 min[i] = min[i].min(x);
                 max[i] = max[i].max(x);
@@ -121,14 +144,36 @@ impl Scaler {
             return Err(invalid(what, "no data to compute statistics from"));
         }
         // Degenerate (constant) dimensions are centred, not scaled: y = x - min.
-        let scale: Vec<f32> = min.iter().zip(&max).map(|(lo, hi)| if hi - lo < RANGE_EPS { 1.0 } else { 2.0 / (hi - lo) }).collect();
+        let scale: Vec<f32> = min
+            .iter()
+            .zip(&max)
+            .map(|(lo, hi)| {
+                if hi - lo < RANGE_EPS {
+                    1.0
+                } else {
+                    2.0 / (hi - lo)
+                }
+            })
+            .collect();
         let offset = min
             .iter()
             .zip(&max)
             .zip(&scale)
-            .map(|((lo, hi), s)| if hi - lo < RANGE_EPS { -lo } else { -1.0 - s * lo })
+            .map(|((lo, hi), s)| {
+                if hi - lo < RANGE_EPS {
+                    -lo
+                } else {
+                    -1.0 - s * lo
+                }
+            })
             .collect();
-        Ok(Self { slots, min, max, scale, offset })
+        Ok(Self {
+            slots,
+            min,
+            max,
+            scale,
+            offset,
+        })
     }
 
     /// Own layout -> canonical [NUM_SLOTS], zeros in inactive slots.
@@ -144,7 +189,12 @@ impl Scaler {
     /// Canonical [NUM_SLOTS] -> own layout (inactive slots are ignored).
     pub fn destandardize(&self, canonical: &[f32]) -> Result<Vec<f32>> {
         check_len(canonical.len(), NUM_SLOTS, "destandardize input")?;
-        Ok(self.slots.iter().enumerate().map(|(i, &s)| (canonical[s] - self.offset[i]) / self.scale[i]).collect())
+        Ok(self
+            .slots
+            .iter()
+            .enumerate()
+            .map(|(i, &s)| (canonical[s] - self.offset[i]) / self.scale[i])
+            .collect())
     }
 
     /// 1 on active slots, 0 elsewhere.
@@ -161,7 +211,9 @@ impl Scaler {
 
     /// Tensor form of [`Self::destandardize`]: [..., NUM_SLOTS] -> [..., own].
     pub fn destandardize_tensor(&self, canonical: &Tensor) -> Result<Tensor> {
-        map_rows(canonical, NUM_SLOTS, self.slots.len(), |r| self.destandardize(r))
+        map_rows(canonical, NUM_SLOTS, self.slots.len(), |r| {
+            self.destandardize(r)
+        })
     }
 
     pub fn mask_tensor(&self, dev: &Device) -> Result<Tensor> {
@@ -176,10 +228,18 @@ fn check_len(got: usize, want: usize, what: &'static str) -> Result<()> {
     Ok(())
 }
 
-fn map_rows(x: &Tensor, din: usize, dout: usize, f: impl Fn(&[f32]) -> Result<Vec<f32>>) -> Result<Tensor> {
+fn map_rows(
+    x: &Tensor,
+    din: usize,
+    dout: usize,
+    f: impl Fn(&[f32]) -> Result<Vec<f32>>,
+) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     check_len(*dims.last().unwrap_or(&0), din, "tensor last dimension")?;
-    let flat = x.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let flat = x
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     let mut out = Vec::with_capacity(flat.len() / din.max(1) * dout);
     for row in flat.chunks_exact(din) {
         out.extend(f(row)?);
@@ -212,17 +272,35 @@ impl Standardizer {
         states: impl IntoIterator<Item = &'a [f32]>,
         actions: impl IntoIterator<Item = &'b [f32]>,
     ) -> Result<&EmbodimentStats> {
-        let state = Scaler::fit(slots_of(&embodiment.state, "state layout")?, states, "state data")?;
-        let action = Scaler::fit(slots_of(&embodiment.action, "action layout")?, actions, "action data")?;
+        let state = Scaler::fit(
+            slots_of(&embodiment.state, "state layout")?,
+            states,
+            "state data",
+        )?;
+        let action = Scaler::fit(
+            slots_of(&embodiment.action, "action layout")?,
+            actions,
+            "action data",
+        )?;
         let id = embodiment.id.clone();
-        self.embodiments.insert(id.clone(), EmbodimentStats { embodiment, state, action });
+        self.embodiments.insert(
+            id.clone(),
+            EmbodimentStats {
+                embodiment,
+                state,
+                action,
+            },
+        );
         Ok(&self.embodiments[&id])
     }
 
     pub fn get(&self, id: &str) -> Result<&EmbodimentStats> {
         self.embodiments.get(id).ok_or_else(|| {
             let known: Vec<_> = self.embodiments.keys().collect();
-            invalid("embodiment", format!("no statistics for {id:?} (known: {known:?})"))
+            invalid(
+                "embodiment",
+                format!("no statistics for {id:?} (known: {known:?})"),
+            )
         })
     }
 
@@ -242,22 +320,56 @@ mod tests {
     fn bimanual() -> Embodiment {
         let arm = |arm| {
             vec![
-                Field { arm, kind: SlotKind::JointPos, count: 6 },
-                Field { arm, kind: SlotKind::Gripper, count: 1 },
+                Field {
+                    arm,
+                    kind: SlotKind::JointPos,
+                    count: 6,
+                },
+                Field {
+                    arm,
+                    kind: SlotKind::Gripper,
+                    count: 1,
+                },
             ]
         };
         let state = [arm(0), arm(1)].concat();
         let action = vec![
-            Field { arm: 0, kind: SlotKind::EePos, count: 3 },
-            Field { arm: 0, kind: SlotKind::EeRot6d, count: 6 },
-            Field { arm: 1, kind: SlotKind::Gripper, count: 1 },
+            Field {
+                arm: 0,
+                kind: SlotKind::EePos,
+                count: 3,
+            },
+            Field {
+                arm: 0,
+                kind: SlotKind::EeRot6d,
+                count: 6,
+            },
+            Field {
+                arm: 1,
+                kind: SlotKind::Gripper,
+                count: 1,
+            },
         ];
-        Embodiment { id: "bimanual".into(), state, action }
+        Embodiment {
+            id: "bimanual".into(),
+            state,
+            action,
+        }
     }
 
     fn rows(n: usize, dim: usize, constant_dim: usize) -> Vec<Vec<f32>> {
         (0..n)
-            .map(|i| (0..dim).map(|d| if d == constant_dim { 0.7 } else { ((i * 7 + d * 13) % 11) as f32 * 0.37 - 1.9 + d as f32 }).collect())
+            .map(|i| {
+                (0..dim)
+                    .map(|d| {
+                        if d == constant_dim {
+                            0.7
+                        } else {
+                            ((i * 7 + d * 13) % 11) as f32 * 0.37 - 1.9 + d as f32
+                        }
+                    })
+                    .collect()
+            })
             .collect()
     }
 
@@ -276,7 +388,11 @@ mod tests {
     fn round_trip_masks_and_range() -> Result<()> {
         let (states, actions) = (rows(20, 14, 99), rows(20, 10, 3));
         let mut st = Standardizer::default();
-        let stats = st.fit(bimanual(), states.iter().map(|r| r.as_slice()), actions.iter().map(|r| r.as_slice()))?;
+        let stats = st.fit(
+            bimanual(),
+            states.iter().map(|r| r.as_slice()),
+            actions.iter().map(|r| r.as_slice()),
+        )?;
         let mask = stats.state.mask();
         assert_eq!(mask.iter().sum::<f32>(), 14.0);
         assert_eq!(mask[5], 1.0);
@@ -286,7 +402,10 @@ mod tests {
         for r in &states {
             let y = stats.state.standardize(r)?;
             assert!(y.iter().all(|v| (-1.0 - 1e-6..=1.0 + 1e-6).contains(v)));
-            assert!(y.iter().zip(&mask).all(|(v, m)| *m == 1.0 || *v == 0.0), "inactive slots are zero");
+            assert!(
+                y.iter().zip(&mask).all(|(v, m)| *m == 1.0 || *v == 0.0),
+                "inactive slots are zero"
+            );
             let back = stats.state.destandardize(&y)?;
             for (a, b) in r.iter().zip(back) {
                 assert!((a - b).abs() <= 1e-6 * a.abs().max(1.0), "{a} vs {b}");
@@ -294,7 +413,14 @@ mod tests {
         }
         // The extremes map onto -1 and 1 exactly.
         let lo: Vec<f32> = stats.state.min.clone();
-        assert!(stats.state.standardize(&lo)?.iter().zip(&mask).all(|(v, m)| *m == 0.0 || (*v + 1.0).abs() < 1e-6));
+        assert!(
+            stats
+                .state
+                .standardize(&lo)?
+                .iter()
+                .zip(&mask)
+                .all(|(v, m)| *m == 0.0 || (*v + 1.0).abs() < 1e-6)
+        );
         Ok(())
     }
 
@@ -302,7 +428,13 @@ mod tests {
     fn degenerate_dimension_is_centred_not_divided() -> Result<()> {
         let (states, actions) = (rows(5, 14, 2), rows(5, 10, 3));
         let mut st = Standardizer::default();
-        let stats = st.fit(bimanual(), states.iter().map(|r| r.as_slice()), actions.iter().map(|r| r.as_slice()))?.clone();
+        let stats = st
+            .fit(
+                bimanual(),
+                states.iter().map(|r| r.as_slice()),
+                actions.iter().map(|r| r.as_slice()),
+            )?
+            .clone();
         // Action dim 3 (first EE rotation entry) is constant 0.7.
         let y = stats.action.standardize(&actions[0])?;
         let slot = slot_index(0, SlotKind::EeRot6d, 0).unwrap();
@@ -311,7 +443,10 @@ mod tests {
         let mut moved = actions[0].clone();
         moved[3] = 0.9;
         let y = stats.action.standardize(&moved)?;
-        assert!((y[slot] - 0.2).abs() < 1e-6, "unit scale around the constant");
+        assert!(
+            (y[slot] - 0.2).abs() < 1e-6,
+            "unit scale around the constant"
+        );
         let back = stats.action.destandardize(&y)?;
         assert!((back[3] - 0.9).abs() < 1e-6);
         Ok(())
@@ -321,19 +456,48 @@ mod tests {
     fn tensors_json_and_errors() -> Result<()> {
         let (states, actions) = (rows(8, 14, 99), rows(8, 10, 99));
         let mut st = Standardizer::default();
-        st.fit(bimanual(), states.iter().map(|r| r.as_slice()), actions.iter().map(|r| r.as_slice()))?;
+        st.fit(
+            bimanual(),
+            states.iter().map(|r| r.as_slice()),
+            actions.iter().map(|r| r.as_slice()),
+        )?;
         let st = Standardizer::from_json(&st.to_json()?)?;
         let stats = st.get("bimanual")?;
         let flat: Vec<f32> = actions.concat();
         let t = Tensor::from_vec(flat.clone(), (2, 4, 10), &Device::Cpu)?;
         let y = stats.action.standardize_tensor(&t)?;
         assert_eq!(y.dims(), &[2, 4, NUM_SLOTS]);
-        let back = stats.action.destandardize_tensor(&y)?.flatten_all()?.to_vec1::<f32>()?;
-        assert!(flat.iter().zip(back).all(|(a, b)| (a - b).abs() <= 1e-6 * a.abs().max(1.0)));
-        assert!(st.get("other").unwrap_err().to_string().contains("bimanual"));
+        let back = stats
+            .action
+            .destandardize_tensor(&y)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        assert!(
+            flat.iter()
+                .zip(back)
+                .all(|(a, b)| (a - b).abs() <= 1e-6 * a.abs().max(1.0))
+        );
+        assert!(
+            st.get("other")
+                .unwrap_err()
+                .to_string()
+                .contains("bimanual")
+        );
         assert!(stats.state.standardize(&[0.0; 3]).is_err());
-        let bad = Embodiment { id: "x".into(), state: vec![Field { arm: 0, kind: SlotKind::JointPos, count: 8 }], action: vec![] };
-        assert!(Standardizer::default().fit(bad, [[0f32; 8].as_slice()], []).is_err());
+        let bad = Embodiment {
+            id: "x".into(),
+            state: vec![Field {
+                arm: 0,
+                kind: SlotKind::JointPos,
+                count: 8,
+            }],
+            action: vec![],
+        };
+        assert!(
+            Standardizer::default()
+                .fit(bad, [[0f32; 8].as_slice()], [])
+                .is_err()
+        );
         Ok(())
     }
 }

@@ -26,8 +26,8 @@ use serde::{Deserialize, Serialize};
 use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Spacing, epsilon_loss, timestep_tensor};
 use crate::error::{Result, invalid};
 use crate::nn::{
-    AdaLnZero, Attention, AttentionConfig, KeyValue, Mlp, RmsNorm, TimestepEmbedder, Tokenizer, additive_mask, modulate,
-    seeded_var_builder, sinusoidal_range,
+    AdaLnZero, Attention, AttentionConfig, KeyValue, Mlp, RmsNorm, TimestepEmbedder, Tokenizer,
+    additive_mask, modulate, seeded_var_builder, sinusoidal_range,
 };
 use crate::policy::{Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
@@ -132,7 +132,12 @@ impl TenmaConfig {
 }
 
 fn attn_cfg(cfg: &TenmaConfig) -> AttentionConfig {
-    AttentionConfig { dim: cfg.dim, num_heads: cfg.num_heads, qk_norm: true, norm_eps: cfg.norm_eps }
+    AttentionConfig {
+        dim: cfg.dim,
+        num_heads: cfg.num_heads,
+        qk_norm: true,
+        norm_eps: cfg.norm_eps,
+    }
 }
 
 /// Residual pre-norm attention sub-layer.
@@ -144,15 +149,25 @@ struct AttnLayer {
 
 impl AttnLayer {
     fn new(cfg: &TenmaConfig, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { norm: RmsNorm::new(cfg.dim, cfg.norm_eps, vb.pp("norm"))?, attn: Attention::new(&attn_cfg(cfg), vb.pp("attn"))? })
+        Ok(Self {
+            norm: RmsNorm::new(cfg.dim, cfg.norm_eps, vb.pp("norm"))?,
+            attn: Attention::new(&attn_cfg(cfg), vb.pp("attn"))?,
+        })
     }
 
-    fn forward(&self, x: &Tensor, context: Option<&Tensor>, mask: Option<&Tensor>) -> Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        context: Option<&Tensor>,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
         Ok((x + self.attn.forward(&self.norm.forward(x)?, context, mask)?)?)
     }
 
     fn forward_kv(&self, x: &Tensor, kv: &KeyValue, mask: &Tensor) -> Result<Tensor> {
-        Ok((x + self.attn.forward_kv(&self.norm.forward(x)?, kv, Some(mask))?)?)
+        Ok((x + self
+            .attn
+            .forward_kv(&self.norm.forward(x)?, kv, Some(mask))?)?)
     }
 }
 
@@ -186,17 +201,32 @@ struct FactorizedBlock {
 
 impl FactorizedBlock {
     /// `x`: [B, T, S, d]; `lang`: [B, L, d]; `lang_mask`: additive [B, 1, 1, L]; `causal`: [T, T].
-    fn forward(&self, x: &Tensor, lang: &Tensor, lang_mask: &Tensor, causal: &Tensor) -> Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        lang: &Tensor,
+        lang_mask: &Tensor,
+        causal: &Tensor,
+    ) -> Result<Tensor> {
         let (b, t, s, d) = x.dims4()?;
         // Temporal: each spatial position attends to itself at the same or earlier timesteps.
         let xt = x.transpose(1, 2)?.contiguous()?.reshape((b * s, t, d))?;
         let xt = self.temporal.forward(&xt, None, Some(causal))?;
         // State: all tokens of one timestep, bidirectional.
-        let xs = xt.reshape((b, s, t, d))?.transpose(1, 2)?.contiguous()?.reshape((b * t, s, d))?;
+        let xs = xt
+            .reshape((b, s, t, d))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((b * t, s, d))?;
         let xs = self.state.forward(&xs, None, None)?;
         // Language: every observation token attends to the prompt.
-        let xf = self.language.forward(&xs.reshape((b, t * s, d))?, Some(lang), Some(lang_mask))?;
-        self.mlp.forward(&xf)?.reshape((b, t, s, d)).map_err(Into::into)
+        let xf = self
+            .language
+            .forward(&xs.reshape((b, t * s, d))?, Some(lang), Some(lang_mask))?;
+        self.mlp
+            .forward(&xf)?
+            .reshape((b, t, s, d))
+            .map_err(Into::into)
     }
 }
 
@@ -228,8 +258,16 @@ fn full_attention_mask(lang_mask: &Tensor, t: usize, s: usize) -> Result<Tensor>
     }
     let dev = lang_mask.device();
     let structural = Tensor::from_vec(structural, (1, 1, n, n), dev)?;
-    let keys = Tensor::cat(&[lang_mask.to_dtype(DType::F32)?, Tensor::ones((b, t * s), DType::F32, dev)?], 1)?;
-    Ok(additive_mask(&structural.broadcast_mul(&keys.reshape((b, 1, 1, n))?)?)?)
+    let keys = Tensor::cat(
+        &[
+            lang_mask.to_dtype(DType::F32)?,
+            Tensor::ones((b, t * s), DType::F32, dev)?,
+        ],
+        1,
+    )?;
+    Ok(additive_mask(
+        &structural.broadcast_mul(&keys.reshape((b, 1, 1, n))?)?,
+    )?)
 }
 
 /// Causal mask over T timesteps, additive [T, T].
@@ -286,10 +324,16 @@ impl DecoderBlock {
     /// `mask`: [n, T S].
     fn forward(&self, x: &Tensor, c: &Tensor, kv: &KeyValue, mask: &Tensor) -> Result<Tensor> {
         let m = self.ada.forward(c)?;
-        let h = self.self_attn.forward(&modulate(&self.norm1.forward(x)?, &m[0], &m[1])?, None, None)?;
+        let h = self.self_attn.forward(
+            &modulate(&self.norm1.forward(x)?, &m[0], &m[1])?,
+            None,
+            None,
+        )?;
         let x = (x + h.broadcast_mul(&m[2])?)?;
         let x = self.cross.forward_kv(&x, kv, mask)?;
-        let h = self.mlp.forward(&modulate(&self.norm2.forward(&x)?, &m[3], &m[4])?)?;
+        let h = self
+            .mlp
+            .forward(&modulate(&self.norm2.forward(&x)?, &m[3], &m[4])?)?;
         Ok((x + h.broadcast_mul(&m[5])?)?)
     }
 }
@@ -328,7 +372,13 @@ pub struct Tenma {
 impl Tenma {
     fn build(cfg: TenmaConfig, dev: &Device) -> Result<Self> {
         if cfg.obs_horizon == 0 || cfg.action_horizon < cfg.obs_horizon {
-            return Err(invalid("Tenma config", format!("need 1 <= h <= n, got h = {}, n = {}", cfg.obs_horizon, cfg.action_horizon)));
+            return Err(invalid(
+                "Tenma config",
+                format!(
+                    "need 1 <= h <= n, got h = {}, n = {}",
+                    cfg.obs_horizon, cfg.action_horizon
+                ),
+            ));
         }
         let varmap = VarMap::new();
         let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, dev);
@@ -338,7 +388,10 @@ impl Tenma {
             VisionInput::Tokens { dim } => dim,
         };
         let (language_embedding, language_in) = match cfg.language {
-            LanguageInput::Learned { vocab_size, dim } => (Some(embedding(vocab_size, dim, vb.pp("language_embedding"))?), dim),
+            LanguageInput::Learned { vocab_size, dim } => (
+                Some(embedding(vocab_size, dim, vb.pp("language_embedding"))?),
+                dim,
+            ),
             LanguageInput::Embeddings { dim } => (None, dim),
         };
         let encoder = match cfg.encoder_attention {
@@ -359,25 +412,46 @@ impl Tenma {
                 (0..cfg.encoder_layers)
                     .map(|i| {
                         let vb = vb.pp(format!("encoder.{i}"));
-                        Ok(FullBlock { attn: AttnLayer::new(&cfg, vb.pp("attn"))?, mlp: MlpLayer::new(&cfg, vb.pp("mlp"))? })
+                        Ok(FullBlock {
+                            attn: AttnLayer::new(&cfg, vb.pp("attn"))?,
+                            mlp: MlpLayer::new(&cfg, vb.pp("mlp"))?,
+                        })
                     })
                     .collect::<Result<_>>()?,
             ),
         };
         let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
         let sampler = Ddim::new(&schedule, cfg.sampler)?;
-        let modality_token = vb.get_with_hints(d, "modality_token", candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 })?;
+        let modality_token = vb.get_with_hints(
+            d,
+            "modality_token",
+            candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
         Ok(Self {
             vision_tokenizer: Tokenizer::new(vision_in, d, eps, vb.pp("vision_tokenizer"))?,
             modality_token,
-            proprio_tokenizer: Tokenizer::new(2 * cfg.proprio_dim, d, eps, vb.pp("proprio_tokenizer"))?,
+            proprio_tokenizer: Tokenizer::new(
+                2 * cfg.proprio_dim,
+                d,
+                eps,
+                vb.pp("proprio_tokenizer"),
+            )?,
             language_embedding,
             language_tokenizer: Tokenizer::new(language_in, d, eps, vb.pp("language_tokenizer"))?,
             encoder,
             encoder_norm: RmsNorm::new(d, eps, vb.pp("encoder_norm"))?,
             action_embedder: Mlp::new(cfg.action_dim, d, d, vb.pp("action_embedder"))?,
-            timestep_embedder: TimestepEmbedder::new(cfg.timestep_freq_dim, d, vb.pp("timestep_embedder"))?,
-            decoder: (0..cfg.decoder_layers).map(|i| DecoderBlock::new(&cfg, vb.pp(format!("decoder.{i}")))).collect::<Result<_>>()?,
+            timestep_embedder: TimestepEmbedder::new(
+                cfg.timestep_freq_dim,
+                d,
+                vb.pp("timestep_embedder"),
+            )?,
+            decoder: (0..cfg.decoder_layers)
+                .map(|i| DecoderBlock::new(&cfg, vb.pp(format!("decoder.{i}"))))
+                .collect::<Result<_>>()?,
             final_ada: AdaLnZero::new(d, d, 2, vb.pp("final_ada"))?,
             final_norm: RmsNorm::new(d, eps, vb.pp("final_norm"))?,
             head: Mlp::new(d, d, cfg.action_dim, vb.pp("head"))?,
@@ -410,7 +484,10 @@ impl Tenma {
                 let (b, t, c, h, w) = px.dims5()?;
                 let p = patch_size;
                 if c != 3 || h % p != 0 || w % p != 0 {
-                    return Err(invalid("camera", format!("[{b}, {t}, {c}, {h}, {w}] is not RGB in {p}-pixel patches")));
+                    return Err(invalid(
+                        "camera",
+                        format!("[{b}, {t}, {c}, {h}, {w}] is not RGB in {p}-pixel patches"),
+                    ));
                 }
                 // [B, T, 3, H, W] -> [B, T, (H/p)(W/p), 3 p p], pixels centred to [-1, 1].
                 let patches = px
@@ -419,10 +496,19 @@ impl Tenma {
                     .reshape((b, t, (h / p) * (w / p), c * p * p))?;
                 Ok(self.vision_tokenizer.forward(&patches.affine(2.0, -1.0)?)?)
             }
-            (Camera::Tokens(tok), VisionInput::Tokens { .. }) => Ok(self.vision_tokenizer.forward(tok)?),
+            (Camera::Tokens(tok), VisionInput::Tokens { .. }) => {
+                Ok(self.vision_tokenizer.forward(tok)?)
+            }
             (cam, vision) => {
-                let got = if matches!(cam, Camera::Pixels(_)) { "pixels" } else { "tokens" };
-                Err(invalid("camera", format!("got {got}, the model is configured for {vision:?}")))
+                let got = if matches!(cam, Camera::Pixels(_)) {
+                    "pixels"
+                } else {
+                    "tokens"
+                };
+                Err(invalid(
+                    "camera",
+                    format!("got {got}, the model is configured for {vision:?}"),
+                ))
             }
         }
     }
@@ -431,7 +517,12 @@ impl Tenma {
         let feats = match (prompt, &self.language_embedding) {
             (Prompt::Tokens { ids, .. }, Some(emb)) => emb.forward(ids)?,
             (Prompt::Embeddings { embeddings, .. }, None) => embeddings.clone(),
-            _ => return Err(invalid("prompt", format!("does not match the configured {:?}", self.cfg.language))),
+            _ => {
+                return Err(invalid(
+                    "prompt",
+                    format!("does not match the configured {:?}", self.cfg.language),
+                ));
+            }
         };
         let x = self.language_tokenizer.forward(&feats)?;
         let l = x.dim(1)?;
@@ -442,16 +533,28 @@ impl Tenma {
     pub fn encode(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor> {
         let (b, t, p) = obs.proprio.dims3()?;
         if t != self.cfg.obs_horizon || p != self.cfg.proprio_dim {
-            return Err(invalid("proprio", format!("[{b}, {t}, {p}], expected [B, {}, {}]", self.cfg.obs_horizon, self.cfg.proprio_dim)));
+            return Err(invalid(
+                "proprio",
+                format!(
+                    "[{b}, {t}, {p}], expected [B, {}, {}]",
+                    self.cfg.obs_horizon, self.cfg.proprio_dim
+                ),
+            ));
         }
         let d = self.cfg.dim;
-        let modality = self.modality_token.reshape((1, 1, 1, d))?.broadcast_as((b, t, 1, d))?;
+        let modality = self
+            .modality_token
+            .reshape((1, 1, 1, d))?
+            .broadcast_as((b, t, 1, d))?;
         let mut parts = Vec::with_capacity(2 * obs.cameras.len() + 1);
         for cam in &obs.cameras {
             parts.push(self.camera_tokens(cam)?);
             parts.push(modality.clone());
         }
-        let mask = obs.proprio_mask.reshape((1, 1, p))?.broadcast_as((b, t, p))?;
+        let mask = obs
+            .proprio_mask
+            .reshape((1, 1, p))?
+            .broadcast_as((b, t, p))?;
         let proprio = Tensor::cat(&[obs.proprio.broadcast_mul(&mask)?, mask.contiguous()?], 2)?;
         parts.push(self.proprio_tokenizer.forward(&proprio)?.unsqueeze(2)?);
         let x = Tensor::cat(&parts, 2)?;
@@ -476,7 +579,9 @@ impl Tenma {
                 let mask = full_attention_mask(lang_mask, t, s)?;
                 let mut seq = Tensor::cat(&[lang, x.reshape((b, t * s, d))?], 1)?;
                 for blk in blocks {
-                    seq = blk.mlp.forward(&blk.attn.forward(&seq, None, Some(&mask))?)?;
+                    seq = blk
+                        .mlp
+                        .forward(&blk.attn.forward(&seq, None, Some(&mask))?)?;
                 }
                 x = seq.narrow(1, l, t * s)?.reshape((b, t, s, d))?;
             }
@@ -489,30 +594,52 @@ impl Tenma {
     pub fn context(&self, encoded: &Tensor) -> Result<ObsContext> {
         let (b, t, s, d) = encoded.dims4()?;
         let ctx = encoded.reshape((b, t * s, d))?;
-        let kv = self.decoder.iter().map(|blk| blk.cross.attn.key_value(&ctx)).collect::<candle_core::Result<_>>()?;
-        Ok(ObsContext { kv, mask: alignment_mask(&self.cfg, s, &self.device)?, batch: b })
+        let kv = self
+            .decoder
+            .iter()
+            .map(|blk| blk.cross.attn.key_value(&ctx))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(ObsContext {
+            kv,
+            mask: alignment_mask(&self.cfg, s, &self.device)?,
+            batch: b,
+        })
     }
 
     /// The noise prediction eps(x_t, t | observations): `x_t` [B, n, A], `t` [B] -> [B, n, A].
     pub fn predict_noise(&self, ctx: &ObsContext, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
         let (b, n, _) = x_t.dims3()?;
         if b != ctx.batch {
-            return Err(invalid("noisy actions", format!("batch {b} for a context of batch {}", ctx.batch)));
+            return Err(invalid(
+                "noisy actions",
+                format!("batch {b} for a context of batch {}", ctx.batch),
+            ));
         }
         let d = self.cfg.dim;
-        let mut x = self.action_embedder.forward(x_t)?.broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
+        let mut x = self
+            .action_embedder
+            .forward(x_t)?
+            .broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
         let c = self.timestep_embedder.forward(t)?;
         for (blk, kv) in self.decoder.iter().zip(&ctx.kv) {
             x = blk.forward(&x, &c, kv, &ctx.mask)?;
         }
         let m = self.final_ada.forward(&c)?;
-        Ok(self.head.forward(&modulate(&self.final_norm.forward(&x)?, &m[0], &m[1])?)?)
+        Ok(self
+            .head
+            .forward(&modulate(&self.final_norm.forward(&x)?, &m[0], &m[1])?)?)
     }
 
     fn check_actions(&self, action: &Tensor) -> Result<(usize, usize, usize)> {
         let (b, n, a) = action.dims3()?;
         if n != self.cfg.action_horizon || a != self.cfg.action_dim {
-            return Err(invalid("action", format!("[{b}, {n}, {a}], expected [B, {}, {}]", self.cfg.action_horizon, self.cfg.action_dim)));
+            return Err(invalid(
+                "action",
+                format!(
+                    "[{b}, {n}, {a}], expected [B, {}, {}]",
+                    self.cfg.action_horizon, self.cfg.action_dim
+                ),
+            ));
         }
         Ok((b, n, a))
     }
@@ -538,7 +665,10 @@ impl Policy for Tenma {
         let ctx = self.context(&self.encode(&batch.obs, &batch.prompt)?)?;
         let (ts, noise) = {
             let mut rng = self.rng.lock().expect("rng poisoned");
-            (self.schedule.sample_timesteps(&mut *rng, b), crate::rng::randn(&mut *rng, (b, n, a), &self.device)?)
+            (
+                self.schedule.sample_timesteps(&mut *rng, b),
+                crate::rng::randn(&mut *rng, (b, n, a), &self.device)?,
+            )
         };
         let x_t = self.schedule.add_noise(&batch.action, &noise, &ts)?;
         let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), b, &self.device)?;
@@ -556,9 +686,17 @@ impl Policy for Tenma {
         let b = ctx.batch;
         let x = {
             let mut rng = self.rng.lock().expect("rng poisoned");
-            crate::rng::randn(&mut *rng, (b, self.cfg.action_horizon, self.cfg.action_dim), &self.device)?
+            crate::rng::randn(
+                &mut *rng,
+                (b, self.cfg.action_horizon, self.cfg.action_dim),
+                &self.device,
+            )?
         };
-        self.sampler.sample(x, |x, t| Ok(self.predict_noise(&ctx, x, &timestep_tensor(t, b, &self.device)?)?.detach()))
+        self.sampler.sample(x, |x, t| {
+            Ok(self
+                .predict_noise(&ctx, x, &timestep_tensor(t, b, &self.device)?)?
+                .detach())
+        })
     }
 }
 
@@ -594,7 +732,10 @@ mod tests {
             proprio_dim: 6,
             action_dim: 3,
             vision: VisionInput::Patch { patch_size: 4 },
-            language: LanguageInput::Learned { vocab_size: 11, dim: 8 },
+            language: LanguageInput::Learned {
+                vocab_size: 11,
+                dim: 8,
+            },
             encoder_attention: attention,
             obs_alignment: ObsAlignment::Chunked,
             train_timesteps: 1000,
@@ -606,40 +747,82 @@ mod tests {
     }
 
     /// Random observations for `b` samples with cameras of the given (H, W).
-    fn inputs(cfg: &TenmaConfig, b: usize, cams: &[(usize, usize)], seed: u64) -> Result<(ObsWindow, Prompt)> {
+    fn inputs(
+        cfg: &TenmaConfig,
+        b: usize,
+        cams: &[(usize, usize)],
+        seed: u64,
+    ) -> Result<(ObsWindow, Prompt)> {
         let dev = Device::Cpu;
         let mut rng = SmallRng::seed_from_u64(seed);
         let t = cfg.obs_horizon;
         let cameras = cams
             .iter()
-            .map(|&(h, w)| Ok(Camera::Pixels(randn(&mut rng, (b, t, 3, h, w), &dev)?.affine(0.25, 0.5)?.clamp(0f32, 1f32)?)))
+            .map(|&(h, w)| {
+                Ok(Camera::Pixels(
+                    randn(&mut rng, (b, t, 3, h, w), &dev)?
+                        .affine(0.25, 0.5)?
+                        .clamp(0f32, 1f32)?,
+                ))
+            })
             .collect::<Result<_>>()?;
         let proprio = (randn(&mut rng, (b, t, cfg.proprio_dim), &dev)? * 0.5)?;
         let mut mask = vec![1f32; cfg.proprio_dim];
         mask[cfg.proprio_dim - 1] = 0.0;
         let proprio_mask = Tensor::from_vec(mask, cfg.proprio_dim, &dev)?;
-        let ids: Vec<u32> = (0..b * 3).map(|i| ((i as u64 * 7 + seed) % 11) as u32).collect();
+        let ids: Vec<u32> = (0..b * 3)
+            .map(|i| ((i as u64 * 7 + seed) % 11) as u32)
+            .collect();
         let mut pmask = vec![1f32; b * 3];
         pmask[2] = 0.0; // sample 0 has a padded prompt
-        let prompt = Prompt::Tokens { ids: Tensor::from_vec(ids, (b, 3), &dev)?, mask: Tensor::from_vec(pmask, (b, 3), &dev)? };
-        Ok((ObsWindow { cameras, proprio, proprio_mask }, prompt))
+        let prompt = Prompt::Tokens {
+            ids: Tensor::from_vec(ids, (b, 3), &dev)?,
+            mask: Tensor::from_vec(pmask, (b, 3), &dev)?,
+        };
+        Ok((
+            ObsWindow {
+                cameras,
+                proprio,
+                proprio_mask,
+            },
+            prompt,
+        ))
     }
 
     fn batch(cfg: &TenmaConfig, b: usize, cams: &[(usize, usize)], seed: u64) -> Result<Batch> {
         let (obs, prompt) = inputs(cfg, b, cams, seed)?;
         let mut rng = SmallRng::seed_from_u64(seed + 100);
-        let action = (randn(&mut rng, (b, cfg.action_horizon, cfg.action_dim), &Device::Cpu)? * 0.3)?;
+        let action = (randn(
+            &mut rng,
+            (b, cfg.action_horizon, cfg.action_dim),
+            &Device::Cpu,
+        )? * 0.3)?;
         let action_pad = full_action_pad(b, cfg.action_horizon, &Device::Cpu)?;
-        Ok(Batch { obs, prompt, action, action_pad, action_mask: None })
+        Ok(Batch {
+            obs,
+            prompt,
+            action,
+            action_pad,
+            action_mask: None,
+        })
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
     }
 
     /// Replaces timestep 1 of every camera and of the proprioception with other values.
     fn change_timestep_1(obs: &ObsWindow, other: &ObsWindow) -> Result<ObsWindow> {
-        let mix = |a: &Tensor, b: &Tensor| -> Result<Tensor> { Ok(Tensor::cat(&[a.narrow(1, 0, 1)?, b.narrow(1, 1, 1)?], 1)?) };
+        let mix = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
+            Ok(Tensor::cat(&[a.narrow(1, 0, 1)?, b.narrow(1, 1, 1)?], 1)?)
+        };
         let cameras = obs
             .cameras
             .iter()
@@ -649,7 +832,11 @@ mod tests {
                 _ => unreachable!("tests use pixels"),
             })
             .collect::<Result<_>>()?;
-        Ok(ObsWindow { cameras, proprio: mix(&obs.proprio, &other.proprio)?, proprio_mask: obs.proprio_mask.clone() })
+        Ok(ObsWindow {
+            cameras,
+            proprio: mix(&obs.proprio, &other.proprio)?,
+            proprio_mask: obs.proprio_mask.clone(),
+        })
     }
 
     #[test]
@@ -665,7 +852,11 @@ mod tests {
                 let act = model.act(&b.obs, &b.prompt)?;
                 assert_eq!(act.dims(), &[2, 4, 3]);
                 let loss = model.loss(&b)?.to_scalar::<f32>()?;
-                assert!(loss.is_finite() && loss > 0.0, "{attention:?} {} cameras: loss {loss}", cams.len());
+                assert!(
+                    loss.is_finite() && loss > 0.0,
+                    "{attention:?} {} cameras: loss {loss}",
+                    cams.len()
+                );
             }
         }
         Ok(())
@@ -674,28 +865,51 @@ mod tests {
     #[test]
     fn encoder_is_causal_in_time() -> Result<()> {
         for attention in [EncoderAttention::Factorized, EncoderAttention::Full] {
-            let cfg = TenmaConfig { encoder_layers: 2, ..tiny(attention) };
+            let cfg = TenmaConfig {
+                encoder_layers: 2,
+                ..tiny(attention)
+            };
             let model = Tenma::new(cfg, &Device::Cpu)?;
             let cams = [(8, 8), (4, 8)];
             let (obs, prompt) = inputs(&cfg, 2, &cams, 3)?;
             let (other, _) = inputs(&cfg, 2, &cams, 4)?;
             let changed = change_timestep_1(&obs, &other)?;
-            let (a, b) = (model.encode(&obs, &prompt)?, model.encode(&changed, &prompt)?);
+            let (a, b) = (
+                model.encode(&obs, &prompt)?,
+                model.encode(&changed, &prompt)?,
+            );
             let past = max_diff(&a.narrow(1, 0, 1)?, &b.narrow(1, 0, 1)?);
             let present = max_diff(&a.narrow(1, 1, 1)?, &b.narrow(1, 1, 1)?);
-            assert!(past < 1e-6, "{attention:?}: a later timestep changed an earlier output by {past}");
-            assert!(present > 1e-3, "{attention:?}: the changed timestep did not change ({present})");
+            assert!(
+                past < 1e-6,
+                "{attention:?}: a later timestep changed an earlier output by {past}"
+            );
+            assert!(
+                present > 1e-3,
+                "{attention:?}: the changed timestep did not change ({present})"
+            );
         }
         Ok(())
     }
 
     #[test]
     fn decoder_cross_attention_sees_only_its_timestep() -> Result<()> {
-        assert_eq!((0..16).map(|j| action_obs_timestep(ObsAlignment::Chunked, j, 16, 2)).sum::<usize>(), 8);
+        assert_eq!(
+            (0..16)
+                .map(|j| action_obs_timestep(ObsAlignment::Chunked, j, 16, 2))
+                .sum::<usize>(),
+            8
+        );
         assert_eq!(action_obs_timestep(ObsAlignment::Chunked, 7, 16, 2), 0);
         assert_eq!(action_obs_timestep(ObsAlignment::Chunked, 8, 16, 2), 1);
-        for (alignment, sees) in [(ObsAlignment::Chunked, [0, 0, 1, 1]), (ObsAlignment::Latest, [1, 1, 1, 1])] {
-            let cfg = TenmaConfig { obs_alignment: alignment, ..tiny(EncoderAttention::Factorized) };
+        for (alignment, sees) in [
+            (ObsAlignment::Chunked, [0, 0, 1, 1]),
+            (ObsAlignment::Latest, [1, 1, 1, 1]),
+        ] {
+            let cfg = TenmaConfig {
+                obs_alignment: alignment,
+                ..tiny(EncoderAttention::Factorized)
+            };
             let model = Tenma::new(cfg, &Device::Cpu)?;
             let s = 3;
             let mut rng = SmallRng::seed_from_u64(5);
@@ -707,15 +921,27 @@ mod tests {
             let base = cross.forward(&x, Some(&ctx), Some(&mask))?;
             for changed_t in 0..2 {
                 let noise = randn(&mut rng, (1, s, 16), &dev)?;
-                let parts = (0..2).map(|t| if t == changed_t { Ok(noise.clone()) } else { ctx.narrow(1, t * s, s) });
+                let parts = (0..2).map(|t| {
+                    if t == changed_t {
+                        Ok(noise.clone())
+                    } else {
+                        ctx.narrow(1, t * s, s)
+                    }
+                });
                 let ctx2 = Tensor::cat(&parts.collect::<candle_core::Result<Vec<_>>>()?, 1)?;
                 let out = cross.forward(&x, Some(&ctx2), Some(&mask))?;
                 for (j, &tau) in sees.iter().enumerate() {
                     let d = max_diff(&base.narrow(1, j, 1)?, &out.narrow(1, j, 1)?);
                     if tau == changed_t {
-                        assert!(d > 1e-4, "{alignment:?}: action {j} ignores its timestep {tau}");
+                        assert!(
+                            d > 1e-4,
+                            "{alignment:?}: action {j} ignores its timestep {tau}"
+                        );
                     } else {
-                        assert!(d < 1e-6, "{alignment:?}: action {j} saw timestep {changed_t} ({d})");
+                        assert!(
+                            d < 1e-6,
+                            "{alignment:?}: action {j} saw timestep {changed_t} ({d})"
+                        );
                     }
                 }
             }
@@ -726,24 +952,48 @@ mod tests {
     #[test]
     fn every_variable_receives_a_gradient() -> Result<()> {
         for attention in [EncoderAttention::Factorized, EncoderAttention::Full] {
-            let cfg = TenmaConfig { encoder_layers: 2, decoder_layers: 2, ..tiny(attention) };
+            let cfg = TenmaConfig {
+                encoder_layers: 2,
+                decoder_layers: 2,
+                ..tiny(attention)
+            };
             let model = Tenma::new(cfg, &Device::Cpu)?;
             let b = batch(&cfg, 3, &[(8, 8), (4, 4)], 7)?;
             // AdaLN-zero gates are zero at init, which zeroes the gradients of the branches they
             // gate; one update opens them, after which every variable must learn.
-            let opt = OptimConfig { lr: 1e-2, warmup_steps: 0, ema_decay: None, ..OptimConfig::paper() };
+            let opt = OptimConfig {
+                lr: 1e-2,
+                warmup_steps: 0,
+                ema_decay: None,
+                ..OptimConfig::paper()
+            };
             let mut trainer = Trainer::new(model.varmap(), opt)?;
             trainer.step(&model.loss(&b)?)?;
             let grads = model.loss(&b)?.backward()?;
             let vars = model.varmap().data().lock().unwrap();
             let mut dead: Vec<&String> = vars
                 .iter()
-                .filter(|(_, v)| grads.get(v.as_tensor()).is_none_or(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0))
+                .filter(|(_, v)| {
+                    grads.get(v.as_tensor()).is_none_or(|g| {
+                        g.abs()
+                            .unwrap()
+                            .sum_all()
+                            .unwrap()
+                            .to_scalar::<f32>()
+                            .unwrap()
+                            == 0.0
+                    })
+                })
                 .map(|(k, _)| k)
                 .collect();
             dead.sort();
             assert!(vars.len() > 50, "{} variables", vars.len());
-            assert!(dead.is_empty(), "{attention:?}: {} of {} variables got no gradient: {dead:?}", dead.len(), vars.len());
+            assert!(
+                dead.is_empty(),
+                "{attention:?}: {} of {} variables got no gradient: {dead:?}",
+                dead.len(),
+                vars.len()
+            );
         }
         Ok(())
     }
@@ -761,7 +1011,14 @@ mod tests {
         let model = Tenma::new(cfg, &dev)?;
         // Move the weights away from the seeded init so a silently fresh model would differ.
         let b = batch(&cfg, 2, &[(8, 8)], 2)?;
-        let mut trainer = Trainer::new(model.varmap(), OptimConfig { lr: 1e-2, warmup_steps: 0, ..OptimConfig::paper() })?;
+        let mut trainer = Trainer::new(
+            model.varmap(),
+            OptimConfig {
+                lr: 1e-2,
+                warmup_steps: 0,
+                ..OptimConfig::paper()
+            },
+        )?;
         for _ in 0..3 {
             trainer.step(&model.loss(&b)?)?;
         }
@@ -773,12 +1030,28 @@ mod tests {
         let fresh = Tenma::new(cfg, &dev)?;
         let t = Tensor::new(&[500f32, 3.0], &dev)?;
         let x = (b.action.clone() * 2.0)?;
-        let out = |m: &Tenma| m.predict_noise(&m.context(&m.encode(&b.obs, &b.prompt).unwrap()).unwrap(), &x, &t).unwrap();
+        let out = |m: &Tenma| {
+            m.predict_noise(
+                &m.context(&m.encode(&b.obs, &b.prompt).unwrap()).unwrap(),
+                &x,
+                &t,
+            )
+            .unwrap()
+        };
         assert_eq!(max_diff(&out(&model), &out(&loaded)), 0.0);
-        assert!(max_diff(&out(&model), &out(&fresh)) > 1e-4, "training did not change the weights");
+        assert!(
+            max_diff(&out(&model), &out(&fresh)) > 1e-4,
+            "training did not change the weights"
+        );
         model.reseed(9);
         loaded.reseed(9);
-        assert_eq!(max_diff(&model.act(&b.obs, &b.prompt)?, &loaded.act(&b.obs, &b.prompt)?), 0.0);
+        assert_eq!(
+            max_diff(
+                &model.act(&b.obs, &b.prompt)?,
+                &loaded.act(&b.obs, &b.prompt)?
+            ),
+            0.0
+        );
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }
@@ -795,29 +1068,55 @@ mod tests {
         };
         let msg = |r: Result<Tenma>| r.err().expect("load must fail").to_string();
 
-        let other = TenmaConfig { decoder_layers: 2, ..cfg };
+        let other = TenmaConfig {
+            decoder_layers: 2,
+            ..cfg
+        };
         let m = msg(Tenma::load_expecting(&dir, &dev, &other));
         assert!(m.contains("config.json") && m.contains("differs"), "{m}");
 
-        write_cfg(&TenmaConfig { dim: 32, num_heads: 2, ..cfg });
+        write_cfg(&TenmaConfig {
+            dim: 32,
+            num_heads: 2,
+            ..cfg
+        });
         let m = msg(Tenma::load(&dir, &dev));
-        assert!(m.contains("model.safetensors") && m.contains("shape") && m.contains("expects [32"), "{m}");
+        assert!(
+            m.contains("model.safetensors") && m.contains("shape") && m.contains("expects [32"),
+            "{m}"
+        );
 
         write_cfg(&other);
         let m = msg(Tenma::load(&dir, &dev));
-        assert!(m.contains("model.safetensors") && m.contains("decoder.1.") && m.contains("missing"), "{m}");
+        assert!(
+            m.contains("model.safetensors") && m.contains("decoder.1.") && m.contains("missing"),
+            "{m}"
+        );
 
-        write_cfg(&TenmaConfig { decoder_layers: 0, ..cfg });
+        write_cfg(&TenmaConfig {
+            decoder_layers: 0,
+            ..cfg
+        });
         let m = msg(Tenma::load(&dir, &dev));
-        assert!(m.contains("decoder.0.") && m.contains("not part of the model"), "{m}");
+        assert!(
+            m.contains("decoder.0.") && m.contains("not part of the model"),
+            "{m}"
+        );
 
-        std::fs::write(dir.join("config.json"), r#"{"policy": "dit", "config": {}}"#).unwrap();
+        std::fs::write(
+            dir.join("config.json"),
+            r#"{"policy": "dit", "config": {}}"#,
+        )
+        .unwrap();
         assert!(msg(Tenma::load(&dir, &dev)).contains("\"dit\""));
 
         write_cfg(&cfg);
         std::fs::remove_file(dir.join("model.safetensors")).unwrap();
         let m = msg(Tenma::load(&dir, &dev));
-        assert!(m.contains("model.safetensors") && m.contains("not found"), "{m}");
+        assert!(
+            m.contains("model.safetensors") && m.contains("not found"),
+            "{m}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -64,7 +64,9 @@ impl OptimConfig {
 pub enum LrDecay {
     Constant,
     /// diffusers' `get_cosine_schedule_with_warmup`, reaching zero at `total_steps`.
-    Cosine { total_steps: usize },
+    Cosine {
+        total_steps: usize,
+    },
 }
 
 /// What one optimisation step saw.
@@ -88,23 +90,36 @@ pub struct Trainer {
 impl Trainer {
     pub fn new(varmap: &VarMap, cfg: OptimConfig) -> Result<Self> {
         let vars = varmap.all_vars();
-        let params = ParamsAdamW { lr: cfg.lr_at(0), beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, weight_decay: cfg.weight_decay };
+        let params = ParamsAdamW {
+            lr: cfg.lr_at(0),
+            beta1: cfg.beta1,
+            beta2: cfg.beta2,
+            eps: cfg.eps,
+            weight_decay: cfg.weight_decay,
+        };
         let opt = AdamW::new(vars.clone(), params)?;
         let ema = cfg.ema_decay.map(|d| Ema::new(varmap, d)).transpose()?;
-        Ok(Self { cfg, opt, vars, varmap: varmap.clone(), ema, step: 0 })
+        Ok(Self {
+            cfg,
+            opt,
+            vars,
+            varmap: varmap.clone(),
+            ema,
+            step: 0,
+        })
     }
 
     /// Backpropagates `loss`, updates the weights and the EMA.
     pub fn step(&mut self, loss: &Tensor) -> Result<StepStats> {
         let mut grads = loss.backward()?;
         let grad_norm = grad_norm(&grads, &self.vars)?;
-        if let Some(max) = self.cfg.grad_clip {
-            if grad_norm as f64 > max {
-                let scale = max / (grad_norm as f64 + 1e-6);
-                for v in &self.vars {
-                    if let Some(g) = grads.remove(v.as_tensor()) {
-                        grads.insert(v.as_tensor(), (g * scale)?);
-                    }
+        if let Some(max) = self.cfg.grad_clip
+            && grad_norm as f64 > max
+        {
+            let scale = max / (grad_norm as f64 + 1e-6);
+            for v in &self.vars {
+                if let Some(g) = grads.remove(v.as_tensor()) {
+                    grads.insert(v.as_tensor(), (g * scale)?);
                 }
             }
         }
@@ -115,7 +130,11 @@ impl Trainer {
         if let Some(ema) = &mut self.ema {
             ema.update(&self.varmap)?;
         }
-        Ok(StepStats { loss: loss.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?, grad_norm, lr })
+        Ok(StepStats {
+            loss: loss.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?,
+            grad_norm,
+            lr,
+        })
     }
 
     pub fn steps_done(&self) -> usize {
@@ -132,7 +151,11 @@ pub fn grad_norm(grads: &GradStore, vars: &[Var]) -> Result<f32> {
     let mut sum = 0f64;
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            sum += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            sum += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()?;
         }
     }
     Ok(sum.sqrt() as f32)
@@ -145,7 +168,10 @@ pub struct Weights(BTreeMap<String, Tensor>);
 impl Weights {
     pub fn capture(varmap: &VarMap) -> Result<Self> {
         let vars = varmap.data().lock().expect("varmap poisoned");
-        let copy = vars.iter().map(|(k, v)| Ok((k.clone(), v.as_tensor().detach().copy()?))).collect::<Result<_>>()?;
+        let copy = vars
+            .iter()
+            .map(|(k, v)| Ok((k.clone(), v.as_tensor().detach().copy()?)))
+            .collect::<Result<_>>()?;
         Ok(Self(copy))
     }
 
@@ -176,11 +202,16 @@ pub struct Ema {
 
 impl Ema {
     pub fn new(varmap: &VarMap, decay: f64) -> Result<Self> {
-        Ok(Self { decay, updates: 0, weights: Weights::capture(varmap)? })
+        Ok(Self {
+            decay,
+            updates: 0,
+            weights: Weights::capture(varmap)?,
+        })
     }
 
     pub fn current_decay(&self) -> f64 {
-        self.decay.min((1 + self.updates) as f64 / (10 + self.updates) as f64)
+        self.decay
+            .min((1 + self.updates) as f64 / (10 + self.updates) as f64)
     }
 
     pub fn update(&mut self, varmap: &VarMap) -> Result<()> {
@@ -210,10 +241,19 @@ mod tests {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let w = vm.get((2,), "w", candle_nn::init::ONE, DType::F32, &dev)?;
-        let cfg = OptimConfig { lr: 0.1, warmup_steps: 4, grad_clip: None, ema_decay: Some(0.5), ..OptimConfig::paper() };
+        let cfg = OptimConfig {
+            lr: 0.1,
+            warmup_steps: 4,
+            grad_clip: None,
+            ema_decay: Some(0.5),
+            ..OptimConfig::paper()
+        };
         assert_eq!(cfg.lr_at(0), 0.025);
         assert_eq!(cfg.lr_at(10), 0.1);
-        let cosine = OptimConfig { decay: LrDecay::Cosine { total_steps: 14 }, ..cfg };
+        let cosine = OptimConfig {
+            decay: LrDecay::Cosine { total_steps: 14 },
+            ..cfg
+        };
         assert_eq!(cosine.lr_at(4), 0.1);
         assert!((cosine.lr_at(9) - 0.05).abs() < 1e-12);
         assert!(cosine.lr_at(14).abs() < 1e-12 && cosine.lr_at(20).abs() < 1e-12);
@@ -226,10 +266,22 @@ mod tests {
         let now = w.to_vec1::<f32>()?;
         assert!((now[0] - 0.975).abs() < 1e-5, "{now:?}");
         // EMA after one update with decay min(0.5, 1/10) = 0.1: 0.1 * 1 + 0.9 * 0.975.
-        let e = tr.ema().unwrap().weights().get("w").unwrap().to_vec1::<f32>()?;
+        let e = tr
+            .ema()
+            .unwrap()
+            .weights()
+            .get("w")
+            .unwrap()
+            .to_vec1::<f32>()?;
         assert!((e[0] - (0.1 + 0.9 * 0.975)).abs() < 1e-5, "{e:?}");
         // Clipping bounds the step's gradient.
-        let mut clipped = Trainer::new(&vm, OptimConfig { grad_clip: Some(1.0), ..cfg })?;
+        let mut clipped = Trainer::new(
+            &vm,
+            OptimConfig {
+                grad_clip: Some(1.0),
+                ..cfg
+            },
+        )?;
         let s = clipped.step(&(&w * 3.0)?.sum_all()?)?;
         assert!(s.grad_norm > 4.0, "reported norm is before clipping");
         Ok(())

@@ -11,9 +11,14 @@ const MAX_PERIOD: f64 = 10_000.0;
 pub fn sinusoidal(positions: &Tensor, dim: usize) -> Result<Tensor> {
     let dev = positions.device();
     let half = dim / 2;
-    let freqs: Vec<f32> = (0..half).map(|i| (-(MAX_PERIOD.ln()) * i as f64 / half as f64).exp() as f32).collect();
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(MAX_PERIOD.ln()) * i as f64 / half as f64).exp() as f32)
+        .collect();
     let freqs = Tensor::from_vec(freqs, (1, half), dev)?;
-    let args = positions.to_dtype(DType::F32)?.unsqueeze(1)?.broadcast_mul(&freqs)?;
+    let args = positions
+        .to_dtype(DType::F32)?
+        .unsqueeze(1)?
+        .broadcast_mul(&freqs)?;
     let mut parts = vec![args.cos()?, args.sin()?];
     if dim % 2 == 1 {
         parts.push(Tensor::zeros((positions.dim(0)?, 1), DType::F32, dev)?);
@@ -36,14 +41,19 @@ pub struct TimestepEmbedder {
 
 impl TimestepEmbedder {
     pub fn new(freq_dim: usize, dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { fc1: linear(freq_dim, dim, vb.pp("fc1"))?, fc2: linear(dim, dim, vb.pp("fc2"))?, freq_dim })
+        Ok(Self {
+            fc1: linear(freq_dim, dim, vb.pp("fc1"))?,
+            fc2: linear(dim, dim, vb.pp("fc2"))?,
+            freq_dim,
+        })
     }
 }
 
 impl Module for TimestepEmbedder {
     /// `t`: [B] timesteps -> [B, dim].
     fn forward(&self, t: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(&sinusoidal(t, self.freq_dim)?)?.silu()?)
+        self.fc2
+            .forward(&self.fc1.forward(&sinusoidal(t, self.freq_dim)?)?.silu()?)
     }
 }
 

@@ -14,7 +14,10 @@ pub struct Mlp {
 
 impl Mlp {
     pub fn new(in_dim: usize, hidden: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { fc1: linear(in_dim, hidden, vb.pp("fc1"))?, fc2: linear(hidden, out_dim, vb.pp("fc2"))? })
+        Ok(Self {
+            fc1: linear(in_dim, hidden, vb.pp("fc1"))?,
+            fc2: linear(hidden, out_dim, vb.pp("fc2"))?,
+        })
     }
 }
 
@@ -45,6 +48,7 @@ impl Tokenizer {
 
 impl Module for Tokenizer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.norm.forward(&self.fc1.forward(x)?)?.gelu_erf()?)
+        self.fc2
+            .forward(&self.norm.forward(&self.fc1.forward(x)?)?.gelu_erf()?)
     }
 }

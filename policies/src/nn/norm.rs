@@ -19,6 +19,7 @@ impl RmsNorm {
 impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mean_sq = x.sqr()?.mean_keepdim(D::Minus1)?;
-        x.broadcast_div(&(mean_sq + self.eps)?.sqrt()?)?.broadcast_mul(&self.weight)
+        x.broadcast_div(&(mean_sq + self.eps)?.sqrt()?)?
+            .broadcast_mul(&self.weight)
     }
 }

@@ -64,7 +64,10 @@ mod tests {
     #[test]
     fn matches_composite_softmax_and_its_gradient() -> Result<()> {
         let dev = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::new(&[[1f32, -2.0, 0.5, 3.0], [0.0, 0.1, -0.3, 9.0]], &dev)?)?;
+        let x = Var::from_tensor(&Tensor::new(
+            &[[1f32, -2.0, 0.5, 3.0], [0.0, 0.1, -0.3, 9.0]],
+            &dev,
+        )?)?;
         let w = Tensor::new(&[[0.3f32, -1.0, 2.0, 0.7], [1.0, 0.0, -0.5, 0.25]], &dev)?;
         let ours = softmax_last_dim(x.as_tensor())?;
         let reference = candle_nn::ops::softmax(x.as_tensor(), D::Minus1)?;
