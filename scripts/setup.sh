@@ -49,7 +49,10 @@ if [ ! -f "$stamp" ]; then
   touch "$stamp"
 fi
 
-# 3. `just` itself, for machines that got here through `bash scripts/setup.sh`.
+# 3. Python readers that the tests use as an independent check of our MCAP files.
+python3 -c 'import mcap, mcap_ros2' 2>/dev/null || python3 -m pip install --quiet mcap==1.6.0 mcap-ros2-support==0.6.0
+
+# 4. `just` itself, for machines that got here through `bash scripts/setup.sh`.
 if ! command -v just >/dev/null 2>&1; then
   say "installing just from PyPI (rust-just)"
   python3 -m pip install --quiet rust-just

@@ -1,12 +1,29 @@
 //! `tenma`: the Tenma-sim driver.
 
 mod bench;
+mod expert_check;
+mod fsutil;
 mod render;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use tasks::task::{TaskName, Variant};
+
+fn parse_task(s: &str) -> Result<TaskName, String> {
+    TaskName::parse(s).ok_or_else(|| {
+        let names: Vec<_> = TaskName::ALL.iter().map(|t| t.name()).collect();
+        format!("unknown task '{s}' (tasks: {})", names.join(", "))
+    })
+}
+
+fn parse_variant(s: &str) -> Result<Variant, String> {
+    Variant::parse(s).ok_or_else(|| {
+        let names: Vec<_> = Variant::ALL.iter().map(|v| v.name()).collect();
+        format!("unknown variant '{s}' (variants: {})", names.join(", "))
+    })
+}
 
 #[derive(Parser)]
 #[command(name = "tenma", version, about = "Tenma-sim: diffusion-transformer robot policies in MuJoCo")]
@@ -17,11 +34,16 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Render the four observation cameras side by side into one PNG.
+    /// Render the four cameras of the bare scene (`--scene bimanual`) side by side, or a contact
+    /// sheet of a task episode (`--task T --variant V`: reset and three moments of the expert).
     Render {
-        /// The scene to render.
-        #[arg(long, value_enum, default_value = "bimanual")]
-        scene: render::SceneName,
+        /// The bare scene; ignored when --task is given.
+        #[arg(long, default_value = "bimanual", value_parser = ["bimanual"])]
+        scene: String,
+        #[arg(long, value_parser = parse_task)]
+        task: Option<TaskName>,
+        #[arg(long, value_parser = parse_variant, default_value = "in_distribution")]
+        variant: Variant,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Width and height of each camera view in pixels.
@@ -29,6 +51,22 @@ enum Command {
         size: usize,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Run the scripted experts and print their success rate per (task, variant).
+    ExpertCheck {
+        /// Only this task (default: all).
+        #[arg(long, value_parser = parse_task)]
+        task: Option<TaskName>,
+        /// Only this variant (default: all).
+        #[arg(long, value_parser = parse_variant)]
+        variant: Option<Variant>,
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+        #[arg(long, default_value_t = 0)]
+        seed_start: u64,
+        /// Also write one row per episode to this CSV file.
+        #[arg(long)]
+        csv: Option<PathBuf>,
     },
     /// Benchmarks, printed as tables with ratios measured side by side in one run.
     Bench {
@@ -46,8 +84,16 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Render { scene, seed, size, out } => render::run(scene, seed, size, &out),
+        Command::Render { scene: _, task, variant, seed, size, out } => match task {
+            Some(task) => render::task(task, variant, seed, size, &out),
+            None => render::scene(seed, size, &out),
+        },
         Command::Bench { what } => bench::run(what),
+        Command::ExpertCheck { task, variant, episodes, seed_start, csv } => {
+            let tasks = task.map_or(TaskName::ALL.to_vec(), |t| vec![t]);
+            let variants = variant.map_or(Variant::ALL.to_vec(), |v| vec![v]);
+            expert_check::run(&tasks, &variants, episodes, seed_start, csv.as_deref())
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -40,6 +40,10 @@ pub fn from_columns(x: Vec3, y: Vec3, z: Vec3) -> Mat3 {
     [x[0], y[0], z[0], x[1], y[1], z[1], x[2], y[2], z[2]]
 }
 
+pub fn mul_vec(m: &Mat3, v: Vec3) -> Vec3 {
+    std::array::from_fn(|i| m[3 * i] * v[0] + m[3 * i + 1] * v[1] + m[3 * i + 2] * v[2])
+}
+
 pub fn transpose(m: &Mat3) -> Mat3 {
     [m[0], m[3], m[6], m[1], m[4], m[7], m[2], m[5], m[8]]
 }

@@ -6,6 +6,7 @@
 pub mod expert;
 pub mod objects;
 pub mod pick_cup;
+pub mod pour;
 pub mod variant;
 
 use rand::SeedableRng;
@@ -23,14 +24,16 @@ pub use variant::{Catalog, Variant};
 #[serde(rename_all = "snake_case")]
 pub enum TaskName {
     PickCup,
+    Pour,
 }
 
 impl TaskName {
-    pub const ALL: [TaskName; 1] = [TaskName::PickCup];
+    pub const ALL: [TaskName; 2] = [TaskName::PickCup, TaskName::Pour];
 
     pub fn name(self) -> &'static str {
         match self {
             TaskName::PickCup => "pick_cup",
+            TaskName::Pour => "pour",
         }
     }
 
@@ -41,6 +44,7 @@ impl TaskName {
     pub fn create(self) -> Box<dyn Task> {
         match self {
             TaskName::PickCup => Box::new(pick_cup::PickCup::default()),
+            TaskName::Pour => Box::new(pour::Pour::default()),
         }
     }
 }

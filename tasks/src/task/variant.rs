@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use super::objects::{Cup, Pan, Rack, Spoon, Vessel};
 use crate::error::{Result, SimError};
-use crate::rotation::{Vec3, axis_angle, normalize};
+use crate::rotation::{Vec3, axis_angle, mul_vec, normalize};
 use crate::scene::{CameraPose, SceneParams, TABLE_HEIGHT};
 
 pub const CATALOG_TOML: &str = include_str!("../../../configs/tasks/variants.toml");
@@ -188,10 +188,6 @@ impl Catalog {
 
 fn random_unit(rng: &mut ChaCha8Rng) -> Vec3 {
     normalize([rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0) + 1e-6])
-}
-
-fn mul_vec(m: &crate::rotation::Mat3, v: Vec3) -> Vec3 {
-    std::array::from_fn(|i| m[3 * i] * v[0] + m[3 * i + 1] * v[1] + m[3 * i + 2] * v[2])
 }
 
 /// Moves a camera by up to `pos` metres per axis and turns its view by up to `angle` radians.
