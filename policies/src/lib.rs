@@ -2,6 +2,7 @@
 //! `Policy` trait and the Tenma model.
 
 pub mod diffusion;
+pub mod encoders;
 pub mod error;
 pub mod nn;
 pub mod policy;
