@@ -27,7 +27,8 @@ pub struct ObsWindow {
     pub cameras: Vec<Camera>,
     /// Standardized proprioception [B, h, P] (see `standardizer`).
     pub proprio: Tensor,
-    /// Active proprio slots [P] (1 active, 0 inactive).
+    /// Active proprio slots (1 active, 0 inactive): [P] for one embodiment, [B, P] for a batch
+    /// that mixes embodiments.
     pub proprio_mask: Tensor,
 }
 
@@ -57,7 +58,7 @@ pub struct Batch {
     pub action: Tensor,
     /// [B, n]: 1 for real steps, 0 for padding past the episode end.
     pub action_pad: Tensor,
-    /// Active action slots [A]; `None` trains on every dimension.
+    /// Active action slots, [A] or [B, A]; `None` trains on every dimension.
     pub action_mask: Option<Tensor>,
 }
 

@@ -270,6 +270,19 @@ fn full_attention_mask(lang_mask: &Tensor, t: usize, s: usize) -> Result<Tensor>
     )?)
 }
 
+/// A slot mask given as [dim] (one embodiment) or [B, dim] (mixed embodiments) -> [B, dim] f32.
+fn per_sample(mask: &Tensor, b: usize, dim: usize, what: &'static str) -> Result<Tensor> {
+    let m = mask.to_dtype(DType::F32)?;
+    match m.dims() {
+        [n] if *n == dim => Ok(m.unsqueeze(0)?.broadcast_as((b, dim))?),
+        [bb, n] if *bb == b && *n == dim => Ok(m),
+        other => Err(invalid(
+            what,
+            format!("shape {other:?}, expected [{dim}] or [{b}, {dim}]"),
+        )),
+    }
+}
+
 /// Causal mask over T timesteps, additive [T, T].
 fn causal_mask(t: usize, dev: &Device) -> Result<Tensor> {
     let allowed: Vec<f32> = (0..t * t).map(|k| (k % t <= k / t) as u8 as f32).collect();
@@ -551,9 +564,8 @@ impl Tenma {
             parts.push(self.camera_tokens(cam)?);
             parts.push(modality.clone());
         }
-        let mask = obs
-            .proprio_mask
-            .reshape((1, 1, p))?
+        let mask = per_sample(&obs.proprio_mask, b, p, "proprio mask")?
+            .unsqueeze(1)?
             .broadcast_as((b, t, p))?;
         let proprio = Tensor::cat(&[obs.proprio.broadcast_mul(&mask)?, mask.contiguous()?], 2)?;
         parts.push(self.proprio_tokenizer.forward(&proprio)?.unsqueeze(2)?);
@@ -675,7 +687,7 @@ impl Policy for Tenma {
         let pred = self.predict_noise(&ctx, &x_t, &t)?;
         let mut weight = batch.action_pad.to_dtype(DType::F32)?.reshape((b, n, 1))?;
         if let Some(m) = &batch.action_mask {
-            weight = weight.broadcast_mul(&m.to_dtype(DType::F32)?.reshape((1, 1, a))?)?;
+            weight = weight.broadcast_mul(&per_sample(m, b, a, "action mask")?.unsqueeze(1)?)?;
         }
         Ok(epsilon_loss(&pred, &noise, Some(&weight))?)
     }
@@ -859,6 +871,77 @@ mod tests {
                 );
             }
         }
+        Ok(())
+    }
+
+    #[test]
+    fn precomputed_tokens_embeddings_and_per_sample_masks() -> Result<()> {
+        let cfg = TenmaConfig {
+            vision: VisionInput::Tokens { dim: 12 },
+            language: LanguageInput::Embeddings { dim: 6 },
+            ..tiny(EncoderAttention::Factorized)
+        };
+        let model = Tenma::new(cfg, &Device::Cpu)?;
+        let dev = Device::Cpu;
+        let mut rng = SmallRng::seed_from_u64(8);
+        let cameras = vec![
+            Camera::Tokens(randn(&mut rng, (2, 2, 5, 12), &dev)?),
+            Camera::Tokens(randn(&mut rng, (2, 2, 3, 12), &dev)?),
+        ];
+        let masks = Tensor::new(
+            &[[1f32, 1., 1., 0., 0., 0.], [1., 1., 1., 1., 1., 1.]],
+            &dev,
+        )?;
+        let obs = ObsWindow {
+            cameras,
+            proprio: randn(&mut rng, (2, 2, 6), &dev)?,
+            proprio_mask: masks,
+        };
+        let prompt = Prompt::Embeddings {
+            embeddings: randn(&mut rng, (2, 4, 6), &dev)?,
+            mask: Tensor::ones((2, 4), DType::F32, &dev)?,
+        };
+        assert_eq!(
+            model.encode(&obs, &prompt)?.dims(),
+            &[2, 2, Tenma::tokens_per_timestep(&[5, 3]), 16]
+        );
+        assert_eq!(model.act(&obs, &prompt)?.dims(), &[2, 4, 3]);
+        let action_mask = Some(Tensor::new(&[[1f32, 0., 1.], [1., 1., 1.]], &dev)?);
+        let action = randn(&mut rng, (2, 4, 3), &dev)?;
+        let batch = Batch {
+            obs: obs.clone(),
+            prompt: prompt.clone(),
+            action,
+            action_pad: full_action_pad(2, 4, &dev)?,
+            action_mask,
+        };
+        assert!(model.loss(&batch)?.to_scalar::<f32>()?.is_finite());
+        // Inputs that do not match the configuration are refused with a reason.
+        let (pixels, _) = inputs(&tiny(EncoderAttention::Factorized), 2, &[(8, 8)], 0)?;
+        let m = model
+            .encode(
+                &ObsWindow {
+                    cameras: pixels.cameras,
+                    ..obs.clone()
+                },
+                &prompt,
+            )
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(m.contains("pixels") && m.contains("Tokens"), "{m}");
+        let bad = ObsWindow {
+            proprio_mask: Tensor::ones(5, DType::F32, &dev)?,
+            ..obs
+        };
+        assert!(
+            model
+                .encode(&bad, &prompt)
+                .err()
+                .unwrap()
+                .to_string()
+                .contains("proprio mask")
+        );
         Ok(())
     }
 
