@@ -35,7 +35,10 @@ pub const JOINTS: [&str; 6] = ["shoulder_pan", "shoulder_lift", "elbow", "wrist_
 pub const DOF: usize = JOINTS.len();
 
 /// Each finger slides this far from the centre line: the jaw opens to twice this.
-pub const FINGER_TRAVEL: f64 = 0.04;
+pub const FINGER_TRAVEL: f64 = 0.05;
+/// A closed-jaw command aims this far past the centre line, so the servo squeezes whatever the
+/// jaw holds with a force that does not vanish for thin objects (kp x (width/2 + SQUEEZE)).
+pub const SQUEEZE: f64 = 0.02;
 
 const SHOULDER_HEIGHT: f64 = 0.152;
 const UPPER_ARM: f64 = 0.425;
@@ -75,9 +78,6 @@ pub fn gripper_actuator(side: Side, finger: usize) -> String {
 }
 pub fn wrist_camera(side: Side) -> String {
     format!("{}_wrist", side.name())
-}
-pub fn finger_geom(side: Side, finger: usize) -> String {
-    format!("{}_pad_{finger}", side.name())
 }
 
 /// MJCF of one arm mounted at `base_pos` with yaw `base_yaw` in radians (its +x faces the
@@ -174,7 +174,7 @@ pub fn defaults_mjcf() -> String {
       </default>
       <default class="finger">
         <joint type="slide" range="0 {FINGER_TRAVEL}" damping="5" armature="0.01"/>
-        <position kp="400" kv="20" ctrlrange="0 {FINGER_TRAVEL}" forcerange="-40 40"/>
+        <position kp="600" kv="20" ctrlrange="-{SQUEEZE} {FINGER_TRAVEL}" forcerange="-40 40"/>
       </default>
       <default class="pad">
         <geom type="box" size="0.008 0.008 {finger_half}" friction="1.5 0.02 0.001" condim="4"

@@ -171,7 +171,7 @@ impl Sim {
     }
     /// `open` in [0, 1]: 0 closes the jaw, 1 opens it fully.
     pub fn set_gripper_ctrl(&mut self, side: Side, open: f64) {
-        let target = open.clamp(0.0, 1.0) * arm::FINGER_TRAVEL;
+        let target = open.clamp(0.0, 1.0) * (arm::FINGER_TRAVEL + arm::SQUEEZE) - arm::SQUEEZE;
         let index = &self.arms[side.index()];
         let ctrl = self.data.ctrl_mut();
         for &a in &index.grip_actuators {

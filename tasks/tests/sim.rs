@@ -75,7 +75,8 @@ fn servos_bring_the_tool_to_an_end_effector_target() {
         let rot_err = angle_between(&pose.rot, &goal[side.index()].rot);
         assert!(pos_err < 5e-3 && rot_err < 2f64.to_radians(), "{side:?}: {:.2} mm, {:.2} deg", pos_err * 1e3, rot_err.to_degrees());
         let opening = env.sim().gripper_opening(side);
-        assert!((opening - arm::FINGER_TRAVEL).abs() < 2e-3, "{side:?}: gripper at {opening} m for a half-open command");
+        let expected = 2.0 * (0.5 * (arm::FINGER_TRAVEL + arm::SQUEEZE) - arm::SQUEEZE);
+        assert!((opening - expected).abs() < 2e-3, "{side:?}: jaw at {opening} m for a half-open command, expected {expected}");
     }
 }
 

@@ -6,7 +6,9 @@
 pub mod expert;
 pub mod objects;
 pub mod pick_cup;
+pub mod place_pan;
 pub mod pour;
+pub mod stirring;
 pub mod variant;
 
 use rand::SeedableRng;
@@ -25,15 +27,19 @@ pub use variant::{Catalog, Variant};
 pub enum TaskName {
     PickCup,
     Pour,
+    PlacePan,
+    Stirring,
 }
 
 impl TaskName {
-    pub const ALL: [TaskName; 2] = [TaskName::PickCup, TaskName::Pour];
+    pub const ALL: [TaskName; 4] = [TaskName::PickCup, TaskName::Pour, TaskName::PlacePan, TaskName::Stirring];
 
     pub fn name(self) -> &'static str {
         match self {
             TaskName::PickCup => "pick_cup",
             TaskName::Pour => "pour",
+            TaskName::PlacePan => "place_pan",
+            TaskName::Stirring => "stirring",
         }
     }
 
@@ -45,6 +51,8 @@ impl TaskName {
         match self {
             TaskName::PickCup => Box::new(pick_cup::PickCup::default()),
             TaskName::Pour => Box::new(pour::Pour::default()),
+            TaskName::PlacePan => Box::new(place_pan::PlacePan::default()),
+            TaskName::Stirring => Box::new(stirring::Stirring::default()),
         }
     }
 }

@@ -258,12 +258,13 @@ pub struct Spoon {
 }
 
 impl Spoon {
-    /// The spoon's body origin is its tip (the bottom of the head); the handle points up +z.
-    pub fn mjcf(&self, body: &str, pos: Vec3) -> String {
+    /// The spoon's body origin is its tip (the end of the head); the handle runs along body +z
+    /// and the flat head spans body x. `quat` (w, x, y, z) orients the body.
+    pub fn mjcf(&self, body: &str, pos: Vec3, quat: [f64; 4]) -> String {
         let [hx, hy] = self.head_half_size;
         format!(
             r#"
-    <body name="{body}" pos="{} {} {}">
+    <body name="{body}" pos="{} {} {}" quat="{} {} {} {}">
       <freejoint/>
       <geom name="{body}_head" type="box" size="{hx} {hy} 0.004" pos="0 0 {}" euler="1.5707963 0 0" rgba="{c}" mass="{}"/>
       <geom name="{body}_handle" type="capsule" fromto="0 0 {} 0 0 {}" size="{}" rgba="{c}" mass="{}" condim="4" friction="1.5 0.02 0.001"/>
@@ -272,6 +273,10 @@ impl Spoon {
             pos[0],
             pos[1],
             pos[2],
+            quat[0],
+            quat[1],
+            quat[2],
+            quat[3],
             hy,
             self.mass * 0.3,
             2.0 * hy,

@@ -83,7 +83,7 @@ impl Pour {
 fn bean_mjcf(k: usize, beans: &Beans, pos: [f64; 3]) -> String {
     let c = beans.rgba;
     format!(
-        "\n    <body name=\"bean_{k}\" pos=\"{} {} {}\">\n      <freejoint/>\n      <geom type=\"sphere\" size=\"{}\" mass=\"{}\" friction=\"{} 0.005 0.0001\" rgba=\"{} {} {} {}\"/>\n    </body>",
+        "\n    <body name=\"bean_{k}\" pos=\"{} {} {}\">\n      <freejoint/>\n      <geom type=\"sphere\" size=\"{}\" mass=\"{}\" priority=\"1\" friction=\"{} 0.005 0.0001\" rgba=\"{} {} {} {}\"/>\n    </body>",
         pos[0], pos[1], pos[2], beans.radius, beans.mass, beans.friction, c[0], c[1], c[2], c[3]
     )
 }
@@ -173,9 +173,11 @@ impl Task for Pour {
         let grasp = [c_pos[0], c_pos[1], c_pos[2] + 0.6 * container.height];
         let at = |p, rot, gripper| ArmTarget { pose: Pose { pos: p, rot }, gripper };
         let carry_z = b_pos[2] + bowl.height + 0.05 + 0.6 * container.height;
-        // Tip about the jaw-perpendicular horizontal axis, so the pads turn with the container;
-        // the mouth then swings along axis x up. Pick the sign that swings it toward the bowl.
-        let axis = column(&rot, 0);
+        // Tip about the jaw axis: the mouth then swings out past the palm's thin side, where no
+        // finger blocks it (tipping the other way pours over a finger). The pads' patch
+        // contacts hold the container against that torque. Pick the sign that swings the mouth
+        // toward the bowl.
+        let axis = column(&rot, 1);
         let swing = normalize(cross(axis, [0.0, 0.0, 1.0]));
         let toward = normalize([b_pos[0] - c_pos[0], b_pos[1] - c_pos[1], 0.0]);
         let tilt = if dot(swing, toward) >= 0.0 { TILT } else { -TILT };

@@ -1,0 +1,202 @@
+//! stirring: grasp a spoon, lower its tip into a bowl and stir; success when the tip has gone
+//! at least twice around the bowl's axis while inside the bowl, below its rim, with the spoon
+//! held. The longest task.
+//!
+//! The spoon lies with its handle end propped on a small block, so the jaw can close around the
+//! handle from above; the expert then turns the tool to point the spoon down into the bowl.
+
+use mujoco_rs::wrappers::mj_model::MjtObjBase;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use super::expert::{ArmTarget, Plan, jaw_across, offset};
+use super::objects::{Spoon, Vessel};
+use super::{Catalog, Progress, Task, TaskName, Variant};
+use crate::arm::Side;
+use crate::error::Result;
+use crate::rotation::{axis_angle, column, cross, from_columns, mul, mul_vec, normalize, sub, to_quat, transpose};
+use crate::scene::{SceneXml, TABLE_HEIGHT};
+use crate::sim::{Pose, Sim};
+
+/// Revolutions of the tip about the bowl's axis needed for success.
+pub const REVOLUTIONS: f64 = 2.0;
+/// Where along the handle (fraction of its length from the tip) the jaw closes.
+const GRIP_AT: f64 = 0.7;
+/// Height of the block the handle rests on.
+const PROP_HEIGHT: f64 = 0.04;
+
+const STAGES: &[&str] = &["grasp", "tip_in_bowl", "stir_once", "stirred"];
+
+#[derive(Default)]
+pub struct Stirring {
+    spoon: Option<Spoon>,
+    bowl: Option<Vessel>,
+    side: Option<Side>,
+    spoon_body: usize,
+    bowl_body: usize,
+    tip_site: usize,
+    /// Unwrapped angle swept by the tip about the bowl's axis while stirring, radians.
+    swept: f64,
+    last_angle: Option<f64>,
+    stages: [bool; 4],
+}
+
+impl Stirring {
+    fn side(&self) -> Side {
+        self.side.expect("build() runs before bind()")
+    }
+    fn spoon(&self) -> &Spoon {
+        self.spoon.as_ref().expect("build() runs before bind()")
+    }
+    fn bowl(&self) -> &Vessel {
+        self.bowl.as_ref().expect("build() runs before bind()")
+    }
+
+    /// Revolutions counted so far.
+    pub fn revolutions(&self) -> f64 {
+        self.swept.abs() / std::f64::consts::TAU
+    }
+
+    /// The tip's position in the bowl's frame (origin at the bowl's base centre).
+    fn tip_in_bowl_frame(&self, sim: &Sim) -> [f64; 3] {
+        let bowl = sim.body_pose(self.bowl_body);
+        let tip = sim.data().site_xpos()[self.tip_site];
+        mul_vec(&transpose(&bowl.rot), sub(tip, bowl.pos))
+    }
+}
+
+impl Task for Stirring {
+    fn name(&self) -> TaskName {
+        TaskName::Stirring
+    }
+
+    fn prompts(&self) -> [&'static str; 10] {
+        [
+            "stir the bowl with the spoon",
+            "pick up the spoon and stir",
+            "use the spoon to stir in the bowl",
+            "grab the spoon and stir the bowl twice",
+            "stir inside the bowl",
+            "take the spoon, put it in the bowl and stir",
+            "mix the bowl with the spoon",
+            "stir the contents of the bowl",
+            "hold the spoon in the bowl and stir around",
+            "pick up the utensil and stir in the bowl",
+        ]
+    }
+
+    fn max_steps(&self) -> usize {
+        220
+    }
+
+    fn stages(&self) -> &'static [&'static str] {
+        STAGES
+    }
+
+    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
+        let spoon = catalog.spoon.sample(variant, rng).clone();
+        let bowl = catalog.bowl.sample(variant, rng).clone();
+        let side = if rng.random_bool(0.5) { Side::Left } else { Side::Right };
+        let sign = if side == Side::Left { 1.0 } else { -1.0 };
+        let o = catalog.layout_offset(variant, rng);
+        // The spoon lies along x with its tip toward the far side and its head flat on the
+        // table; the handle rises by `slope` to rest on the prop at 0.9 of its length.
+        let tip = [rng.random_range(0.02..0.08) + o[0], sign * rng.random_range(0.12..0.17) + o[1], TABLE_HEIGHT + 0.0045];
+        let slope = (PROP_HEIGHT / (0.9 * spoon.length)).asin();
+        let handle = [-slope.cos(), 0.0, slope.sin()];
+        let width = [0.0, 1.0, 0.0];
+        let quat = to_quat(&from_columns(width, cross(handle, width), handle));
+        let prop_half = (PROP_HEIGHT + 0.0045 - spoon.radius) / 2.0;
+        scene.add_body(format!(
+            "\n    <geom name=\"prop\" type=\"box\" size=\"0.012 0.03 {prop_half}\" pos=\"{} {} {}\" rgba=\"0.3 0.3 0.3 1\"/>",
+            tip[0] - 0.9 * spoon.length * slope.cos(),
+            tip[1],
+            TABLE_HEIGHT + prop_half,
+        ));
+        scene.add_body(spoon.mjcf("spoon", tip, quat));
+        let bowl_pos = [rng.random_range(0.1..0.15) + o[0], -sign * rng.random_range(0.0..0.05) + o[1], TABLE_HEIGHT];
+        scene.add_body(bowl.mjcf("bowl", bowl_pos, true));
+        self.spoon = Some(spoon);
+        self.bowl = Some(bowl);
+        self.side = Some(side);
+    }
+
+    fn bind(&mut self, sim: &Sim) -> Result<()> {
+        self.spoon_body = sim.id(MjtObjBase::mjOBJ_BODY, "body", "spoon")?;
+        self.bowl_body = sim.id(MjtObjBase::mjOBJ_BODY, "body", "bowl")?;
+        self.tip_site = sim.id(MjtObjBase::mjOBJ_SITE, "site", "spoon_tip")?;
+        self.swept = 0.0;
+        self.last_angle = None;
+        self.stages = [false; 4];
+        Ok(())
+    }
+
+    fn update(&mut self, sim: &Sim) -> Progress {
+        let held = sim.pads_touch(self.side(), self.spoon_body);
+        let tip = self.tip_in_bowl_frame(sim);
+        let inside = self.bowl().contains(tip);
+        let stirring = held && inside;
+        let angle = tip[1].atan2(tip[0]);
+        if stirring {
+            if let Some(last) = self.last_angle {
+                let d = angle - last;
+                // Unwrap: the shortest signed difference.
+                self.swept += (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+            }
+            self.last_angle = Some(angle);
+        } else {
+            self.last_angle = None;
+        }
+        let now = [held, stirring, self.revolutions() >= 1.0, self.revolutions() >= REVOLUTIONS];
+        for (s, n) in self.stages.iter_mut().zip(now) {
+            *s |= n;
+        }
+        Progress { stages: self.stages.to_vec(), success: self.stages[3] }
+    }
+
+    fn expert_plan(&self, sim: &Sim) -> Plan {
+        let side = self.side();
+        let spoon = self.spoon();
+        let bowl = self.bowl();
+        let pose = sim.body_pose(self.spoon_body);
+        let tip = sim.data().site_xpos()[self.tip_site];
+        let bowl_pos = sim.body_pose(self.bowl_body).pos;
+        let axis = column(&pose.rot, 2);
+        let mut plan = Plan::from_current(sim);
+        let home = plan.start[side.index()].pose;
+        let grip = offset(tip, axis.map(|a| a * GRIP_AT * spoon.length));
+        let heading = axis[1].atan2(axis[0]);
+        let rot = jaw_across(heading + std::f64::consts::FRAC_PI_2, std::f64::consts::PI, &home.rot);
+        let at = |p, rot, gripper| ArmTarget { pose: Pose { pos: p, rot }, gripper };
+        let lift = offset(grip, [0.0, 0.0, 0.12]);
+        // Turn about the jaw axis until the handle points straight up: the tip then hangs below
+        // the tool. Choose the turn's sign by where it sends the tip.
+        let jaw = column(&rot, 1);
+        let tip_from_grip = sub(tip, grip);
+        let down = |angle: f64| mul_vec(&axis_angle(jaw, angle), normalize(tip_from_grip))[2];
+        let tilt = std::f64::consts::FRAC_PI_2 - (normalize(tip_from_grip)[2]).asin().abs();
+        let tilt = if down(tilt) < down(-tilt) { tilt } else { -tilt };
+        let turned = mul(&axis_angle(jaw, tilt), &rot);
+        let hang = mul_vec(&axis_angle(jaw, tilt), tip_from_grip);
+        // Stir the tip on a circle inside the bowl, 1.5 cm above its floor.
+        let radius = (bowl.inner() - spoon.head_half_size[0] - 0.02).max(0.015);
+        let tip_z = bowl_pos[2] + bowl.wall + 0.015 + spoon.head_half_size[1];
+        let tool_at = |tip_xy: [f64; 2], z: f64| [tip_xy[0] - hang[0], tip_xy[1] - hang[1], z - hang[2]];
+        let start_xy = [bowl_pos[0] + radius, bowl_pos[1]];
+        plan.arm(side, at(offset(grip, [0.0, 0.0, 0.08]), rot, 1.0), 14, "approach")
+            .arm(side, at(grip, rot, 1.0), 10, "descend")
+            .grip(side, 0.0, 6, "close")
+            .arm(side, at(lift, rot, 0.0), 10, "lift")
+            .arm(side, at(lift, turned, 0.0), 14, "turn")
+            .arm(side, at(tool_at(start_xy, tip_z + bowl.height + 0.04), turned, 0.0), 16, "carry")
+            .arm(side, at(tool_at(start_xy, tip_z), turned, 0.0), 10, "dip");
+        let per_rev = 16;
+        let revolutions = 2.5;
+        for k in 1..=(per_rev as f64 * revolutions) as usize {
+            let a = k as f64 * std::f64::consts::TAU / per_rev as f64;
+            let xy = [bowl_pos[0] + radius * a.cos(), bowl_pos[1] + radius * a.sin()];
+            plan.arm(side, at(tool_at(xy, tip_z), turned, 0.0), 2, "stir");
+        }
+        plan
+    }
+}
