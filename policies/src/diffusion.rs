@@ -1,6 +1,6 @@
 //! Diffusion: the `squaredcos_cap_v2` schedule, DDPM forward noising with the epsilon-prediction
 //! loss, and two samplers whose formulas follow diffusers' `DDIMScheduler` (eta = 0) and
-//! `DDPMScheduler` (fixed_small variance) exactly, including their timestep quirks.
+//! `DDPMScheduler` (fixed_small or fixed_large variance) exactly, including their timestep quirks.
 
 use candle_core::{Device, Result, Tensor};
 use rand::Rng;
@@ -221,16 +221,28 @@ impl Ddim {
     }
 }
 
+/// The variance of each ancestral step (diffusers' `variance_type`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DdpmVariance {
+    /// The posterior variance (1 - abar_prev) / (1 - abar_t) beta_t (Diffusion Policy).
+    FixedSmall,
+    /// beta_t itself (Octo's sampler).
+    FixedLarge,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DdpmConfig {
     pub num_inference_steps: usize,
+    pub variance: DdpmVariance,
     pub clip_sample: bool,
     pub clip_sample_range: f32,
     /// Octo clips the running sample to +-c after every step.
     pub clip_x: Option<f32>,
 }
 
-/// Ancestral DDPM sampling with the fixed_small (posterior) variance, "leading" timesteps.
+/// Ancestral DDPM sampling, "leading" timesteps. With `clip_sample` off, the posterior mean
+/// equals Octo's 1/sqrt(alpha_t) (x_t - beta_t / sqrt(1 - abar_t) eps).
 #[derive(Debug, Clone)]
 pub struct Ddpm {
     alphas_cumprod: Vec<f32>,
@@ -277,7 +289,10 @@ impl Ddpm {
         let mean =
             ((x0 * (a_prev.sqrt() * cur_beta / b_t))? + (x * (cur_alpha.sqrt() * b_prev / b_t))?)?;
         let mut out = if t > 0 {
-            let variance = (b_prev / b_t * cur_beta).max(1e-20);
+            let variance = match self.cfg.variance {
+                DdpmVariance::FixedSmall => (b_prev / b_t * cur_beta).max(1e-20),
+                DdpmVariance::FixedLarge => cur_beta,
+            };
             (mean + (noise * variance.sqrt())?)?
         } else {
             mean
@@ -468,6 +483,7 @@ mod tests {
         let s = NoiseSchedule::squaredcos_cap_v2(100);
         let cfg = DdpmConfig {
             num_inference_steps: 100,
+            variance: DdpmVariance::FixedSmall,
             clip_sample: true,
             clip_sample_range: 1.0,
             clip_x: Some(5.0),
@@ -485,6 +501,47 @@ mod tests {
         })?;
         let err = (out - &x0)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(err < 1e-4, "DDPM error {err}");
+        Ok(())
+    }
+
+    #[test]
+    fn ddpm_fixed_large_matches_octo_step() -> Result<()> {
+        let dev = Device::Cpu;
+        let s = NoiseSchedule::squaredcos_cap_v2(20);
+        let cfg = DdpmConfig {
+            num_inference_steps: 20,
+            variance: DdpmVariance::FixedLarge,
+            clip_sample: false,
+            clip_sample_range: 1.0,
+            clip_x: Some(5.0),
+        };
+        let ddpm = Ddpm::new(&s, cfg)?;
+        let (x, eps, z) = (
+            [0.3f32, -4.0, 2.0],
+            [0.5f32, -0.7, 1.2],
+            [1.0f32, -0.5, 0.25],
+        );
+        let t = 10;
+        let out = ddpm
+            .step(
+                &Tensor::new(&eps, &dev)?,
+                t,
+                &Tensor::new(&x, &dev)?,
+                &Tensor::new(&z, &dev)?,
+            )?
+            .to_vec1::<f32>()?;
+        let beta = s.betas()[t] as f64;
+        let abar = s.alphas_cumprod()[t] as f64;
+        for i in 0..3 {
+            let mean =
+                (x[i] as f64 - beta / (1.0 - abar).sqrt() * eps[i] as f64) / (1.0 - beta).sqrt();
+            let want = (mean + beta.sqrt() * z[i] as f64).clamp(-5.0, 5.0);
+            assert!(
+                (out[i] as f64 - want).abs() < 1e-4,
+                "{i}: {} vs {want}",
+                out[i]
+            );
+        }
         Ok(())
     }
 }
