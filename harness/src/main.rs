@@ -1,6 +1,8 @@
 //! `tenma`: the Tenma-sim driver.
 
 mod bench;
+mod dataset;
+mod demos;
 mod expert_check;
 mod fsutil;
 mod render;
@@ -68,6 +70,26 @@ enum Command {
         #[arg(long)]
         csv: Option<PathBuf>,
     },
+    /// Record scripted-expert episodes as MCAP files (successful ones kept, failures counted).
+    Demos {
+        #[arg(long, value_parser = parse_task)]
+        task: TaskName,
+        #[arg(long, value_parser = parse_variant, default_value = "in_distribution")]
+        variant: Variant,
+        #[arg(long)]
+        episodes: u64,
+        #[arg(long, default_value_t = 0)]
+        seed_start: u64,
+        /// Width and height of each camera image.
+        #[arg(long, default_value_t = 96)]
+        image_size: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Print what a recorded MCAP episode holds (read back with the project's reader).
+    Inspect {
+        file: PathBuf,
+    },
     /// Benchmarks, printed as tables with ratios measured side by side in one run.
     Bench {
         #[command(subcommand)]
@@ -89,6 +111,10 @@ fn main() -> ExitCode {
             None => render::scene(seed, size, &out),
         },
         Command::Bench { what } => bench::run(what),
+        Command::Inspect { file } => demos::inspect(&file),
+        Command::Demos { task, variant, episodes, seed_start, image_size, out } => {
+            demos::run(task, variant, episodes, seed_start, image_size, &out).map(|_| ())
+        }
         Command::ExpertCheck { task, variant, episodes, seed_start, csv } => {
             let tasks = task.map_or(TaskName::ALL.to_vec(), |t| vec![t]);
             let variants = variant.map_or(Variant::ALL.to_vec(), |v| vec![v]);

@@ -35,10 +35,36 @@ pub struct Stirring {
     spoon_body: usize,
     bowl_body: usize,
     tip_site: usize,
-    /// Unwrapped angle swept by the tip about the bowl's axis while stirring, radians.
+    revolutions: RevolutionCounter,
+    stages: [bool; 4],
+}
+
+/// Accumulates the signed angle a point sweeps about the z axis, only while it counts
+/// (inside the bowl, spoon held); leaving pauses the count without losing it.
+#[derive(Clone, Debug, Default)]
+pub struct RevolutionCounter {
     swept: f64,
     last_angle: Option<f64>,
-    stages: [bool; 4],
+}
+
+impl RevolutionCounter {
+    pub fn update(&mut self, point: [f64; 3], counts: bool) {
+        if !counts {
+            self.last_angle = None;
+            return;
+        }
+        let angle = point[1].atan2(point[0]);
+        if let Some(last) = self.last_angle {
+            // The shortest signed difference: steps are far below half a turn.
+            self.swept += (angle - last + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        }
+        self.last_angle = Some(angle);
+    }
+
+    /// Whole and partial turns, in either direction.
+    pub fn revolutions(&self) -> f64 {
+        self.swept.abs() / std::f64::consts::TAU
+    }
 }
 
 impl Stirring {
@@ -54,7 +80,7 @@ impl Stirring {
 
     /// Revolutions counted so far.
     pub fn revolutions(&self) -> f64 {
-        self.swept.abs() / std::f64::consts::TAU
+        self.revolutions.revolutions()
     }
 
     /// The tip's position in the bowl's frame (origin at the bowl's base centre).
@@ -125,8 +151,7 @@ impl Task for Stirring {
         self.spoon_body = sim.id(MjtObjBase::mjOBJ_BODY, "body", "spoon")?;
         self.bowl_body = sim.id(MjtObjBase::mjOBJ_BODY, "body", "bowl")?;
         self.tip_site = sim.id(MjtObjBase::mjOBJ_SITE, "site", "spoon_tip")?;
-        self.swept = 0.0;
-        self.last_angle = None;
+        self.revolutions = RevolutionCounter::default();
         self.stages = [false; 4];
         Ok(())
     }
@@ -136,17 +161,7 @@ impl Task for Stirring {
         let tip = self.tip_in_bowl_frame(sim);
         let inside = self.bowl().contains(tip);
         let stirring = held && inside;
-        let angle = tip[1].atan2(tip[0]);
-        if stirring {
-            if let Some(last) = self.last_angle {
-                let d = angle - last;
-                // Unwrap: the shortest signed difference.
-                self.swept += (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-            }
-            self.last_angle = Some(angle);
-        } else {
-            self.last_angle = None;
-        }
+        self.revolutions.update(tip, stirring);
         let now = [held, stirring, self.revolutions() >= 1.0, self.revolutions() >= REVOLUTIONS];
         for (s, n) in self.stages.iter_mut().zip(now) {
             *s |= n;
@@ -180,7 +195,7 @@ impl Task for Stirring {
         let hang = mul_vec(&axis_angle(jaw, tilt), tip_from_grip);
         // Stir the tip on a circle inside the bowl, 1.5 cm above its floor.
         let radius = (bowl.inner() - spoon.head_half_size[0] - 0.02).max(0.015);
-        let tip_z = bowl_pos[2] + bowl.wall + 0.015 + spoon.head_half_size[1];
+        let tip_z = bowl_pos[2] + bowl.wall + 0.015;
         let tool_at = |tip_xy: [f64; 2], z: f64| [tip_xy[0] - hang[0], tip_xy[1] - hang[1], z - hang[2]];
         let start_xy = [bowl_pos[0] + radius, bowl_pos[1]];
         plan.arm(side, at(offset(grip, [0.0, 0.0, 0.08]), rot, 1.0), 14, "approach")
@@ -198,5 +213,44 @@ impl Task for Stirring {
             plan.arm(side, at(tool_at(xy, tip_z), turned, 0.0), 2, "stir");
         }
         plan
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn circle(counter: &mut RevolutionCounter, turns: f64, radius: f64, z: f64, bowl: &Vessel) {
+        let n = (turns * 24.0) as usize;
+        for k in 0..=n {
+            let a = k as f64 * std::f64::consts::TAU / 24.0;
+            let p = [radius * a.cos(), radius * a.sin(), z];
+            counter.update(p, bowl.contains(p));
+        }
+    }
+
+    #[test]
+    fn revolutions_count_inside_the_bowl_only() {
+        let bowl = Catalog::builtin().bowl.in_distribution[0].clone();
+        let mut inside = RevolutionCounter::default();
+        circle(&mut inside, 2.25, 0.5 * bowl.inner(), 0.5 * bowl.height, &bowl);
+        assert!((inside.revolutions() - 2.25).abs() < 1e-9, "{}", inside.revolutions());
+
+        let mut above_rim = RevolutionCounter::default();
+        circle(&mut above_rim, 3.0, 0.5 * bowl.inner(), bowl.height + 0.02, &bowl);
+        assert_eq!(above_rim.revolutions(), 0.0);
+
+        let mut outside_wall = RevolutionCounter::default();
+        circle(&mut outside_wall, 3.0, bowl.radius + 0.02, 0.5 * bowl.height, &bowl);
+        assert_eq!(outside_wall.revolutions(), 0.0);
+
+        // Back and forth does not add up to turns.
+        let mut wiggle = RevolutionCounter::default();
+        for k in 0..200 {
+            let a = 0.5 * (k as f64 * 0.3).sin();
+            let p = [0.03 * a.cos(), 0.03 * a.sin(), 0.02];
+            wiggle.update(p, true);
+        }
+        assert!(wiggle.revolutions() < 0.1);
     }
 }
