@@ -1108,6 +1108,10 @@ mod tests {
         let dir = temp_dir("roundtrip");
         model.save(&dir)?;
         let loaded = Tenma::load(&dir, &dev)?;
+        // The harness holds policies as trait objects.
+        let boxed: Box<dyn Policy> = Box::new(Tenma::load(&dir, &dev)?);
+        assert_eq!(boxed.kind(), "tenma");
+        assert_eq!(boxed.config_json(), model.config_json());
         assert_eq!(loaded.config(), model.config());
         assert_eq!(loaded.num_params(), model.num_params());
         let fresh = Tenma::new(cfg, &dev)?;
