@@ -2,4 +2,6 @@
 
 pub mod dinov2;
 pub mod minilm;
+pub mod t5;
+pub mod unigram;
 pub mod wordpiece;
