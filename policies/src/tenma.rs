@@ -1081,6 +1081,65 @@ mod tests {
         Ok(())
     }
 
+    #[test]
+    fn gradients_match_finite_differences() -> Result<()> {
+        let cfg = tiny(EncoderAttention::Factorized);
+        let model = Tenma::new(cfg, &Device::Cpu)?;
+        let b = batch(&cfg, 2, &[(8, 8)], 4)?;
+        let opt = OptimConfig {
+            lr: 1e-2,
+            warmup_steps: 0,
+            ema_decay: None,
+            ..OptimConfig::paper()
+        };
+        Trainer::new(model.varmap(), opt)?.step(&model.loss(&b)?)?; // open the AdaLN-zero gates
+        let loss = |m: &Tenma| -> Result<f64> {
+            m.reseed(1); // the same timesteps and noise every time
+            Ok(m.loss(&b)?.to_scalar::<f32>()? as f64)
+        };
+        model.reseed(1);
+        let grads = model.loss(&b)?.backward()?;
+        let vars = model.varmap().data().lock().unwrap().clone();
+        for name in [
+            "encoder.0.temporal.attn.q.weight",
+            "encoder.0.state.attn.k_norm.weight",
+            "encoder.0.language.attn.v.weight",
+            "decoder.0.ada.weight",
+            "decoder.0.cross.attn.k.weight",
+            "modality_token",
+            "vision_tokenizer.norm.weight",
+            "language_embedding.weight",
+            "timestep_embedder.fc1.weight",
+            "head.fc2.bias",
+        ] {
+            let var = &vars[name];
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap()
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            let i = (0..g.len())
+                .max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs()))
+                .unwrap();
+            let orig = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let h = 1e-2f32;
+            let at = |delta: f32| -> Result<f64> {
+                let mut v = orig.clone();
+                v[i] += delta;
+                var.set(&Tensor::from_vec(v, var.shape(), &Device::Cpu)?)?;
+                loss(&model)
+            };
+            let fd = (at(h)? - at(-h)?) / (2.0 * h as f64);
+            at(0.0)?;
+            let an = g[i] as f64;
+            assert!(
+                (fd - an).abs() <= 0.01 * an.abs() + 1e-4,
+                "{name}[{i}]: backward {an}, finite difference {fd}"
+            );
+        }
+        Ok(())
+    }
+
     fn temp_dir(name: &str) -> std::path::PathBuf {
         let dir = std::env::temp_dir().join(format!("tenma-test-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
