@@ -206,7 +206,7 @@ impl Task for Stirring {
             .arm(side, at(tool_at(start_xy, tip_z + bowl.height + 0.04), turned, 0.0), 16, "carry")
             .arm(side, at(tool_at(start_xy, tip_z), turned, 0.0), 10, "dip");
         let per_rev = 16;
-        let revolutions = 2.5;
+        let revolutions = 3.0;
         for k in 1..=(per_rev as f64 * revolutions) as usize {
             let a = k as f64 * std::f64::consts::TAU / per_rev as f64;
             let xy = [bowl_pos[0] + radius * a.cos(), bowl_pos[1] + radius * a.sin()];
