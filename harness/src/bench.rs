@@ -16,11 +16,23 @@ pub enum Bench {
         #[arg(long, default_value_t = 96)]
         size: usize,
     },
+    /// Tenma's act latency and training samples/s, factorized encoder vs full attention.
+    Policy {
+        #[arg(long, default_value = "paper", value_parser = crate::profiles::PROFILES)]
+        profile: String,
+        /// Training batch size.
+        #[arg(long, default_value_t = 2)]
+        batch: usize,
+        /// Timed repetitions (after one warm-up); the median is reported.
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+    },
 }
 
 pub fn run(what: Bench) -> Result<()> {
     match what {
         Bench::Env { steps, size } => env(steps, size),
+        Bench::Policy { profile, batch, reps } => crate::policy_bench::bench(&profile, batch, reps),
     }
 }
 

@@ -142,7 +142,8 @@ mod tests {
             assert_eq!(frame.proprio.len(), layout::PROPRIO_DIM);
             assert_eq!(frame.action.len(), 20);
         }
-        // The same seed re-recorded gives the same episode, byte for byte in its arrays.
+        // The same seed re-recorded gives the same episode: identical arrays, and times equal up
+        // to MCAP's nanosecond timestamps.
         let mut env = TaskEnv::new(
             TaskName::PickCup,
             Variant::InDistribution,
@@ -150,7 +151,12 @@ mod tests {
             Catalog::builtin(),
         )
         .unwrap();
-        assert_eq!(record(&mut env, 0).unwrap().frames, episode.frames);
+        let again = record(&mut env, 0).unwrap().frames;
+        assert_eq!(again.len(), episode.frames.len());
+        for (a, b) in again.iter().zip(&episode.frames) {
+            assert!(a.images == b.images && a.proprio == b.proprio && a.action == b.action);
+            assert!((a.time - b.time).abs() < 1e-9);
+        }
         // A second run finds both files and records nothing.
         let again = run(TaskName::PickCup, Variant::InDistribution, 2, 0, 32, &dir).unwrap();
         assert_eq!((again.written, again.skipped_existing), (0, 2));

@@ -5,6 +5,8 @@ mod dataset;
 mod demos;
 mod expert_check;
 mod fsutil;
+mod policy_bench;
+mod profiles;
 mod render;
 
 use std::path::PathBuf;
@@ -86,6 +88,13 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Print a policy's resolved configuration and parameter count for a profile.
+    Info {
+        #[arg(long, default_value = "tenma", value_parser = ["tenma"])]
+        policy: String,
+        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
+        profile: String,
+    },
     /// Print what a recorded MCAP episode holds (read back with the project's reader).
     Inspect {
         file: PathBuf,
@@ -112,6 +121,7 @@ fn main() -> ExitCode {
         },
         Command::Bench { what } => bench::run(what),
         Command::Inspect { file } => demos::inspect(&file),
+        Command::Info { policy: _, profile } => policy_bench::info(&profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, out } => {
             demos::run(task, variant, episodes, seed_start, image_size, &out).map(|_| ())
         }
