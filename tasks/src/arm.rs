@@ -29,6 +29,13 @@ impl Side {
     pub fn index(self) -> usize {
         self as usize
     }
+
+    pub fn other(self) -> Side {
+        match self {
+            Side::Left => Side::Right,
+            Side::Right => Side::Left,
+        }
+    }
 }
 
 pub const JOINTS: [&str; 6] = ["shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3"];
@@ -48,7 +55,9 @@ const WRIST_2: f64 = 0.102;
 const PALM: f64 = 0.05;
 const FINGER: f64 = 0.065;
 /// The tool centre point sits between the finger pads, this far from the palm.
-pub const TCP_OFFSET: f64 = PALM + FINGER - 0.015;
+pub const TCP_OFFSET: f64 = PALM + FINGER - TCP_TO_PAD_TIP;
+/// The pads' tips reach this far past the tool centre point along the tool axis.
+pub const TCP_TO_PAD_TIP: f64 = 0.015;
 
 /// Joint limits in radians, per joint (UR-style +-2 pi would only invite wrap-around solutions).
 pub const JOINT_RANGE: [[f64; 2]; DOF] = [
