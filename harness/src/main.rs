@@ -8,6 +8,7 @@ mod fsutil;
 mod policy_bench;
 mod profiles;
 mod render;
+mod train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -99,6 +100,22 @@ enum Command {
     Inspect {
         file: PathBuf,
     },
+    /// Train a policy on recorded demonstrations (`tenma demos`) into OUT: checkpoints every K
+    /// steps under OUT/checkpoints/, resumed from the latest when re-run; EMA weights in OUT/final/.
+    Train {
+        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
+        profile: String,
+        #[arg(long, default_value = "tenma", value_parser = ["tenma"])]
+        policy: String,
+        /// Folder of MCAP episodes.
+        #[arg(long)]
+        demos: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Train to this many steps instead of the profile's.
+        #[arg(long)]
+        steps: Option<usize>,
+    },
     /// Benchmarks, printed as tables with ratios measured side by side in one run.
     Bench {
         #[command(subcommand)]
@@ -120,6 +137,7 @@ fn main() -> ExitCode {
             None => render::scene(seed, size, &out),
         },
         Command::Bench { what } => bench::run(what),
+        Command::Train { profile, policy, demos, out, steps } => train::run(&profile, &policy, &demos, &out, steps),
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy: _, profile } => policy_bench::info(&profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, out } => {

@@ -1,0 +1,217 @@
+//! Experiment configuration, `configs/experiment/<profile>.toml`: what a run trains on and how
+//! (tasks, demonstrations, schedule) and how the later eval stage scores it.
+//!
+//! Every key has a default (the paper's value where the paper gives one), so a profile lists
+//! only what differs; unknown keys are rejected, and every error names the file.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use tasks::task::{TaskName, Variant};
+
+use crate::profiles;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExperimentConfig {
+    /// Tasks of the one multi-task model (and of the eval table).
+    pub tasks: Vec<TaskName>,
+    /// Policies to train and evaluate (names of `configs/policies/<policy>.toml`).
+    pub policies: Vec<String>,
+    /// Table of `configs/policies/<policy>.toml` giving the model sizes; by default the
+    /// experiment's own profile name.
+    pub model_profile: Option<String>,
+    /// Seeds the model's initial weights and diffusion noise, batch sampling and prompt draws.
+    pub seed: u64,
+    pub demos: DemosConfig,
+    pub train: TrainConfig,
+    pub eval: EvalConfig,
+}
+
+/// Scripted-expert demonstrations (always the in-distribution variant, as in the paper).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DemosConfig {
+    /// Episodes per task; training uses at most this many per task from the demos folder.
+    pub per_task: u64,
+    pub seed_start: u64,
+    /// Width and height of every camera image.
+    pub image_size: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup_steps: usize,
+    pub weight_decay: f64,
+    /// Global gradient-norm clip; absent = none (the paper).
+    pub grad_clip: Option<f64>,
+    pub ema_decay: f64,
+    /// A checkpoint every this many steps (and always at the last step).
+    pub checkpoint_every: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Generalization axes evaluated.
+    pub variants: Vec<Variant>,
+    pub episodes_per_cell: u64,
+    /// Eval seeds start here, far from the demonstration seeds.
+    pub seed_start: u64,
+    /// Actions of each predicted chunk executed before replanning.
+    pub execute_steps: usize,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        Self {
+            tasks: TaskName::ALL.to_vec(),
+            policies: vec!["tenma".into()],
+            model_profile: None,
+            seed: 0,
+            demos: DemosConfig::default(),
+            train: TrainConfig::default(),
+            eval: EvalConfig::default(),
+        }
+    }
+}
+
+impl Default for DemosConfig {
+    fn default() -> Self {
+        Self { per_task: 50, seed_start: 0, image_size: 96 }
+    }
+}
+
+impl Default for TrainConfig {
+    /// The paper's hyperparameter table (per-GPU batch 32, lr 1e-4, 500 warmup steps, EMA 0.9999,
+    /// no weight decay or clipping); it gives no step count.
+    fn default() -> Self {
+        Self {
+            steps: 100_000,
+            batch_size: 32,
+            lr: 1e-4,
+            warmup_steps: 500,
+            weight_decay: 0.0,
+            grad_clip: None,
+            ema_decay: 0.9999,
+            checkpoint_every: 5_000,
+        }
+    }
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self { variants: Variant::ALL.to_vec(), episodes_per_cell: 50, seed_start: 1_000_000, execute_steps: 8 }
+    }
+}
+
+/// A loaded experiment: its profile name, file and values.
+#[derive(Debug, Clone)]
+pub struct Experiment {
+    pub profile: String,
+    pub path: PathBuf,
+    pub config: ExperimentConfig,
+}
+
+impl Experiment {
+    /// The profile's shipped file, `configs/experiment/<profile>.toml`.
+    pub fn load(profile: &str) -> Result<Self> {
+        Self::from_file(&profiles::configs_dir().join("experiment").join(format!("{profile}.toml")))
+    }
+
+    /// Any experiment file; its stem is the profile name.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading experiment config {}", path.display()))?;
+        let profile = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        Self::parse(&text, path, &profile)
+    }
+
+    fn parse(text: &str, path: &Path, profile: &str) -> Result<Self> {
+        // toml's message names the key and shows the offending line.
+        let config: ExperimentConfig = toml::from_str(text).with_context(|| format!("{}: invalid experiment config", path.display()))?;
+        let exp = Self { profile: profile.to_string(), path: path.to_path_buf(), config };
+        exp.validate()?;
+        Ok(exp)
+    }
+
+    fn validate(&self) -> Result<()> {
+        let (c, file) = (&self.config, self.path.display());
+        let positive = [
+            ("train.steps", c.train.steps),
+            ("train.batch_size", c.train.batch_size),
+            ("train.checkpoint_every", c.train.checkpoint_every),
+            ("demos.image_size", c.demos.image_size),
+            ("eval.execute_steps", c.eval.execute_steps),
+        ];
+        if let Some((key, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            bail!("{file}: {key} must be at least 1");
+        }
+        if c.tasks.is_empty() {
+            bail!("{file}: tasks is empty");
+        }
+        if c.policies.is_empty() {
+            bail!("{file}: policies is empty");
+        }
+        if !(c.train.lr > 0.0 && c.train.lr.is_finite()) {
+            bail!("{file}: train.lr must be positive, got {}", c.train.lr);
+        }
+        if !(0.0..1.0).contains(&c.train.ema_decay) {
+            bail!("{file}: train.ema_decay must be in [0, 1), got {}", c.train.ema_decay);
+        }
+        if let Some(p) = &c.model_profile
+            && !profiles::PROFILES.contains(&p.as_str())
+        {
+            bail!("{file}: model_profile '{p}' is not one of {:?}", profiles::PROFILES);
+        }
+        Ok(())
+    }
+
+    /// The table of `configs/policies/<policy>.toml` this experiment's models use.
+    pub fn model_profile(&self) -> &str {
+        self.config.model_profile.as_deref().unwrap_or(&self.profile)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_experiments_load() {
+        for p in profiles::PROFILES {
+            let exp = Experiment::load(p).unwrap();
+            assert_eq!(exp.model_profile(), p);
+            assert!(exp.config.train.warmup_steps < exp.config.train.steps, "{p}");
+        }
+    }
+
+    #[test]
+    fn defaults_fill_missing_keys() {
+        let exp = Experiment::parse("[train]\nsteps = 7\n", Path::new("e.toml"), "e").unwrap();
+        assert_eq!(exp.config.train.steps, 7);
+        assert_eq!(exp.config.train.lr, 1e-4);
+        assert_eq!(exp.config.tasks, TaskName::ALL.to_vec());
+        assert_eq!(exp.model_profile(), "e");
+    }
+
+    #[test]
+    fn a_misspelt_key_names_the_file_and_key() {
+        for (text, key) in [
+            ("[train]\nstepz = 3\n", "stepz"),
+            ("seeed = 1\n", "seeed"),
+            ("[eval]\nepisodes = 3\n", "episodes"),
+            ("tasks = [\"pick_cups\"]\n", "pick_cups"),
+        ] {
+            let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
+            let msg = format!("{err:#}");
+            assert!(msg.contains("configs/experiment/x.toml") && msg.contains(key), "{msg}");
+        }
+        let err = Experiment::parse("[train]\nbatch_size = 0\n", Path::new("x.toml"), "x").unwrap_err();
+        assert!(format!("{err:#}").contains("x.toml: train.batch_size"), "{err:#}");
+    }
+}

@@ -1,0 +1,359 @@
+//! Training windows over recorded episodes: h observations ending at step t (clamped at the
+//! episode start) and the n actions from t (padded past the end, with a mask), standardized with
+//! statistics computed over the whole dataset.
+//!
+//! Images stay as recorded (RGB8) and are converted to [3, H, W] f32 in [0, 1] per batch, so a
+//! dataset costs its raw size in memory; the small proprio and action vectors are standardized
+//! once at load.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use candle_core::{Device, Tensor};
+use policies::policy::{Batch, Camera, ObsWindow};
+use policies::standardizer::{EmbodimentStats, NUM_SLOTS, Standardizer};
+use rand::Rng;
+use rayon::prelude::*;
+use tasks::task::{TaskName, Variant};
+use tasks::{EpisodeRecord, Image};
+
+use super::embodiment::{self, EMBODIMENT};
+use super::language::PromptEncoder;
+use crate::dataset::read_episode;
+
+/// Frame indices of one window.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Window {
+    /// The h observation frames, oldest first; before the episode start frame 0 repeats.
+    pub obs: Vec<usize>,
+    /// The n action frames; past the end the last action repeats, and `pad` is 0 there.
+    pub actions: Vec<usize>,
+    /// 1 for real action steps, 0 for padding.
+    pub pad: Vec<f32>,
+}
+
+/// The window ending at observation `t` of an episode of `len` frames.
+pub fn window(len: usize, t: usize, h: usize, n: usize) -> Window {
+    assert!(t < len, "window at {t} of a {len}-frame episode");
+    let obs = (0..h).map(|i| (t + i + 1).saturating_sub(h)).collect();
+    let (actions, pad) = (t..t + n).map(|k| if k < len { (k, 1.0) } else { (len - 1, 0.0) }).unzip();
+    Window { obs, actions, pad }
+}
+
+/// One episode as training holds it.
+struct Episode {
+    task: TaskName,
+    /// The task's ten paraphrases, one drawn per window.
+    prompts: [&'static str; 10],
+    /// `images[frame][camera]`, as recorded.
+    images: Vec<Vec<Image>>,
+    /// Standardized [NUM_SLOTS] vectors per frame.
+    proprio: Vec<Vec<f32>>,
+    action: Vec<Vec<f32>>,
+}
+
+/// Which window, and which of its task's paraphrases is its prompt.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    pub window: usize,
+    pub prompt: usize,
+}
+
+pub struct Dataset {
+    episodes: Vec<Episode>,
+    /// (episode, t) of every window.
+    windows: Vec<(usize, usize)>,
+    standardizer: Standardizer,
+    cameras: usize,
+    /// Width and height of every image.
+    image_size: (usize, usize),
+}
+
+impl Dataset {
+    /// Reads every `*.mcap` in `dir`, keeping in-distribution episodes of `tasks`, at most
+    /// `per_task` of each (lowest seeds first).
+    pub fn load(dir: &Path, tasks: &[TaskName], per_task: u64) -> Result<Self> {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("reading demos folder {}", dir.display()))?
+            .map(|e| e.map(|e| e.path()))
+            .collect::<std::io::Result<_>>()
+            .with_context(|| format!("listing {}", dir.display()))?;
+        files.retain(|p| p.extension().is_some_and(|e| e == "mcap"));
+        files.sort();
+        let mut records = files
+            .par_iter()
+            .map(|p| read_episode(p).map(|r| (p.clone(), r)))
+            .collect::<Result<Vec<_>>>()?;
+        records.retain(|(_, r)| {
+            r.meta.variant == Variant::InDistribution.name() && TaskName::parse(&r.meta.task).is_some_and(|t| tasks.contains(&t))
+        });
+        records.sort_by(|(_, a), (_, b)| (&a.meta.task, a.meta.seed).cmp(&(&b.meta.task, b.meta.seed)));
+        let mut kept: BTreeMap<TaskName, usize> = BTreeMap::new();
+        records.retain(|(_, r)| {
+            let k = kept.entry(TaskName::parse(&r.meta.task).expect("filtered")).or_default();
+            *k += 1;
+            *k as u64 <= per_task
+        });
+        for &task in tasks {
+            match kept.get(&task).copied().unwrap_or(0) as u64 {
+                0 => bail!("{}: no in_distribution episodes of task {}", dir.display(), task.name()),
+                k if k < per_task => {
+                    tracing::warn!("{}: {k} episodes of {} (the config asks for {per_task})", dir.display(), task.name())
+                }
+                _ => {}
+            }
+        }
+        let (paths, records): (Vec<_>, Vec<_>) = records.into_iter().unzip();
+        Self::from_records(records).with_context(|| format!("demos in {} ({} files)", dir.display(), paths.len()))
+    }
+
+    /// Builds the dataset and fits the standardizer's statistics over all its frames.
+    pub fn from_records(records: Vec<EpisodeRecord>) -> Result<Self> {
+        let Some(first) = records.first().and_then(|r| r.frames.first()) else {
+            bail!("no frames to train on");
+        };
+        let cameras = first.images.len();
+        let image_size = first.images.first().map(|i| (i.width, i.height)).context("episodes have no camera images")?;
+        for r in &records {
+            let m = &r.meta;
+            let name = format!("{} seed {}", m.task, m.seed);
+            embodiment::check_layout(m).with_context(|| name.clone())?;
+            if r.frames.is_empty() {
+                bail!("{name}: no frames");
+            }
+            for (k, f) in r.frames.iter().enumerate() {
+                if f.images.len() != cameras || f.images.iter().any(|i| (i.width, i.height) != image_size) {
+                    bail!("{name} frame {k}: expected {cameras} cameras of {}x{} like the first episode", image_size.0, image_size.1);
+                }
+            }
+        }
+        let mut standardizer = Standardizer::default();
+        let frames = || records.iter().flat_map(|r| &r.frames);
+        standardizer.fit(
+            embodiment::bimanual_fr5(),
+            frames().map(|f| f.proprio.as_slice()),
+            frames().map(|f| f.action.as_slice()),
+        )?;
+        let stats = standardizer.get(EMBODIMENT)?.clone();
+        let episodes = records
+            .into_iter()
+            .map(|r| {
+                let task = TaskName::parse(&r.meta.task).with_context(|| format!("unknown task '{}'", r.meta.task))?;
+                let (mut images, mut proprio, mut action) = (vec![], vec![], vec![]);
+                for f in r.frames {
+                    proprio.push(stats.state.standardize(&f.proprio)?);
+                    action.push(stats.action.standardize(&f.action)?);
+                    images.push(f.images);
+                }
+                Ok(Episode { task, prompts: task.create().prompts(), images, proprio, action })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let windows = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t))).collect();
+        Ok(Self { episodes, windows, standardizer, cameras, image_size })
+    }
+
+    pub fn standardizer(&self) -> &Standardizer {
+        &self.standardizer
+    }
+
+    fn stats(&self) -> &EmbodimentStats {
+        self.standardizer.get(EMBODIMENT).expect("fitted at construction")
+    }
+
+    pub fn num_episodes(&self) -> usize {
+        self.episodes.len()
+    }
+
+    pub fn num_windows(&self) -> usize {
+        self.windows.len()
+    }
+
+    pub fn image_size(&self) -> (usize, usize) {
+        self.image_size
+    }
+
+    /// Tasks present, each with its episode count.
+    pub fn task_counts(&self) -> BTreeMap<TaskName, usize> {
+        let mut counts = BTreeMap::new();
+        self.episodes.iter().for_each(|e| *counts.entry(e.task).or_default() += 1);
+        counts
+    }
+
+    /// `b` windows drawn uniformly with replacement, each with a uniformly drawn paraphrase.
+    pub fn sample(&self, rng: &mut impl Rng, b: usize) -> Vec<Sample> {
+        (0..b).map(|_| Sample { window: rng.random_range(0..self.windows.len()), prompt: rng.random_range(0..10) }).collect()
+    }
+
+    /// The prompt of a sample: paraphrase `prompt` of its task.
+    pub fn prompt(&self, s: Sample) -> &'static str {
+        self.episodes[self.windows[s.window].0].prompts[s.prompt]
+    }
+
+    /// The window of a sample, in frame indices.
+    pub fn window_of(&self, s: Sample, h: usize, n: usize) -> Window {
+        let (e, t) = self.windows[s.window];
+        window(self.episodes[e].images.len(), t, h, n)
+    }
+
+    /// A training batch of h-step observations and n-step standardized action chunks.
+    pub fn batch(&self, samples: &[Sample], h: usize, n: usize, prompts: &PromptEncoder, dev: &Device) -> Result<Batch> {
+        let (b, (w, hh)) = (samples.len(), self.image_size);
+        let plane = w * hh;
+        let mut cams = vec![vec![0f32; b * h * 3 * plane]; self.cameras];
+        let mut proprio = Vec::with_capacity(b * h * NUM_SLOTS);
+        let (mut action, mut pad) = (Vec::with_capacity(b * n * NUM_SLOTS), Vec::with_capacity(b * n));
+        for (i, &s) in samples.iter().enumerate() {
+            let ep = &self.episodes[self.windows[s.window].0];
+            let win = self.window_of(s, h, n);
+            for (k, &f) in win.obs.iter().enumerate() {
+                proprio.extend_from_slice(&ep.proprio[f]);
+                for (cam, img) in cams.iter_mut().zip(&ep.images[f]) {
+                    // HWC u8 -> CHW f32 in [0, 1].
+                    let dst = &mut cam[(i * h + k) * 3 * plane..][..3 * plane];
+                    for (p, px) in img.rgb.chunks_exact(3).enumerate() {
+                        for c in 0..3 {
+                            dst[c * plane + p] = px[c] as f32 / 255.0;
+                        }
+                    }
+                }
+            }
+            win.actions.iter().for_each(|&f| action.extend_from_slice(&ep.action[f]));
+            pad.extend_from_slice(&win.pad);
+        }
+        let cameras = cams
+            .into_iter()
+            .map(|c| Ok(Camera::Pixels(Tensor::from_vec(c, (b, h, 3, hh, w), dev)?)))
+            .collect::<Result<_>>()?;
+        let stats = self.stats();
+        let texts: Vec<&str> = samples.iter().map(|&s| self.prompt(s)).collect();
+        Ok(Batch {
+            obs: ObsWindow {
+                cameras,
+                proprio: Tensor::from_vec(proprio, (b, h, NUM_SLOTS), dev)?,
+                proprio_mask: stats.state.mask_tensor(dev)?,
+            },
+            prompt: prompts.encode(&texts, dev)?,
+            action: Tensor::from_vec(action, (b, n, NUM_SLOTS), dev)?,
+            action_pad: Tensor::from_vec(pad, (b, n), dev)?,
+            action_mask: Some(stats.action.mask_tensor(dev)?),
+        })
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use tasks::layout::{self, ActionMode};
+    use tasks::{EpisodeMeta, Frame};
+
+    /// A synthetic episode in the real layouts: frame k has proprio/action values that encode
+    /// k, and each camera image is filled with the value k (and the camera index in green).
+    pub fn synthetic(task: TaskName, seed: u64, len: usize, size: usize) -> EpisodeRecord {
+        let meta = EpisodeMeta {
+            task: task.name().into(),
+            variant: Variant::InDistribution.name().into(),
+            seed,
+            embodiment: EMBODIMENT.into(),
+            prompt: task.create().prompts()[0].into(),
+            control_hz: 10.0,
+            action_mode: ActionMode::EndEffector.name().into(),
+            cameras: tasks::CAMERAS.iter().map(|c| c.to_string()).collect(),
+            proprio_names: layout::proprio_spec().element_names,
+            action_names: layout::action_spec(ActionMode::EndEffector).element_names,
+            success: true,
+        };
+        let frames = (0..len)
+            .map(|k| Frame {
+                time: k as f64 * 0.1,
+                images: (0..tasks::CAMERAS.len())
+                    .map(|c| Image { width: size, height: size, rgb: [k as u8, c as u8, 255].repeat(size * size) })
+                    .collect(),
+                proprio: (0..layout::PROPRIO_DIM).map(|d| k as f32 * 0.01 + d as f32 + seed as f32).collect(),
+                action: (0..20).map(|d| (k as f32 * 0.1 + d as f32).sin() + seed as f32 * 0.1).collect(),
+            })
+            .collect();
+        EpisodeRecord { meta, frames }
+    }
+
+    #[test]
+    fn windows_clamp_at_the_start_and_pad_at_the_end() {
+        let w = window(10, 0, 2, 4);
+        assert_eq!(w.obs, vec![0, 0]);
+        assert_eq!(w.actions, vec![0, 1, 2, 3]);
+        assert_eq!(w.pad, vec![1.0; 4]);
+        let w = window(10, 5, 3, 4);
+        assert_eq!(w.obs, vec![3, 4, 5]);
+        let w = window(10, 8, 2, 4);
+        assert_eq!(w.obs, vec![7, 8]);
+        assert_eq!(w.actions, vec![8, 9, 9, 9]);
+        assert_eq!(w.pad, vec![1.0, 1.0, 0.0, 0.0]);
+        let w = window(3, 2, 2, 4);
+        assert_eq!((w.actions, w.pad), (vec![2, 2, 2, 2], vec![1.0, 0.0, 0.0, 0.0]));
+    }
+
+    #[test]
+    fn batches_carry_the_window_frames_and_masks() -> Result<()> {
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)])?;
+        assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 11));
+        // Window 5 is frame 5 of episode 0 (its last), window 6 frame 0 of episode 1.
+        let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
+        let prompts = PromptEncoder::words_of_tasks();
+        let batch = ds.batch(&samples, 2, 4, &prompts, &Device::Cpu)?;
+        assert_eq!(batch.action_pad.to_vec2::<f32>()?, vec![vec![1.0, 0.0, 0.0, 0.0], vec![1.0; 4]]);
+        let Camera::Pixels(px) = &batch.obs.cameras[1] else { panic!("pixels") };
+        assert_eq!(px.dims(), &[2, 2, 3, 16, 16]);
+        // Red holds the frame index, green the camera, blue is 255: [0, 1] after scaling.
+        let red = px.narrow(2, 0, 1)?.mean((2, 3, 4))?.flatten_all()?.to_vec1::<f32>()?;
+        for (got, frame) in red.iter().zip([4.0, 5.0, 0.0, 0.0]) {
+            assert!((got - frame / 255.0).abs() < 1e-6, "frames 4, 5 and clamped 0, 0: {red:?}");
+        }
+        assert_eq!(px.narrow(2, 1, 1)?.flatten_all()?.max(0)?.to_scalar::<f32>()?, 1.0 / 255.0);
+        assert_eq!(px.narrow(2, 2, 1)?.flatten_all()?.min(0)?.to_scalar::<f32>()?, 1.0);
+        // The padded action steps repeat the last real one.
+        let a = batch.action.to_vec3::<f32>()?;
+        assert_eq!(a[0][1], a[0][0]);
+        assert_eq!(ds.prompt(samples[0]), TaskName::PickCup.create().prompts()[3]);
+        let mask = batch.action_mask.unwrap().to_vec1::<f32>()?;
+        assert_eq!(mask.iter().sum::<f32>(), 20.0);
+        assert_eq!(batch.obs.proprio_mask.to_vec1::<f32>()?.iter().sum::<f32>(), 44.0);
+        Ok(())
+    }
+
+    #[test]
+    fn standardizer_round_trips_the_dataset() -> Result<()> {
+        let records = vec![synthetic(TaskName::PickCup, 0, 7, 16), synthetic(TaskName::Stirring, 3, 9, 16)];
+        let ds = Dataset::from_records(records.clone())?;
+        let stats = ds.standardizer().get(EMBODIMENT)?;
+        let json = Standardizer::from_json(&ds.standardizer().to_json()?)?;
+        assert_eq!(&json, ds.standardizer());
+        for (r, ep) in records.iter().zip(&ds.episodes) {
+            for (f, (p, a)) in r.frames.iter().zip(ep.proprio.iter().zip(&ep.action)) {
+                assert!(p.iter().chain(a).all(|v| (-1.0 - 1e-5..=1.0 + 1e-5).contains(v)), "outside [-1, 1]");
+                for (raw, back) in [(&f.proprio, stats.state.destandardize(p)?), (&f.action, stats.action.destandardize(a)?)] {
+                    for (x, y) in raw.iter().zip(back) {
+                        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "{x} vs {y}");
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn sampling_is_seeded() {
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 30, 16)]).unwrap();
+        let draw = |seed| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(seed), 8);
+        assert_eq!(draw(1), draw(1));
+        assert_ne!(draw(1), draw(2));
+    }
+
+    #[test]
+    fn episodes_in_another_layout_are_refused() {
+        let mut r = synthetic(TaskName::PickCup, 0, 4, 16);
+        r.meta.action_mode = "joint".into();
+        let err = Dataset::from_records(vec![r]).err().unwrap();
+        assert!(format!("{err:#}").contains("pick_cup seed 0: action_mode 'joint'"), "{err:#}");
+    }
+}

@@ -1,0 +1,34 @@
+//! `tenma train`: demonstrations -> windows -> one multi-task policy, checkpointed and
+//! resumable (see `trainer` for the loop, `checkpoint` for what is on disk).
+
+pub mod checkpoint;
+pub mod config;
+pub mod dataset;
+pub mod embodiment;
+pub mod language;
+pub mod trainer;
+
+use std::path::Path;
+
+use anyhow::Result;
+
+use config::Experiment;
+
+/// The CLI entry: trains `policy` of the experiment `profile` and prints where it went.
+pub fn run(profile: &str, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<()> {
+    let exp = Experiment::load(profile)?;
+    let outcome = trainer::train(&exp, policy, demos, out, steps)?;
+    let done = outcome.steps - outcome.start_step;
+    let (first, last) = (outcome.log.first(), outcome.log.last());
+    println!(
+        "train {policy} ({profile}): steps {}..{} in {:.1} s ({:.2} steps/s); loss {} -> {}; final weights (EMA) in {}",
+        outcome.start_step,
+        outcome.steps,
+        outcome.loop_seconds,
+        done as f64 / outcome.loop_seconds.max(1e-9),
+        first.map_or("-".into(), |r| format!("{:.4}", r.loss)),
+        last.map_or("-".into(), |r| format!("{:.4}", r.loss)),
+        outcome.final_dir.display()
+    );
+    Ok(())
+}

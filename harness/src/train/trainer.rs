@@ -1,0 +1,270 @@
+//! The training loop: one multi-task, language-conditioned model over every task of the
+//! experiment, AdamW with warmup and an EMA, checkpoints every K steps, resume from the latest,
+//! and a stop naming the step when the loss or the gradient stops being finite.
+//!
+//! Each step's batch, prompts and diffusion noise follow from (seed, step) alone, so a resumed
+//! run sees the same data as an uninterrupted one; only the optimizer's moments restart.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use policies::policy::{LoadablePolicy, Policy};
+use policies::tenma::{Tenma, TenmaConfig, VisionInput};
+use policies::train::{OptimConfig, Trainer};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use serde_json::json;
+
+use super::checkpoint::{self, LogRow, Snapshot, TrainState};
+use super::config::Experiment;
+use super::dataset::Dataset;
+use super::language::PromptEncoder;
+use crate::fsutil::write_atomic;
+use crate::profiles;
+
+/// What a call to [`train`] did.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    /// The step training started from (0, or the resumed checkpoint's).
+    pub start_step: usize,
+    pub steps: usize,
+    pub final_dir: PathBuf,
+    pub log: Vec<LogRow>,
+    /// Wall time of this call's steps, checkpoints included.
+    pub loop_seconds: f64,
+}
+
+/// The resolved model configuration: the profile's sizes with the experiment's seed.
+pub fn model_config(exp: &Experiment) -> Result<TenmaConfig> {
+    let cfg = profiles::tenma_config(exp.model_profile())?;
+    Ok(TenmaConfig { seed: exp.config.seed, ..cfg })
+}
+
+fn optim_config(exp: &Experiment) -> OptimConfig {
+    let t = &exp.config.train;
+    OptimConfig {
+        lr: t.lr,
+        warmup_steps: t.warmup_steps,
+        weight_decay: t.weight_decay,
+        grad_clip: t.grad_clip,
+        ema_decay: Some(t.ema_decay),
+        ..OptimConfig::paper()
+    }
+}
+
+/// FNV-1a 64 of everything that shapes the run except how long it runs, so a longer `--steps`
+/// resumes but another model, data selection or schedule does not.
+pub fn config_hash(exp: &Experiment, policy: &str, model: &TenmaConfig) -> String {
+    let c = &exp.config;
+    let doc = json!({
+        "policy": policy, "model": model, "optim": optim_config(exp), "batch_size": c.train.batch_size,
+        "tasks": c.tasks, "demos": c.demos, "seed": c.seed,
+    });
+    let hash = doc.to_string().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    format!("{hash:016x}")
+}
+
+/// Step `k`'s random stream (batch, prompts, diffusion noise).
+fn step_seed(seed: u64, step: usize) -> u64 {
+    seed ^ (step as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+}
+
+fn finite(step: usize, what: &str, value: f32) -> Result<()> {
+    if !value.is_finite() {
+        bail!("training diverged: {what} is {value} at step {step}; the last good checkpoint is the latest under checkpoints/");
+    }
+    Ok(())
+}
+
+/// Trains `policy` of the experiment on the episodes in `demos`, into `out`; `steps` overrides
+/// the config's step count.
+pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<Outcome> {
+    if policy != Tenma::KIND {
+        bail!("policy '{policy}': only tenma can be trained so far");
+    }
+    if !exp.config.policies.iter().any(|p| p == policy) {
+        bail!("{}: policy '{policy}' is not in policies = {:?}", exp.path.display(), exp.config.policies);
+    }
+    let c = &exp.config;
+    let total = steps.unwrap_or(c.train.steps);
+    let model_cfg = model_config(exp)?;
+    let VisionInput::Patch { patch_size } = model_cfg.vision else {
+        bail!(
+            "model profile '{}' uses frozen image-encoder tokens, which training does not compute yet; profiles with vision.kind = \"patch\" train",
+            exp.model_profile()
+        );
+    };
+    let dev = Device::Cpu;
+    let prompts = PromptEncoder::for_model(model_cfg.language, &dev)?;
+    let data = Dataset::load(demos, &c.tasks, c.demos.per_task)?;
+    let (w, h) = data.image_size();
+    if (w, h) != (c.demos.image_size, c.demos.image_size) {
+        bail!("{}: images are {w}x{h}, the experiment's demos.image_size is {}", demos.display(), c.demos.image_size);
+    }
+    if w % patch_size != 0 {
+        bail!("{w}x{h} images do not split into the model's {patch_size}-pixel patches");
+    }
+    let counts: Vec<String> = data.task_counts().iter().map(|(t, n)| format!("{} {n}", t.name())).collect();
+    tracing::info!("dataset: {} episodes ({}), {} windows, {w}x{h} images", data.num_episodes(), counts.join(", "), data.num_windows());
+
+    let hash = config_hash(exp, policy, &model_cfg);
+    let model = Tenma::new(model_cfg, &dev)?;
+    let optim = optim_config(exp);
+    let (mut state, mut log, mut trainer) = match checkpoint::latest(out)? {
+        Some((step, dir)) => {
+            let restored = checkpoint::read(&dir)?;
+            if restored.state.config_hash != hash {
+                bail!(
+                    "{} was trained with another configuration (hash {}, now {hash}): use another --out or remove it",
+                    dir.display(),
+                    restored.state.config_hash
+                );
+            }
+            if step > total {
+                bail!("{} is past the requested {total} steps: use another --out or more --steps", dir.display());
+            }
+            if &restored.standardizer != data.standardizer() {
+                bail!("{}: the demonstrations changed since this checkpoint (standardizer statistics differ)", dir.display());
+            }
+            // The EMA starts from the checkpoint's EMA weights, then the live weights go in.
+            checkpoint::load_ema(&dir, &model)?;
+            let trainer = Trainer::new(model.varmap(), optim)?;
+            checkpoint::load_live(&dir, &model)?;
+            let mut state = restored.state;
+            if step < total {
+                tracing::info!("resuming from {} with a fresh AdamW (moments are not saved) and lr warmup", dir.display());
+                state.resumed_at.push(step);
+            }
+            (state, restored.log, trainer)
+        }
+        None => {
+            let state =
+                TrainState { step: 0, config_hash: hash, policy: policy.into(), profile: exp.profile.clone(), resumed_at: vec![] };
+            (state, vec![], Trainer::new(model.varmap(), optim)?)
+        }
+    };
+    let start = state.step;
+    tracing::info!("{policy} ({} trainable parameters): steps {start}..{total}, batch {}", model.num_params(), c.train.batch_size);
+
+    let bar = ProgressBar::new(total as u64).with_style(
+        ProgressStyle::with_template("train {prefix} [{bar:30}] {pos}/{len} {elapsed} eta {eta} {msg}").expect("valid template"),
+    );
+    bar.set_prefix(policy.to_string());
+    bar.set_position(start as u64);
+    let (oh, an, b) = (model_cfg.obs_horizon, model_cfg.action_horizon, c.train.batch_size);
+    let mut smoothed: Option<f32> = None;
+    let loop_start = Instant::now();
+    for step in start + 1..=total {
+        let t0 = Instant::now();
+        let seed = step_seed(c.seed, step);
+        let samples = data.sample(&mut SmallRng::seed_from_u64(seed), b);
+        let batch = data.batch(&samples, oh, an, &prompts, &dev)?;
+        model.reseed(seed);
+        let loss = model.loss(&batch)?;
+        finite(step, "the loss", loss.to_scalar::<f32>()?)?;
+        let stats = trainer.step(&loss).with_context(|| format!("step {step}"))?;
+        finite(step, "the gradient norm", stats.grad_norm)?;
+        let samples_per_s = b as f64 / t0.elapsed().as_secs_f64();
+        log.push(LogRow { step, loss: stats.loss, grad_norm: stats.grad_norm, lr: stats.lr, samples_per_s });
+        let s = smoothed.map_or(stats.loss, |m| 0.9 * m + 0.1 * stats.loss);
+        smoothed = Some(s);
+        bar.set_position(step as u64);
+        bar.set_message(format!("loss {s:.4} | {samples_per_s:.1} samples/s"));
+        state.step = step;
+        if step % c.train.checkpoint_every == 0 || step == total {
+            let dir = checkpoint::step_dir(out, step);
+            write_snapshot(&dir, &model, &trainer, &data, &prompts, &state, &log)?;
+            tracing::info!("step {step}: loss {:.4} (smoothed {s:.4}), checkpoint {}", stats.loss, dir.display());
+        }
+    }
+    bar.finish_and_clear();
+    let loop_seconds = loop_start.elapsed().as_secs_f64();
+    let final_dir = out.join("final");
+    write_snapshot(&final_dir, &model, &trainer, &data, &prompts, &state, &log)?;
+    write_atomic(&out.join(checkpoint::LOG_FILE), checkpoint::log_csv(&log).as_bytes())?;
+    Ok(Outcome { start_step: start, steps: total, final_dir, log, loop_seconds })
+}
+
+fn write_snapshot(
+    dir: &Path,
+    model: &Tenma,
+    trainer: &Trainer,
+    data: &Dataset,
+    prompts: &PromptEncoder,
+    state: &TrainState,
+    log: &[LogRow],
+) -> Result<()> {
+    let ema = trainer.ema().context("the trainer keeps an EMA")?.weights();
+    let snap = Snapshot { policy: model, ema, standardizer: data.standardizer(), prompts, state, log };
+    checkpoint::write(dir, &snap).with_context(|| format!("writing checkpoint {}", dir.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::checkpoint::latest;
+    use tasks::task::{TaskName, Variant};
+
+    #[test]
+    fn divergence_names_the_step() {
+        assert!(finite(3, "the loss", 0.5).is_ok());
+        let msg = finite(17, "the loss", f32::NAN).unwrap_err().to_string();
+        assert!(msg.contains("NaN at step 17"), "{msg}");
+        assert!(finite(2, "the gradient norm", f32::INFINITY).unwrap_err().to_string().contains("inf at step 2"));
+    }
+
+    /// Real expert demonstrations, a few smoke steps, a checkpoint, and resumes that do not redo
+    /// finished steps.
+    #[test]
+    fn trains_checkpoints_and_resumes() -> Result<()> {
+        let root = std::env::temp_dir().join(format!("tenma-train-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let (demos, out) = (root.join("demos"), root.join("run"));
+        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, 32, &demos)?;
+        let mut exp = Experiment::load("smoke")?;
+        exp.config.tasks = vec![TaskName::PickCup];
+        exp.config.demos.image_size = 32;
+        exp.config.train.batch_size = 4;
+        exp.config.train.checkpoint_every = 2;
+
+        let first = train(&exp, "tenma", &demos, &out, Some(3))?;
+        assert_eq!((first.start_step, first.log.len()), (0, 3));
+        assert!(first.log.iter().all(|r| r.loss.is_finite() && r.grad_norm.is_finite()));
+        for dir in [checkpoint::step_dir(&out, 2), checkpoint::step_dir(&out, 3), out.join("final")] {
+            for f in ["config.json", "model.safetensors", "live.safetensors", "standardizer.json", "language.json", "train_state.json"] {
+                assert!(dir.join(f).is_file(), "{}", dir.join(f).display());
+            }
+        }
+        let reloaded = Tenma::load_expecting(&out.join("final"), &Device::Cpu, &model_config(&exp)?)?;
+        assert_eq!(reloaded.num_params(), Tenma::new(model_config(&exp)?, &Device::Cpu)?.num_params());
+
+        // Longer: resumes at 3 and adds steps 4 and 5 only.
+        let more = train(&exp, "tenma", &demos, &out, Some(5))?;
+        assert_eq!(more.start_step, 3);
+        let steps: Vec<usize> = checkpoint::read_log(&out.join("train_log.csv"))?.iter().map(|r| r.step).collect();
+        assert_eq!(steps, vec![1, 2, 3, 4, 5]);
+        let key = |r: &LogRow| (r.step, r.loss, r.grad_norm, r.lr);
+        assert!(first.log.iter().map(key).eq(more.log[..3].iter().map(key)), "earlier rows kept as they were");
+        assert_eq!(latest(&out)?.map(|(s, _)| s), Some(5));
+
+        // A run killed after step 4's checkpoint restarts there; a finished one does nothing.
+        std::fs::remove_dir_all(checkpoint::step_dir(&out, 5))?;
+        std::fs::remove_dir_all(out.join("final"))?;
+        let again = train(&exp, "tenma", &demos, &out, Some(5))?;
+        assert_eq!((again.start_step, again.log.len()), (4, 5));
+        let state = checkpoint::read(&out.join("final"))?.state;
+        assert_eq!((state.step, state.resumed_at.clone()), (5, vec![3, 4]));
+        let done = train(&exp, "tenma", &demos, &out, Some(5))?;
+        assert_eq!((done.start_step, done.log.len()), (5, 5));
+
+        // Another schedule is refused rather than mixed into this run.
+        exp.config.train.lr *= 2.0;
+        let err = train(&exp, "tenma", &demos, &out, Some(6)).unwrap_err();
+        assert!(format!("{err:#}").contains("another configuration"), "{err:#}");
+        std::fs::remove_dir_all(&root)?;
+        Ok(())
+    }
+}
