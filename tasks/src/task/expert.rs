@@ -1,7 +1,8 @@
 //! Scripted experts: privileged-state waypoints, joined by minimum-jerk interpolation, emitted
 //! in the same end-effector action space the policies use, at the control rate.
 
-use crate::arm::Side;
+use super::objects::Vessel;
+use crate::arm::{Side, TCP_TO_PAD_TIP};
 use crate::ik::tool_down;
 use crate::layout::ActionMode;
 use crate::rotation::{Mat3, Vec3, axis_angle, mul, norm, rotation_error, to_rot6d};
@@ -164,6 +165,22 @@ pub fn jaw_across(angle: f64, symmetry: f64, near: &Mat3) -> Mat3 {
 
 pub fn offset(p: Vec3, d: Vec3) -> Vec3 {
     [p[0] + d[0], p[1] + d[1], p[2] + d[2]]
+}
+
+/// How far below the rim top steadying fingertips are aimed: the servo's error presses them
+/// down onto the rim.
+const STEADY_PRESS: f64 = 0.002;
+
+/// Appends the bimanual "steady the bowl" motion for `holder`: closed fingertips come down on
+/// the bowl's rim on the holder's side and stay there, pressing. The jaw runs along the rim so
+/// the palm stays clear of whatever the other arm does inside the bowl.
+pub fn steady_bowl(plan: &mut Plan, holder: Side, bowl_pos: Vec3, bowl: &Vessel) {
+    let toward_holder = if holder == Side::Left { 1.0 } else { -1.0 };
+    let rim = [bowl_pos[0], bowl_pos[1] + toward_holder * (bowl.radius - bowl.wall / 2.0), bowl_pos[2] + bowl.height];
+    let rot = jaw_across(0.0, std::f64::consts::PI, &plan.start[holder.index()].pose.rot);
+    let press = offset(rim, [0.0, 0.0, TCP_TO_PAD_TIP - STEADY_PRESS]);
+    let at = |pos| ArmTarget { pose: Pose { pos, rot }, gripper: 0.0 };
+    plan.arm(holder, at(offset(press, [0.0, 0.0, 0.06])), 14, "steady").arm(holder, at(press), 8, "steady");
 }
 
 #[cfg(test)]

@@ -2,7 +2,9 @@
 //! 60% of the beans rest inside the bowl.
 //!
 //! The container stands on the arm's own side near the operator, the bowl further out near the
-//! middle; the arm on the container's side pours.
+//! middle; the arm on the container's side pours. (Steadying the bowl with the other arm, as in
+//! stirring, was tried: its arm got in the way of the tipping container and the expert's success
+//! fell to 73-90%.)
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use rand::Rng;

@@ -10,10 +10,10 @@ use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::expert::{ArmTarget, Plan, jaw_across, offset};
+use super::expert::{ArmTarget, Plan, jaw_across, offset, steady_bowl};
 use super::objects::{Spoon, Vessel};
 use super::{Catalog, Progress, Task, TaskName, Variant};
-use crate::arm::{self, Side};
+use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{axis_angle, column, cross, from_columns, mul, mul_vec, normalize, sub, to_quat, transpose};
 use crate::scene::{SceneXml, TABLE_HEIGHT};
@@ -25,9 +25,6 @@ pub const REVOLUTIONS: f64 = 2.0;
 const GRIP_AT: f64 = 0.7;
 /// Height of the block the handle rests on.
 const PROP_HEIGHT: f64 = 0.04;
-/// How far below the rim top the steadying fingertips are aimed: the servo's error presses them
-/// down onto the rim.
-const STEADY_PRESS: f64 = 0.002;
 
 const STAGES: &[&str] = &["grasp", "tip_in_bowl", "stir_once", "stirred"];
 
@@ -202,15 +199,7 @@ impl Task for Stirring {
         let tip_z = bowl_pos[2] + bowl.wall + 0.015;
         let tool_at = |tip_xy: [f64; 2], z: f64| [tip_xy[0] - hang[0], tip_xy[1] - hang[1], z - hang[2]];
         let start_xy = [bowl_pos[0] + radius, bowl_pos[1]];
-        // The other arm steadies the bowl: closed fingertips resting on the far rim, the jaw
-        // along the rim so the palm stays clear of the stirring spoon.
-        let holder = side.other();
-        let toward_holder = if holder == Side::Left { 1.0 } else { -1.0 };
-        let rim = [bowl_pos[0], bowl_pos[1] + toward_holder * (bowl.radius - bowl.wall / 2.0), bowl_pos[2] + bowl.height];
-        let steady_rot = jaw_across(0.0, std::f64::consts::PI, &plan.start[holder.index()].pose.rot);
-        let press = offset(rim, [0.0, 0.0, arm::TCP_TO_PAD_TIP - STEADY_PRESS]);
-        plan.arm(holder, at(offset(press, [0.0, 0.0, 0.06]), steady_rot, 0.0), 14, "steady")
-            .arm(holder, at(press, steady_rot, 0.0), 8, "steady");
+        steady_bowl(&mut plan, side.other(), bowl_pos, bowl);
         plan.arm(side, at(offset(grip, [0.0, 0.0, 0.08]), rot, 1.0), 14, "approach")
             .arm(side, at(grip, rot, 1.0), 10, "descend")
             .grip(side, 0.0, 6, "close")
