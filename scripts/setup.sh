@@ -11,7 +11,8 @@ stamp="$mujoco_dir/.installed-$mujoco_version"
 say() { printf '[setup] %s\n' "$*"; }
 
 # 1. Software EGL rendering (Mesa llvmpipe) and pkg-config, from Debian.
-apt_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri pkg-config unzip)
+# libgl1 and libopengl0 are the GLVND GL entry points, in case a loader asks for them by name.
+apt_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0 pkg-config unzip)
 missing=()
 for p in "${apt_packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
