@@ -105,6 +105,9 @@ enum Command {
     Train {
         #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
         profile: String,
+        /// An experiment file to use instead of configs/experiment/<profile>.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
         #[arg(long, default_value = "tenma", value_parser = ["tenma"])]
         policy: String,
         /// Folder of MCAP episodes.
@@ -137,7 +140,9 @@ fn main() -> ExitCode {
             None => render::scene(seed, size, &out),
         },
         Command::Bench { what } => bench::run(what),
-        Command::Train { profile, policy, demos, out, steps } => train::run(&profile, &policy, &demos, &out, steps),
+        Command::Train { profile, config, policy, demos, out, steps } => {
+            train::run(&profile, config.as_deref(), &policy, &demos, &out, steps)
+        }
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy: _, profile } => policy_bench::info(&profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, out } => {

@@ -44,6 +44,24 @@ pub enum PromptSpec {
     Minilm { dir: PathBuf },
 }
 
+impl PromptSpec {
+    /// Whether two specs encode prompts identically (MiniLM's folder may move).
+    pub fn same_encoding(&self, other: &PromptSpec) -> bool {
+        match (self, other) {
+            (PromptSpec::Words { vocab: a }, PromptSpec::Words { vocab: b }) => a == b,
+            (PromptSpec::Minilm { .. }, PromptSpec::Minilm { .. }) => true,
+            _ => false,
+        }
+    }
+}
+
+/// The spec a checkpoint directory was trained with.
+pub fn read_spec(dir: &Path) -> Result<PromptSpec> {
+    let path = dir.join(FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
 pub struct PromptEncoder {
     spec: PromptSpec,
     kind: Kind,
@@ -111,6 +129,10 @@ impl PromptEncoder {
         Ok(Self { spec: PromptSpec::Minilm { dir: dir.to_path_buf() }, kind: Kind::Frozen(cache) })
     }
 
+    pub fn spec(&self) -> &PromptSpec {
+        &self.spec
+    }
+
     /// The prompts of a batch, padded to the longest.
     pub fn encode(&self, prompts: &[&str], dev: &Device) -> Result<Prompt> {
         let b = prompts.len();
@@ -159,7 +181,7 @@ mod tests {
     #[test]
     fn word_ids_cover_every_paraphrase() -> Result<()> {
         let enc = PromptEncoder::words_of_tasks();
-        let PromptSpec::Words { vocab } = &enc.spec else { panic!("words") };
+        let PromptSpec::Words { vocab } = enc.spec() else { panic!("words") };
         assert!(vocab.len() < 126, "{} words fit the smoke profile's vocab_size 128", vocab.len());
         let Prompt::Tokens { ids, mask } = enc.encode(&["pick up the cup", "Pick up the CUP, please"], &Device::Cpu)? else {
             panic!("tokens")
@@ -172,6 +194,12 @@ mod tests {
             let Prompt::Tokens { ids, .. } = enc.encode(&[p], &Device::Cpu)? else { panic!("tokens") };
             assert!(!ids.flatten_all()?.to_vec1::<u32>()?.contains(&UNKNOWN), "{p}");
         }
+        let dir = std::env::temp_dir().join(format!("tenma-language-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        enc.save(&dir)?;
+        assert!(read_spec(&dir)?.same_encoding(enc.spec()));
+        assert!(!read_spec(&dir)?.same_encoding(&PromptSpec::Words { vocab: vec!["cup".into()] }));
+        std::fs::remove_dir_all(dir)?;
         let too_small = PromptEncoder::for_model(LanguageInput::Learned { vocab_size: 8, dim: 4 }, &Device::Cpu);
         assert!(too_small.err().unwrap().to_string().contains("vocab_size = 8"));
         Ok(())

@@ -14,9 +14,14 @@ use anyhow::Result;
 
 use config::Experiment;
 
-/// The CLI entry: trains `policy` of the experiment `profile` and prints where it went.
-pub fn run(profile: &str, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<()> {
-    let exp = Experiment::load(profile)?;
+/// The CLI entry: trains `policy` of the experiment `config` (a file) or else `profile` (a
+/// shipped one) and prints where it went.
+pub fn run(profile: &str, config: Option<&Path>, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<()> {
+    let exp = match config {
+        Some(path) => Experiment::from_file(path)?,
+        None => Experiment::load(profile)?,
+    };
+    let profile = &exp.profile;
     let outcome = trainer::train(&exp, policy, demos, out, steps)?;
     let done = outcome.steps - outcome.start_step;
     let (first, last) = (outcome.log.first(), outcome.log.last());

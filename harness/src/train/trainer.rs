@@ -21,7 +21,7 @@ use serde_json::json;
 use super::checkpoint::{self, LogRow, Snapshot, TrainState};
 use super::config::Experiment;
 use super::dataset::Dataset;
-use super::language::PromptEncoder;
+use super::language::{self, PromptEncoder};
 use crate::fsutil::write_atomic;
 use crate::profiles;
 
@@ -125,6 +125,9 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
             }
             if step > total {
                 bail!("{} is past the requested {total} steps: use another --out or more --steps", dir.display());
+            }
+            if !language::read_spec(&dir)?.same_encoding(prompts.spec()) {
+                bail!("{}: prompts were encoded differently (language.json differs)", dir.display());
             }
             if &restored.standardizer != data.standardizer() {
                 bail!("{}: the demonstrations changed since this checkpoint (standardizer statistics differ)", dir.display());
