@@ -7,6 +7,7 @@
 //! once at load.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -71,9 +72,10 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Reads every `*.mcap` in `dir`, keeping in-distribution episodes of `tasks`, at most
-    /// `per_task` of each (lowest seeds first).
-    pub fn load(dir: &Path, tasks: &[TaskName], per_task: u64) -> Result<Self> {
+    /// Reads every `*.mcap` in `dir`, keeping in-distribution episodes of `tasks` whose seeds are
+    /// in `seeds` (the range `tenma demos --seed-start --episodes` recorded; failed expert
+    /// episodes were not kept, so a task may have fewer).
+    pub fn load(dir: &Path, tasks: &[TaskName], seeds: Range<u64>) -> Result<Self> {
         let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
             .with_context(|| format!("reading demos folder {}", dir.display()))?
             .map(|e| e.map(|e| e.path()))
@@ -86,20 +88,19 @@ impl Dataset {
             .map(|p| read_episode(p).map(|r| (p.clone(), r)))
             .collect::<Result<Vec<_>>>()?;
         records.retain(|(_, r)| {
-            r.meta.variant == Variant::InDistribution.name() && TaskName::parse(&r.meta.task).is_some_and(|t| tasks.contains(&t))
+            r.meta.variant == Variant::InDistribution.name()
+                && seeds.contains(&r.meta.seed)
+                && TaskName::parse(&r.meta.task).is_some_and(|t| tasks.contains(&t))
         });
         records.sort_by(|(_, a), (_, b)| (&a.meta.task, a.meta.seed).cmp(&(&b.meta.task, b.meta.seed)));
-        let mut kept: BTreeMap<TaskName, usize> = BTreeMap::new();
-        records.retain(|(_, r)| {
-            let k = kept.entry(TaskName::parse(&r.meta.task).expect("filtered")).or_default();
-            *k += 1;
-            *k as u64 <= per_task
-        });
+        let mut kept: BTreeMap<TaskName, u64> = BTreeMap::new();
+        records.iter().for_each(|(_, r)| *kept.entry(TaskName::parse(&r.meta.task).expect("filtered")).or_default() += 1);
+        let wanted = seeds.end - seeds.start;
         for &task in tasks {
-            match kept.get(&task).copied().unwrap_or(0) as u64 {
-                0 => bail!("{}: no in_distribution episodes of task {}", dir.display(), task.name()),
-                k if k < per_task => {
-                    tracing::warn!("{}: {k} episodes of {} (the config asks for {per_task})", dir.display(), task.name())
+            match kept.get(&task).copied().unwrap_or(0) {
+                0 => bail!("{}: no in_distribution episodes of task {} with seeds {seeds:?}", dir.display(), task.name()),
+                k if k < wanted => {
+                    tracing::warn!("{}: {k} episodes of {} with seeds {seeds:?} (the config asks for {wanted})", dir.display(), task.name())
                 }
                 _ => {}
             }
@@ -347,6 +348,25 @@ pub(crate) mod tests {
         let draw = |seed| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(seed), 8);
         assert_eq!(draw(1), draw(1));
         assert_ne!(draw(1), draw(2));
+    }
+
+    #[test]
+    fn loading_keeps_the_configured_tasks_seeds_and_variant() -> Result<()> {
+        let dir = std::env::temp_dir().join(format!("tenma-windows-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir)?;
+        let mut shifted = synthetic(TaskName::PickCup, 1, 4, 16);
+        shifted.meta.variant = Variant::ObjectShift.name().into();
+        let episodes = [synthetic(TaskName::PickCup, 0, 4, 16), synthetic(TaskName::PickCup, 1, 5, 16), synthetic(TaskName::PickCup, 2, 6, 16)];
+        for (k, e) in episodes.iter().chain([&shifted]).enumerate() {
+            crate::dataset::write_episode(&dir.join(format!("{k}.mcap")), e)?;
+        }
+        let ds = Dataset::load(&dir, &[TaskName::PickCup], 0..2)?;
+        assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 9));
+        let err = Dataset::load(&dir, &[TaskName::PickCup, TaskName::Pour], 0..2).err().unwrap();
+        assert!(format!("{err:#}").contains("no in_distribution episodes of task pour"), "{err:#}");
+        std::fs::remove_dir_all(&dir)?;
+        Ok(())
     }
 
     #[test]

@@ -99,7 +99,7 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
     };
     let dev = Device::Cpu;
     let prompts = PromptEncoder::for_model(model_cfg.language, &dev)?;
-    let data = Dataset::load(demos, &c.tasks, c.demos.per_task)?;
+    let data = Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?;
     let (w, h) = data.image_size();
     if (w, h) != (c.demos.image_size, c.demos.image_size) {
         bail!("{}: images are {w}x{h}, the experiment's demos.image_size is {}", demos.display(), c.demos.image_size);
@@ -180,7 +180,7 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
         if step % c.train.checkpoint_every == 0 || step == total {
             let dir = checkpoint::step_dir(out, step);
             write_snapshot(&dir, &model, &trainer, &data, &prompts, &state, &log)?;
-            tracing::info!("step {step}: loss {:.4} (smoothed {s:.4}), checkpoint {}", stats.loss, dir.display());
+            bar.suspend(|| tracing::info!("step {step}: loss {:.4} (smoothed {s:.4}), checkpoint {}", stats.loss, dir.display()));
         }
     }
     bar.finish_and_clear();
