@@ -5,6 +5,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod dataset;
 pub mod embodiment;
+pub mod fit;
 pub mod language;
 pub mod trainer;
 
@@ -34,6 +35,12 @@ pub fn run(profile: &str, config: Option<&Path>, policy: &str, demos: &Path, out
         first.map_or("-".into(), |r| format!("{:.4}", r.loss)),
         last.map_or("-".into(), |r| format!("{:.4}", r.loss)),
         outcome.final_dir.display()
+    );
+    println!(
+        "  fit: sampled chunks vs demonstrated ones on {} training windows, MSE {:.4} in standardized units (predicting zeros: {:.4})",
+        fit::WINDOWS,
+        outcome.fit.mse,
+        outcome.fit.zero_mse
     );
     Ok(())
 }

@@ -21,6 +21,7 @@ use serde_json::json;
 use super::checkpoint::{self, LogRow, Snapshot, TrainState};
 use super::config::Experiment;
 use super::dataset::Dataset;
+use super::fit::{self, FitError};
 use super::language::{self, PromptEncoder};
 use crate::fsutil::write_atomic;
 use crate::profiles;
@@ -35,6 +36,8 @@ pub struct Outcome {
     pub log: Vec<LogRow>,
     /// Wall time of this call's steps, checkpoints included.
     pub loop_seconds: f64,
+    /// The final EMA weights' sampled chunks against demonstrated ones.
+    pub fit: FitError,
 }
 
 /// The resolved model configuration: the profile's sizes with the experiment's seed.
@@ -188,7 +191,11 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
     let final_dir = out.join("final");
     write_snapshot(&final_dir, &model, &trainer, &data, &prompts, &state, &log)?;
     write_atomic(&out.join(checkpoint::LOG_FILE), checkpoint::log_csv(&log).as_bytes())?;
-    Ok(Outcome { start_step: start, steps: total, final_dir, log, loop_seconds })
+    // Scored with the EMA weights, as evaluation will use them.
+    trainer.ema().context("the trainer keeps an EMA")?.weights().apply(model.varmap())?;
+    model.reseed(c.seed);
+    let fit = fit::fit_error(&model, &data, &prompts, oh, an, c.seed)?;
+    Ok(Outcome { start_step: start, steps: total, final_dir, log, loop_seconds, fit })
 }
 
 fn write_snapshot(
@@ -243,6 +250,7 @@ mod tests {
         }
         let reloaded = Tenma::load_expecting(&out.join("final"), &Device::Cpu, &model_config(&exp)?)?;
         assert_eq!(reloaded.num_params(), Tenma::new(model_config(&exp)?, &Device::Cpu)?.num_params());
+        assert!(first.fit.mse.is_finite() && first.fit.zero_mse > 0.0, "{:?}", first.fit);
 
         // Longer: resumes at 3 and adds steps 4 and 5 only.
         let more = train(&exp, "tenma", &demos, &out, Some(5))?;
