@@ -40,6 +40,10 @@ demos task variant episodes out: build
 bench what="env": build
     ./target/release/tenma bench {{what}}
 
+# Train on recorded demos: `just train smoke data/demos results/runs/train-smoke` (resumes).
+train profile demos out: build
+    ./target/release/tenma train --profile {{profile}} --demos {{demos}} --out {{out}}
+
 # The main job: demos -> train -> eval -> report for a profile (see README for what exists today).
 eval-all profile="quick": build
     @echo "eval-all ({{profile}}): the driver stages (demos, train, eval, report) are not built yet; see README 'Status'." >&2
