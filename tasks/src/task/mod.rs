@@ -11,10 +11,11 @@ pub mod pour;
 pub mod stirring;
 pub mod variant;
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::arm::Side;
 use crate::env::{Env, EnvConfig, StepType, TimeStep};
 use crate::error::Result;
 use crate::scene::{SceneXml, TABLE_HEIGHT};
@@ -66,6 +67,15 @@ pub struct Progress {
 }
 
 impl Progress {
+    /// Latches this step's instantaneous flags into the episode's stage flags; the last stage
+    /// is the success condition.
+    pub fn latch<const N: usize>(stages: &mut [bool; N], now: [bool; N]) -> Progress {
+        for (s, n) in stages.iter_mut().zip(now) {
+            *s |= n;
+        }
+        Progress { stages: stages.to_vec(), success: stages[N - 1] }
+    }
+
     /// The first stage not reached: the failure reason of an unsuccessful episode.
     pub fn failed_stage<'a>(&self, names: &[&'a str]) -> Option<&'a str> {
         if self.success {
@@ -195,6 +205,11 @@ pub struct Outcome {
     /// The first stage not reached, for a failed episode.
     pub failed_stage: Option<&'static str>,
     pub prompt: &'static str,
+}
+
+/// The arm that does this episode's task, and the sign of y on its half of the table.
+pub fn random_side(rng: &mut ChaCha8Rng) -> (Side, f64) {
+    if rng.random_bool(0.5) { (Side::Left, 1.0) } else { (Side::Right, -1.0) }
 }
 
 /// Height of a point above the table top.

@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::Cup;
-use super::{Catalog, Progress, Task, TaskName, Variant, above_table};
+use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::scene::{SceneXml, TABLE_HEIGHT};
@@ -82,8 +82,7 @@ impl Task for PickCup {
 
     fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
         let cup = catalog.cup.sample(variant, rng).clone();
-        let side = if rng.random_bool(0.5) { Side::Left } else { Side::Right };
-        let sign = if side == Side::Left { 1.0 } else { -1.0 };
+        let (side, sign) = random_side(rng);
         let offset = catalog.layout_offset(variant, rng);
         let pos = [
             rng.random_range(-0.08..0.12) + offset[0],
@@ -107,10 +106,7 @@ impl Task for PickCup {
         let (reached, grasped, lifted) = self.check(sim);
         self.held_for = if grasped && lifted { self.held_for + 1 } else { 0 };
         let now = [reached, grasped, grasped && lifted, self.held_for >= HOLD_STEPS];
-        for (s, n) in self.stages.iter_mut().zip(now) {
-            *s |= n;
-        }
-        Progress { stages: self.stages.to_vec(), success: self.stages[3] }
+        Progress::latch(&mut self.stages, now)
     }
 
     fn expert_plan(&self, sim: &Sim) -> Plan {

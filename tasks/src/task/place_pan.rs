@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::{Pan, Rack};
-use super::{Catalog, Progress, Task, TaskName, Variant, above_table};
+use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{column, mul_vec, norm, sub};
@@ -94,8 +94,7 @@ impl Task for PlacePan {
     fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
         let pan = catalog.pan.sample(variant, rng).clone();
         let rack = catalog.rack.sample(variant, rng).clone();
-        let side = if rng.random_bool(0.5) { Side::Left } else { Side::Right };
-        let sign = if side == Side::Left { 1.0 } else { -1.0 };
+        let (side, sign) = random_side(rng);
         let o = catalog.layout_offset(variant, rng);
         // The handle points toward the operator (-x), turned a little, so it is in easy reach.
         self.yaw = std::f64::consts::PI + rng.random_range(-0.35..0.35);
@@ -128,10 +127,7 @@ impl Task for PlacePan {
         self.last_pos = Some(pan.pos);
         self.rested_for = if on_rack && upright && released && still { self.rested_for + 1 } else { 0 };
         let now = [grasped, lifted, lifted && self.over_rack(sim), self.rested_for >= HOLD_STEPS];
-        for (s, n) in self.stages.iter_mut().zip(now) {
-            *s |= n;
-        }
-        Progress { stages: self.stages.to_vec(), success: self.stages[3] }
+        Progress::latch(&mut self.stages, now)
     }
 
     fn expert_plan(&self, sim: &Sim) -> Plan {

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::Vessel;
 use super::variant::Beans;
-use super::{Catalog, Progress, Task, TaskName, Variant, above_table};
+use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{axis_angle, column, cross, dot, mul, mul_vec, normalize, sub, transpose};
@@ -121,8 +121,7 @@ impl Task for Pour {
     fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
         let container = catalog.container.sample(variant, rng).clone();
         let bowl = catalog.bowl.sample(variant, rng).clone();
-        let side = if rng.random_bool(0.5) { Side::Left } else { Side::Right };
-        let sign = if side == Side::Left { 1.0 } else { -1.0 };
+        let (side, sign) = random_side(rng);
         let o = catalog.layout_offset(variant, rng);
         let c_pos = [rng.random_range(-0.14..-0.06) + o[0], sign * rng.random_range(0.1..0.16) + o[1], TABLE_HEIGHT];
         let b_pos = [rng.random_range(0.06..0.12) + o[0], sign * rng.random_range(-0.04..0.04) + o[1], TABLE_HEIGHT];
@@ -157,10 +156,7 @@ impl Task for Pour {
         let in_bowl = self.fraction_in_bowl(sim) >= SUCCESS_FRACTION;
         self.settled_for = if in_bowl { self.settled_for + 1 } else { 0 };
         let now = [grasped, lifted, tilted, self.settled_for >= SETTLE_STEPS];
-        for (s, n) in self.stages.iter_mut().zip(now) {
-            *s |= n;
-        }
-        Progress { stages: self.stages.to_vec(), success: self.stages[3] }
+        Progress::latch(&mut self.stages, now)
     }
 
     fn expert_plan(&self, sim: &Sim) -> Plan {

@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset, steady_bowl};
 use super::objects::{Spoon, Vessel};
-use super::{Catalog, Progress, Task, TaskName, Variant};
+use super::{Catalog, Progress, Task, TaskName, Variant, random_side};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{axis_angle, column, cross, from_columns, mul, mul_vec, normalize, sub, to_quat, transpose};
@@ -123,8 +123,7 @@ impl Task for Stirring {
     fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
         let spoon = catalog.spoon.sample(variant, rng).clone();
         let bowl = catalog.bowl.sample(variant, rng).clone();
-        let side = if rng.random_bool(0.5) { Side::Left } else { Side::Right };
-        let sign = if side == Side::Left { 1.0 } else { -1.0 };
+        let (side, sign) = random_side(rng);
         let o = catalog.layout_offset(variant, rng);
         // The spoon lies along x with its tip toward the far side and its head flat on the
         // table; the handle rises by `slope` to rest on the prop at 0.9 of its length.
@@ -164,10 +163,7 @@ impl Task for Stirring {
         let stirring = held && inside;
         self.revolutions.update(tip, stirring);
         let now = [held, stirring, self.revolutions() >= 1.0, self.revolutions() >= REVOLUTIONS];
-        for (s, n) in self.stages.iter_mut().zip(now) {
-            *s |= n;
-        }
-        Progress { stages: self.stages.to_vec(), success: self.stages[3] }
+        Progress::latch(&mut self.stages, now)
     }
 
     fn expert_plan(&self, sim: &Sim) -> Plan {
