@@ -9,9 +9,11 @@ default:
 setup:
     @bash scripts/setup.sh
 
-# Run every test: unit tests and integration tests against the real MuJoCo and renderer.
+# Run every test (unit and integration tests against the real MuJoCo, renderer and files),
+# then `eval-all smoke` end to end with the test build's binary.
 test: setup
     cargo test --workspace
+    just _eval-all ./target/debug/tenma smoke target/eval-all-smoke
 
 # Build the release binary.
 build: setup
@@ -44,7 +46,16 @@ bench what="env": build
 train profile demos out: build
     ./target/release/tenma train --profile {{profile}} --demos {{demos}} --out {{out}}
 
-# The main job: demos -> train -> eval -> report for a profile (see README for what exists today).
-eval-all profile="quick": build
-    @echo "eval-all ({{profile}}): the driver stages (demos, train, eval, report) are not built yet; see README 'Status'." >&2
-    @exit 2
+# The main job: demos -> train -> eval -> report for a profile, into
+# results/runs/<profile>-<date>-<rev>/ (re-run the same command to resume).
+eval-all profile="quick" out="": build
+    just _eval-all ./target/release/tenma {{profile}} "{{out}}"
+
+_eval-all bin profile out:
+    {{bin}} eval-all --profile {{profile}} {{ if out == "" { "" } else { "--out " + out } }}
+
+# Open a Rerun recording of a failed episode in the viewer; without a display, print what it holds.
+replay file:
+    @if [ -n "${DISPLAY:-}${WAYLAND_DISPLAY:-}" ]; then rerun "{{file}}"; else \
+        echo "no display: what {{file}} holds (open it with 'rerun {{file}}' where there is one)"; \
+        rerun rrd stats "{{file}}" && rerun rrd print "{{file}}" | head -60; fi

@@ -67,7 +67,15 @@ fi
 # 4. Python readers that the tests use as an independent check of our MCAP files.
 python3 -c 'import mcap, mcap_ros2' 2>/dev/null || python3 -m pip install --quiet mcap==1.6.0 mcap-ros2-support==0.6.0
 
-# 5. `just` itself, for machines that got here through `bash scripts/setup.sh`.
+# 5. The Rerun CLI and viewer, of the same version as the re_sdk crate that writes our .rrd
+#    files: `just replay` opens them, and the tests check them with `rerun rrd verify`.
+rerun_version=0.36.3
+if ! python3 -m pip show rerun-sdk 2>/dev/null | grep -qx "Version: $rerun_version"; then
+  say "installing rerun-sdk $rerun_version from PyPI (the Rerun viewer and CLI)"
+  python3 -m pip install --quiet "rerun-sdk==$rerun_version"
+fi
+
+# 6. `just` itself, for machines that got here through `bash scripts/setup.sh`.
 if ! command -v just >/dev/null 2>&1; then
   say "installing just from PyPI (rust-just)"
   python3 -m pip install --quiet rust-just

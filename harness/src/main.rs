@@ -3,11 +3,14 @@
 mod bench;
 mod dataset;
 mod demos;
+mod eval;
 mod expert_check;
 mod fsutil;
+mod pipeline;
 mod policy_bench;
 mod profiles;
 mod render;
+mod report;
 mod train;
 
 use std::path::PathBuf;
@@ -119,6 +122,19 @@ enum Command {
         #[arg(long)]
         steps: Option<usize>,
     },
+    /// The whole experiment of a profile: demos -> train every policy -> eval (policies, the
+    /// scripted expert and a no-op bound) -> report (SR table, chart). Re-run the same command
+    /// to resume after an interruption.
+    EvalAll {
+        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
+        profile: String,
+        /// An experiment file to use instead of configs/experiment/<profile>.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run folder (default: results/runs/<profile>-<date>-<rev>, reused for the same revision).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Benchmarks, printed as tables with ratios measured side by side in one run.
     Bench {
         #[command(subcommand)]
@@ -142,6 +158,9 @@ fn main() -> ExitCode {
         Command::Bench { what } => bench::run(what),
         Command::Train { profile, config, policy, demos, out, steps } => {
             train::run(&profile, config.as_deref(), &policy, &demos, &out, steps)
+        }
+        Command::EvalAll { profile, config, out } => {
+            train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| pipeline::run(&exp, out.as_deref()).map(|_| ()))
         }
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy: _, profile } => policy_bench::info(&profile),

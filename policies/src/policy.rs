@@ -74,6 +74,9 @@ pub trait Policy {
     fn loss(&self, batch: &Batch) -> Result<Tensor>;
     /// A standardized action chunk [B, n, A] for the observation window and prompt.
     fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor>;
+    /// Restarts the policy's noise generator, so that `loss` and `act` that follow are
+    /// reproducible (an eval episode's chunks depend on its seed, not on what ran before).
+    fn reseed(&self, seed: u64);
 
     fn num_params(&self) -> usize {
         self.varmap()

@@ -477,11 +477,6 @@ impl Tenma {
         })
     }
 
-    /// Restarts the diffusion-noise generator (for reproducible `act` and `loss`).
-    pub fn reseed(&self, seed: u64) {
-        *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
-    }
-
     pub fn device(&self) -> &Device {
         &self.device
     }
@@ -668,6 +663,10 @@ impl Policy for Tenma {
 
     fn varmap(&self) -> &VarMap {
         &self.varmap
+    }
+
+    fn reseed(&self, seed: u64) {
+        *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
     }
 
     /// DDPM epsilon-prediction loss at uniformly drawn timesteps, over real (unpadded) steps and

@@ -124,6 +124,14 @@ impl Experiment {
         Self::from_file(&profiles::configs_dir().join("experiment").join(format!("{profile}.toml")))
     }
 
+    /// `config` if given, else the profile's shipped file.
+    pub fn resolve(profile: &str, config: Option<&Path>) -> Result<Self> {
+        match config {
+            Some(path) => Self::from_file(path),
+            None => Self::load(profile),
+        }
+    }
+
     /// Any experiment file; its stem is the profile name.
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading experiment config {}", path.display()))?;

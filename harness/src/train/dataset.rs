@@ -42,6 +42,16 @@ pub fn window(len: usize, t: usize, h: usize, n: usize) -> Window {
     Window { obs, actions, pad }
 }
 
+/// An RGB8 image (HWC) as the policies take it: CHW f32 in [0, 1], written into `dst`.
+pub fn to_chw(img: &Image, dst: &mut [f32]) {
+    let plane = img.width * img.height;
+    for (p, px) in img.rgb.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            dst[c * plane + p] = px[c] as f32 / 255.0;
+        }
+    }
+}
+
 /// One episode as training holds it.
 struct Episode {
     task: TaskName,
@@ -210,13 +220,7 @@ impl Dataset {
             for (k, &f) in win.obs.iter().enumerate() {
                 proprio.extend_from_slice(&ep.proprio[f]);
                 for (cam, img) in cams.iter_mut().zip(&ep.images[f]) {
-                    // HWC u8 -> CHW f32 in [0, 1].
-                    let dst = &mut cam[(i * h + k) * 3 * plane..][..3 * plane];
-                    for (p, px) in img.rgb.chunks_exact(3).enumerate() {
-                        for c in 0..3 {
-                            dst[c * plane + p] = px[c] as f32 / 255.0;
-                        }
-                    }
+                    to_chw(img, &mut cam[(i * h + k) * 3 * plane..][..3 * plane]);
                 }
             }
             win.actions.iter().for_each(|&f| action.extend_from_slice(&ep.action[f]));

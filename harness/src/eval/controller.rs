@@ -1,0 +1,212 @@
+//! What drives an eval episode: a trained policy under receding-horizon control, or one of the
+//! two bounds that run beside it, the scripted expert (what the demonstrations did) and `noop`
+//! (hold the reset pose: what doing nothing scores).
+//!
+//! The eval loop knows only [`Controller`]; a policy is reached through the `Policy` trait.
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::{Device, Tensor};
+use policies::policy::{Camera, ObsWindow, Policy, Prompt};
+use policies::standardizer::{EmbodimentStats, NUM_SLOTS};
+use tasks::arm::FINGER_TRAVEL;
+use tasks::layout::PROPRIO_PER_ARM;
+use tasks::task::{ScriptedExpert, TaskEnv};
+use tasks::{Image, TimeStep};
+
+use crate::train::dataset::to_chw;
+use crate::train::language::PromptEncoder;
+
+/// The names of the two bound rows.
+pub const EXPERT: &str = "expert";
+pub const NOOP: &str = "noop";
+
+pub trait Controller {
+    /// Starts an episode: `env` has just been reset to `seed` and shows `prompt`.
+    fn reset(&mut self, env: &TaskEnv, prompt: &str, seed: u64) -> Result<()>;
+    /// The action to take from time step `ts`.
+    fn act(&mut self, env: &TaskEnv, ts: &TimeStep) -> Result<Vec<f32>>;
+    /// The chunk planned by the last `act`, in raw action units, if it replanned.
+    fn take_plan(&mut self) -> Option<Vec<Vec<f32>>> {
+        None
+    }
+    /// Seconds spent predicting chunks since `reset`, and how many were predicted.
+    fn inference(&self) -> (f64, usize) {
+        (0.0, 0)
+    }
+}
+
+/// A trained policy: every `execute` steps it predicts a chunk of n actions from the last h
+/// observations (the first repeated at the episode start, as in training) and executes the
+/// first `execute` of them.
+pub struct PolicyController<'a> {
+    policy: &'a dyn Policy,
+    stats: &'a EmbodimentStats,
+    prompts: &'a PromptEncoder,
+    obs_horizon: usize,
+    execute: usize,
+    device: Device,
+    prompt: Option<Prompt>,
+    /// The last h observations: per camera CHW pixels, and standardized proprio.
+    history: VecDeque<(Vec<Vec<f32>>, Vec<f32>)>,
+    queue: VecDeque<Vec<f32>>,
+    plan: Option<Vec<Vec<f32>>>,
+    seconds: f64,
+    calls: usize,
+}
+
+impl<'a> PolicyController<'a> {
+    pub fn new(
+        policy: &'a dyn Policy,
+        stats: &'a EmbodimentStats,
+        prompts: &'a PromptEncoder,
+        obs_horizon: usize,
+        execute: usize,
+    ) -> Self {
+        Self {
+            policy,
+            stats,
+            prompts,
+            obs_horizon,
+            execute,
+            device: Device::Cpu,
+            prompt: None,
+            history: VecDeque::new(),
+            queue: VecDeque::new(),
+            plan: None,
+            seconds: 0.0,
+            calls: 0,
+        }
+    }
+
+    fn observe(&mut self, ts: &TimeStep) -> Result<()> {
+        let images = ts.observation.images.iter().map(chw).collect();
+        let proprio = self.stats.state.standardize(&ts.observation.proprio)?;
+        if self.history.is_empty() {
+            for _ in 1..self.obs_horizon {
+                self.history.push_back((Vec::clone(&images), proprio.clone()));
+            }
+        }
+        self.history.push_back((images, proprio));
+        while self.history.len() > self.obs_horizon {
+            self.history.pop_front();
+        }
+        Ok(())
+    }
+
+    fn window(&self, image: &Image) -> Result<ObsWindow> {
+        let (h, dev) = (self.obs_horizon, &self.device);
+        let cameras = (0..self.history[0].0.len())
+            .map(|c| {
+                let pixels: Vec<f32> = self.history.iter().flat_map(|(imgs, _)| imgs[c].iter().copied()).collect();
+                Ok(Camera::Pixels(Tensor::from_vec(pixels, (1, h, 3, image.height, image.width), dev)?))
+            })
+            .collect::<Result<_>>()?;
+        let proprio: Vec<f32> = self.history.iter().flat_map(|(_, p)| p.iter().copied()).collect();
+        Ok(ObsWindow {
+            cameras,
+            proprio: Tensor::from_vec(proprio, (1, h, NUM_SLOTS), dev)?,
+            proprio_mask: self.stats.state.mask_tensor(dev)?,
+        })
+    }
+
+    fn replan(&mut self, ts: &TimeStep) -> Result<()> {
+        let image = ts.observation.images.first().context("the policy needs camera images; the eval env renders none")?;
+        let obs = self.window(image)?;
+        let prompt = self.prompt.as_ref().context("reset before act")?;
+        let start = Instant::now();
+        let chunk = self.policy.act(&obs, prompt)?;
+        self.seconds += start.elapsed().as_secs_f64();
+        self.calls += 1;
+        let rows = chunk.squeeze(0)?.to_vec2::<f32>()?;
+        let actions = rows.iter().map(|r| Ok(self.stats.action.destandardize(r)?)).collect::<Result<Vec<_>>>()?;
+        if let Some((index, value)) = actions.iter().flatten().enumerate().find(|(_, v)| !v.is_finite()) {
+            bail!("the policy predicted a non-finite action ({value} at flat index {index})");
+        }
+        self.queue = actions.iter().take(self.execute).cloned().collect();
+        self.plan = Some(actions);
+        Ok(())
+    }
+}
+
+fn chw(img: &Image) -> Vec<f32> {
+    let mut v = vec![0f32; 3 * img.width * img.height];
+    to_chw(img, &mut v);
+    v
+}
+
+impl Controller for PolicyController<'_> {
+    fn reset(&mut self, _env: &TaskEnv, prompt: &str, seed: u64) -> Result<()> {
+        self.prompt = Some(self.prompts.encode(&[prompt], &self.device)?);
+        self.policy.reseed(seed);
+        self.history.clear();
+        self.queue.clear();
+        self.plan = None;
+        (self.seconds, self.calls) = (0.0, 0);
+        Ok(())
+    }
+
+    fn act(&mut self, _env: &TaskEnv, ts: &TimeStep) -> Result<Vec<f32>> {
+        self.observe(ts)?;
+        if self.queue.is_empty() {
+            self.replan(ts)?;
+        }
+        self.queue.pop_front().context("a chunk holds at least one action")
+    }
+
+    fn take_plan(&mut self) -> Option<Vec<Vec<f32>>> {
+        self.plan.take()
+    }
+
+    fn inference(&self) -> (f64, usize) {
+        (self.seconds, self.calls)
+    }
+}
+
+/// The scripted expert that recorded the demonstrations.
+#[derive(Default)]
+pub struct ExpertController {
+    expert: Option<ScriptedExpert>,
+}
+
+impl Controller for ExpertController {
+    fn reset(&mut self, env: &TaskEnv, _prompt: &str, _seed: u64) -> Result<()> {
+        self.expert = Some(env.expert());
+        Ok(())
+    }
+
+    fn act(&mut self, _env: &TaskEnv, _ts: &TimeStep) -> Result<Vec<f32>> {
+        Ok(self.expert.as_mut().context("reset before act")?.act())
+    }
+}
+
+/// Holds both arms at their reset pose with the grippers as they were.
+#[derive(Default)]
+pub struct NoopController {
+    hold: Vec<f32>,
+}
+
+impl Controller for NoopController {
+    fn reset(&mut self, env: &TaskEnv, _prompt: &str, _seed: u64) -> Result<()> {
+        self.hold = hold_action(&env.env().proprio());
+        Ok(())
+    }
+
+    fn act(&mut self, _env: &TaskEnv, _ts: &TimeStep) -> Result<Vec<f32>> {
+        Ok(self.hold.clone())
+    }
+}
+
+/// The end-effector action that commands the pose and gripper opening in `proprio`.
+fn hold_action(proprio: &[f32]) -> Vec<f32> {
+    proprio
+        .chunks_exact(PROPRIO_PER_ARM)
+        .flat_map(|arm| {
+            // [joint_pos 6, joint_vel 6, gripper, ee_pos 3, ee_rot6d 6] -> [ee_pos, ee_rot6d, gripper].
+            let opening = (arm[12] as f64 / (2.0 * FINGER_TRAVEL)).clamp(0.0, 1.0) as f32;
+            arm[13..22].iter().copied().chain([opening]).collect::<Vec<_>>()
+        })
+        .collect()
+}

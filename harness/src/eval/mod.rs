@@ -1,0 +1,258 @@
+//! The eval stage: every policy of the experiment, and the `expert` and `noop` bounds, on every
+//! (task, variant, seed) cell, in MuJoCo, one row per episode into the journal.
+//!
+//! One worker per rayon thread, each with its own environments and its own copy of each
+//! policy, pulls episodes from a shared list; an episode's result depends only on its seed
+//! (the policy's noise is reseeded from it), not on which worker ran it or what ran before.
+//! Episodes already in the journal are not run again.
+
+pub mod controller;
+pub mod journal;
+pub mod recording;
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use policies::policy::LoadablePolicy;
+use policies::standardizer::EmbodimentStats;
+use policies::tenma::Tenma;
+use rayon::prelude::*;
+use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
+use tasks::{EnvConfig, StepType};
+
+use crate::train::checkpoint;
+use crate::train::config::Experiment;
+use crate::train::embodiment::EMBODIMENT;
+use crate::train::language::{self, PromptEncoder};
+use crate::train::trainer::model_config;
+use controller::{Controller, EXPERT, ExpertController, NOOP, NoopController, PolicyController};
+use journal::{EpisodeRow, Journal};
+use recording::{Summary, Trace};
+
+/// One episode to run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Job {
+    pub policy: String,
+    pub task: TaskName,
+    pub variant: Variant,
+    pub seed: u64,
+}
+
+impl Job {
+    fn key(&self) -> journal::Key {
+        (self.policy.clone(), self.task.name().into(), self.variant.name().into(), self.seed)
+    }
+}
+
+/// Every episode of the experiment's eval: its policies, then the two bounds.
+pub fn jobs(exp: &Experiment) -> Vec<Job> {
+    let e = &exp.config.eval;
+    let names = exp.config.policies.iter().map(String::as_str).chain([EXPERT, NOOP]);
+    names
+        .flat_map(|policy| {
+            exp.config.tasks.iter().flat_map(move |&task| {
+                e.variants.iter().flat_map(move |&variant| {
+                    (e.seed_start..e.seed_start + e.episodes_per_cell).map(move |seed| Job { policy: policy.to_string(), task, variant, seed })
+                })
+            })
+        })
+        .collect()
+}
+
+/// A trained policy's checkpoint, read once and shared by the workers (each loads its own
+/// copy of the weights).
+pub struct Checkpoint {
+    pub name: String,
+    pub dir: PathBuf,
+    stats: EmbodimentStats,
+    prompts: PromptEncoder,
+}
+
+impl Checkpoint {
+    /// The EMA weights in `dir` (a training run's `final/`), checked against the experiment.
+    pub fn open(exp: &Experiment, name: &str, dir: &Path) -> Result<Self> {
+        if name != Tenma::KIND {
+            bail!("policy '{name}': only tenma can be evaluated so far");
+        }
+        let cfg = model_config(exp)?;
+        // Fails early, naming the file, if the checkpoint is not this experiment's model.
+        Tenma::load_expecting(dir, &Device::Cpu, &cfg).with_context(|| format!("loading {}", dir.display()))?;
+        let stats = checkpoint::read(dir)?.standardizer.get(EMBODIMENT)?.clone();
+        let prompts = PromptEncoder::for_model(cfg.language, &Device::Cpu)?;
+        if !language::read_spec(dir)?.same_encoding(prompts.spec()) {
+            bail!("{}: the prompts were encoded differently in training (language.json)", dir.display());
+        }
+        Ok(Self { name: name.into(), dir: dir.to_path_buf(), stats, prompts })
+    }
+
+    fn load(&self, exp: &Experiment) -> Result<Tenma> {
+        Ok(Tenma::load_expecting(&self.dir, &Device::Cpu, &model_config(exp)?)?)
+    }
+}
+
+/// Runs every job of the experiment not yet in `out`'s journal; returns all rows of these jobs.
+pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], out: &Path) -> Result<Vec<EpisodeRow>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let all = jobs(exp);
+    let (journal, done) = Journal::open(out)?;
+    let done: HashMap<journal::Key, EpisodeRow> = done.into_iter().map(|r| (r.key(), r)).collect();
+    let todo: Vec<&Job> = all.iter().filter(|j| !done.contains_key(&j.key())).collect();
+    for job in &todo {
+        if job.policy != EXPERT && job.policy != NOOP && !checkpoints.iter().any(|c| c.name == job.policy) {
+            bail!("no checkpoint given for policy '{}'", job.policy);
+        }
+    }
+    tracing::info!("eval: {} episodes, {} already in {}", all.len(), all.len() - todo.len(), out.join(journal::FILE).display());
+
+    let bar = ProgressBar::new(all.len() as u64).with_style(
+        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} {elapsed} eta {eta} {msg}").expect("valid template"),
+    );
+    bar.set_position((all.len() - todo.len()) as u64);
+    let journal = Mutex::new(journal);
+    let (next, failed) = (AtomicUsize::new(0), AtomicBool::new(false));
+    let successes: Mutex<BTreeMap<String, (usize, usize)>> = Mutex::new(BTreeMap::new());
+    let workers = rayon::current_num_threads().min(todo.len()).max(1);
+    (0..workers).into_par_iter().try_for_each(|_| -> Result<()> {
+        let mut worker = Worker::new(exp, checkpoints);
+        while !failed.load(Ordering::Relaxed) {
+            let Some(job) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
+            let row = worker.episode(job, out).with_context(|| format!("{} on {} / {} seed {}", job.policy, job.task.name(), job.variant.name(), job.seed));
+            let row = row.inspect_err(|_| failed.store(true, Ordering::Relaxed))?;
+            journal.lock().expect("journal lock").append(&row)?;
+            let mut s = successes.lock().expect("tally lock");
+            let t = s.entry(row.policy.clone()).or_default();
+            *t = (t.0 + row.success as usize, t.1 + 1);
+            bar.set_message(s.iter().map(|(p, (k, n))| format!("{p} {k}/{n}")).collect::<Vec<_>>().join(" "));
+            bar.inc(1);
+        }
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    let (rows, _) = journal::read_rows(&out.join(journal::FILE))?;
+    let wanted: std::collections::HashSet<journal::Key> = all.iter().map(Job::key).collect();
+    Ok(rows.into_iter().filter(|r| wanted.contains(&r.key())).collect())
+}
+
+/// One rayon thread's environments and policy copies.
+struct Worker<'a> {
+    exp: &'a Experiment,
+    checkpoints: &'a [Checkpoint],
+    catalog: Catalog,
+    /// Keyed by (task, variant, rendered?).
+    envs: HashMap<(TaskName, Variant, bool), TaskEnv>,
+    models: HashMap<String, Tenma>,
+}
+
+impl<'a> Worker<'a> {
+    fn new(exp: &'a Experiment, checkpoints: &'a [Checkpoint]) -> Self {
+        Self { exp, checkpoints, catalog: Catalog::builtin(), envs: HashMap::new(), models: HashMap::new() }
+    }
+
+    fn episode(&mut self, job: &Job, out: &Path) -> Result<EpisodeRow> {
+        let (exp, checkpoints) = (self.exp, self.checkpoints);
+        let checkpoint = checkpoints.iter().find(|c| c.name == job.policy);
+        if let Some(c) = checkpoint
+            && !self.models.contains_key(&c.name)
+        {
+            self.models.insert(c.name.clone(), c.load(exp)?);
+        }
+        // `noop` never looks, so it runs without cameras; its failures are not recorded.
+        let rendered = job.policy != NOOP;
+        let mut ctl: Box<dyn Controller + '_> = match (checkpoint, job.policy.as_str()) {
+            (Some(c), _) => {
+                let model = &self.models[&c.name];
+                let h = model.config().obs_horizon;
+                Box::new(PolicyController::new(model, &c.stats, &c.prompts, h, exp.config.eval.execute_steps))
+            }
+            (None, EXPERT) => Box::new(ExpertController::default()),
+            (None, _) => Box::new(NoopController::default()),
+        };
+        let size = exp.config.demos.image_size;
+        let key = (job.task, job.variant, rendered);
+        if !self.envs.contains_key(&key) {
+            let mut cfg = EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() };
+            if !rendered {
+                cfg.cameras.clear();
+            }
+            self.envs.insert(key, TaskEnv::new(job.task, job.variant, cfg, self.catalog.clone())?);
+        }
+        let env = self.envs.get_mut(&key).expect("inserted above");
+        let mut trace = rendered.then(Trace::default);
+        let start = Instant::now();
+        let ended = rollout(env, ctl.as_mut(), job.seed, trace.as_mut())?;
+        let wall_s = start.elapsed().as_secs_f64();
+        let (act_seconds, calls) = ctl.inference();
+        let mut row = EpisodeRow {
+            policy: job.policy.clone(),
+            task: job.task.name().into(),
+            variant: job.variant.name().into(),
+            seed: job.seed,
+            success: ended.success,
+            steps: ended.steps,
+            failed_stage: ended.failure.clone(),
+            wall_s,
+            act_s: (calls > 0).then(|| act_seconds / calls as f64),
+            rrd: None,
+        };
+        if let (Some(trace), Some(failure)) = (trace, &ended.failure) {
+            let rel = format!("rrd/{}/{}_{}_{:06}.rrd", job.policy, job.task.name(), job.variant.name(), job.seed);
+            let title = format!("{} on {} / {} seed {} ({})", job.policy, job.task.name(), job.variant.name(), job.seed, ended.prompt);
+            let cameras = env.env().config().cameras.clone();
+            let reason = format!("failed after {} steps: stage '{failure}' not reached", ended.steps);
+            recording::write(&out.join(&rel), &trace, &Summary { title, cameras: &cameras, failure: reason })?;
+            row.rrd = Some(rel);
+        }
+        Ok(row)
+    }
+}
+
+/// How a rollout ended.
+pub struct Ended {
+    pub success: bool,
+    pub steps: usize,
+    /// The first stage not reached, or "physics diverged".
+    pub failure: Option<String>,
+    pub prompt: &'static str,
+}
+
+/// Runs one episode of `seed` under `ctl` until success or the task's step limit.
+pub fn rollout(env: &mut TaskEnv, ctl: &mut dyn Controller, seed: u64, mut trace: Option<&mut Trace>) -> Result<Ended> {
+    let (mut ts, prompt) = env.reset(seed)?;
+    ctl.reset(env, prompt, seed)?;
+    let names = env.task().stages();
+    let mut reached = env.progress().stages.clone();
+    let mut steps = 0;
+    while ts.step_type != StepType::Last {
+        let action = ctl.act(env, &ts)?;
+        if let Some(t) = trace.as_deref_mut() {
+            if let Some(chunk) = ctl.take_plan() {
+                t.plan(chunk);
+            }
+            t.step(&ts, &action);
+        }
+        ts = env.step(&action)?;
+        steps += 1;
+        for (i, (&now, was)) in env.progress().stages.iter().zip(reached.iter_mut()).enumerate() {
+            if now && !*was {
+                *was = true;
+                if let Some(t) = trace.as_deref_mut() {
+                    t.stage(names[i]);
+                }
+            }
+        }
+    }
+    let failure = if ts.success {
+        None
+    } else if ts.info.diverged {
+        Some("physics diverged".to_string())
+    } else {
+        env.progress().failed_stage(names).map(str::to_string)
+    };
+    Ok(Ended { success: ts.success, steps, failure, prompt })
+}

@@ -1,0 +1,225 @@
+//! `tenma eval-all`: demos -> train every policy -> eval -> report, into one run folder,
+//! `results/runs/<profile>-<date>-<rev>/` by default.
+//!
+//! Every stage resumes: demos already recorded, training steps already checkpointed and
+//! episodes already in the eval journal are not redone, so a killed run is re-run with the
+//! same command. The folder keeps a snapshot of the configuration it was started with and
+//! refuses to continue under another one.
+
+use std::path::{Path, PathBuf};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result, bail};
+use policies::policy::{LoadablePolicy, Policy};
+use tasks::task::Variant;
+
+use crate::eval::{self, Checkpoint, journal::EpisodeRow};
+use crate::fsutil::write_atomic;
+use crate::profiles;
+use crate::report;
+use crate::train::config::Experiment;
+use crate::train::trainer;
+
+pub struct Layout {
+    pub root: PathBuf,
+}
+
+impl Layout {
+    pub fn demos(&self) -> PathBuf {
+        self.root.join("demos")
+    }
+    pub fn train(&self, policy: &str) -> PathBuf {
+        self.root.join("train").join(policy)
+    }
+    pub fn eval(&self) -> PathBuf {
+        self.root.join("eval")
+    }
+    pub fn report(&self) -> PathBuf {
+        self.root.join("report")
+    }
+}
+
+/// Runs the whole experiment into `out` (or the default run folder of this profile and code
+/// revision, reused if it exists) and prints the table.
+pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
+    let rev = revision();
+    let root = match out {
+        Some(p) => p.to_path_buf(),
+        None => default_root(&exp.profile, &rev)?,
+    };
+    let layout = Layout { root: root.clone() };
+    snapshot(exp, &root, &rev)?;
+    let mut timings = Vec::new();
+    let mut timed = |stage: &str, f: &mut dyn FnMut() -> Result<()>| -> Result<()> {
+        let start = Instant::now();
+        tracing::info!("stage {stage} ({})", root.display());
+        f().with_context(|| format!("stage {stage} of {}", root.display()))?;
+        timings.push((stage.to_string(), start.elapsed().as_secs_f64()));
+        Ok(())
+    };
+    let c = &exp.config;
+    timed("demos", &mut || {
+        for &task in &c.tasks {
+            crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, c.demos.image_size, &layout.demos())?;
+        }
+        Ok(())
+    })?;
+    timed("train", &mut || {
+        for policy in &c.policies {
+            let outcome = trainer::train(exp, policy, &layout.demos(), &layout.train(policy), None)?;
+            println!(
+                "train {policy}: steps {}..{}, final loss {}, fit MSE {:.4} (zeros: {:.4})",
+                outcome.start_step,
+                outcome.steps,
+                outcome.log.last().map_or("-".into(), |r| format!("{:.4}", r.loss)),
+                outcome.fit.mse,
+                outcome.fit.zero_mse
+            );
+        }
+        Ok(())
+    })?;
+    let mut rows = Vec::new();
+    timed("eval", &mut || {
+        let checkpoints =
+            c.policies.iter().map(|p| Checkpoint::open(exp, p, &layout.train(p).join("final"))).collect::<Result<Vec<_>>>()?;
+        rows = eval::run(exp, &checkpoints, &layout.eval())?;
+        Ok(())
+    })?;
+    timed("report", &mut || {
+        let paper = profiles::configs_dir().join("../results/paper/sr_table.csv");
+        let table = report::write(&rows, &paper, &layout.report())?;
+        write_atomic(&layout.report().join("model_size.csv"), model_sizes(exp, &rows)?.as_bytes())?;
+        println!("{}", table.markdown());
+        Ok(())
+    })?;
+    let mut csv = String::from("stage,seconds\n");
+    for (stage, s) in &timings {
+        csv += &format!("{stage},{s:.1}\n");
+    }
+    write_atomic(&root.join("stage_seconds.csv"), csv.as_bytes())?;
+    println!("eval-all {}: {}", exp.profile, timings.iter().map(|(s, t)| format!("{s} {t:.0} s")).collect::<Vec<_>>().join(", "));
+    println!("run folder: {} (report/sr_table.md, report/sr_chart.png, eval/rrd/ for failed episodes)", root.display());
+    Ok(root)
+}
+
+/// The model-size / inference table of this machine: trainable parameters, and the mean time
+/// per predicted chunk measured during eval (with the eval's workers sharing the cores).
+fn model_sizes(exp: &Experiment, rows: &[EpisodeRow]) -> Result<String> {
+    let mut csv = String::from("policy,trainable_params,act_ms_mean,chunks_per_s,actions_per_s_executed,episodes\n");
+    for policy in &exp.config.policies {
+        let params = policies::tenma::Tenma::new(trainer::model_config(exp)?, &candle_core::Device::Cpu)?.num_params();
+        let acts: Vec<f64> = rows.iter().filter(|r| &r.policy == policy).filter_map(|r| r.act_s).collect();
+        let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
+        let k = exp.config.eval.execute_steps as f64;
+        csv += &format!(
+            "{},{params},{:.1},{:.2},{:.1},{}\n",
+            report::table::display_name(policy),
+            1e3 * mean,
+            1.0 / mean.max(1e-9),
+            k / mean.max(1e-9),
+            acts.len()
+        );
+    }
+    Ok(csv)
+}
+
+/// Writes the configuration snapshot into a new run folder, or checks an existing one's.
+fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
+    let text = std::fs::read_to_string(&exp.path).with_context(|| format!("reading {}", exp.path.display()))?;
+    let policies_dir = profiles::configs_dir().join("policies");
+    let mut files = vec![("experiment.toml".to_string(), text)];
+    for p in &exp.config.policies {
+        let path = policies_dir.join(format!("{p}.toml"));
+        files.push((format!("{p}.toml"), std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?));
+    }
+    let dir = root.join("config");
+    for (name, text) in &files {
+        let path = dir.join(name);
+        match std::fs::read_to_string(&path) {
+            Ok(old) if &old != text => bail!(
+                "{} was started with another {name} than now: re-run with the configuration it holds, or use another --out",
+                path.display()
+            ),
+            Ok(_) => {}
+            Err(_) => write_atomic(&path, text.as_bytes())?,
+        }
+    }
+    let rev_file = root.join("revision.txt");
+    if !rev_file.exists() {
+        write_atomic(&rev_file, format!("{rev}\n").as_bytes())?;
+    }
+    Ok(())
+}
+
+/// `git describe`-style revision of the source tree the binary runs from ("-dirty" when it has
+/// uncommitted changes), or "unknown" outside a git checkout.
+fn revision() -> String {
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .current_dir(profiles::configs_dir())
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match git(&["rev-parse", "--short=10", "HEAD"]) {
+        Some(rev) => match git(&["status", "--porcelain", "--untracked-files=no"]) {
+            Some(s) if !s.is_empty() => format!("{rev}-dirty"),
+            _ => rev,
+        },
+        None => "unknown".into(),
+    }
+}
+
+/// `results/runs/<profile>-<date>-<rev>`: the newest existing folder of this profile and
+/// revision (to resume it), else a new one dated today (UTC).
+fn default_root(profile: &str, rev: &str) -> Result<PathBuf> {
+    let runs = profiles::configs_dir().join("../results/runs");
+    let suffix = format!("-{rev}");
+    let mut existing: Vec<PathBuf> = std::fs::read_dir(&runs)
+        .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
+        .unwrap_or_default();
+    existing.retain(|p| {
+        p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(&format!("{profile}-")) && n.ends_with(&suffix))
+    });
+    existing.sort();
+    if let Some(last) = existing.pop() {
+        return Ok(last);
+    }
+    Ok(runs.join(format!("{profile}-{}{suffix}", today()?)))
+}
+
+/// Today's date (UTC) as YYYY-MM-DD.
+fn today() -> Result<String> {
+    let secs = SystemTime::now().duration_since(UNIX_EPOCH).context("the clock is before 1970")?.as_secs();
+    Ok(civil_date((secs / 86_400) as i64))
+}
+
+/// The date `days` after 1970-01-01 (H. Hinnant's days-to-civil algorithm).
+fn civil_date(days: i64) -> String {
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + (month <= 2) as i64;
+    format!("{year:04}-{month:02}-{day:02}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn civil_dates() {
+        // 2024-01-01 is 19723 days after the epoch; 2000-02-29 is 11016.
+        assert_eq!(civil_date(0), "1970-01-01");
+        assert_eq!(civil_date(19_723), "2024-01-01");
+        assert_eq!(civil_date(11_016), "2000-02-29");
+        assert_eq!(civil_date(20_802), "2026-12-15");
+    }
+}

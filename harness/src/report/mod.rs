@@ -1,0 +1,148 @@
+//! The report stage: eval rows -> `episodes.parquet` -> success rates per (policy, task, axis)
+//! with Wilson 95% intervals -> the paper's SR table (CSV and Markdown, the paper's numbers
+//! beside ours), a bar chart of average SR per axis, and the model-size table.
+//!
+//! The counts are computed by polars from the parquet file as written, so the table is what
+//! anyone reading `episodes.parquet` would get.
+
+pub mod chart;
+pub mod table;
+
+use std::fs::File;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use polars_core::df;
+use polars_core::prelude::{ChunkAgg, DataFrame, DataType};
+use polars_io::prelude::{ParquetReader, ParquetWriter, SerReader};
+
+use crate::eval::journal::EpisodeRow;
+use crate::fsutil::write_atomic;
+
+pub const EPISODES_FILE: &str = "episodes.parquet";
+
+/// Successes `k` of `n` episodes of one (policy, task, axis) cell.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cell {
+    pub policy: String,
+    pub task: String,
+    pub axis: String,
+    pub successes: u32,
+    pub episodes: u32,
+}
+
+/// The Wilson score interval of k successes in n trials at z (1.96 for 95%).
+pub fn wilson(k: u32, n: u32, z: f64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (n, p) = (n as f64, k as f64 / n as f64);
+    let denom = 1.0 + z * z / n;
+    let center = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    ((center - half).max(0.0), (center + half).min(1.0))
+}
+
+/// The rows as a data frame, one row per episode.
+fn frame(rows: &[EpisodeRow]) -> Result<DataFrame> {
+    let strs = |f: fn(&EpisodeRow) -> &str| rows.iter().map(f).collect::<Vec<_>>();
+    let df = df!(
+        "policy" => strs(|r| &r.policy),
+        "task" => strs(|r| &r.task),
+        "variant" => strs(|r| &r.variant),
+        "seed" => rows.iter().map(|r| r.seed).collect::<Vec<_>>(),
+        "success" => rows.iter().map(|r| r.success).collect::<Vec<_>>(),
+        "steps" => rows.iter().map(|r| r.steps as u32).collect::<Vec<_>>(),
+        "failed_stage" => rows.iter().map(|r| r.failed_stage.clone()).collect::<Vec<_>>(),
+        "wall_s" => rows.iter().map(|r| r.wall_s).collect::<Vec<_>>(),
+        "act_s" => rows.iter().map(|r| r.act_s).collect::<Vec<_>>(),
+        "rrd" => rows.iter().map(|r| r.rrd.clone()).collect::<Vec<_>>(),
+    )?;
+    Ok(df)
+}
+
+/// Writes `episodes.parquet` (atomically) into `dir`.
+pub fn write_episodes(rows: &[EpisodeRow], dir: &Path) -> Result<()> {
+    let mut df: DataFrame = frame(rows)?;
+    let mut bytes = Vec::new();
+    ParquetWriter::new(&mut bytes).finish(&mut df)?;
+    write_atomic(&dir.join(EPISODES_FILE), &bytes)
+}
+
+/// Successes and episode counts per (policy, task, variant), read from a parquet file.
+pub fn cells(parquet: &Path) -> Result<Vec<Cell>> {
+    let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
+    let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
+    let keys = ["policy", "task", "variant"];
+    let mut cells = Vec::new();
+    for group in df.partition_by_stable(keys, true)? {
+        let key = |name: &str| -> Result<String> {
+            let col = group.column(name)?.as_materialized_series().clone();
+            col.str()?.get(0).map(str::to_string).with_context(|| format!("{}: a null {name}", parquet.display()))
+        };
+        let success = group.column("success")?.as_materialized_series().cast(&DataType::UInt32)?;
+        cells.push(Cell {
+            policy: key("policy")?,
+            task: key("task")?,
+            axis: key("variant")?,
+            successes: success.u32()?.sum().unwrap_or(0),
+            episodes: group.height() as u32,
+        });
+    }
+    cells.sort_by(|a, b| (&a.policy, &a.task, &a.axis).cmp(&(&b.policy, &b.task, &b.axis)));
+    Ok(cells)
+}
+
+/// Writes the whole report for `rows` into `dir`: episodes.parquet, sr_table.{csv,md},
+/// sr_chart.png; `paper` is the paper's SR table (task, axis, policy, sr_percent).
+pub fn write(rows: &[EpisodeRow], paper: &Path, dir: &Path) -> Result<table::SrTable> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    write_episodes(rows, dir)?;
+    let cells = cells(&dir.join(EPISODES_FILE))?;
+    let paper = table::read_paper(paper)?;
+    let table = table::SrTable::new(&cells, &paper);
+    write_atomic(&dir.join("sr_table.csv"), table.csv()?.as_bytes())?;
+    write_atomic(&dir.join("sr_table.md"), table.markdown().as_bytes())?;
+    write_atomic(&dir.join("sr_chart.png"), &chart::average_sr(&table)?)?;
+    Ok(table)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_reference_values() {
+        // Reference values: Wilson score interval, z = 1.96 (e.g. statsmodels proportion_confint
+        // method="wilson").
+        for (k, n, lo, hi) in [(0, 10, 0.0, 0.2775), (5, 10, 0.2366, 0.7634), (10, 10, 0.7225, 1.0), (1, 20, 0.0089, 0.2361)] {
+            let (l, h) = wilson(k, n, 1.96);
+            assert!((l - lo).abs() < 5e-4 && (h - hi).abs() < 5e-4, "{k}/{n}: [{l:.4}, {h:.4}]");
+        }
+    }
+
+    #[test]
+    fn parquet_round_trip_counts_cells() -> Result<()> {
+        let row = |policy: &str, task: &str, seed, success| EpisodeRow {
+            policy: policy.into(),
+            task: task.into(),
+            variant: "in_distribution".into(),
+            seed,
+            success,
+            steps: 3,
+            failed_stage: (!success).then(|| "grasp".into()),
+            wall_s: 0.1,
+            act_s: None,
+            rrd: None,
+        };
+        let rows = vec![row("tenma", "pick_cup", 0, true), row("tenma", "pick_cup", 1, false), row("tenma", "pour", 0, true), row("noop", "pour", 0, false)];
+        let dir = std::env::temp_dir().join(format!("tenma-report-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        write_episodes(&rows, &dir)?;
+        let cells = cells(&dir.join(EPISODES_FILE))?;
+        let c = |p: &str, t: &str, k, n| Cell { policy: p.into(), task: t.into(), axis: "in_distribution".into(), successes: k, episodes: n };
+        assert_eq!(cells, vec![c("noop", "pour", 0, 1), c("tenma", "pick_cup", 1, 2), c("tenma", "pour", 1, 1)]);
+        std::fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
+}
