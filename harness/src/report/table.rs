@@ -166,6 +166,11 @@ impl SrTable {
             "Success rate per cell: `SR% [Wilson 95% interval] (episodes)`; the paper's SR beside it (`-`: not in the paper).\n",
         );
         for (axis, title) in AXES {
+            // Only the tasks and axes the experiment evaluated.
+            let rows: Vec<&str> = Self::rows().filter(|row| self.policies.iter().any(|p| self.get(row, axis, p).is_some())).collect();
+            if rows.is_empty() {
+                continue;
+            }
             md += &format!("\n### {title}\n\n| Task |");
             for p in &self.policies {
                 md += &format!(" {} | paper |", display_name(p));
@@ -173,7 +178,7 @@ impl SrTable {
             md += "\n|---|";
             md += &"---|---|".repeat(self.policies.len());
             md += "\n";
-            for row in Self::rows() {
+            for &row in &rows {
                 let bold = |s: String| if row == AVERAGE { format!("**{s}**") } else { s };
                 md += &format!("| {} |", bold(row.to_string()));
                 for p in &self.policies {
