@@ -56,6 +56,6 @@ _eval-all bin profile out:
 
 # Open a Rerun recording of a failed episode in the viewer; without a display, print what it holds.
 replay file:
-    @if [ -n "${DISPLAY:-}${WAYLAND_DISPLAY:-}" ]; then rerun "{{file}}"; else \
+    @if [ -n "${DISPLAY:-}${WAYLAND_DISPLAY:-}" ]; then python3 -m rerun "{{file}}"; else \
         echo "no display: what {{file}} holds (open it with 'rerun {{file}}' where there is one)"; \
-        rerun rrd stats "{{file}}" && rerun rrd print "{{file}}" | head -60; fi
+        python3 -m rerun rrd stats "{{file}}" && python3 -m rerun rrd print "{{file}}"; fi

@@ -114,7 +114,9 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
 /// failure entities.
 fn check_recording(rrd: &Path) {
     let rerun = |args: &[&str]| {
-        let out = Command::new("rerun")
+        // `python3 -m rerun` finds the CLI wherever pip put its scripts.
+        let out = Command::new("python3")
+            .args(["-m", "rerun"])
             .args(args)
             .arg(rrd)
             .env("HOME", std::env::temp_dir()) // no analytics prompt or config in the user's home
