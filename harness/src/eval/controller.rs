@@ -210,3 +210,41 @@ fn hold_action(proprio: &[f32]) -> Vec<f32> {
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::rollout;
+    use tasks::EnvConfig;
+    use tasks::task::{Catalog, TaskName, Variant};
+
+    fn blind_env(task: TaskName) -> TaskEnv {
+        let cfg = EnvConfig { cameras: vec![], ..EnvConfig::default() };
+        TaskEnv::new(task, Variant::InDistribution, cfg, Catalog::builtin()).unwrap()
+    }
+
+    #[test]
+    fn the_bounds_bracket_the_task() -> Result<()> {
+        let mut env = blind_env(TaskName::PickCup);
+        // The expert through the eval loop does what it does when recording demonstrations.
+        let expert = rollout(&mut env, &mut ExpertController::default(), 3, None)?;
+        let recorded = env.run_expert(3, |_, _| {})?;
+        assert!(expert.success && recorded.success);
+        assert_eq!(expert.steps, recorded.steps);
+
+        // noop holds the reset pose: the tool centre points stay put and the task fails.
+        let mut noop = NoopController::default();
+        env.reset(3)?;
+        let start = env.env().proprio();
+        let ended = rollout(&mut env, &mut noop, 3, None)?;
+        let end = env.env().proprio();
+        assert!(!ended.success && ended.steps == env.task().max_steps(), "{:?}", ended.failure);
+        assert_eq!(ended.failure.as_deref(), Some(env.task().stages()[0]));
+        for arm in 0..2 {
+            let tcp = |p: &[f32]| p[arm * PROPRIO_PER_ARM + 13..][..3].to_vec();
+            let moved: f32 = tcp(&start).iter().zip(tcp(&end)).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+            assert!(moved < 0.01, "arm {arm} drifted {moved} m under noop");
+        }
+        Ok(())
+    }
+}
