@@ -102,23 +102,23 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
     Ok(root)
 }
 
-/// The model-size / inference table of this machine: trainable parameters, and the mean time
-/// per predicted chunk measured during eval (with the eval's workers sharing the cores).
+/// The model-size / inference table of this machine beside the paper's (`model_size.csv`:
+/// params, inference Hz, hardware): trainable parameters, and the mean time per predicted chunk
+/// measured during eval (with the eval's workers sharing the cores).
 fn model_sizes(exp: &Experiment, rows: &[EpisodeRow]) -> Result<String> {
-    let mut csv = String::from("policy,trainable_params,act_ms_mean,chunks_per_s,actions_per_s_executed,episodes\n");
+    let paper_file = profiles::configs_dir().join("../results/paper/model_size.csv");
+    let paper_text = std::fs::read_to_string(&paper_file).with_context(|| format!("reading {}", paper_file.display()))?;
+    let paper_row = |name: &str| paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name);
+    let mut csv = String::from(
+        "policy,trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
+    );
     for policy in &exp.config.policies {
+        let name = report::table::display_name(policy);
         let params = policies::tenma::Tenma::new(trainer::model_config(exp)?, &candle_core::Device::Cpu)?.num_params();
         let acts: Vec<f64> = rows.iter().filter(|r| &r.policy == policy).filter_map(|r| r.act_s).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
-        let k = exp.config.eval.execute_steps as f64;
-        csv += &format!(
-            "{},{params},{:.1},{:.2},{:.1},{}\n",
-            report::table::display_name(policy),
-            1e3 * mean,
-            1.0 / mean.max(1e-9),
-            k / mean.max(1e-9),
-            acts.len()
-        );
+        let paper = paper_row(name).map_or(",,".to_string(), |f| f[1..].join(","));
+        csv += &format!("{name},{params},{:.1},{:.2},{},{paper}\n", 1e3 * mean, 1.0 / mean.max(1e-9), acts.len());
     }
     Ok(csv)
 }
