@@ -130,6 +130,11 @@ pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], out: &Path) -> Result<V
             *t = (t.0 + row.success as usize, t.1 + 1);
             bar.set_message(s.iter().map(|(p, (k, n))| format!("{p} {k}/{n}")).collect::<Vec<_>>().join(" "));
             bar.inc(1);
+            // Without a terminal the bar is hidden: say where the eval is every tenth.
+            let tenth = (all.len() as u64 / 10).max(1);
+            if bar.is_hidden() && bar.position() % tenth == 0 {
+                tracing::info!("eval {}/{} episodes ({:.0?}); successes this run: {}", bar.position(), all.len(), bar.elapsed(), bar.message());
+            }
         }
         Ok(())
     })?;
