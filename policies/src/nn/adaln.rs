@@ -3,7 +3,9 @@
 //! starts as the identity.
 
 use candle_core::{D, Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::Linear;
 
 #[derive(Debug, Clone)]
 pub struct AdaLnZero {

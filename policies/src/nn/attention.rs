@@ -2,10 +2,10 @@
 //! 2023), used for self-attention (`context = None`) and cross-attention.
 
 use candle_core::{DType, Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder, linear};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{RmsNorm, softmax_last_dim};
+use super::{Linear, RmsNorm, linear, softmax_last_dim};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AttentionConfig {

@@ -2,7 +2,9 @@
 //! DiT timestep embedder.
 
 use candle_core::{D, DType, Device, Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder, linear};
+use candle_nn::VarBuilder;
+
+use super::{Linear, linear};
 
 const MAX_PERIOD: f64 = 10_000.0;
 

@@ -1,9 +1,9 @@
 //! Feed-forward blocks: the transformer MLP and the modality tokenizer.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder, linear};
+use candle_nn::VarBuilder;
 
-use super::RmsNorm;
+use super::{Linear, RmsNorm, gelu_erf, linear};
 
 /// Linear -> GELU (erf form, PyTorch's default) -> Linear.
 #[derive(Debug, Clone)]
@@ -23,7 +23,7 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2.forward(&gelu_erf(&self.fc1.forward(x)?)?)
     }
 }
 
@@ -49,6 +49,6 @@ impl Tokenizer {
 impl Module for Tokenizer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.fc2
-            .forward(&self.norm.forward(&self.fc1.forward(x)?)?.gelu_erf()?)
+            .forward(&gelu_erf(&self.norm.forward(&self.fc1.forward(x)?)?)?)
     }
 }

@@ -1,13 +1,14 @@
 //! Shared building blocks. Every policy in the crate uses these, so each concept has exactly one
-//! implementation. All of them are written with ops that have a backward pass: candle 0.11's
-//! fused CPU kernels (`candle_nn::ops::rms_norm`, `softmax_last_dim`, `layer_norm`) silently drop
-//! gradients.
+//! implementation. All of them have a backward pass: candle 0.11's fused CPU kernels
+//! (`candle_nn::ops::rms_norm`, `softmax_last_dim`, `layer_norm`) silently drop gradients, so the
+//! norms, softmax and GELU here are our own fused kernels with hand-written backward passes.
 
 pub mod adaln;
 pub mod attention;
 pub mod embedding;
 pub mod init;
 pub mod interpolate;
+pub mod linear;
 pub mod mlp;
 pub mod norm;
 pub mod ops;
@@ -16,6 +17,7 @@ pub use adaln::{AdaLnZero, modulate};
 pub use attention::{Attention, AttentionConfig, KeyValue, additive_mask};
 pub use embedding::{TimestepEmbedder, sinusoidal, sinusoidal_range};
 pub use init::seeded_var_builder;
+pub use linear::{Linear, linear};
 pub use mlp::{Mlp, Tokenizer};
-pub use norm::{LayerNorm, RmsNorm};
-pub use ops::softmax_last_dim;
+pub use norm::{LayerNorm, RmsNorm, layer_norm, rms_norm};
+pub use ops::{gelu_erf, softmax_last_dim};

@@ -1,26 +1,32 @@
-//! A last-dimension softmax with a fast CPU forward *and* a backward pass (candle's fused one has
-//! no backward, the composite `candle_nn::ops::softmax` is several passes over the scores).
+//! Fused CPU kernels with hand-written backward passes: last-dimension softmax and erf-GELU.
+//! candle's fused softmax has no backward, and the composite forms cost several full passes
+//! (and temporaries) over the activations in the backward. Other devices and dtypes fall back
+//! to the composite forms.
 
-use candle_core::{CpuStorage, CustomOp1, D, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, DType, Layout, Result, Shape, Tensor};
+
+/// The contiguous f32 data of a CPU tensor argument.
+pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let (start, end) = l
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg(format!("{op}: input must be contiguous")))?;
+    match s {
+        CpuStorage::F32(v) => Ok(&v[start..end]),
+        _ => candle_core::bail!("{op}: only f32 on the CPU"),
+    }
+}
+
+/// Whether the fused CPU kernels apply to all of `ts`.
+pub(crate) fn fused_cpu(ts: &[&Tensor]) -> bool {
+    ts.iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+}
+
+fn last_dim(l: &Layout) -> usize {
+    l.shape().dims().last().copied().unwrap_or(1).max(1)
+}
 
 struct SoftmaxLastDim;
-
-macro_rules! softmax_rows {
-    ($src:expr, $dim:expr, $t:ty) => {{
-        let mut dst = vec![0 as $t; $src.len()];
-        for (s, d) in $src.chunks_exact($dim).zip(dst.chunks_exact_mut($dim)) {
-            let max = s.iter().copied().fold(<$t>::NEG_INFINITY, <$t>::max);
-            let mut sum = 0 as $t;
-            for (x, y) in s.iter().zip(d.iter_mut()) {
-                *y = (*x - max).exp();
-                sum += *y;
-            }
-            let inv = 1 as $t / sum;
-            d.iter_mut().for_each(|y| *y *= inv);
-        }
-        dst
-    }};
-}
 
 impl CustomOp1 for SoftmaxLastDim {
     fn name(&self) -> &'static str {
@@ -28,57 +34,194 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("softmax input must be contiguous".into()))?;
-        let dim = layout.shape().dims().last().copied().unwrap_or(1).max(1);
-        let out = match storage {
-            CpuStorage::F32(v) => CpuStorage::F32(softmax_rows!(&v[start..end], dim, f32)),
-            CpuStorage::F64(v) => CpuStorage::F64(softmax_rows!(&v[start..end], dim, f64)),
-            _ => candle_core::bail!("softmax: only f32 and f64 on the CPU"),
-        };
-        Ok((out, layout.shape().clone()))
+        let src = f32_data(storage, layout, self.name())?;
+        let dim = last_dim(layout);
+        let mut dst = vec![0f32; src.len()];
+        for (s, d) in src.chunks_exact(dim).zip(dst.chunks_exact_mut(dim)) {
+            let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for (x, y) in s.iter().zip(d.iter_mut()) {
+                *y = (*x - max).exp();
+                sum += *y;
+            }
+            let inv = 1.0 / sum;
+            d.iter_mut().for_each(|y| *y *= inv);
+        }
+        Ok((CpuStorage::F32(dst), layout.shape().clone()))
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        // d softmax: y * (g - sum(g * y)).
-        let dot = (grad_res * res)?.sum_keepdim(D::Minus1)?;
-        Ok(Some(res.mul(&grad_res.broadcast_sub(&dot)?)?))
+        Ok(Some(
+            res.apply_op2_no_bwd(&grad_res.contiguous()?, &SoftmaxBwd)?,
+        ))
+    }
+}
+
+/// d softmax: y * (g - sum(g * y)), one pass per row.
+struct SoftmaxBwd;
+
+impl CustomOp2 for SoftmaxBwd {
+    fn name(&self) -> &'static str {
+        "policies-softmax-last-dim-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ys: &CpuStorage,
+        yl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (y, g) = (f32_data(ys, yl, self.name())?, f32_data(gs, gl, self.name())?);
+        let dim = last_dim(yl);
+        let mut dx = vec![0f32; y.len()];
+        for ((y, g), dx) in y
+            .chunks_exact(dim)
+            .zip(g.chunks_exact(dim))
+            .zip(dx.chunks_exact_mut(dim))
+        {
+            let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
+            for ((dx, y), g) in dx.iter_mut().zip(y).zip(g) {
+                *dx = y * (g - dot);
+            }
+        }
+        Ok((CpuStorage::F32(dx), yl.shape().clone()))
     }
 }
 
 /// Softmax over the last dimension, differentiable on every device.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+    if fused_cpu(&[x]) {
         x.contiguous()?.apply_op1(SoftmaxLastDim)
     } else {
         candle_nn::ops::softmax(x, D::Minus1)
     }
 }
 
+/// erf-GELU, x Phi(x), with candle's own erf so the forward is bit-identical to `gelu_erf`.
+struct GeluErf;
+
+fn gelu_erf_f32(x: f32) -> f32 {
+    0.5 * x * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+impl CustomOp1 for GeluErf {
+    fn name(&self) -> &'static str {
+        "policies-gelu-erf"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(storage, layout, self.name())?;
+        let y = x.iter().map(|&x| gelu_erf_f32(x)).collect();
+        Ok((CpuStorage::F32(y), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            arg.apply_op2_no_bwd(&grad_res.contiguous()?, &GeluErfBwd)?,
+        ))
+    }
+}
+
+/// d gelu: Phi(x) + x phi(x).
+struct GeluErfBwd;
+
+impl CustomOp2 for GeluErfBwd {
+    fn name(&self) -> &'static str {
+        "policies-gelu-erf-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, g) = (f32_data(xs, xl, self.name())?, f32_data(gs, gl, self.name())?);
+        let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+        let dx = x
+            .iter()
+            .zip(g)
+            .map(|(&x, &g)| {
+                let cdf =
+                    0.5 * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2));
+                g * (cdf + x * inv_sqrt_2pi * (-0.5 * x * x).exp())
+            })
+            .collect();
+        Ok((CpuStorage::F32(dx), xl.shape().clone()))
+    }
+}
+
+/// erf-GELU (PyTorch's default), differentiable on every device.
+pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
+    if fused_cpu(&[x]) {
+        x.contiguous()?.apply_op1(GeluErf)
+    } else {
+        x.gelu_erf()
+    }
+}
+
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    #[test]
-    fn matches_composite_softmax_and_its_gradient() -> Result<()> {
-        let dev = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::new(
-            &[[1f32, -2.0, 0.5, 3.0], [0.0, 0.1, -0.3, 9.0]],
-            &dev,
-        )?)?;
-        let w = Tensor::new(&[[0.3f32, -1.0, 2.0, 0.7], [1.0, 0.0, -0.5, 0.25]], &dev)?;
-        let ours = softmax_last_dim(x.as_tensor())?;
-        let reference = candle_nn::ops::softmax(x.as_tensor(), D::Minus1)?;
-        let diff = (&ours - &reference)?.abs()?.max_all()?.to_scalar::<f32>()?;
-        assert!(diff < 1e-6, "forward differs by {diff}");
-        let g_ours = (ours * &w)?.sum_all()?.backward()?;
-        let g_ref = (reference * &w)?.sum_all()?.backward()?;
-        let (a, b) = (g_ours.get(&x).unwrap(), g_ref.get(&x).unwrap());
-        let diff = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
-        assert!(diff < 1e-6, "gradient differs by {diff}");
-        assert!(a.abs()?.sum_all()?.to_scalar::<f32>()? > 1e-3);
+    /// max |a - b| <= tol * max |b|: relative to the reference's scale, so entries near zero do
+    /// not need an absolute floor of their own.
+    pub(crate) fn assert_close(a: &Tensor, b: &Tensor, tol: f64) -> Result<()> {
+        assert_eq!(a.dims(), b.dims());
+        let diff = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
+        let scale = b.abs()?.max_all()?.to_scalar::<f32>()? as f64;
+        assert!(scale > 0.0, "reference is all zeros");
+        assert!(diff <= tol * scale, "differs by {diff} at scale {scale}");
         Ok(())
+    }
+
+    /// Values and input gradients of `fused` and `composite` on the same input, through a
+    /// random linear read-out so every output entry gets a different upstream gradient.
+    pub(crate) fn check_unary(
+        shape: &[usize],
+        fused: impl Fn(&Tensor) -> Result<Tensor>,
+        composite: impl Fn(&Tensor) -> Result<Tensor>,
+    ) -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(11);
+        let x = Var::from_tensor(&(crate::rng::randn(&mut rng, shape, &dev)? * 2.0)?)?;
+        let probe = crate::rng::randn(&mut rng, shape, &dev)?;
+        let (a, b) = (fused(&x)?, composite(&x)?);
+        assert_close(&a, &b, 1e-5)?;
+        let ga = (a * &probe)?.sum_all()?.backward()?;
+        let gb = (b * &probe)?.sum_all()?.backward()?;
+        assert_close(
+            ga.get(x.as_tensor()).unwrap(),
+            gb.get(x.as_tensor()).unwrap(),
+            1e-4,
+        )
+    }
+
+    #[test]
+    fn softmax_matches_composite_in_values_and_gradients() -> Result<()> {
+        check_unary(&[3, 5, 7], softmax_last_dim, |x| {
+            candle_nn::ops::softmax(x, D::Minus1)
+        })
+    }
+
+    #[test]
+    fn gelu_matches_composite_in_values_and_gradients() -> Result<()> {
+        check_unary(&[4, 33], gelu_erf, |x| x.gelu_erf())
+    }
+
+    #[test]
+    fn fused_ops_accept_strided_inputs() -> Result<()> {
+        let x = Tensor::arange(0f32, 12.0, &Device::Cpu)?
+            .reshape((3, 4))?
+            .affine(0.3, -1.5)?;
+        assert_close(&gelu_erf(&x.t()?)?, &x.t()?.gelu_erf()?, 1e-6)?;
+        assert_close(
+            &softmax_last_dim(&x.t()?)?,
+            &candle_nn::ops::softmax(&x.t()?, D::Minus1)?,
+            1e-6,
+        )
     }
 }
