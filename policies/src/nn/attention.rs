@@ -5,7 +5,7 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{Linear, RmsNorm, linear, softmax_last_dim};
+use super::{Linear, RmsNorm, linear, scaled_masked_softmax};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AttentionConfig {
@@ -88,11 +88,9 @@ impl Attention {
             q = qn.forward(&q)?;
         }
         let q = q.transpose(1, 2)?.contiguous()?;
-        let mut scores = (q.matmul(&kv.k.t()?)? * (1.0 / (self.head_dim as f64).sqrt()))?;
-        if let Some(mask) = mask {
-            scores = scores.broadcast_add(mask)?;
-        }
-        let out = softmax_last_dim(&scores)?.matmul(&kv.v)?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let p = scaled_masked_softmax(&q.matmul(&kv.k.t()?)?, scale, mask)?;
+        let out = p.matmul(&kv.v)?;
         self.o.forward(&out.transpose(1, 2)?.reshape((b, nq, d))?)
     }
 

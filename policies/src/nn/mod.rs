@@ -20,4 +20,4 @@ pub use init::seeded_var_builder;
 pub use linear::{Linear, linear};
 pub use mlp::{Mlp, Tokenizer};
 pub use norm::{LayerNorm, RmsNorm, layer_norm, rms_norm};
-pub use ops::{gelu_erf, softmax_last_dim};
+pub use ops::{gelu_erf, scaled_masked_softmax, softmax_last_dim};

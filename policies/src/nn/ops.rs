@@ -26,7 +26,10 @@ fn last_dim(l: &Layout) -> usize {
     l.shape().dims().last().copied().unwrap_or(1).max(1)
 }
 
-struct SoftmaxLastDim;
+/// softmax(scale x) over the last dimension.
+struct SoftmaxLastDim {
+    scale: f32,
+}
 
 impl CustomOp1 for SoftmaxLastDim {
     fn name(&self) -> &'static str {
@@ -38,10 +41,14 @@ impl CustomOp1 for SoftmaxLastDim {
         let dim = last_dim(layout);
         let mut dst = vec![0f32; src.len()];
         for (s, d) in src.chunks_exact(dim).zip(dst.chunks_exact_mut(dim)) {
-            let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
+            let mut max = f32::NEG_INFINITY;
             for (x, y) in s.iter().zip(d.iter_mut()) {
-                *y = (*x - max).exp();
+                *y = self.scale * x;
+                max = max.max(*y);
+            }
+            let mut sum = 0f32;
+            for y in d.iter_mut() {
+                *y = (*y - max).exp();
                 sum += *y;
             }
             let inv = 1.0 / sum;
@@ -51,14 +58,17 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(
-            res.apply_op2_no_bwd(&grad_res.contiguous()?, &SoftmaxBwd)?,
-        ))
+        Ok(Some(res.apply_op2_no_bwd(
+            &grad_res.contiguous()?,
+            &SoftmaxBwd { scale: self.scale },
+        )?))
     }
 }
 
-/// d softmax: y * (g - sum(g * y)), one pass per row.
-struct SoftmaxBwd;
+/// d softmax(scale x): scale y (g - sum(g y)), one pass per row.
+struct SoftmaxBwd {
+    scale: f32,
+}
 
 impl CustomOp2 for SoftmaxBwd {
     fn name(&self) -> &'static str {
@@ -82,7 +92,7 @@ impl CustomOp2 for SoftmaxBwd {
         {
             let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
             for ((dx, y), g) in dx.iter_mut().zip(y).zip(g) {
-                *dx = y * (g - dot);
+                *dx = self.scale * y * (g - dot);
             }
         }
         Ok((CpuStorage::F32(dx), yl.shape().clone()))
@@ -92,9 +102,101 @@ impl CustomOp2 for SoftmaxBwd {
 /// Softmax over the last dimension, differentiable on every device.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if fused_cpu(&[x]) {
-        x.contiguous()?.apply_op1(SoftmaxLastDim)
+        x.contiguous()?.apply_op1(SoftmaxLastDim { scale: 1.0 })
     } else {
         candle_nn::ops::softmax(x, D::Minus1)
+    }
+}
+
+/// softmax(scale s + mask) over the last dimension in one pass, reading the additive mask
+/// through its broadcast strides, so neither the scaled scores nor a [B, heads, Nq, Nk] mask is
+/// materialised. The mask is a constant: it gets no gradient.
+struct ScaledMaskedSoftmax {
+    scale: f32,
+}
+
+/// Offsets of the rows (all dimensions but the last) of a strided layout, in row-major order.
+fn row_offsets(l: &Layout) -> Vec<usize> {
+    let dims = l.shape().dims();
+    let lead = dims.len().saturating_sub(1);
+    let mut offsets = vec![l.start_offset()];
+    // Outermost dimension first: every offset so far fans out over the next dimension's indices.
+    for (&n, &stride) in dims[..lead].iter().zip(&l.stride()[..lead]) {
+        offsets = offsets
+            .iter()
+            .flat_map(|&o| (0..n).map(move |i| o + i * stride))
+            .collect();
+    }
+    offsets
+}
+
+impl CustomOp2 for ScaledMaskedSoftmax {
+    fn name(&self) -> &'static str {
+        "policies-scaled-masked-softmax"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ss: &CpuStorage,
+        sl: &Layout,
+        ms: &CpuStorage,
+        ml: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let src = f32_data(ss, sl, self.name())?;
+        let CpuStorage::F32(mask) = ms else {
+            candle_core::bail!("{}: only f32 masks", self.name())
+        };
+        if ml.shape() != sl.shape() {
+            candle_core::bail!("{}: mask {:?} for scores {:?}", self.name(), ml.shape(), sl.shape());
+        }
+        let dim = last_dim(sl);
+        let mstride = ml.stride().last().copied().unwrap_or(1);
+        let mut dst = vec![0f32; src.len()];
+        for ((s, d), mo) in src
+            .chunks_exact(dim)
+            .zip(dst.chunks_exact_mut(dim))
+            .zip(row_offsets(ml))
+        {
+            let mut max = f32::NEG_INFINITY;
+            for (j, (x, y)) in s.iter().zip(d.iter_mut()).enumerate() {
+                *y = self.scale * x + mask[mo + j * mstride];
+                max = max.max(*y);
+            }
+            let mut sum = 0f32;
+            for y in d.iter_mut() {
+                *y = (*y - max).exp();
+                sum += *y;
+            }
+            let inv = 1.0 / sum;
+            d.iter_mut().for_each(|y| *y *= inv);
+        }
+        Ok((CpuStorage::F32(dst), sl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _s: &Tensor,
+        _mask: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = res.apply_op2_no_bwd(&grad_res.contiguous()?, &SoftmaxBwd { scale: self.scale })?;
+        Ok((Some(g), None))
+    }
+}
+
+/// softmax(scale * scores + mask) over the last dimension; `mask` is additive and broadcasts to
+/// the scores (see [`super::additive_mask`]). Differentiable in the scores on every device.
+pub fn scaled_masked_softmax(scores: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
+    match mask {
+        Some(m) if fused_cpu(&[scores, m]) => scores
+            .contiguous()?
+            .apply_op2(&m.broadcast_as(scores.shape())?, ScaledMaskedSoftmax { scale: scale as f32 }),
+        Some(m) => softmax_last_dim(&(scores * scale)?.broadcast_add(m)?),
+        None if fused_cpu(&[scores]) => scores.contiguous()?.apply_op1(SoftmaxLastDim {
+            scale: scale as f32,
+        }),
+        None => softmax_last_dim(&(scores * scale)?),
     }
 }
 
@@ -205,6 +307,31 @@ pub(crate) mod tests {
         check_unary(&[3, 5, 7], softmax_last_dim, |x| {
             candle_nn::ops::softmax(x, D::Minus1)
         })
+    }
+
+    #[test]
+    fn scaled_masked_softmax_matches_composite_in_values_and_gradients() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(2);
+        // Masks of every broadcast form the models use: per key, per (query, key), full.
+        let masks = [
+            crate::rng::randn(&mut rng, (2, 1, 1, 7), &dev)?,
+            crate::rng::randn(&mut rng, (5, 7), &dev)?,
+            crate::rng::randn(&mut rng, (2, 3, 5, 7), &dev)?,
+        ];
+        for m in &masks {
+            let m = &((m.ge(0.0)?.to_dtype(DType::F32)? - 1.0)? * 1e9)?;
+            check_unary(
+                &[2, 3, 5, 7],
+                |x| scaled_masked_softmax(x, 0.35, Some(m)),
+                |x| candle_nn::ops::softmax(&(x * 0.35)?.broadcast_add(m)?, D::Minus1),
+            )?;
+        }
+        check_unary(
+            &[2, 3, 5, 7],
+            |x| scaled_masked_softmax(x, 0.35, None),
+            |x| candle_nn::ops::softmax(&(x * 0.35)?, D::Minus1),
+        )
     }
 
     #[test]
