@@ -1,5 +1,14 @@
 //! `tenma`: the Tenma-sim driver.
 
+// candle allocates a fresh buffer for every tensor op; glibc hands large ones back to the OS and
+// page-faults them in again on every training step. mimalloc reuses them, once told not to purge
+// (return to the OS) freed memory: a training step frees and reallocates the same sizes.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// `mi_option_purge_delay` in mimalloc.h's `mi_option_e` (libmimalloc-sys names no constant).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
 mod bench;
 mod dataset;
 mod demos;
@@ -127,6 +136,8 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    // -1: never purge. Safe: sets one option value, before any thread is started.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
