@@ -36,7 +36,8 @@ expert-check episodes="100": build
 demos task variant episodes out: build
     ./target/release/tenma demos --task {{task}} --variant {{variant}} --episodes {{episodes}} --out {{out}}
 
-# Benchmarks: `just bench env` (more to come: `policy`). Ratios are measured in one run.
+# Benchmarks: `just bench env`, `just bench policy` (quick and paper sizes; with a PyTorch reference
+# when $TENMA_BENCH_PYTHON names a python with torch). Ratios are measured in one run.
 bench what="env": build
     ./target/release/tenma bench {{what}}
 

@@ -16,23 +16,28 @@ pub enum Bench {
         #[arg(long, default_value_t = 96)]
         size: usize,
     },
-    /// Tenma's act latency and training samples/s, factorized encoder vs full attention.
+    /// Tenma's act latency and training step time, factorized encoder vs full attention, per
+    /// profile and batch size; with a PyTorch eager reference of the same shapes if available.
     Policy {
-        #[arg(long, default_value = "paper", value_parser = crate::profiles::PROFILES)]
-        profile: String,
-        /// Training batch size.
-        #[arg(long, default_value_t = 2)]
-        batch: usize,
+        /// Profiles to measure, in order (repeat the flag).
+        #[arg(long = "profile", default_values = ["quick", "paper"], value_parser = crate::profiles::PROFILES)]
+        profiles: Vec<String>,
+        /// Training batch sizes (repeat the flag).
+        #[arg(long = "batch", default_values_t = [2])]
+        batches: Vec<usize>,
         /// Timed repetitions (after one warm-up); the median is reported.
         #[arg(long, default_value_t = 3)]
         reps: usize,
+        /// A python with torch for the PyTorch reference (else $TENMA_BENCH_PYTHON; else none).
+        #[arg(long)]
+        torch: Option<std::path::PathBuf>,
     },
 }
 
 pub fn run(what: Bench) -> Result<()> {
     match what {
         Bench::Env { steps, size } => env(steps, size),
-        Bench::Policy { profile, batch, reps } => crate::policy_bench::bench(&profile, batch, reps),
+        Bench::Policy { profiles, batches, reps, torch } => crate::policy_bench::bench(&profiles, &batches, reps, torch),
     }
 }
 

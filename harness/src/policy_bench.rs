@@ -4,9 +4,11 @@
 //! Inputs are synthetic tensors of the real shapes: at paper size 4 cameras of DINOv2-S tokens
 //! (256 per camera at 224x224, 384 wide) and T5-small prompt embeddings (16 x 512).
 
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use policies::tenma::{EncoderAttention, LanguageInput, Tenma, TenmaConfig, VisionInput};
@@ -65,77 +67,151 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Median seconds of `reps` calls of `f`, after one untimed warm-up call.
+fn time_median(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut times = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    Ok(median(times))
+}
+
+/// Seconds of one `act` (batch 1) and of one training step (loss, backward, AdamW, EMA) per batch.
 struct Measured {
     params: usize,
     act_s: f64,
-    train_step_s: f64,
+    train_step_s: Vec<f64>,
 }
 
-fn measure(cfg: TenmaConfig, batch: usize, reps: usize, dev: &Device) -> Result<Measured> {
+fn measure(cfg: TenmaConfig, batches: &[usize], reps: usize, dev: &Device) -> Result<Measured> {
     let model = Tenma::new(cfg, dev)?;
     let (obs, prompt) = inputs(&cfg, 1, dev)?;
-    model.act(&obs, &prompt)?; // warm-up: allocations, thread pool
-    let mut act = Vec::new();
-    for _ in 0..reps {
-        let t = Instant::now();
-        model.act(&obs, &prompt)?;
-        act.push(t.elapsed().as_secs_f64());
+    let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
+    let mut train_step_s = Vec::new();
+    for &batch in batches {
+        let (obs, prompt) = inputs(&cfg, batch, dev)?;
+        let batch_data = Batch {
+            obs,
+            prompt,
+            action: Tensor::rand(-1f32, 1.0, (batch, cfg.action_horizon, cfg.action_dim), dev)?,
+            action_pad: Tensor::ones((batch, cfg.action_horizon), DType::F32, dev)?,
+            action_mask: None,
+        };
+        let mut trainer = Trainer::new(model.varmap(), OptimConfig::paper())?;
+        train_step_s.push(time_median(reps, || trainer.step(&model.loss(&batch_data)?).map(|_| ()).map_err(Into::into))?);
     }
-    let (obs, prompt) = inputs(&cfg, batch, dev)?;
-    let batch_data = Batch {
-        obs,
-        prompt,
-        action: Tensor::rand(-1f32, 1.0, (batch, cfg.action_horizon, cfg.action_dim), dev)?,
-        action_pad: Tensor::ones((batch, cfg.action_horizon), DType::F32, dev)?,
-        action_mask: None,
-    };
-    let mut trainer = Trainer::new(model.varmap(), OptimConfig::paper())?;
-    trainer.step(&model.loss(&batch_data)?)?; // warm-up
-    let mut train = Vec::new();
-    for _ in 0..reps {
-        let t = Instant::now();
-        trainer.step(&model.loss(&batch_data)?)?;
-        train.push(t.elapsed().as_secs_f64());
-    }
-    Ok(Measured { params: model.num_params(), act_s: median(act), train_step_s: median(train) })
+    Ok(Measured { params: model.num_params(), act_s, train_step_s })
 }
 
-pub fn bench(profile: &str, batch: usize, reps: usize) -> Result<()> {
+/// The same shapes in PyTorch eager (harness/bench/tenma_torch.py), one process per batch size.
+fn measure_torch(python: &Path, cfg: &TenmaConfig, batches: &[usize], reps: usize, threads: usize) -> Result<Measured> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/tenma_torch.py");
+    let mut act_s = Vec::new();
+    let mut train_step_s = Vec::new();
+    let mut params = 0;
+    for &batch in batches {
+        let out = Command::new(python)
+            .arg(&script)
+            .args(["--config", &serde_json::to_string(cfg)?])
+            .args(["--batch", &batch.to_string(), "--reps", &reps.to_string()])
+            .args(["--cameras", &CAMERAS.to_string(), "--tokens", &DINO_TOKENS.to_string()])
+            .args(["--image", &PATCH_IMAGE.to_string(), "--prompt-tokens", &PROMPT_TOKENS.to_string()])
+            .args(["--threads", &threads.to_string()])
+            .output()
+            .with_context(|| format!("running {}", python.display()))?;
+        if !out.status.success() {
+            bail!("{} {} failed: {}", python.display(), script.display(), String::from_utf8_lossy(&out.stderr));
+        }
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("tenma_torch.py output")?;
+        let field = |k: &str| v[k].as_f64().with_context(|| format!("tenma_torch.py printed no {k}"));
+        act_s.push(field("act_s")?);
+        train_step_s.push(field("train_step_s")?);
+        params = field("params")? as usize;
+    }
+    Ok(Measured { params, act_s: median(act_s), train_step_s })
+}
+
+/// The python for the PyTorch reference: `--torch`, else $TENMA_BENCH_PYTHON, else none.
+fn torch_python(arg: Option<PathBuf>) -> Option<PathBuf> {
+    arg.or_else(|| std::env::var_os("TENMA_BENCH_PYTHON").map(PathBuf::from))
+}
+
+pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<PathBuf>) -> Result<()> {
     let dev = Device::Cpu;
-    let base = profiles::tenma_config(profile)?;
-    let factorized = measure(TenmaConfig { encoder_attention: EncoderAttention::Factorized, ..base }, batch, reps, &dev)?;
-    let full = measure(TenmaConfig { encoder_attention: EncoderAttention::Full, ..base }, batch, reps, &dev)?;
-    let tokens = match base.vision {
-        VisionInput::Tokens { .. } => DINO_TOKENS,
-        VisionInput::Patch { patch_size } => (PATCH_IMAGE / patch_size).pow(2),
-    };
+    let threads = candle_core::utils::get_num_threads();
+    let torch = torch_python(torch);
     println!(
-        "policy benchmark: tenma, profile {profile}, d = {}, {} + {} blocks, {CAMERAS} cameras x {tokens} tokens x h = {}, \
-         n = {}, {} DDIM steps; {} threads, median of {reps}",
-        base.dim,
-        base.encoder_layers,
-        base.decoder_layers,
-        base.obs_horizon,
-        base.action_horizon,
-        base.sampler.num_inference_steps,
-        candle_core::utils::get_num_threads()
+        "policy benchmark: tenma, {CAMERAS} cameras, h = 2 observation steps, act = encoder + all DDIM steps at batch 1, \
+         train step = loss + backward + AdamW + EMA; {threads} threads, median of {reps}"
     );
-    println!("| encoder | trainable params | act latency (s) | act Hz | train step, batch {batch} (s) | train samples/s |");
-    println!("|---|---|---|---|---|---|");
-    for (name, m) in [("factorized (Joint State-Time)", &factorized), ("full attention", &full)] {
+    match &torch {
+        Some(p) => println!("PyTorch eager f32 reference: {} (same shapes, {threads} threads)", p.display()),
+        None => println!("PyTorch reference: skipped (pass --torch PYTHON or set TENMA_BENCH_PYTHON to a python with torch)"),
+    }
+    let mut header = "| profile | encoder | trainable params | act (s) | act Hz |".to_string();
+    if torch.is_some() {
+        header += " act PyTorch (s) | candle / PyTorch |";
+    }
+    for b in batches {
+        header += &format!(" train step b={b} (s) | samples/s |");
+        if torch.is_some() {
+            header += &format!(" b={b} PyTorch (s) | candle / PyTorch |");
+        }
+    }
+    let mut rows = Vec::new();
+    for profile in profiles {
+        let base = profiles::tenma_config(profile)?;
+        let tokens = match base.vision {
+            VisionInput::Tokens { .. } => DINO_TOKENS,
+            VisionInput::Patch { patch_size } => (PATCH_IMAGE / patch_size).pow(2),
+        };
         println!(
-            "| {name} | {:.2}M | {:.3} | {:.2} | {:.2} | {:.2} |",
-            m.params as f64 / 1e6,
-            m.act_s,
-            1.0 / m.act_s,
-            m.train_step_s,
-            batch as f64 / m.train_step_s
+            "{profile}: d = {}, {} heads, {} + {} blocks, {tokens} tokens per camera, n = {}, {} DDIM steps",
+            base.dim, base.num_heads, base.encoder_layers, base.decoder_layers, base.action_horizon, base.sampler.num_inference_steps
+        );
+        let mut per_encoder = Vec::new();
+        for (name, attention) in [("factorized", EncoderAttention::Factorized), ("full attention", EncoderAttention::Full)] {
+            let cfg = TenmaConfig { encoder_attention: attention, ..base };
+            let m = measure(cfg, batches, reps, &dev)?;
+            let t = torch.as_deref().map(|p| measure_torch(p, &cfg, batches, reps, threads)).transpose()?;
+            if let Some(t) = &t
+                && t.params != m.params
+            {
+                bail!("{profile} {name}: the PyTorch model has {} parameters, candle's {}: not the same model", t.params, m.params);
+            }
+            let mut row = format!("| {profile} | {name} | {:.2}M | {:.3} | {:.2} |", m.params as f64 / 1e6, m.act_s, 1.0 / m.act_s);
+            if let Some(t) = &t {
+                row += &format!(" {:.3} | {:.2}x |", t.act_s, m.act_s / t.act_s);
+            }
+            for (i, b) in batches.iter().enumerate() {
+                row += &format!(" {:.3} | {:.2} |", m.train_step_s[i], *b as f64 / m.train_step_s[i]);
+                if let Some(t) = &t {
+                    row += &format!(" {:.3} | {:.2}x |", t.train_step_s[i], m.train_step_s[i] / t.train_step_s[i]);
+                }
+            }
+            rows.push(row);
+            per_encoder.push(m);
+        }
+        let (f, full) = (&per_encoder[0], &per_encoder[1]);
+        println!(
+            "{profile}, full / factorized: act latency {:.2}x, train step {}",
+            full.act_s / f.act_s,
+            batches
+                .iter()
+                .enumerate()
+                .map(|(i, b)| format!("b={b} {:.2}x", full.train_step_s[i] / f.train_step_s[i]))
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
-    println!(
-        "full / factorized: act latency {:.2}x, train step {:.2}x",
-        full.act_s / factorized.act_s,
-        full.train_step_s / factorized.train_step_s
-    );
+    println!();
+    println!("{header}");
+    println!("|{}", "---|".repeat(header.matches('|').count() - 1));
+    for row in rows {
+        println!("{row}");
+    }
     Ok(())
 }
