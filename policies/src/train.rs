@@ -3,8 +3,10 @@
 
 use std::collections::BTreeMap;
 
+use std::cell::RefCell;
+
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{CpuStorage, DType, InplaceOp2, Layout, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use serde::{Deserialize, Serialize};
 
@@ -78,9 +80,124 @@ pub struct StepStats {
     pub lr: f64,
 }
 
+/// AdamW as one in-place pass per variable on the CPU in f32 (candle_nn's AdamW is about 14
+/// tensor ops with temporaries per variable), candle_nn's elsewhere.
+enum Adam {
+    Fused {
+        params: ParamsAdamW,
+        /// First and second moments, one pair per variable of `Trainer::vars`.
+        moments: Vec<(Vec<f32>, Vec<f32>)>,
+        steps: i32,
+    },
+    Candle(AdamW),
+}
+
+impl Adam {
+    fn new(vars: &[Var], params: ParamsAdamW) -> Result<Self> {
+        if vars
+            .iter()
+            .all(|v| v.device().is_cpu() && v.dtype() == DType::F32)
+        {
+            let moments = vars
+                .iter()
+                .map(|v| (vec![0f32; v.elem_count()], vec![0f32; v.elem_count()]))
+                .collect();
+            Ok(Self::Fused {
+                params,
+                moments,
+                steps: 0,
+            })
+        } else {
+            Ok(Self::Candle(AdamW::new(vars.to_vec(), params)?))
+        }
+    }
+
+    fn step(&mut self, vars: &[Var], grads: &GradStore, lr: f64) -> Result<()> {
+        match self {
+            Self::Candle(opt) => {
+                opt.set_learning_rate(lr);
+                opt.step(grads)?;
+            }
+            Self::Fused {
+                params,
+                moments,
+                steps,
+            } => {
+                *steps += 1;
+                let p = &*params;
+                for (var, (m, v)) in vars.iter().zip(moments.iter_mut()) {
+                    let Some(g) = grads.get(var.as_tensor()) else {
+                        continue;
+                    };
+                    let update = AdamWUpdate {
+                        m: RefCell::new(m),
+                        v: RefCell::new(v),
+                        lr: lr as f32,
+                        beta1: p.beta1 as f32,
+                        beta2: p.beta2 as f32,
+                        eps: p.eps as f32,
+                        decay: (1.0 - lr * p.weight_decay) as f32,
+                        scale_m: (1.0 / (1.0 - p.beta1.powi(*steps))) as f32,
+                        scale_v: (1.0 / (1.0 - p.beta2.powi(*steps))) as f32,
+                    };
+                    var.as_tensor().inplace_op2(&g.contiguous()?, &update)?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// candle_nn's AdamW formulas (decoupled weight decay, bias-corrected moments), fused.
+struct AdamWUpdate<'a> {
+    m: RefCell<&'a mut Vec<f32>>,
+    v: RefCell<&'a mut Vec<f32>>,
+    lr: f32,
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    decay: f32,
+    scale_m: f32,
+    scale_v: f32,
+}
+
+impl InplaceOp2 for AdamWUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "policies-adamw"
+    }
+
+    fn cpu_fwd(
+        &self,
+        theta: &mut CpuStorage,
+        tl: &Layout,
+        grad: &CpuStorage,
+        gl: &Layout,
+    ) -> candle_core::Result<()> {
+        let g = crate::nn::ops::f32_data(grad, gl, self.name())?;
+        let (start, end) = tl.contiguous_offsets().ok_or_else(|| {
+            candle_core::Error::Msg(format!("{}: variable must be contiguous", self.name()))
+        })?;
+        let CpuStorage::F32(theta) = theta else {
+            candle_core::bail!("{}: only f32 variables", self.name())
+        };
+        let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
+        let theta = &mut theta[start..end];
+        if g.len() != theta.len() || m.len() != theta.len() {
+            candle_core::bail!("{}: gradient, moments and variable differ in size", self.name());
+        }
+        for (((t, g), m), v) in theta.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = self.beta1 * *m + (1.0 - self.beta1) * g;
+            *v = self.beta2 * *v + (1.0 - self.beta2) * g * g;
+            let step = (*m * self.scale_m) / ((*v * self.scale_v).sqrt() + self.eps);
+            *t = *t * self.decay - self.lr * step;
+        }
+        Ok(())
+    }
+}
+
 pub struct Trainer {
     cfg: OptimConfig,
-    opt: AdamW,
+    opt: Adam,
     vars: Vec<Var>,
     varmap: VarMap,
     ema: Option<Ema>,
@@ -97,7 +214,7 @@ impl Trainer {
             eps: cfg.eps,
             weight_decay: cfg.weight_decay,
         };
-        let opt = AdamW::new(vars.clone(), params)?;
+        let opt = Adam::new(&vars, params)?;
         let ema = cfg.ema_decay.map(|d| Ema::new(varmap, d)).transpose()?;
         Ok(Self {
             cfg,
@@ -124,8 +241,7 @@ impl Trainer {
             }
         }
         let lr = self.cfg.lr_at(self.step);
-        self.opt.set_learning_rate(lr);
-        self.opt.step(&grads)?;
+        self.opt.step(&self.vars, &grads, lr)?;
         self.step += 1;
         if let Some(ema) = &mut self.ema {
             ema.update(&self.varmap)?;
@@ -284,6 +400,38 @@ mod tests {
         )?;
         let s = clipped.step(&(&w * 3.0)?.sum_all()?)?;
         assert!(s.grad_norm > 4.0, "reported norm is before clipping");
+        Ok(())
+    }
+
+    #[test]
+    fn fused_adamw_matches_candle_nn() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(4);
+        let init = crate::rng::randn(&mut rng, (3, 5), &dev)?;
+        let (a, b) = (Var::from_tensor(&init)?, Var::from_tensor(&init.copy()?)?);
+        let params = ParamsAdamW {
+            lr: 0.05,
+            weight_decay: 0.1,
+            ..ParamsAdamW::default()
+        };
+        let mut fused = Adam::new(std::slice::from_ref(&a), params.clone())?;
+        assert!(matches!(fused, Adam::Fused { .. }));
+        let mut reference = AdamW::new(vec![b.clone()], params)?;
+        for step in 0..4 {
+            let target = crate::rng::randn(&mut rng, (3, 5), &dev)?;
+            let loss = |w: &Var| (w.as_tensor() - &target)?.sqr()?.sum_all();
+            // A different learning rate each step, as under warmup.
+            let lr = 0.05 / (step + 1) as f64;
+            fused.step(std::slice::from_ref(&a), &loss(&a)?.backward()?, lr)?;
+            reference.set_learning_rate(lr);
+            reference.step(&loss(&b)?.backward()?)?;
+        }
+        let diff = (a.as_tensor() - b.as_tensor())?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        let moved = (a.as_tensor() - &init)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-6 && moved > 0.01, "differs by {diff}, moved {moved}");
         Ok(())
     }
 }
