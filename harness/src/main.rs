@@ -161,6 +161,13 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Train { .. } | Command::EvalAll { .. }) && std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // candle's element-wise ops run on a pool of spinning worker threads; with eval's own
+        // workers (or anything else on a 2-core machine) they wait for cores more than they
+        // work, so these stages run them inline (matmuls still use every core).
+        // SAFETY: no other thread exists yet.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     let result = match cli.command {
         Command::Render { scene: _, task, variant, seed, size, out } => match task {
             Some(task) => render::task(task, variant, seed, size, &out),
