@@ -55,7 +55,9 @@
 //! # }
 //! ```
 
+pub(crate) mod baseline;
 pub mod diffusion;
+pub mod dit_policy;
 pub mod encoders;
 pub mod error;
 pub mod nn;

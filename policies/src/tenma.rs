@@ -271,7 +271,12 @@ fn full_attention_mask(lang_mask: &Tensor, t: usize, s: usize) -> Result<Tensor>
 }
 
 /// A slot mask given as [dim] (one embodiment) or [B, dim] (mixed embodiments) -> [B, dim] f32.
-fn per_sample(mask: &Tensor, b: usize, dim: usize, what: &'static str) -> Result<Tensor> {
+pub(crate) fn per_sample(
+    mask: &Tensor,
+    b: usize,
+    dim: usize,
+    what: &'static str,
+) -> Result<Tensor> {
     let m = mask.to_dtype(DType::F32)?;
     match m.dims() {
         [n] if *n == dim => Ok(m.unsqueeze(0)?.broadcast_as((b, dim))?),

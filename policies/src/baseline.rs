@@ -1,0 +1,360 @@
+//! Pieces the baselines share: how they read the harness's observations and prompt, seeded
+//! dropout, the masked diffusion loss, and PyTorch's initialisers where their authors rely on them.
+
+use candle_core::{D, DType, Module, Tensor};
+use candle_nn::{Embedding, Init, Linear, VarBuilder, embedding, linear};
+use rand::Rng;
+use rand::rngs::SmallRng;
+
+use crate::diffusion::{NoiseSchedule, epsilon_loss};
+use crate::error::{Result, invalid};
+use crate::policy::{Batch, Camera, ObsWindow, Prompt};
+use crate::tenma::{LanguageInput, per_sample};
+
+/// The RGB frames [B, h, 3, H, W] of a camera; the baselines train their own image encoders.
+pub(crate) fn pixels(cam: &Camera) -> Result<&Tensor> {
+    match cam {
+        Camera::Pixels(px) => Ok(px),
+        Camera::Tokens(_) => Err(invalid(
+            "camera",
+            "got precomputed tokens, this baseline encodes pixels itself",
+        )),
+    }
+}
+
+/// Checks the window against the configured sizes; returns (B, h).
+pub(crate) fn check_obs(
+    obs: &ObsWindow,
+    cameras: usize,
+    horizon: usize,
+    proprio_dim: usize,
+) -> Result<(usize, usize)> {
+    let (b, t, p) = obs.proprio.dims3()?;
+    if t != horizon || p != proprio_dim {
+        return Err(invalid(
+            "proprio",
+            format!("[{b}, {t}, {p}], expected [B, {horizon}, {proprio_dim}]"),
+        ));
+    }
+    if obs.cameras.len() != cameras {
+        return Err(invalid(
+            "cameras",
+            format!(
+                "{} given, the model has one encoder for each of {cameras}",
+                obs.cameras.len()
+            ),
+        ));
+    }
+    Ok((b, t))
+}
+
+/// Proprioception with inactive slots zeroed: [B, h, P].
+pub(crate) fn masked_proprio(obs: &ObsWindow) -> Result<Tensor> {
+    let (b, t, p) = obs.proprio.dims3()?;
+    let mask = per_sample(&obs.proprio_mask, b, p, "proprio mask")?.unsqueeze(1)?;
+    Ok(obs.proprio.broadcast_mul(&mask.broadcast_as((b, t, p))?)?)
+}
+
+/// The prompt as one vector: the mask-weighted mean of its token features, then a Linear.
+/// Neither DiT-Policy nor Diffusion Policy is language-conditioned in its authors' code; this is
+/// how our multi-task harness gives them the instruction.
+#[derive(Debug, Clone)]
+pub(crate) struct PooledPrompt {
+    embedding: Option<Embedding>,
+    proj: Linear,
+    language: LanguageInput,
+}
+
+impl PooledPrompt {
+    pub fn new(language: LanguageInput, dim: usize, vb: VarBuilder) -> Result<Self> {
+        let (embedding, width) = match language {
+            LanguageInput::Learned { vocab_size, dim } => {
+                (Some(embedding(vocab_size, dim, vb.pp("embedding"))?), dim)
+            }
+            LanguageInput::Embeddings { dim } => (None, dim),
+        };
+        Ok(Self {
+            embedding,
+            proj: linear(width, dim, vb.pp("proj"))?,
+            language,
+        })
+    }
+
+    /// [B, dim].
+    pub fn forward(&self, prompt: &Prompt) -> Result<Tensor> {
+        let feats = match (prompt, &self.embedding) {
+            (Prompt::Tokens { ids, .. }, Some(e)) => e.forward(ids)?,
+            (Prompt::Embeddings { embeddings, .. }, None) => embeddings.clone(),
+            _ => {
+                return Err(invalid(
+                    "prompt",
+                    format!("does not match the configured {:?}", self.language),
+                ));
+            }
+        };
+        let m = prompt.mask().to_dtype(DType::F32)?.unsqueeze(D::Minus1)?;
+        let count = m.sum(1)?.clamp(1f32, f32::MAX)?;
+        let pooled = feats.broadcast_mul(&m)?.sum(1)?.broadcast_div(&count)?;
+        Ok(self.proj.forward(&pooled)?)
+    }
+}
+
+/// Inverted dropout with a seeded generator; the identity when `rng` is `None` (acting) or p = 0.
+pub(crate) fn dropout(x: &Tensor, p: f64, rng: Option<&mut SmallRng>) -> Result<Tensor> {
+    let Some(rng) = rng.filter(|_| p > 0.0) else {
+        return Ok(x.clone());
+    };
+    let keep = (1.0 / (1.0 - p)) as f32;
+    let m: Vec<f32> = (0..x.elem_count())
+        .map(|_| if rng.random::<f64>() < p { 0.0 } else { keep })
+        .collect();
+    Ok((x * Tensor::from_vec(m, x.shape(), x.device())?)?)
+}
+
+/// PyTorch's `xavier_uniform_` for a [fan_out, fan_in] weight.
+pub(crate) fn xavier(fan_in: usize, fan_out: usize) -> Init {
+    let a = (6.0 / (fan_in + fan_out) as f64).sqrt();
+    Init::Uniform { lo: -a, up: a }
+}
+
+/// A Linear with the given weight initialiser and a zero bias.
+pub(crate) fn linear_init(i: usize, o: usize, init: Init, vb: VarBuilder) -> Result<Linear> {
+    let w = vb.get_with_hints((o, i), "weight", init)?;
+    let b = vb.get_with_hints(o, "bias", candle_nn::init::ZERO)?;
+    Ok(Linear::new(w, Some(b)))
+}
+
+/// Epsilon-prediction loss of `predict(x_t, t)` over real steps and active action slots, with
+/// timesteps uniform in [0, N) and Gaussian noise from `rng`.
+pub(crate) fn diffusion_loss(
+    batch: &Batch,
+    schedule: &NoiseSchedule,
+    horizon: usize,
+    action_dim: usize,
+    rng: &mut SmallRng,
+    predict: impl FnOnce(&Tensor, &Tensor, &mut SmallRng) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let (b, n, a) = batch.action.dims3()?;
+    if n != horizon || a != action_dim {
+        return Err(invalid(
+            "action",
+            format!("[{b}, {n}, {a}], expected [B, {horizon}, {action_dim}]"),
+        ));
+    }
+    let dev = batch.action.device();
+    let ts = schedule.sample_timesteps(rng, b);
+    let noise = crate::rng::randn(rng, (b, n, a), dev)?;
+    let x_t = schedule.add_noise(&batch.action, &noise, &ts)?;
+    let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), b, dev)?;
+    let pred = predict(&x_t, &t, rng)?;
+    let mut weight = batch.action_pad.to_dtype(DType::F32)?.reshape((b, n, 1))?;
+    if let Some(m) = &batch.action_mask {
+        weight = weight.broadcast_mul(&per_sample(m, b, a, "action mask")?.unsqueeze(1)?)?;
+    }
+    Ok(epsilon_loss(&pred, &noise, Some(&weight))?)
+}
+
+/// Checks every baseline runs through: random inputs, gradient coverage, overfitting, checkpoints.
+#[cfg(test)]
+pub(crate) mod testing {
+    use candle_core::{DType, Device, Tensor};
+    use rand::SeedableRng;
+    use rand::rngs::SmallRng;
+
+    use crate::error::Result;
+    use crate::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
+    use crate::rng::randn;
+    use crate::train::{LrDecay, OptimConfig, Trainer};
+
+    /// Sizes of the random inputs.
+    #[derive(Debug, Clone, Copy)]
+    pub struct Sizes {
+        pub cameras: usize,
+        pub image: usize,
+        pub obs_horizon: usize,
+        pub action_horizon: usize,
+        pub proprio_dim: usize,
+        pub action_dim: usize,
+        pub vocab: usize,
+    }
+
+    pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    /// `samples` distinct random (observation, prompt, action) triples, each repeated `copies`
+    /// times; the last proprio slot is inactive, sample 0's prompt is padded.
+    pub fn batch(s: &Sizes, samples: usize, copies: usize, seed: u64) -> Result<Batch> {
+        let dev = Device::Cpu;
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let mut one = |shape: &[usize], scale: f64| -> Result<Tensor> {
+            let x = randn(&mut rng, [&[samples][..], shape].concat(), &dev)?;
+            Ok(Tensor::cat(&vec![(x * scale)?; copies], 0)?)
+        };
+        let (h, n) = (s.obs_horizon, s.action_horizon);
+        let cameras = (0..s.cameras)
+            .map(|_| {
+                Ok(Camera::Pixels(
+                    one(&[h, 3, s.image, s.image], 0.25)?
+                        .affine(1.0, 0.5)?
+                        .clamp(0f32, 1f32)?,
+                ))
+            })
+            .collect::<Result<_>>()?;
+        let proprio = one(&[h, s.proprio_dim], 0.5)?;
+        let action = one(&[n, s.action_dim], 0.4)?.clamp(-0.9f32, 0.9f32)?;
+        let b = samples * copies;
+        let ids: Vec<u32> = (0..b * 3)
+            .map(|k| ((k / 3 % samples * 3 + k % 3 + seed as usize) % s.vocab) as u32)
+            .collect();
+        let mut pmask = vec![1f32; b * 3];
+        pmask[2] = 0.0;
+        let mut mask = vec![1f32; s.proprio_dim];
+        mask[s.proprio_dim - 1] = 0.0;
+        Ok(Batch {
+            obs: ObsWindow {
+                cameras,
+                proprio,
+                proprio_mask: Tensor::from_vec(mask, s.proprio_dim, &dev)?,
+            },
+            prompt: Prompt::Tokens {
+                ids: Tensor::from_vec(ids, (b, 3), &dev)?,
+                mask: Tensor::from_vec(pmask, (b, 3), &dev)?,
+            },
+            action,
+            action_pad: Tensor::ones((b, n), DType::F32, &dev)?,
+            action_mask: None,
+        })
+    }
+
+    fn opt(lr: f64, steps: usize) -> OptimConfig {
+        OptimConfig {
+            lr,
+            warmup_steps: 0,
+            decay: LrDecay::Cosine { total_steps: steps },
+            ema_decay: None,
+            ..OptimConfig::paper()
+        }
+    }
+
+    /// After two updates every variable's gradient is non-zero (a zero-initialised head opens
+    /// in the first, the zero-initialised gates behind it in the second).
+    pub fn every_variable_learns(model: &impl Policy, b: &Batch) -> Result<()> {
+        let mut trainer = Trainer::new(model.varmap(), opt(1e-2, 1000))?;
+        for _ in 0..2 {
+            trainer.step(&model.loss(b)?)?;
+        }
+        let grads = model.loss(b)?.backward()?;
+        let vars = model.varmap().data().lock().unwrap();
+        let mut dead: Vec<&String> = vars
+            .iter()
+            .filter(|(_, v)| {
+                grads.get(v.as_tensor()).is_none_or(|g| {
+                    g.abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                        == 0.0
+                })
+            })
+            .map(|(k, _)| k)
+            .collect();
+        dead.sort();
+        assert!(vars.len() > 20, "{} variables", vars.len());
+        assert!(
+            dead.is_empty(),
+            "{} of {} variables got no gradient: {dead:?}",
+            dead.len(),
+            vars.len()
+        );
+        Ok(())
+    }
+
+    /// Trains `steps` on a tiny dataset; the loss must fall `factor`-fold and samples must land
+    /// nearest their own observation's chunk.
+    pub fn overfits(
+        model: &impl Policy,
+        s: &Sizes,
+        steps: usize,
+        lr: f64,
+        factor: f32,
+    ) -> Result<()> {
+        let samples = 3;
+        let train = batch(s, samples, 4, 42)?;
+        let mut trainer = Trainer::new(model.varmap(), opt(lr, steps))?;
+        let start = std::time::Instant::now();
+        let losses: Vec<f32> = (0..steps)
+            .map(|_| Ok(trainer.step(&model.loss(&train)?)?.loss))
+            .collect::<Result<_>>()?;
+        let mean = |x: &[f32]| x.iter().sum::<f32>() / x.len() as f32;
+        let k = (steps / 10).max(1);
+        let (first, last) = (mean(&losses[..k]), mean(&losses[steps - k..]));
+        println!(
+            "{}: {} params, {steps} steps in {:.1}s, loss {first:.4} -> {last:.4} ({:.1}x)",
+            model.kind(),
+            model.num_params(),
+            start.elapsed().as_secs_f32(),
+            first / last
+        );
+        assert!(first / last >= factor, "loss fell only {first} -> {last}");
+        let eval = batch(s, samples, 1, 42)?;
+        let sampled = model.act(&eval.obs, &eval.prompt)?;
+        for i in 0..samples {
+            let row: Vec<f32> = (0..samples)
+                .map(|j| {
+                    Ok((sampled.get(i)? - eval.action.get(j)?)?
+                        .abs()?
+                        .mean_all()?
+                        .to_scalar::<f32>()?)
+                })
+                .collect::<Result<_>>()?;
+            println!("sample {i}: mean |err| to each training chunk {row:?}");
+            assert!(
+                (0..samples).all(|j| j == i || row[j] > 2.0 * row[i]) && row[i] < 0.2,
+                "sample {i} is not near its own chunk"
+            );
+        }
+        Ok(())
+    }
+
+    /// A trained model saved and loaded acts identically; a fresh one does not.
+    pub fn save_load_round_trip<P: LoadablePolicy>(model: &P, fresh: &P, s: &Sizes) -> Result<()> {
+        let b = batch(s, 2, 1, 2)?;
+        let mut trainer = Trainer::new(model.varmap(), opt(1e-2, 100))?;
+        for _ in 0..2 {
+            trainer.step(&model.loss(&b)?)?;
+        }
+        let dir =
+            std::env::temp_dir().join(format!("{}-roundtrip-{}", P::KIND, std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        model.save(&dir)?;
+        let loaded = P::load_expecting(&dir, &Device::Cpu, model.config())?;
+        assert_eq!(loaded.num_params(), model.num_params());
+        let act = |m: &P| {
+            m.reseed(9);
+            m.act(&b.obs, &b.prompt).unwrap()
+        };
+        assert_eq!(max_diff(&act(model), &act(&loaded)), 0.0);
+        assert!(
+            max_diff(&act(model), &act(fresh)) > 1e-5,
+            "training did not change the weights"
+        );
+        model.reseed(3);
+        loaded.reseed(3);
+        assert_eq!(
+            model.loss(&b)?.to_scalar::<f32>()?,
+            loaded.loss(&b)?.to_scalar::<f32>()?
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+}
