@@ -124,6 +124,48 @@ pub(crate) fn linear_init(i: usize, o: usize, init: Init, vb: VarBuilder) -> Res
     Ok(Linear::new(w, Some(b)))
 }
 
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Gelu {
+    /// PyTorch's `approximate="tanh"` (DiT-Policy).
+    Tanh,
+    /// The exact erf form, PyTorch's default (Diffusion Policy).
+    Erf,
+}
+
+/// Linear -> GELU -> dropout -> Linear, weights drawn by `init(fan_in, fan_out)`.
+#[derive(Debug, Clone)]
+pub(crate) struct FeedForward {
+    fc1: Linear,
+    fc2: Linear,
+    gelu: Gelu,
+}
+
+impl FeedForward {
+    pub fn new(
+        i: usize,
+        hidden: usize,
+        o: usize,
+        gelu: Gelu,
+        init: fn(usize, usize) -> Init,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        Ok(Self {
+            fc1: linear_init(i, hidden, init(i, hidden), vb.pp("fc1"))?,
+            fc2: linear_init(hidden, o, init(hidden, o), vb.pp("fc2"))?,
+            gelu,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, p: f64, rng: Option<&mut SmallRng>) -> Result<Tensor> {
+        let h = self.fc1.forward(x)?;
+        let h = match self.gelu {
+            Gelu::Tanh => h.gelu()?,
+            Gelu::Erf => h.gelu_erf()?,
+        };
+        Ok(self.fc2.forward(&dropout(&h, p, rng)?)?)
+    }
+}
+
 /// Epsilon-prediction loss of `predict(x_t, t)` over real steps and active action slots, with
 /// timesteps uniform in [0, N) and Gaussian noise from `rng`.
 pub(crate) fn diffusion_loss(

@@ -22,7 +22,8 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
-    PooledPrompt, check_obs, diffusion_loss, dropout, linear_init, masked_proprio, pixels, xavier,
+    FeedForward, Gelu, PooledPrompt, check_obs, diffusion_loss, dropout, linear_init,
+    masked_proprio, pixels, xavier,
 };
 use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Spacing, timestep_tensor};
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
@@ -95,27 +96,6 @@ impl DitPolicyConfig {
             timestep_freq_dim: 256,
             seed: 0,
         }
-    }
-}
-
-/// Linear -> GELU (tanh form, as the authors) -> Linear, with dropout after the GELU.
-#[derive(Debug, Clone)]
-struct FeedForward {
-    fc1: Linear,
-    fc2: Linear,
-}
-
-impl FeedForward {
-    fn new(i: usize, hidden: usize, o: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            fc1: linear_init(i, hidden, xavier(i, hidden), vb.pp("fc1"))?,
-            fc2: linear_init(hidden, o, xavier(hidden, o), vb.pp("fc2"))?,
-        })
-    }
-
-    fn forward(&self, x: &Tensor, p: f64, rng: Option<&mut SmallRng>) -> Result<Tensor> {
-        let h = dropout(&self.fc1.forward(x)?.gelu()?, p, rng)?;
-        Ok(self.fc2.forward(&h)?)
     }
 }
 
@@ -255,7 +235,7 @@ impl DecoderBlock {
             gate1: ZeroGate::new(d, vb.pp("gate1"))?,
             norm2: LayerNorm::new(d, 1e-5, vb.pp("norm2"))?,
             mod2: ShiftScale::new(d, vb.pp("mod2"))?,
-            ffn: FeedForward::new(d, cfg.ffn_dim, d, vb.pp("ffn"))?,
+            ffn: FeedForward::new(d, cfg.ffn_dim, d, Gelu::Tanh, xavier, vb.pp("ffn"))?,
             gate2: ZeroGate::new(d, vb.pp("gate2"))?,
         })
     }
@@ -332,7 +312,7 @@ impl DitPolicy {
             Ok(EncoderLayer {
                 attn: PosAttention::new(d, cfg.num_heads, vb.pp("attn"))?,
                 norm1: LayerNorm::new(d, 1e-5, vb.pp("norm1"))?,
-                ffn: FeedForward::new(d, cfg.ffn_dim, d, vb.pp("ffn"))?,
+                ffn: FeedForward::new(d, cfg.ffn_dim, d, Gelu::Tanh, xavier, vb.pp("ffn"))?,
                 norm2: LayerNorm::new(d, 1e-5, vb.pp("norm2"))?,
             })
         };
@@ -344,7 +324,14 @@ impl DitPolicy {
             proprio: candle_nn::linear(cfg.proprio_dim, d, vb.pp("proprio"))?,
             prompt: PooledPrompt::new(cfg.language, d, vb.pp("prompt"))?,
             encoder: (0..cfg.encoder_layers).map(layer).collect::<Result<_>>()?,
-            action_proj: FeedForward::new(cfg.action_dim, d, d, vb.pp("action_proj"))?,
+            action_proj: FeedForward::new(
+                cfg.action_dim,
+                d,
+                d,
+                Gelu::Tanh,
+                xavier,
+                vb.pp("action_proj"),
+            )?,
             // xavier_uniform_ of the authors' [n, 1, d] table: fan_in d, fan_out n d.
             action_pos: vb.get_with_hints((n, d), "action_pos", xavier(d, n * d))?,
             time: TimestepEmbedder::new(cfg.timestep_freq_dim, d, vb.pp("time"))?,

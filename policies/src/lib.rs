@@ -57,6 +57,7 @@
 
 pub(crate) mod baseline;
 pub mod diffusion;
+pub mod diffusion_policy;
 pub mod dit_policy;
 pub mod encoders;
 pub mod error;
@@ -66,5 +67,6 @@ pub mod rng;
 pub mod standardizer;
 pub mod tenma;
 pub mod train;
+pub mod zoo;
 
 pub use error::{Error, Result};

@@ -1,0 +1,194 @@
+//! Every policy behind one door: a configuration enum keyed by the policy's checkpoint name, so
+//! that the harness builds, sizes and loads any of them without naming their types.
+
+use std::path::Path;
+
+use candle_core::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig};
+use crate::dit_policy::{DitPolicy, DitPolicyConfig};
+use crate::error::{Error, Result, invalid};
+use crate::policy::{CONFIG_FILE, LoadablePolicy, Policy};
+use crate::tenma::{Tenma, TenmaConfig};
+
+pub type BoxedPolicy = Box<dyn Policy + Send + Sync>;
+
+/// Names as written into checkpoints and used in configs/policies/<name>.toml.
+pub const POLICIES: [&str; 3] = [Tenma::KIND, DitPolicy::KIND, DiffusionPolicy::KIND];
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "policy", content = "config", rename_all = "snake_case")]
+pub enum PolicyConfig {
+    Tenma(TenmaConfig),
+    DitPolicy(DitPolicyConfig),
+    DiffusionPolicy(DiffusionPolicyConfig),
+}
+
+fn unknown(name: &str) -> Error {
+    invalid("policy", format!("{name:?} is none of {POLICIES:?}"))
+}
+
+impl PolicyConfig {
+    /// The policy's paper configuration.
+    pub fn paper(name: &str) -> Result<Self> {
+        Ok(match name {
+            n if n == Tenma::KIND => Self::Tenma(TenmaConfig::paper()),
+            n if n == DitPolicy::KIND => Self::DitPolicy(DitPolicyConfig::paper()),
+            n if n == DiffusionPolicy::KIND => {
+                Self::DiffusionPolicy(DiffusionPolicyConfig::paper())
+            }
+            _ => return Err(unknown(name)),
+        })
+    }
+
+    /// The configuration of policy `name` from its JSON form (as `config_json` writes it).
+    pub fn from_json(name: &str, config: serde_json::Value) -> Result<Self> {
+        if !POLICIES.contains(&name) {
+            return Err(unknown(name));
+        }
+        let doc = serde_json::json!({ "policy": name, "config": config });
+        serde_json::from_value(doc).map_err(|e| invalid("policy config", format!("{name}: {e}")))
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Tenma(_) => Tenma::KIND,
+            Self::DitPolicy(_) => DitPolicy::KIND,
+            Self::DiffusionPolicy(_) => DiffusionPolicy::KIND,
+        }
+    }
+
+    /// The configuration alone, as JSON (the form profiles override key by key).
+    pub fn config_json(&self) -> serde_json::Value {
+        let v = match self {
+            Self::Tenma(c) => serde_json::to_value(c),
+            Self::DitPolicy(c) => serde_json::to_value(c),
+            Self::DiffusionPolicy(c) => serde_json::to_value(c),
+        };
+        v.expect("policy configs serialise")
+    }
+
+    /// Observation steps h the policy reads.
+    pub fn obs_horizon(&self) -> usize {
+        match self {
+            Self::Tenma(c) => c.obs_horizon,
+            Self::DitPolicy(c) => c.obs_horizon,
+            Self::DiffusionPolicy(c) => c.obs_horizon,
+        }
+    }
+
+    /// Action steps n it predicts.
+    pub fn action_horizon(&self) -> usize {
+        match self {
+            Self::Tenma(c) => c.action_horizon,
+            Self::DitPolicy(c) => c.action_horizon,
+            Self::DiffusionPolicy(c) => c.action_horizon,
+        }
+    }
+
+    /// The same configuration with another seed (initial weights and noise).
+    pub fn with_seed(self, seed: u64) -> Self {
+        match self {
+            Self::Tenma(c) => Self::Tenma(TenmaConfig { seed, ..c }),
+            Self::DitPolicy(c) => Self::DitPolicy(DitPolicyConfig { seed, ..c }),
+            Self::DiffusionPolicy(c) => Self::DiffusionPolicy(DiffusionPolicyConfig { seed, ..c }),
+        }
+    }
+
+    /// A freshly initialised policy.
+    pub fn build(&self, dev: &Device) -> Result<BoxedPolicy> {
+        Ok(match *self {
+            Self::Tenma(c) => Box::new(Tenma::new(c, dev)?),
+            Self::DitPolicy(c) => Box::new(DitPolicy::new(c, dev)?),
+            Self::DiffusionPolicy(c) => Box::new(DiffusionPolicy::new(c, dev)?),
+        })
+    }
+
+    /// Loads the checkpoint in `dir`, refusing one of another policy or configuration.
+    pub fn load(&self, dir: &Path, dev: &Device) -> Result<BoxedPolicy> {
+        Ok(match self {
+            Self::Tenma(c) => Box::new(Tenma::load_expecting(dir, dev, c)?),
+            Self::DitPolicy(c) => Box::new(DitPolicy::load_expecting(dir, dev, c)?),
+            Self::DiffusionPolicy(c) => Box::new(DiffusionPolicy::load_expecting(dir, dev, c)?),
+        })
+    }
+}
+
+/// The policy name and configuration a checkpoint directory holds.
+pub fn checkpoint_config(dir: &Path) -> Result<PolicyConfig> {
+    let path = dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|source| Error::Io {
+        path: path.clone(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| Error::Json { path, source })
+}
+
+/// Loads whichever policy the checkpoint in `dir` holds.
+pub fn load(dir: &Path, dev: &Device) -> Result<BoxedPolicy> {
+    checkpoint_config(dir)?.load(dir, dev)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dit_policy::DitPolicyConfig;
+
+    #[test]
+    fn zoo_builds_saves_and_loads_every_policy_by_name() -> Result<()> {
+        let dev = Device::Cpu;
+        for name in POLICIES {
+            let paper = PolicyConfig::paper(name)?;
+            assert_eq!(paper.name(), name);
+            let back = PolicyConfig::from_json(name, paper.config_json())?;
+            assert_eq!(back, paper);
+            assert_eq!(back.with_seed(5).config_json()["seed"], 5);
+        }
+        assert!(PolicyConfig::paper("octo").is_err());
+        let err = PolicyConfig::from_json("dit_policy", serde_json::json!({"dim": 3}))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("dit_policy"), "{err}");
+        // A small DiT-Policy through the boxed interface.
+        let mut cfg = PolicyConfig::paper("dit_policy")?.config_json();
+        for (k, v) in [
+            ("dim", 16),
+            ("num_heads", 2),
+            ("encoder_layers", 1),
+            ("decoder_layers", 1),
+            ("ffn_dim", 16),
+            ("num_cameras", 1),
+        ] {
+            cfg[k] = v.into();
+        }
+        cfg["resnet"]["base_width"] = 2.into();
+        let small = PolicyConfig::from_json("dit_policy", cfg)?;
+        let policy = small.build(&dev)?;
+        assert_eq!(policy.kind(), "dit_policy");
+        let dir = std::env::temp_dir().join(format!("zoo-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        policy.save(&dir)?;
+        assert_eq!(checkpoint_config(&dir)?, small);
+        let loaded = load(&dir, &dev)?;
+        assert_eq!(loaded.num_params(), policy.num_params());
+        assert_eq!(loaded.config_json(), policy.config_json());
+        // Expecting another configuration or policy is refused.
+        let other = PolicyConfig::DitPolicy(DitPolicyConfig {
+            seed: 1,
+            ..match small {
+                PolicyConfig::DitPolicy(c) => c,
+                _ => unreachable!(),
+            }
+        });
+        assert!(other.load(&dir, &dev).is_err());
+        let msg = PolicyConfig::paper("tenma")?
+            .load(&dir, &dev)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(msg.contains("dit_policy"), "{msg}");
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+}
