@@ -396,11 +396,9 @@ impl DiffusionPolicy {
         &self,
         obs: &ObsWindow,
         prompt: &Prompt,
-        mut rng: Option<&mut SmallRng>,
+        rng: Option<&mut SmallRng>,
     ) -> Result<DpContext> {
-        let obs_tokens = self
-            .cond_obs_emb
-            .forward(&self.obs_features(obs, rng.as_deref_mut())?)?;
+        let obs_tokens = self.cond_obs_emb.forward(&self.obs_features(obs, rng)?)?;
         let prompt = self.prompt.forward(prompt)?.unsqueeze(1)?;
         Ok(DpContext {
             cond: Tensor::cat(&[prompt, obs_tokens], 1)?,
