@@ -329,6 +329,7 @@ pub(crate) mod testing {
         steps: usize,
         lr: f64,
         factor: f32,
+        check_samples: bool,
     ) -> Result<()> {
         let samples = 3;
         let train = batch(s, samples, 4, 42)?;
@@ -348,6 +349,9 @@ pub(crate) mod testing {
             first / last
         );
         assert!(first / last >= factor, "loss fell only {first} -> {last}");
+        if !check_samples {
+            return Ok(());
+        }
         let eval = batch(s, samples, 1, 42)?;
         let sampled = model.act(&eval.obs, &eval.prompt)?;
         for i in 0..samples {

@@ -680,7 +680,7 @@ mod tests {
             obs_horizon: 1,
             ..SIZES
         };
-        testing::overfits(&model, &sizes, 400, 5e-3, 4.0)
+        testing::overfits(&model, &sizes, 400, 5e-3, 4.0, true)
     }
 
     #[test]

@@ -575,7 +575,7 @@ mod tests {
             cameras: 1,
             ..SIZES
         };
-        testing::overfits(&model, &sizes, 250, 5e-3, 5.0)
+        testing::overfits(&model, &sizes, 250, 5e-3, 5.0, true)
     }
 
     #[test]

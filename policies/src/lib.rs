@@ -62,6 +62,7 @@ pub mod dit_policy;
 pub mod encoders;
 pub mod error;
 pub mod nn;
+pub mod octo;
 pub mod policy;
 pub mod rng;
 pub mod standardizer;

@@ -9,13 +9,19 @@ use serde::{Deserialize, Serialize};
 use crate::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig};
 use crate::dit_policy::{DitPolicy, DitPolicyConfig};
 use crate::error::{Error, Result, invalid};
+use crate::octo::{Octo, OctoConfig};
 use crate::policy::{CONFIG_FILE, LoadablePolicy, Policy};
 use crate::tenma::{Tenma, TenmaConfig};
 
 pub type BoxedPolicy = Box<dyn Policy + Send + Sync>;
 
 /// Names as written into checkpoints and used in configs/policies/<name>.toml.
-pub const POLICIES: [&str; 3] = [Tenma::KIND, DitPolicy::KIND, DiffusionPolicy::KIND];
+pub const POLICIES: [&str; 4] = [
+    Tenma::KIND,
+    DitPolicy::KIND,
+    DiffusionPolicy::KIND,
+    Octo::KIND,
+];
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "policy", content = "config", rename_all = "snake_case")]
@@ -23,6 +29,7 @@ pub enum PolicyConfig {
     Tenma(TenmaConfig),
     DitPolicy(DitPolicyConfig),
     DiffusionPolicy(DiffusionPolicyConfig),
+    Octo(OctoConfig),
 }
 
 fn unknown(name: &str) -> Error {
@@ -38,6 +45,7 @@ impl PolicyConfig {
             n if n == DiffusionPolicy::KIND => {
                 Self::DiffusionPolicy(DiffusionPolicyConfig::paper())
             }
+            n if n == Octo::KIND => Self::Octo(OctoConfig::paper()),
             _ => return Err(unknown(name)),
         })
     }
@@ -56,6 +64,7 @@ impl PolicyConfig {
             Self::Tenma(_) => Tenma::KIND,
             Self::DitPolicy(_) => DitPolicy::KIND,
             Self::DiffusionPolicy(_) => DiffusionPolicy::KIND,
+            Self::Octo(_) => Octo::KIND,
         }
     }
 
@@ -65,6 +74,7 @@ impl PolicyConfig {
             Self::Tenma(c) => serde_json::to_value(c),
             Self::DitPolicy(c) => serde_json::to_value(c),
             Self::DiffusionPolicy(c) => serde_json::to_value(c),
+            Self::Octo(c) => serde_json::to_value(c),
         };
         v.expect("policy configs serialise")
     }
@@ -75,6 +85,7 @@ impl PolicyConfig {
             Self::Tenma(c) => c.obs_horizon,
             Self::DitPolicy(c) => c.obs_horizon,
             Self::DiffusionPolicy(c) => c.obs_horizon,
+            Self::Octo(c) => c.obs_horizon,
         }
     }
 
@@ -84,6 +95,7 @@ impl PolicyConfig {
             Self::Tenma(c) => c.action_horizon,
             Self::DitPolicy(c) => c.action_horizon,
             Self::DiffusionPolicy(c) => c.action_horizon,
+            Self::Octo(c) => c.action_horizon,
         }
     }
 
@@ -93,6 +105,7 @@ impl PolicyConfig {
             Self::Tenma(c) => Self::Tenma(TenmaConfig { seed, ..c }),
             Self::DitPolicy(c) => Self::DitPolicy(DitPolicyConfig { seed, ..c }),
             Self::DiffusionPolicy(c) => Self::DiffusionPolicy(DiffusionPolicyConfig { seed, ..c }),
+            Self::Octo(c) => Self::Octo(OctoConfig { seed, ..c }),
         }
     }
 
@@ -102,6 +115,7 @@ impl PolicyConfig {
             Self::Tenma(c) => Box::new(Tenma::new(c, dev)?),
             Self::DitPolicy(c) => Box::new(DitPolicy::new(c, dev)?),
             Self::DiffusionPolicy(c) => Box::new(DiffusionPolicy::new(c, dev)?),
+            Self::Octo(c) => Box::new(Octo::new(c, dev)?),
         })
     }
 
@@ -111,6 +125,7 @@ impl PolicyConfig {
             Self::Tenma(c) => Box::new(Tenma::load_expecting(dir, dev, c)?),
             Self::DitPolicy(c) => Box::new(DitPolicy::load_expecting(dir, dev, c)?),
             Self::DiffusionPolicy(c) => Box::new(DiffusionPolicy::load_expecting(dir, dev, c)?),
+            Self::Octo(c) => Box::new(Octo::load_expecting(dir, dev, c)?),
         })
     }
 }
@@ -145,7 +160,7 @@ mod tests {
             assert_eq!(back, paper);
             assert_eq!(back.with_seed(5).config_json()["seed"], 5);
         }
-        assert!(PolicyConfig::paper("octo").is_err());
+        assert!(PolicyConfig::paper("octo_large").is_err());
         let err = PolicyConfig::from_json("dit_policy", serde_json::json!({"dim": 3}))
             .unwrap_err()
             .to_string();

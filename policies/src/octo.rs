@@ -1,0 +1,709 @@
+//! An Octo-style policy (Octo Model Team 2024), as summarised in `shared/paper/baselines.md`:
+//! SmallStem16 image tokenizers, a block-causal transformer with one readout token per
+//! observation step, and an MLP-ResNet diffusion head on the readout embedding.
+//!
+//! Sequence: [prompt tokens; for each observation step t: every camera's tokens, one
+//! proprioception token, the readout token]. Prompt tokens see (valid) prompt tokens; observation
+//! tokens see the prompt and observations of steps <= t; readout t sees the prompt, observations
+//! of steps <= t and itself; nothing else attends to a readout. The head denoises the whole
+//! flattened chunk from the last step's readout: 20 steps of the cosine schedule, DDPM ancestral
+//! sampling with x clipped to +-5 after every step.
+//!
+//! Proprioception: Octo's released models take none; the harness gives every policy the same
+//! observations, so it enters as one Dense token per step (Octo's fine-tuning recipe adds a
+//! proprio tokenizer the same way).
+
+use std::sync::Mutex;
+
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{Embedding, GroupNorm, Linear, VarBuilder, VarMap, embedding, group_norm, linear};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use serde::{Deserialize, Serialize};
+
+use crate::baseline::{
+    FeedForward, Gelu, check_obs, diffusion_loss, dropout, masked_proprio, pixels, xavier,
+};
+use crate::diffusion::{Ddpm, DdpmConfig, DdpmVariance, NoiseSchedule, timestep_tensor};
+use crate::error::{Result, invalid};
+use crate::nn::{Attention, AttentionConfig, LayerNorm, additive_mask, seeded_var_builder};
+use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
+use crate::standardizer::NUM_SLOTS;
+use crate::tenma::LanguageInput;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OctoConfig {
+    pub dim: usize,
+    pub num_heads: usize,
+    pub layers: usize,
+    pub mlp_dim: usize,
+    pub obs_horizon: usize,
+    pub action_horizon: usize,
+    pub proprio_dim: usize,
+    pub action_dim: usize,
+    /// One tokenizer per camera, so the count is part of the model.
+    pub num_cameras: usize,
+    /// Side of the (square) camera images: the learned position table has (side / 16)² entries.
+    pub image_size: usize,
+    /// SmallStem16's conv widths (Octo: 32, 96, 192, 384) and the 1x1 conv's output width.
+    pub stem_widths: [usize; 4],
+    pub stem_features: usize,
+    pub language: LanguageInput,
+    /// Prompt tokens the learned position table covers (Octo: 16).
+    pub max_prompt_tokens: usize,
+    pub dropout: f64,
+    /// The diffusion head: MLP-ResNet width, blocks, and the time features' width.
+    pub head_dim: usize,
+    pub head_blocks: usize,
+    pub time_dim: usize,
+    pub diffusion_steps: usize,
+    pub seed: u64,
+}
+
+impl OctoConfig {
+    /// Octo-Base: d = 768, 12 layers, 12 heads, MLP 3072; SmallStem16 per camera on 128 px
+    /// images would give 64 tokens, on our 96 px ones 36; frozen T5-base prompt embeddings (768
+    /// wide, 16 tokens); head 256 wide, 3 blocks, 32 time features; 20 diffusion steps.
+    pub fn paper() -> Self {
+        Self {
+            dim: 768,
+            num_heads: 12,
+            layers: 12,
+            mlp_dim: 3072,
+            obs_horizon: 2,
+            action_horizon: 16,
+            proprio_dim: NUM_SLOTS,
+            action_dim: NUM_SLOTS,
+            num_cameras: 4,
+            image_size: 96,
+            stem_widths: [32, 96, 192, 384],
+            stem_features: 512,
+            language: LanguageInput::Embeddings { dim: 768 },
+            max_prompt_tokens: 16,
+            dropout: 0.0,
+            head_dim: 256,
+            head_blocks: 3,
+            time_dim: 32,
+            diffusion_steps: 20,
+            seed: 0,
+        }
+    }
+
+    fn image_tokens(&self) -> usize {
+        (self.image_size / 16).pow(2)
+    }
+
+    /// Tokens per observation step: every camera's, proprio, readout.
+    pub fn tokens_per_step(&self) -> usize {
+        self.num_cameras * self.image_tokens() + 2
+    }
+}
+
+/// A 3x3 stride-2 convolution with weight standardisation (per output channel, zero mean and
+/// unit variance over its inputs; Qiao et al. 2019), as Octo's `StdConv`.
+#[derive(Debug, Clone)]
+struct StdConv {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl StdConv {
+    fn new(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(
+            (cout, cin, 3, 3),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
+        let bias = vb.get_with_hints(cout, "bias", candle_nn::init::ZERO)?;
+        Ok(Self { weight, bias })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let cout = self.weight.dim(0)?;
+        let flat = self.weight.reshape((cout, ()))?;
+        let centred = flat.broadcast_sub(&flat.mean_keepdim(1)?)?;
+        let std = (centred.sqr()?.mean_keepdim(1)? + 1e-5)?.sqrt()?;
+        let w = centred.broadcast_div(&std)?.reshape(self.weight.shape())?;
+        let y = x.conv2d(&w, 1, 2, 1, 1)?;
+        Ok(y.broadcast_add(&self.bias.reshape((1, cout, 1, 1))?)?)
+    }
+}
+
+/// SmallStem16: 4 x [StdConv 3x3/2 -> GroupNorm -> ReLU], then a 1x1 conv: 16x downsampling.
+#[derive(Debug, Clone)]
+struct SmallStem {
+    convs: Vec<(StdConv, GroupNorm)>,
+    out: candle_nn::Conv2d,
+}
+
+impl SmallStem {
+    fn new(cfg: &OctoConfig, vb: VarBuilder) -> Result<Self> {
+        let mut cin = 3;
+        let mut convs = Vec::with_capacity(4);
+        for (i, &w) in cfg.stem_widths.iter().enumerate() {
+            // flax's GroupNorm default: 32 groups (fewer where the layer is narrower).
+            let groups = (1..=32.min(w)).rev().find(|g| w % g == 0).unwrap_or(1);
+            convs.push((
+                StdConv::new(cin, w, vb.pp(format!("conv.{i}")))?,
+                group_norm(groups, w, 1e-6, vb.pp(format!("norm.{i}")))?,
+            ));
+            cin = w;
+        }
+        let out = candle_nn::conv2d(
+            cin,
+            cfg.stem_features,
+            1,
+            Default::default(),
+            vb.pp("embedding"),
+        )?;
+        Ok(Self { convs, out })
+    }
+
+    /// [N, 3, H, W] in [0, 1] -> [N, (H/16)(W/16), features].
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut x = x.affine(2.0, -1.0)?;
+        for (conv, norm) in &self.convs {
+            x = norm.forward(&conv.forward(&x)?)?.relu()?;
+        }
+        let x = self.out.forward(&x)?;
+        // contiguous: candle 0.11's Linear on this transposed view mixes batch elements.
+        Ok(x.flatten_from(2)?.transpose(1, 2)?.contiguous()?)
+    }
+}
+
+/// Pre-LN transformer block.
+#[derive(Debug, Clone)]
+struct Block {
+    norm1: LayerNorm,
+    attn: Attention,
+    norm2: LayerNorm,
+    mlp: FeedForward,
+}
+
+impl Block {
+    fn forward(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        p: f64,
+        mut rng: Option<&mut SmallRng>,
+    ) -> Result<Tensor> {
+        let h = self
+            .attn
+            .forward(&self.norm1.forward(x)?, None, Some(mask))?;
+        let x = (x + dropout(&h, p, rng.as_deref_mut())?)?;
+        let h = self
+            .mlp
+            .forward(&self.norm2.forward(&x)?, p, rng.as_deref_mut())?;
+        Ok((&x + dropout(&h, p, rng)?)?)
+    }
+}
+
+/// The structural block-causal mask, [N, N] of 0/1 with N = L + h S: who may attend to whom.
+pub fn block_causal(prompt_len: usize, steps: usize, per_step: usize) -> Vec<Vec<bool>> {
+    let n = prompt_len + steps * per_step;
+    // (step, is_readout) of token i; None for prompt tokens.
+    let group = |i: usize| {
+        (i >= prompt_len).then(|| {
+            (
+                (i - prompt_len) / per_step,
+                (i - prompt_len) % per_step == per_step - 1,
+            )
+        })
+    };
+    (0..n)
+        .map(|i| {
+            (0..n)
+                .map(|j| match (group(i), group(j)) {
+                    (_, None) => true,
+                    (None, Some(_)) => false,
+                    (Some(_), Some((_, true))) => i == j,
+                    (Some((ti, _)), Some((tj, false))) => tj <= ti,
+                })
+                .collect()
+        })
+        .collect()
+}
+
+pub struct Octo {
+    cfg: OctoConfig,
+    varmap: VarMap,
+    device: Device,
+    stems: Vec<SmallStem>,
+    image_proj: Vec<Linear>,
+    image_pos: Vec<Tensor>,
+    proprio: Linear,
+    readout: Tensor,
+    step_pos: Tensor,
+    language_embedding: Option<Embedding>,
+    prompt_proj: Linear,
+    prompt_pos: Tensor,
+    blocks: Vec<Block>,
+    final_norm: LayerNorm,
+    fourier: Tensor,
+    time_mlp: (Linear, Linear),
+    head_in: Linear,
+    head_blocks: Vec<(LayerNorm, Linear, Linear)>,
+    head_out: Linear,
+    schedule: NoiseSchedule,
+    sampler: Ddpm,
+    rng: Mutex<SmallRng>,
+}
+
+const POS_INIT: candle_nn::Init = candle_nn::Init::Randn {
+    mean: 0.0,
+    stdev: 0.02,
+};
+
+impl Octo {
+    fn build(cfg: OctoConfig, dev: &Device) -> Result<Self> {
+        if !cfg.dim.is_multiple_of(cfg.num_heads) || cfg.image_size < 16 {
+            return Err(invalid(
+                "Octo config",
+                "dim must divide into the heads; images need >= 16 px",
+            ));
+        }
+        let varmap = VarMap::new();
+        let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, dev);
+        let d = cfg.dim;
+        let (h, n_img) = (cfg.obs_horizon, cfg.image_tokens());
+        let mut stems = Vec::new();
+        let mut image_proj = Vec::new();
+        let mut image_pos = Vec::new();
+        for i in 0..cfg.num_cameras {
+            let vb = vb.pp(format!("cameras.{i}"));
+            stems.push(SmallStem::new(&cfg, vb.pp("stem"))?);
+            image_proj.push(linear(cfg.stem_features, d, vb.pp("proj"))?);
+            image_pos.push(vb.get_with_hints((h, n_img, d), "pos", POS_INIT)?);
+        }
+        let (language_embedding, width) = match cfg.language {
+            LanguageInput::Learned { vocab_size, dim } => (
+                Some(embedding(vocab_size, dim, vb.pp("language_embedding"))?),
+                dim,
+            ),
+            LanguageInput::Embeddings { dim } => (None, dim),
+        };
+        let blocks = (0..cfg.layers)
+            .map(|i| {
+                let vb = vb.pp(format!("blocks.{i}"));
+                let attn = AttentionConfig {
+                    dim: d,
+                    num_heads: cfg.num_heads,
+                    qk_norm: false,
+                    norm_eps: 1e-6,
+                };
+                Ok(Block {
+                    norm1: LayerNorm::new(d, 1e-6, vb.pp("norm1"))?,
+                    attn: Attention::new(&attn, vb.pp("attn"))?,
+                    norm2: LayerNorm::new(d, 1e-6, vb.pp("norm2"))?,
+                    mlp: FeedForward::new(d, cfg.mlp_dim, d, Gelu::Tanh, xavier, vb.pp("mlp"))?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        let hd = cfg.head_dim;
+        let flat = cfg.action_horizon * cfg.action_dim;
+        let head = vb.pp("head");
+        let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.diffusion_steps);
+        let sampler = Ddpm::new(
+            &schedule,
+            DdpmConfig {
+                num_inference_steps: cfg.diffusion_steps,
+                variance: DdpmVariance::FixedLarge,
+                clip_sample: false,
+                clip_sample_range: 1.0,
+                clip_x: Some(5.0),
+            },
+        )?;
+        Ok(Self {
+            stems,
+            image_proj,
+            image_pos,
+            proprio: linear(cfg.proprio_dim, d, vb.pp("proprio"))?,
+            readout: vb.get_with_hints(d, "readout", POS_INIT)?,
+            step_pos: vb.get_with_hints((h, 2, d), "step_pos", POS_INIT)?,
+            language_embedding,
+            prompt_proj: linear(width, d, vb.pp("prompt_proj"))?,
+            prompt_pos: vb.get_with_hints((cfg.max_prompt_tokens, d), "prompt_pos", POS_INIT)?,
+            blocks,
+            final_norm: LayerNorm::new(d, 1e-6, vb.pp("final_norm"))?,
+            // Octo's learnable FourierFeatures: kernel [time_dim / 2, 1] ~ N(0, 0.2).
+            fourier: head.get_with_hints(
+                (cfg.time_dim / 2, 1),
+                "fourier",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.2,
+                },
+            )?,
+            time_mlp: (
+                linear(cfg.time_dim, 2 * cfg.time_dim, head.pp("time.0"))?,
+                linear(2 * cfg.time_dim, cfg.time_dim, head.pp("time.1"))?,
+            ),
+            head_in: linear(cfg.time_dim + d + flat, hd, head.pp("in"))?,
+            head_blocks: (0..cfg.head_blocks)
+                .map(|i| {
+                    let vb = head.pp(format!("blocks.{i}"));
+                    Ok((
+                        LayerNorm::new(hd, 1e-6, vb.pp("norm"))?,
+                        linear(hd, 4 * hd, vb.pp("fc1"))?,
+                        linear(4 * hd, hd, vb.pp("fc2"))?,
+                    ))
+                })
+                .collect::<Result<_>>()?,
+            head_out: linear(hd, flat, head.pp("out"))?,
+            schedule,
+            sampler,
+            rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
+            device: dev.clone(),
+            varmap,
+            cfg,
+        })
+    }
+
+    /// The transformer's input [B, L + h S, d] and the additive mask [B, 1, N, N].
+    fn sequence(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<(Tensor, Tensor)> {
+        let cfg = &self.cfg;
+        let (b, h) = check_obs(obs, cfg.num_cameras, cfg.obs_horizon, cfg.proprio_dim)?;
+        let d = cfg.dim;
+        let mut per_step = Vec::new();
+        for (i, cam) in obs.cameras.iter().enumerate() {
+            let px = pixels(cam)?;
+            let (_, _, c, ih, iw) = px.dims5()?;
+            if ih != cfg.image_size || iw != cfg.image_size {
+                return Err(invalid(
+                    "camera",
+                    format!(
+                        "{ih}x{iw} images, the model is built for {0}x{0}",
+                        cfg.image_size
+                    ),
+                ));
+            }
+            let tok = self.stems[i].forward(&px.reshape((b * h, c, ih, iw))?)?;
+            let tok = self.image_proj[i].forward(&tok)?.reshape((b, h, (), d))?;
+            per_step.push(tok.broadcast_add(&self.image_pos[i].unsqueeze(0)?)?);
+        }
+        let prop = self.proprio.forward(&masked_proprio(obs)?)?.unsqueeze(2)?;
+        let readout = self
+            .readout
+            .reshape((1, 1, 1, d))?
+            .broadcast_as((b, h, 1, d))?;
+        let tail = Tensor::cat(&[prop, readout.contiguous()?], 2)?
+            .broadcast_add(&self.step_pos.unsqueeze(0)?)?;
+        per_step.push(tail);
+        let obs_tokens = Tensor::cat(&per_step, 2)?;
+        let s = obs_tokens.dim(2)?;
+
+        let feats = match (prompt, &self.language_embedding) {
+            (Prompt::Tokens { ids, .. }, Some(e)) => e.forward(ids)?,
+            (Prompt::Embeddings { embeddings, .. }, None) => embeddings.clone(),
+            _ => {
+                return Err(invalid(
+                    "prompt",
+                    format!("does not match the configured {:?}", cfg.language),
+                ));
+            }
+        };
+        let l = feats.dim(1)?;
+        if l > cfg.max_prompt_tokens {
+            return Err(invalid(
+                "prompt",
+                format!(
+                    "{l} tokens, the model takes at most {}",
+                    cfg.max_prompt_tokens
+                ),
+            ));
+        }
+        let lang = self
+            .prompt_proj
+            .forward(&feats)?
+            .broadcast_add(&self.prompt_pos.narrow(0, 0, l)?)?;
+        let x = Tensor::cat(&[lang, obs_tokens.reshape((b, h * s, d))?], 1)?;
+
+        let n = l + h * s;
+        let structural: Vec<f32> = block_causal(l, h, s)
+            .into_iter()
+            .flatten()
+            .map(|a| a as u8 as f32)
+            .collect();
+        let structural = Tensor::from_vec(structural, (1, 1, n, n), &self.device)?;
+        let keys = Tensor::cat(
+            &[
+                prompt.mask().to_dtype(DType::F32)?,
+                Tensor::ones((b, h * s), DType::F32, &self.device)?,
+            ],
+            1,
+        )?;
+        let mask = additive_mask(&structural.broadcast_mul(&keys.reshape((b, 1, 1, n))?)?)?;
+        Ok((x, mask))
+    }
+
+    /// The transformer's output [B, N, d].
+    pub fn transformer(
+        &self,
+        obs: &ObsWindow,
+        prompt: &Prompt,
+        mut rng: Option<&mut SmallRng>,
+    ) -> Result<Tensor> {
+        let (mut x, mask) = self.sequence(obs, prompt)?;
+        for blk in &self.blocks {
+            x = blk.forward(&x, &mask, self.cfg.dropout, rng.as_deref_mut())?;
+        }
+        Ok(self.final_norm.forward(&x)?)
+    }
+
+    /// The last step's readout embedding [B, d].
+    pub fn readout_embedding(
+        &self,
+        obs: &ObsWindow,
+        prompt: &Prompt,
+        rng: Option<&mut SmallRng>,
+    ) -> Result<Tensor> {
+        let x = self.transformer(obs, prompt, rng)?;
+        let n = x.dim(1)?;
+        Ok(x.narrow(1, n - 1, 1)?.squeeze(1)?)
+    }
+
+    /// eps(x_t, t | readout): `x_t` [B, n, A], `t` [B] -> [B, n, A].
+    pub fn predict_noise(
+        &self,
+        emb: &Tensor,
+        x_t: &Tensor,
+        t: &Tensor,
+        mut rng: Option<&mut SmallRng>,
+    ) -> Result<Tensor> {
+        let (b, n, a) = x_t.dims3()?;
+        let f = (t
+            .to_dtype(DType::F32)?
+            .unsqueeze(1)?
+            .matmul(&self.fourier.t()?)?
+            * (2.0 * std::f64::consts::PI))?;
+        let time = Tensor::cat(&[f.cos()?, f.sin()?], D::Minus1)?;
+        let time = self
+            .time_mlp
+            .1
+            .forward(&self.time_mlp.0.forward(&time)?.silu()?)?;
+        let mut x = self.head_in.forward(&Tensor::cat(
+            &[time, emb.clone(), x_t.reshape((b, n * a))?],
+            1,
+        )?)?;
+        for (norm, fc1, fc2) in &self.head_blocks {
+            let h = dropout(&x, self.cfg.dropout, rng.as_deref_mut())?;
+            x = (&x + fc2.forward(&fc1.forward(&norm.forward(&h)?)?.silu()?)?)?;
+        }
+        Ok(self.head_out.forward(&x.silu()?)?.reshape((b, n, a))?)
+    }
+}
+
+impl Policy for Octo {
+    fn kind(&self) -> &'static str {
+        Self::KIND
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(self.cfg).expect("OctoConfig serialises")
+    }
+
+    fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    fn reseed(&self, seed: u64) {
+        *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
+    }
+
+    fn loss(&self, batch: &Batch) -> Result<Tensor> {
+        let mut rng = self.rng.lock().expect("rng poisoned");
+        let emb = self.readout_embedding(&batch.obs, &batch.prompt, Some(&mut *rng))?;
+        let (n, a) = (self.cfg.action_horizon, self.cfg.action_dim);
+        diffusion_loss(batch, &self.schedule, n, a, &mut rng, |x_t, t, rng| {
+            self.predict_noise(&emb, x_t, t, Some(rng))
+        })
+    }
+
+    fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor> {
+        let emb = self.readout_embedding(obs, prompt, None)?;
+        let b = emb.dim(0)?;
+        let dev = &self.device;
+        let mut rng = self.rng.lock().expect("rng poisoned");
+        let x = crate::rng::randn(
+            &mut *rng,
+            (b, self.cfg.action_horizon, self.cfg.action_dim),
+            dev,
+        )?;
+        self.sampler
+            .sample(x, &mut *rng, |x: &Tensor, t| -> Result<Tensor> {
+                Ok(self
+                    .predict_noise(&emb, x, &timestep_tensor(t, b, dev)?, None)?
+                    .detach())
+            })
+    }
+}
+
+impl LoadablePolicy for Octo {
+    type Config = OctoConfig;
+    const KIND: &'static str = "octo";
+
+    fn new(cfg: OctoConfig, dev: &Device) -> Result<Self> {
+        Self::build(cfg, dev)
+    }
+
+    fn config(&self) -> &OctoConfig {
+        &self.cfg
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::baseline::testing::{self, Sizes, max_diff};
+
+    const SIZES: Sizes = Sizes {
+        cameras: 2,
+        image: 32,
+        obs_horizon: 2,
+        action_horizon: 4,
+        proprio_dim: 5,
+        action_dim: 3,
+        vocab: 9,
+    };
+
+    fn tiny() -> OctoConfig {
+        OctoConfig {
+            dim: 16,
+            num_heads: 2,
+            layers: 2,
+            mlp_dim: 32,
+            obs_horizon: 2,
+            action_horizon: 4,
+            proprio_dim: 5,
+            action_dim: 3,
+            num_cameras: 2,
+            image_size: 32,
+            stem_widths: [4, 4, 8, 8],
+            stem_features: 8,
+            language: LanguageInput::Learned {
+                vocab_size: 9,
+                dim: 8,
+            },
+            head_dim: 16,
+            head_blocks: 2,
+            time_dim: 8,
+            ..OctoConfig::paper()
+        }
+    }
+
+    #[test]
+    fn octo_paper_size_and_sampler() -> Result<()> {
+        let model = Octo::new(OctoConfig::paper(), &Device::Cpu)?;
+        println!("Octo paper: {} parameters", model.num_params());
+        // Octo-Base is 93M; ours adds a proprio token, has 4 camera stems and a wider action chunk.
+        assert!(
+            (85_000_000..100_000_000).contains(&model.num_params()),
+            "{}",
+            model.num_params()
+        );
+        assert_eq!(
+            model.sampler.timesteps(),
+            (0..20).rev().collect::<Vec<_>>().as_slice()
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn octo_block_causal_mask() -> Result<()> {
+        // 2 prompt tokens, 2 steps of [obs, obs, readout].
+        let m = block_causal(2, 2, 3);
+        let rows: Vec<String> = m
+            .iter()
+            .map(|r| r.iter().map(|&a| if a { '1' } else { '.' }).collect())
+            .collect();
+        assert_eq!(
+            rows,
+            [
+                "11......", // prompt: prompt only
+                "11......", "1111....", // obs step 0: prompt, obs of step 0
+                "1111....", "11111...", // readout 0: prompt, obs step 0, itself
+                "1111.11.", // obs step 1: prompt, obs of steps 0 and 1
+                "1111.11.", "1111.111", // readout 1
+            ]
+        );
+        // And the model obeys it: changing step 1's images leaves every step-0 output alone.
+        let model = Octo::new(tiny(), &Device::Cpu)?;
+        let b = testing::batch(&SIZES, 2, 1, 3)?;
+        let other = testing::batch(&SIZES, 2, 1, 4)?;
+        let mut obs = b.obs.clone();
+        obs.cameras[0] = match (&b.obs.cameras[0], &other.obs.cameras[0]) {
+            (crate::policy::Camera::Pixels(a), crate::policy::Camera::Pixels(o)) => {
+                crate::policy::Camera::Pixels(Tensor::cat(
+                    &[a.narrow(1, 0, 1)?, o.narrow(1, 1, 1)?],
+                    1,
+                )?)
+            }
+            _ => unreachable!(),
+        };
+        let (x0, x1) = (
+            model.transformer(&b.obs, &b.prompt, None)?,
+            model.transformer(&obs, &b.prompt, None)?,
+        );
+        let s = tiny().tokens_per_step();
+        let l = 3;
+        assert_eq!(
+            max_diff(&x0.narrow(1, 0, l + s)?, &x1.narrow(1, 0, l + s)?),
+            0.0
+        );
+        assert!(max_diff(&x0.narrow(1, l + s, s)?, &x1.narrow(1, l + s, s)?) > 1e-4);
+        Ok(())
+    }
+
+    #[test]
+    fn octo_every_variable_learns() -> Result<()> {
+        let model = Octo::new(tiny(), &Device::Cpu)?;
+        testing::every_variable_learns(&model, &testing::batch(&SIZES, 3, 1, 7)?)
+    }
+
+    #[test]
+    fn octo_overfits_a_tiny_dataset() -> Result<()> {
+        let cfg = OctoConfig {
+            num_cameras: 1,
+            dim: 32,
+            head_dim: 64,
+            time_dim: 16,
+            ..tiny()
+        };
+        let model = Octo::new(cfg, &Device::Cpu)?;
+        let sizes = Sizes {
+            cameras: 1,
+            ..SIZES
+        };
+        // Full 20-step chains are not checked: the first step multiplies the eps error by
+        // 1 / sqrt(alpha_19) = 31.6 (beta clipped at 0.999), and after 600 steps its RMS is
+        // ~0.25, so samples hit the +-5 clip. One-step x0 estimates from t = 10 are checked.
+        testing::overfits(&model, &sizes, 600, 3e-3, 4.0, false)?;
+        let eval = testing::batch(&sizes, 3, 1, 42)?;
+        let emb = model.readout_embedding(&eval.obs, &eval.prompt, None)?;
+        let mut rng = SmallRng::seed_from_u64(1);
+        let noise = crate::rng::randn(&mut rng, eval.action.shape(), &Device::Cpu)?;
+        let t = 10;
+        let abar = model.schedule.alphas_cumprod()[t] as f64;
+        let x_t = model.schedule.add_noise(&eval.action, &noise, &[t; 3])?;
+        let eps = model.predict_noise(&emb, &x_t, &timestep_tensor(t, 3, &Device::Cpu)?, None)?;
+        let x0 = ((x_t - (eps * (1.0 - abar).sqrt())?)? / abar.sqrt())?;
+        for i in 0..3 {
+            let row: Vec<f32> = (0..3)
+                .map(|j| Ok(max_diff(&x0.get(i)?, &eval.action.get(j)?)))
+                .collect::<Result<_>>()?;
+            println!("x0 estimate {i}: max |err| to each chunk {row:?}");
+            assert!(
+                (0..3).all(|j| j == i || row[j] > row[i]),
+                "estimate {i} is not nearest its own chunk"
+            );
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn octo_save_load_round_trip() -> Result<()> {
+        let dev = Device::Cpu;
+        testing::save_load_round_trip(&Octo::new(tiny(), &dev)?, &Octo::new(tiny(), &dev)?, &SIZES)
+    }
+}
