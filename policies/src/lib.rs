@@ -1,5 +1,6 @@
 //! Candle models for Tenma-sim: shared blocks, diffusion, the cross-embodiment standardizer, the
-//! `Policy` trait, the Tenma model and frozen encoders.
+//! `Policy` trait, the Tenma model, the baselines (`dit_policy`, `diffusion_policy`, `octo`) with
+//! their trainable encoders, frozen encoders, and `zoo` to build or load any policy by name.
 //!
 //! Training and acting with Tenma, end to end (tiny sizes; `TenmaConfig::paper()` has the
 //! paper's):
