@@ -1,5 +1,6 @@
 //! Candle models for Tenma-sim: shared blocks, diffusion, the cross-embodiment standardizer, the
-//! `Policy` trait, the Tenma model and frozen encoders.
+//! `Policy` trait, the Tenma model, the baselines (`dit_policy`, `diffusion_policy`, `octo`) with
+//! their trainable encoders, frozen encoders, and `zoo` to build or load any policy by name.
 //!
 //! Training and acting with Tenma, end to end (tiny sizes; `TenmaConfig::paper()` has the
 //! paper's):
@@ -55,14 +56,19 @@
 //! # }
 //! ```
 
+pub(crate) mod baseline;
 pub mod diffusion;
+pub mod diffusion_policy;
+pub mod dit_policy;
 pub mod encoders;
 pub mod error;
 pub mod nn;
+pub mod octo;
 pub mod policy;
 pub mod rng;
 pub mod standardizer;
 pub mod tenma;
 pub mod train;
+pub mod zoo;
 
 pub use error::{Error, Result};
