@@ -32,12 +32,20 @@ pub enum Bench {
         #[arg(long)]
         torch: Option<std::path::PathBuf>,
     },
+    /// Every policy's act latency at one profile's sizes, side by side in one run.
+    Policies {
+        #[arg(long, default_value = "paper", value_parser = crate::profiles::PROFILES)]
+        profile: String,
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+    },
 }
 
 pub fn run(what: Bench) -> Result<()> {
     match what {
         Bench::Env { steps, size } => env(steps, size),
         Bench::Policy { profiles, batches, reps, torch } => crate::policy_bench::bench(&profiles, &batches, reps, torch),
+        Bench::Policies { profile, reps } => crate::policy_bench::compare(&profile, reps),
     }
 }
 

@@ -103,7 +103,7 @@ enum Command {
     },
     /// Print a policy's resolved configuration and parameter count for a profile.
     Info {
-        #[arg(long, default_value = "tenma", value_parser = ["tenma"])]
+        #[arg(long, default_value = "tenma", value_parser = policies::zoo::POLICIES)]
         policy: String,
         #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
         profile: String,
@@ -181,7 +181,7 @@ fn main() -> ExitCode {
             train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| pipeline::run(&exp, out.as_deref()).map(|_| ()))
         }
         Command::Inspect { file } => demos::inspect(&file),
-        Command::Info { policy: _, profile } => policy_bench::info(&profile),
+        Command::Info { policy, profile } => policy_bench::info(&policy, &profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, out } => {
             demos::run(task, variant, episodes, seed_start, image_size, &out).map(|_| ())
         }

@@ -10,7 +10,6 @@ use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
-use policies::policy::{LoadablePolicy, Policy};
 use tasks::task::Variant;
 
 use crate::eval::{self, Checkpoint, journal::EpisodeRow};
@@ -114,7 +113,7 @@ fn model_sizes(exp: &Experiment, rows: &[EpisodeRow]) -> Result<String> {
     );
     for policy in &exp.config.policies {
         let name = report::table::display_name(policy);
-        let params = policies::tenma::Tenma::new(trainer::model_config(exp)?, &candle_core::Device::Cpu)?.num_params();
+        let params = trainer::model_config(exp, policy)?.build(&candle_core::Device::Cpu)?.num_params();
         let acts: Vec<f64> = rows.iter().filter(|r| &r.policy == policy).filter_map(|r| r.act_s).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
         let paper = paper_row(name).map_or(",,".to_string(), |f| f[1..].join(","));

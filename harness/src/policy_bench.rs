@@ -15,6 +15,8 @@ use policies::tenma::{EncoderAttention, LanguageInput, Tenma, TenmaConfig, Visio
 use policies::train::{OptimConfig, Trainer};
 
 use crate::profiles;
+use crate::train::trainer;
+use policies::zoo::PolicyConfig;
 
 pub const CAMERAS: usize = 4;
 /// DINOv2-S at 224x224 with 14-pixel patches.
@@ -23,16 +25,16 @@ const DINO_TOKENS: usize = 256;
 const PATCH_IMAGE: usize = 96;
 const PROMPT_TOKENS: usize = 16;
 
-pub fn info(profile: &str) -> Result<()> {
-    let cfg = profiles::tenma_config(profile)?;
-    let model = Tenma::new(cfg, &Device::Cpu)?;
-    println!("tenma, profile {profile}:");
+pub fn info(policy: &str, profile: &str) -> Result<()> {
+    let cfg = profiles::policy_config(policy, profile)?;
+    let model = cfg.build(&Device::Cpu)?;
+    println!("{policy}, profile {profile}:");
     println!("{}", serde_json::to_string_pretty(&model.config_json())?);
     println!("trainable parameters: {} ({:.2}M)", model.num_params(), model.num_params() as f64 / 1e6);
-    if let VisionInput::Tokens { .. } = cfg.vision {
+    if let PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { .. }, .. }) = cfg {
         println!("plus the frozen image encoder (DINOv2-S: 22M) outside this count");
     }
-    if let LanguageInput::Embeddings { dim } = cfg.language {
+    if let LanguageInput::Embeddings { dim } = trainer::language_of(&cfg) {
         let name = if dim == 512 { "T5-small encoder: 35M" } else { "all-MiniLM-L6-v2: 22M" };
         println!("plus the frozen language encoder ({name}) outside this count");
     }
@@ -60,6 +62,47 @@ fn inputs(cfg: &TenmaConfig, b: usize, dev: &Device) -> Result<(ObsWindow, Promp
         LanguageInput::Learned { .. } => Prompt::Tokens { ids: Tensor::zeros((b, PROMPT_TOKENS), DType::U32, dev)?, mask },
     };
     Ok((obs, prompt))
+}
+
+/// Inputs of the real shapes for any policy: Tenma as above; the baselines' convolutional
+/// encoders take 4 cameras of pixels at the env's default 96x96.
+fn policy_inputs(cfg: &PolicyConfig, dev: &Device) -> Result<(ObsWindow, Prompt)> {
+    if let PolicyConfig::Tenma(c) = cfg {
+        return inputs(c, 1, dev);
+    }
+    let tenma_like = TenmaConfig {
+        obs_horizon: cfg.obs_horizon(),
+        vision: VisionInput::Patch { patch_size: 1 },
+        language: trainer::language_of(cfg),
+        proprio_dim: policies::standardizer::NUM_SLOTS,
+        ..TenmaConfig::paper()
+    };
+    inputs(&tenma_like, 1, dev)
+}
+
+/// `tenma bench policies`: every policy's `act` (batch 1) at one profile's sizes, side by side.
+pub fn compare(profile: &str, reps: usize) -> Result<()> {
+    let dev = Device::Cpu;
+    println!(
+        "act latency per policy, profile {profile}: batch 1, 4 cameras (Tenma paper: DINOv2-S tokens, its frozen encoder not run; \
+         baselines: 96x96 pixels through their own encoders), {} threads, median of {reps}",
+        candle_core::utils::get_num_threads()
+    );
+    println!("| policy | trainable params | act (s) | act Hz | actions/s at n = chunk |");
+    println!("|---|---|---|---|---|");
+    for policy in policies::zoo::POLICIES {
+        let cfg = profiles::policy_config(policy, profile)?;
+        let model = cfg.build(&dev)?;
+        let (obs, prompt) = policy_inputs(&cfg, &dev)?;
+        let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
+        println!(
+            "| {policy} | {:.2}M | {act_s:.3} | {:.2} | {:.1} |",
+            model.num_params() as f64 / 1e6,
+            1.0 / act_s,
+            cfg.action_horizon() as f64 / act_s
+        );
+    }
+    Ok(())
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -163,7 +206,7 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
     }
     let mut rows = Vec::new();
     for profile in profiles {
-        let base = profiles::tenma_config(profile)?;
+        let PolicyConfig::Tenma(base) = profiles::policy_config("tenma", profile)? else { unreachable!("tenma's config") };
         let tokens = match base.vision {
             VisionInput::Tokens { .. } => DINO_TOKENS,
             VisionInput::Patch { patch_size } => (PATCH_IMAGE / patch_size).pow(2),

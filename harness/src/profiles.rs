@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use policies::tenma::TenmaConfig;
+use policies::zoo::PolicyConfig;
 use serde_json::Value;
 
 pub const PROFILES: [&str; 3] = ["paper", "quick", "smoke"];
@@ -37,21 +37,24 @@ fn merge(base: &mut Value, over: &Value, path: &str) -> Result<()> {
     Ok(())
 }
 
-pub fn tenma_config(profile: &str) -> Result<TenmaConfig> {
-    let path = configs_dir().join("policies/tenma.toml");
+/// Policy `policy`'s configuration for `profile`: `configs/policies/<policy>.toml`'s table
+/// over the policy's paper configuration.
+pub fn policy_config(policy: &str, profile: &str) -> Result<PolicyConfig> {
+    let paper = PolicyConfig::paper(policy)?;
+    let path = configs_dir().join(format!("policies/{policy}.toml"));
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    tenma_config_from(&text, &path, profile)
+    config_from(paper, &text, &path, profile)
 }
 
-fn tenma_config_from(text: &str, path: &Path, profile: &str) -> Result<TenmaConfig> {
+fn config_from(paper: PolicyConfig, text: &str, path: &Path, profile: &str) -> Result<PolicyConfig> {
     let file: toml::Table = toml::from_str(text).with_context(|| format!("parsing {}", path.display()))?;
     let Some(table) = file.get(profile) else {
         bail!("{}: no [{profile}] table (profiles: {})", path.display(), file.keys().cloned().collect::<Vec<_>>().join(", "));
     };
-    let mut cfg = serde_json::to_value(TenmaConfig::paper())?;
+    let mut cfg = paper.config_json();
     let over = serde_json::to_value(table)?;
     merge(&mut cfg, &over, "").with_context(|| format!("{} [{profile}]", path.display()))?;
-    serde_json::from_value(cfg).with_context(|| format!("{} [{profile}]: invalid value", path.display()))
+    PolicyConfig::from_json(paper.name(), cfg).with_context(|| format!("{} [{profile}]: invalid value", path.display()))
 }
 
 #[cfg(test)]
@@ -60,20 +63,24 @@ mod tests {
 
     #[test]
     fn every_shipped_profile_resolves() {
-        for p in PROFILES {
-            tenma_config(p).unwrap();
+        for policy in policies::zoo::POLICIES {
+            for p in PROFILES {
+                policy_config(policy, p).unwrap();
+            }
+            assert_eq!(policy_config(policy, "paper").unwrap(), PolicyConfig::paper(policy).unwrap());
         }
-        assert_eq!(tenma_config("paper").unwrap(), TenmaConfig::paper());
-        assert_eq!(tenma_config("quick").unwrap().dim, 128);
+        let PolicyConfig::Tenma(quick) = policy_config("tenma", "quick").unwrap() else { panic!("tenma's config") };
+        assert_eq!(quick.dim, 128);
     }
 
     #[test]
     fn a_misspelt_key_names_the_file_and_key() {
-        let err = tenma_config_from("[quick]\ndimm = 3\n", Path::new("x.toml"), "quick").unwrap_err();
+        let paper = PolicyConfig::paper("tenma").unwrap();
+        let err = config_from(paper, "[quick]\ndimm = 3\n", Path::new("x.toml"), "quick").unwrap_err();
         let msg = format!("{err:#}");
         assert!(msg.contains("x.toml") && msg.contains("dimm"), "{msg}");
-        let err = tenma_config_from("[quick]\ndim = \"big\"\n", Path::new("x.toml"), "quick").unwrap_err();
+        let err = config_from(paper, "[quick]\ndim = \"big\"\n", Path::new("x.toml"), "quick").unwrap_err();
         assert!(format!("{err:#}").contains("x.toml [quick]"), "{err:#}");
-        assert!(tenma_config_from("[quick]\n", Path::new("x.toml"), "huge").is_err());
+        assert!(config_from(paper, "[quick]\n", Path::new("x.toml"), "huge").is_err());
     }
 }

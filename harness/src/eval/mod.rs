@@ -19,9 +19,8 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use policies::policy::LoadablePolicy;
 use policies::standardizer::EmbodimentStats;
-use policies::tenma::Tenma;
+use policies::zoo::{BoxedPolicy, PolicyConfig};
 use rayon::prelude::*;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{EnvConfig, StepType};
@@ -30,7 +29,7 @@ use crate::train::checkpoint;
 use crate::train::config::Experiment;
 use crate::train::embodiment::EMBODIMENT;
 use crate::train::language::{self, PromptEncoder};
-use crate::train::trainer::model_config;
+use crate::train::trainer::{inputs_of, model_config};
 use controller::{Controller, EXPERT, ExpertController, NOOP, NoopController, PolicyController};
 use journal::{EpisodeRow, Journal};
 use recording::{Summary, Trace};
@@ -70,6 +69,7 @@ pub fn jobs(exp: &Experiment) -> Vec<Job> {
 pub struct Checkpoint {
     pub name: String,
     pub dir: PathBuf,
+    config: PolicyConfig,
     stats: EmbodimentStats,
     prompts: PromptEncoder,
 }
@@ -77,22 +77,20 @@ pub struct Checkpoint {
 impl Checkpoint {
     /// The EMA weights in `dir` (a training run's `final/`), checked against the experiment.
     pub fn open(exp: &Experiment, name: &str, dir: &Path) -> Result<Self> {
-        if name != Tenma::KIND {
-            bail!("policy '{name}': only tenma can be evaluated so far");
-        }
-        let cfg = model_config(exp)?;
+        let config = model_config(exp, name)?;
         // Fails early, naming the file, if the checkpoint is not this experiment's model.
-        Tenma::load_expecting(dir, &Device::Cpu, &cfg).with_context(|| format!("loading {}", dir.display()))?;
+        config.load(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))?;
         let stats = checkpoint::read(dir)?.standardizer.get(EMBODIMENT)?.clone();
-        let prompts = PromptEncoder::for_model(cfg.language, &Device::Cpu)?;
+        let (language, _) = inputs_of(&config, exp.model_profile())?;
+        let prompts = PromptEncoder::for_model(language, &Device::Cpu)?;
         if !language::read_spec(dir)?.same_encoding(prompts.spec()) {
             bail!("{}: the prompts were encoded differently in training (language.json)", dir.display());
         }
-        Ok(Self { name: name.into(), dir: dir.to_path_buf(), stats, prompts })
+        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts })
     }
 
-    fn load(&self, exp: &Experiment) -> Result<Tenma> {
-        Ok(Tenma::load_expecting(&self.dir, &Device::Cpu, &model_config(exp)?)?)
+    fn load(&self) -> Result<BoxedPolicy> {
+        Ok(self.config.load(&self.dir, &Device::Cpu)?)
     }
 }
 
@@ -151,7 +149,7 @@ struct Worker<'a> {
     catalog: Catalog,
     /// Keyed by (task, variant, rendered?).
     envs: HashMap<(TaskName, Variant, bool), TaskEnv>,
-    models: HashMap<String, Tenma>,
+    models: HashMap<String, BoxedPolicy>,
 }
 
 impl<'a> Worker<'a> {
@@ -165,15 +163,14 @@ impl<'a> Worker<'a> {
         if let Some(c) = checkpoint
             && !self.models.contains_key(&c.name)
         {
-            self.models.insert(c.name.clone(), c.load(exp)?);
+            self.models.insert(c.name.clone(), c.load()?);
         }
         // `noop` never looks, so it runs without cameras; its failures are not recorded.
         let rendered = job.policy != NOOP;
         let mut ctl: Box<dyn Controller + '_> = match (checkpoint, job.policy.as_str()) {
             (Some(c), _) => {
-                let model = &self.models[&c.name];
-                let h = model.config().obs_horizon;
-                Box::new(PolicyController::new(model, &c.stats, &c.prompts, h, exp.config.eval.execute_steps))
+                let model = self.models[&c.name].as_ref();
+                Box::new(PolicyController::new(model, &c.stats, &c.prompts, c.config.obs_horizon(), exp.config.eval.execute_steps))
             }
             (None, EXPERT) => Box::new(ExpertController::default()),
             (None, _) => Box::new(NoopController::default()),

@@ -11,8 +11,8 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use policies::policy::{LoadablePolicy, Policy};
-use policies::tenma::{Tenma, TenmaConfig, VisionInput};
+use policies::tenma::{LanguageInput, VisionInput};
+use policies::zoo::{BoxedPolicy, PolicyConfig};
 use policies::train::{OptimConfig, Trainer};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
@@ -40,10 +40,34 @@ pub struct Outcome {
     pub fit: FitError,
 }
 
-/// The resolved model configuration: the profile's sizes with the experiment's seed.
-pub fn model_config(exp: &Experiment) -> Result<TenmaConfig> {
-    let cfg = profiles::tenma_config(exp.model_profile())?;
-    Ok(TenmaConfig { seed: exp.config.seed, ..cfg })
+/// The resolved model configuration of `policy`: the profile's sizes with the experiment's seed.
+pub fn model_config(exp: &Experiment, policy: &str) -> Result<PolicyConfig> {
+    Ok(profiles::policy_config(policy, exp.model_profile())?.with_seed(exp.config.seed))
+}
+
+/// The prompt input a policy's configuration asks for.
+pub fn language_of(cfg: &PolicyConfig) -> LanguageInput {
+    match cfg {
+        PolicyConfig::Tenma(c) => c.language,
+        PolicyConfig::DitPolicy(c) => c.language,
+        PolicyConfig::DiffusionPolicy(c) => c.language,
+        PolicyConfig::Octo(c) => c.language,
+    }
+}
+
+/// What a policy's configuration asks of the data: its prompt input, and the patch size that
+/// the image side must divide into (policies with convolutional encoders take any size).
+pub fn inputs_of(cfg: &PolicyConfig, profile: &str) -> Result<(LanguageInput, Option<usize>)> {
+    let patch = match cfg {
+        PolicyConfig::Tenma(c) => match c.vision {
+            VisionInput::Patch { patch_size } => Some(patch_size),
+            VisionInput::Tokens { .. } => bail!(
+                "model profile '{profile}' uses frozen image-encoder tokens, which training does not compute yet; profiles with vision.kind = \"patch\" train"
+            ),
+        },
+        _ => None,
+    };
+    Ok((language_of(cfg), patch))
 }
 
 fn optim_config(exp: &Experiment) -> OptimConfig {
@@ -60,10 +84,10 @@ fn optim_config(exp: &Experiment) -> OptimConfig {
 
 /// FNV-1a 64 of everything that shapes the run except how long it runs, so a longer `--steps`
 /// resumes but another model, data selection or schedule does not.
-pub fn config_hash(exp: &Experiment, policy: &str, model: &TenmaConfig) -> String {
+pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> String {
     let c = &exp.config;
     let doc = json!({
-        "policy": policy, "model": model, "optim": optim_config(exp), "batch_size": c.train.batch_size,
+        "policy": policy, "model": model.config_json(), "optim": optim_config(exp), "batch_size": c.train.batch_size,
         "tasks": c.tasks, "demos": c.demos, "seed": c.seed,
     });
     let hash = doc.to_string().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
@@ -85,36 +109,30 @@ fn finite(step: usize, what: &str, value: f32) -> Result<()> {
 /// Trains `policy` of the experiment on the episodes in `demos`, into `out`; `steps` overrides
 /// the config's step count.
 pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<Outcome> {
-    if policy != Tenma::KIND {
-        bail!("policy '{policy}': only tenma can be trained so far");
-    }
     if !exp.config.policies.iter().any(|p| p == policy) {
         bail!("{}: policy '{policy}' is not in policies = {:?}", exp.path.display(), exp.config.policies);
     }
     let c = &exp.config;
     let total = steps.unwrap_or(c.train.steps);
-    let model_cfg = model_config(exp)?;
-    let VisionInput::Patch { patch_size } = model_cfg.vision else {
-        bail!(
-            "model profile '{}' uses frozen image-encoder tokens, which training does not compute yet; profiles with vision.kind = \"patch\" train",
-            exp.model_profile()
-        );
-    };
+    let model_cfg = model_config(exp, policy)?;
+    let (language, patch_size) = inputs_of(&model_cfg, exp.model_profile())?;
     let dev = Device::Cpu;
-    let prompts = PromptEncoder::for_model(model_cfg.language, &dev)?;
+    let prompts = PromptEncoder::for_model(language, &dev)?;
     let data = Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?;
     let (w, h) = data.image_size();
     if (w, h) != (c.demos.image_size, c.demos.image_size) {
         bail!("{}: images are {w}x{h}, the experiment's demos.image_size is {}", demos.display(), c.demos.image_size);
     }
-    if w % patch_size != 0 {
-        bail!("{w}x{h} images do not split into the model's {patch_size}-pixel patches");
+    if let Some(p) = patch_size
+        && w % p != 0
+    {
+        bail!("{w}x{h} images do not split into the model's {p}-pixel patches");
     }
     let counts: Vec<String> = data.task_counts().iter().map(|(t, n)| format!("{} {n}", t.name())).collect();
     tracing::info!("dataset: {} episodes ({}), {} windows, {w}x{h} images", data.num_episodes(), counts.join(", "), data.num_windows());
 
     let hash = config_hash(exp, policy, &model_cfg);
-    let model = Tenma::new(model_cfg, &dev)?;
+    let model = model_cfg.build(&dev)?;
     let optim = optim_config(exp);
     let (mut state, mut log, mut trainer) = match checkpoint::latest(out)? {
         Some((step, dir)) => {
@@ -136,9 +154,9 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
                 bail!("{}: the demonstrations changed since this checkpoint (standardizer statistics differ)", dir.display());
             }
             // The EMA starts from the checkpoint's EMA weights, then the live weights go in.
-            checkpoint::load_ema(&dir, &model)?;
+            checkpoint::load_ema(&dir, model.as_ref())?;
             let trainer = Trainer::new(model.varmap(), optim)?;
-            checkpoint::load_live(&dir, &model)?;
+            checkpoint::load_live(&dir, model.as_ref())?;
             let mut state = restored.state;
             if step < total {
                 tracing::info!("resuming from {} with a fresh AdamW (moments are not saved) and lr warmup", dir.display());
@@ -160,7 +178,7 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
     );
     bar.set_prefix(policy.to_string());
     bar.set_position(start as u64);
-    let (oh, an, b) = (model_cfg.obs_horizon, model_cfg.action_horizon, c.train.batch_size);
+    let (oh, an, b) = (model_cfg.obs_horizon(), model_cfg.action_horizon(), c.train.batch_size);
     let mut smoothed: Option<f32> = None;
     let loop_start = Instant::now();
     for step in start + 1..=total {
@@ -194,13 +212,13 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
     // Scored with the EMA weights, as evaluation will use them.
     trainer.ema().context("the trainer keeps an EMA")?.weights().apply(model.varmap())?;
     model.reseed(c.seed);
-    let fit = fit::fit_error(&model, &data, &prompts, oh, an, c.seed)?;
+    let fit = fit::fit_error(model.as_ref(), &data, &prompts, oh, an, c.seed)?;
     Ok(Outcome { start_step: start, steps: total, final_dir, log, loop_seconds, fit })
 }
 
 fn write_snapshot(
     dir: &Path,
-    model: &Tenma,
+    model: &BoxedPolicy,
     trainer: &Trainer,
     data: &Dataset,
     prompts: &PromptEncoder,
@@ -208,7 +226,7 @@ fn write_snapshot(
     log: &[LogRow],
 ) -> Result<()> {
     let ema = trainer.ema().context("the trainer keeps an EMA")?.weights();
-    let snap = Snapshot { policy: model, ema, standardizer: data.standardizer(), prompts, state, log };
+    let snap = Snapshot { policy: model.as_ref(), ema, standardizer: data.standardizer(), prompts, state, log };
     checkpoint::write(dir, &snap).with_context(|| format!("writing checkpoint {}", dir.display()))
 }
 
@@ -248,8 +266,9 @@ mod tests {
                 assert!(dir.join(f).is_file(), "{}", dir.join(f).display());
             }
         }
-        let reloaded = Tenma::load_expecting(&out.join("final"), &Device::Cpu, &model_config(&exp)?)?;
-        assert_eq!(reloaded.num_params(), Tenma::new(model_config(&exp)?, &Device::Cpu)?.num_params());
+        let cfg = model_config(&exp, "tenma")?;
+        let reloaded = cfg.load(&out.join("final"), &Device::Cpu)?;
+        assert_eq!(reloaded.num_params(), cfg.build(&Device::Cpu)?.num_params());
         assert!(first.fit.mse.is_finite() && first.fit.zero_mse > 0.0, "{:?}", first.fit);
 
         // Longer: resumes at 3 and adds steps 4 and 5 only.
