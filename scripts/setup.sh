@@ -70,7 +70,9 @@ python3 -c 'import mcap, mcap_ros2' 2>/dev/null || python3 -m pip install --quie
 # 5. The Rerun CLI and viewer, of the same version as the re_sdk crate that writes our .rrd
 #    files: `just replay` opens them, and the tests check them with `rerun rrd verify`.
 rerun_version=0.36.3
-if ! python3 -m pip show rerun-sdk 2>/dev/null | grep -qx "Version: $rerun_version"; then
+# (Read whole before matching: `grep -q` closing the pipe early fails it under pipefail.)
+rerun_installed=$(python3 -m pip show rerun-sdk 2>/dev/null || true)
+if ! grep -qx "Version: $rerun_version" <<<"$rerun_installed"; then
   say "installing rerun-sdk $rerun_version from PyPI (the Rerun viewer and CLI)"
   python3 -m pip install --quiet "rerun-sdk==$rerun_version"
 fi
