@@ -2,6 +2,9 @@
 
 set shell := ["bash", "-euo", "pipefail", "-c"]
 
+# Where cargo builds (CARGO_TARGET_DIR if set).
+target := env("CARGO_TARGET_DIR", "target")
+
 default:
     @just --list
 
@@ -13,7 +16,7 @@ setup:
 # then `eval-all smoke` end to end with the test build's binary.
 test: setup
     cargo test --workspace
-    just _eval-all ./target/debug/tenma smoke target/eval-all-smoke
+    just _eval-all {{target}}/debug/tenma smoke {{target}}/eval-all-smoke
 
 # Build the release binary.
 build: setup
@@ -50,7 +53,7 @@ train profile demos out: build
 # The main job: demos -> train -> eval -> report for a profile, into
 # results/runs/<profile>-<date>-<rev>/ (re-run the same command to resume).
 eval-all profile="quick" out="": build
-    just _eval-all ./target/release/tenma {{profile}} "{{out}}"
+    just _eval-all {{target}}/release/tenma {{profile}} "{{out}}"
 
 _eval-all bin profile out:
     {{bin}} eval-all --profile {{profile}} {{ if out == "" { "" } else { "--out " + out } }}
