@@ -24,31 +24,31 @@ build: setup
 
 # Render the four cameras of the bare scene into one PNG.
 render out="results/scene.png" seed="0": build
-    ./target/release/tenma render --scene bimanual --seed {{seed}} --out {{out}}
+    {{target}}/release/tenma render --scene bimanual --seed {{seed}} --out {{out}}
 
 # Contact sheets of every (task, variant): reset and three moments of the expert's episode.
 contact-sheets seed="0": build
     mkdir -p results/contact_sheets
     for t in pick_cup pour place_pan stirring; do for v in in_distribution object_shift scene_shift; do \
-        ./target/release/tenma render --task $t --variant $v --seed {{seed}} --size 128 --out results/contact_sheets/${t}_${v}.png; \
+        {{target}}/release/tenma render --task $t --variant $v --seed {{seed}} --size 128 --out results/contact_sheets/${t}_${v}.png; \
     done; done
 
 # Scripted-expert success per (task, variant) over `episodes` seeds.
 expert-check episodes="100": build
-    ./target/release/tenma expert-check --episodes {{episodes}} --csv results/expert_check.csv
+    {{target}}/release/tenma expert-check --episodes {{episodes}} --csv results/expert_check.csv
 
 # Record expert demonstrations as MCAP: `just demos pick_cup in_distribution 50 data/demos`.
 demos task variant episodes out: build
-    ./target/release/tenma demos --task {{task}} --variant {{variant}} --episodes {{episodes}} --out {{out}}
+    {{target}}/release/tenma demos --task {{task}} --variant {{variant}} --episodes {{episodes}} --out {{out}}
 
 # Benchmarks: `just bench env`, `just bench policy` (quick and paper sizes; with a PyTorch reference
 # when $TENMA_BENCH_PYTHON names a python with torch). Ratios are measured in one run.
 bench what="env": build
-    ./target/release/tenma bench {{what}}
+    {{target}}/release/tenma bench {{what}}
 
 # Train on recorded demos: `just train smoke data/demos results/runs/train-smoke` (resumes).
 train profile demos out: build
-    ./target/release/tenma train --profile {{profile}} --demos {{demos}} --out {{out}}
+    {{target}}/release/tenma train --profile {{profile}} --demos {{demos}} --out {{out}}
 
 # The main job: demos -> train -> eval -> report for a profile, into
 # results/runs/<profile>-<date>-<rev>/ (re-run the same command to resume).
