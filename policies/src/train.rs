@@ -1,16 +1,15 @@
 //! Training utilities: AdamW with linear warmup, optional global-norm clipping, gradient-norm
 //! reporting, and an exponential moving average of the weights.
 
-use std::collections::BTreeMap;
-
 use std::cell::RefCell;
+use std::collections::{BTreeMap, HashMap};
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, DType, InplaceOp2, Layout, Tensor, Var};
+use candle_core::{CpuStorage, DType, Device, InplaceOp2, Layout, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use serde::{Deserialize, Serialize};
 
-use crate::error::Result;
+use crate::error::{Result, invalid};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct OptimConfig {
@@ -198,6 +197,8 @@ impl InplaceOp2 for AdamWUpdate<'_> {
 pub struct Trainer {
     cfg: OptimConfig,
     opt: Adam,
+    /// `names[i]` is the varmap name of `vars[i]`.
+    names: Vec<String>,
     vars: Vec<Var>,
     varmap: VarMap,
     ema: Option<Ema>,
@@ -206,7 +207,13 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(varmap: &VarMap, cfg: OptimConfig) -> Result<Self> {
-        let vars = varmap.all_vars();
+        // By name, so that the optimizer state can be saved and restored variable by variable.
+        let (names, vars): (Vec<String>, Vec<Var>) = {
+            let data = varmap.data().lock().expect("varmap poisoned");
+            let mut named: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            named.sort_by(|a, b| a.0.cmp(&b.0));
+            named.into_iter().unzip()
+        };
         let params = ParamsAdamW {
             lr: cfg.lr_at(0),
             beta1: cfg.beta1,
@@ -219,6 +226,7 @@ impl Trainer {
         Ok(Self {
             cfg,
             opt,
+            names,
             vars,
             varmap: varmap.clone(),
             ema,
@@ -259,6 +267,43 @@ impl Trainer {
 
     pub fn ema(&self) -> Option<&Ema> {
         self.ema.as_ref()
+    }
+
+    /// AdamW's moments by variable name (`m.<name>`, `v.<name>`), with the steps done: what an
+    /// exact resumption needs besides the weights and the EMA.
+    pub fn optimizer_state(&self) -> Result<(usize, HashMap<String, Tensor>)> {
+        let Adam::Fused { moments, .. } = &self.opt else {
+            return Err(invalid("optimizer state", "only the CPU f32 AdamW can be saved"));
+        };
+        let mut out = HashMap::new();
+        for ((name, var), (m, v)) in self.names.iter().zip(&self.vars).zip(moments) {
+            out.insert(format!("m.{name}"), Tensor::from_slice(m, var.shape(), &Device::Cpu)?);
+            out.insert(format!("v.{name}"), Tensor::from_slice(v, var.shape(), &Device::Cpu)?);
+        }
+        Ok((self.step, out))
+    }
+
+    /// Continues from a state [`Self::optimizer_state`] returned: every variable's moments must
+    /// be there with its shape, and the schedule resumes at `step`.
+    pub fn restore_optimizer(&mut self, step: usize, state: &HashMap<String, Tensor>) -> Result<()> {
+        let Adam::Fused { moments, steps, .. } = &mut self.opt else {
+            return Err(invalid("optimizer state", "only the CPU f32 AdamW can be restored"));
+        };
+        if state.len() != 2 * self.vars.len() {
+            return Err(invalid("optimizer state", format!("{} tensors for {} variables", state.len(), self.vars.len())));
+        }
+        for ((name, var), (m, v)) in self.names.iter().zip(&self.vars).zip(moments.iter_mut()) {
+            for (key, dst) in [(format!("m.{name}"), m), (format!("v.{name}"), v)] {
+                let t = state.get(&key).ok_or_else(|| invalid("optimizer state", format!("no {key}")))?;
+                if t.shape() != var.shape() {
+                    return Err(invalid("optimizer state", format!("{key} is {:?}, the variable {:?}", t.shape(), var.shape())));
+                }
+                *dst = t.flatten_all()?.to_vec1::<f32>()?;
+            }
+        }
+        *steps = i32::try_from(step).map_err(|_| invalid("optimizer state", format!("step {step} out of range")))?;
+        self.step = step;
+        Ok(())
     }
 }
 
@@ -400,6 +445,51 @@ mod tests {
         )?;
         let s = clipped.step(&(&w * 3.0)?.sum_all()?)?;
         assert!(s.grad_norm > 4.0, "reported norm is before clipping");
+        Ok(())
+    }
+
+    #[test]
+    fn a_restored_optimizer_continues_exactly() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(7);
+        let targets: Vec<Tensor> = (0..5).map(|_| crate::rng::randn(&mut rng, (2, 3), &dev)).collect::<candle_core::Result<_>>()?;
+        let cfg = OptimConfig { lr: 0.05, warmup_steps: 3, ..OptimConfig::paper() };
+        let model = |init: &Tensor| -> Result<(VarMap, Tensor)> {
+            let vm = VarMap::new();
+            vm.get((2, 3), "w", candle_nn::init::ZERO, DType::F32, &dev)?;
+            let b = vm.get((3,), "b", candle_nn::init::ZERO, DType::F32, &dev)?;
+            vm.data().lock().unwrap()["w"].set(init)?;
+            Ok((vm, b))
+        };
+        let run = |tr: &mut Trainer, vm: &VarMap, b: &Tensor, steps: std::ops::Range<usize>| -> Result<()> {
+            let w = vm.data().lock().unwrap()["w"].as_tensor().clone();
+            for k in steps {
+                tr.step(&(w.broadcast_add(b)? - &targets[k])?.sqr()?.sum_all()?)?;
+            }
+            Ok(())
+        };
+        let init = crate::rng::randn(&mut rng, (2, 3), &dev)?;
+        // Five steps straight through.
+        let (vm, b) = model(&init)?;
+        let mut straight = Trainer::new(&vm, cfg)?;
+        run(&mut straight, &vm, &b, 0..5)?;
+        // Three steps, the state saved; a new trainer on the same weights restores it and goes on.
+        let (vm2, b2) = model(&init)?;
+        let mut first = Trainer::new(&vm2, cfg)?;
+        run(&mut first, &vm2, &b2, 0..3)?;
+        let (step, state) = first.optimizer_state()?;
+        let mut resumed = Trainer::new(&vm2, cfg)?;
+        resumed.restore_optimizer(step, &state)?;
+        run(&mut resumed, &vm2, &b2, 3..5)?;
+        for name in ["w", "b"] {
+            let (x, y) = (vm.data().lock().unwrap()[name].as_tensor().clone(), vm2.data().lock().unwrap()[name].as_tensor().clone());
+            assert_eq!(x.flatten_all()?.to_vec1::<f32>()?, y.flatten_all()?.to_vec1::<f32>()?, "{name}");
+        }
+        assert_eq!(resumed.steps_done(), 5);
+        // A state missing a variable is refused.
+        let mut partial = state.clone();
+        partial.remove("m.b");
+        assert!(Trainer::new(&vm2, cfg)?.restore_optimizer(3, &partial).is_err());
         Ok(())
     }
 

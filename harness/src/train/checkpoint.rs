@@ -3,12 +3,14 @@
 //!
 //! A checkpoint holds what evaluation loads (`config.json` + `model.safetensors` with the EMA
 //! weights, `standardizer.json`, `language.json`) and what resuming needs on top
-//! (`live.safetensors`, the raw weights; `train_state.json`; the log so far). AdamW's moments are
-//! not kept (policies' `Trainer` does not expose them): a resumed run starts a fresh optimizer.
+//! (`live.safetensors`, the raw weights; `optimizer.safetensors`, AdamW's moments;
+//! `train_state.json`; the log so far), so a resumed run continues as if never stopped.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use candle_core::{Device, Tensor};
 use policies::policy::{Policy, WEIGHTS_FILE, load_weights};
 use policies::standardizer::Standardizer;
 use policies::train::Weights;
@@ -19,6 +21,7 @@ use super::language::PromptEncoder;
 pub const STATE_FILE: &str = "train_state.json";
 pub const STATS_FILE: &str = "standardizer.json";
 pub const LIVE_WEIGHTS: &str = "live.safetensors";
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 pub const LOG_FILE: &str = "train_log.csv";
 const LOG_HEADER: &str = "step,loss,grad_norm,lr,samples_per_s";
 
@@ -110,6 +113,8 @@ pub fn latest(out: &Path) -> Result<Option<(usize, PathBuf)>> {
 pub struct Snapshot<'a> {
     pub policy: &'a dyn Policy,
     pub ema: &'a Weights,
+    /// AdamW's moments by name (`Trainer::optimizer_state`).
+    pub optimizer: &'a HashMap<String, Tensor>,
     pub standardizer: &'a Standardizer,
     pub prompts: &'a PromptEncoder,
     pub state: &'a TrainState,
@@ -132,6 +137,8 @@ pub fn write(dir: &Path, snap: &Snapshot) -> Result<()> {
     let saved = snap.policy.save(&tmp);
     live.apply(varmap)?;
     saved.with_context(|| format!("writing the policy into {}", tmp.display()))?;
+    candle_core::safetensors::save(snap.optimizer, tmp.join(OPTIMIZER_FILE))
+        .with_context(|| format!("writing {}", tmp.join(OPTIMIZER_FILE).display()))?;
     std::fs::write(tmp.join(STATS_FILE), snap.standardizer.to_json()?)?;
     snap.prompts.save(&tmp)?;
     std::fs::write(tmp.join(LOG_FILE), log_csv(snap.log))?;
@@ -158,6 +165,15 @@ pub fn read(dir: &Path) -> Result<Restored> {
         Standardizer::from_json(&read(STATS_FILE)?).with_context(|| format!("parsing {}", dir.join(STATS_FILE).display()))?;
     let log = read_log(&dir.join(LOG_FILE))?;
     Ok(Restored { state, standardizer, log })
+}
+
+/// A checkpoint's AdamW moments, or `None` for one written before they were saved.
+pub fn read_optimizer(dir: &Path) -> Result<Option<HashMap<String, Tensor>>> {
+    let path = dir.join(OPTIMIZER_FILE);
+    if !path.exists() {
+        return Ok(None);
+    }
+    Ok(Some(candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| format!("reading {}", path.display()))?))
 }
 
 /// Loads a checkpoint's EMA weights into the policy's variables.

@@ -2,8 +2,8 @@
 //! experiment, AdamW with warmup and an EMA, checkpoints every K steps, resume from the latest,
 //! and a stop naming the step when the loss or the gradient stops being finite.
 //!
-//! Each step's batch, prompts and diffusion noise follow from (seed, step) alone, so a resumed
-//! run sees the same data as an uninterrupted one; only the optimizer's moments restart.
+//! Each step's batch, prompts and diffusion noise follow from (seed, step) alone, and checkpoints
+//! keep the optimizer's moments, so a resumed run takes the same steps as an uninterrupted one.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -155,11 +155,18 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
             }
             // The EMA starts from the checkpoint's EMA weights, then the live weights go in.
             checkpoint::load_ema(&dir, model.as_ref())?;
-            let trainer = Trainer::new(model.varmap(), optim)?;
+            let mut trainer = Trainer::new(model.varmap(), optim)?;
             checkpoint::load_live(&dir, model.as_ref())?;
             let mut state = restored.state;
+            match checkpoint::read_optimizer(&dir)? {
+                Some(moments) => trainer.restore_optimizer(step, &moments).with_context(|| format!("resuming from {}", dir.display()))?,
+                None if step < total => {
+                    tracing::warn!("{} holds no optimizer state (an older checkpoint): AdamW and the lr warmup restart", dir.display())
+                }
+                None => {}
+            }
             if step < total {
-                tracing::info!("resuming from {} with a fresh AdamW (moments are not saved) and lr warmup", dir.display());
+                tracing::info!("resuming from {} at step {step}", dir.display());
                 state.resumed_at.push(step);
             }
             (state, restored.log, trainer)
@@ -226,7 +233,8 @@ fn write_snapshot(
     log: &[LogRow],
 ) -> Result<()> {
     let ema = trainer.ema().context("the trainer keeps an EMA")?.weights();
-    let snap = Snapshot { policy: model.as_ref(), ema, standardizer: data.standardizer(), prompts, state, log };
+    let (_, optimizer) = trainer.optimizer_state()?;
+    let snap = Snapshot { policy: model.as_ref(), ema, optimizer: &optimizer, standardizer: data.standardizer(), prompts, state, log };
     checkpoint::write(dir, &snap).with_context(|| format!("writing checkpoint {}", dir.display()))
 }
 
@@ -262,7 +270,7 @@ mod tests {
         assert_eq!((first.start_step, first.log.len()), (0, 3));
         assert!(first.log.iter().all(|r| r.loss.is_finite() && r.grad_norm.is_finite()));
         for dir in [checkpoint::step_dir(&out, 2), checkpoint::step_dir(&out, 3), out.join("final")] {
-            for f in ["config.json", "model.safetensors", "live.safetensors", "standardizer.json", "language.json", "train_state.json"] {
+            for f in ["config.json", "model.safetensors", "live.safetensors", "optimizer.safetensors", "standardizer.json", "language.json", "train_state.json"] {
                 assert!(dir.join(f).is_file(), "{}", dir.join(f).display());
             }
         }
@@ -289,6 +297,10 @@ mod tests {
         assert_eq!((state.step, state.resumed_at.clone()), (5, vec![3, 4]));
         let done = train(&exp, "tenma", &demos, &out, Some(5))?;
         assert_eq!((done.start_step, done.log.len()), (5, 5));
+
+        // The interrupted-and-resumed run took the very steps of an uninterrupted one.
+        let straight = train(&exp, "tenma", &demos, &root.join("straight"), Some(5))?;
+        assert!(straight.log.iter().map(key).eq(checkpoint::read_log(&out.join("train_log.csv"))?.iter().map(key)), "resumed != straight");
 
         // Another schedule is refused rather than mixed into this run.
         exp.config.train.lr *= 2.0;
