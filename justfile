@@ -16,6 +16,7 @@ setup:
 # then `eval-all smoke` end to end with the test build's binary.
 test: setup
     cargo test --workspace
+    rm -rf {{target}}/eval-all-smoke
     just _eval-all {{target}}/debug/tenma smoke {{target}}/eval-all-smoke
 
 # Build the release binary.
