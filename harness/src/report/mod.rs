@@ -101,7 +101,7 @@ pub fn write(rows: &[EpisodeRow], paper: &Path, dir: &Path) -> Result<table::SrT
     let cells = cells(&dir.join(EPISODES_FILE))?;
     let paper = table::read_paper(paper)?;
     let table = table::SrTable::new(&cells, &paper);
-    write_atomic(&dir.join("sr_table.csv"), table.csv()?.as_bytes())?;
+    write_atomic(&dir.join("sr_table.csv"), table.csv().as_bytes())?;
     write_atomic(&dir.join("sr_table.md"), table.markdown().as_bytes())?;
     write_atomic(&dir.join("sr_chart.png"), &chart::average_sr(&table)?)?;
     Ok(table)

@@ -135,7 +135,7 @@ impl SrTable {
     }
 
     /// Long format, one line per (task or Average, axis, policy).
-    pub fn csv(&self) -> Result<String> {
+    pub fn csv(&self) -> String {
         let mut lines = vec!["task,axis,policy,successes,episodes,sr_percent,ci95_lo_percent,ci95_hi_percent,paper_sr_percent".to_string()];
         for row in Self::rows() {
             for (axis, _) in AXES {
@@ -156,7 +156,7 @@ impl SrTable {
                 }
             }
         }
-        Ok(lines.join("\n") + "\n")
+        lines.join("\n") + "\n"
     }
 
     /// One Markdown table per axis: rows are the tasks and their average, columns the
@@ -213,7 +213,7 @@ mod tests {
         assert_eq!(table.get("PickCup", "in_distribution", "tenma").unwrap().paper, Some(100.0));
         let md = table.markdown();
         assert!(md.contains("| PickCup | 100% [51, 100] (4) | 100.0% |"), "{md}");
-        assert!(table.csv().unwrap().contains("Average,in_distribution,Tenma,7,16,43.75,"));
+        assert!(table.csv().contains("Average,in_distribution,Tenma,7,16,43.75,"));
     }
 
     #[test]
