@@ -87,12 +87,21 @@ pub struct TenmaConfig {
     pub encoder_attention: EncoderAttention,
     pub obs_alignment: ObsAlignment,
     pub train_timesteps: usize,
+    /// Noisy copies of each window's action chunk per training step, each with its own timestep
+    /// and noise: the encoder runs once per window and the decoder once per copy. More than one
+    /// gives the denoiser more signal per (costly) encoder pass; 1 is plain DDPM training.
+    #[serde(default = "one")]
+    pub noise_samples: usize,
     pub sampler: DdimConfig,
     /// Width of the sinusoidal features of the diffusion timestep.
     pub timestep_freq_dim: usize,
     pub norm_eps: f64,
     /// Seeds the initial weights and the diffusion noise.
     pub seed: u64,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl TenmaConfig {
@@ -116,6 +125,7 @@ impl TenmaConfig {
             encoder_attention: EncoderAttention::Factorized,
             obs_alignment: ObsAlignment::Chunked,
             train_timesteps: 1000,
+            noise_samples: 1,
             sampler: DdimConfig {
                 num_inference_steps: 7,
                 spacing: Spacing::Leading,
@@ -438,6 +448,9 @@ impl Tenma {
                     .collect::<Result<_>>()?,
             ),
         };
+        if cfg.noise_samples == 0 {
+            return Err(invalid("noise_samples", "must be at least 1".to_string()));
+        }
         let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
         let sampler = Ddim::new(&schedule, cfg.sampler)?;
         let modality_token = vb.get_with_hints(
@@ -675,24 +688,37 @@ impl Policy for Tenma {
     }
 
     /// DDPM epsilon-prediction loss at uniformly drawn timesteps, over real (unpadded) steps and
-    /// active action slots.
+    /// active action slots; each window's chunk is noised `noise_samples` times.
     fn loss(&self, batch: &crate::policy::Batch) -> Result<Tensor> {
         let (b, n, a) = self.check_actions(&batch.action)?;
-        let ctx = self.context(&self.encode(&batch.obs, &batch.prompt)?)?;
-        let (ts, noise) = {
-            let mut rng = self.rng.lock().expect("rng poisoned");
-            (
-                self.schedule.sample_timesteps(&mut *rng, b),
-                crate::rng::randn(&mut *rng, (b, n, a), &self.device)?,
-            )
-        };
-        let x_t = self.schedule.add_noise(&batch.action, &noise, &ts)?;
-        let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), b, &self.device)?;
-        let pred = self.predict_noise(&ctx, &x_t, &t)?;
+        let copies = self.cfg.noise_samples;
+        let mut ctx = self.context(&self.encode(&batch.obs, &batch.prompt)?)?;
         let mut weight = batch.action_pad.to_dtype(DType::F32)?.reshape((b, n, 1))?;
         if let Some(m) = &batch.action_mask {
             weight = weight.broadcast_mul(&per_sample(m, b, a, "action mask")?.unsqueeze(1)?)?;
         }
+        let mut action = batch.action.clone();
+        if copies > 1 {
+            ctx.kv = ctx.kv.iter().map(|kv| kv.repeat_batch(copies)).collect::<candle_core::Result<_>>()?;
+            ctx.batch = b * copies;
+            let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
+                let (_, n, a) = t.dims3()?;
+                t.unsqueeze(1)?.broadcast_as((b, copies, n, a))?.reshape((b * copies, n, a))
+            };
+            action = repeat(&action)?;
+            weight = repeat(&weight)?;
+        }
+        let bk = b * copies;
+        let (ts, noise) = {
+            let mut rng = self.rng.lock().expect("rng poisoned");
+            (
+                self.schedule.sample_timesteps(&mut *rng, bk),
+                crate::rng::randn(&mut *rng, (bk, n, a), &self.device)?,
+            )
+        };
+        let x_t = self.schedule.add_noise(&action, &noise, &ts)?;
+        let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), bk, &self.device)?;
+        let pred = self.predict_noise(&ctx, &x_t, &t)?;
         Ok(epsilon_loss(&pred, &noise, Some(&weight))?)
     }
 
@@ -755,6 +781,7 @@ mod tests {
             encoder_attention: attention,
             obs_alignment: ObsAlignment::Chunked,
             train_timesteps: 1000,
+            noise_samples: 1,
             sampler: TenmaConfig::paper().sampler,
             timestep_freq_dim: 16,
             norm_eps: 1e-6,
@@ -853,6 +880,44 @@ mod tests {
             proprio: mix(&obs.proprio, &other.proprio)?,
             proprio_mask: obs.proprio_mask.clone(),
         })
+    }
+
+    #[test]
+    fn noise_samples_equal_training_on_repeated_windows() -> Result<()> {
+        // K noisy copies per window must be exactly the K = 1 loss on a batch where every window
+        // appears K times in a row (same weights, same noise stream), and give the same gradients.
+        let cfg = TenmaConfig { noise_samples: 3, ..tiny(EncoderAttention::Factorized) };
+        let copies = Tenma::new(cfg, &Device::Cpu)?;
+        let plain = Tenma::new(TenmaConfig { noise_samples: 1, ..cfg }, &Device::Cpu)?;
+        let b = batch(&cfg, 2, &[(8, 8), (8, 8)], 3)?;
+        let rep = Tensor::new(&[0u32, 0, 0, 1, 1, 1], &Device::Cpu)?;
+        let r = |t: &Tensor| t.index_select(&rep, 0);
+        let Prompt::Tokens { ids, mask } = &b.prompt else { unreachable!("tokens") };
+        let repeated = Batch {
+            obs: ObsWindow {
+                cameras: b.obs.cameras.iter().map(|c| match c {
+                    Camera::Pixels(p) => Ok(Camera::Pixels(r(p)?)),
+                    _ => unreachable!("pixels"),
+                }).collect::<Result<_>>()?,
+                proprio: r(&b.obs.proprio)?,
+                proprio_mask: b.obs.proprio_mask.clone(),
+            },
+            prompt: Prompt::Tokens { ids: r(ids)?, mask: r(mask)? },
+            action: r(&b.action)?,
+            action_pad: r(&b.action_pad)?,
+            action_mask: None,
+        };
+        let (lk, l1) = (copies.loss(&b)?, plain.loss(&repeated)?);
+        let (vk, v1) = (lk.to_scalar::<f32>()?, l1.to_scalar::<f32>()?);
+        assert!((vk - v1).abs() <= 1e-5 * v1.abs(), "{vk} vs {v1}");
+        let (gk, g1) = (lk.backward()?, l1.backward()?);
+        for (name, var) in copies.varmap.data().lock().unwrap().iter() {
+            let other = &plain.varmap.data().lock().unwrap()[name];
+            let (a, b) = (gk.get(var.as_tensor()).expect("grad"), g1.get(other.as_tensor()).expect("grad"));
+            let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
+            assert!(max_diff(a, b) <= 1e-4 * scale, "{name}: gradients differ");
+        }
+        Ok(())
     }
 
     #[test]

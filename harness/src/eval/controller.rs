@@ -17,6 +17,7 @@ use tasks::task::{ScriptedExpert, TaskEnv};
 use tasks::{Image, TimeStep};
 
 use crate::train::dataset::to_chw;
+use crate::train::features::{FrozenImageEncoder, encode_frames};
 use crate::train::language::PromptEncoder;
 
 /// The names of the two bound rows.
@@ -45,12 +46,15 @@ pub struct PolicyController<'a> {
     policy: &'a dyn Policy,
     stats: &'a EmbodimentStats,
     prompts: &'a PromptEncoder,
+    /// Turns frames into tokens for a policy trained on a frozen encoder's tokens.
+    encoder: Option<&'a dyn FrozenImageEncoder>,
     obs_horizon: usize,
     execute: usize,
     device: Device,
     prompt: Option<Prompt>,
-    /// The last h observations: per camera CHW pixels, and standardized proprio.
-    history: VecDeque<(Vec<Vec<f32>>, Vec<f32>)>,
+    /// The last h observations: per camera [3, H, W] pixels or [N, D] tokens (`None`: a frame
+    /// no chunk will be planned from), and standardized proprio.
+    history: VecDeque<(Option<Vec<Tensor>>, Vec<f32>)>,
     queue: VecDeque<Vec<f32>>,
     plan: Option<Vec<Vec<f32>>>,
     seconds: f64,
@@ -62,6 +66,7 @@ impl<'a> PolicyController<'a> {
         policy: &'a dyn Policy,
         stats: &'a EmbodimentStats,
         prompts: &'a PromptEncoder,
+        encoder: Option<&'a dyn FrozenImageEncoder>,
         obs_horizon: usize,
         execute: usize,
     ) -> Self {
@@ -69,6 +74,7 @@ impl<'a> PolicyController<'a> {
             policy,
             stats,
             prompts,
+            encoder,
             obs_horizon,
             execute,
             device: Device::Cpu,
@@ -82,26 +88,46 @@ impl<'a> PolicyController<'a> {
     }
 
     fn observe(&mut self, ts: &TimeStep) -> Result<()> {
-        let images = ts.observation.images.iter().map(chw).collect();
+        let images = &ts.observation.images;
+        // The next chunk is planned in `queue.len()` steps from the last h frames: a frame that
+        // will not be among them is not worth a frozen-encoder pass.
+        let needed = self.queue.len() < self.obs_horizon;
+        let cameras: Option<Vec<Tensor>> = match self.encoder {
+            // [1, cameras, N, D] -> one [N, D] per camera.
+            Some(enc) if needed => Some(
+                encode_frames(enc, std::slice::from_ref(images))?
+                    .squeeze(0)?
+                    .chunk(images.len(), 0)?
+                    .into_iter()
+                    .map(|t| t.squeeze(0))
+                    .collect::<candle_core::Result<_>>()?,
+            ),
+            Some(_) => None,
+            None => Some(
+                images.iter().map(|img| Ok(Tensor::from_vec(chw(img), (3, img.height, img.width), &self.device)?)).collect::<Result<_>>()?,
+            ),
+        };
         let proprio = self.stats.state.standardize(&ts.observation.proprio)?;
         if self.history.is_empty() {
             for _ in 1..self.obs_horizon {
-                self.history.push_back((Vec::clone(&images), proprio.clone()));
+                self.history.push_back((cameras.clone(), proprio.clone()));
             }
         }
-        self.history.push_back((images, proprio));
+        self.history.push_back((cameras, proprio));
         while self.history.len() > self.obs_horizon {
             self.history.pop_front();
         }
         Ok(())
     }
 
-    fn window(&self, image: &Image) -> Result<ObsWindow> {
+    fn window(&self) -> Result<ObsWindow> {
         let (h, dev) = (self.obs_horizon, &self.device);
-        let cameras = (0..self.history[0].0.len())
+        let frames = self.history.iter().map(|(cams, _)| cams.as_ref().context("a frame of the window was not encoded")).collect::<Result<Vec<_>>>()?;
+        let cameras = (0..frames[0].len())
             .map(|c| {
-                let pixels: Vec<f32> = self.history.iter().flat_map(|(imgs, _)| imgs[c].iter().copied()).collect();
-                Ok(Camera::Pixels(Tensor::from_vec(pixels, (1, h, 3, image.height, image.width), dev)?))
+                let steps: Vec<&Tensor> = frames.iter().map(|cams| &cams[c]).collect();
+                let window = Tensor::stack(&steps, 0)?.unsqueeze(0)?;
+                Ok(if self.encoder.is_some() { Camera::Tokens(window) } else { Camera::Pixels(window) })
             })
             .collect::<Result<_>>()?;
         let proprio: Vec<f32> = self.history.iter().flat_map(|(_, p)| p.iter().copied()).collect();
@@ -113,8 +139,10 @@ impl<'a> PolicyController<'a> {
     }
 
     fn replan(&mut self, ts: &TimeStep) -> Result<()> {
-        let image = ts.observation.images.first().context("the policy needs camera images; the eval env renders none")?;
-        let obs = self.window(image)?;
+        if ts.observation.images.is_empty() {
+            bail!("the policy needs camera images; the eval env renders none");
+        }
+        let obs = self.window()?;
         let prompt = self.prompt.as_ref().context("reset before act")?;
         let start = Instant::now();
         let chunk = self.policy.act(&obs, prompt)?;

@@ -12,7 +12,7 @@ pub mod recording;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
@@ -29,7 +29,8 @@ use crate::train::checkpoint;
 use crate::train::config::Experiment;
 use crate::train::embodiment::EMBODIMENT;
 use crate::train::language::{self, PromptEncoder};
-use crate::train::trainer::{inputs_of, model_config};
+use crate::train::features::{self, EncoderSpec, FrozenImageEncoder};
+use crate::train::trainer::{frozen_encoder_of, inputs_of, model_config};
 use controller::{Controller, EXPERT, ExpertController, NOOP, NoopController, PolicyController};
 use journal::{EpisodeRow, Journal};
 use recording::{Summary, Trace};
@@ -72,6 +73,8 @@ pub struct Checkpoint {
     config: PolicyConfig,
     stats: EmbodimentStats,
     prompts: PromptEncoder,
+    /// The frozen image encoder of a policy trained on its tokens.
+    encoder: Option<Arc<dyn FrozenImageEncoder>>,
 }
 
 impl Checkpoint {
@@ -81,12 +84,23 @@ impl Checkpoint {
         // Fails early, naming the file, if the checkpoint is not this experiment's model.
         config.load(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))?;
         let stats = checkpoint::read(dir)?.standardizer.get(EMBODIMENT)?.clone();
-        let (language, _) = inputs_of(&config, exp.model_profile())?;
+        let (language, _) = inputs_of(&config);
         let prompts = PromptEncoder::for_model(language, &Device::Cpu)?;
         if !language::read_spec(dir)?.same_encoding(prompts.spec()) {
             bail!("{}: the prompts were encoded differently in training (language.json)", dir.display());
         }
-        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts })
+        let encoder: Option<Arc<dyn FrozenImageEncoder>> = frozen_encoder_of(&config)?.map(Arc::from);
+        let trained = EncoderSpec::read(dir)?;
+        if trained.as_ref() != encoder.as_ref().map(|e| e.spec()) {
+            bail!(
+                "{}: trained on the tokens of {:?}, but this evaluation would use {:?} ({})",
+                dir.display(),
+                trained,
+                encoder.as_ref().map(|e| e.spec()),
+                features::FILE
+            );
+        }
+        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts, encoder })
     }
 
     fn load(&self) -> Result<BoxedPolicy> {
@@ -170,7 +184,8 @@ impl<'a> Worker<'a> {
         let mut ctl: Box<dyn Controller + '_> = match (checkpoint, job.policy.as_str()) {
             (Some(c), _) => {
                 let model = self.models[&c.name].as_ref();
-                Box::new(PolicyController::new(model, &c.stats, &c.prompts, c.config.obs_horizon(), exp.config.eval.execute_steps))
+                let encoder = c.encoder.as_deref();
+                Box::new(PolicyController::new(model, &c.stats, &c.prompts, encoder, c.config.obs_horizon(), exp.config.eval.execute_steps))
             }
             (None, EXPERT) => Box::new(ExpertController::default()),
             (None, _) => Box::new(NoopController::default()),

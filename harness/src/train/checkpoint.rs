@@ -16,6 +16,7 @@ use policies::standardizer::Standardizer;
 use policies::train::Weights;
 use serde::{Deserialize, Serialize};
 
+use super::features::EncoderSpec;
 use super::language::PromptEncoder;
 
 pub const STATE_FILE: &str = "train_state.json";
@@ -117,6 +118,8 @@ pub struct Snapshot<'a> {
     pub optimizer: &'a HashMap<String, Tensor>,
     pub standardizer: &'a Standardizer,
     pub prompts: &'a PromptEncoder,
+    /// The frozen image encoder the cameras' tokens came from, if any.
+    pub vision: Option<&'a EncoderSpec>,
     pub state: &'a TrainState,
     pub log: &'a [LogRow],
 }
@@ -141,6 +144,9 @@ pub fn write(dir: &Path, snap: &Snapshot) -> Result<()> {
         .with_context(|| format!("writing {}", tmp.join(OPTIMIZER_FILE).display()))?;
     std::fs::write(tmp.join(STATS_FILE), snap.standardizer.to_json()?)?;
     snap.prompts.save(&tmp)?;
+    if let Some(v) = snap.vision {
+        v.save(&tmp)?;
+    }
     std::fs::write(tmp.join(LOG_FILE), log_csv(snap.log))?;
     // The state file goes last: `latest` only trusts directories that have it.
     std::fs::write(tmp.join(STATE_FILE), serde_json::to_string_pretty(snap.state)?)?;

@@ -20,6 +20,7 @@ use tasks::task::{TaskName, Variant};
 use tasks::{EpisodeRecord, Image};
 
 use super::embodiment::{self, EMBODIMENT};
+use super::features::FeatureCache;
 use super::language::PromptEncoder;
 use crate::dataset::read_episode;
 
@@ -54,6 +55,8 @@ pub fn to_chw(img: &Image, dst: &mut [f32]) {
 
 /// One episode as training holds it.
 struct Episode {
+    /// `<task>_<variant>_<seed>`, as its MCAP file is named.
+    id: String,
     task: TaskName,
     /// The task's ten paraphrases, one drawn per window.
     prompts: [&'static str; 10],
@@ -62,6 +65,9 @@ struct Episode {
     /// Standardized [NUM_SLOTS] vectors per frame.
     proprio: Vec<Vec<f32>>,
     action: Vec<Vec<f32>>,
+    /// Frozen-encoder tokens [frames, cameras, N, D] (f16), once attached: batches carry these
+    /// instead of pixels.
+    tokens: Option<Tensor>,
 }
 
 /// Which window, and which of its task's paraphrases is its prompt.
@@ -151,17 +157,31 @@ impl Dataset {
             .into_iter()
             .map(|r| {
                 let task = TaskName::parse(&r.meta.task).with_context(|| format!("unknown task '{}'", r.meta.task))?;
+                let id = format!("{}_{}_{:06}", r.meta.task, r.meta.variant, r.meta.seed);
                 let (mut images, mut proprio, mut action) = (vec![], vec![], vec![]);
                 for f in r.frames {
                     proprio.push(stats.state.standardize(&f.proprio)?);
                     action.push(stats.action.standardize(&f.action)?);
                     images.push(f.images);
                 }
-                Ok(Episode { task, prompts: task.create().prompts(), images, proprio, action })
+                Ok(Episode { id, task, prompts: task.create().prompts(), images, proprio, action, tokens: None })
             })
             .collect::<Result<Vec<_>>>()?;
         let windows = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t))).collect();
         Ok(Self { episodes, windows, standardizer, cameras, image_size })
+    }
+
+    /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
+    /// when missing); batches then carry `Camera::Tokens`.
+    pub fn attach_tokens(&mut self, cache: &FeatureCache) -> Result<()> {
+        let tokens = cache.fill(self.episodes.iter().map(|e| (e.id.as_str(), e.images.as_slice())))?;
+        self.episodes.iter_mut().zip(tokens).for_each(|(e, t)| e.tokens = Some(t));
+        Ok(())
+    }
+
+    /// The width D of the attached tokens, if any.
+    pub fn token_dim(&self) -> Option<usize> {
+        self.episodes.first()?.tokens.as_ref().and_then(|t| t.dims().last().copied())
     }
 
     pub fn standardizer(&self) -> &Standardizer {
@@ -191,6 +211,38 @@ impl Dataset {
         counts
     }
 
+    /// Per camera, the windows' frames as [B, h, 3, H, W] pixels in [0, 1].
+    fn pixel_cameras(&self, samples: &[Sample], h: usize, dev: &Device) -> Result<Vec<Camera>> {
+        let (b, (w, hh)) = (samples.len(), self.image_size);
+        let plane = w * hh;
+        let mut cams = vec![vec![0f32; b * h * 3 * plane]; self.cameras];
+        for (i, &s) in samples.iter().enumerate() {
+            let ep = &self.episodes[self.windows[s.window].0];
+            for (k, &f) in self.window_of(s, h, 1).obs.iter().enumerate() {
+                for (cam, img) in cams.iter_mut().zip(&ep.images[f]) {
+                    to_chw(img, &mut cam[(i * h + k) * 3 * plane..][..3 * plane]);
+                }
+            }
+        }
+        cams.into_iter().map(|c| Ok(Camera::Pixels(Tensor::from_vec(c, (b, h, 3, hh, w), dev)?))).collect()
+    }
+
+    /// Per camera, the windows' frames as [B, h, N, D] frozen-encoder tokens.
+    fn token_cameras(&self, samples: &[Sample], h: usize, dev: &Device) -> Result<Vec<Camera>> {
+        let windows = samples
+            .iter()
+            .map(|&s| {
+                let ep = &self.episodes[self.windows[s.window].0];
+                let tokens = ep.tokens.as_ref().context("every episode has tokens once attached")?;
+                let frames: Vec<u32> = self.window_of(s, h, 1).obs.iter().map(|&f| f as u32).collect();
+                Ok(tokens.index_select(&Tensor::new(frames, tokens.device())?, 0)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        // [B, h, cameras, N, D]
+        let all = Tensor::stack(&windows, 0)?.to_dtype(candle_core::DType::F32)?.to_device(dev)?;
+        (0..self.cameras).map(|c| Ok(Camera::Tokens(all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?))).collect()
+    }
+
     /// `b` windows drawn uniformly with replacement, each with a uniformly drawn paraphrase.
     pub fn sample(&self, rng: &mut impl Rng, b: usize) -> Vec<Sample> {
         (0..b).map(|_| Sample { window: rng.random_range(0..self.windows.len()), prompt: rng.random_range(0..10) }).collect()
@@ -209,27 +261,21 @@ impl Dataset {
 
     /// A training batch of h-step observations and n-step standardized action chunks.
     pub fn batch(&self, samples: &[Sample], h: usize, n: usize, prompts: &PromptEncoder, dev: &Device) -> Result<Batch> {
-        let (b, (w, hh)) = (samples.len(), self.image_size);
-        let plane = w * hh;
-        let mut cams = vec![vec![0f32; b * h * 3 * plane]; self.cameras];
+        let b = samples.len();
         let mut proprio = Vec::with_capacity(b * h * NUM_SLOTS);
         let (mut action, mut pad) = (Vec::with_capacity(b * n * NUM_SLOTS), Vec::with_capacity(b * n));
-        for (i, &s) in samples.iter().enumerate() {
+        for &s in samples {
             let ep = &self.episodes[self.windows[s.window].0];
             let win = self.window_of(s, h, n);
-            for (k, &f) in win.obs.iter().enumerate() {
-                proprio.extend_from_slice(&ep.proprio[f]);
-                for (cam, img) in cams.iter_mut().zip(&ep.images[f]) {
-                    to_chw(img, &mut cam[(i * h + k) * 3 * plane..][..3 * plane]);
-                }
-            }
+            win.obs.iter().for_each(|&f| proprio.extend_from_slice(&ep.proprio[f]));
             win.actions.iter().for_each(|&f| action.extend_from_slice(&ep.action[f]));
             pad.extend_from_slice(&win.pad);
         }
-        let cameras = cams
-            .into_iter()
-            .map(|c| Ok(Camera::Pixels(Tensor::from_vec(c, (b, h, 3, hh, w), dev)?)))
-            .collect::<Result<_>>()?;
+        let cameras = if self.episodes.first().is_some_and(|e| e.tokens.is_some()) {
+            self.token_cameras(samples, h, dev)?
+        } else {
+            self.pixel_cameras(samples, h, dev)?
+        };
         let stats = self.stats();
         let texts: Vec<&str> = samples.iter().map(|&s| self.prompt(s)).collect();
         Ok(Batch {
@@ -323,6 +369,25 @@ pub(crate) mod tests {
         let mask = batch.action_mask.unwrap().to_vec1::<f32>()?;
         assert_eq!(mask.iter().sum::<f32>(), 20.0);
         assert_eq!(batch.obs.proprio_mask.to_vec1::<f32>()?.iter().sum::<f32>(), 44.0);
+        Ok(())
+    }
+
+    #[test]
+    fn attached_tokens_replace_the_pixels_frame_for_frame() -> Result<()> {
+        let mut ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)])?;
+        let root = std::env::temp_dir().join(format!("tenma-dataset-tokens-{}", std::process::id()));
+        let encoder = crate::train::features::tests::PoolEncoder::new(1.0);
+        ds.attach_tokens(&FeatureCache::new(&root, &encoder))?;
+        let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
+        let batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
+        let Camera::Tokens(t) = &batch.obs.cameras[1] else { panic!("tokens once attached") };
+        assert_eq!(t.dims(), &[2, 2, 4, 3]);
+        // The pooled red channel is the frame index: frames 4, 5 of episode 0, then 0, 0 of episode 1.
+        let red = t.narrow(3, 0, 1)?.mean((2, 3))?.flatten_all()?.to_vec1::<f32>()?;
+        for (got, frame) in red.iter().zip([4.0, 5.0, 0.0, 0.0]) {
+            assert!((got - frame / 255.0).abs() < 1e-4, "{red:?}");
+        }
+        std::fs::remove_dir_all(&root)?;
         Ok(())
     }
 

@@ -5,6 +5,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod dataset;
 pub mod embodiment;
+pub mod features;
 pub mod fit;
 pub mod language;
 pub mod trainer;

@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use policies::tenma::{LanguageInput, VisionInput};
+use policies::tenma::{LanguageInput, TenmaConfig, VisionInput};
 use policies::zoo::{BoxedPolicy, PolicyConfig};
 use policies::train::{OptimConfig, Trainer};
 use rand::SeedableRng;
@@ -21,6 +21,7 @@ use serde_json::json;
 use super::checkpoint::{self, LogRow, Snapshot, TrainState};
 use super::config::Experiment;
 use super::dataset::Dataset;
+use super::features::{self, Dinov2Small, EncoderSpec, FeatureCache, FrozenImageEncoder};
 use super::fit::{self, FitError};
 use super::language::{self, PromptEncoder};
 use crate::fsutil::write_atomic;
@@ -57,17 +58,28 @@ pub fn language_of(cfg: &PolicyConfig) -> LanguageInput {
 
 /// What a policy's configuration asks of the data: its prompt input, and the patch size that
 /// the image side must divide into (policies with convolutional encoders take any size).
-pub fn inputs_of(cfg: &PolicyConfig, profile: &str) -> Result<(LanguageInput, Option<usize>)> {
+pub fn inputs_of(cfg: &PolicyConfig) -> (LanguageInput, Option<usize>) {
     let patch = match cfg {
-        PolicyConfig::Tenma(c) => match c.vision {
-            VisionInput::Patch { patch_size } => Some(patch_size),
-            VisionInput::Tokens { .. } => bail!(
-                "model profile '{profile}' uses frozen image-encoder tokens, which training does not compute yet; profiles with vision.kind = \"patch\" train"
-            ),
-        },
+        PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Patch { patch_size }, .. }) => Some(*patch_size),
         _ => None,
     };
-    Ok((language_of(cfg), patch))
+    (language_of(cfg), patch)
+}
+
+/// The width of the frozen image encoder's tokens a policy takes instead of pixels, if it does.
+pub fn token_dim_of(cfg: &PolicyConfig) -> Option<usize> {
+    match cfg {
+        PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim }, .. }) => Some(*dim),
+        _ => None,
+    }
+}
+
+/// The frozen image encoder a policy needs (DINOv2-S for token inputs), loaded.
+pub fn frozen_encoder_of(cfg: &PolicyConfig) -> Result<Option<Box<dyn FrozenImageEncoder>>> {
+    Ok(match token_dim_of(cfg) {
+        Some(_) => Some(Box::new(Dinov2Small::load()?)),
+        None => None,
+    })
 }
 
 fn optim_config(exp: &Experiment) -> OptimConfig {
@@ -109,16 +121,31 @@ fn finite(step: usize, what: &str, value: f32) -> Result<()> {
 /// Trains `policy` of the experiment on the episodes in `demos`, into `out`; `steps` overrides
 /// the config's step count.
 pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<Outcome> {
+    let model_cfg = model_config(exp, policy)?;
+    let encoder = frozen_encoder_of(&model_cfg)?;
+    train_with(exp, policy, &model_cfg, demos, out, steps, encoder.as_deref())
+}
+
+/// [`train`] with the model configuration and the frozen image encoder given (the one token
+/// inputs need, else `None`). The encoder's tokens are cached under `<demos>/features/`.
+pub fn train_with(
+    exp: &Experiment,
+    policy: &str,
+    model_cfg: &PolicyConfig,
+    demos: &Path,
+    out: &Path,
+    steps: Option<usize>,
+    encoder: Option<&dyn FrozenImageEncoder>,
+) -> Result<Outcome> {
     if !exp.config.policies.iter().any(|p| p == policy) {
         bail!("{}: policy '{policy}' is not in policies = {:?}", exp.path.display(), exp.config.policies);
     }
     let c = &exp.config;
     let total = steps.unwrap_or(c.train.steps);
-    let model_cfg = model_config(exp, policy)?;
-    let (language, patch_size) = inputs_of(&model_cfg, exp.model_profile())?;
+    let (language, patch_size) = inputs_of(model_cfg);
     let dev = Device::Cpu;
     let prompts = PromptEncoder::for_model(language, &dev)?;
-    let data = Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?;
+    let mut data = Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?;
     let (w, h) = data.image_size();
     if (w, h) != (c.demos.image_size, c.demos.image_size) {
         bail!("{}: images are {w}x{h}, the experiment's demos.image_size is {}", demos.display(), c.demos.image_size);
@@ -128,10 +155,22 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
     {
         bail!("{w}x{h} images do not split into the model's {p}-pixel patches");
     }
+    let vision = match (token_dim_of(model_cfg), encoder) {
+        (Some(dim), Some(enc)) => {
+            let cache = demos.join(features::DIR);
+            data.attach_tokens(&FeatureCache::new(&cache, enc)).with_context(|| format!("frozen-encoder tokens under {}", cache.display()))?;
+            match data.token_dim() {
+                Some(d) if d != dim => bail!("{} gives {d}-wide tokens; the model's vision.dim is {dim}", enc.spec().name),
+                _ => Some(enc.spec().clone()),
+            }
+        }
+        (Some(_), None) => bail!("policy '{policy}' takes frozen image-encoder tokens, but no encoder was given"),
+        (None, _) => None,
+    };
     let counts: Vec<String> = data.task_counts().iter().map(|(t, n)| format!("{} {n}", t.name())).collect();
     tracing::info!("dataset: {} episodes ({}), {} windows, {w}x{h} images", data.num_episodes(), counts.join(", "), data.num_windows());
 
-    let hash = config_hash(exp, policy, &model_cfg);
+    let hash = config_hash(exp, policy, model_cfg);
     let model = model_cfg.build(&dev)?;
     let optim = optim_config(exp);
     let (mut state, mut log, mut trainer) = match checkpoint::latest(out)? {
@@ -149,6 +188,9 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
             }
             if !language::read_spec(&dir)?.same_encoding(prompts.spec()) {
                 bail!("{}: prompts were encoded differently (language.json differs)", dir.display());
+            }
+            if EncoderSpec::read(&dir)? != vision {
+                bail!("{}: the cameras were encoded differently ({} differs)", dir.display(), features::FILE);
             }
             if &restored.standardizer != data.standardizer() {
                 bail!("{}: the demonstrations changed since this checkpoint (standardizer statistics differ)", dir.display());
@@ -207,14 +249,14 @@ pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Op
         state.step = step;
         if step % c.train.checkpoint_every == 0 || step == total {
             let dir = checkpoint::step_dir(out, step);
-            write_snapshot(&dir, &model, &trainer, &data, &prompts, &state, &log)?;
+            write_snapshot(&dir, &model, &trainer, &data, &prompts, vision.as_ref(), &state, &log)?;
             bar.suspend(|| tracing::info!("step {step}: loss {:.4} (smoothed {s:.4}), checkpoint {}", stats.loss, dir.display()));
         }
     }
     bar.finish_and_clear();
     let loop_seconds = loop_start.elapsed().as_secs_f64();
     let final_dir = out.join("final");
-    write_snapshot(&final_dir, &model, &trainer, &data, &prompts, &state, &log)?;
+    write_snapshot(&final_dir, &model, &trainer, &data, &prompts, vision.as_ref(), &state, &log)?;
     write_atomic(&out.join(checkpoint::LOG_FILE), checkpoint::log_csv(&log).as_bytes())?;
     // Scored with the EMA weights, as evaluation will use them.
     trainer.ema().context("the trainer keeps an EMA")?.weights().apply(model.varmap())?;
@@ -229,12 +271,13 @@ fn write_snapshot(
     trainer: &Trainer,
     data: &Dataset,
     prompts: &PromptEncoder,
+    vision: Option<&EncoderSpec>,
     state: &TrainState,
     log: &[LogRow],
 ) -> Result<()> {
     let ema = trainer.ema().context("the trainer keeps an EMA")?.weights();
     let (_, optimizer) = trainer.optimizer_state()?;
-    let snap = Snapshot { policy: model.as_ref(), ema, optimizer: &optimizer, standardizer: data.standardizer(), prompts, state, log };
+    let snap = Snapshot { policy: model.as_ref(), ema, optimizer: &optimizer, standardizer: data.standardizer(), prompts, vision, state, log };
     checkpoint::write(dir, &snap).with_context(|| format!("writing checkpoint {}", dir.display()))
 }
 
@@ -250,6 +293,61 @@ mod tests {
         let msg = finite(17, "the loss", f32::NAN).unwrap_err().to_string();
         assert!(msg.contains("NaN at step 17"), "{msg}");
         assert!(finite(2, "the gradient norm", f32::INFINITY).unwrap_err().to_string().contains("inf at step 2"));
+    }
+
+    /// A policy on frozen-encoder tokens: training fills the cache once and reuses it, the
+    /// checkpoint names the encoder, and the policy acts from live frames through the same
+    /// encoder, encoding only the frames it plans from.
+    #[test]
+    fn trains_on_cached_tokens_and_acts_through_the_encoder() -> Result<()> {
+        use crate::eval::controller::PolicyController;
+        use crate::train::features::tests::PoolEncoder;
+        use std::sync::atomic::Ordering;
+        let root = std::env::temp_dir().join(format!("tenma-train-tokens-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let demos = root.join("demos");
+        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, 32, &demos)?;
+        let mut exp = Experiment::load("smoke")?;
+        exp.config.tasks = vec![TaskName::PickCup];
+        exp.config.demos.image_size = 32;
+        exp.config.train.batch_size = 4;
+        let PolicyConfig::Tenma(base) = model_config(&exp, "tenma")? else { unreachable!("tenma") };
+        let cfg = PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim: 3 }, ..base });
+        let encoder = PoolEncoder::new(1.0);
+        let frames: usize = std::fs::read_dir(&demos)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+            .map(|p| crate::dataset::read_episode(&p).map(|r| r.frames.len()))
+            .sum::<Result<usize>>()?;
+
+        let run = root.join("run");
+        train_with(&exp, "tenma", &cfg, &demos, &run, Some(2), Some(&encoder))?;
+        let calls = encoder.calls.load(Ordering::SeqCst);
+        assert!(calls > 0 && calls <= (frames * 4).div_ceil(32) + 2, "{calls} encoder calls for {frames} frames");
+        assert_eq!(EncoderSpec::read(&run.join("final"))?.as_ref(), Some(encoder.spec()));
+        // A second run reads the cache instead of encoding again.
+        train_with(&exp, "tenma", &cfg, &demos, &root.join("again"), Some(1), Some(&encoder))?;
+        assert_eq!(encoder.calls.load(Ordering::SeqCst), calls, "the cache was not reused");
+        // Resuming with another encoder's tokens is refused.
+        let other = PoolEncoder::new(2.0);
+        let err = train_with(&exp, "tenma", &cfg, &demos, &run, Some(3), Some(&other)).unwrap_err();
+        assert!(format!("{err:#}").contains("encoded differently"), "{err:#}");
+
+        let model = cfg.load(&run.join("final"), &Device::Cpu)?;
+        let stats = checkpoint::read(&run.join("final"))?.standardizer.get(crate::train::embodiment::EMBODIMENT)?.clone();
+        let prompts = PromptEncoder::for_model(language_of(&cfg), &Device::Cpu)?;
+        let execute = exp.config.eval.execute_steps;
+        let mut ctl = PolicyController::new(model.as_ref(), &stats, &prompts, Some(&encoder), cfg.obs_horizon(), execute);
+        let env_cfg = tasks::EnvConfig { image_width: 32, image_height: 32, ..tasks::EnvConfig::default() };
+        let mut env = tasks::task::TaskEnv::new(TaskName::PickCup, Variant::InDistribution, env_cfg, tasks::task::Catalog::builtin())?;
+        let before = encoder.calls.load(Ordering::SeqCst);
+        let ended = crate::eval::rollout(&mut env, &mut ctl, 7, None)?;
+        let (_, replans) = crate::eval::controller::Controller::inference(&ctl);
+        let encoded = encoder.calls.load(Ordering::SeqCst) - before;
+        assert!(ended.steps > execute && replans == ended.steps.div_ceil(execute), "{} steps, {replans} chunks", ended.steps);
+        assert!(encoded >= replans && encoded <= replans * cfg.obs_horizon(), "{encoded} frames encoded for {replans} chunks");
+        std::fs::remove_dir_all(&root)?;
+        Ok(())
     }
 
     /// Real expert demonstrations, a few smoke steps, a checkpoint, and resumes that do not redo

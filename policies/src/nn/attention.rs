@@ -106,6 +106,18 @@ pub struct KeyValue {
     v: Tensor,
 }
 
+impl KeyValue {
+    /// Each sample's keys and values `copies` times in a row: [B, ...] -> [B * copies, ...], so
+    /// several queries per observation share one encoder pass (gradients sum back).
+    pub fn repeat_batch(&self, copies: usize) -> Result<KeyValue> {
+        let repeat = |t: &Tensor| -> Result<Tensor> {
+            let (b, h, n, d) = t.dims4()?;
+            t.unsqueeze(1)?.broadcast_as((b, copies, h, n, d))?.reshape((b * copies, h, n, d))
+        };
+        Ok(KeyValue { k: repeat(&self.k)?, v: repeat(&self.v)? })
+    }
+}
+
 /// Converts a 0/1 "may attend" tensor (any dtype) into an additive mask: 0 where allowed, a large
 /// negative number elsewhere (finite, so a fully masked row stays a valid distribution).
 pub fn additive_mask(allowed: &Tensor) -> Result<Tensor> {
