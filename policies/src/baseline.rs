@@ -6,7 +6,7 @@ use candle_nn::{Embedding, Init, Linear, VarBuilder, embedding, linear};
 use rand::Rng;
 use rand::rngs::SmallRng;
 
-use crate::diffusion::{NoiseSchedule, epsilon_loss};
+use crate::diffusion::{NoiseSchedule, denoising_loss};
 use crate::error::{Result, invalid};
 use crate::policy::{Batch, Camera, ObsWindow, Prompt};
 use crate::tenma::{LanguageInput, per_sample};
@@ -193,7 +193,7 @@ pub(crate) fn diffusion_loss(
     if let Some(m) = &batch.action_mask {
         weight = weight.broadcast_mul(&per_sample(m, b, a, "action mask")?.unsqueeze(1)?)?;
     }
-    Ok(epsilon_loss(&pred, &noise, Some(&weight))?)
+    Ok(denoising_loss(&pred, &noise, Some(&weight))?)
 }
 
 /// Checks every baseline runs through: random inputs, gradient coverage, overfitting, checkpoints.

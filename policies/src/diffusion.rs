@@ -85,10 +85,11 @@ impl NoiseSchedule {
     }
 }
 
-/// Epsilon-prediction MSE, averaged over the entries where `weight` (broadcastable to `pred`,
-/// e.g. an action padding mask [B, n, 1]) is non-zero.
-pub fn epsilon_loss(pred: &Tensor, noise: &Tensor, weight: Option<&Tensor>) -> Result<Tensor> {
-    let sq = (pred - noise)?.sqr()?;
+/// The MSE between the network's output and its target (the noise, or x0: [`Prediction`]),
+/// averaged over the entries where `weight` (broadcastable to `pred`, e.g. an action padding
+/// mask [B, n, 1]) is non-zero.
+pub fn denoising_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tensor>) -> Result<Tensor> {
+    let sq = (pred - target)?.sqr()?;
     match weight {
         None => sq.mean_all(),
         Some(w) => {
@@ -107,9 +108,34 @@ pub enum Spacing {
     Linspace,
 }
 
+/// What the denoising network outputs (diffusers' `prediction_type`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prediction {
+    /// The added noise eps (DDPM; the paper's and the baselines' choice).
+    #[default]
+    Epsilon,
+    /// The clean sample x0 itself: early in training a plain regression target, so a short
+    /// schedule gets usable chunks sooner.
+    Sample,
+}
+
+impl Prediction {
+    /// The training target for the network output given the clean sample and the noise.
+    pub fn target<'a>(self, x0: &'a Tensor, noise: &'a Tensor) -> &'a Tensor {
+        match self {
+            Prediction::Epsilon => noise,
+            Prediction::Sample => x0,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DdimConfig {
     pub num_inference_steps: usize,
+    /// What the network predicts; absent in older configs, which predicted eps.
+    #[serde(default)]
+    pub prediction: Prediction,
     pub spacing: Spacing,
     pub steps_offset: usize,
     pub clip_sample: bool,
@@ -194,11 +220,14 @@ impl Ddim {
         }
     }
 
-    /// One step x_t -> x_prev given the predicted noise.
-    pub fn step(&self, eps: &Tensor, t: usize, x: &Tensor) -> Result<Tensor> {
+    /// One step x_t -> x_prev given the network output (`prediction`: eps or x0).
+    pub fn step(&self, out: &Tensor, t: usize, x: &Tensor) -> Result<Tensor> {
         let a_t = self.alphas_cumprod[t] as f64;
         let a_prev = self.alpha_cumprod_prev(t) as f64;
-        let mut x0 = ((x - (eps * (1.0 - a_t).sqrt())?)? / a_t.sqrt())?;
+        let (mut x0, eps) = match self.cfg.prediction {
+            Prediction::Epsilon => (((x - (out * (1.0 - a_t).sqrt())?)? / a_t.sqrt())?, out.clone()),
+            Prediction::Sample => (out.clone(), ((x - (out * a_t.sqrt())?)? / (1.0 - a_t).sqrt())?),
+        };
         if self.cfg.clip_sample {
             let c = self.cfg.clip_sample_range as f64;
             x0 = x0.clamp(-c, c)?;
@@ -334,6 +363,7 @@ mod tests {
 
     fn ddim(s: usize, spacing: Spacing) -> Ddim {
         let cfg = DdimConfig {
+            prediction: Prediction::Epsilon,
             num_inference_steps: s,
             spacing,
             steps_offset: 0,
@@ -393,6 +423,7 @@ mod tests {
         );
         // DiT-Policy: 100 train steps, 8 eval steps, leading.
         let cfg = DdimConfig {
+            prediction: Prediction::Epsilon,
             num_inference_steps: 8,
             spacing: Spacing::Leading,
             steps_offset: 0,
@@ -452,6 +483,31 @@ mod tests {
     }
 
     #[test]
+    fn ddim_with_sample_prediction_follows_diffusers() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut d = ddim(7, Spacing::Leading);
+        d.cfg.prediction = Prediction::Sample;
+        let x = Tensor::new(&[0.3f32, -2.0, 1.5], &dev)?;
+        let x0 = Tensor::new(&[0.5f32, -1.4, 0.2], &dev)?;
+        // diffusers: pred_epsilon from the unclipped x0, then x0 clipped.
+        let (a, ap) = (5.157164e-2f64, 1.895044e-1f64);
+        let got = d.step(&x0, 852, &x)?.to_vec1::<f32>()?;
+        for ((g, xv), pv) in got.iter().zip(x.to_vec1::<f32>()?).zip(x0.to_vec1::<f32>()?) {
+            let (xv, pv) = (xv as f64, pv as f64);
+            let eps = (xv - a.sqrt() * pv) / (1.0 - a).sqrt();
+            let want = ap.sqrt() * pv.clamp(-1.0, 1.0) + (1.0 - ap).sqrt() * eps;
+            assert!((*g as f64 - want).abs() < 1e-5, "{g} vs {want}");
+        }
+        // A network that always answers the true x0 ends the chain on it, from any noise.
+        let target = Tensor::new(&[0.25f32, -0.75, 0.9], &dev)?;
+        let noise = Tensor::new(&[1.3f32, 0.4, -2.2], &dev)?;
+        let end = d.sample(noise, |_, _| Ok::<_, candle_core::Error>(target.clone()))?;
+        let err = (end - &target)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(err < 1e-6, "{err}");
+        Ok(())
+    }
+
+    #[test]
     fn add_noise_and_loss() -> Result<()> {
         let dev = Device::Cpu;
         let s = NoiseSchedule::squaredcos_cap_v2(1000);
@@ -465,12 +521,12 @@ mod tests {
         let pred = Tensor::new(&[[1f32, 1.0, 1.0], [3.0, 0.0, 0.0]], &dev)?;
         let target = Tensor::zeros((2, 3), DType::F32, &dev)?;
         assert_eq!(
-            epsilon_loss(&pred, &target, None)?.to_scalar::<f32>()?,
+            denoising_loss(&pred, &target, None)?.to_scalar::<f32>()?,
             12.0 / 6.0
         );
         let w = Tensor::new(&[[1f32], [0.0]], &dev)?;
         assert_eq!(
-            epsilon_loss(&pred, &target, Some(&w))?.to_scalar::<f32>()?,
+            denoising_loss(&pred, &target, Some(&w))?.to_scalar::<f32>()?,
             1.0
         );
         Ok(())

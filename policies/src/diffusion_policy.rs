@@ -36,7 +36,7 @@ use crate::baseline::{
     masked_proprio, pixels,
 };
 use crate::diffusion::{
-    Ddim, DdimConfig, Ddpm, DdpmConfig, NoiseSchedule, Spacing, timestep_tensor,
+    Ddim, DdimConfig, Ddpm, DdpmConfig, NoiseSchedule, Prediction, Spacing, timestep_tensor,
 };
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
 use crate::encoders::spatial_softmax::SpatialSoftmax;
@@ -107,6 +107,7 @@ impl DiffusionPolicyConfig {
             emb_dropout: 0.0,
             train_timesteps: 100,
             sampler: Sampler::Ddim(DdimConfig {
+                prediction: Prediction::Epsilon,
                 num_inference_steps: 8,
                 spacing: Spacing::Leading,
                 steps_offset: 0,
@@ -266,6 +267,11 @@ pub struct DiffusionPolicy {
 
 impl DiffusionPolicy {
     fn build(cfg: DiffusionPolicyConfig, dev: &Device) -> Result<Self> {
+        if let Sampler::Ddim(c) = cfg.sampler
+            && c.prediction != Prediction::Epsilon
+        {
+            return Err(invalid("Diffusion Policy sampler.prediction", "the baselines are trained on the noise (epsilon) only"));
+        }
         if !cfg.n_emb.is_multiple_of(cfg.num_heads) || !(0.0..=1.0).contains(&cfg.crop_ratio) {
             return Err(invalid(
                 "Diffusion Policy config",
@@ -528,7 +534,7 @@ mod tests {
             // pixel is constant); 2 groups keep GroupNorm non-degenerate on the small maps.
             resnet: ResNetConfig {
                 base_width: 4,
-                norm: GroupNormSpec::Groups { groups: 2 },
+                ..ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 2 })
             },
             num_keypoints: 4,
             image_feature_dim: 8,

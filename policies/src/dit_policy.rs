@@ -25,7 +25,7 @@ use crate::baseline::{
     FeedForward, Gelu, PooledPrompt, check_obs, diffusion_loss, dropout, linear_init,
     masked_proprio, pixels, xavier,
 };
-use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Spacing, timestep_tensor};
+use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, timestep_tensor};
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
 use crate::nn::{
@@ -86,6 +86,7 @@ impl DitPolicyConfig {
             proprio_dropout: 0.2,
             train_timesteps: 100,
             sampler: DdimConfig {
+                prediction: Prediction::Epsilon,
                 num_inference_steps: 8,
                 spacing: Spacing::Leading,
                 steps_offset: 0,
@@ -285,6 +286,9 @@ pub struct DitPolicy {
 
 impl DitPolicy {
     fn build(cfg: DitPolicyConfig, dev: &Device) -> Result<Self> {
+        if cfg.sampler.prediction != Prediction::Epsilon {
+            return Err(invalid("DiT-Policy sampler.prediction", "the baselines are trained on the noise (epsilon) only"));
+        }
         if cfg.encoder_layers != cfg.decoder_layers || cfg.encoder_layers == 0 {
             return Err(invalid(
                 "DiT-Policy config",
@@ -508,7 +512,7 @@ mod tests {
             // single values to a constant.
             resnet: ResNetConfig {
                 base_width: 4,
-                norm: GroupNormSpec::Groups { groups: 2 },
+                ..ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 2 })
             },
             language: LanguageInput::Learned {
                 vocab_size: 9,

@@ -23,7 +23,7 @@ use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
-use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Spacing, epsilon_loss, timestep_tensor};
+use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, denoising_loss, timestep_tensor};
 use crate::error::{Result, invalid};
 use crate::nn::{
     AdaLnZero, Attention, AttentionConfig, KeyValue, Mlp, RmsNorm, TimestepEmbedder, Tokenizer,
@@ -127,6 +127,7 @@ impl TenmaConfig {
             train_timesteps: 1000,
             noise_samples: 1,
             sampler: DdimConfig {
+                prediction: Prediction::Epsilon,
                 num_inference_steps: 7,
                 spacing: Spacing::Leading,
                 steps_offset: 0,
@@ -631,8 +632,9 @@ impl Tenma {
         })
     }
 
-    /// The noise prediction eps(x_t, t | observations): `x_t` [B, n, A], `t` [B] -> [B, n, A].
-    pub fn predict_noise(&self, ctx: &ObsContext, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
+    /// The network output, eps or x0 as `sampler.prediction` says, for `x_t` [B, n, A] at
+    /// timesteps `t` [B], given the observations: [B, n, A].
+    pub fn denoise(&self, ctx: &ObsContext, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
         let (b, n, _) = x_t.dims3()?;
         if b != ctx.batch {
             return Err(invalid(
@@ -687,8 +689,9 @@ impl Policy for Tenma {
         *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
     }
 
-    /// DDPM epsilon-prediction loss at uniformly drawn timesteps, over real (unpadded) steps and
-    /// active action slots; each window's chunk is noised `noise_samples` times.
+    /// DDPM loss (eps or x0 target, as `sampler.prediction` says) at uniformly drawn timesteps,
+    /// over real (unpadded) steps and active action slots; each window's chunk is noised
+    /// `noise_samples` times.
     fn loss(&self, batch: &crate::policy::Batch) -> Result<Tensor> {
         let (b, n, a) = self.check_actions(&batch.action)?;
         let copies = self.cfg.noise_samples;
@@ -718,8 +721,8 @@ impl Policy for Tenma {
         };
         let x_t = self.schedule.add_noise(&action, &noise, &ts)?;
         let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), bk, &self.device)?;
-        let pred = self.predict_noise(&ctx, &x_t, &t)?;
-        Ok(epsilon_loss(&pred, &noise, Some(&weight))?)
+        let pred = self.denoise(&ctx, &x_t, &t)?;
+        Ok(denoising_loss(&pred, self.cfg.sampler.prediction.target(&action, &noise), Some(&weight))?)
     }
 
     /// Encodes once, then runs the DDIM chain from Gaussian noise.
@@ -736,7 +739,7 @@ impl Policy for Tenma {
         };
         self.sampler.sample(x, |x, t| {
             Ok(self
-                .predict_noise(&ctx, x, &timestep_tensor(t, b, &self.device)?)?
+                .denoise(&ctx, x, &timestep_tensor(t, b, &self.device)?)?
                 .detach())
         })
     }
@@ -1246,7 +1249,7 @@ mod tests {
         let t = Tensor::new(&[500f32, 3.0], &dev)?;
         let x = (b.action.clone() * 2.0)?;
         let out = |m: &Tenma| {
-            m.predict_noise(
+            m.denoise(
                 &m.context(&m.encode(&b.obs, &b.prompt).unwrap()).unwrap(),
                 &x,
                 &t,

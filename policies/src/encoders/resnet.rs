@@ -1,13 +1,16 @@
-//! ResNet-18 (He et al. 2016) with GroupNorm in place of BatchNorm, as DiT-Policy and Diffusion
-//! Policy train it. Variable names follow torchvision's layout (`conv1`, `bn1`, `layer1.0.conv1`,
+//! ResNet-18 and ResNet-50 (He et al. 2016) with GroupNorm in place of BatchNorm, as DiT-Policy
+//! and Diffusion Policy train them. Variable names follow torchvision's layout (`conv1`, `bn1`, `layer1.0.conv1`,
 //! `layer2.0.downsample.0`, ...), so an ImageNet checkpoint converted to safetensors loads by name
 //! (its BatchNorm running statistics and `fc` are not part of this model).
 
+use std::path::Path;
+
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, GroupNorm, VarBuilder, conv2d_no_bias, group_norm};
+use candle_nn::{Conv2d, Conv2dConfig, GroupNorm, VarBuilder, VarMap, conv2d_no_bias, group_norm};
 use serde::{Deserialize, Serialize};
 
 use super::pool::max_pool2d;
+use crate::error::Error;
 
 /// How many GroupNorm groups a layer of C channels gets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -32,9 +35,39 @@ impl GroupNormSpec {
     }
 }
 
+/// Which ResNet: its block type and blocks per stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResNetDepth {
+    /// Basic blocks (two 3x3 convolutions), [2, 2, 2, 2].
+    #[default]
+    R18,
+    /// Bottleneck blocks (1x1, 3x3, 1x1 with 4x expansion; stride on the 3x3 as torchvision),
+    /// [3, 4, 6, 3].
+    R50,
+}
+
+impl ResNetDepth {
+    fn blocks(self) -> [usize; 4] {
+        match self {
+            ResNetDepth::R18 => [2, 2, 2, 2],
+            ResNetDepth::R50 => [3, 4, 6, 3],
+        }
+    }
+    fn expansion(self) -> usize {
+        match self {
+            ResNetDepth::R18 => 1,
+            ResNetDepth::R50 => 4,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ResNetConfig {
-    /// Width of the stem and of layer1; layers 2-4 double it each (64: ResNet-18).
+    /// Absent in older configs: ResNet-18.
+    #[serde(default)]
+    pub depth: ResNetDepth,
+    /// Width of the stem and of layer1; layers 2-4 double it each (64 in both ResNets).
     pub base_width: usize,
     pub norm: GroupNormSpec,
 }
@@ -42,14 +75,23 @@ pub struct ResNetConfig {
 impl ResNetConfig {
     pub fn resnet18(norm: GroupNormSpec) -> Self {
         Self {
+            depth: ResNetDepth::R18,
             base_width: 64,
             norm,
         }
     }
 
-    /// Channels of the final feature map (512 for ResNet-18).
+    pub fn resnet50(norm: GroupNormSpec) -> Self {
+        Self {
+            depth: ResNetDepth::R50,
+            base_width: 64,
+            norm,
+        }
+    }
+
+    /// Channels of the final feature map (512 for ResNet-18, 2048 for ResNet-50).
     pub fn out_channels(&self) -> usize {
-        8 * self.base_width
+        8 * self.base_width * self.depth.expansion()
     }
 }
 
@@ -113,26 +155,102 @@ impl Module for BasicBlock {
     }
 }
 
-/// The ResNet-18 trunk up to layer4 (no average pool, no `fc`): [N, 3, H, W] ->
-/// [N, 8 w, H/32, W/32] (ceil per stride-2 stage).
+#[derive(Debug, Clone)]
+struct Bottleneck {
+    convs: [(Conv2d, GroupNorm); 3],
+    downsample: Option<(Conv2d, GroupNorm)>,
+}
+
+impl Bottleneck {
+    /// `width` is the 3x3 convolution's; the block outputs 4 `width` channels.
+    fn new(
+        cin: usize,
+        width: usize,
+        stride: usize,
+        spec: GroupNormSpec,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let cout = 4 * width;
+        let downsample = if stride != 1 || cin != cout {
+            Some((
+                conv(cin, cout, 1, stride, vb.pp("downsample.0"))?,
+                norm(spec, cout, vb.pp("downsample.1"))?,
+            ))
+        } else {
+            None
+        };
+        let layer = |i: usize, cin: usize, cout: usize, k: usize, stride: usize| -> Result<_> {
+            Ok((
+                conv(cin, cout, k, stride, vb.pp(format!("conv{i}")))?,
+                norm(spec, cout, vb.pp(format!("bn{i}")))?,
+            ))
+        };
+        Ok(Self {
+            convs: [
+                layer(1, cin, width, 1, 1)?,
+                layer(2, width, width, 3, stride)?,
+                layer(3, width, cout, 1, 1)?,
+            ],
+            downsample,
+        })
+    }
+}
+
+impl Module for Bottleneck {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut y = x.clone();
+        for (i, (c, n)) in self.convs.iter().enumerate() {
+            y = n.forward(&c.forward(&y)?)?;
+            if i < 2 {
+                y = y.relu()?;
+            }
+        }
+        let skip = match &self.downsample {
+            Some((c, n)) => n.forward(&c.forward(x)?)?,
+            None => x.clone(),
+        };
+        (y + skip)?.relu()
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Block {
+    Basic(BasicBlock),
+    Bottleneck(Bottleneck),
+}
+
+impl Module for Block {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Block::Basic(b) => b.forward(x),
+            Block::Bottleneck(b) => b.forward(x),
+        }
+    }
+}
+
+/// The ResNet trunk up to layer4 (no average pool, no `fc`): [N, 3, H, W] ->
+/// [N, out_channels, H/32, W/32] (ceil per stride-2 stage).
 #[derive(Debug, Clone)]
 pub struct ResNet {
     conv1: Conv2d,
     bn1: GroupNorm,
-    layers: Vec<BasicBlock>,
+    layers: Vec<Block>,
 }
 
 impl ResNet {
     pub fn new(cfg: &ResNetConfig, vb: VarBuilder) -> Result<Self> {
-        let w = cfg.base_width;
-        let mut layers = Vec::with_capacity(8);
+        let (w, depth) = (cfg.base_width, cfg.depth);
+        let mut layers = Vec::new();
         let mut cin = w;
-        for (i, cout) in [w, 2 * w, 4 * w, 8 * w].into_iter().enumerate() {
-            for j in 0..2 {
+        for (i, (width, blocks)) in [w, 2 * w, 4 * w, 8 * w].into_iter().zip(depth.blocks()).enumerate() {
+            for j in 0..blocks {
                 let stride = if i > 0 && j == 0 { 2 } else { 1 };
                 let vb = vb.pp(format!("layer{}.{j}", i + 1));
-                layers.push(BasicBlock::new(cin, cout, stride, cfg.norm, vb)?);
-                cin = cout;
+                layers.push(match depth {
+                    ResNetDepth::R18 => Block::Basic(BasicBlock::new(cin, width, stride, cfg.norm, vb)?),
+                    ResNetDepth::R50 => Block::Bottleneck(Bottleneck::new(cin, width, stride, cfg.norm, vb)?),
+                });
+                cin = width * depth.expansion();
             }
         }
         Ok(Self {
@@ -152,6 +270,44 @@ impl Module for ResNet {
         }
         Ok(x)
     }
+}
+
+/// Whether a torchvision ResNet tensor has no counterpart here: the classifier and BatchNorm's
+/// running statistics (GroupNorm keeps none).
+fn torchvision_only(name: &str) -> bool {
+    name.starts_with("fc.")
+        || name.ends_with(".running_mean")
+        || name.ends_with(".running_var")
+        || name.ends_with(".num_batches_tracked")
+}
+
+/// Loads a torchvision ResNet checkpoint converted to safetensors (e.g. ImageNet weights) into
+/// the trunk whose variables are `<prefix>.<torchvision name>` in `varmap`: convolutions as they
+/// are, BatchNorm's affine weight and bias into the GroupNorm in its place (as the baselines'
+/// authors initialise theirs). Returns how many tensors were set; a missing, mis-shaped or
+/// unknown tensor is an error naming the file and tensor.
+pub fn load_torchvision(file: &Path, varmap: &VarMap, prefix: &str) -> crate::error::Result<usize> {
+    let err = |message: String| Error::Checkpoint { file: file.to_path_buf(), message };
+    let tensors = candle_core::safetensors::load(file, &candle_core::Device::Cpu)
+        .map_err(|e| err(format!("not a readable safetensors file: {e}")))?;
+    let vars = varmap.data().lock().expect("varmap poisoned");
+    let wanted: Vec<(&String, &candle_core::Var)> = vars.iter().filter(|(k, _)| k.starts_with(&format!("{prefix}."))).collect();
+    if wanted.is_empty() {
+        return Err(err(format!("the model has no variables under '{prefix}.'")));
+    }
+    for (name, var) in &wanted {
+        let short = &name[prefix.len() + 1..];
+        let t = tensors.get(short).ok_or_else(|| err(format!("tensor {short:?} is missing")))?;
+        if t.dims() != var.dims() {
+            return Err(err(format!("tensor {short:?} has shape {:?}, the model expects {:?}", t.dims(), var.dims())));
+        }
+        var.set(&t.to_dtype(var.dtype())?.to_device(var.device())?)?;
+    }
+    let known = |k: &String| torchvision_only(k) || vars.contains_key(&format!("{prefix}.{k}"));
+    if let Some(extra) = tensors.keys().filter(|k| !known(k)).min() {
+        return Err(err(format!("tensor {extra:?} is not part of a {}-layer trunk", wanted.len())));
+    }
+    Ok(wanted.len())
 }
 
 /// ImageNet mean/std normalisation of [N, 3, H, W] pixels in [0, 1] (torchvision's transform).
@@ -194,6 +350,77 @@ mod tests {
         // 64x64 -> 2x2 (stride 32).
         let y = net.forward(&Tensor::zeros((1, 3, 64, 64), DType::F32, &dev)?)?;
         assert_eq!(y.dims(), &[1, 512, 2, 2]);
+        Ok(())
+    }
+
+    #[test]
+    fn resnet50_has_torchvision_names_and_sizes() -> Result<()> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = crate::nn::seeded_var_builder(&vm, 0, DType::F32, &dev);
+        let cfg = ResNetConfig::resnet50(GroupNormSpec::Groups { groups: 16 });
+        let net = ResNet::new(&cfg, vb)?;
+        let vars = vm.data().lock().unwrap();
+        let n: usize = vars.values().map(|v| v.elem_count()).sum();
+        // torchvision resnet50: 25,557,032 parameters, minus fc (2048 * 1000 + 1000).
+        assert_eq!(n, 25_557_032 - 2_049_000);
+        for (name, shape) in [
+            ("layer1.0.conv1.weight", vec![64, 64, 1, 1]),
+            ("layer1.0.conv3.weight", vec![256, 64, 1, 1]),
+            ("layer1.0.downsample.0.weight", vec![256, 64, 1, 1]),
+            ("layer2.0.conv2.weight", vec![128, 128, 3, 3]),
+            ("layer3.5.bn3.bias", vec![1024]),
+            ("layer4.2.conv3.weight", vec![2048, 512, 1, 1]),
+        ] {
+            assert_eq!(vars[name].dims(), shape.as_slice(), "{name}");
+        }
+        assert!(!vars.contains_key("layer1.1.downsample.0.weight") && !vars.contains_key("layer3.6.conv1.weight"));
+        drop(vars);
+        assert_eq!(cfg.out_channels(), 2048);
+        // The stride sits on the 3x3 convolution: 64x64 -> 2x2 as for ResNet-18.
+        let y = net.forward(&Tensor::zeros((1, 3, 64, 64), DType::F32, &dev)?)?;
+        assert_eq!(y.dims(), &[1, 2048, 2, 2]);
+        Ok(())
+    }
+
+    #[test]
+    fn loads_a_torchvision_checkpoint_under_a_prefix() -> std::result::Result<(), Box<dyn std::error::Error>> {
+        let dev = Device::Cpu;
+        let cfg = ResNetConfig { base_width: 8, ..ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 4 }) };
+        // A "torchvision" file: a trunk's weights under their bare names, plus fc and BN statistics.
+        let src = VarMap::new();
+        let net = ResNet::new(&cfg, crate::nn::seeded_var_builder(&src, 1, DType::F32, &dev))?;
+        let mut file: std::collections::HashMap<String, Tensor> =
+            src.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        file.insert("fc.weight".into(), Tensor::zeros((10, 64), DType::F32, &dev)?);
+        file.insert("bn1.running_mean".into(), Tensor::zeros(8, DType::F32, &dev)?);
+        file.insert("layer1.0.bn1.num_batches_tracked".into(), Tensor::zeros(1, DType::F32, &dev)?);
+        let dir = std::env::temp_dir().join(format!("tenma-resnet-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        let path = dir.join("resnet.safetensors");
+        candle_core::safetensors::save(&file, &path)?;
+
+        let dst = VarMap::new();
+        let loaded = ResNet::new(&cfg, crate::nn::seeded_var_builder(&dst, 2, DType::F32, &dev).pp("cameras.0.trunk"))?;
+        let x = Tensor::ones((1, 3, 32, 32), DType::F32, &dev)?;
+        let before = (loaded.forward(&x)? - net.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(before > 1e-3, "different seeds differ before loading");
+        let n = load_torchvision(&path, &dst, "cameras.0.trunk")?;
+        assert_eq!(n, src.data().lock().unwrap().len());
+        let after = (loaded.forward(&x)? - net.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert_eq!(after, 0.0);
+
+        // A file of another architecture is refused, naming the tensor.
+        file.insert("layer5.0.conv1.weight".into(), Tensor::zeros(1, DType::F32, &dev)?);
+        candle_core::safetensors::save(&file, &path)?;
+        let msg = load_torchvision(&path, &dst, "cameras.0.trunk").unwrap_err().to_string();
+        assert!(msg.contains("layer5.0.conv1.weight") && msg.contains("resnet.safetensors"), "{msg}");
+        file.remove("layer5.0.conv1.weight");
+        file.remove("layer2.0.conv1.weight");
+        candle_core::safetensors::save(&file, &path)?;
+        let msg = load_torchvision(&path, &dst, "cameras.0.trunk").unwrap_err().to_string();
+        assert!(msg.contains("layer2.0.conv1.weight") && msg.contains("missing"), "{msg}");
+        std::fs::remove_dir_all(&dir)?;
         Ok(())
     }
 
