@@ -5,6 +5,7 @@ use candle_core::{DType, Device, Tensor};
 use policies::Result;
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use policies::rng::randn;
+use policies::diffusion::Prediction;
 use policies::tenma::{
     EncoderAttention, LanguageInput, ObsAlignment, Tenma, TenmaConfig, VisionInput,
 };
@@ -34,6 +35,7 @@ fn config() -> TenmaConfig {
         encoder_attention: EncoderAttention::Factorized,
         obs_alignment: ObsAlignment::Chunked,
         train_timesteps: 1000,
+        noise_samples: 1,
         sampler: TenmaConfig::paper().sampler,
         timestep_freq_dim: 32,
         norm_eps: 1e-6,
@@ -83,8 +85,18 @@ fn dataset(cfg: &TenmaConfig, copies: usize) -> Result<Batch> {
 
 #[test]
 fn tenma_overfits_a_tiny_dataset() -> Result<()> {
+    overfits(Prediction::Epsilon)
+}
+
+#[test]
+fn tenma_predicting_x0_overfits_a_tiny_dataset() -> Result<()> {
+    overfits(Prediction::Sample)
+}
+
+fn overfits(prediction: Prediction) -> Result<()> {
     let steps = STEPS;
-    let cfg = config();
+    let mut cfg = config();
+    cfg.sampler.prediction = prediction;
     let model = Tenma::new(cfg, &Device::Cpu)?;
     let train = dataset(&cfg, 4)?;
     let opt = OptimConfig {
