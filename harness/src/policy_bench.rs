@@ -45,7 +45,7 @@ fn inputs(cfg: &TenmaConfig, b: usize, dev: &Device) -> Result<(ObsWindow, Promp
     let h = cfg.obs_horizon;
     let camera = || -> Result<Camera> {
         Ok(match cfg.vision {
-            VisionInput::Tokens { dim } => Camera::Tokens(Tensor::randn(0f32, 1.0, (b, h, DINO_TOKENS, dim), dev)?),
+            VisionInput::Tokens { dim, .. } => Camera::Tokens(Tensor::randn(0f32, 1.0, (b, h, DINO_TOKENS, dim), dev)?),
             VisionInput::Patch { .. } => Camera::Pixels(Tensor::rand(0f32, 1.0, (b, h, 3, PATCH_IMAGE, PATCH_IMAGE), dev)?),
         })
     };

@@ -5,11 +5,24 @@ use candle_core::{D, DType, Module, Tensor};
 use candle_nn::{Embedding, Init, Linear, VarBuilder, embedding, linear};
 use rand::Rng;
 use rand::rngs::SmallRng;
+use serde::{Deserialize, Serialize};
 
 use crate::diffusion::{NoiseSchedule, denoising_loss};
 use crate::error::{Result, invalid};
 use crate::policy::{Batch, Camera, ObsWindow, Prompt};
 use crate::tenma::{LanguageInput, per_sample};
+
+/// How a baseline sees its cameras.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum BaselineVision {
+    /// Its authors' trainable image encoder.
+    #[default]
+    Own,
+    /// The controlled comparison: the frozen-encoder tokens every policy gets (`dim` wide),
+    /// pooled to `per_camera` tokens per frame ([`Camera::pooled_tokens`]).
+    Tokens { dim: usize, per_camera: usize },
+}
 
 /// The RGB frames [B, h, 3, H, W] of a camera; the baselines train their own image encoders.
 pub(crate) fn pixels(cam: &Camera) -> Result<&Tensor> {
@@ -17,7 +30,7 @@ pub(crate) fn pixels(cam: &Camera) -> Result<&Tensor> {
         Camera::Pixels(px) => Ok(px),
         Camera::Tokens(_) => Err(invalid(
             "camera",
-            "got precomputed tokens, this baseline encodes pixels itself",
+            "got precomputed tokens, this baseline is configured to encode pixels itself",
         )),
     }
 }

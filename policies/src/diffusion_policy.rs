@@ -38,6 +38,7 @@ use crate::baseline::{
 use crate::diffusion::{
     Ddim, DdimConfig, Ddpm, DdpmConfig, NoiseSchedule, Prediction, Spacing, timestep_tensor,
 };
+use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
 use crate::encoders::spatial_softmax::SpatialSoftmax;
 use crate::error::{Result, invalid};
@@ -68,6 +69,9 @@ pub struct DiffusionPolicyConfig {
     /// One encoder per camera, so the count is part of the model.
     pub num_cameras: usize,
     pub resnet: ResNetConfig,
+    /// The authors' ResNet + spatial softmax per camera, or the controlled comparison's tokens.
+    #[serde(default)]
+    pub vision: BaselineVision,
     pub num_keypoints: usize,
     /// Width of each camera's feature after the spatial softmax.
     pub image_feature_dim: usize,
@@ -99,6 +103,7 @@ impl DiffusionPolicyConfig {
             action_dim: NUM_SLOTS,
             num_cameras: 4,
             resnet: ResNetConfig::resnet18(GroupNormSpec::ChannelsPerGroup { channels: 16 }),
+            vision: BaselineVision::Own,
             num_keypoints: 32,
             image_feature_dim: 64,
             crop_ratio: 76.0 / 84.0,
@@ -227,11 +232,13 @@ impl Masks {
 }
 
 /// One camera's encoder: ResNet trunk -> spatial softmax -> Linear.
+/// One camera's feature vector per observation step.
 #[derive(Debug, Clone)]
-struct CameraEncoder {
-    trunk: ResNet,
-    pool: SpatialSoftmax,
-    proj: Linear,
+enum CameraEncoder {
+    /// The authors': ResNet trunk, spatial softmax keypoints, Linear.
+    ResNet { trunk: ResNet, pool: SpatialSoftmax, proj: Linear },
+    /// The controlled comparison: a Linear over the camera's k pooled tokens, concatenated.
+    Tokens { proj: Linear, per_camera: usize },
 }
 
 enum Chain {
@@ -284,14 +291,23 @@ impl DiffusionPolicy {
         let cameras = (0..cfg.num_cameras)
             .map(|i| {
                 let vb = vb.pp(format!("obs_encoder.{i}"));
-                let trunk = ResNet::new(&cfg.resnet, vb.pp("backbone"))?;
-                let pool = SpatialSoftmax::new(
-                    cfg.resnet.out_channels(),
-                    cfg.num_keypoints,
-                    vb.pp("pool"),
-                )?;
-                let proj = candle_nn::linear(pool.out_dim(), cfg.image_feature_dim, vb.pp("proj"))?;
-                Ok(CameraEncoder { trunk, pool, proj })
+                Ok(match cfg.vision {
+                    BaselineVision::Own => {
+                        let trunk = ResNet::new(&cfg.resnet, vb.pp("backbone"))?;
+                        let pool = SpatialSoftmax::new(
+                            cfg.resnet.out_channels(),
+                            cfg.num_keypoints,
+                            vb.pp("pool"),
+                        )?;
+                        let proj =
+                            candle_nn::linear(pool.out_dim(), cfg.image_feature_dim, vb.pp("proj"))?;
+                        CameraEncoder::ResNet { trunk, pool, proj }
+                    }
+                    BaselineVision::Tokens { dim, per_camera } => CameraEncoder::Tokens {
+                        proj: candle_nn::linear(per_camera * dim, cfg.image_feature_dim, vb.pp("proj"))?,
+                        per_camera,
+                    },
+                })
             })
             .collect::<Result<_>>()?;
         let cond_dim = cfg.num_cameras * cfg.image_feature_dim + cfg.proprio_dim;
@@ -384,15 +400,18 @@ impl DiffusionPolicy {
         let (b, t) = check_obs(obs, cfg.num_cameras, cfg.obs_horizon, cfg.proprio_dim)?;
         let mut parts = Vec::with_capacity(cfg.num_cameras + 1);
         for (cam, enc) in obs.cameras.iter().zip(&self.cameras) {
-            let px = pixels(cam)?;
-            let (_, _, c, h, w) = px.dims5()?;
-            let frames = self.crop(&px.reshape((b * t, c, h, w))?, rng.as_deref_mut())?;
-            let f = enc.pool.forward(&enc.trunk.forward(&frames)?)?;
-            parts.push(
-                enc.proj
-                    .forward(&f)?
-                    .reshape((b, t, cfg.image_feature_dim))?,
-            );
+            let f = match enc {
+                CameraEncoder::ResNet { trunk, pool, proj } => {
+                    let px = pixels(cam)?;
+                    let (_, _, c, h, w) = px.dims5()?;
+                    let frames = self.crop(&px.reshape((b * t, c, h, w))?, rng.as_deref_mut())?;
+                    proj.forward(&pool.forward(&trunk.forward(&frames)?)?)?
+                }
+                CameraEncoder::Tokens { proj, per_camera } => {
+                    proj.forward(&cam.pooled_tokens(*per_camera)?.reshape((b, t, ()))?)?
+                }
+            };
+            parts.push(f.reshape((b, t, cfg.image_feature_dim))?);
         }
         parts.push(masked_proprio(obs)?);
         Ok(Tensor::cat(&parts, 2)?)

@@ -26,6 +26,7 @@ use crate::baseline::{
     masked_proprio, pixels, xavier,
 };
 use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, timestep_tensor};
+use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
 use crate::nn::{
@@ -52,6 +53,9 @@ pub struct DitPolicyConfig {
     /// One ResNet per camera, so the count is part of the model.
     pub num_cameras: usize,
     pub resnet: ResNetConfig,
+    /// The authors' ResNet per camera (one token each), or the controlled comparison's tokens.
+    #[serde(default)]
+    pub vision: BaselineVision,
     pub language: LanguageInput,
     /// In the transformer layers and on the observation tokens.
     pub dropout: f64,
@@ -81,6 +85,7 @@ impl DitPolicyConfig {
             action_dim: NUM_SLOTS,
             num_cameras: 4,
             resnet: ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 16 }),
+            vision: BaselineVision::Own,
             language: LanguageInput::Embeddings { dim: 512 },
             dropout: 0.1,
             proprio_dropout: 0.2,
@@ -259,6 +264,17 @@ impl DecoderBlock {
 }
 
 /// Encoded observations: the per-layer conditioning means [B, d], one per encoder layer.
+/// The authors' ResNet per camera, pooled to one token, or a Linear per camera over the
+/// controlled comparison's frozen-encoder tokens.
+enum CameraEncoders {
+    ResNets {
+        nets: Vec<ResNet>,
+        /// Only when the ResNet's width differs from d (smaller profiles); the authors' 512 = 512.
+        proj: Option<Linear>,
+    },
+    Tokens { proj: Vec<Linear>, per_camera: usize },
+}
+
 pub struct DitContext {
     means: Vec<Tensor>,
 }
@@ -267,9 +283,7 @@ pub struct DitPolicy {
     cfg: DitPolicyConfig,
     varmap: VarMap,
     device: Device,
-    cameras: Vec<ResNet>,
-    /// Only when the ResNet's width differs from d (smaller profiles); the authors' 512 = 512.
-    vision_proj: Option<Linear>,
+    cameras: CameraEncoders,
     proprio: Linear,
     prompt: PooledPrompt,
     encoder: Vec<EncoderLayer>,
@@ -304,13 +318,24 @@ impl DitPolicy {
         let varmap = VarMap::new();
         let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, dev);
         let d = cfg.dim;
-        let cameras = (0..cfg.num_cameras)
-            .map(|i| ResNet::new(&cfg.resnet, vb.pp(format!("cameras.{i}"))))
-            .collect::<candle_core::Result<_>>()?;
-        let feat = cfg.resnet.out_channels();
-        let vision_proj = (feat != d)
-            .then(|| candle_nn::linear(feat, d, vb.pp("vision_proj")))
-            .transpose()?;
+        let cameras = match cfg.vision {
+            BaselineVision::Own => {
+                let nets = (0..cfg.num_cameras)
+                    .map(|i| ResNet::new(&cfg.resnet, vb.pp(format!("cameras.{i}"))))
+                    .collect::<candle_core::Result<_>>()?;
+                let feat = cfg.resnet.out_channels();
+                let proj = (feat != d)
+                    .then(|| candle_nn::linear(feat, d, vb.pp("vision_proj")))
+                    .transpose()?;
+                CameraEncoders::ResNets { nets, proj }
+            }
+            BaselineVision::Tokens { dim, per_camera } => CameraEncoders::Tokens {
+                proj: (0..cfg.num_cameras)
+                    .map(|i| candle_nn::linear(dim, d, vb.pp(format!("cameras.{i}.proj"))))
+                    .collect::<candle_core::Result<_>>()?,
+                per_camera,
+            },
+        };
         let layer = |i: usize| -> Result<EncoderLayer> {
             let vb = vb.pp(format!("encoder.{i}"));
             Ok(EncoderLayer {
@@ -324,7 +349,6 @@ impl DitPolicy {
         let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
         Ok(Self {
             cameras,
-            vision_proj,
             proprio: candle_nn::linear(cfg.proprio_dim, d, vb.pp("proprio"))?,
             prompt: PooledPrompt::new(cfg.language, d, vb.pp("prompt"))?,
             encoder: (0..cfg.encoder_layers).map(layer).collect::<Result<_>>()?,
@@ -353,8 +377,8 @@ impl DitPolicy {
         })
     }
 
-    /// Observation tokens [B, 1 + h (cameras + 1), d]: prompt, then per timestep each camera and
-    /// the proprioception.
+    /// Observation tokens [B, 1 + h (k cameras + 1), d]: prompt, then per timestep each camera's
+    /// k tokens (1 from a ResNet) and the proprioception.
     pub fn tokens(
         &self,
         obs: &ObsWindow,
@@ -364,15 +388,22 @@ impl DitPolicy {
         let cfg = &self.cfg;
         let (b, t) = check_obs(obs, cfg.num_cameras, cfg.obs_horizon, cfg.proprio_dim)?;
         let mut per_step = Vec::with_capacity(cfg.num_cameras + 1);
-        for (cam, net) in obs.cameras.iter().zip(&self.cameras) {
-            let px = pixels(cam)?;
-            let (_, _, c, h, w) = px.dims5()?;
-            let img = imagenet_normalize(&px.reshape((b * t, c, h, w))?)?;
-            let mut f = net.forward(&img)?.flatten_from(2)?.mean(D::Minus1)?;
-            if let Some(p) = &self.vision_proj {
-                f = p.forward(&f)?;
-            }
-            per_step.push(f.reshape((b, t, 1, cfg.dim))?);
+        for (i, cam) in obs.cameras.iter().enumerate() {
+            per_step.push(match &self.cameras {
+                CameraEncoders::ResNets { nets, proj } => {
+                    let px = pixels(cam)?;
+                    let (_, _, c, h, w) = px.dims5()?;
+                    let img = imagenet_normalize(&px.reshape((b * t, c, h, w))?)?;
+                    let mut f = nets[i].forward(&img)?.flatten_from(2)?.mean(D::Minus1)?;
+                    if let Some(p) = proj {
+                        f = p.forward(&f)?;
+                    }
+                    f.reshape((b, t, 1, cfg.dim))?
+                }
+                CameraEncoders::Tokens { proj, per_camera } => {
+                    proj[i].forward(&cam.pooled_tokens(*per_camera)?)?
+                }
+            });
         }
         let prop = dropout(
             &masked_proprio(obs)?,

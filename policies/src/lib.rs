@@ -56,7 +56,7 @@
 //! # }
 //! ```
 
-pub(crate) mod baseline;
+pub mod baseline;
 pub mod diffusion;
 pub mod diffusion_policy;
 pub mod dit_policy;

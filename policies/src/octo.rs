@@ -22,6 +22,7 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
+    BaselineVision,
     FeedForward, Gelu, check_obs, diffusion_loss, dropout, masked_proprio, pixels, xavier,
 };
 use crate::diffusion::{Ddpm, DdpmConfig, DdpmVariance, NoiseSchedule, timestep_tensor};
@@ -48,6 +49,9 @@ pub struct OctoConfig {
     /// SmallStem16's conv widths (Octo: 32, 96, 192, 384) and the 1x1 conv's output width.
     pub stem_widths: [usize; 4],
     pub stem_features: usize,
+    /// Octo's SmallStem16 per camera, or the controlled comparison's tokens.
+    #[serde(default)]
+    pub vision: BaselineVision,
     pub language: LanguageInput,
     /// Prompt tokens the learned position table covers (Octo: 16).
     pub max_prompt_tokens: usize,
@@ -78,6 +82,7 @@ impl OctoConfig {
             image_size: 96,
             stem_widths: [32, 96, 192, 384],
             stem_features: 512,
+            vision: BaselineVision::Own,
             language: LanguageInput::Embeddings { dim: 768 },
             max_prompt_tokens: 16,
             dropout: 0.0,
@@ -90,7 +95,10 @@ impl OctoConfig {
     }
 
     fn image_tokens(&self) -> usize {
-        (self.image_size / 16).pow(2)
+        match self.vision {
+            BaselineVision::Own => (self.image_size / 16).pow(2),
+            BaselineVision::Tokens { per_camera, .. } => per_camera,
+        }
     }
 
     /// Tokens per observation step: every camera's, proprio, readout.
@@ -272,8 +280,14 @@ impl Octo {
         let mut image_pos = Vec::new();
         for i in 0..cfg.num_cameras {
             let vb = vb.pp(format!("cameras.{i}"));
-            stems.push(SmallStem::new(&cfg, vb.pp("stem"))?);
-            image_proj.push(linear(cfg.stem_features, d, vb.pp("proj"))?);
+            let width = match cfg.vision {
+                BaselineVision::Own => {
+                    stems.push(SmallStem::new(&cfg, vb.pp("stem"))?);
+                    cfg.stem_features
+                }
+                BaselineVision::Tokens { dim, .. } => dim,
+            };
+            image_proj.push(linear(width, d, vb.pp("proj"))?);
             image_pos.push(vb.get_with_hints((h, n_img, d), "pos", POS_INIT)?);
         }
         let (language_embedding, width) = match cfg.language {
@@ -367,19 +381,24 @@ impl Octo {
         let d = cfg.dim;
         let mut per_step = Vec::new();
         for (i, cam) in obs.cameras.iter().enumerate() {
-            let px = pixels(cam)?;
-            let (_, _, c, ih, iw) = px.dims5()?;
-            if ih != cfg.image_size || iw != cfg.image_size {
-                return Err(invalid(
-                    "camera",
-                    format!(
-                        "{ih}x{iw} images, the model is built for {0}x{0}",
-                        cfg.image_size
-                    ),
-                ));
-            }
-            let tok = self.stems[i].forward(&px.reshape((b * h, c, ih, iw))?)?;
-            let tok = self.image_proj[i].forward(&tok)?.reshape((b, h, (), d))?;
+            let features = match cfg.vision {
+                BaselineVision::Own => {
+                    let px = pixels(cam)?;
+                    let (_, _, c, ih, iw) = px.dims5()?;
+                    if ih != cfg.image_size || iw != cfg.image_size {
+                        return Err(invalid(
+                            "camera",
+                            format!(
+                                "{ih}x{iw} images, the model is built for {0}x{0}",
+                                cfg.image_size
+                            ),
+                        ));
+                    }
+                    self.stems[i].forward(&px.reshape((b * h, c, ih, iw))?)?
+                }
+                BaselineVision::Tokens { per_camera, .. } => cam.pooled_tokens(per_camera)?,
+            };
+            let tok = self.image_proj[i].forward(&features)?.reshape((b, h, (), d))?;
             per_step.push(tok.broadcast_add(&self.image_pos[i].unsqueeze(0)?)?);
         }
         let prop = self.proprio.forward(&masked_proprio(obs)?)?.unsqueeze(2)?;

@@ -38,8 +38,13 @@ use crate::standardizer::NUM_SLOTS;
 pub enum VisionInput {
     /// Weight-free: raw RGB patches of `patch_size`² pixels are the tokens' features.
     Patch { patch_size: usize },
-    /// Precomputed tokens of a frozen encoder (DINOv2-S: 384 wide).
-    Tokens { dim: usize },
+    /// Precomputed tokens of a frozen encoder (DINOv2-S: 384 wide), all of them, or pooled to
+    /// `per_camera` per frame in the controlled comparison ([`Camera::pooled_tokens`]).
+    Tokens {
+        dim: usize,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        per_camera: Option<usize>,
+    },
 }
 
 /// Where the prompt features come from.
@@ -120,7 +125,7 @@ impl TenmaConfig {
             action_horizon: 16,
             proprio_dim: NUM_SLOTS,
             action_dim: NUM_SLOTS,
-            vision: VisionInput::Tokens { dim: 384 },
+            vision: VisionInput::Tokens { dim: 384, per_camera: None },
             language: LanguageInput::Embeddings { dim: 512 },
             encoder_attention: EncoderAttention::Factorized,
             obs_alignment: ObsAlignment::Chunked,
@@ -414,7 +419,7 @@ impl Tenma {
         let (d, eps) = (cfg.dim, cfg.norm_eps);
         let vision_in = match cfg.vision {
             VisionInput::Patch { patch_size } => 3 * patch_size * patch_size,
-            VisionInput::Tokens { dim } => dim,
+            VisionInput::Tokens { dim, .. } => dim,
         };
         let (language_embedding, language_in) = match cfg.language {
             LanguageInput::Learned { vocab_size, dim } => (
@@ -523,8 +528,12 @@ impl Tenma {
                     .reshape((b, t, (h / p) * (w / p), c * p * p))?;
                 Ok(self.vision_tokenizer.forward(&patches.affine(2.0, -1.0)?)?)
             }
-            (Camera::Tokens(tok), VisionInput::Tokens { .. }) => {
-                Ok(self.vision_tokenizer.forward(tok)?)
+            (Camera::Tokens(tok), VisionInput::Tokens { per_camera, .. }) => {
+                let tok = match per_camera {
+                    Some(k) => cam.pooled_tokens(k)?,
+                    None => tok.clone(),
+                };
+                Ok(self.vision_tokenizer.forward(&tok)?)
             }
             (cam, vision) => {
                 let got = if matches!(cam, Camera::Pixels(_)) {
@@ -949,7 +958,7 @@ mod tests {
     #[test]
     fn precomputed_tokens_embeddings_and_per_sample_masks() -> Result<()> {
         let cfg = TenmaConfig {
-            vision: VisionInput::Tokens { dim: 12 },
+            vision: VisionInput::Tokens { dim: 12, per_camera: None },
             language: LanguageInput::Embeddings { dim: 6 },
             ..tiny(EncoderAttention::Factorized)
         };

@@ -6,12 +6,13 @@ use std::path::Path;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
+use crate::baseline::BaselineVision;
 use crate::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig};
 use crate::dit_policy::{DitPolicy, DitPolicyConfig};
 use crate::error::{Error, Result, invalid};
 use crate::octo::{Octo, OctoConfig};
 use crate::policy::{CONFIG_FILE, LoadablePolicy, Policy};
-use crate::tenma::{Tenma, TenmaConfig};
+use crate::tenma::{Tenma, TenmaConfig, VisionInput};
 
 pub type BoxedPolicy = Box<dyn Policy + Send + Sync>;
 
@@ -110,6 +111,41 @@ impl PolicyConfig {
     }
 
     /// A freshly initialised policy.
+    /// The controlled comparison's variant: every policy sees the same frozen-encoder tokens,
+    /// `dim` wide, pooled to `per_camera` per frame, in place of its own image encoder.
+    /// A freshly initialised policy.
+    /// The controlled comparison's variant: every policy sees the same frozen-encoder tokens,
+    /// `dim` wide, pooled to `per_camera` per frame, in place of its own image encoder.
+    pub fn with_controlled_vision(self, dim: usize, per_camera: usize) -> Self {
+        let own = BaselineVision::Tokens { dim, per_camera };
+        match self {
+            PolicyConfig::Tenma(c) => PolicyConfig::Tenma(TenmaConfig {
+                vision: VisionInput::Tokens { dim, per_camera: Some(per_camera) },
+                ..c
+            }),
+            PolicyConfig::DitPolicy(c) => PolicyConfig::DitPolicy(DitPolicyConfig { vision: own, ..c }),
+            PolicyConfig::DiffusionPolicy(c) => PolicyConfig::DiffusionPolicy(DiffusionPolicyConfig { vision: own, ..c }),
+            PolicyConfig::Octo(c) => PolicyConfig::Octo(OctoConfig { vision: own, ..c }),
+        }
+    }
+
+    /// The width of the frozen-encoder tokens the policy takes instead of pixels, if it does.
+    pub fn token_dim(&self) -> Option<usize> {
+        let baseline = |v: BaselineVision| match v {
+            BaselineVision::Tokens { dim, .. } => Some(dim),
+            BaselineVision::Own => None,
+        };
+        match self {
+            PolicyConfig::Tenma(c) => match c.vision {
+                VisionInput::Tokens { dim, .. } => Some(dim),
+                VisionInput::Patch { .. } => None,
+            },
+            PolicyConfig::DitPolicy(c) => baseline(c.vision),
+            PolicyConfig::DiffusionPolicy(c) => baseline(c.vision),
+            PolicyConfig::Octo(c) => baseline(c.vision),
+        }
+    }
+
     pub fn build(&self, dev: &Device) -> Result<BoxedPolicy> {
         Ok(match *self {
             Self::Tenma(c) => Box::new(Tenma::new(c, dev)?),

@@ -27,6 +27,17 @@ pub struct ExperimentConfig {
     pub demos: DemosConfig,
     pub train: TrainConfig,
     pub eval: EvalConfig,
+    /// The controlled comparison: when present, every policy sees the same frozen image
+    /// encoder's tokens (DINOv2-S) with the same budget per camera instead of its own encoder,
+    /// so the table compares architectures alone.
+    pub controlled: Option<ControlledConfig>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlledConfig {
+    /// Tokens per camera and frame, each the mean of an equal share of the encoder's tokens.
+    pub tokens_per_camera: usize,
 }
 
 /// Scripted-expert demonstrations (always the in-distribution variant, as in the paper).
@@ -77,6 +88,7 @@ impl Default for ExperimentConfig {
             demos: DemosConfig::default(),
             train: TrainConfig::default(),
             eval: EvalConfig::default(),
+            controlled: None,
         }
     }
 }
@@ -165,6 +177,9 @@ impl Experiment {
         if c.policies.is_empty() {
             bail!("{file}: policies is empty");
         }
+        if c.controlled.is_some_and(|k| k.tokens_per_camera == 0) {
+            bail!("{file}: controlled.tokens_per_camera must be at least 1");
+        }
         if !(c.train.lr > 0.0 && c.train.lr.is_finite()) {
             bail!("{file}: train.lr must be positive, got {}", c.train.lr);
         }
@@ -205,6 +220,9 @@ mod tests {
         assert_eq!(exp.config.train.lr, 1e-4);
         assert_eq!(exp.config.tasks, TaskName::ALL.to_vec());
         assert_eq!(exp.model_profile(), "e");
+        assert_eq!(exp.config.controlled, None);
+        let controlled = Experiment::parse("[controlled]\ntokens_per_camera = 4\n", Path::new("e.toml"), "e").unwrap();
+        assert_eq!(controlled.config.controlled.map(|c| c.tokens_per_camera), Some(4));
     }
 
     #[test]
@@ -214,6 +232,8 @@ mod tests {
             ("seeed = 1\n", "seeed"),
             ("[eval]\nepisodes = 3\n", "episodes"),
             ("tasks = [\"pick_cups\"]\n", "pick_cups"),
+            ("[controlled]\ntokens = 4\n", "tokens"),
+            ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
         ] {
             let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
             let msg = format!("{err:#}");

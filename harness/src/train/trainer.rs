@@ -41,9 +41,14 @@ pub struct Outcome {
     pub fit: FitError,
 }
 
-/// The resolved model configuration of `policy`: the profile's sizes with the experiment's seed.
+/// The resolved model configuration of `policy`: the profile's sizes with the experiment's seed,
+/// and the shared frozen-encoder tokens in a controlled comparison.
 pub fn model_config(exp: &Experiment, policy: &str) -> Result<PolicyConfig> {
-    Ok(profiles::policy_config(policy, exp.model_profile())?.with_seed(exp.config.seed))
+    let cfg = profiles::policy_config(policy, exp.model_profile())?.with_seed(exp.config.seed);
+    Ok(match exp.config.controlled {
+        Some(c) => cfg.with_controlled_vision(features::DINOV2_SMALL_DIM, c.tokens_per_camera),
+        None => cfg,
+    })
 }
 
 /// The prompt input a policy's configuration asks for.
@@ -66,17 +71,9 @@ pub fn inputs_of(cfg: &PolicyConfig) -> (LanguageInput, Option<usize>) {
     (language_of(cfg), patch)
 }
 
-/// The width of the frozen image encoder's tokens a policy takes instead of pixels, if it does.
-pub fn token_dim_of(cfg: &PolicyConfig) -> Option<usize> {
-    match cfg {
-        PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim }, .. }) => Some(*dim),
-        _ => None,
-    }
-}
-
 /// The frozen image encoder a policy needs (DINOv2-S for token inputs), loaded.
 pub fn frozen_encoder_of(cfg: &PolicyConfig) -> Result<Option<Box<dyn FrozenImageEncoder>>> {
-    Ok(match token_dim_of(cfg) {
+    Ok(match cfg.token_dim() {
         Some(_) => Some(Box::new(Dinov2Small::load()?)),
         None => None,
     })
@@ -155,7 +152,7 @@ pub fn train_with(
     {
         bail!("{w}x{h} images do not split into the model's {p}-pixel patches");
     }
-    let vision = match (token_dim_of(model_cfg), encoder) {
+    let vision = match (model_cfg.token_dim(), encoder) {
         (Some(dim), Some(enc)) => {
             let cache = demos.join(features::DIR);
             data.attach_tokens(&FeatureCache::new(&cache, enc)).with_context(|| format!("frozen-encoder tokens under {}", cache.display()))?;
@@ -295,6 +292,60 @@ mod tests {
         assert!(finite(2, "the gradient norm", f32::INFINITY).unwrap_err().to_string().contains("inf at step 2"));
     }
 
+    /// The controlled comparison: every policy, configured by the experiment, takes the same
+    /// pooled frozen-encoder tokens in place of its own image encoder, and trains on them.
+    #[test]
+    fn controlled_policies_see_only_the_shared_tokens() -> Result<()> {
+        use candle_core::Tensor;
+        use policies::policy::{Batch, Camera, ObsWindow};
+        use policies::standardizer::NUM_SLOTS;
+        let mut exp = Experiment::load("smoke")?;
+        exp.config.controlled = Some(crate::train::config::ControlledConfig { tokens_per_camera: 2 });
+        let dev = Device::Cpu;
+        for name in policies::zoo::POLICIES {
+            let own = profiles::policy_config(name, "smoke")?;
+            let cfg = model_config(&exp, name)?;
+            assert_eq!(cfg.token_dim(), Some(features::DINOV2_SMALL_DIM), "{name}");
+            assert_eq!(own.token_dim(), None, "{name}");
+            // Shared tokens 6 wide, 4 per frame pooled to 2, for the four cameras.
+            let cfg = own.with_controlled_vision(6, 2).with_seed(1);
+            let model = cfg.build(&dev)?;
+            let names: Vec<String> = model.varmap().data().lock().unwrap().keys().cloned().collect();
+            assert!(
+                !names.iter().any(|n| ["backbone", "stem", "conv", "vision_proj", "pool.", "layer1"].iter().any(|k| n.contains(k))),
+                "{name} kept image-encoder weights: {names:?}"
+            );
+            let (b, h, n) = (2, cfg.obs_horizon(), cfg.action_horizon());
+            let tokens = || Tensor::randn(0f32, 1.0, (b, h, 4, 6), &dev);
+            let obs = ObsWindow {
+                cameras: (0..4).map(|_| Ok(Camera::Tokens(tokens()?))).collect::<Result<_>>()?,
+                proprio: Tensor::randn(0f32, 1.0, (b, h, NUM_SLOTS), &dev)?,
+                proprio_mask: Tensor::ones(NUM_SLOTS, candle_core::DType::F32, &dev)?,
+            };
+            let prompt = PromptEncoder::for_model(language_of(&cfg), &dev)?.encode(&["pick up the cup", "pour the beans"], &dev)?;
+            let batch = Batch {
+                obs,
+                prompt,
+                action: Tensor::randn(0f32, 1.0, (b, n, NUM_SLOTS), &dev)?,
+                action_pad: Tensor::ones((b, n), candle_core::DType::F32, &dev)?,
+                action_mask: None,
+            };
+            model.reseed(3);
+            let loss = model.loss(&batch)?;
+            let grads = loss.backward()?;
+            let vars = model.varmap().data().lock().unwrap();
+            let missing: Vec<&String> = vars.iter().filter(|(_, v)| grads.get(v.as_tensor()).is_none()).map(|(k, _)| k).collect();
+            assert!(missing.is_empty(), "{name}: no gradient for {missing:?}");
+            drop(vars);
+            assert_eq!(model.act(&batch.obs, &batch.prompt)?.dims(), &[b, n, NUM_SLOTS], "{name}");
+            // Pixels are refused, naming what the model expects.
+            let px = Camera::Pixels(Tensor::zeros((b, h, 3, 32, 32), candle_core::DType::F32, &dev)?);
+            let pixels = ObsWindow { cameras: vec![px; 4], ..batch.obs.clone() };
+            assert!(model.act(&pixels, &batch.prompt).is_err(), "{name} took pixels");
+        }
+        Ok(())
+    }
+
     /// A policy on frozen-encoder tokens: training fills the cache once and reuses it, the
     /// checkpoint names the encoder, and the policy acts from live frames through the same
     /// encoder, encoding only the frames it plans from.
@@ -312,7 +363,7 @@ mod tests {
         exp.config.demos.image_size = 32;
         exp.config.train.batch_size = 4;
         let PolicyConfig::Tenma(base) = model_config(&exp, "tenma")? else { unreachable!("tenma") };
-        let cfg = PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim: 3 }, ..base });
+        let cfg = PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim: 3, per_camera: None }, ..base });
         let encoder = PoolEncoder::new(1.0);
         let frames: usize = std::fs::read_dir(&demos)?
             .filter_map(|e| e.ok().map(|e| e.path()))
