@@ -324,63 +324,65 @@ mod tests {
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
-    #[test]
-    fn resnet18_has_torchvision_names_and_sizes() -> Result<()> {
+    /// Builds `cfg`'s trunk and checks it against torchvision's: parameter count (without `fc`),
+    /// some tensors' names and shapes, names that must not exist, and a 64x64 input's output.
+    fn matches_torchvision(cfg: ResNetConfig, params: usize, shapes: &[(&str, &[usize])], absent: &[&str]) -> Result<()> {
         let dev = Device::Cpu;
         let vm = VarMap::new();
-        let vb = crate::nn::seeded_var_builder(&vm, 0, DType::F32, &dev);
-        let cfg = ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 16 });
-        let net = ResNet::new(&cfg, vb)?;
+        let net = ResNet::new(&cfg, crate::nn::seeded_var_builder(&vm, 0, DType::F32, &dev))?;
         let vars = vm.data().lock().unwrap();
-        let n: usize = vars.values().map(|v| v.elem_count()).sum();
-        // torchvision resnet18: 11,689,512 parameters, minus fc (512 * 1000 + 1000).
-        assert_eq!(n, 11_689_512 - 513_000);
-        for (name, shape) in [
-            ("conv1.weight", vec![64, 3, 7, 7]),
-            ("bn1.weight", vec![64]),
-            ("layer1.1.conv2.weight", vec![64, 64, 3, 3]),
-            ("layer2.0.downsample.0.weight", vec![128, 64, 1, 1]),
-            ("layer2.0.downsample.1.bias", vec![128]),
-            ("layer4.1.bn2.weight", vec![512]),
-        ] {
-            assert_eq!(vars[name].dims(), shape.as_slice(), "{name}");
+        assert_eq!(vars.values().map(|v| v.elem_count()).sum::<usize>(), params);
+        for (name, shape) in shapes {
+            assert_eq!(vars[*name].dims(), *shape, "{name}");
         }
-        assert!(!vars.contains_key("layer1.0.downsample.0.weight"));
+        for name in absent {
+            assert!(!vars.contains_key(*name), "{name}");
+        }
         drop(vars);
-        // 64x64 -> 2x2 (stride 32).
+        // 64x64 -> 2x2 (stride 32; ResNet-50 strides on the 3x3 convolution, as torchvision).
         let y = net.forward(&Tensor::zeros((1, 3, 64, 64), DType::F32, &dev)?)?;
-        assert_eq!(y.dims(), &[1, 512, 2, 2]);
+        assert_eq!(y.dims(), &[1, cfg.out_channels(), 2, 2]);
         Ok(())
     }
 
     #[test]
+    fn resnet18_has_torchvision_names_and_sizes() -> Result<()> {
+        let cfg = ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 16 });
+        assert_eq!(cfg.out_channels(), 512);
+        // torchvision resnet18: 11,689,512 parameters, minus fc (512 * 1000 + 1000).
+        matches_torchvision(
+            cfg,
+            11_689_512 - 513_000,
+            &[
+                ("conv1.weight", &[64, 3, 7, 7]),
+                ("bn1.weight", &[64]),
+                ("layer1.1.conv2.weight", &[64, 64, 3, 3]),
+                ("layer2.0.downsample.0.weight", &[128, 64, 1, 1]),
+                ("layer2.0.downsample.1.bias", &[128]),
+                ("layer4.1.bn2.weight", &[512]),
+            ],
+            &["layer1.0.downsample.0.weight"],
+        )
+    }
+
+    #[test]
     fn resnet50_has_torchvision_names_and_sizes() -> Result<()> {
-        let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let vb = crate::nn::seeded_var_builder(&vm, 0, DType::F32, &dev);
         let cfg = ResNetConfig::resnet50(GroupNormSpec::Groups { groups: 16 });
-        let net = ResNet::new(&cfg, vb)?;
-        let vars = vm.data().lock().unwrap();
-        let n: usize = vars.values().map(|v| v.elem_count()).sum();
-        // torchvision resnet50: 25,557,032 parameters, minus fc (2048 * 1000 + 1000).
-        assert_eq!(n, 25_557_032 - 2_049_000);
-        for (name, shape) in [
-            ("layer1.0.conv1.weight", vec![64, 64, 1, 1]),
-            ("layer1.0.conv3.weight", vec![256, 64, 1, 1]),
-            ("layer1.0.downsample.0.weight", vec![256, 64, 1, 1]),
-            ("layer2.0.conv2.weight", vec![128, 128, 3, 3]),
-            ("layer3.5.bn3.bias", vec![1024]),
-            ("layer4.2.conv3.weight", vec![2048, 512, 1, 1]),
-        ] {
-            assert_eq!(vars[name].dims(), shape.as_slice(), "{name}");
-        }
-        assert!(!vars.contains_key("layer1.1.downsample.0.weight") && !vars.contains_key("layer3.6.conv1.weight"));
-        drop(vars);
         assert_eq!(cfg.out_channels(), 2048);
-        // The stride sits on the 3x3 convolution: 64x64 -> 2x2 as for ResNet-18.
-        let y = net.forward(&Tensor::zeros((1, 3, 64, 64), DType::F32, &dev)?)?;
-        assert_eq!(y.dims(), &[1, 2048, 2, 2]);
-        Ok(())
+        // torchvision resnet50: 25,557,032 parameters, minus fc (2048 * 1000 + 1000).
+        matches_torchvision(
+            cfg,
+            25_557_032 - 2_049_000,
+            &[
+                ("layer1.0.conv1.weight", &[64, 64, 1, 1]),
+                ("layer1.0.conv3.weight", &[256, 64, 1, 1]),
+                ("layer1.0.downsample.0.weight", &[256, 64, 1, 1]),
+                ("layer2.0.conv2.weight", &[128, 128, 3, 3]),
+                ("layer3.5.bn3.bias", &[1024]),
+                ("layer4.2.conv3.weight", &[2048, 512, 1, 1]),
+            ],
+            &["layer1.1.downsample.0.weight", "layer3.6.conv1.weight"],
+        )
     }
 
     #[test]
