@@ -108,13 +108,39 @@ fn conv(cin: usize, cout: usize, k: usize, stride: usize, vb: VarBuilder) -> Res
     conv2d_no_bias(cin, cout, k, cfg, vb)
 }
 
+/// A residual block's skip path: the identity, or torchvision's `downsample` (1x1 convolution
+/// and norm) where the stride or the width changes.
+#[derive(Debug, Clone)]
+struct Shortcut(Option<(Conv2d, GroupNorm)>);
+
+impl Shortcut {
+    fn new(cin: usize, cout: usize, stride: usize, spec: GroupNormSpec, vb: &VarBuilder) -> Result<Self> {
+        if stride == 1 && cin == cout {
+            return Ok(Self(None));
+        }
+        Ok(Self(Some((
+            conv(cin, cout, 1, stride, vb.pp("downsample.0"))?,
+            norm(spec, cout, vb.pp("downsample.1"))?,
+        ))))
+    }
+}
+
+impl Module for Shortcut {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.0 {
+            Some((c, n)) => n.forward(&c.forward(x)?),
+            None => Ok(x.clone()),
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 struct BasicBlock {
     conv1: Conv2d,
     bn1: GroupNorm,
     conv2: Conv2d,
     bn2: GroupNorm,
-    downsample: Option<(Conv2d, GroupNorm)>,
+    shortcut: Shortcut,
 }
 
 impl BasicBlock {
@@ -125,20 +151,13 @@ impl BasicBlock {
         spec: GroupNormSpec,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let downsample = if stride != 1 || cin != cout {
-            Some((
-                conv(cin, cout, 1, stride, vb.pp("downsample.0"))?,
-                norm(spec, cout, vb.pp("downsample.1"))?,
-            ))
-        } else {
-            None
-        };
+        let shortcut = Shortcut::new(cin, cout, stride, spec, &vb)?;
         Ok(Self {
             conv1: conv(cin, cout, 3, stride, vb.pp("conv1"))?,
             bn1: norm(spec, cout, vb.pp("bn1"))?,
             conv2: conv(cout, cout, 3, 1, vb.pp("conv2"))?,
             bn2: norm(spec, cout, vb.pp("bn2"))?,
-            downsample,
+            shortcut,
         })
     }
 }
@@ -147,18 +166,14 @@ impl Module for BasicBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = self.bn1.forward(&self.conv1.forward(x)?)?.relu()?;
         let y = self.bn2.forward(&self.conv2.forward(&y)?)?;
-        let skip = match &self.downsample {
-            Some((c, n)) => n.forward(&c.forward(x)?)?,
-            None => x.clone(),
-        };
-        (y + skip)?.relu()
+        (y + self.shortcut.forward(x)?)?.relu()
     }
 }
 
 #[derive(Debug, Clone)]
 struct Bottleneck {
     convs: [(Conv2d, GroupNorm); 3],
-    downsample: Option<(Conv2d, GroupNorm)>,
+    shortcut: Shortcut,
 }
 
 impl Bottleneck {
@@ -171,14 +186,7 @@ impl Bottleneck {
         vb: VarBuilder,
     ) -> Result<Self> {
         let cout = 4 * width;
-        let downsample = if stride != 1 || cin != cout {
-            Some((
-                conv(cin, cout, 1, stride, vb.pp("downsample.0"))?,
-                norm(spec, cout, vb.pp("downsample.1"))?,
-            ))
-        } else {
-            None
-        };
+        let shortcut = Shortcut::new(cin, cout, stride, spec, &vb)?;
         let layer = |i: usize, cin: usize, cout: usize, k: usize, stride: usize| -> Result<_> {
             Ok((
                 conv(cin, cout, k, stride, vb.pp(format!("conv{i}")))?,
@@ -191,7 +199,7 @@ impl Bottleneck {
                 layer(2, width, width, 3, stride)?,
                 layer(3, width, cout, 1, 1)?,
             ],
-            downsample,
+            shortcut,
         })
     }
 }
@@ -205,11 +213,7 @@ impl Module for Bottleneck {
                 y = y.relu()?;
             }
         }
-        let skip = match &self.downsample {
-            Some((c, n)) => n.forward(&c.forward(x)?)?,
-            None => x.clone(),
-        };
-        (y + skip)?.relu()
+        (y + self.shortcut.forward(x)?)?.relu()
     }
 }
 
