@@ -46,7 +46,7 @@ fn inputs(cfg: &TenmaConfig, b: usize, dev: &Device) -> Result<(ObsWindow, Promp
     let camera = || -> Result<Camera> {
         Ok(match cfg.vision {
             VisionInput::Tokens { dim, .. } => Camera::Tokens(Tensor::randn(0f32, 1.0, (b, h, DINO_TOKENS, dim), dev)?),
-            VisionInput::Patch { .. } => Camera::Pixels(Tensor::rand(0f32, 1.0, (b, h, 3, PATCH_IMAGE, PATCH_IMAGE), dev)?),
+            VisionInput::Patch { .. } | VisionInput::Stem { .. } => Camera::Pixels(Tensor::rand(0f32, 1.0, (b, h, 3, PATCH_IMAGE, PATCH_IMAGE), dev)?),
         })
     };
     let obs = ObsWindow {
@@ -209,7 +209,7 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
         let PolicyConfig::Tenma(base) = profiles::policy_config("tenma", profile)? else { unreachable!("tenma's config") };
         let tokens = match base.vision {
             VisionInput::Tokens { .. } => DINO_TOKENS,
-            VisionInput::Patch { patch_size } => (PATCH_IMAGE / patch_size).pow(2),
+            VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. } => (PATCH_IMAGE / patch_size).pow(2),
         };
         println!(
             "{profile}: d = {}, {} heads, {} + {} blocks, {tokens} tokens per camera, n = {}, {} DDIM steps",

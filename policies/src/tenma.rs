@@ -24,6 +24,7 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, denoising_loss, timestep_tensor};
+use crate::encoders::patch_stem::PatchStem;
 use crate::error::{Result, invalid};
 use crate::nn::{
     AdaLnZero, Attention, AttentionConfig, KeyValue, Mlp, RmsNorm, TimestepEmbedder, Tokenizer,
@@ -38,6 +39,9 @@ use crate::standardizer::NUM_SLOTS;
 pub enum VisionInput {
     /// Weight-free: raw RGB patches of `patch_size`² pixels are the tokens' features.
     Patch { patch_size: usize },
+    /// A trainable hierarchical patch stem ([`PatchStem`]): one token per `patch_size`² pixels,
+    /// from log2(patch_size) 2x2 merge steps starting at `width` channels.
+    Stem { patch_size: usize, width: usize },
     /// Precomputed tokens of a frozen encoder (DINOv2-S: 384 wide), all of them, or pooled to
     /// `per_camera` per frame in the controlled comparison ([`Camera::pooled_tokens`]).
     Tokens {
@@ -45,6 +49,16 @@ pub enum VisionInput {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         per_camera: Option<usize>,
     },
+}
+
+impl VisionInput {
+    /// The pixel patch each image token covers, for the pixel inputs (images must divide into it).
+    pub fn patch_size(&self) -> Option<usize> {
+        match *self {
+            VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. } => Some(patch_size),
+            VisionInput::Tokens { .. } => None,
+        }
+    }
 }
 
 /// Where the prompt features come from.
@@ -383,6 +397,8 @@ pub struct Tenma {
     cfg: TenmaConfig,
     varmap: VarMap,
     device: Device,
+    /// The patch stem of `VisionInput::Stem`, ahead of the vision tokenizer.
+    vision_stem: Option<PatchStem>,
     vision_tokenizer: Tokenizer,
     modality_token: Tensor,
     proprio_tokenizer: Tokenizer,
@@ -417,9 +433,14 @@ impl Tenma {
         let varmap = VarMap::new();
         let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, dev);
         let (d, eps) = (cfg.dim, cfg.norm_eps);
-        let vision_in = match cfg.vision {
-            VisionInput::Patch { patch_size } => 3 * patch_size * patch_size,
-            VisionInput::Tokens { dim, .. } => dim,
+        let (vision_stem, vision_in) = match cfg.vision {
+            VisionInput::Patch { patch_size } => (None, 3 * patch_size * patch_size),
+            VisionInput::Stem { patch_size, width } => {
+                let stem = PatchStem::new(patch_size, width, eps, vb.pp("vision_stem"))?;
+                let c = stem.out_channels();
+                (Some(stem), c)
+            }
+            VisionInput::Tokens { dim, .. } => (None, dim),
         };
         let (language_embedding, language_in) = match cfg.language {
             LanguageInput::Learned { vocab_size, dim } => (
@@ -468,6 +489,7 @@ impl Tenma {
             },
         )?;
         Ok(Self {
+            vision_stem,
             vision_tokenizer: Tokenizer::new(vision_in, d, eps, vb.pp("vision_tokenizer"))?,
             modality_token,
             proprio_tokenizer: Tokenizer::new(
@@ -512,7 +534,7 @@ impl Tenma {
 
     fn camera_tokens(&self, cam: &Camera) -> Result<Tensor> {
         match (cam, self.cfg.vision) {
-            (Camera::Pixels(px), VisionInput::Patch { patch_size }) => {
+            (Camera::Pixels(px), VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. }) => {
                 let (b, t, c, h, w) = px.dims5()?;
                 let p = patch_size;
                 if c != 3 || h % p != 0 || w % p != 0 {
@@ -521,12 +543,17 @@ impl Tenma {
                         format!("[{b}, {t}, {c}, {h}, {w}] is not RGB in {p}-pixel patches"),
                     ));
                 }
-                // [B, T, 3, H, W] -> [B, T, (H/p)(W/p), 3 p p], pixels centred to [-1, 1].
-                let patches = px
-                    .reshape((b * t, c, h / p, p, w / p, p))?
-                    .permute((0, 2, 4, 1, 3, 5))?
-                    .reshape((b, t, (h / p) * (w / p), c * p * p))?;
-                Ok(self.vision_tokenizer.forward(&patches.affine(2.0, -1.0)?)?)
+                // Pixels centred to [-1, 1]; features [B, T, (H/p)(W/p), F] in row-major patch order.
+                let px = px.affine(2.0, -1.0)?;
+                let n = (h / p) * (w / p);
+                let features = match &self.vision_stem {
+                    Some(stem) => stem.forward(&px.reshape((b * t, c, h, w))?)?.reshape((b, t, n, stem.out_channels()))?,
+                    None => px
+                        .reshape((b * t, c, h / p, p, w / p, p))?
+                        .permute((0, 2, 4, 1, 3, 5))?
+                        .reshape((b, t, n, c * p * p))?,
+                };
+                Ok(self.vision_tokenizer.forward(&features)?)
             }
             (Camera::Tokens(tok), VisionInput::Tokens { per_camera, .. }) => {
                 let tok = match per_camera {
@@ -934,8 +961,9 @@ mod tests {
 
     #[test]
     fn shapes_for_1_2_and_4_cameras() -> Result<()> {
-        for attention in [EncoderAttention::Factorized, EncoderAttention::Full] {
-            let cfg = tiny(attention);
+        let stem = TenmaConfig { vision: VisionInput::Stem { patch_size: 4, width: 4 }, ..tiny(EncoderAttention::Factorized) };
+        for cfg in [tiny(EncoderAttention::Factorized), tiny(EncoderAttention::Full), stem] {
+            let attention = cfg.encoder_attention;
             let model = Tenma::new(cfg, &Device::Cpu)?;
             for cams in [vec![(8, 8)], vec![(8, 8), (8, 12)], vec![(8, 8); 4]] {
                 let b = batch(&cfg, 2, &cams, 1)?;
@@ -1115,10 +1143,16 @@ mod tests {
 
     #[test]
     fn every_variable_receives_a_gradient() -> Result<()> {
-        for attention in [EncoderAttention::Factorized, EncoderAttention::Full] {
+        let stem = VisionInput::Stem { patch_size: 4, width: 4 };
+        for (attention, vision) in [
+            (EncoderAttention::Factorized, tiny(EncoderAttention::Factorized).vision),
+            (EncoderAttention::Full, tiny(EncoderAttention::Full).vision),
+            (EncoderAttention::Factorized, stem),
+        ] {
             let cfg = TenmaConfig {
                 encoder_layers: 2,
                 decoder_layers: 2,
+                vision,
                 ..tiny(attention)
             };
             let model = Tenma::new(cfg, &Device::Cpu)?;
@@ -1152,6 +1186,8 @@ mod tests {
                 .collect();
             dead.sort();
             assert!(vars.len() > 50, "{} variables", vars.len());
+            let stem_vars = vars.keys().filter(|k| k.starts_with("vision_stem.")).count();
+            assert_eq!(stem_vars, if vision == stem { 6 } else { 0 }, "{vision:?}: stem variables");
             assert!(
                 dead.is_empty(),
                 "{attention:?}: {} of {} variables got no gradient: {dead:?}",

@@ -138,7 +138,7 @@ impl PolicyConfig {
         match self {
             PolicyConfig::Tenma(c) => match c.vision {
                 VisionInput::Tokens { dim, .. } => Some(dim),
-                VisionInput::Patch { .. } => None,
+                VisionInput::Patch { .. } | VisionInput::Stem { .. } => None,
             },
             PolicyConfig::DitPolicy(c) => baseline(c.vision),
             PolicyConfig::DiffusionPolicy(c) => baseline(c.vision),

@@ -81,6 +81,8 @@ pub struct Dataset {
     episodes: Vec<Episode>,
     /// (episode, t) of every window.
     windows: Vec<(usize, usize)>,
+    /// Indices into `windows`, one list per task present.
+    windows_by_task: Vec<Vec<usize>>,
     standardizer: Standardizer,
     cameras: usize,
     /// Width and height of every image.
@@ -167,8 +169,11 @@ impl Dataset {
                 Ok(Episode { id, task, prompts: task.create().prompts(), images, proprio, action, tokens: None })
             })
             .collect::<Result<Vec<_>>>()?;
-        let windows = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t))).collect();
-        Ok(Self { episodes, windows, standardizer, cameras, image_size })
+        let windows: Vec<(usize, usize)> = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t))).collect();
+        let mut by_task: BTreeMap<TaskName, Vec<usize>> = BTreeMap::new();
+        windows.iter().enumerate().for_each(|(w, &(e, _))| by_task.entry(episodes[e].task).or_default().push(w));
+        let windows_by_task = by_task.into_values().collect();
+        Ok(Self { episodes, windows, windows_by_task, standardizer, cameras, image_size })
     }
 
     /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
@@ -243,9 +248,17 @@ impl Dataset {
         (0..self.cameras).map(|c| Ok(Camera::Tokens(all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?))).collect()
     }
 
-    /// `b` windows drawn uniformly with replacement, each with a uniformly drawn paraphrase.
+    /// `b` windows drawn with replacement, task-balanced: a task uniformly, then one of its
+    /// windows uniformly, each with a uniformly drawn paraphrase. Drawing windows uniformly
+    /// instead would train each task in proportion to its episode length (stirring's episodes
+    /// are 3.6 times pick_cup's), while the SR table weighs every task the same.
     pub fn sample(&self, rng: &mut impl Rng, b: usize) -> Vec<Sample> {
-        (0..b).map(|_| Sample { window: rng.random_range(0..self.windows.len()), prompt: rng.random_range(0..10) }).collect()
+        (0..b)
+            .map(|_| {
+                let task = &self.windows_by_task[rng.random_range(0..self.windows_by_task.len())];
+                Sample { window: task[rng.random_range(0..task.len())], prompt: rng.random_range(0..10) }
+            })
+            .collect()
     }
 
     /// The prompt of a sample: paraphrase `prompt` of its task.
@@ -342,6 +355,19 @@ pub(crate) mod tests {
         assert_eq!(w.pad, vec![1.0, 1.0, 0.0, 0.0]);
         let w = window(3, 2, 2, 4);
         assert_eq!((w.actions, w.pad), (vec![2, 2, 2, 2], vec![1.0, 0.0, 0.0, 0.0]));
+    }
+
+    #[test]
+    fn sampling_balances_tasks_whatever_their_episode_lengths() -> Result<()> {
+        // pick_cup has 4 windows, pour 40: uniform windows would give pick_cup 1 in 11.
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)])?;
+        let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000);
+        let pick_cup = samples.iter().filter(|s| s.window < 4).count();
+        assert!((1800..2200).contains(&pick_cup), "{pick_cup} of 4000 draws from pick_cup");
+        // Every window of both tasks is drawn.
+        let distinct: std::collections::BTreeSet<usize> = samples.iter().map(|s| s.window).collect();
+        assert_eq!(distinct.len(), 44);
+        Ok(())
     }
 
     #[test]

@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use policies::tenma::{LanguageInput, TenmaConfig, VisionInput};
+use policies::tenma::{LanguageInput, TenmaConfig};
 use policies::zoo::{BoxedPolicy, PolicyConfig};
 use policies::train::{OptimConfig, Trainer};
 use rand::SeedableRng;
@@ -65,7 +65,7 @@ pub fn language_of(cfg: &PolicyConfig) -> LanguageInput {
 /// the image side must divide into (policies with convolutional encoders take any size).
 pub fn inputs_of(cfg: &PolicyConfig) -> (LanguageInput, Option<usize>) {
     let patch = match cfg {
-        PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Patch { patch_size }, .. }) => Some(*patch_size),
+        PolicyConfig::Tenma(TenmaConfig { vision, .. }) => vision.patch_size(),
         _ => None,
     };
     (language_of(cfg), patch)
@@ -282,6 +282,7 @@ fn write_snapshot(
 mod tests {
     use super::*;
     use crate::train::checkpoint::latest;
+    use policies::tenma::VisionInput;
     use tasks::task::{TaskName, Variant};
 
     #[test]

@@ -1,0 +1,112 @@
+//! A trainable hierarchical patch stem: one token per p x p pixels built in log2(p) steps, each
+//! merging 2 x 2 neighbours (space-to-depth) and mixing them with a Linear, RMSNorm and ReLU.
+//! Every step is a 2 x 2 stride-2 convolution written as a reshape and a matmul.
+//!
+//! Why, next to linear patches: a linear map of raw 16-pixel patches has to learn where in the
+//! patch an object sits separately for each pixel offset; the stem's first steps share their
+//! weights across every 2-pixel position, which is what a policy trained from scratch on a few
+//! thousand windows needs to localize an object. Why not 3 x 3 convolutions (Octo's SmallStem):
+//! candle's CPU backward of a strided convolution is a direct loop, and such a stem made a quick
+//! training step at least 40% slower (measured in results/quick/README.md); this one is matmuls.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::nn::{Linear, RmsNorm, linear};
+
+#[derive(Debug, Clone)]
+pub struct PatchStem {
+    steps: Vec<(Linear, RmsNorm)>,
+    out_channels: usize,
+}
+
+impl PatchStem {
+    /// log2(`patch_size`) merge steps to `width`, 2 `width`, 4 `width`, ... channels.
+    pub fn new(patch_size: usize, width: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        if patch_size < 2 || !patch_size.is_power_of_two() || width == 0 {
+            candle_core::bail!("patch stem: patch_size must be a power of two >= 2 and width >= 1, got {patch_size} and {width}");
+        }
+        let (mut cin, mut steps) = (3, Vec::new());
+        for i in 0..patch_size.trailing_zeros() as usize {
+            let cout = width << i;
+            let vb = vb.pp(format!("merge.{i}"));
+            steps.push((linear(4 * cin, cout, vb.pp("linear"))?, RmsNorm::new(cout, eps, vb.pp("norm"))?));
+            cin = cout;
+        }
+        Ok(Self { steps, out_channels: cin })
+    }
+
+    /// Channels of each output token.
+    pub fn out_channels(&self) -> usize {
+        self.out_channels
+    }
+}
+
+impl Module for PatchStem {
+    /// [N, 3, H, W] -> [N, (H / p) (W / p), C], patches in row-major order.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut x = x.permute((0, 2, 3, 1))?;
+        for (lin, norm) in &self.steps {
+            let (n, h, w, c) = x.dims4()?;
+            if h % 2 != 0 || w % 2 != 0 {
+                candle_core::bail!("patch stem: a {h}x{w} feature map does not halve");
+            }
+            let merged = x
+                .reshape((n, h / 2, 2, w / 2, 2, c))?
+                .permute((0, 1, 3, 2, 4, 5))?
+                .reshape((n, h / 2, w / 2, 4 * c))?;
+            x = norm.forward(&lin.forward(&merged)?)?.relu()?;
+        }
+        let (n, h, w, c) = x.dims4()?;
+        x.reshape((n, h * w, c))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    fn stem(patch_size: usize, width: usize, vm: &VarMap) -> Result<PatchStem> {
+        PatchStem::new(patch_size, width, 1e-6, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu))
+    }
+
+    #[test]
+    fn one_token_per_patch_with_the_last_steps_channels() -> Result<()> {
+        let vm = VarMap::new();
+        let s = stem(16, 8, &vm)?;
+        assert_eq!(s.out_channels(), 64);
+        let y = s.forward(&Tensor::rand(0f32, 1.0, (2, 3, 64, 32), &Device::Cpu)?)?;
+        assert_eq!(y.dims(), &[2, 8, 64]);
+        // 4 steps 3 -> 8 -> 16 -> 32 -> 64 over 2x2 neighbourhoods: weights, biases, norm weights.
+        let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
+        let widths = [(3, 8), (8, 16), (16, 32), (32, 64)];
+        assert_eq!(params, widths.iter().map(|(i, o)| 4 * i * o + 2 * o).sum::<usize>());
+        Ok(())
+    }
+
+    #[test]
+    fn each_token_sees_only_its_own_patch() -> Result<()> {
+        // Changing one pixel changes exactly the token of the 4x4 patch that holds it.
+        let vm = VarMap::new();
+        let s = stem(4, 4, &vm)?;
+        let dev = Device::Cpu;
+        let x = Tensor::rand(0f32, 1.0, (1, 3, 8, 12), &dev)?;
+        let mut bumped = x.flatten_all()?.to_vec1::<f32>()?;
+        // Channel 1, row 5, column 6: patch row 1, column 1 of 2 x 3, token 4.
+        bumped[96 + 5 * 12 + 6] += 1.0;
+        let bumped = Tensor::from_vec(bumped, x.shape(), &dev)?;
+        let diff = (s.forward(&x)? - s.forward(&bumped)?)?.abs()?.sum(2)?.flatten_all()?.to_vec1::<f32>()?;
+        for (k, d) in diff.iter().enumerate() {
+            assert_eq!(*d > 0.0, k == 4, "token {k} changed by {d}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn refuses_a_patch_size_that_is_not_a_power_of_two() {
+        let err = stem(12, 8, &VarMap::new()).unwrap_err();
+        assert!(err.to_string().contains("power of two"), "{err}");
+    }
+}
