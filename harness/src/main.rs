@@ -144,6 +144,29 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Why a trained policy fails: its rollouts against the scripted expert's on the same seeds
+    /// (first-chunk error, arm choice, closest approach to the expert's grasp point).
+    Probe {
+        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
+        profile: String,
+        /// The experiment file the policy was trained with (default: the profile's).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value = "tenma", value_parser = ["tenma", "dit_policy", "diffusion_policy", "octo"])]
+        policy: String,
+        /// A checkpoint folder: a run's `train/<policy>/final` or `checkpoints/step_<k>`.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, value_parser = parse_task)]
+        task: TaskName,
+        #[arg(long, value_parser = parse_variant, default_value = "in_distribution")]
+        variant: Variant,
+        /// First seed (eval seeds start at 1000000; demos at 0).
+        #[arg(long, default_value_t = 1_000_000)]
+        seed_start: u64,
+        #[arg(long, default_value_t = 10)]
+        episodes: u64,
+    },
     /// Benchmarks, printed as tables with ratios measured side by side in one run.
     Bench {
         #[command(subcommand)]
@@ -179,6 +202,10 @@ fn main() -> ExitCode {
         }
         Command::EvalAll { profile, config, out } => {
             train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| pipeline::run(&exp, out.as_deref()).map(|_| ()))
+        }
+        Command::Probe { profile, config, policy, checkpoint, task, variant, seed_start, episodes } => {
+            train::config::Experiment::resolve(&profile, config.as_deref())
+                .and_then(|exp| eval::probe::run(&exp, &policy, &checkpoint, task, variant, seed_start..seed_start + episodes))
         }
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),

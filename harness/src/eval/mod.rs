@@ -8,6 +8,7 @@
 
 pub mod controller;
 pub mod journal;
+pub mod probe;
 pub mod recording;
 
 use std::collections::{BTreeMap, HashMap};

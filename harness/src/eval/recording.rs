@@ -44,6 +44,21 @@ impl Trace {
     pub fn stage(&mut self, name: &'static str) {
         self.stages.push((self.steps.len(), name));
     }
+
+    /// The raw action taken at every step.
+    pub fn actions(&self) -> Vec<Vec<f32>> {
+        self.steps.iter().map(|s| s.action.clone()).collect()
+    }
+
+    /// The proprio observed at every step.
+    pub fn proprio(&self) -> Vec<Vec<f32>> {
+        self.steps.iter().map(|s| s.proprio.clone()).collect()
+    }
+
+    /// (step, chunk) of every replan.
+    pub fn plans(&self) -> &[(usize, Vec<Vec<f32>>)] {
+        &self.plans
+    }
 }
 
 /// What the recording says about the episode.

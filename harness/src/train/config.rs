@@ -62,8 +62,18 @@ pub struct TrainConfig {
     /// Global gradient-norm clip; absent = none (the paper).
     pub grad_clip: Option<f64>,
     pub ema_decay: f64,
+    /// After warmup: a constant learning rate (the paper) or a cosine decay reaching zero at
+    /// `steps` (`tenma train --steps` runs shorter or longer on the same schedule).
+    pub lr_schedule: LrSchedule,
     /// A checkpoint every this many steps (and always at the last step).
     pub checkpoint_every: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    Constant,
+    Cosine,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -111,6 +121,7 @@ impl Default for TrainConfig {
             weight_decay: 0.0,
             grad_clip: None,
             ema_decay: 0.9999,
+            lr_schedule: LrSchedule::Constant,
             checkpoint_every: 5_000,
         }
     }

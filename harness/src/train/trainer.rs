@@ -13,13 +13,13 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use policies::tenma::{LanguageInput, TenmaConfig};
 use policies::zoo::{BoxedPolicy, PolicyConfig};
-use policies::train::{OptimConfig, Trainer};
+use policies::train::{LrDecay, OptimConfig, Trainer};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde_json::json;
 
 use super::checkpoint::{self, LogRow, Snapshot, TrainState};
-use super::config::Experiment;
+use super::config::{Experiment, LrSchedule};
 use super::dataset::Dataset;
 use super::features::{self, Dinov2Small, EncoderSpec, FeatureCache, FrozenImageEncoder};
 use super::fit::{self, FitError};
@@ -87,6 +87,10 @@ fn optim_config(exp: &Experiment) -> OptimConfig {
         weight_decay: t.weight_decay,
         grad_clip: t.grad_clip,
         ema_decay: Some(t.ema_decay),
+        decay: match t.lr_schedule {
+            LrSchedule::Constant => LrDecay::Constant,
+            LrSchedule::Cosine => LrDecay::Cosine { total_steps: t.steps },
+        },
         ..OptimConfig::paper()
     }
 }
@@ -284,6 +288,20 @@ mod tests {
     use crate::train::checkpoint::latest;
     use policies::tenma::VisionInput;
     use tasks::task::{TaskName, Variant};
+
+    #[test]
+    fn a_cosine_schedule_reaches_zero_at_the_configured_steps() -> Result<()> {
+        let mut exp = Experiment::load("smoke")?;
+        let t = &mut exp.config.train;
+        (t.lr_schedule, t.steps, t.warmup_steps) = (LrSchedule::Cosine, 110, 10);
+        let (lr, optim) = (t.lr, optim_config(&exp));
+        assert_eq!(optim.lr_at(9), lr);
+        assert!((optim.lr_at(60) - lr / 2.0).abs() < 1e-12, "{}", optim.lr_at(60));
+        assert!(optim.lr_at(110) < 1e-15);
+        exp.config.train.lr_schedule = LrSchedule::Constant;
+        assert_eq!(optim_config(&exp).lr_at(110), lr);
+        Ok(())
+    }
 
     #[test]
     fn divergence_names_the_step() {

@@ -1,0 +1,182 @@
+//! `tenma probe`: why a policy fails a task, measured against the scripted expert on the same
+//! seeds. Both run the same episode (same scene, same prompt draw); the probe compares where
+//! each one sends the tool centre points, which an SR table cannot say:
+//!
+//! - the first predicted chunk against the expert's first n actions (the observation is the
+//!   same at reset, so this is the policy's open-loop error on that scene: on training seeds it
+//!   is the fit, on new seeds the generalization);
+//! - which arm the policy moves most against the one the expert uses;
+//! - the policy's closest approach to where the expert's active arm closes its gripper (the
+//!   grasp point, for the tasks that grasp).
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use tasks::arm::Side;
+use tasks::layout::{self, ActionMode};
+use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
+use tasks::EnvConfig;
+
+use super::controller::{ExpertController, PolicyController};
+use super::recording::Trace;
+use super::{Checkpoint, rollout};
+use crate::train::config::Experiment;
+
+/// One seed's comparison; distances in metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeedProbe {
+    pub seed: u64,
+    pub success: bool,
+    pub failed_stage: Option<String>,
+    pub expert_arm: Side,
+    pub policy_arm: Side,
+    /// Mean distance between the first chunk's and the expert's targets of the expert's arm.
+    pub first_chunk: f64,
+    /// The same at the chunk's last step.
+    pub first_chunk_end: f64,
+    /// Closest the policy's tool centre point (expert's arm) came to the expert's grasp point.
+    pub closest_to_grasp: Option<f64>,
+}
+
+fn index(names: &[String], name: &str) -> usize {
+    names.iter().position(|n| n == name).unwrap_or_else(|| panic!("layout has no element '{name}'"))
+}
+
+/// Positions of one arm's end-effector target in every action row.
+fn target(actions: &[Vec<f32>], side: Side) -> Vec<[f64; 3]> {
+    let names = layout::action_spec(ActionMode::EndEffector).element_names;
+    let i = index(&names, &format!("{}.ee_pos.x", side.name()));
+    actions.iter().map(|a| [a[i] as f64, a[i + 1] as f64, a[i + 2] as f64]).collect()
+}
+
+/// Tool-centre-point positions of one arm in every proprio row.
+fn tcp(proprio: &[Vec<f32>], side: Side) -> Vec<[f64; 3]> {
+    let names = layout::proprio_spec().element_names;
+    let i = index(&names, &format!("{}.ee_pos.x", side.name()));
+    proprio.iter().map(|p| [p[i] as f64, p[i + 1] as f64, p[i + 2] as f64]).collect()
+}
+
+fn gripper(actions: &[Vec<f32>], side: Side) -> Vec<f32> {
+    let names = layout::action_spec(ActionMode::EndEffector).element_names;
+    let i = index(&names, &format!("{}.gripper", side.name()));
+    actions.iter().map(|a| a[i]).collect()
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Path length of an arm's tool centre point over an episode.
+fn travel(points: &[[f64; 3]]) -> f64 {
+    points.windows(2).map(|w| dist(w[0], w[1])).sum()
+}
+
+fn busier_arm(proprio: &[Vec<f32>]) -> Side {
+    if travel(&tcp(proprio, Side::Left)) >= travel(&tcp(proprio, Side::Right)) { Side::Left } else { Side::Right }
+}
+
+/// Compares `checkpoint`'s rollouts with the expert's on `seeds` of (task, variant).
+pub fn probe(exp: &Experiment, checkpoint: &Checkpoint, task: TaskName, variant: Variant, seeds: std::ops::Range<u64>) -> Result<Vec<SeedProbe>> {
+    let size = exp.config.demos.image_size;
+    let cfg = EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() };
+    let mut env = TaskEnv::new(task, variant, cfg, Catalog::builtin())?;
+    let model = checkpoint.load()?;
+    let (h, execute) = (checkpoint.config.obs_horizon(), exp.config.eval.execute_steps);
+    let mut out = Vec::new();
+    for seed in seeds {
+        let mut expert = Trace::default();
+        rollout(&mut env, &mut ExpertController::default(), seed, Some(&mut expert)).with_context(|| format!("expert on seed {seed}"))?;
+        let mut policy = Trace::default();
+        let mut ctl = PolicyController::new(model.as_ref(), &checkpoint.stats, &checkpoint.prompts, checkpoint.encoder.as_deref(), h, execute);
+        let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy)).with_context(|| format!("policy on seed {seed}"))?;
+        let arm = busier_arm(&expert.proprio());
+        let chunk = policy.plans().first().map(|(_, c)| target(c, arm)).context("the policy planned no chunk")?;
+        let expected = target(&expert.actions(), arm);
+        let errors: Vec<f64> = chunk.iter().zip(&expected).map(|(a, b)| dist(*a, *b)).collect();
+        let grasp = gripper(&expert.actions(), arm).iter().position(|&g| g < 0.5).map(|k| tcp(&expert.proprio(), arm)[k]);
+        let closest = grasp.map(|g| tcp(&policy.proprio(), arm).iter().map(|p| dist(*p, g)).fold(f64::INFINITY, f64::min));
+        out.push(SeedProbe {
+            seed,
+            success: ended.success,
+            failed_stage: ended.failure,
+            expert_arm: arm,
+            policy_arm: busier_arm(&policy.proprio()),
+            first_chunk: errors.iter().sum::<f64>() / errors.len().max(1) as f64,
+            first_chunk_end: errors.last().copied().unwrap_or(f64::NAN),
+            closest_to_grasp: closest,
+        });
+    }
+    Ok(out)
+}
+
+/// `tenma probe`: prints one row per seed and the means.
+pub fn run(exp: &Experiment, policy: &str, checkpoint: &Path, task: TaskName, variant: Variant, seeds: std::ops::Range<u64>) -> Result<()> {
+    let ckpt = Checkpoint::open(exp, policy, checkpoint)?;
+    let rows = probe(exp, &ckpt, task, variant, seeds)?;
+    let cm = |m: f64| format!("{:.1}", 100.0 * m);
+    println!("{policy} vs expert on {} / {} ({}); distances in cm", task.name(), variant.name(), checkpoint.display());
+    println!("| seed | success | failed stage | expert arm | policy arm | first chunk | first chunk end | closest to grasp |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.seed,
+            r.success,
+            r.failed_stage.as_deref().unwrap_or("-"),
+            r.expert_arm.name(),
+            r.policy_arm.name(),
+            cm(r.first_chunk),
+            cm(r.first_chunk_end),
+            r.closest_to_grasp.map_or("-".into(), cm)
+        );
+    }
+    let k = rows.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&SeedProbe) -> f64| rows.iter().map(f).sum::<f64>() / k;
+    let grasps: Vec<f64> = rows.iter().filter_map(|r| r.closest_to_grasp).collect();
+    println!(
+        "mean over {} seeds: success {}/{}, same arm as the expert {}/{}, first chunk {} cm, first chunk end {} cm, closest to grasp {}",
+        rows.len(),
+        rows.iter().filter(|r| r.success).count(),
+        rows.len(),
+        rows.iter().filter(|r| r.expert_arm == r.policy_arm).count(),
+        rows.len(),
+        cm(mean(&|r| r.first_chunk)),
+        cm(mean(&|r| r.first_chunk_end)),
+        if grasps.is_empty() { "-".into() } else { format!("{} cm", cm(grasps.iter().sum::<f64>() / grasps.len() as f64)) }
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tasks::arm::DOF;
+
+    #[test]
+    fn reads_each_arms_targets_tool_centre_points_and_grippers_by_name() {
+        let row: Vec<f32> = (0..ActionMode::EndEffector.dim()).map(|i| i as f32).collect();
+        // Per arm: position (3), 6-D rotation, gripper.
+        assert_eq!(target(std::slice::from_ref(&row), Side::Left), vec![[0.0, 1.0, 2.0]]);
+        assert_eq!(target(std::slice::from_ref(&row), Side::Right), vec![[10.0, 11.0, 12.0]]);
+        assert_eq!(gripper(std::slice::from_ref(&row), Side::Right), vec![19.0]);
+        let proprio: Vec<f32> = (0..layout::PROPRIO_DIM).map(|i| i as f32).collect();
+        let i = (2 * DOF + 1) as f64;
+        assert_eq!(tcp(std::slice::from_ref(&proprio), Side::Left), vec![[i, i + 1.0, i + 2.0]]);
+    }
+
+    #[test]
+    fn the_busier_arm_is_the_one_whose_tool_centre_point_travels_farther() {
+        let names = layout::proprio_spec().element_names;
+        let (l, r) = (index(&names, "left.ee_pos.x"), index(&names, "right.ee_pos.x"));
+        let rows: Vec<Vec<f32>> = (0..5)
+            .map(|k| {
+                let mut p = vec![0f32; layout::PROPRIO_DIM];
+                p[l] = 0.01 * k as f32;
+                p[r + 1] = -0.05 * k as f32;
+                p
+            })
+            .collect();
+        assert_eq!(busier_arm(&rows), Side::Right);
+        assert!((travel(&tcp(&rows, Side::Right)) - 0.2).abs() < 1e-6);
+    }
+}
