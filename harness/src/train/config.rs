@@ -222,6 +222,12 @@ mod tests {
             assert_eq!(exp.model_profile(), p);
             assert!(exp.config.train.warmup_steps < exp.config.train.steps, "{p}");
         }
+        let ablations = profiles::configs_dir().join("experiment/ablations");
+        for entry in std::fs::read_dir(&ablations).unwrap() {
+            let path = entry.unwrap().path();
+            let exp = Experiment::from_file(&path).unwrap();
+            assert!(profiles::PROFILES.contains(&exp.model_profile()), "{}", path.display());
+        }
     }
 
     #[test]
