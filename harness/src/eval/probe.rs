@@ -89,18 +89,19 @@ pub fn probe(exp: &Experiment, checkpoint: &Checkpoint, task: TaskName, variant:
         let mut policy = Trace::default();
         let mut ctl = PolicyController::new(model.as_ref(), &checkpoint.stats, &checkpoint.prompts, checkpoint.encoder.as_deref(), h, execute);
         let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy)).with_context(|| format!("policy on seed {seed}"))?;
-        let arm = busier_arm(&expert.proprio());
+        let (expert_actions, expert_proprio, policy_proprio) = (expert.actions(), expert.proprio(), policy.proprio());
+        let arm = busier_arm(&expert_proprio);
         let chunk = policy.plans().first().map(|(_, c)| target(c, arm)).context("the policy planned no chunk")?;
-        let expected = target(&expert.actions(), arm);
+        let expected = target(&expert_actions, arm);
         let errors: Vec<f64> = chunk.iter().zip(&expected).map(|(a, b)| dist(*a, *b)).collect();
-        let grasp = gripper(&expert.actions(), arm).iter().position(|&g| g < 0.5).map(|k| tcp(&expert.proprio(), arm)[k]);
-        let closest = grasp.map(|g| tcp(&policy.proprio(), arm).iter().map(|p| dist(*p, g)).fold(f64::INFINITY, f64::min));
+        let grasp = gripper(&expert_actions, arm).iter().position(|&g| g < 0.5).map(|k| tcp(&expert_proprio, arm)[k]);
+        let closest = grasp.map(|g| tcp(&policy_proprio, arm).iter().map(|p| dist(*p, g)).fold(f64::INFINITY, f64::min));
         out.push(SeedProbe {
             seed,
             success: ended.success,
             failed_stage: ended.failure,
             expert_arm: arm,
-            policy_arm: busier_arm(&policy.proprio()),
+            policy_arm: busier_arm(&policy_proprio),
             first_chunk: errors.iter().sum::<f64>() / errors.len().max(1) as f64,
             first_chunk_end: errors.last().copied().unwrap_or(f64::NAN),
             closest_to_grasp: closest,
