@@ -77,17 +77,16 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
         }
         Ok(())
     })?;
-    let mut rows = Vec::new();
+    let (mut rows, mut checkpoints) = (Vec::new(), Vec::new());
     timed("eval", &mut || {
-        let checkpoints =
-            c.policies.iter().map(|p| Checkpoint::open(exp, p, &layout.train(p).join("final"))).collect::<Result<Vec<_>>>()?;
+        checkpoints = c.policies.iter().map(|p| Checkpoint::open(p, &layout.train(p).join("final"))).collect::<Result<_>>()?;
         rows = eval::run(exp, &checkpoints, &layout.eval())?;
         Ok(())
     })?;
     timed("report", &mut || {
         let paper = profiles::configs_dir().join("../results/paper/sr_table.csv");
         let table = report::write(&rows, &paper, &layout.report())?;
-        write_atomic(&layout.report().join("model_size.csv"), model_sizes(exp, &rows)?.as_bytes())?;
+        write_atomic(&layout.report().join("model_size.csv"), model_sizes(&checkpoints, &rows)?.as_bytes())?;
         println!("{}", table.markdown());
         Ok(())
     })?;
@@ -104,17 +103,17 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
 /// The model-size / inference table of this machine beside the paper's (`model_size.csv`:
 /// params, inference Hz, hardware): trainable parameters, and the mean time per predicted chunk
 /// measured during eval (with the eval's workers sharing the cores).
-fn model_sizes(exp: &Experiment, rows: &[EpisodeRow]) -> Result<String> {
+fn model_sizes(checkpoints: &[Checkpoint], rows: &[EpisodeRow]) -> Result<String> {
     let paper_file = profiles::configs_dir().join("../results/paper/model_size.csv");
     let paper_text = std::fs::read_to_string(&paper_file).with_context(|| format!("reading {}", paper_file.display()))?;
     let paper_row = |name: &str| paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name);
     let mut csv = String::from(
         "policy,trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
     );
-    for policy in &exp.config.policies {
-        let name = report::table::display_name(policy);
-        let params = trainer::model_config(exp, policy)?.build(&candle_core::Device::Cpu)?.num_params();
-        let acts: Vec<f64> = rows.iter().filter(|r| &r.policy == policy).filter_map(|r| r.act_s).collect();
+    for ckpt in checkpoints {
+        let name = report::table::display_name(&ckpt.name);
+        let params = ckpt.config().build(&candle_core::Device::Cpu)?.num_params();
+        let acts: Vec<f64> = rows.iter().filter(|r| r.policy == ckpt.name).filter_map(|r| r.act_s).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
         let paper = paper_row(name).map_or(",,".to_string(), |f| f[1..].join(","));
         csv += &format!("{name},{params},{:.1},{:.2},{},{paper}\n", 1e3 * mean, 1.0 / mean.max(1e-9), acts.len());

@@ -207,7 +207,7 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
     let mut rows = Vec::new();
     for profile in profiles {
         let PolicyConfig::Tenma(base) = profiles::policy_config("tenma", profile)? else { unreachable!("tenma's config") };
-        let tokens = base.vision.patch_size().map_or(DINO_TOKENS, |p| (PATCH_IMAGE / p).pow(2));
+        let tokens = base.vision.patch_size().map_or(DINO_TOKENS, |p| (PATCH_IMAGE / p).pow(2)) + base.vision.keypoint_tokens();
         println!(
             "{profile}: d = {}, {} heads, {} + {} blocks, {tokens} tokens per camera, n = {}, {} DDIM steps",
             base.dim, base.num_heads, base.encoder_layers, base.decoder_layers, base.action_horizon, base.sampler.num_inference_steps

@@ -40,8 +40,14 @@ pub enum VisionInput {
     /// Weight-free: raw RGB patches of `patch_size`² pixels are the tokens' features.
     Patch { patch_size: usize },
     /// A trainable hierarchical patch stem ([`PatchStem`]): one token per `patch_size`² pixels,
-    /// from log2(patch_size) 2x2 merge steps starting at `width` channels.
-    Stem { patch_size: usize, width: usize },
+    /// from log2(patch_size) 2x2 merge steps starting at `width` channels, and, when `keypoints`
+    /// is not 0, one more token per camera from that many spatial-softmax keypoints.
+    Stem {
+        patch_size: usize,
+        width: usize,
+        #[serde(default)]
+        keypoints: usize,
+    },
     /// Precomputed tokens of a frozen encoder (DINOv2-S: 384 wide), all of them, or pooled to
     /// `per_camera` per frame in the controlled comparison ([`Camera::pooled_tokens`]).
     Tokens {
@@ -57,6 +63,14 @@ impl VisionInput {
         match *self {
             VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. } => Some(patch_size),
             VisionInput::Tokens { .. } => None,
+        }
+    }
+
+    /// Tokens per camera frame beyond the image tokens: the keypoint token of a stem with keypoints.
+    pub fn keypoint_tokens(&self) -> usize {
+        match *self {
+            VisionInput::Stem { keypoints, .. } if keypoints > 0 => 1,
+            _ => 0,
         }
     }
 }
@@ -400,6 +414,8 @@ pub struct Tenma {
     /// The patch stem of `VisionInput::Stem`, ahead of the vision tokenizer.
     vision_stem: Option<PatchStem>,
     vision_tokenizer: Tokenizer,
+    /// The stem's keypoint coordinates of one camera frame -> one token.
+    keypoint_tokenizer: Option<Tokenizer>,
     modality_token: Tensor,
     proprio_tokenizer: Tokenizer,
     language_embedding: Option<Embedding>,
@@ -435,8 +451,8 @@ impl Tenma {
         let (d, eps) = (cfg.dim, cfg.norm_eps);
         let (vision_stem, vision_in) = match cfg.vision {
             VisionInput::Patch { patch_size } => (None, 3 * patch_size * patch_size),
-            VisionInput::Stem { patch_size, width } => {
-                let stem = PatchStem::new(patch_size, width, eps, vb.pp("vision_stem"))?;
+            VisionInput::Stem { patch_size, width, keypoints } => {
+                let stem = PatchStem::new(patch_size, width, keypoints, eps, vb.pp("vision_stem"))?;
                 let c = stem.out_channels();
                 (Some(stem), c)
             }
@@ -488,9 +504,14 @@ impl Tenma {
                 stdev: 0.02,
             },
         )?;
+        let keypoint_tokenizer = match vision_stem.as_ref().map(PatchStem::keypoint_features) {
+            Some(k) if k > 0 => Some(Tokenizer::new(k, d, eps, vb.pp("keypoint_tokenizer"))?),
+            _ => None,
+        };
         Ok(Self {
             vision_stem,
             vision_tokenizer: Tokenizer::new(vision_in, d, eps, vb.pp("vision_tokenizer"))?,
+            keypoint_tokenizer,
             modality_token,
             proprio_tokenizer: Tokenizer::new(
                 2 * cfg.proprio_dim,
@@ -546,14 +567,24 @@ impl Tenma {
                 // Pixels centred to [-1, 1]; features [B, T, (H/p)(W/p), F] in row-major patch order.
                 let px = px.affine(2.0, -1.0)?;
                 let n = (h / p) * (w / p);
-                let features = match &self.vision_stem {
-                    Some(stem) => stem.forward(&px.reshape((b * t, c, h, w))?)?.reshape((b, t, n, stem.out_channels()))?,
-                    None => px
+                let Some(stem) = &self.vision_stem else {
+                    let patches = px
                         .reshape((b * t, c, h / p, p, w / p, p))?
                         .permute((0, 2, 4, 1, 3, 5))?
-                        .reshape((b, t, n, c * p * p))?,
+                        .reshape((b, t, n, c * p * p))?;
+                    return Ok(self.vision_tokenizer.forward(&patches)?);
                 };
-                Ok(self.vision_tokenizer.forward(&features)?)
+                let out = stem.forward(&px.reshape((b * t, c, h, w))?)?;
+                let tokens = self
+                    .vision_tokenizer
+                    .forward(&out.tokens.reshape((b, t, n, stem.out_channels()))?)?;
+                match (out.keypoints, &self.keypoint_tokenizer) {
+                    (Some(kp), Some(tokenizer)) => {
+                        let kp = tokenizer.forward(&kp.reshape((b, t, 1, stem.keypoint_features()))?)?;
+                        Ok(Tensor::cat(&[tokens, kp], 2)?)
+                    }
+                    _ => Ok(tokens),
+                }
             }
             (Camera::Tokens(tok), VisionInput::Tokens { per_camera, .. }) => {
                 let tok = match per_camera {
@@ -961,13 +992,17 @@ mod tests {
 
     #[test]
     fn shapes_for_1_2_and_4_cameras() -> Result<()> {
-        let stem = TenmaConfig { vision: VisionInput::Stem { patch_size: 4, width: 4 }, ..tiny(EncoderAttention::Factorized) };
-        for cfg in [tiny(EncoderAttention::Factorized), tiny(EncoderAttention::Full), stem] {
+        let stem = |keypoints| TenmaConfig {
+            vision: VisionInput::Stem { patch_size: 4, width: 4, keypoints },
+            ..tiny(EncoderAttention::Factorized)
+        };
+        for cfg in [tiny(EncoderAttention::Factorized), tiny(EncoderAttention::Full), stem(0), stem(3)] {
             let attention = cfg.encoder_attention;
             let model = Tenma::new(cfg, &Device::Cpu)?;
+            let extra = cfg.vision.keypoint_tokens();
             for cams in [vec![(8, 8)], vec![(8, 8), (8, 12)], vec![(8, 8); 4]] {
                 let b = batch(&cfg, 2, &cams, 1)?;
-                let tokens: Vec<usize> = cams.iter().map(|(h, w)| (h / 4) * (w / 4)).collect();
+                let tokens: Vec<usize> = cams.iter().map(|(h, w)| (h / 4) * (w / 4) + extra).collect();
                 let enc = model.encode(&b.obs, &b.prompt)?;
                 assert_eq!(enc.dims(), &[2, 2, Tenma::tokens_per_timestep(&tokens), 16]);
                 let act = model.act(&b.obs, &b.prompt)?;
@@ -1143,7 +1178,7 @@ mod tests {
 
     #[test]
     fn every_variable_receives_a_gradient() -> Result<()> {
-        let stem = VisionInput::Stem { patch_size: 4, width: 4 };
+        let stem = VisionInput::Stem { patch_size: 4, width: 4, keypoints: 3 };
         for (attention, vision) in [
             (EncoderAttention::Factorized, tiny(EncoderAttention::Factorized).vision),
             (EncoderAttention::Full, tiny(EncoderAttention::Full).vision),
@@ -1187,7 +1222,10 @@ mod tests {
             dead.sort();
             assert!(vars.len() > 50, "{} variables", vars.len());
             let stem_vars = vars.keys().filter(|k| k.starts_with("vision_stem.")).count();
-            assert_eq!(stem_vars, if vision == stem { 6 } else { 0 }, "{vision:?}: stem variables");
+            // Two merge steps (linear weight and bias, norm weight) and the keypoint logits.
+            assert_eq!(stem_vars, if vision == stem { 8 } else { 0 }, "{vision:?}: stem variables");
+            let keypoint_vars = vars.keys().filter(|k| k.starts_with("keypoint_tokenizer.")).count();
+            assert_eq!(keypoint_vars > 0, vision == stem, "{vision:?}: keypoint tokenizer variables");
             assert!(
                 dead.is_empty(),
                 "{attention:?}: {} of {} variables got no gradient: {dead:?}",

@@ -21,7 +21,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use policies::standardizer::EmbodimentStats;
-use policies::zoo::{BoxedPolicy, PolicyConfig};
+use policies::zoo::{BoxedPolicy, PolicyConfig, checkpoint_config};
 use rayon::prelude::*;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{EnvConfig, StepType};
@@ -31,7 +31,7 @@ use crate::train::config::Experiment;
 use crate::train::embodiment::EMBODIMENT;
 use crate::train::language::{self, PromptEncoder};
 use crate::train::features::{self, EncoderSpec, FrozenImageEncoder};
-use crate::train::trainer::{frozen_encoder_of, inputs_of, model_config};
+use crate::train::trainer::{frozen_encoder_of, inputs_of};
 use controller::{Controller, EXPERT, ExpertController, NOOP, NoopController, PolicyController};
 use journal::{EpisodeRow, Journal};
 use recording::{Summary, Trace};
@@ -79,10 +79,15 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
-    /// The EMA weights in `dir` (a training run's `final/`), checked against the experiment.
-    pub fn open(exp: &Experiment, name: &str, dir: &Path) -> Result<Self> {
-        let config = model_config(exp, name)?;
-        // Fails early, naming the file, if the checkpoint is not this experiment's model.
+    /// The EMA weights in `dir` (a training run's `final/`) under the configuration they were
+    /// trained with (its config.json), not configs/policies/ as it reads now: a policy file
+    /// edited while a run trains does not change what that run evaluates.
+    pub fn open(name: &str, dir: &Path) -> Result<Self> {
+        let config = checkpoint_config(dir).with_context(|| format!("opening the checkpoint {}", dir.display()))?;
+        if config.name() != name {
+            bail!("{}: holds a {} checkpoint, not {name}", dir.display(), config.name());
+        }
+        // Fails early, naming the file, if the weights do not fit the configuration.
         config.load(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))?;
         let stats = checkpoint::read(dir)?.standardizer.get(EMBODIMENT)?.clone();
         let (language, _) = inputs_of(&config);
@@ -102,6 +107,11 @@ impl Checkpoint {
             );
         }
         Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts, encoder })
+    }
+
+    /// The configuration the checkpoint was trained with.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
     }
 
     fn load(&self) -> Result<BoxedPolicy> {

@@ -112,7 +112,7 @@ pub fn probe(exp: &Experiment, checkpoint: &Checkpoint, task: TaskName, variant:
 
 /// `tenma probe`: prints one row per seed and the means.
 pub fn run(exp: &Experiment, policy: &str, checkpoint: &Path, task: TaskName, variant: Variant, seeds: std::ops::Range<u64>) -> Result<()> {
-    let ckpt = Checkpoint::open(exp, policy, checkpoint)?;
+    let ckpt = Checkpoint::open(policy, checkpoint)?;
     let rows = probe(exp, &ckpt, task, variant, seeds)?;
     let cm = |m: f64| format!("{:.1}", 100.0 * m);
     println!("{policy} vs expert on {} / {} ({}); distances in cm", task.name(), variant.name(), checkpoint.display());

@@ -65,6 +65,9 @@ pub struct TrainConfig {
     /// After warmup: a constant learning rate (the paper) or a cosine decay reaching zero at
     /// `steps` (`tenma train --steps` runs shorter or longer on the same schedule).
     pub lr_schedule: LrSchedule,
+    /// Probability that a training window's proprioception is hidden from the model
+    /// (`dataset::hide_proprio`); 0 = never (the paper).
+    pub proprio_dropout: f64,
     /// A checkpoint every this many steps (and always at the last step).
     pub checkpoint_every: usize,
 }
@@ -122,6 +125,7 @@ impl Default for TrainConfig {
             grad_clip: None,
             ema_decay: 0.9999,
             lr_schedule: LrSchedule::Constant,
+            proprio_dropout: 0.0,
             checkpoint_every: 5_000,
         }
     }
@@ -194,6 +198,9 @@ impl Experiment {
         if !(c.train.lr > 0.0 && c.train.lr.is_finite()) {
             bail!("{file}: train.lr must be positive, got {}", c.train.lr);
         }
+        if !(0.0..1.0).contains(&c.train.proprio_dropout) {
+            bail!("{file}: train.proprio_dropout must be in [0, 1), got {}", c.train.proprio_dropout);
+        }
         if !(0.0..1.0).contains(&c.train.ema_decay) {
             bail!("{file}: train.ema_decay must be in [0, 1), got {}", c.train.ema_decay);
         }
@@ -251,6 +258,7 @@ mod tests {
             ("tasks = [\"pick_cups\"]\n", "pick_cups"),
             ("[controlled]\ntokens = 4\n", "tokens"),
             ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
+            ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
         ] {
             let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
             let msg = format!("{err:#}");

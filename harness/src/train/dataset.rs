@@ -305,6 +305,19 @@ impl Dataset {
     }
 }
 
+/// Hides each window's proprioception with probability `p`: its row of the now [B, P]
+/// proprio mask is zeroed, as for an embodiment that reports no state. Why: a window's own
+/// state and velocity predict most of its chunk (an arm in motion keeps moving), so a model
+/// trained only on full state learns little from the cameras, yet the cameras alone say where
+/// the object is and which arm should go; on the hidden windows nothing else can.
+pub fn hide_proprio(batch: &mut Batch, p: f64, rng: &mut impl Rng) -> Result<()> {
+    let b = batch.action.dim(0)?;
+    let keep: Vec<f32> = (0..b).map(|_| if rng.random_bool(p) { 0.0 } else { 1.0 }).collect();
+    let keep = Tensor::from_vec(keep, (b, 1), batch.action.device())?;
+    batch.obs.proprio_mask = keep.broadcast_mul(&batch.obs.proprio_mask.unsqueeze(0)?)?;
+    Ok(())
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -367,6 +380,22 @@ pub(crate) mod tests {
         // Every window of both tasks is drawn.
         let distinct: std::collections::BTreeSet<usize> = samples.iter().map(|s| s.window).collect();
         assert_eq!(distinct.len(), 44);
+        Ok(())
+    }
+
+    #[test]
+    fn hidden_proprio_zeroes_whole_rows_of_the_mask_at_the_given_rate() -> Result<()> {
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16)])?;
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
+        let samples = ds.sample(&mut rng, 400);
+        let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
+        let full = batch.obs.proprio_mask.to_vec1::<f32>()?;
+        hide_proprio(&mut batch, 0.3, &mut rng)?;
+        let rows = batch.obs.proprio_mask.to_vec2::<f32>()?;
+        assert_eq!(rows.len(), 400);
+        assert!(rows.iter().all(|r| r == &full || r.iter().all(|&v| v == 0.0)), "rows are kept or hidden whole");
+        let hidden = rows.iter().filter(|r| r.iter().all(|&v| v == 0.0)).count();
+        assert!((90..150).contains(&hidden), "{hidden} of 400 hidden at p = 0.3");
         Ok(())
     }
 

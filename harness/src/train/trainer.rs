@@ -20,7 +20,7 @@ use serde_json::json;
 
 use super::checkpoint::{self, LogRow, Snapshot, TrainState};
 use super::config::{Experiment, LrSchedule};
-use super::dataset::Dataset;
+use super::dataset::{self, Dataset};
 use super::features::{self, Dinov2Small, EncoderSpec, FeatureCache, FrozenImageEncoder};
 use super::fit::{self, FitError};
 use super::language::{self, PromptEncoder};
@@ -101,6 +101,7 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     let c = &exp.config;
     let doc = json!({
         "policy": policy, "model": model.config_json(), "optim": optim_config(exp), "batch_size": c.train.batch_size,
+        "proprio_dropout": c.train.proprio_dropout,
         "tasks": c.tasks, "demos": c.demos, "seed": c.seed,
     });
     let hash = doc.to_string().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
@@ -234,8 +235,12 @@ pub fn train_with(
     for step in start + 1..=total {
         let t0 = Instant::now();
         let seed = step_seed(c.seed, step);
-        let samples = data.sample(&mut SmallRng::seed_from_u64(seed), b);
-        let batch = data.batch(&samples, oh, an, &prompts, &dev)?;
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let samples = data.sample(&mut rng, b);
+        let mut batch = data.batch(&samples, oh, an, &prompts, &dev)?;
+        if c.train.proprio_dropout > 0.0 {
+            dataset::hide_proprio(&mut batch, c.train.proprio_dropout, &mut rng)?;
+        }
         model.reseed(seed);
         let loss = model.loss(&batch)?;
         finite(step, "the loss", loss.to_scalar::<f32>()?)?;

@@ -47,6 +47,15 @@ fn grid(h: usize, w: usize, dev: &candle_core::Device) -> Result<Tensor> {
     Tensor::from_vec(v, (h * w, 2), dev)
 }
 
+/// The expected (x, y) coordinate, in [-1, 1], under a softmax over each of K maps of H x W
+/// logits laid out row-major as [N, K, H W]: [N, 2 K] as (x_0, y_0, x_1, y_1, ...).
+pub fn expected_coordinates(logits: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    let (n, k, _) = logits.dims3()?;
+    softmax_last_dim(logits)?
+        .broadcast_matmul(&grid(h, w, logits.device())?)?
+        .reshape((n, 2 * k))
+}
+
 impl Module for SpatialSoftmax {
     /// [N, C, H, W] -> [N, 2 K] as (x_0, y_0, x_1, y_1, ...).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -55,9 +64,7 @@ impl Module for SpatialSoftmax {
             .keypoints
             .forward(x)?
             .reshape((n, self.num_kp, h * w))?;
-        let attn = softmax_last_dim(&logits)?;
-        attn.broadcast_matmul(&grid(h, w, x.device())?)?
-            .reshape((n, 2 * self.num_kp))
+        expected_coordinates(&logits, h, w)
     }
 }
 
