@@ -7,7 +7,10 @@
 //!   is the fit, on new seeds the generalization);
 //! - which arm the policy moves most against the one the expert uses;
 //! - the policy's closest approach to where the expert's active arm closes its gripper (the
-//!   grasp point, for the tasks that grasp).
+//!   grasp point, for the tasks that grasp);
+//! - a scene-blind reference for the first-chunk error: the mean of the other probed seeds'
+//!   expert chunks for the same arm. A policy no closer than that knows which arm to move but
+//!   is not reading where the object stands.
 
 use std::path::Path;
 
@@ -34,6 +37,8 @@ pub struct SeedProbe {
     pub first_chunk: f64,
     /// The same at the chunk's last step.
     pub first_chunk_end: f64,
+    /// The expert's targets of its arm over the first chunk's steps.
+    pub expert_chunk: Vec<[f64; 3]>,
     /// Closest the policy's tool centre point (expert's arm) came to the expert's grasp point.
     pub closest_to_grasp: Option<f64>,
 }
@@ -104,10 +109,37 @@ pub fn probe(exp: &Experiment, checkpoint: &Checkpoint, task: TaskName, variant:
             policy_arm: busier_arm(&policy_proprio),
             first_chunk: errors.iter().sum::<f64>() / errors.len().max(1) as f64,
             first_chunk_end: errors.last().copied().unwrap_or(f64::NAN),
+            expert_chunk: expected[..errors.len()].to_vec(),
             closest_to_grasp: closest,
         });
     }
     Ok(out)
+}
+
+/// Per seed, the mean distance between its expert chunk and the mean of the other seeds'
+/// expert chunks with the same arm (None when no other seed uses that arm).
+fn scene_blind_errors(rows: &[SeedProbe]) -> Vec<Option<f64>> {
+    rows.iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let others: Vec<&SeedProbe> =
+                rows.iter().enumerate().filter(|&(j, o)| j != i && o.expert_arm == r.expert_arm).map(|(_, o)| o).collect();
+            if others.is_empty() {
+                return None;
+            }
+            let errors: Vec<f64> = r
+                .expert_chunk
+                .iter()
+                .enumerate()
+                .map(|(k, p)| {
+                    let at_k: Vec<[f64; 3]> = others.iter().filter_map(|o| o.expert_chunk.get(k).copied()).collect();
+                    let mean = |d: usize| at_k.iter().map(|q| q[d]).sum::<f64>() / at_k.len() as f64;
+                    dist(*p, [mean(0), mean(1), mean(2)])
+                })
+                .collect();
+            Some(errors.iter().sum::<f64>() / errors.len().max(1) as f64)
+        })
+        .collect()
 }
 
 /// `tenma probe`: prints one row per seed and the means.
@@ -116,17 +148,19 @@ pub fn run(exp: &Experiment, policy: &str, checkpoint: &Path, task: TaskName, va
     let rows = probe(exp, &ckpt, task, variant, seeds)?;
     let cm = |m: f64| format!("{:.1}", 100.0 * m);
     println!("{policy} vs expert on {} / {} ({}); distances in cm", task.name(), variant.name(), checkpoint.display());
-    println!("| seed | success | failed stage | expert arm | policy arm | first chunk | first chunk end | closest to grasp |");
-    println!("|---|---|---|---|---|---|---|---|");
-    for r in &rows {
+    println!("| seed | success | failed stage | expert arm | policy arm | first chunk | scene-blind chunk | first chunk end | closest to grasp |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let blind = scene_blind_errors(&rows);
+    for (r, b) in rows.iter().zip(&blind) {
         println!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.seed,
             r.success,
             r.failed_stage.as_deref().unwrap_or("-"),
             r.expert_arm.name(),
             r.policy_arm.name(),
             cm(r.first_chunk),
+            b.map_or("-".into(), cm),
             cm(r.first_chunk_end),
             r.closest_to_grasp.map_or("-".into(), cm)
         );
@@ -134,14 +168,16 @@ pub fn run(exp: &Experiment, policy: &str, checkpoint: &Path, task: TaskName, va
     let k = rows.len().max(1) as f64;
     let mean = |f: &dyn Fn(&SeedProbe) -> f64| rows.iter().map(f).sum::<f64>() / k;
     let grasps: Vec<f64> = rows.iter().filter_map(|r| r.closest_to_grasp).collect();
+    let blind: Vec<f64> = blind.into_iter().flatten().collect();
     println!(
-        "mean over {} seeds: success {}/{}, same arm as the expert {}/{}, first chunk {} cm, first chunk end {} cm, closest to grasp {}",
+        "mean over {} seeds: success {}/{}, same arm as the expert {}/{}, first chunk {} cm (scene-blind: {}), first chunk end {} cm, closest to grasp {}",
         rows.len(),
         rows.iter().filter(|r| r.success).count(),
         rows.len(),
         rows.iter().filter(|r| r.expert_arm == r.policy_arm).count(),
         rows.len(),
         cm(mean(&|r| r.first_chunk)),
+        if blind.is_empty() { "-".into() } else { format!("{} cm", cm(blind.iter().sum::<f64>() / blind.len() as f64)) },
         cm(mean(&|r| r.first_chunk_end)),
         if grasps.is_empty() { "-".into() } else { format!("{} cm", cm(grasps.iter().sum::<f64>() / grasps.len() as f64)) }
     );
@@ -163,6 +199,34 @@ mod tests {
         let proprio: Vec<f32> = (0..layout::PROPRIO_DIM).map(|i| i as f32).collect();
         let i = (2 * DOF + 1) as f64;
         assert_eq!(tcp(std::slice::from_ref(&proprio), Side::Left), vec![[i, i + 1.0, i + 2.0]]);
+    }
+
+    #[test]
+    fn the_scene_blind_chunk_is_the_other_seeds_mean_for_the_same_arm() {
+        let row = |arm, chunk: Vec<[f64; 3]>| SeedProbe {
+            seed: 0,
+            success: false,
+            failed_stage: None,
+            expert_arm: arm,
+            policy_arm: arm,
+            first_chunk: 0.0,
+            first_chunk_end: 0.0,
+            expert_chunk: chunk,
+            closest_to_grasp: None,
+        };
+        let rows = [
+            row(Side::Left, vec![[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+            row(Side::Left, vec![[0.0, 0.2, 0.0], [0.0, 0.4, 0.0]]),
+            row(Side::Left, vec![[0.0, 0.4, 0.0], [0.0, 0.8, 0.0]]),
+            row(Side::Right, vec![[5.0, 5.0, 5.0], [5.0, 5.0, 5.0]]),
+        ];
+        let blind = scene_blind_errors(&rows);
+        // Seed 0 against the mean of seeds 1 and 2: 0.3 then 0.6 away; seed 1 is its others'
+        // mean; the lone right arm has none to compare with.
+        assert!((blind[0].unwrap() - 0.45).abs() < 1e-9, "{blind:?}");
+        assert!(blind[1].unwrap().abs() < 1e-9, "{blind:?}");
+        assert!((blind[2].unwrap() - 0.45).abs() < 1e-9, "{blind:?}");
+        assert_eq!(blind[3], None);
     }
 
     #[test]
