@@ -45,7 +45,9 @@ pub enum VisionInput {
     Stem {
         patch_size: usize,
         width: usize,
-        #[serde(default)]
+        // Left out of the JSON when 0, so configurations written before keypoints existed
+        // (and the run hashes made from them) stay the same.
+        #[serde(default, skip_serializing_if = "is_zero")]
         keypoints: usize,
     },
     /// Precomputed tokens of a frozen encoder (DINOv2-S: 384 wide), all of them, or pooled to
@@ -55,6 +57,10 @@ pub enum VisionInput {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         per_camera: Option<usize>,
     },
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl VisionInput {
@@ -988,6 +994,16 @@ mod tests {
             assert!(max_diff(a, b) <= 1e-4 * scale, "{name}: gradients differ");
         }
         Ok(())
+    }
+
+    #[test]
+    fn a_stem_without_keypoints_serialises_as_before_keypoints_existed() {
+        let plain = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 0 };
+        let json = serde_json::to_value(plain).unwrap();
+        assert_eq!(json, serde_json::json!({ "kind": "stem", "patch_size": 16, "width": 16 }));
+        assert_eq!(serde_json::from_value::<VisionInput>(json).unwrap(), plain);
+        let with = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 8 };
+        assert_eq!(serde_json::from_value::<VisionInput>(serde_json::to_value(with).unwrap()).unwrap(), with);
     }
 
     #[test]

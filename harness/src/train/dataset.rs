@@ -306,9 +306,9 @@ impl Dataset {
 }
 
 /// Hides each window's proprioception with probability `p`: its row of the now [B, P]
-/// proprio mask is zeroed, as for an embodiment that reports no state. Why: a window's own
-/// state and velocity predict most of its chunk (an arm in motion keeps moving), so a model
-/// trained only on full state learns little from the cameras, yet the cameras alone say where
+/// proprio mask is zeroed, as for an embodiment that reports no state. The idea it tests: a
+/// window's own state and velocity predict most of its chunk (an arm in motion keeps moving),
+/// so a model trained on full state may learn little from the cameras, which alone say where
 /// the object is and which arm should go; on the hidden windows nothing else can.
 pub fn hide_proprio(batch: &mut Batch, p: f64, rng: &mut impl Rng) -> Result<()> {
     let b = batch.action.dim(0)?;

@@ -99,11 +99,14 @@ fn optim_config(exp: &Experiment) -> OptimConfig {
 /// resumes but another model, data selection or schedule does not.
 pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> String {
     let c = &exp.config;
-    let doc = json!({
+    let mut doc = json!({
         "policy": policy, "model": model.config_json(), "optim": optim_config(exp), "batch_size": c.train.batch_size,
-        "proprio_dropout": c.train.proprio_dropout,
         "tasks": c.tasks, "demos": c.demos, "seed": c.seed,
     });
+    // Only when on, so runs started before the option existed still resume.
+    if c.train.proprio_dropout > 0.0 {
+        doc["proprio_dropout"] = json!(c.train.proprio_dropout);
+    }
     let hash = doc.to_string().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
     format!("{hash:016x}")
 }
@@ -252,6 +255,10 @@ pub fn train_with(
         smoothed = Some(s);
         bar.set_position(step as u64);
         bar.set_message(format!("loss {s:.4} | {samples_per_s:.1} samples/s"));
+        // Without a terminal the bar is hidden: say where training is every twentieth.
+        if bar.is_hidden() && step % (total / 20).max(1) == 0 {
+            tracing::info!("train {policy} {step}/{total} ({:.0?}, eta {:.0?}): {}", bar.elapsed(), bar.eta(), bar.message());
+        }
         state.step = step;
         if step % c.train.checkpoint_every == 0 || step == total {
             let dir = checkpoint::step_dir(out, step);

@@ -13,7 +13,8 @@
 //! maps of logits over the 4-pixel cells, each read out as its expected (x, y). A p-pixel token
 //! says which patch an object is in; the expected coordinate over a finer map says where, to a
 //! fraction of a cell, and as numbers a linear layer can turn into a reach target. Why 4-pixel
-//! cells: at 64 px that is a 16 x 16 map whose features have seen a 4 x 4 neighbourhood, enough to tell an object's colour from the table's.
+//! cells: at 64 px that is a 16 x 16 map whose features have seen a 4 x 4 neighbourhood, enough
+//! to tell an object's colour from the table's.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
