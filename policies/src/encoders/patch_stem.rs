@@ -117,8 +117,20 @@ mod tests {
     use candle_nn::VarMap;
 
     fn stem(patch_size: usize, width: usize, vm: &VarMap) -> Result<PatchStem> {
-        PatchStem::new(patch_size, width, 0, 1e-6, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu))
+        stem_with_keypoints(patch_size, width, 0, vm)
     }
+
+    fn stem_with_keypoints(patch_size: usize, width: usize, keypoints: usize, vm: &VarMap) -> Result<PatchStem> {
+        PatchStem::new(patch_size, width, keypoints, 1e-6, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu))
+    }
+
+    /// Parameters of merge steps (in, out) over 2x2 neighbourhoods: weights, biases, norm weights.
+    fn merge_params(widths: &[(usize, usize)]) -> usize {
+        widths.iter().map(|(i, o)| 4 * i * o + 2 * o).sum()
+    }
+
+    /// 16-pixel patches from width 8: 4 steps 3 -> 8 -> 16 -> 32 -> 64.
+    const STEPS_16_FROM_8: [(usize, usize); 4] = [(3, 8), (8, 16), (16, 32), (32, 64)];
 
     #[test]
     fn one_token_per_patch_with_the_last_steps_channels() -> Result<()> {
@@ -127,10 +139,8 @@ mod tests {
         assert_eq!(s.out_channels(), 64);
         let y = s.forward(&Tensor::rand(0f32, 1.0, (2, 3, 64, 32), &Device::Cpu)?)?.tokens;
         assert_eq!(y.dims(), &[2, 8, 64]);
-        // 4 steps 3 -> 8 -> 16 -> 32 -> 64 over 2x2 neighbourhoods: weights, biases, norm weights.
         let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
-        let widths = [(3, 8), (8, 16), (16, 32), (32, 64)];
-        assert_eq!(params, widths.iter().map(|(i, o)| 4 * i * o + 2 * o).sum::<usize>());
+        assert_eq!(params, merge_params(&STEPS_16_FROM_8));
         Ok(())
     }
 
@@ -155,7 +165,7 @@ mod tests {
     #[test]
     fn keypoints_are_coordinates_read_from_the_4_pixel_map() -> Result<()> {
         let vm = VarMap::new();
-        let s = PatchStem::new(16, 8, 5, 1e-6, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+        let s = stem_with_keypoints(16, 8, 5, &vm)?;
         assert_eq!(s.keypoint_features(), 10);
         let out = s.forward(&Tensor::rand(0f32, 1.0, (2, 3, 64, 32), &Device::Cpu)?)?;
         assert_eq!(out.tokens.dims(), &[2, 8, 64]);
@@ -163,8 +173,7 @@ mod tests {
         assert_eq!(kp.dims(), &[2, 10]);
         assert!(kp.abs()?.max_all()?.to_scalar::<f32>()? <= 1.0);
         // The keypoint logits read the second step's 16 channels (8 -> 16 over 4-pixel cells).
-        let kp_params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>()
-            - [(3, 8), (8, 16), (16, 32), (32, 64)].iter().map(|(i, o)| 4 * i * o + 2 * o).sum::<usize>();
+        let kp_params = vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>() - merge_params(&STEPS_16_FROM_8);
         assert_eq!(kp_params, 16 * 5 + 5);
         // Without keypoints the stem has none to give.
         assert!(stem(16, 8, &VarMap::new())?.forward(&Tensor::zeros((1, 3, 16, 16), DType::F32, &Device::Cpu)?)?.keypoints.is_none());
