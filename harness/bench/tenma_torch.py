@@ -130,6 +130,38 @@ class DecoderBlock(nn.Module):
         return x + self.mlp(self.norm2(x) * (1 + m[4]) + m[3]) * m[5]
 
 
+class PatchStem(nn.Module):
+    """policies/src/encoders/patch_stem.rs: 2x2 pixel merges (linear, RMSNorm, ReLU) doubling the
+    channels from `width`, one token per patch; optional spatial-softmax keypoints read off the
+    4-pixel map."""
+
+    def __init__(self, patch_size, width, keypoints, eps):
+        super().__init__()
+        steps, cin = patch_size.bit_length() - 1, 3
+        self.merges = nn.ModuleList()
+        for i in range(steps):
+            cout = width << i
+            self.merges.append(nn.Sequential(nn.Linear(4 * cin, cout), nn.RMSNorm(cout, eps=eps), nn.ReLU()))
+            cin = cout
+        self.out_channels = cin
+        self.kp_step = min(2, steps) - 1
+        self.keypoints = nn.Linear(width << self.kp_step, keypoints) if keypoints else None
+
+    def forward(self, x):
+        x = x.permute(0, 2, 3, 1)
+        kp = None
+        for i, merge in enumerate(self.merges):
+            n, h, w, c = x.shape
+            x = merge(x.reshape(n, h // 2, 2, w // 2, 2, c).permute(0, 1, 3, 2, 4, 5).reshape(n, h // 2, w // 2, 4 * c))
+            if self.keypoints is not None and i == self.kp_step:
+                h, w = h // 2, w // 2
+                attn = self.keypoints(x).reshape(n, h * w, -1).transpose(1, 2).softmax(-1)
+                ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+                kp = (attn @ torch.stack([xs.flatten(), ys.flatten()], 1)).reshape(n, -1)
+        n, h, w, c = x.shape
+        return x.reshape(n, h * w, c), kp
+
+
 def additive(allowed):
     return (allowed.float() - 1.0) * 1e9
 
@@ -140,7 +172,17 @@ class Tenma(nn.Module):
         self.cfg = cfg
         d, heads, ratio, eps = cfg["dim"], cfg["num_heads"], cfg["mlp_ratio"], cfg["norm_eps"]
         vision, language = cfg["vision"], cfg["language"]
-        vin = 3 * vision["patch_size"] ** 2 if vision["kind"] == "patch" else vision["dim"]
+        self.stem = None
+        self.keypoint_tokenizer = None
+        if vision["kind"] == "patch":
+            vin = 3 * vision["patch_size"] ** 2
+        elif vision["kind"] == "stem":
+            self.stem = PatchStem(vision["patch_size"], vision["width"], vision.get("keypoints", 0), eps)
+            vin = self.stem.out_channels
+            if self.stem.keypoints is not None:
+                self.keypoint_tokenizer = Tokenizer(2 * vision["keypoints"], d, eps)
+        else:
+            vin = vision["dim"]
         self.vision_tokenizer = Tokenizer(vin, d, eps)
         self.modality_token = nn.Parameter(torch.randn(d) * 0.02)
         self.proprio_tokenizer = Tokenizer(2 * cfg["proprio_dim"], d, eps)
@@ -161,6 +203,13 @@ class Tenma(nn.Module):
         self.head = Mlp(d, d, cfg["action_dim"])
 
     def camera_tokens(self, cam):
+        if self.stem is not None:
+            b, t, c, h, w = cam.shape
+            tokens, kp = self.stem(cam.reshape(b * t, c, h, w) * 2.0 - 1.0)
+            tokens = self.vision_tokenizer(tokens.reshape(b, t, -1, self.stem.out_channels))
+            if kp is None:
+                return tokens
+            return torch.cat([tokens, self.keypoint_tokenizer(kp.reshape(b, t, 1, -1))], 2)
         if self.cfg["vision"]["kind"] == "patch":
             b, t, c, h, w = cam.shape
             p = self.cfg["vision"]["patch_size"]
@@ -245,7 +294,7 @@ def main():
     h, n, a, p = cfg["obs_horizon"], cfg["action_horizon"], cfg["action_dim"], cfg["proprio_dim"]
 
     def inputs(b):
-        if cfg["vision"]["kind"] == "patch":
+        if cfg["vision"]["kind"] in ("patch", "stem"):
             cams = [torch.rand(b, h, 3, args.image, args.image) for _ in range(args.cameras)]
         else:
             cams = [torch.randn(b, h, args.tokens, cfg["vision"]["dim"]) for _ in range(args.cameras)]
@@ -285,12 +334,17 @@ def main():
     cams, proprio, prompt, pmask = inputs(args.batch)
     action = torch.rand(args.batch, n, a) * 2 - 1
 
+    copies = cfg["noise_samples"]
+    target = action.repeat_interleave(copies, 0)
+
     def train_step():
+        # `noise_samples` noisy copies of each window's chunk share the window's encoding.
         kv, mask = model.context(model.encode(cams, proprio, prompt, pmask))
-        t = torch.randint(0, cfg["train_timesteps"], (args.batch,))
-        noise = torch.randn_like(action)
+        kv = [tuple(z.repeat_interleave(copies, 0) for z in kvb) for kvb in kv]
+        t = torch.randint(0, cfg["train_timesteps"], (args.batch * copies,))
+        noise = torch.randn_like(target)
         ab = abar[t].view(-1, 1, 1)
-        x_t = ab.sqrt() * action + (1 - ab).sqrt() * noise
+        x_t = ab.sqrt() * target + (1 - ab).sqrt() * noise
         loss = F.mse_loss(model.predict_noise(kv, mask, x_t, t.float()), noise)
         opt.zero_grad(set_to_none=True)
         loss.backward()

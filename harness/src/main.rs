@@ -184,6 +184,13 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // candle looks up its thread count at every matmul and, without this variable, counts
+        // the cores by reading /proc/cpuinfo each time (~2% of a training step): count once.
+        let threads = candle_core::utils::get_num_threads().to_string();
+        // SAFETY: no other thread exists yet.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads) };
+    }
     if matches!(cli.command, Command::Train { .. } | Command::EvalAll { .. }) && std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // candle's element-wise ops run on a pool of spinning worker threads; with eval's own
         // workers (or anything else on a 2-core machine) they wait for cores more than they

@@ -2,7 +2,8 @@
 //! throughput of Tenma with its factorized encoder against full attention, side by side.
 //!
 //! Inputs are synthetic tensors of the real shapes: at paper size 4 cameras of DINOv2-S tokens
-//! (256 per camera at 224x224, 384 wide) and T5-small prompt embeddings (16 x 512).
+//! (256 per camera at 224x224, 384 wide) and T5-small prompt embeddings (16 x 512); pixel inputs
+//! at the camera size the profile's experiment records (`[demos] image_size`).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -15,14 +16,13 @@ use policies::tenma::{EncoderAttention, LanguageInput, Tenma, TenmaConfig, Visio
 use policies::train::{OptimConfig, Trainer};
 
 use crate::profiles;
+use crate::train::config::Experiment;
 use crate::train::trainer;
 use policies::zoo::PolicyConfig;
 
 pub const CAMERAS: usize = 4;
 /// DINOv2-S at 224x224 with 14-pixel patches.
 const DINO_TOKENS: usize = 256;
-/// Image side for the weight-free patch path: the env's default camera resolution.
-const PATCH_IMAGE: usize = 96;
 const PROMPT_TOKENS: usize = 16;
 
 pub fn info(policy: &str, profile: &str) -> Result<()> {
@@ -41,12 +41,17 @@ pub fn info(policy: &str, profile: &str) -> Result<()> {
     Ok(())
 }
 
-fn inputs(cfg: &TenmaConfig, b: usize, dev: &Device) -> Result<(ObsWindow, Prompt)> {
+/// The camera side the profile's experiment records its demos at, which pixel inputs have.
+fn image_size(profile: &str) -> Result<usize> {
+    Ok(Experiment::load(profile)?.config.demos.image_size)
+}
+
+fn inputs(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Result<(ObsWindow, Prompt)> {
     let h = cfg.obs_horizon;
     let camera = || -> Result<Camera> {
         Ok(match cfg.vision {
             VisionInput::Tokens { dim, .. } => Camera::Tokens(Tensor::randn(0f32, 1.0, (b, h, DINO_TOKENS, dim), dev)?),
-            VisionInput::Patch { .. } | VisionInput::Stem { .. } => Camera::Pixels(Tensor::rand(0f32, 1.0, (b, h, 3, PATCH_IMAGE, PATCH_IMAGE), dev)?),
+            VisionInput::Patch { .. } | VisionInput::Stem { .. } => Camera::Pixels(Tensor::rand(0f32, 1.0, (b, h, 3, image, image), dev)?),
         })
     };
     let obs = ObsWindow {
@@ -65,10 +70,10 @@ fn inputs(cfg: &TenmaConfig, b: usize, dev: &Device) -> Result<(ObsWindow, Promp
 }
 
 /// Inputs of the real shapes for any policy: Tenma as above; the baselines' convolutional
-/// encoders take 4 cameras of pixels at the env's default 96x96.
-fn policy_inputs(cfg: &PolicyConfig, dev: &Device) -> Result<(ObsWindow, Prompt)> {
+/// encoders take 4 cameras of pixels.
+fn policy_inputs(cfg: &PolicyConfig, image: usize, dev: &Device) -> Result<(ObsWindow, Prompt)> {
     if let PolicyConfig::Tenma(c) = cfg {
-        return inputs(c, 1, dev);
+        return inputs(c, 1, image, dev);
     }
     let tenma_like = TenmaConfig {
         obs_horizon: cfg.obs_horizon(),
@@ -77,15 +82,16 @@ fn policy_inputs(cfg: &PolicyConfig, dev: &Device) -> Result<(ObsWindow, Prompt)
         proprio_dim: policies::standardizer::NUM_SLOTS,
         ..TenmaConfig::paper()
     };
-    inputs(&tenma_like, 1, dev)
+    inputs(&tenma_like, 1, image, dev)
 }
 
 /// `tenma bench policies`: every policy's `act` (batch 1) at one profile's sizes, side by side.
 pub fn compare(profile: &str, reps: usize) -> Result<()> {
     let dev = Device::Cpu;
+    let image = image_size(profile)?;
     println!(
         "act latency per policy, profile {profile}: batch 1, 4 cameras (Tenma paper: DINOv2-S tokens, its frozen encoder not run; \
-         baselines: 96x96 pixels through their own encoders), {} threads, median of {reps}",
+         otherwise {image}x{image} pixels through each policy's own encoder), {} threads, median of {reps}",
         candle_core::utils::get_num_threads()
     );
     println!("| policy | trainable params | act (s) | act Hz | actions/s at n = chunk |");
@@ -93,7 +99,7 @@ pub fn compare(profile: &str, reps: usize) -> Result<()> {
     for policy in policies::zoo::POLICIES {
         let cfg = profiles::policy_config(policy, profile)?;
         let model = cfg.build(&dev)?;
-        let (obs, prompt) = policy_inputs(&cfg, &dev)?;
+        let (obs, prompt) = policy_inputs(&cfg, image, &dev)?;
         let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
         println!(
             "| {policy} | {:.2}M | {act_s:.3} | {:.2} | {:.1} |",
@@ -129,13 +135,13 @@ struct Measured {
     train_step_s: Vec<f64>,
 }
 
-fn measure(cfg: TenmaConfig, batches: &[usize], reps: usize, dev: &Device) -> Result<Measured> {
+fn measure(cfg: TenmaConfig, image: usize, batches: &[usize], reps: usize, dev: &Device) -> Result<Measured> {
     let model = Tenma::new(cfg, dev)?;
-    let (obs, prompt) = inputs(&cfg, 1, dev)?;
+    let (obs, prompt) = inputs(&cfg, 1, image, dev)?;
     let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
     let mut train_step_s = Vec::new();
     for &batch in batches {
-        let (obs, prompt) = inputs(&cfg, batch, dev)?;
+        let (obs, prompt) = inputs(&cfg, batch, image, dev)?;
         let batch_data = Batch {
             obs,
             prompt,
@@ -150,7 +156,7 @@ fn measure(cfg: TenmaConfig, batches: &[usize], reps: usize, dev: &Device) -> Re
 }
 
 /// The same shapes in PyTorch eager (harness/bench/tenma_torch.py), one process per batch size.
-fn measure_torch(python: &Path, cfg: &TenmaConfig, batches: &[usize], reps: usize, threads: usize) -> Result<Measured> {
+fn measure_torch(python: &Path, cfg: &TenmaConfig, image: usize, batches: &[usize], reps: usize, threads: usize) -> Result<Measured> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/tenma_torch.py");
     let mut act_s = Vec::new();
     let mut train_step_s = Vec::new();
@@ -161,7 +167,7 @@ fn measure_torch(python: &Path, cfg: &TenmaConfig, batches: &[usize], reps: usiz
             .args(["--config", &serde_json::to_string(cfg)?])
             .args(["--batch", &batch.to_string(), "--reps", &reps.to_string()])
             .args(["--cameras", &CAMERAS.to_string(), "--tokens", &DINO_TOKENS.to_string()])
-            .args(["--image", &PATCH_IMAGE.to_string(), "--prompt-tokens", &PROMPT_TOKENS.to_string()])
+            .args(["--image", &image.to_string(), "--prompt-tokens", &PROMPT_TOKENS.to_string()])
             .args(["--threads", &threads.to_string()])
             .output()
             .with_context(|| format!("running {}", python.display()))?;
@@ -207,16 +213,17 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
     let mut rows = Vec::new();
     for profile in profiles {
         let PolicyConfig::Tenma(base) = profiles::policy_config("tenma", profile)? else { unreachable!("tenma's config") };
-        let tokens = base.vision.patch_size().map_or(DINO_TOKENS, |p| (PATCH_IMAGE / p).pow(2)) + base.vision.keypoint_tokens();
+        let image = image_size(profile)?;
+        let tokens = base.vision.patch_size().map_or(DINO_TOKENS, |p| (image / p).pow(2)) + base.vision.keypoint_tokens();
         println!(
-            "{profile}: d = {}, {} heads, {} + {} blocks, {tokens} tokens per camera, n = {}, {} DDIM steps",
+            "{profile}: d = {}, {} heads, {} + {} blocks, {image} px cameras, {tokens} tokens per camera, n = {}, {} DDIM steps",
             base.dim, base.num_heads, base.encoder_layers, base.decoder_layers, base.action_horizon, base.sampler.num_inference_steps
         );
         let mut per_encoder = Vec::new();
         for (name, attention) in [("factorized", EncoderAttention::Factorized), ("full attention", EncoderAttention::Full)] {
             let cfg = TenmaConfig { encoder_attention: attention, ..base };
-            let m = measure(cfg, batches, reps, &dev)?;
-            let t = torch.as_deref().map(|p| measure_torch(p, &cfg, batches, reps, threads)).transpose()?;
+            let m = measure(cfg, image, batches, reps, &dev)?;
+            let t = torch.as_deref().map(|p| measure_torch(p, &cfg, image, batches, reps, threads)).transpose()?;
             if let Some(t) = &t
                 && t.params != m.params
             {

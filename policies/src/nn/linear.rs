@@ -3,7 +3,8 @@
 //! candle_nn's `Linear` multiplies a [B, N, in] input by a weight broadcast over B; the forward
 //! folds into one GEMM, but the backward then computes B separate [in, out] weight gradients with
 //! K = N each and sums them: at N = 2 (temporal attention) that is thousands of tiny GEMMs and a
-//! [B, in, out] temporary. Flattening first gives one GEMM over all rows in both directions.
+//! [B, in, out] temporary. Flattening first gives one GEMM over all rows in both directions; the
+//! bias is added by a fused op whose backward sums the rows in one pass.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -43,7 +44,7 @@ impl Module for Linear {
         let rows = lead.iter().product::<usize>();
         let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
+            Some(b) => super::ops::bias_add(&y, b)?,
             None => y,
         };
         let mut out = lead.to_vec();

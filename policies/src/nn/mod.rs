@@ -6,6 +6,7 @@
 pub mod adaln;
 pub mod attention;
 pub mod embedding;
+pub mod fastmath;
 pub mod init;
 pub mod interpolate;
 pub mod linear;
@@ -20,4 +21,4 @@ pub use init::seeded_var_builder;
 pub use linear::{Linear, linear};
 pub use mlp::{Mlp, Tokenizer};
 pub use norm::{LayerNorm, RmsNorm, layer_norm, rms_norm};
-pub use ops::{gelu_erf, scaled_masked_softmax, softmax_last_dim};
+pub use ops::{bias_add, gelu_erf, scaled_masked_softmax, softmax_last_dim};

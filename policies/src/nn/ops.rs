@@ -1,9 +1,11 @@
-//! Fused CPU kernels with hand-written backward passes: last-dimension softmax and erf-GELU.
-//! candle's fused softmax has no backward, and the composite forms cost several full passes
-//! (and temporaries) over the activations in the backward. Other devices and dtypes fall back
-//! to the composite forms.
+//! Fused CPU kernels with hand-written backward passes: last-dimension softmax, erf-GELU and
+//! the bias add of a linear layer. candle's fused softmax has no backward, and the composite
+//! forms cost several full passes (and temporaries) over the activations in the backward. Other
+//! devices and dtypes fall back to the composite forms.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, DType, Layout, Result, Shape, Tensor};
+
+use super::fastmath::{self, vectorized};
 
 /// The contiguous f32 data of a CPU tensor argument.
 pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
@@ -26,6 +28,20 @@ fn last_dim(l: &Layout) -> usize {
     l.shape().dims().last().copied().unwrap_or(1).max(1)
 }
 
+/// Turns a row of logits with maximum `max` into probabilities: e^(y - max) / sum.
+#[inline(always)]
+fn normalize_exp(row: &mut [f32], max: f32) {
+    vectorized(|| {
+        for y in row.iter_mut() {
+            *y = fastmath::exp(*y - max);
+        }
+        let inv = 1.0 / row.iter().sum::<f32>();
+        for y in row.iter_mut() {
+            *y *= inv;
+        }
+    })
+}
+
 /// softmax(scale x) over the last dimension.
 struct SoftmaxLastDim {
     scale: f32,
@@ -46,13 +62,7 @@ impl CustomOp1 for SoftmaxLastDim {
                 *y = self.scale * x;
                 max = max.max(*y);
             }
-            let mut sum = 0f32;
-            for y in d.iter_mut() {
-                *y = (*y - max).exp();
-                sum += *y;
-            }
-            let inv = 1.0 / sum;
-            d.iter_mut().for_each(|y| *y *= inv);
+            normalize_exp(d, max);
         }
         Ok((CpuStorage::F32(dst), layout.shape().clone()))
     }
@@ -162,13 +172,7 @@ impl CustomOp2 for ScaledMaskedSoftmax {
                 *y = self.scale * x + mask[mo + j * mstride];
                 max = max.max(*y);
             }
-            let mut sum = 0f32;
-            for y in d.iter_mut() {
-                *y = (*y - max).exp();
-                sum += *y;
-            }
-            let inv = 1.0 / sum;
-            d.iter_mut().for_each(|y| *y *= inv);
+            normalize_exp(d, max);
         }
         Ok((CpuStorage::F32(dst), sl.shape().clone()))
     }
@@ -200,11 +204,13 @@ pub fn scaled_masked_softmax(scores: &Tensor, scale: f64, mask: Option<&Tensor>)
     }
 }
 
-/// erf-GELU, x Phi(x), with candle's own erf so the forward is bit-identical to `gelu_erf`.
+/// erf-GELU, x Phi(x).
 struct GeluErf;
 
-fn gelu_erf_f32(x: f32) -> f32 {
-    0.5 * x * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
+/// Phi(x), the standard normal CDF.
+#[inline(always)]
+fn normal_cdf(x: f32) -> f32 {
+    0.5 * (1.0 + fastmath::erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
 impl CustomOp1 for GeluErf {
@@ -214,7 +220,14 @@ impl CustomOp1 for GeluErf {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = f32_data(storage, layout, self.name())?;
-        let y = x.iter().map(|&x| gelu_erf_f32(x)).collect();
+        // Loops rather than `collect`: the iterator adaptors' fold is not inlined into the AVX2
+        // copy and would run scalar.
+        let mut y = vec![0f32; x.len()];
+        vectorized(|| {
+            for (y, &x) in y.iter_mut().zip(x) {
+                *y = x * normal_cdf(x);
+            }
+        });
         Ok((CpuStorage::F32(y), layout.shape().clone()))
     }
 
@@ -242,15 +255,12 @@ impl CustomOp2 for GeluErfBwd {
     ) -> Result<(CpuStorage, Shape)> {
         let (x, g) = (f32_data(xs, xl, self.name())?, f32_data(gs, gl, self.name())?);
         let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
-        let dx = x
-            .iter()
-            .zip(g)
-            .map(|(&x, &g)| {
-                let cdf =
-                    0.5 * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2));
-                g * (cdf + x * inv_sqrt_2pi * (-0.5 * x * x).exp())
-            })
-            .collect();
+        let mut dx = vec![0f32; x.len()];
+        vectorized(|| {
+            for ((dx, &x), &g) in dx.iter_mut().zip(x).zip(g) {
+                *dx = g * (normal_cdf(x) + x * inv_sqrt_2pi * fastmath::exp(-0.5 * x * x));
+            }
+        });
         Ok((CpuStorage::F32(dx), xl.shape().clone()))
     }
 }
@@ -261,6 +271,84 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
         x.contiguous()?.apply_op1(GeluErf)
     } else {
         x.gelu_erf()
+    }
+}
+
+/// y + b over the last dimension of y, for a bias b of that width. candle's broadcast_add
+/// backward reduces the gradient over the broadcast rows with an index division per element
+/// (~13% of a training step); here the bias gradient is a column sum accumulated row by row.
+struct BiasAdd;
+
+impl CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "policies-bias-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ys: &CpuStorage,
+        yl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (y, b) = (f32_data(ys, yl, self.name())?, f32_data(bs, bl, self.name())?);
+        if b.len() != last_dim(yl) {
+            candle_core::bail!("{}: bias {:?} for input {:?}", self.name(), bl.shape(), yl.shape());
+        }
+        let mut out = vec![0f32; y.len()];
+        vectorized(|| {
+            for (out, y) in out.chunks_exact_mut(b.len()).zip(y.chunks_exact(b.len())) {
+                for ((o, y), b) in out.iter_mut().zip(y).zip(b) {
+                    *o = y + b;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), yl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _y: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = grad_res.contiguous()?;
+        let db = g.apply_op1_no_bwd(&ColumnSum)?.reshape(b.shape())?;
+        Ok((Some(g), Some(db)))
+    }
+}
+
+/// Sum over every dimension but the last: [..., n] -> [n].
+struct ColumnSum;
+
+impl CustomOp1 for ColumnSum {
+    fn name(&self) -> &'static str {
+        "policies-column-sum"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = f32_data(storage, layout, self.name())?;
+        let n = last_dim(layout);
+        let mut sum = vec![0f32; n];
+        vectorized(|| {
+            for row in g.chunks_exact(n) {
+                for (s, g) in sum.iter_mut().zip(row) {
+                    *s += g;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(sum), Shape::from(n)))
+    }
+}
+
+/// `y + bias`, the bias [n] broadcast over every row of y [..., n]; differentiable in both on
+/// every device.
+pub fn bias_add(y: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if fused_cpu(&[y, bias]) {
+        y.contiguous()?.apply_op2(&bias.contiguous()?, BiasAdd)
+    } else {
+        y.broadcast_add(bias)
     }
 }
 
@@ -337,6 +425,26 @@ pub(crate) mod tests {
     #[test]
     fn gelu_matches_composite_in_values_and_gradients() -> Result<()> {
         check_unary(&[4, 33], gelu_erf, |x| x.gelu_erf())
+    }
+
+    #[test]
+    fn bias_add_matches_broadcast_add_in_values_and_gradients() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(5);
+        let y = Var::from_tensor(&crate::rng::randn(&mut rng, (3, 4, 6), &dev)?)?;
+        let b = Var::from_tensor(&crate::rng::randn(&mut rng, 6, &dev)?)?;
+        let probe = crate::rng::randn(&mut rng, (3, 4, 6), &dev)?;
+        let (fused, composite) = (bias_add(&y, &b)?, y.broadcast_add(&b)?);
+        assert_close(&fused, &composite, 1e-6)?;
+        let gf = (fused * &probe)?.sum_all()?.backward()?;
+        let gc = (composite * &probe)?.sum_all()?.backward()?;
+        for v in [&y, &b] {
+            let (a, c) = (gf.get(v.as_tensor()).unwrap(), gc.get(v.as_tensor()).unwrap());
+            assert_eq!(a.dims(), v.dims());
+            assert_close(a, c, 1e-5)?;
+        }
+        assert!(bias_add(&y, &b.narrow(0, 0, 5)?).is_err());
+        Ok(())
     }
 
     #[test]
