@@ -68,6 +68,9 @@ pub struct TrainConfig {
     /// Probability that a training window's proprioception is hidden from the model
     /// (`dataset::hide_proprio`); 0 = never (the paper).
     pub proprio_dropout: f64,
+    /// Random-shift augmentation: each training window's camera images move by up to this many
+    /// pixels in x and y (`dataset::shift_images`); 0 = none (the paper).
+    pub image_shift: usize,
     /// A checkpoint every this many steps (and always at the last step).
     pub checkpoint_every: usize,
 }
@@ -126,6 +129,7 @@ impl Default for TrainConfig {
             ema_decay: 0.9999,
             lr_schedule: LrSchedule::Constant,
             proprio_dropout: 0.0,
+            image_shift: 0,
             checkpoint_every: 5_000,
         }
     }
@@ -201,6 +205,9 @@ impl Experiment {
         if !(0.0..1.0).contains(&c.train.proprio_dropout) {
             bail!("{file}: train.proprio_dropout must be in [0, 1), got {}", c.train.proprio_dropout);
         }
+        if 2 * c.train.image_shift >= c.demos.image_size {
+            bail!("{file}: train.image_shift must be below half of demos.image_size ({}), got {}", c.demos.image_size, c.train.image_shift);
+        }
         if !(0.0..1.0).contains(&c.train.ema_decay) {
             bail!("{file}: train.ema_decay must be in [0, 1), got {}", c.train.ema_decay);
         }
@@ -259,6 +266,7 @@ mod tests {
             ("[controlled]\ntokens = 4\n", "tokens"),
             ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
             ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
+            ("[train]\nimage_shift = 48\n", "train.image_shift"),
         ] {
             let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
             let msg = format!("{err:#}");

@@ -318,6 +318,37 @@ pub fn hide_proprio(batch: &mut Batch, p: f64, rng: &mut impl Rng) -> Result<()>
     Ok(())
 }
 
+/// Random-shift augmentation (DrQ; Diffusion Policy's random crop): every camera of every
+/// window moves by its own (dx, dy), each drawn from [-max, max], the same for all h frames of
+/// the window; pixels shifted in from outside repeat the edge. On 50 scenes per task the model
+/// learned the scenes rather than where the object is (`results/ablations/pick_cup_long/`).
+pub fn shift_images(batch: &mut Batch, max: usize, rng: &mut impl Rng) -> Result<()> {
+    let m = max as i64;
+    for cam in &mut batch.obs.cameras {
+        let Camera::Pixels(px) = cam else {
+            bail!("train.image_shift needs pixel cameras; this model takes frozen-encoder tokens");
+        };
+        let (b, t, c, h, w) = px.dims5()?;
+        let src = px.flatten_all()?.to_vec1::<f32>()?;
+        let mut dst = vec![0f32; src.len()];
+        let window = t * c * h * w;
+        for (s, d) in src.chunks_exact(window).zip(dst.chunks_exact_mut(window)) {
+            let (dx, dy) = (rng.random_range(-m..=m), rng.random_range(-m..=m));
+            let from = |i: usize, n: usize, by: i64| (i as i64 + by).clamp(0, n as i64 - 1) as usize;
+            for (sp, dp) in s.chunks_exact(h * w).zip(d.chunks_exact_mut(h * w)) {
+                for y in 0..h {
+                    let row = &sp[from(y, h, dy) * w..][..w];
+                    for (x, v) in dp[y * w..][..w].iter_mut().enumerate() {
+                        *v = row[from(x, w, dx)];
+                    }
+                }
+            }
+        }
+        *px = Tensor::from_vec(dst, (b, t, c, h, w), px.device())?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -380,6 +411,36 @@ pub(crate) mod tests {
         // Every window of both tasks is drawn.
         let distinct: std::collections::BTreeSet<usize> = samples.iter().map(|s| s.window).collect();
         assert_eq!(distinct.len(), 44);
+        Ok(())
+    }
+
+    #[test]
+    fn shifted_images_move_whole_windows_by_at_most_the_given_pixels() -> Result<()> {
+        let (b, t, h, w) = (64, 2, 8, 8);
+        // Pixel (y, x) of frame k holds 100 k + 10 y + x, so a shift is readable from the values.
+        let v: Vec<f32> = (0..b * t * 3 * h * w).map(|i| ((i / (3 * h * w)) % t * 100 + (i % (h * w)) / w * 10 + i % w) as f32).collect();
+        let px = Tensor::from_vec(v.clone(), (b, t, 3, h, w), &Device::Cpu)?;
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(4);
+        let mut batch = ds.batch(&ds.sample(&mut rng, b), t, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
+        batch.obs.cameras = vec![Camera::Pixels(px)];
+        shift_images(&mut batch, 2, &mut rng)?;
+        let Camera::Pixels(out) = &batch.obs.cameras[0] else { unreachable!() };
+        let out = out.flatten_all()?.to_vec1::<f32>()?;
+        let mut shifts = std::collections::BTreeSet::new();
+        for (i, window) in out.chunks_exact(t * 3 * h * w).enumerate() {
+            // Pixel (4, 4) is far enough from the edges to show the shift unclamped.
+            let centre = window[4 * w + 4] as i64;
+            let (dy, dx) = (centre / 10 - 4, centre % 10 - 4);
+            assert!(dx.abs() <= 2 && dy.abs() <= 2, "window {i} moved by ({dx}, {dy})");
+            shifts.insert((dx, dy));
+            for (j, &got) in window.iter().enumerate() {
+                let (k, y, x) = (j / (3 * h * w), (j % (h * w)) / w, j % w);
+                let (sy, sx) = ((y as i64 + dy).clamp(0, 7), (x as i64 + dx).clamp(0, 7));
+                assert_eq!(got, (k as i64 * 100 + sy * 10 + sx) as f32, "window {i}, frame {k}, pixel ({y}, {x})");
+            }
+        }
+        assert!(shifts.len() > 10, "only {} distinct shifts over {b} windows", shifts.len());
         Ok(())
     }
 

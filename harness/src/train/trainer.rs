@@ -107,6 +107,9 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     if c.train.proprio_dropout > 0.0 {
         doc["proprio_dropout"] = json!(c.train.proprio_dropout);
     }
+    if c.train.image_shift > 0 {
+        doc["image_shift"] = json!(c.train.image_shift);
+    }
     let hash = doc.to_string().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
     format!("{hash:016x}")
 }
@@ -243,6 +246,9 @@ pub fn train_with(
         let mut batch = data.batch(&samples, oh, an, &prompts, &dev)?;
         if c.train.proprio_dropout > 0.0 {
             dataset::hide_proprio(&mut batch, c.train.proprio_dropout, &mut rng)?;
+        }
+        if c.train.image_shift > 0 {
+            dataset::shift_images(&mut batch, c.train.image_shift, &mut rng)?;
         }
         model.reseed(seed);
         let loss = model.loss(&batch)?;
