@@ -419,7 +419,7 @@ pub(crate) mod tests {
         let (b, t, h, w) = (64, 2, 8, 8);
         // Pixel (y, x) of frame k holds 100 k + 10 y + x, so a shift is readable from the values.
         let v: Vec<f32> = (0..b * t * 3 * h * w).map(|i| ((i / (3 * h * w)) % t * 100 + (i % (h * w)) / w * 10 + i % w) as f32).collect();
-        let px = Tensor::from_vec(v.clone(), (b, t, 3, h, w), &Device::Cpu)?;
+        let px = Tensor::from_vec(v, (b, t, 3, h, w), &Device::Cpu)?;
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(4);
         let mut batch = ds.batch(&ds.sample(&mut rng, b), t, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
