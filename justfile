@@ -5,6 +5,10 @@ set shell := ["bash", "-euo", "pipefail", "-c"]
 # Where cargo builds (CARGO_TARGET_DIR if set).
 target := env("CARGO_TARGET_DIR", "target")
 
+# Mesa's llvmpipe rasterizes in the rendering thread: its rasterizer threads race with it
+# (segfaults seen here; `tenma` sets the same itself, see harness/src/main.rs). For the tests.
+export LP_NUM_THREADS := env("LP_NUM_THREADS", "0")
+
 default:
     @just --list
 
