@@ -29,6 +29,13 @@ def sinusoidal(n, dim):
     return F.pad(out, (0, dim % 2))
 
 
+def sinusoidal_grid(rows, cols, dim):
+    half = dim // 2
+    r = sinusoidal(rows, half)[:, None].expand(rows, cols, half)
+    c = sinusoidal(cols, dim - half)[None].expand(rows, cols, dim - half)
+    return torch.cat([r, c], -1).reshape(rows * cols, dim)
+
+
 class Mlp(nn.Module):
     def __init__(self, i, h, o):
         super().__init__()
@@ -207,6 +214,9 @@ class Tenma(nn.Module):
             b, t, c, h, w = cam.shape
             tokens, kp = self.stem(cam.reshape(b * t, c, h, w) * 2.0 - 1.0)
             tokens = self.vision_tokenizer(tokens.reshape(b, t, -1, self.stem.out_channels))
+            if self.cfg["vision"].get("grid_positions", False):
+                p, d = self.cfg["vision"]["patch_size"], self.cfg["dim"]
+                tokens = tokens + sinusoidal_grid(h // p, w // p, d).view(1, 1, -1, d)
             if kp is None:
                 return tokens
             return torch.cat([tokens, self.keypoint_tokenizer(kp.reshape(b, t, 1, -1))], 2)

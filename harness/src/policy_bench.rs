@@ -14,6 +14,8 @@ use candle_core::{DType, Device, Tensor};
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use policies::tenma::{EncoderAttention, LanguageInput, Tenma, TenmaConfig, VisionInput};
 use policies::train::{OptimConfig, Trainer};
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
 
 use crate::profiles;
 use crate::train::config::Experiment;
@@ -128,31 +130,47 @@ fn time_median(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(median(times))
 }
 
-/// Seconds of one `act` (batch 1) and of one training step (loss, backward, AdamW, EMA) per batch.
+/// Seconds of one `act` (batch 1) and of one training step (loss, backward, AdamW, EMA) per
+/// batch, the step as one pass and, for candle, as `shards` parallel passes over parts of it.
 struct Measured {
     params: usize,
     act_s: f64,
     train_step_s: Vec<f64>,
+    sharded_step_s: Vec<f64>,
 }
 
-fn measure(cfg: TenmaConfig, image: usize, batches: &[usize], reps: usize, dev: &Device) -> Result<Measured> {
+fn random_batch(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Result<Batch> {
+    let (obs, prompt) = inputs(cfg, b, image, dev)?;
+    Ok(Batch {
+        obs,
+        prompt,
+        action: Tensor::rand(-1f32, 1.0, (b, cfg.action_horizon, cfg.action_dim), dev)?,
+        action_pad: Tensor::ones((b, cfg.action_horizon), DType::F32, dev)?,
+        action_mask: None,
+    })
+}
+
+fn measure(cfg: TenmaConfig, image: usize, batches: &[usize], shards: usize, reps: usize, dev: &Device) -> Result<Measured> {
     let model = Tenma::new(cfg, dev)?;
     let (obs, prompt) = inputs(&cfg, 1, image, dev)?;
     let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
-    let mut train_step_s = Vec::new();
+    let (mut train_step_s, mut sharded_step_s) = (Vec::new(), Vec::new());
+    let rng = &mut SmallRng::seed_from_u64(0);
     for &batch in batches {
-        let (obs, prompt) = inputs(&cfg, batch, image, dev)?;
-        let batch_data = Batch {
-            obs,
-            prompt,
-            action: Tensor::rand(-1f32, 1.0, (batch, cfg.action_horizon, cfg.action_dim), dev)?,
-            action_pad: Tensor::ones((batch, cfg.action_horizon), DType::F32, dev)?,
-            action_mask: None,
-        };
+        if !batch.is_multiple_of(shards) {
+            bail!("batch {batch} does not split into {shards} equal shards (one per thread)");
+        }
+        let whole = random_batch(&cfg, batch, image, dev)?;
         let mut trainer = Trainer::new(model.varmap(), OptimConfig::paper())?;
-        train_step_s.push(time_median(reps, || trainer.step(&model.loss(&batch_data)?).map(|_| ()).map_err(Into::into))?);
+        train_step_s.push(time_median(reps, || trainer.step(&model.loss(&whole, rng)?).map(|_| ()).map_err(Into::into))?);
+        let parts = (0..shards).map(|_| random_batch(&cfg, batch / shards, image, dev)).collect::<Result<Vec<_>>>()?;
+        sharded_step_s.push(time_median(reps, || {
+            let (loss, grads) = trainer.sharded_gradients(shards, |i| model.loss(&parts[i], &mut SmallRng::seed_from_u64(i as u64)))?;
+            trainer.apply(grads, loss)?;
+            Ok(())
+        })?);
     }
-    Ok(Measured { params: model.num_params(), act_s, train_step_s })
+    Ok(Measured { params: model.num_params(), act_s, train_step_s, sharded_step_s })
 }
 
 /// The same shapes in PyTorch eager (harness/bench/tenma_torch.py), one process per batch size.
@@ -180,7 +198,7 @@ fn measure_torch(python: &Path, cfg: &TenmaConfig, image: usize, batches: &[usiz
         train_step_s.push(field("train_step_s")?);
         params = field("params")? as usize;
     }
-    Ok(Measured { params, act_s: median(act_s), train_step_s })
+    Ok(Measured { params, act_s: median(act_s), train_step_s, sharded_step_s: vec![] })
 }
 
 /// The python for the PyTorch reference: `--torch`, else $TENMA_BENCH_PYTHON, else none.
@@ -204,10 +222,12 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
     if torch.is_some() {
         header += " act PyTorch (s) | candle / PyTorch |";
     }
+    // One part per core, as a profile with `[train] shards` = the core count trains.
+    let shards = threads;
     for b in batches {
-        header += &format!(" train step b={b} (s) | samples/s |");
+        header += &format!(" train step b={b} (s) | samples/s | {shards} shards (s) | samples/s |");
         if torch.is_some() {
-            header += &format!(" b={b} PyTorch (s) | candle / PyTorch |");
+            header += &format!(" b={b} PyTorch (s) | candle / PyTorch | {shards} shards / PyTorch |");
         }
     }
     let mut rows = Vec::new();
@@ -222,7 +242,7 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
         let mut per_encoder = Vec::new();
         for (name, attention) in [("factorized", EncoderAttention::Factorized), ("full attention", EncoderAttention::Full)] {
             let cfg = TenmaConfig { encoder_attention: attention, ..base };
-            let m = measure(cfg, image, batches, reps, &dev)?;
+            let m = measure(cfg, image, batches, shards, reps, &dev)?;
             let t = torch.as_deref().map(|p| measure_torch(p, &cfg, image, batches, reps, threads)).transpose()?;
             if let Some(t) = &t
                 && t.params != m.params
@@ -234,24 +254,29 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
                 row += &format!(" {:.3} | {:.2}x |", t.act_s, m.act_s / t.act_s);
             }
             for (i, b) in batches.iter().enumerate() {
-                row += &format!(" {:.3} | {:.2} |", m.train_step_s[i], *b as f64 / m.train_step_s[i]);
+                let (one, sharded) = (m.train_step_s[i], m.sharded_step_s[i]);
+                row += &format!(" {one:.3} | {:.2} | {sharded:.3} | {:.2} |", *b as f64 / one, *b as f64 / sharded);
                 if let Some(t) = &t {
-                    row += &format!(" {:.3} | {:.2}x |", t.train_step_s[i], m.train_step_s[i] / t.train_step_s[i]);
+                    let py = t.train_step_s[i];
+                    row += &format!(" {py:.3} | {:.2}x | {:.2}x |", one / py, sharded / py);
                 }
             }
             rows.push(row);
             per_encoder.push(m);
         }
         let (f, full) = (&per_encoder[0], &per_encoder[1]);
+        let ratios = |of: &dyn Fn(usize) -> f64| {
+            batches.iter().enumerate().map(|(i, b)| format!("b={b} {:.2}x", of(i))).collect::<Vec<_>>().join(", ")
+        };
         println!(
             "{profile}, full / factorized: act latency {:.2}x, train step {}",
             full.act_s / f.act_s,
-            batches
-                .iter()
-                .enumerate()
-                .map(|(i, b)| format!("b={b} {:.2}x", full.train_step_s[i] / f.train_step_s[i]))
-                .collect::<Vec<_>>()
-                .join(", ")
+            ratios(&|i| full.train_step_s[i] / f.train_step_s[i])
+        );
+        println!(
+            "{profile}, {shards} shards / 1 pass, train step: factorized {}; full attention {}",
+            ratios(&|i| f.sharded_step_s[i] / f.train_step_s[i]),
+            ratios(&|i| full.sharded_step_s[i] / full.train_step_s[i])
         );
     }
     println!();

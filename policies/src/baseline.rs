@@ -303,10 +303,11 @@ pub(crate) mod testing {
     /// in the first, the zero-initialised gates behind it in the second).
     pub fn every_variable_learns(model: &impl Policy, b: &Batch) -> Result<()> {
         let mut trainer = Trainer::new(model.varmap(), opt(1e-2, 1000))?;
+        let rng = &mut SmallRng::seed_from_u64(0);
         for _ in 0..2 {
-            trainer.step(&model.loss(b)?)?;
+            trainer.step(&model.loss(b, rng)?)?;
         }
-        let grads = model.loss(b)?.backward()?;
+        let grads = model.loss(b, rng)?.backward()?;
         let vars = model.varmap().data().lock().unwrap();
         let mut dead: Vec<&String> = vars
             .iter()
@@ -348,8 +349,9 @@ pub(crate) mod testing {
         let train = batch(s, samples, 4, 42)?;
         let mut trainer = Trainer::new(model.varmap(), opt(lr, steps))?;
         let start = std::time::Instant::now();
+        let rng = &mut SmallRng::seed_from_u64(1);
         let losses: Vec<f32> = (0..steps)
-            .map(|_| Ok(trainer.step(&model.loss(&train)?)?.loss))
+            .map(|_| Ok(trainer.step(&model.loss(&train, rng)?)?.loss))
             .collect::<Result<_>>()?;
         let mean = |x: &[f32]| x.iter().sum::<f32>() / x.len() as f32;
         let k = (steps / 10).max(1);
@@ -366,7 +368,11 @@ pub(crate) mod testing {
             return Ok(());
         }
         let eval = batch(s, samples, 1, 42)?;
-        let sampled = model.act(&eval.obs, &eval.prompt)?;
+        // The mean of a few samples, so that one unlucky noise draw of a tiny model does not
+        // decide; a sample still has to sit near its own chunk rather than between modes.
+        let draws = 4;
+        let chunks = (0..draws).map(|_| model.act(&eval.obs, &eval.prompt)).collect::<Result<Vec<_>>>()?;
+        let sampled = Tensor::stack(&chunks, 0)?.mean(0)?;
         for i in 0..samples {
             let row: Vec<f32> = (0..samples)
                 .map(|j| {
@@ -389,8 +395,9 @@ pub(crate) mod testing {
     pub fn save_load_round_trip<P: LoadablePolicy>(model: &P, fresh: &P, s: &Sizes) -> Result<()> {
         let b = batch(s, 2, 1, 2)?;
         let mut trainer = Trainer::new(model.varmap(), opt(1e-2, 100))?;
+        let rng = &mut SmallRng::seed_from_u64(0);
         for _ in 0..2 {
-            trainer.step(&model.loss(&b)?)?;
+            trainer.step(&model.loss(&b, rng)?)?;
         }
         let dir =
             std::env::temp_dir().join(format!("{}-roundtrip-{}", P::KIND, std::process::id()));
@@ -407,12 +414,8 @@ pub(crate) mod testing {
             max_diff(&act(model), &act(fresh)) > 1e-5,
             "training did not change the weights"
         );
-        model.reseed(3);
-        loaded.reseed(3);
-        assert_eq!(
-            model.loss(&b)?.to_scalar::<f32>()?,
-            loaded.loss(&b)?.to_scalar::<f32>()?
-        );
+        let loss = |m: &P| -> Result<f32> { Ok(m.loss(&b, &mut SmallRng::seed_from_u64(3))?.to_scalar::<f32>()?) };
+        assert_eq!(loss(model)?, loss(&loaded)?);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

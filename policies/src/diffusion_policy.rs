@@ -480,11 +480,10 @@ impl Policy for DiffusionPolicy {
         *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
     }
 
-    fn loss(&self, batch: &Batch) -> Result<Tensor> {
-        let mut rng = self.rng.lock().expect("rng poisoned");
+    fn loss(&self, batch: &Batch, rng: &mut SmallRng) -> Result<Tensor> {
         let ctx = self.encode(&batch.obs, &batch.prompt, Some(&mut *rng))?;
         let (n, a) = (self.cfg.action_horizon, self.cfg.action_dim);
-        diffusion_loss(batch, &self.schedule, n, a, &mut rng, |x_t, t, rng| {
+        diffusion_loss(batch, &self.schedule, n, a, rng, |x_t, t, rng| {
             self.predict_noise(&ctx, x_t, t, Some(rng))
         })
     }

@@ -40,7 +40,8 @@
 //!     action_mask: None,
 //! };
 //! let mut trainer = Trainer::new(policy.varmap(), OptimConfig::paper())?;
-//! let stats = trainer.step(&policy.loss(&batch)?)?; // loss, grad_norm, lr
+//! let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(0); // the loss's noise
+//! let stats = trainer.step(&policy.loss(&batch, &mut rng)?)?; // loss, grad_norm, lr
 //! assert!(stats.loss.is_finite());
 //! let chunk = policy.act(&obs, &prompt)?; // [B, n, A], standardized
 //! assert_eq!(chunk.dims(), &[2, 4, 6]);

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
+use rand::rngs::SmallRng;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
@@ -86,11 +87,13 @@ pub trait Policy {
     fn config_json(&self) -> serde_json::Value;
     /// All trainable variables.
     fn varmap(&self) -> &VarMap;
-    /// Scalar training loss on a batch.
-    fn loss(&self, batch: &Batch) -> Result<Tensor>;
+    /// Scalar training loss on a batch. Its timesteps, noise and any dropout are drawn from
+    /// `rng`, not from the policy's own generator: the loss is a function of the weights, the
+    /// batch and `rng`, so the shards of a data-parallel step stay reproducible.
+    fn loss(&self, batch: &Batch, rng: &mut SmallRng) -> Result<Tensor>;
     /// A standardized action chunk [B, n, A] for the observation window and prompt.
     fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor>;
-    /// Restarts the policy's noise generator, so that `loss` and `act` that follow are
+    /// Restarts the policy's noise generator, so that the `act` calls that follow are
     /// reproducible (an eval episode's chunks depend on its seed, not on what ran before).
     fn reseed(&self, seed: u64);
 

@@ -28,7 +28,7 @@ use crate::encoders::patch_stem::PatchStem;
 use crate::error::{Result, invalid};
 use crate::nn::{
     AdaLnZero, Attention, AttentionConfig, KeyValue, Mlp, RmsNorm, TimestepEmbedder, Tokenizer,
-    additive_mask, modulate, seeded_var_builder, sinusoidal_range,
+    additive_mask, modulate, seeded_var_builder, sinusoidal_grid, sinusoidal_range,
 };
 use crate::policy::{Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
@@ -49,6 +49,12 @@ pub enum VisionInput {
         // (and the run hashes made from them) stay the same.
         #[serde(default, skip_serializing_if = "is_zero")]
         keypoints: usize,
+        /// Adds each token's 2-D patch position ([`sinusoidal_grid`]) to it, as a ViT (DINOv2
+        /// among them) does inside the encoder: Tenma's own spatial embedding only numbers the
+        /// tokens of a timestep in one dimension, from which a patch's column is hard to read.
+        /// Left out of the JSON when off, for the same reason as `keypoints`.
+        #[serde(default, skip_serializing_if = "is_false")]
+        grid_positions: bool,
     },
     /// Precomputed tokens of a frozen encoder (DINOv2-S: 384 wide), all of them, or pooled to
     /// `per_camera` per frame in the controlled comparison ([`Camera::pooled_tokens`]).
@@ -61,6 +67,10 @@ pub enum VisionInput {
 
 fn is_zero(n: &usize) -> bool {
     *n == 0
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 impl VisionInput {
@@ -457,7 +467,7 @@ impl Tenma {
         let (d, eps) = (cfg.dim, cfg.norm_eps);
         let (vision_stem, vision_in) = match cfg.vision {
             VisionInput::Patch { patch_size } => (None, 3 * patch_size * patch_size),
-            VisionInput::Stem { patch_size, width, keypoints } => {
+            VisionInput::Stem { patch_size, width, keypoints, .. } => {
                 let stem = PatchStem::new(patch_size, width, keypoints, eps, vb.pp("vision_stem"))?;
                 let c = stem.out_channels();
                 (Some(stem), c)
@@ -581,9 +591,13 @@ impl Tenma {
                     return Ok(self.vision_tokenizer.forward(&patches)?);
                 };
                 let out = stem.forward(&px.reshape((b * t, c, h, w))?)?;
-                let tokens = self
+                let mut tokens = self
                     .vision_tokenizer
                     .forward(&out.tokens.reshape((b, t, n, stem.out_channels()))?)?;
+                if let VisionInput::Stem { grid_positions: true, .. } = self.cfg.vision {
+                    let grid = sinusoidal_grid(h / p, w / p, self.cfg.dim, &self.device)?;
+                    tokens = tokens.broadcast_add(&grid.reshape((1, 1, n, self.cfg.dim))?)?;
+                }
                 match (out.keypoints, &self.keypoint_tokenizer) {
                     (Some(kp), Some(tokenizer)) => {
                         let kp = tokenizer.forward(&kp.reshape((b, t, 1, stem.keypoint_features()))?)?;
@@ -765,7 +779,7 @@ impl Policy for Tenma {
     /// DDPM loss (eps or x0 target, as `sampler.prediction` says) at uniformly drawn timesteps,
     /// over real (unpadded) steps and active action slots; each window's chunk is noised
     /// `noise_samples` times.
-    fn loss(&self, batch: &crate::policy::Batch) -> Result<Tensor> {
+    fn loss(&self, batch: &crate::policy::Batch, rng: &mut SmallRng) -> Result<Tensor> {
         let (b, n, a) = self.check_actions(&batch.action)?;
         let copies = self.cfg.noise_samples;
         let mut ctx = self.context(&self.encode(&batch.obs, &batch.prompt)?)?;
@@ -785,13 +799,8 @@ impl Policy for Tenma {
             weight = repeat(&weight)?;
         }
         let bk = b * copies;
-        let (ts, noise) = {
-            let mut rng = self.rng.lock().expect("rng poisoned");
-            (
-                self.schedule.sample_timesteps(&mut *rng, bk),
-                crate::rng::randn(&mut *rng, (bk, n, a), &self.device)?,
-            )
-        };
+        let ts = self.schedule.sample_timesteps(rng, bk);
+        let noise = crate::rng::randn(rng, (bk, n, a), &self.device)?;
         let x_t = self.schedule.add_noise(&action, &noise, &ts)?;
         let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), bk, &self.device)?;
         let pred = self.denoise(&ctx, &x_t, &t)?;
@@ -983,7 +992,8 @@ mod tests {
             action_pad: r(&b.action_pad)?,
             action_mask: None,
         };
-        let (lk, l1) = (copies.loss(&b)?, plain.loss(&repeated)?);
+        let noise = || SmallRng::seed_from_u64(5);
+        let (lk, l1) = (copies.loss(&b, &mut noise())?, plain.loss(&repeated, &mut noise())?);
         let (vk, v1) = (lk.to_scalar::<f32>()?, l1.to_scalar::<f32>()?);
         assert!((vk - v1).abs() <= 1e-5 * v1.abs(), "{vk} vs {v1}");
         let (gk, g1) = (lk.backward()?, l1.backward()?);
@@ -998,18 +1008,18 @@ mod tests {
 
     #[test]
     fn a_stem_without_keypoints_serialises_as_before_keypoints_existed() {
-        let plain = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 0 };
+        let plain = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 0, grid_positions: false };
         let json = serde_json::to_value(plain).unwrap();
         assert_eq!(json, serde_json::json!({ "kind": "stem", "patch_size": 16, "width": 16 }));
         assert_eq!(serde_json::from_value::<VisionInput>(json).unwrap(), plain);
-        let with = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 8 };
+        let with = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 8, grid_positions: false };
         assert_eq!(serde_json::from_value::<VisionInput>(serde_json::to_value(with).unwrap()).unwrap(), with);
     }
 
     #[test]
     fn shapes_for_1_2_and_4_cameras() -> Result<()> {
         let stem = |keypoints| TenmaConfig {
-            vision: VisionInput::Stem { patch_size: 4, width: 4, keypoints },
+            vision: VisionInput::Stem { patch_size: 4, width: 4, keypoints, grid_positions: false },
             ..tiny(EncoderAttention::Factorized)
         };
         for cfg in [tiny(EncoderAttention::Factorized), tiny(EncoderAttention::Full), stem(0), stem(3)] {
@@ -1023,7 +1033,7 @@ mod tests {
                 assert_eq!(enc.dims(), &[2, 2, Tenma::tokens_per_timestep(&tokens), 16]);
                 let act = model.act(&b.obs, &b.prompt)?;
                 assert_eq!(act.dims(), &[2, 4, 3]);
-                let loss = model.loss(&b)?.to_scalar::<f32>()?;
+                let loss = model.loss(&b, &mut SmallRng::seed_from_u64(0))?.to_scalar::<f32>()?;
                 assert!(
                     loss.is_finite() && loss > 0.0,
                     "{attention:?} {} cameras: loss {loss}",
@@ -1075,7 +1085,7 @@ mod tests {
             action_pad: full_action_pad(2, 4, &dev)?,
             action_mask,
         };
-        assert!(model.loss(&batch)?.to_scalar::<f32>()?.is_finite());
+        assert!(model.loss(&batch, &mut SmallRng::seed_from_u64(0))?.to_scalar::<f32>()?.is_finite());
         // Inputs that do not match the configuration are refused with a reason.
         let (pixels, _) = inputs(&tiny(EncoderAttention::Factorized), 2, &[(8, 8)], 0)?;
         let m = model
@@ -1194,7 +1204,7 @@ mod tests {
 
     #[test]
     fn every_variable_receives_a_gradient() -> Result<()> {
-        let stem = VisionInput::Stem { patch_size: 4, width: 4, keypoints: 3 };
+        let stem = VisionInput::Stem { patch_size: 4, width: 4, keypoints: 3, grid_positions: false };
         for (attention, vision) in [
             (EncoderAttention::Factorized, tiny(EncoderAttention::Factorized).vision),
             (EncoderAttention::Full, tiny(EncoderAttention::Full).vision),
@@ -1217,8 +1227,9 @@ mod tests {
                 ..OptimConfig::paper()
             };
             let mut trainer = Trainer::new(model.varmap(), opt)?;
-            trainer.step(&model.loss(&b)?)?;
-            let grads = model.loss(&b)?.backward()?;
+            let rng = &mut SmallRng::seed_from_u64(0);
+            trainer.step(&model.loss(&b, rng)?)?;
+            let grads = model.loss(&b, rng)?.backward()?;
             let vars = model.varmap().data().lock().unwrap();
             let mut dead: Vec<&String> = vars
                 .iter()
@@ -1263,13 +1274,10 @@ mod tests {
             ema_decay: None,
             ..OptimConfig::paper()
         };
-        Trainer::new(model.varmap(), opt)?.step(&model.loss(&b)?)?; // open the AdaLN-zero gates
-        let loss = |m: &Tenma| -> Result<f64> {
-            m.reseed(1); // the same timesteps and noise every time
-            Ok(m.loss(&b)?.to_scalar::<f32>()? as f64)
-        };
-        model.reseed(1);
-        let grads = model.loss(&b)?.backward()?;
+        Trainer::new(model.varmap(), opt)?.step(&model.loss(&b, &mut SmallRng::seed_from_u64(0))?)?; // open the AdaLN-zero gates
+        let noise = || SmallRng::seed_from_u64(1); // the same timesteps and noise every time
+        let loss = |m: &Tenma| -> Result<f64> { Ok(m.loss(&b, &mut noise())?.to_scalar::<f32>()? as f64) };
+        let grads = model.loss(&b, &mut noise())?.backward()?;
         let vars = model.varmap().data().lock().unwrap().clone();
         for name in [
             "encoder.0.temporal.attn.q.weight",
@@ -1332,8 +1340,9 @@ mod tests {
                 ..OptimConfig::paper()
             },
         )?;
+        let rng = &mut SmallRng::seed_from_u64(0);
         for _ in 0..3 {
-            trainer.step(&model.loss(&b)?)?;
+            trainer.step(&model.loss(&b, rng)?)?;
         }
         let dir = temp_dir("roundtrip");
         model.save(&dir)?;

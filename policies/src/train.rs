@@ -236,7 +236,52 @@ impl Trainer {
 
     /// Backpropagates `loss`, updates the weights and the EMA.
     pub fn step(&mut self, loss: &Tensor) -> Result<StepStats> {
-        let mut grads = loss.backward()?;
+        let grads = loss.backward()?;
+        self.apply(grads, scalar(loss)?)
+    }
+
+    /// Data parallelism for a batch split into `shards` equal parts: `shard_loss(i)` builds
+    /// part i's loss, and the parts' forward and backward passes run on rayon's threads, one
+    /// part per thread. Returns the mean loss and the mean gradient, which is the gradient of
+    /// the mean loss: what one batch of all the parts would give, up to how each part weighs
+    /// its padded steps. On a small CPU one single-threaded pass per core uses the cores far
+    /// better than one pass whose matmuls are split across them (`tenma bench policy`).
+    pub fn sharded_gradients<F>(&self, shards: usize, shard_loss: F) -> Result<(f32, GradStore)>
+    where
+        F: Fn(usize) -> Result<Tensor> + Sync,
+    {
+        use rayon::prelude::*;
+        if shards == 0 {
+            return Err(invalid("shards", "a step needs at least one shard"));
+        }
+        let mut parts = (0..shards)
+            .into_par_iter()
+            .map(|i| {
+                let loss = shard_loss(i)?;
+                Ok((scalar(&loss)?, loss.backward()?))
+            })
+            .collect::<Result<Vec<(f32, GradStore)>>>()?;
+        let loss = parts.iter().map(|(l, _)| l).sum::<f32>() / shards as f32;
+        let (_, mut grads) = parts.remove(0);
+        for var in &self.vars {
+            let mut sum = grads.remove(var.as_tensor());
+            for (_, other) in &mut parts {
+                if let Some(g) = other.remove(var.as_tensor()) {
+                    sum = Some(match sum {
+                        Some(s) => (s + g)?,
+                        None => g,
+                    });
+                }
+            }
+            if let Some(sum) = sum {
+                grads.insert(var.as_tensor(), (sum / shards as f64)?);
+            }
+        }
+        Ok((loss, grads))
+    }
+
+    /// Updates the weights and the EMA from the gradients of a step whose loss was `loss`.
+    pub fn apply(&mut self, mut grads: GradStore, loss: f32) -> Result<StepStats> {
         let grad_norm = grad_norm(&grads, &self.vars)?;
         if let Some(max) = self.cfg.grad_clip
             && grad_norm as f64 > max
@@ -254,11 +299,7 @@ impl Trainer {
         if let Some(ema) = &mut self.ema {
             ema.update(&self.varmap)?;
         }
-        Ok(StepStats {
-            loss: loss.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?,
-            grad_norm,
-            lr,
-        })
+        Ok(StepStats { loss, grad_norm, lr })
     }
 
     pub fn steps_done(&self) -> usize {
@@ -305,6 +346,10 @@ impl Trainer {
         self.step = step;
         Ok(())
     }
+}
+
+fn scalar(loss: &Tensor) -> Result<f32> {
+    Ok(loss.to_dtype(DType::F32)?.to_scalar::<f32>()?)
 }
 
 /// Global L2 norm of the gradients of `vars` (variables without a gradient count as zero).
@@ -396,6 +441,31 @@ impl Ema {
 mod tests {
     use super::*;
     use candle_core::{DType, Device};
+
+    #[test]
+    fn sharded_gradients_are_the_mean_over_shards() -> Result<()> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let w = vm.get((2,), "w", candle_nn::init::ONE, DType::F32, &dev)?;
+        let unused = vm.get((1,), "unused", candle_nn::init::ONE, DType::F32, &dev)?;
+        let tr = Trainer::new(&vm, OptimConfig::paper())?;
+        // Shard i's loss: sum((w * x_i - t_i)^2) with x_i = [i + 1, 2], t_i = [i, -1]; at w = 1
+        // its gradient is 2 (x_i - t_i) x_i, i.e. [2, 12] for shard 0 and [4, 12] for shard 1.
+        let shard = |i: usize| -> Result<Tensor> {
+            let x = Tensor::new(&[i as f32 + 1.0, 2.0], &dev)?;
+            let t = Tensor::new(&[i as f32, -1.0], &dev)?;
+            Ok(((&w * &x)? - t)?.sqr()?.sum_all()?)
+        };
+        let (loss, grads) = tr.sharded_gradients(2, shard)?;
+        // Losses 1 + 9 and 1 + 9: mean 10.
+        assert_eq!(loss, 10.0);
+        assert_eq!(grads.get(&w).unwrap().to_vec1::<f32>()?, vec![3.0, 12.0]);
+        assert!(grads.get(&unused).is_none());
+        let (one, g1) = tr.sharded_gradients(1, shard)?;
+        assert_eq!((one, g1.get(&w).unwrap().to_vec1::<f32>()?), (10.0, vec![2.0, 12.0]));
+        assert!(tr.sharded_gradients(0, shard).is_err());
+        Ok(())
+    }
 
     #[test]
     fn warmup_adamw_ema_and_grad_norm() -> Result<()> {

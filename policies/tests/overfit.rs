@@ -108,8 +108,9 @@ fn overfits(prediction: Prediction) -> Result<()> {
     };
     let mut trainer = Trainer::new(model.varmap(), opt)?;
     let start = std::time::Instant::now();
+    let rng = &mut SmallRng::seed_from_u64(0);
     let losses: Vec<f32> = (0..steps)
-        .map(|_| Ok(trainer.step(&model.loss(&train)?)?.loss))
+        .map(|_| Ok(trainer.step(&model.loss(&train, rng)?)?.loss))
         .collect::<Result<_>>()?;
     let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
     let (first, last) = (mean(&losses[..20]), mean(&losses[steps - 20..]));

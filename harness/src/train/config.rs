@@ -71,6 +71,11 @@ pub struct TrainConfig {
     /// Random-shift augmentation: each training window's camera images move by up to this many
     /// pixels in x and y (`dataset::shift_images`); 0 = none (the paper).
     pub image_shift: usize,
+    /// Each step's batch is split into this many equal parts whose forward and backward passes
+    /// run in parallel, one per core, and whose gradients are averaged (`Trainer::
+    /// sharded_gradients`); 1 = one pass over the whole batch. A fixed number rather than the
+    /// core count, so a run's result does not depend on the machine.
+    pub shards: usize,
     /// A checkpoint every this many steps (and always at the last step).
     pub checkpoint_every: usize,
 }
@@ -130,6 +135,7 @@ impl Default for TrainConfig {
             lr_schedule: LrSchedule::Constant,
             proprio_dropout: 0.0,
             image_shift: 0,
+            shards: 1,
             checkpoint_every: 5_000,
         }
     }
@@ -208,6 +214,9 @@ impl Experiment {
         if 2 * c.train.image_shift >= c.demos.image_size {
             bail!("{file}: train.image_shift must be below half of demos.image_size ({}), got {}", c.demos.image_size, c.train.image_shift);
         }
+        if c.train.shards == 0 || !c.train.batch_size.is_multiple_of(c.train.shards) {
+            bail!("{file}: train.shards must be at least 1 and divide train.batch_size ({}), got {}", c.train.batch_size, c.train.shards);
+        }
         if !(0.0..1.0).contains(&c.train.ema_decay) {
             bail!("{file}: train.ema_decay must be in [0, 1), got {}", c.train.ema_decay);
         }
@@ -267,6 +276,7 @@ mod tests {
             ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
             ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
+            ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
         ] {
             let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
             let msg = format!("{err:#}");

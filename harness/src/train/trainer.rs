@@ -110,8 +110,16 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     if c.train.image_shift > 0 {
         doc["image_shift"] = json!(c.train.image_shift);
     }
+    if c.train.shards > 1 {
+        doc["shards"] = json!(c.train.shards);
+    }
     let hash = doc.to_string().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
     format!("{hash:016x}")
+}
+
+/// The diffusion noise of shard `i` of the step whose seed is `seed` (shard 0: `seed` itself).
+fn shard_seed(seed: u64, i: usize) -> u64 {
+    seed ^ (i as u64).wrapping_mul(0xd1b5_4a32_d192_ed03)
 }
 
 /// Step `k`'s random stream (batch, prompts, diffusion noise).
@@ -243,17 +251,27 @@ pub fn train_with(
         let seed = step_seed(c.seed, step);
         let mut rng = SmallRng::seed_from_u64(seed);
         let samples = data.sample(&mut rng, b);
-        let mut batch = data.batch(&samples, oh, an, &prompts, &dev)?;
-        if c.train.proprio_dropout > 0.0 {
-            dataset::hide_proprio(&mut batch, c.train.proprio_dropout, &mut rng)?;
-        }
-        if c.train.image_shift > 0 {
-            dataset::shift_images(&mut batch, c.train.image_shift, &mut rng)?;
-        }
-        model.reseed(seed);
-        let loss = model.loss(&batch)?;
-        finite(step, "the loss", loss.to_scalar::<f32>()?)?;
-        let stats = trainer.step(&loss).with_context(|| format!("step {step}"))?;
+        // Shard 0's noise comes from the step's seed: with one shard a step is what it was
+        // before sharding existed.
+        let shards = samples
+            .chunks(b / c.train.shards)
+            .enumerate()
+            .map(|(i, part)| {
+                let mut batch = data.batch(part, oh, an, &prompts, &dev)?;
+                if c.train.proprio_dropout > 0.0 {
+                    dataset::hide_proprio(&mut batch, c.train.proprio_dropout, &mut rng)?;
+                }
+                if c.train.image_shift > 0 {
+                    dataset::shift_images(&mut batch, c.train.image_shift, &mut rng)?;
+                }
+                Ok((batch, shard_seed(seed, i)))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let (loss, grads) = trainer
+            .sharded_gradients(shards.len(), |i| model.loss(&shards[i].0, &mut SmallRng::seed_from_u64(shards[i].1)))
+            .with_context(|| format!("step {step}"))?;
+        finite(step, "the loss", loss)?;
+        let stats = trainer.apply(grads, loss).with_context(|| format!("step {step}"))?;
         finite(step, "the gradient norm", stats.grad_norm)?;
         let samples_per_s = b as f64 / t0.elapsed().as_secs_f64();
         log.push(LogRow { step, loss: stats.loss, grad_norm: stats.grad_norm, lr: stats.lr, samples_per_s });
@@ -367,8 +385,7 @@ mod tests {
                 action_pad: Tensor::ones((b, n), candle_core::DType::F32, &dev)?,
                 action_mask: None,
             };
-            model.reseed(3);
-            let loss = model.loss(&batch)?;
+            let loss = model.loss(&batch, &mut SmallRng::seed_from_u64(3))?;
             let grads = loss.backward()?;
             let vars = model.varmap().data().lock().unwrap();
             let missing: Vec<&String> = vars.iter().filter(|(_, v)| grads.get(v.as_tensor()).is_none()).map(|(k, _)| k).collect();

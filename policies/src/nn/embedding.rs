@@ -33,6 +33,16 @@ pub fn sinusoidal_range(n: usize, dim: usize, dev: &Device) -> Result<Tensor> {
     sinusoidal(&Tensor::arange(0u32, n as u32, dev)?, dim)
 }
 
+/// 2-D sinusoidal embeddings of the cells of a `rows` x `cols` grid in row-major order, as
+/// [rows * cols, dim]: the first half of the channels embed the row, the rest the column (MAE's
+/// 2-D sin-cos position embedding), so a cell's column is a linear read-out of its embedding.
+pub fn sinusoidal_grid(rows: usize, cols: usize, dim: usize, dev: &Device) -> Result<Tensor> {
+    let half = dim / 2;
+    let r = sinusoidal_range(rows, half, dev)?.unsqueeze(1)?.broadcast_as((rows, cols, half))?;
+    let c = sinusoidal_range(cols, dim - half, dev)?.unsqueeze(0)?.broadcast_as((rows, cols, dim - half))?;
+    Tensor::cat(&[r, c], D::Minus1)?.reshape((rows * cols, dim))
+}
+
 /// Diffusion timestep -> sinusoidal features -> Linear -> SiLU -> Linear.
 #[derive(Debug, Clone)]
 pub struct TimestepEmbedder {
@@ -62,6 +72,19 @@ impl Module for TimestepEmbedder {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn grid_cells_embed_their_row_then_their_column() -> Result<()> {
+        let dev = Device::Cpu;
+        let grid = sinusoidal_grid(2, 3, 8, &dev)?.to_vec2::<f32>()?;
+        let (rows, cols) = (sinusoidal_range(2, 4, &dev)?.to_vec2::<f32>()?, sinusoidal_range(3, 4, &dev)?.to_vec2::<f32>()?);
+        for (cell, e) in grid.iter().enumerate() {
+            let (r, c) = (cell / 3, cell % 3);
+            assert_eq!(e[..4], rows[r][..], "cell {cell}: row part");
+            assert_eq!(e[4..], cols[c][..], "cell {cell}: column part");
+        }
+        Ok(())
+    }
 
     #[test]
     fn sinusoidal_values() -> Result<()> {

@@ -16,7 +16,7 @@ pub mod ops;
 
 pub use adaln::{AdaLnZero, modulate};
 pub use attention::{Attention, AttentionConfig, KeyValue, additive_mask};
-pub use embedding::{TimestepEmbedder, sinusoidal, sinusoidal_range};
+pub use embedding::{TimestepEmbedder, sinusoidal, sinusoidal_grid, sinusoidal_range};
 pub use init::seeded_var_builder;
 pub use linear::{Linear, linear};
 pub use mlp::{Mlp, Tokenizer};
