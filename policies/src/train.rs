@@ -274,7 +274,8 @@ impl Trainer {
                 }
             }
             if let Some(sum) = sum {
-                grads.insert(var.as_tensor(), (sum / shards as f64)?);
+                let mean = if shards == 1 { sum } else { (sum / shards as f64)? };
+                grads.insert(var.as_tensor(), mean);
             }
         }
         Ok((loss, grads))
