@@ -71,6 +71,11 @@ pub struct TrainConfig {
     /// Random-shift augmentation: each training window's camera images move by up to this many
     /// pixels in x and y (`dataset::shift_images`); 0 = none (the paper).
     pub image_shift: usize,
+    /// Probability that a training window is drawn at its episode's first frame instead of
+    /// uniformly (`Dataset::sample`); 0 = uniform (the paper). At the first frame the cameras
+    /// alone say which arm goes where: from the second on, the moving arm's velocity in the
+    /// proprioception tells, so uniform windows give that decision about one window in 50.
+    pub first_frames: f64,
     /// Each step's batch is split into this many equal parts whose forward and backward passes
     /// run in parallel, one per core, and whose gradients are averaged (`Trainer::
     /// sharded_gradients`); 1 = one pass over the whole batch. A fixed number rather than the
@@ -135,6 +140,7 @@ impl Default for TrainConfig {
             lr_schedule: LrSchedule::Constant,
             proprio_dropout: 0.0,
             image_shift: 0,
+            first_frames: 0.0,
             shards: 1,
             checkpoint_every: 5_000,
         }
@@ -211,6 +217,9 @@ impl Experiment {
         if !(0.0..1.0).contains(&c.train.proprio_dropout) {
             bail!("{file}: train.proprio_dropout must be in [0, 1), got {}", c.train.proprio_dropout);
         }
+        if !(0.0..1.0).contains(&c.train.first_frames) {
+            bail!("{file}: train.first_frames must be in [0, 1), got {}", c.train.first_frames);
+        }
         if 2 * c.train.image_shift >= c.demos.image_size {
             bail!("{file}: train.image_shift must be below half of demos.image_size ({}), got {}", c.demos.image_size, c.train.image_shift);
         }
@@ -275,6 +284,7 @@ mod tests {
             ("[controlled]\ntokens = 4\n", "tokens"),
             ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
             ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
+            ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
             ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
         ] {

@@ -83,6 +83,8 @@ pub struct Dataset {
     windows: Vec<(usize, usize)>,
     /// Indices into `windows`, one list per task present.
     windows_by_task: Vec<Vec<usize>>,
+    /// The same, only the windows at an episode's first frame.
+    starts_by_task: Vec<Vec<usize>>,
     standardizer: Standardizer,
     cameras: usize,
     /// Width and height of every image.
@@ -170,10 +172,15 @@ impl Dataset {
             })
             .collect::<Result<Vec<_>>>()?;
         let windows: Vec<(usize, usize)> = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t))).collect();
-        let mut by_task: BTreeMap<TaskName, Vec<usize>> = BTreeMap::new();
-        windows.iter().enumerate().for_each(|(w, &(e, _))| by_task.entry(episodes[e].task).or_default().push(w));
-        let windows_by_task = by_task.into_values().collect();
-        Ok(Self { episodes, windows, windows_by_task, standardizer, cameras, image_size })
+        let by_task = |keep: fn(usize) -> bool| {
+            let mut lists: BTreeMap<TaskName, Vec<usize>> = BTreeMap::new();
+            for (w, &(e, _)) in windows.iter().enumerate().filter(|(_, (_, t))| keep(*t)) {
+                lists.entry(episodes[e].task).or_default().push(w);
+            }
+            lists.into_values().collect::<Vec<_>>()
+        };
+        let (windows_by_task, starts_by_task) = (by_task(|_| true), by_task(|t| t == 0));
+        Ok(Self { episodes, windows, windows_by_task, starts_by_task, standardizer, cameras, image_size })
     }
 
     /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
@@ -251,11 +258,15 @@ impl Dataset {
     /// `b` windows drawn with replacement, task-balanced: a task uniformly, then one of its
     /// windows uniformly, each with a uniformly drawn paraphrase. Drawing windows uniformly
     /// instead would train each task in proportion to its episode length (stirring's episodes
-    /// are 3.6 times pick_cup's), while the SR table weighs every task the same.
-    pub fn sample(&self, rng: &mut impl Rng, b: usize) -> Vec<Sample> {
+    /// are 3.6 times pick_cup's), while the SR table weighs every task the same. With probability
+    /// `first_frames` the window is one at an episode's first frame (`[train] first_frames`).
+    pub fn sample(&self, rng: &mut impl Rng, b: usize, first_frames: f64) -> Vec<Sample> {
         (0..b)
             .map(|_| {
-                let task = &self.windows_by_task[rng.random_range(0..self.windows_by_task.len())];
+                let task = rng.random_range(0..self.windows_by_task.len());
+                // Tested before drawing only when on, so that off draws what it always drew.
+                let from = if first_frames > 0.0 && rng.random_bool(first_frames) { &self.starts_by_task } else { &self.windows_by_task };
+                let task = &from[task];
                 Sample { window: task[rng.random_range(0..task.len())], prompt: rng.random_range(0..10) }
             })
             .collect()
@@ -405,7 +416,7 @@ pub(crate) mod tests {
     fn sampling_balances_tasks_whatever_their_episode_lengths() -> Result<()> {
         // pick_cup has 4 windows, pour 40: uniform windows would give pick_cup 1 in 11.
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)])?;
-        let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000);
+        let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000, 0.0);
         let pick_cup = samples.iter().filter(|s| s.window < 4).count();
         assert!((1800..2200).contains(&pick_cup), "{pick_cup} of 4000 draws from pick_cup");
         // Every window of both tasks is drawn.
@@ -422,7 +433,7 @@ pub(crate) mod tests {
         let px = Tensor::from_vec(v, (b, t, 3, h, w), &Device::Cpu)?;
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(4);
-        let mut batch = ds.batch(&ds.sample(&mut rng, b), t, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
+        let mut batch = ds.batch(&ds.sample(&mut rng, b, 0.0), t, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
         batch.obs.cameras = vec![Camera::Pixels(px)];
         shift_images(&mut batch, 2, &mut rng)?;
         let Camera::Pixels(out) = &batch.obs.cameras[0] else { unreachable!() };
@@ -448,7 +459,7 @@ pub(crate) mod tests {
     fn hidden_proprio_zeroes_whole_rows_of_the_mask_at_the_given_rate() -> Result<()> {
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16)])?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
-        let samples = ds.sample(&mut rng, 400);
+        let samples = ds.sample(&mut rng, 400, 0.0);
         let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
         let full = batch.obs.proprio_mask.to_vec1::<f32>()?;
         hide_proprio(&mut batch, 0.3, &mut rng)?;
@@ -528,9 +539,34 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn first_frames_draws_that_share_of_windows_at_episode_starts() -> Result<()> {
+        // Two pick_cup episodes of 20 frames and one pour episode of 40: uniform windows start an
+        // episode 1 time in 20 (pick_cup) or 40 (pour).
+        let ds = Dataset::from_records(vec![
+            synthetic(TaskName::PickCup, 0, 20, 8),
+            synthetic(TaskName::PickCup, 1, 20, 8),
+            synthetic(TaskName::Pour, 2, 40, 8),
+        ])?;
+        let starts = [0, 20, 40];
+        let n = 8000;
+        let at_start = |f| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(3), n, f).iter().filter(|s| starts.contains(&s.window)).count();
+        let uniform = at_start(0.0) as f64 / n as f64;
+        assert!((0.02..0.05).contains(&uniform), "{uniform}");
+        // 0.3 of the draws at a start, plus 0.7 of the uniform share.
+        let emphasised = at_start(0.3) as f64 / n as f64;
+        assert!((0.30..0.35).contains(&emphasised), "{emphasised}");
+        // Both pick_cup starts are drawn, and tasks stay balanced.
+        let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(4), n, 0.5);
+        assert!(samples.iter().any(|s| s.window == 0) && samples.iter().any(|s| s.window == 20));
+        let pick_cup = samples.iter().filter(|s| s.window < 40).count();
+        assert!((3700..4300).contains(&pick_cup), "{pick_cup} of {n} draws from pick_cup");
+        Ok(())
+    }
+
+    #[test]
     fn sampling_is_seeded() {
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 30, 16)]).unwrap();
-        let draw = |seed| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(seed), 8);
+        let draw = |seed| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(seed), 8, 0.0);
         assert_eq!(draw(1), draw(1));
         assert_ne!(draw(1), draw(2));
     }

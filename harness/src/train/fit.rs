@@ -40,7 +40,7 @@ fn masked_mse(a: &Tensor, b: &Tensor, batch: &Batch) -> Result<f32> {
 /// Samples chunks with `policy`'s current weights on [`WINDOWS`] windows of `data`.
 pub fn fit_error(policy: &dyn Policy, data: &Dataset, prompts: &PromptEncoder, h: usize, n: usize, seed: u64) -> Result<FitError> {
     let dev = Device::Cpu;
-    let samples = data.sample(&mut SmallRng::seed_from_u64(seed), WINDOWS);
+    let samples = data.sample(&mut SmallRng::seed_from_u64(seed), WINDOWS, 0.0);
     let batch = data.batch(&samples, h, n, prompts, &dev)?;
     let chunk = policy.act(&batch.obs, &batch.prompt)?;
     let zeros = batch.action.zeros_like()?;

@@ -110,6 +110,9 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     if c.train.image_shift > 0 {
         doc["image_shift"] = json!(c.train.image_shift);
     }
+    if c.train.first_frames > 0.0 {
+        doc["first_frames"] = json!(c.train.first_frames);
+    }
     if c.train.shards > 1 {
         doc["shards"] = json!(c.train.shards);
     }
@@ -250,7 +253,7 @@ pub fn train_with(
         let t0 = Instant::now();
         let seed = step_seed(c.seed, step);
         let mut rng = SmallRng::seed_from_u64(seed);
-        let samples = data.sample(&mut rng, b);
+        let samples = data.sample(&mut rng, b, c.train.first_frames);
         // Shard 0's noise comes from the step's seed: with one shard a step is what it was
         // before sharding existed.
         let shards = samples
