@@ -264,7 +264,7 @@ impl Dataset {
         (0..b)
             .map(|_| {
                 let task = rng.random_range(0..self.windows_by_task.len());
-                // Tested before drawing only when on, so that off draws what it always drew.
+                // The coin is tossed only when on: off draws the same sequence as before the option.
                 let from = if first_frames > 0.0 && rng.random_bool(first_frames) { &self.starts_by_task } else { &self.windows_by_task };
                 let task = &from[task];
                 Sample { window: task[rng.random_range(0..task.len())], prompt: rng.random_range(0..10) }
