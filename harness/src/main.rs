@@ -35,6 +35,14 @@ fn parse_task(s: &str) -> Result<TaskName, String> {
     })
 }
 
+fn parse_json(s: &str) -> Result<serde_json::Value, String> {
+    match serde_json::from_str(s) {
+        Ok(v @ serde_json::Value::Object(_)) => Ok(v),
+        Ok(_) => Err("expected a JSON object of keys to change".into()),
+        Err(e) => Err(format!("not JSON: {e}")),
+    }
+}
+
 fn parse_variant(s: &str) -> Result<Variant, String> {
     Variant::parse(s).ok_or_else(|| {
         let names: Vec<_> = Variant::ALL.iter().map(|v| v.name()).collect();
@@ -157,6 +165,10 @@ enum Command {
         /// A checkpoint folder: a run's `train/<policy>/final` or `checkpoints/step_<k>`.
         #[arg(long)]
         checkpoint: PathBuf,
+        /// Configuration keys to change before loading, as JSON, for inference-only settings:
+        /// `--override '{"sampler": {"spacing": "trailing"}}'`.
+        #[arg(long = "override", value_parser = parse_json)]
+        over: Option<serde_json::Value>,
         #[arg(long, value_parser = parse_task)]
         task: TaskName,
         #[arg(long, value_parser = parse_variant, default_value = "in_distribution")]
@@ -220,9 +232,10 @@ fn main() -> ExitCode {
         Command::EvalAll { profile, config, out } => {
             train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| pipeline::run(&exp, out.as_deref()).map(|_| ()))
         }
-        Command::Probe { profile, config, policy, checkpoint, task, variant, seed_start, episodes } => {
-            train::config::Experiment::resolve(&profile, config.as_deref())
-                .and_then(|exp| eval::probe::run(&exp, &policy, &checkpoint, task, variant, seed_start..seed_start + episodes))
+        Command::Probe { profile, config, policy, checkpoint, over, task, variant, seed_start, episodes } => {
+            train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
+                eval::probe::run(&exp, &policy, &checkpoint, over.as_ref(), task, variant, seed_start..seed_start + episodes)
+            })
         }
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),

@@ -46,6 +46,14 @@ pub fn policy_config(policy: &str, profile: &str) -> Result<PolicyConfig> {
     config_from(paper, &text, &path, profile)
 }
 
+/// `cfg` with `over` (a JSON object of keys to change, such as `{"sampler": {"spacing":
+/// "trailing"}}`) applied key by key, refusing keys the configuration does not have.
+pub fn overlay(cfg: &PolicyConfig, over: &Value) -> Result<PolicyConfig> {
+    let mut json = cfg.config_json();
+    merge(&mut json, over, "")?;
+    PolicyConfig::from_json(cfg.name(), json).context("invalid value")
+}
+
 fn config_from(paper: PolicyConfig, text: &str, path: &Path, profile: &str) -> Result<PolicyConfig> {
     let file: toml::Table = toml::from_str(text).with_context(|| format!("parsing {}", path.display()))?;
     let Some(table) = file.get(profile) else {
@@ -82,5 +90,20 @@ mod tests {
         let err = config_from(paper, "[quick]\ndim = \"big\"\n", Path::new("x.toml"), "quick").unwrap_err();
         assert!(format!("{err:#}").contains("x.toml [quick]"), "{err:#}");
         assert!(config_from(paper, "[quick]\n", Path::new("x.toml"), "huge").is_err());
+    }
+
+    #[test]
+    fn an_overlay_changes_only_its_keys_and_refuses_unknown_ones() {
+        let paper = PolicyConfig::paper("tenma").unwrap();
+        let over = serde_json::json!({ "sampler": { "spacing": "trailing" } });
+        let PolicyConfig::Tenma(got) = overlay(&paper, &over).unwrap() else { panic!("tenma's config") };
+        let PolicyConfig::Tenma(want) = paper else { panic!("tenma's config") };
+        assert_eq!(got.sampler.spacing, policies::diffusion::Spacing::Trailing);
+        let mut back = got;
+        back.sampler.spacing = want.sampler.spacing;
+        assert_eq!(back, want, "only the spacing changes");
+        let err = overlay(&paper, &serde_json::json!({ "sampler": { "spacin": "trailing" } })).unwrap_err();
+        assert!(format!("{err:#}").contains("sampler.spacin"), "{err:#}");
+        assert!(overlay(&paper, &serde_json::json!({ "sampler": { "spacing": "sideways" } })).is_err());
     }
 }

@@ -197,7 +197,7 @@ pub(crate) fn diffusion_loss(
         ));
     }
     let dev = batch.action.device();
-    let ts = schedule.sample_timesteps(rng, b);
+    let ts = schedule.sample_timesteps(rng, b, 1.0);
     let noise = crate::rng::randn(rng, (b, n, a), dev)?;
     let x_t = schedule.add_noise(&batch.action, &noise, &ts)?;
     let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), b, dev)?;

@@ -77,10 +77,20 @@ impl NoiseSchedule {
         x0.broadcast_mul(&coef(f32::sqrt)?)? + noise.broadcast_mul(&coef(|a| (1.0 - a).sqrt())?)?
     }
 
-    /// Uniformly drawn training timesteps in [0, N).
-    pub fn sample_timesteps<R: Rng + ?Sized>(&self, rng: &mut R, batch: usize) -> Vec<usize> {
+    /// Training timesteps in [0, N): t = floor(N u^(1/power)) for uniform u. Power 1 is DDPM's
+    /// uniform draw (the same draws as ever); power > 1 favours the noisiest steps, with density
+    /// rising as (t/N)^(power - 1), the Beta(power, 1) that pi0 draws its flow-matching times
+    /// from. There the noisy chunk tells the network nothing and the observation everything.
+    pub fn sample_timesteps<R: Rng + ?Sized>(&self, rng: &mut R, batch: usize, power: f64) -> Vec<usize> {
+        let n = self.num_train_timesteps();
+        if power == 1.0 {
+            return (0..batch).map(|_| rng.random_range(0..n)).collect();
+        }
         (0..batch)
-            .map(|_| rng.random_range(0..self.num_train_timesteps()))
+            .map(|_| {
+                let u: f64 = rng.random();
+                ((n as f64 * u.powf(1.0 / power)) as usize).min(n - 1)
+            })
             .collect()
     }
 }
@@ -505,6 +515,23 @@ mod tests {
         let err = (end - &target)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(err < 1e-6, "{err}");
         Ok(())
+    }
+
+    #[test]
+    fn timestep_draws_favour_the_noisy_end_by_the_power() {
+        use rand::SeedableRng;
+        let s = NoiseSchedule::squaredcos_cap_v2(1000);
+        let rng = &mut rand::rngs::SmallRng::seed_from_u64(0);
+        let k = 200_000;
+        // P(t >= 900) = 1 - 0.9^power; P(t < 100) = 0.1^power.
+        for (power, noisy, clean) in [(1.0, 0.1, 0.1), (1.5, 1.0 - 0.9f64.powf(1.5), 0.1f64.powf(1.5)), (2.0, 0.19, 0.01)] {
+            let ts = s.sample_timesteps(rng, k, power);
+            assert!(ts.iter().all(|&t| t < 1000));
+            let share = |f: &dyn Fn(usize) -> bool| ts.iter().filter(|&&t| f(t)).count() as f64 / k as f64;
+            let (got_noisy, got_clean) = (share(&|t| t >= 900), share(&|t| t < 100));
+            assert!((got_noisy - noisy).abs() < 0.004, "power {power}: {got_noisy} of draws at t >= 900, want {noisy}");
+            assert!((got_clean - clean).abs() < 0.004, "power {power}: {got_clean} of draws at t < 100, want {clean}");
+        }
     }
 
     #[test]

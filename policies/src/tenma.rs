@@ -141,6 +141,12 @@ pub struct TenmaConfig {
     /// gives the denoiser more signal per (costly) encoder pass; 1 is plain DDPM training.
     #[serde(default = "one")]
     pub noise_samples: usize,
+    /// Training timesteps are drawn as N u^(1/power) ([`NoiseSchedule::sample_timesteps`]):
+    /// 1 (the paper's DDPM) is uniform, above 1 favours the noisiest steps.
+    /// Always written (a profile can only override keys the paper's JSON has); configs written
+    /// before it existed read as 1.
+    #[serde(default = "one_f64")]
+    pub timestep_power: f64,
     pub sampler: DdimConfig,
     /// Width of the sinusoidal features of the diffusion timestep.
     pub timestep_freq_dim: usize,
@@ -151,6 +157,10 @@ pub struct TenmaConfig {
 
 fn one() -> usize {
     1
+}
+
+fn one_f64() -> f64 {
+    1.0
 }
 
 impl TenmaConfig {
@@ -175,6 +185,7 @@ impl TenmaConfig {
             obs_alignment: ObsAlignment::Chunked,
             train_timesteps: 1000,
             noise_samples: 1,
+            timestep_power: 1.0,
             sampler: DdimConfig {
                 prediction: Prediction::Epsilon,
                 num_inference_steps: 7,
@@ -776,7 +787,8 @@ impl Policy for Tenma {
         *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
     }
 
-    /// DDPM loss (eps or x0 target, as `sampler.prediction` says) at uniformly drawn timesteps,
+    /// DDPM loss (eps or x0 target, as `sampler.prediction` says) at timesteps drawn as
+    /// `timestep_power` says,
     /// over real (unpadded) steps and active action slots; each window's chunk is noised
     /// `noise_samples` times.
     fn loss(&self, batch: &crate::policy::Batch, rng: &mut SmallRng) -> Result<Tensor> {
@@ -799,7 +811,7 @@ impl Policy for Tenma {
             weight = repeat(&weight)?;
         }
         let bk = b * copies;
-        let ts = self.schedule.sample_timesteps(rng, bk);
+        let ts = self.schedule.sample_timesteps(rng, bk, self.cfg.timestep_power);
         let noise = crate::rng::randn(rng, (bk, n, a), &self.device)?;
         let x_t = self.schedule.add_noise(&action, &noise, &ts)?;
         let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), bk, &self.device)?;
@@ -867,6 +879,7 @@ mod tests {
             obs_alignment: ObsAlignment::Chunked,
             train_timesteps: 1000,
             noise_samples: 1,
+            timestep_power: 1.0,
             sampler: TenmaConfig::paper().sampler,
             timestep_freq_dim: 16,
             norm_eps: 1e-6,

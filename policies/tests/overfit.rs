@@ -36,6 +36,7 @@ fn config() -> TenmaConfig {
         obs_alignment: ObsAlignment::Chunked,
         train_timesteps: 1000,
         noise_samples: 1,
+        timestep_power: 1.0,
         sampler: TenmaConfig::paper().sampler,
         timestep_freq_dim: 32,
         norm_eps: 1e-6,

@@ -109,6 +109,15 @@ impl Checkpoint {
         Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts, encoder })
     }
 
+    /// The same weights under a configuration with `over`'s keys changed, for settings that
+    /// only matter at inference (the sampler's spacing or step count); a change the weights do
+    /// not fit fails here, naming the checkpoint.
+    pub fn with_override(mut self, over: &serde_json::Value) -> Result<Self> {
+        self.config = crate::profiles::overlay(&self.config, over).with_context(|| format!("{}: overriding its config with {over}", self.dir.display()))?;
+        self.config.load(&self.dir, &Device::Cpu).with_context(|| format!("loading {} with {over}", self.dir.display()))?;
+        Ok(self)
+    }
+
     /// The configuration the checkpoint was trained with.
     pub fn config(&self) -> &PolicyConfig {
         &self.config

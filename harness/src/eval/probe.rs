@@ -143,11 +143,23 @@ fn scene_blind_errors(rows: &[SeedProbe]) -> Vec<Option<f64>> {
 }
 
 /// `tenma probe`: prints one row per seed and the means.
-pub fn run(exp: &Experiment, policy: &str, checkpoint: &Path, task: TaskName, variant: Variant, seeds: std::ops::Range<u64>) -> Result<()> {
-    let ckpt = Checkpoint::open(policy, checkpoint)?;
+pub fn run(
+    exp: &Experiment,
+    policy: &str,
+    checkpoint: &Path,
+    over: Option<&serde_json::Value>,
+    task: TaskName,
+    variant: Variant,
+    seeds: std::ops::Range<u64>,
+) -> Result<()> {
+    let mut ckpt = Checkpoint::open(policy, checkpoint)?;
+    if let Some(over) = over {
+        ckpt = ckpt.with_override(over)?;
+    }
     let rows = probe(exp, &ckpt, task, variant, seeds)?;
     let cm = |m: f64| format!("{:.1}", 100.0 * m);
-    println!("{policy} vs expert on {} / {} ({}); distances in cm", task.name(), variant.name(), checkpoint.display());
+    let with = over.map_or(String::new(), |o| format!(" with {o}"));
+    println!("{policy} vs expert on {} / {} ({}{with}); distances in cm", task.name(), variant.name(), checkpoint.display());
     println!("| seed | success | failed stage | expert arm | policy arm | first chunk | scene-blind chunk | first chunk end | closest to grasp |");
     println!("|---|---|---|---|---|---|---|---|---|");
     let blind = scene_blind_errors(&rows);

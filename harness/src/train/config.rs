@@ -74,7 +74,8 @@ pub struct TrainConfig {
     /// Probability that a training window is drawn at its episode's first frame instead of
     /// uniformly (`Dataset::sample`); 0 = uniform (the paper). At the first frame the cameras
     /// alone say which arm goes where: from the second on, the moving arm's velocity in the
-    /// proprioception tells, so uniform windows give that decision about one window in 50.
+    /// proprioception tells, so uniform windows give that decision one window in 47 on pick_cup
+    /// (its demos' mean length) and fewer on the longer tasks.
     pub first_frames: f64,
     /// Each step's batch is split into this many equal parts whose forward and backward passes
     /// run in parallel, one per core, and whose gradients are averaged (`Trainer::
