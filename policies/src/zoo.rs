@@ -110,10 +110,6 @@ impl PolicyConfig {
         }
     }
 
-    /// A freshly initialised policy.
-    /// The controlled comparison's variant: every policy sees the same frozen-encoder tokens,
-    /// `dim` wide, pooled to `per_camera` per frame, in place of its own image encoder.
-    /// A freshly initialised policy.
     /// The controlled comparison's variant: every policy sees the same frozen-encoder tokens,
     /// `dim` wide, pooled to `per_camera` per frame, in place of its own image encoder.
     pub fn with_controlled_vision(self, dim: usize, per_camera: usize) -> Self {
@@ -146,6 +142,7 @@ impl PolicyConfig {
         }
     }
 
+    /// A freshly initialised policy.
     pub fn build(&self, dev: &Device) -> Result<BoxedPolicy> {
         Ok(match *self {
             Self::Tenma(c) => Box::new(Tenma::new(c, dev)?),
@@ -153,6 +150,15 @@ impl PolicyConfig {
             Self::DiffusionPolicy(c) => Box::new(DiffusionPolicy::new(c, dev)?),
             Self::Octo(c) => Box::new(Octo::new(c, dev)?),
         })
+    }
+
+    /// This configuration with the weights of the checkpoint in `dir`, whatever configuration
+    /// that checkpoint was saved with: for inference settings (the sampler) that leave the
+    /// weights' shapes alone. Weights that do not fit are refused, naming the file.
+    pub fn load_weights_of(&self, dir: &Path, dev: &Device) -> Result<BoxedPolicy> {
+        let policy = self.build(dev)?;
+        crate::policy::load_weights(&dir.join(crate::policy::WEIGHTS_FILE), policy.varmap())?;
+        Ok(policy)
     }
 
     /// Loads the checkpoint in `dir`, refusing one of another policy or configuration.
@@ -239,6 +245,23 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(msg.contains("dit_policy"), "{msg}");
+        // Its weights under another seed (a setting that leaves the shapes alone) are the same
+        // weights; under another width they are refused.
+        let reloaded = other.load_weights_of(&dir, &dev)?;
+        assert_eq!(reloaded.config_json()["seed"], 1);
+        let weights = |p: &BoxedPolicy| -> Result<Vec<f32>> {
+            let vars = p.varmap().all_vars();
+            let mut all = Vec::new();
+            for v in vars {
+                all.extend(v.flatten_all()?.to_vec1::<f32>()?);
+            }
+            all.sort_by(f32::total_cmp);
+            Ok(all)
+        };
+        assert_eq!(weights(&reloaded)?, weights(&policy)?);
+        let mut wider = small.config_json();
+        wider["dim"] = 32.into();
+        assert!(PolicyConfig::from_json("dit_policy", wider)?.load_weights_of(&dir, &dev).is_err());
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -76,6 +76,8 @@ pub struct Checkpoint {
     prompts: PromptEncoder,
     /// The frozen image encoder of a policy trained on its tokens.
     encoder: Option<Arc<dyn FrozenImageEncoder>>,
+    /// `config` differs from the checkpoint's own by [`Checkpoint::with_override`].
+    overridden: bool,
 }
 
 impl Checkpoint {
@@ -106,7 +108,7 @@ impl Checkpoint {
                 features::FILE
             );
         }
-        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts, encoder })
+        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts, encoder, overridden: false })
     }
 
     /// The same weights under a configuration with `over`'s keys changed, for settings that
@@ -114,7 +116,8 @@ impl Checkpoint {
     /// not fit fails here, naming the checkpoint.
     pub fn with_override(mut self, over: &serde_json::Value) -> Result<Self> {
         self.config = crate::profiles::overlay(&self.config, over).with_context(|| format!("{}: overriding its config with {over}", self.dir.display()))?;
-        self.config.load(&self.dir, &Device::Cpu).with_context(|| format!("loading {} with {over}", self.dir.display()))?;
+        self.overridden = true;
+        self.load().with_context(|| format!("loading {} with {over}", self.dir.display()))?;
         Ok(self)
     }
 
@@ -124,7 +127,11 @@ impl Checkpoint {
     }
 
     fn load(&self) -> Result<BoxedPolicy> {
-        Ok(self.config.load(&self.dir, &Device::Cpu)?)
+        Ok(if self.overridden {
+            self.config.load_weights_of(&self.dir, &Device::Cpu)?
+        } else {
+            self.config.load(&self.dir, &Device::Cpu)?
+        })
     }
 }
 
