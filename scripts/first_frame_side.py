@@ -8,10 +8,16 @@ first-frame pixels, and on all four, with 5-fold cross-validation over episodes.
 model reads the arm from a held-out scene's first frame, the information a policy needs for
 its first decision is in the images.
 
-    scripts/first_frame_side.py DEMOS_DIR
+    scripts/first_frame_side.py DEMOS_DIR [--features FILE]
+
+With `--features FILE` (written by `tenma readout`) it fits the same read-out on a trained
+Tenma's tokens at those first frames instead: each camera's tokens as they enter the encoder
+(`stem`) and the encoder's output at them (`encoder`), matching episodes by seed.
 """
 
 import glob
+import json
+import struct
 import sys
 
 import numpy as np
@@ -61,7 +67,25 @@ def cross_validated_accuracy(x, y, folds=5, lam=1e-2, iters=400, lr=0.5):
     return float(np.mean(accuracies))
 
 
+def read_safetensors(path):
+    """{name: array} of a safetensors file (little-endian header length, JSON header, data)."""
+    dtypes = {"F32": np.float32, "U32": np.uint32, "F16": np.float16}
+    with open(path, "rb") as f:
+        (n,) = struct.unpack("<Q", f.read(8))
+        header = json.loads(f.read(n))
+        data = f.read()
+    out = {}
+    for name, t in header.items():
+        if name == "__metadata__":
+            continue
+        lo, hi = t["data_offsets"]
+        out[name] = np.frombuffer(data[lo:hi], dtypes[t["dtype"]]).reshape(t["shape"])
+    return out
+
+
 def main():
+    if len(sys.argv) not in (2, 4) or (len(sys.argv) == 4 and sys.argv[2] != "--features"):
+        sys.exit("usage: first_frame_side.py DEMOS_DIR [--features FILE]")
     paths = sorted(glob.glob(f"{sys.argv[1]}/pick_cup_in_distribution_*.mcap"))
     if not paths:
         sys.exit(f"no pick_cup_in_distribution_*.mcap in {sys.argv[1]}")
@@ -75,6 +99,19 @@ def main():
             pixels[c].append(first[c].astype(np.float32).ravel() / 255.0)
     y = np.array(labels)
     print(f"{len(y)} episodes, right arm in {y.mean():.0%}; chance accuracy {max(y.mean(), 1 - y.mean()):.2f}")
+    if len(sys.argv) == 4:
+        feats = read_safetensors(sys.argv[3])
+        seed_of = [int(p.rsplit("_", 1)[1].split(".")[0]) for p in paths]
+        row = {int(s): i for i, s in enumerate(feats["seed"])}
+        missing = [s for s in seed_of if s not in row]
+        if missing:
+            sys.exit(f"{sys.argv[3]} has no features for seeds {missing[:5]}")
+        order = [row[s] for s in seed_of]
+        for kind in ("stem", "encoder"):
+            for i, c in enumerate(CAMERAS):
+                acc = cross_validated_accuracy(feats[f"{kind}.{i}"][order].astype(np.float64), y)
+                print(f"{kind} {c}: held-out accuracy {acc:.3f}")
+        return
     for c in CAMERAS:
         print(f"{c}: held-out accuracy {cross_validated_accuracy(np.stack(pixels[c]), y):.3f}")
     every = np.concatenate([np.stack(pixels[c]) for c in CAMERAS], 1)

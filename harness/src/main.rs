@@ -179,6 +179,26 @@ enum Command {
         #[arg(long, default_value_t = 10)]
         episodes: u64,
     },
+    /// What a trained Tenma's camera tokens and encoder output hold at every demo's first frame,
+    /// for a linear read-out (`scripts/first_frame_side.py --features FILE`).
+    Readout {
+        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
+        profile: String,
+        /// The experiment file the policy was trained with (default: the profile's).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// A Tenma checkpoint folder: a run's `train/tenma/final` or `checkpoints/step_<k>`.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The run's demos folder (the episodes are those the experiment trains on).
+        #[arg(long)]
+        demos: PathBuf,
+        #[arg(long, value_parser = parse_task)]
+        task: TaskName,
+        /// The safetensors file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Benchmarks, printed as tables with ratios measured side by side in one run.
     Bench {
         #[command(subcommand)]
@@ -237,6 +257,8 @@ fn main() -> ExitCode {
                 eval::probe::run(&exp, &policy, &checkpoint, over.as_ref(), task, variant, seed_start..seed_start + episodes)
             })
         }
+        Command::Readout { profile, config, checkpoint, demos, task, out } => train::config::Experiment::resolve(&profile, config.as_deref())
+            .and_then(|exp| eval::readout::run(&exp, &checkpoint, &demos, task, &out)),
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, out } => {

@@ -580,7 +580,9 @@ impl Tenma {
         camera_tokens.iter().map(|n| n + 1).sum::<usize>() + 1
     }
 
-    fn camera_tokens(&self, cam: &Camera) -> Result<Tensor> {
+    /// One camera's tokens [B, T, N, d] as they enter the encoder (tokenized, with their grid
+    /// positions; before the spatial and temporal embeddings).
+    pub fn camera_tokens(&self, cam: &Camera) -> Result<Tensor> {
         match (cam, self.cfg.vision) {
             (Camera::Pixels(px), VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. }) => {
                 let (b, t, c, h, w) = px.dims5()?;

@@ -9,6 +9,7 @@
 pub mod controller;
 pub mod journal;
 pub mod probe;
+pub mod readout;
 pub mod recording;
 
 use std::collections::{BTreeMap, HashMap};

@@ -272,6 +272,16 @@ impl Dataset {
             .collect()
     }
 
+    /// Every episode's first-frame window with its first paraphrase, beside the episode's id
+    /// (`<task>_<variant>_<seed>`, as its MCAP file is named), in the dataset's episode order.
+    pub fn first_frame_samples(&self) -> Vec<(&str, Sample)> {
+        self.starts_by_task
+            .iter()
+            .flatten()
+            .map(|&w| (self.episodes[self.windows[w].0].id.as_str(), Sample { window: w, prompt: 0 }))
+            .collect()
+    }
+
     /// The prompt of a sample: paraphrase `prompt` of its task.
     pub fn prompt(&self, s: Sample) -> &'static str {
         self.episodes[self.windows[s.window].0].prompts[s.prompt]

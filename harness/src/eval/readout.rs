@@ -1,0 +1,71 @@
+//! `tenma readout`: what a trained Tenma holds, at its first decision, about the scene. For
+//! every demo episode's first-frame window it writes each camera's tokens as they enter the
+//! encoder and the encoder's output at the same tokens (last observation step, flattened over
+//! the camera's tokens) to one safetensors file; `scripts/first_frame_side.py --features` fits
+//! the same cross-validated linear read-out on them as on the raw pixels. Where the read-out of
+//! the arm falls from the pixels' 81-94% is where the model loses the cup's side.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use candle_core::{Device, Tensor};
+use policies::policy::LoadablePolicy;
+use policies::tenma::Tenma;
+use tasks::task::TaskName;
+
+use super::Checkpoint;
+use crate::train::config::Experiment;
+use crate::train::dataset::Dataset;
+
+/// Windows per forward pass.
+const CHUNK: usize = 16;
+
+pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, out: &Path) -> Result<()> {
+    let ckpt = Checkpoint::open("tenma", checkpoint)?;
+    let model = Tenma::load(checkpoint, &Device::Cpu).with_context(|| format!("loading {}", checkpoint.display()))?;
+    let c = &exp.config.demos;
+    let data = Dataset::load(demos, &[task], c.seed_start..c.seed_start + c.per_task)?;
+    let samples = data.first_frame_samples();
+    let (h, n) = (ckpt.config.obs_horizon(), ckpt.config.action_horizon());
+    let dev = Device::Cpu;
+    let (mut stem, mut encoded): (Vec<Vec<Tensor>>, Vec<Vec<Tensor>>) = (Vec::new(), Vec::new());
+    for chunk in samples.chunks(CHUNK) {
+        let picks: Vec<_> = chunk.iter().map(|(_, s)| *s).collect();
+        let batch = data.batch(&picks, h, n, &ckpt.prompts, &dev)?;
+        let enc = model.encode(&batch.obs, &batch.prompt)?;
+        let last = enc.dim(1)? - 1;
+        // A timestep's tokens: each camera's block followed by its modality token, then proprio.
+        let mut at = 0;
+        let (mut s_row, mut e_row) = (Vec::new(), Vec::new());
+        for cam in &batch.obs.cameras {
+            let tokens = model.camera_tokens(cam)?;
+            let k = tokens.dim(2)?;
+            s_row.push(tokens.narrow(1, last, 1)?.flatten_from(1)?);
+            e_row.push(enc.narrow(1, last, 1)?.narrow(2, at, k)?.flatten_from(1)?);
+            at += k + 1;
+        }
+        stem.push(s_row);
+        encoded.push(e_row);
+    }
+    if samples.is_empty() {
+        bail!("{}: no first frames of {}", demos.display(), task.name());
+    }
+    let mut tensors = Vec::new();
+    for cam in 0..stem[0].len() {
+        let cat = |rows: &[Vec<Tensor>]| Tensor::cat(&rows.iter().map(|r| r[cam].clone()).collect::<Vec<_>>(), 0);
+        tensors.push((format!("stem.{cam}"), cat(&stem)?));
+        tensors.push((format!("encoder.{cam}"), cat(&encoded)?));
+    }
+    let seeds: Vec<u32> = samples
+        .iter()
+        .map(|(id, _)| id.rsplit('_').next().and_then(|s| s.parse().ok()).with_context(|| format!("episode id '{id}' does not end in its seed")))
+        .collect::<Result<_>>()?;
+    tensors.push(("seed".into(), Tensor::new(seeds.as_slice(), &dev)?));
+    // Written whole or not at all.
+    let tmp = out.with_extension("safetensors.tmp");
+    let tensors: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
+    candle_core::safetensors::save(&tensors, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, out).with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
+    println!("{} first frames of {}: per camera {} stem and encoder features -> {}", seeds.len(), task.name(), stem[0][0].dim(1)?, out.display());
+    Ok(())
+}
