@@ -570,6 +570,12 @@ pub(crate) mod tests {
         assert!(samples.iter().any(|s| s.window == 0) && samples.iter().any(|s| s.window == 20));
         let pick_cup = samples.iter().filter(|s| s.window < 40).count();
         assert!((3700..4300).contains(&pick_cup), "{pick_cup} of {n} draws from pick_cup");
+        // One first frame per episode, with its episode's id, for `tenma readout`.
+        let firsts = ds.first_frame_samples();
+        assert_eq!(firsts.iter().map(|(_, s)| s.window).collect::<Vec<_>>(), starts);
+        assert!(firsts.iter().all(|(_, s)| ds.window_of(*s, 2, 4).obs == [0, 0]), "every window at its episode's first frame");
+        let ids: Vec<&str> = firsts.iter().map(|(id, _)| *id).collect();
+        assert!(ids[0].starts_with("pick_cup") && ids[0].ends_with('0') && ids[2].starts_with("pour") && ids[2].ends_with('2'), "{ids:?}");
         Ok(())
     }
 
