@@ -3,7 +3,7 @@
 //! encoder and the encoder's output at the same tokens (last observation step, flattened over
 //! the camera's tokens) to one safetensors file; `scripts/first_frame_side.py --features` fits
 //! the same cross-validated linear read-out on them as on the raw pixels. Where the read-out of
-//! the arm falls from the pixels' 81-94% is where the model loses the cup's side.
+//! the arm falls below the pixels' is where the model loses the cup's side.
 
 use std::path::Path;
 
@@ -26,6 +26,9 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
     let c = &exp.config.demos;
     let data = Dataset::load(demos, &[task], c.seed_start..c.seed_start + c.per_task)?;
     let samples = data.first_frame_samples();
+    if samples.is_empty() {
+        bail!("{}: no first frames of {}", demos.display(), task.name());
+    }
     let (h, n) = (ckpt.config.obs_horizon(), ckpt.config.action_horizon());
     let dev = Device::Cpu;
     let (mut stem, mut encoded): (Vec<Vec<Tensor>>, Vec<Vec<Tensor>>) = (Vec::new(), Vec::new());
@@ -47,9 +50,6 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
         stem.push(s_row);
         encoded.push(e_row);
     }
-    if samples.is_empty() {
-        bail!("{}: no first frames of {}", demos.display(), task.name());
-    }
     let mut tensors = Vec::new();
     for cam in 0..stem[0].len() {
         let cat = |rows: &[Vec<Tensor>]| Tensor::cat(&rows.iter().map(|r| r[cam].clone()).collect::<Vec<_>>(), 0);
@@ -61,11 +61,7 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
         .map(|(id, _)| id.rsplit('_').next().and_then(|s| s.parse().ok()).with_context(|| format!("episode id '{id}' does not end in its seed")))
         .collect::<Result<_>>()?;
     tensors.push(("seed".into(), Tensor::new(seeds.as_slice(), &dev)?));
-    // Written whole or not at all.
-    let tmp = out.with_extension("safetensors.tmp");
-    let tensors: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
-    candle_core::safetensors::save(&tensors, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, out).with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
+    crate::fsutil::save_safetensors_atomic(out, &tensors.into_iter().collect())?;
     println!("{} first frames of {}: per camera {} stem and encoder features -> {}", seeds.len(), task.name(), stem[0][0].dim(1)?, out.display());
     Ok(())
 }

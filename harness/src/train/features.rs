@@ -169,11 +169,7 @@ impl<'a> FeatureCache<'a> {
             }
         }
         let tokens = encode_frames(self.encoder, images)?.to_dtype(DType::F16)?;
-        std::fs::create_dir_all(&self.dir).with_context(|| format!("creating {}", self.dir.display()))?;
-        let tmp = path.with_extension("tmp");
-        candle_core::safetensors::save(&std::collections::HashMap::from([("tokens", tokens.clone())]), &tmp)
-            .with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, &path).with_context(|| format!("renaming {}", tmp.display()))?;
+        crate::fsutil::save_safetensors_atomic(&path, &std::collections::HashMap::from([("tokens".to_string(), tokens.clone())]))?;
         Ok(tokens)
     }
 
