@@ -107,6 +107,15 @@ def main():
         if missing:
             sys.exit(f"{sys.argv[3]} has no features for seeds {missing[:5]}")
         order = [row[s] for s in seed_of]
+        if "chunk" in feats:
+            # The model's first chunk on its own training windows against the demonstrated one.
+            arm = lambda c: np.argmax([np.linalg.norm(c[:, -1, k:k + 3] - c[:, 0, k:k + 3], axis=1) for k in ARM_OFFSETS], axis=0)
+            sampled, demo = arm(feats["chunk"][order]), arm(feats["demo_chunk"][order])
+            print(f"sampled first chunk moves the demo chunk's arm on {(sampled == demo).sum()}/{len(y)} windows "
+                  f"(right arm in {sampled.mean():.0%}); demo chunk's arm = episode label on {(demo == y).sum()}/{len(y)}")
+        if "encoder.proprio" in feats:
+            acc = cross_validated_accuracy(feats["encoder.proprio"][order].astype(np.float64), y)
+            print(f"encoder proprio token: held-out accuracy {acc:.3f}")
         for kind in ("stem", "encoder"):
             for i, c in enumerate(CAMERAS):
                 acc = cross_validated_accuracy(feats[f"{kind}.{i}"][order].astype(np.float64), y)

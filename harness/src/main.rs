@@ -198,6 +198,10 @@ enum Command {
         /// The safetensors file to write.
         #[arg(long)]
         out: PathBuf,
+        /// Give every window the first episode's proprioception: what is left of the arm choice
+        /// is what the cameras (and prompt) decide.
+        #[arg(long)]
+        same_proprio: bool,
     },
     /// Benchmarks, printed as tables with ratios measured side by side in one run.
     Bench {
@@ -257,8 +261,8 @@ fn main() -> ExitCode {
                 eval::probe::run(&exp, &policy, &checkpoint, over.as_ref(), task, variant, seed_start..seed_start + episodes)
             })
         }
-        Command::Readout { profile, config, checkpoint, demos, task, out } => train::config::Experiment::resolve(&profile, config.as_deref())
-            .and_then(|exp| eval::readout::run(&exp, &checkpoint, &demos, task, &out)),
+        Command::Readout { profile, config, checkpoint, demos, task, out, same_proprio } => train::config::Experiment::resolve(&profile, config.as_deref())
+            .and_then(|exp| eval::readout::run(&exp, &checkpoint, &demos, task, &out, same_proprio)),
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, out } => {

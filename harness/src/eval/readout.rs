@@ -3,13 +3,16 @@
 //! encoder and the encoder's output at the same tokens (last observation step, flattened over
 //! the camera's tokens) to one safetensors file; `scripts/first_frame_side.py --features` fits
 //! the same cross-validated linear read-out on them as on the raw pixels. Where the read-out of
-//! the arm falls below the pixels' is where the model loses the cup's side.
+//! the arm falls below the pixels' is where the model loses the cup's side. Beside them it
+//! writes the chunk the model samples from each of these windows and the demonstrated one (env
+//! actions), so the script can say whether the model picks the demo's arm offline, on the very
+//! windows it trained on, apart from any difference between training and evaluation.
 
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
-use policies::policy::LoadablePolicy;
+use policies::policy::{LoadablePolicy, Policy};
 use policies::tenma::Tenma;
 use tasks::task::TaskName;
 
@@ -20,11 +23,13 @@ use crate::train::dataset::Dataset;
 /// Windows per forward pass.
 const CHUNK: usize = 16;
 
-pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, out: &Path) -> Result<()> {
+/// `same_proprio`: every window gets the first window's proprioception.
+pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, out: &Path, same_proprio: bool) -> Result<()> {
     let ckpt = Checkpoint::open("tenma", checkpoint)?;
     let model = Tenma::load(checkpoint, &Device::Cpu).with_context(|| format!("loading {}", checkpoint.display()))?;
     let c = &exp.config.demos;
-    let data = Dataset::load(demos, &[task], c.seed_start..c.seed_start + c.per_task)?;
+    let mut data = Dataset::load(demos, &[task], c.seed_start..c.seed_start + c.per_task)?;
+    data.restandardize(crate::train::checkpoint::read(checkpoint)?.standardizer)?;
     let samples = data.first_frame_samples();
     if samples.is_empty() {
         bail!("{}: no first frames of {}", demos.display(), task.name());
@@ -32,10 +37,25 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
     let (h, n) = (ckpt.config.obs_horizon(), ckpt.config.action_horizon());
     let dev = Device::Cpu;
     let (mut stem, mut encoded): (Vec<Vec<Tensor>>, Vec<Vec<Tensor>>) = (Vec::new(), Vec::new());
-    for chunk in samples.chunks(CHUNK) {
+    let (mut sampled, mut demo) = (Vec::new(), Vec::new());
+    let mut first_proprio: Option<Tensor> = None;
+    let env_actions = |t: &Tensor| -> Result<Tensor> {
+        let rows = t.flatten_to(1)?.to_vec2::<f32>()?;
+        let rows = rows.iter().map(|r| Ok(ckpt.stats.action.destandardize(r)?)).collect::<Result<Vec<_>>>()?;
+        let a = rows[0].len();
+        Ok(Tensor::from_vec(rows.concat(), (t.dim(0)?, t.dim(1)?, a), &dev)?)
+    };
+    for (k, chunk) in samples.chunks(CHUNK).enumerate() {
         let picks: Vec<_> = chunk.iter().map(|(_, s)| *s).collect();
-        let batch = data.batch(&picks, h, n, &ckpt.prompts, &dev)?;
+        let mut batch = data.batch(&picks, h, n, &ckpt.prompts, &dev)?;
+        if same_proprio {
+            let first = first_proprio.get_or_insert(batch.obs.proprio.narrow(0, 0, 1)?);
+            batch.obs.proprio = first.broadcast_as(batch.obs.proprio.shape())?.contiguous()?;
+        }
         let enc = model.encode(&batch.obs, &batch.prompt)?;
+        model.reseed(k as u64);
+        sampled.push(env_actions(&model.act(&batch.obs, &batch.prompt)?)?);
+        demo.push(env_actions(&batch.action)?);
         let last = enc.dim(1)? - 1;
         // A timestep's tokens: each camera's block followed by its modality token, then proprio.
         let mut at = 0;
@@ -47,10 +67,13 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
             e_row.push(enc.narrow(1, last, 1)?.narrow(2, at, k)?.flatten_from(1)?);
             at += k + 1;
         }
+        s_row.push(enc.narrow(1, last, 1)?.narrow(2, at, 1)?.flatten_from(1)?);
         stem.push(s_row);
         encoded.push(e_row);
     }
     let mut tensors = Vec::new();
+    let all: Vec<Tensor> = stem.iter_mut().map(|r| r.pop().expect("the proprio token")).collect();
+    tensors.push(("encoder.proprio".into(), Tensor::cat(&all, 0)?));
     for cam in 0..stem[0].len() {
         let cat = |rows: &[Vec<Tensor>]| Tensor::cat(&rows.iter().map(|r| r[cam].clone()).collect::<Vec<_>>(), 0);
         tensors.push((format!("stem.{cam}"), cat(&stem)?));
@@ -60,6 +83,8 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
         .iter()
         .map(|(id, _)| id.rsplit('_').next().and_then(|s| s.parse().ok()).with_context(|| format!("episode id '{id}' does not end in its seed")))
         .collect::<Result<_>>()?;
+    tensors.push(("chunk".into(), Tensor::cat(&sampled, 0)?));
+    tensors.push(("demo_chunk".into(), Tensor::cat(&demo, 0)?));
     tensors.push(("seed".into(), Tensor::new(seeds.as_slice(), &dev)?));
     crate::fsutil::save_safetensors_atomic(out, &tensors.into_iter().collect())?;
     println!("{} first frames of {}: per camera {} stem and encoder features -> {}", seeds.len(), task.name(), stem[0][0].dim(1)?, out.display());

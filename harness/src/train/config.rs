@@ -68,6 +68,14 @@ pub struct TrainConfig {
     /// Probability that a training window's proprioception is hidden from the model
     /// (`dataset::hide_proprio`); 0 = never (the paper).
     pub proprio_dropout: f64,
+    /// Initial-state noise augmentation (`dataset::jitter_proprio`): each training window's
+    /// proprioception moves by Gaussian noise of this many times the spread of the episodes'
+    /// first states, per slot; 0 = none (the paper). Why: the seeded reset noise makes each
+    /// episode's state a fingerprint of its scene (a joint the experts never move spans [-1, 1]
+    /// after min-max scaling on its reset noise alone), and a model can memorise which arm goes
+    /// from that fingerprint instead of reading the cameras
+    /// (`results/ablations/pick_cup_fingerprint/`).
+    pub proprio_noise: f64,
     /// Random-shift augmentation: each training window's camera images move by up to this many
     /// pixels in x and y (`dataset::shift_images`); 0 = none (the paper).
     pub image_shift: usize,
@@ -140,6 +148,7 @@ impl Default for TrainConfig {
             ema_decay: 0.9999,
             lr_schedule: LrSchedule::Constant,
             proprio_dropout: 0.0,
+            proprio_noise: 0.0,
             image_shift: 0,
             first_frames: 0.0,
             shards: 1,
@@ -218,6 +227,9 @@ impl Experiment {
         if !(0.0..1.0).contains(&c.train.proprio_dropout) {
             bail!("{file}: train.proprio_dropout must be in [0, 1), got {}", c.train.proprio_dropout);
         }
+        if !(c.train.proprio_noise >= 0.0 && c.train.proprio_noise.is_finite()) {
+            bail!("{file}: train.proprio_noise must be a finite number >= 0, got {}", c.train.proprio_noise);
+        }
         if !(0.0..1.0).contains(&c.train.first_frames) {
             bail!("{file}: train.first_frames must be in [0, 1), got {}", c.train.first_frames);
         }
@@ -287,6 +299,7 @@ mod tests {
             ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
             ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
+            ("[train]\nproprio_noise = -1.0\n", "train.proprio_noise"),
             ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
         ] {
             let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();

@@ -196,6 +196,22 @@ impl Dataset {
         self.episodes.first()?.tokens.as_ref().and_then(|t| t.dims().last().copied())
     }
 
+    /// Re-expresses every frame in `standardizer`'s units instead of the statistics fitted to
+    /// these episodes: held-out episodes given to a trained model as its training data were.
+    pub fn restandardize(&mut self, standardizer: Standardizer) -> Result<()> {
+        let (old, new) = (self.stats().clone(), standardizer.get(EMBODIMENT)?.clone());
+        for ep in &mut self.episodes {
+            for row in &mut ep.proprio {
+                *row = new.state.standardize(&old.state.destandardize(row)?)?;
+            }
+            for row in &mut ep.action {
+                *row = new.action.standardize(&old.action.destandardize(row)?)?;
+            }
+        }
+        self.standardizer = standardizer;
+        Ok(())
+    }
+
     pub fn standardizer(&self) -> &Standardizer {
         &self.standardizer
     }
@@ -282,6 +298,25 @@ impl Dataset {
             .collect()
     }
 
+    /// Per canonical slot, the spread (standard deviation) of the episodes' first standardized
+    /// states around their task's mean: how much the seeded reset, and the scene, move each
+    /// slot before anything happens. Pooled within tasks, so tasks that start differently do
+    /// not count as spread.
+    pub fn initial_state_spread(&self) -> Vec<f32> {
+        let mut by_task: BTreeMap<TaskName, Vec<&[f32]>> = BTreeMap::new();
+        self.episodes.iter().for_each(|e| by_task.entry(e.task).or_default().push(&e.proprio[0]));
+        let (mut sum_sq, mut dof) = (vec![0f64; NUM_SLOTS], 0usize);
+        for firsts in by_task.values() {
+            let n = firsts.len() as f64;
+            for (k, acc) in sum_sq.iter_mut().enumerate() {
+                let mean = firsts.iter().map(|p| p[k] as f64).sum::<f64>() / n;
+                *acc += firsts.iter().map(|p| (p[k] as f64 - mean).powi(2)).sum::<f64>();
+            }
+            dof += firsts.len() - 1;
+        }
+        sum_sq.iter().map(|s| if dof == 0 { 0.0 } else { (s / dof as f64).sqrt() as f32 }).collect()
+    }
+
     /// The prompt of a sample: paraphrase `prompt` of its task.
     pub fn prompt(&self, s: Sample) -> &'static str {
         self.episodes[self.windows[s.window].0].prompts[s.prompt]
@@ -336,6 +371,22 @@ pub fn hide_proprio(batch: &mut Batch, p: f64, rng: &mut impl Rng) -> Result<()>
     let keep: Vec<f32> = (0..b).map(|_| if rng.random_bool(p) { 0.0 } else { 1.0 }).collect();
     let keep = Tensor::from_vec(keep, (b, 1), batch.action.device())?;
     batch.obs.proprio_mask = keep.broadcast_mul(&batch.obs.proprio_mask.unsqueeze(0)?)?;
+    Ok(())
+}
+
+/// Initial-state noise augmentation: each window's proprioception [B, h, slots] moves by its
+/// own Gaussian offset, `scale[k]` standard deviations in slot k, the same at all h frames (so
+/// the window's velocity, the difference between its frames, is kept). With `scale` a multiple
+/// of [`Dataset::initial_state_spread`], a state says where the arm is, to within that spread,
+/// but no longer which episode it came from.
+pub fn jitter_proprio(batch: &mut Batch, scale: &[f32], rng: &mut impl Rng) -> Result<()> {
+    let (b, _, p) = batch.obs.proprio.dims3()?;
+    if scale.len() != p {
+        bail!("proprio noise: {} slot scales for {p} proprio slots", scale.len());
+    }
+    let offsets: Vec<f32> = (0..b * p).map(|i| scale[i % p] * policies::rng::normal_f32(rng)).collect();
+    let offsets = Tensor::from_vec(offsets, (b, 1, p), batch.obs.proprio.device())?;
+    batch.obs.proprio = batch.obs.proprio.broadcast_add(&offsets)?;
     Ok(())
 }
 
@@ -478,6 +529,46 @@ pub(crate) mod tests {
         assert!(rows.iter().all(|r| r == &full || r.iter().all(|&v| v == 0.0)), "rows are kept or hidden whole");
         let hidden = rows.iter().filter(|r| r.iter().all(|&v| v == 0.0)).count();
         assert!((90..150).contains(&hidden), "{hidden} of 400 hidden at p = 0.3");
+        Ok(())
+    }
+
+    #[test]
+    fn initial_state_spread_is_the_within_task_deviation_of_first_states() -> Result<()> {
+        // Synthetic first states are d + seed in raw slot d, +0.01 per frame. With seeds 0, 1, 2
+        // of pick_cup and seed 10 of pour (6 frames each) a slot's raw range is d..d + 10.05, so
+        // min-max scaling multiplies by 2 / 10.05; pick_cup's three first states have a standard
+        // deviation of 1 (raw), pour's single one adds an offset but no spread.
+        let records = (0..3).map(|s| synthetic(TaskName::PickCup, s, 6, 8)).chain([synthetic(TaskName::Pour, 10, 6, 8)]).collect();
+        let ds = Dataset::from_records(records)?;
+        let used = &ds.stats().state.slots;
+        let spread = ds.initial_state_spread();
+        assert_eq!(spread.len(), NUM_SLOTS);
+        for (k, got) in spread.iter().enumerate() {
+            let want = if used.contains(&k) { 2.0 / 10.05 } else { 0.0 };
+            assert!((got - want).abs() < 1e-4, "slot {k}: {got} vs {want}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn jittered_proprio_moves_each_window_by_one_offset_of_the_given_scale() -> Result<()> {
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
+        let samples = ds.sample(&mut rng, 400, 0.0);
+        let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
+        let before = batch.obs.proprio.clone();
+        let mut scale = vec![0f32; NUM_SLOTS];
+        scale[3] = 0.5;
+        jitter_proprio(&mut batch, &scale, &mut rng)?;
+        let moved = (&batch.obs.proprio - &before)?.to_vec3::<f32>()?;
+        let offsets: Vec<f32> = moved.iter().map(|w| w[0][3]).collect();
+        for w in &moved {
+            assert!(w[0].iter().zip(&w[1]).all(|(a, b)| (a - b).abs() < 1e-5), "both frames of a window move alike");
+            assert!(w[0].iter().enumerate().all(|(k, &v)| k == 3 || v == 0.0), "only slot 3 moves");
+        }
+        let std = (offsets.iter().map(|v| v * v).sum::<f32>() / offsets.len() as f32).sqrt();
+        assert!((0.45..0.55).contains(&std), "offset deviation {std} for scale 0.5");
+        assert!(jitter_proprio(&mut batch, &scale[..10], &mut rng).is_err());
         Ok(())
     }
 

@@ -107,6 +107,9 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     if c.train.proprio_dropout > 0.0 {
         doc["proprio_dropout"] = json!(c.train.proprio_dropout);
     }
+    if c.train.proprio_noise > 0.0 {
+        doc["proprio_noise"] = json!(c.train.proprio_noise);
+    }
     if c.train.image_shift > 0 {
         doc["image_shift"] = json!(c.train.image_shift);
     }
@@ -247,6 +250,11 @@ pub fn train_with(
     bar.set_prefix(policy.to_string());
     bar.set_position(start as u64);
     let (oh, an, b) = (model_cfg.obs_horizon(), model_cfg.action_horizon(), c.train.batch_size);
+    let noise_scale: Vec<f32> = data.initial_state_spread().iter().map(|s| s * c.train.proprio_noise as f32).collect();
+    if c.train.proprio_noise > 0.0 {
+        let fmt: Vec<String> = noise_scale.iter().map(|s| format!("{s:.3}")).collect();
+        tracing::info!("proprio noise per canonical slot (standardized units): [{}]", fmt.join(", "));
+    }
     let mut smoothed: Option<f32> = None;
     let loop_start = Instant::now();
     for step in start + 1..=total {
@@ -263,6 +271,9 @@ pub fn train_with(
                 let mut batch = data.batch(part, oh, an, &prompts, &dev)?;
                 if c.train.proprio_dropout > 0.0 {
                     dataset::hide_proprio(&mut batch, c.train.proprio_dropout, &mut rng)?;
+                }
+                if c.train.proprio_noise > 0.0 {
+                    dataset::jitter_proprio(&mut batch, &noise_scale, &mut rng)?;
                 }
                 if c.train.image_shift > 0 {
                     dataset::shift_images(&mut batch, c.train.image_shift, &mut rng)?;
