@@ -23,7 +23,7 @@ use crate::train::dataset::Dataset;
 /// Windows per forward pass.
 const CHUNK: usize = 16;
 
-/// `same_proprio`: every window gets the first window's proprioception.
+/// `same_proprio`: every window gets the first episode's proprioception.
 pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, out: &Path, same_proprio: bool) -> Result<()> {
     let ckpt = Checkpoint::open("tenma", checkpoint)?;
     let model = Tenma::load(checkpoint, &Device::Cpu).with_context(|| format!("loading {}", checkpoint.display()))?;
@@ -37,7 +37,7 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
     let (h, n) = (ckpt.config.obs_horizon(), ckpt.config.action_horizon());
     let dev = Device::Cpu;
     let (mut stem, mut encoded): (Vec<Vec<Tensor>>, Vec<Vec<Tensor>>) = (Vec::new(), Vec::new());
-    let (mut sampled, mut demo) = (Vec::new(), Vec::new());
+    let (mut sampled, mut demo, mut proprio_token) = (Vec::new(), Vec::new(), Vec::new());
     let mut first_proprio: Option<Tensor> = None;
     let env_actions = |t: &Tensor| -> Result<Tensor> {
         let rows = t.flatten_to(1)?.to_vec2::<f32>()?;
@@ -67,13 +67,12 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
             e_row.push(enc.narrow(1, last, 1)?.narrow(2, at, k)?.flatten_from(1)?);
             at += k + 1;
         }
-        s_row.push(enc.narrow(1, last, 1)?.narrow(2, at, 1)?.flatten_from(1)?);
+        proprio_token.push(enc.narrow(1, last, 1)?.narrow(2, at, 1)?.flatten_from(1)?);
         stem.push(s_row);
         encoded.push(e_row);
     }
     let mut tensors = Vec::new();
-    let all: Vec<Tensor> = stem.iter_mut().map(|r| r.pop().expect("the proprio token")).collect();
-    tensors.push(("encoder.proprio".into(), Tensor::cat(&all, 0)?));
+    tensors.push(("encoder.proprio".into(), Tensor::cat(&proprio_token, 0)?));
     for cam in 0..stem[0].len() {
         let cat = |rows: &[Vec<Tensor>]| Tensor::cat(&rows.iter().map(|r| r[cam].clone()).collect::<Vec<_>>(), 0);
         tensors.push((format!("stem.{cam}"), cat(&stem)?));

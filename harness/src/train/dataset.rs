@@ -551,6 +551,23 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn restandardized_episodes_read_as_under_the_given_statistics() -> Result<()> {
+        // Episode 0 alone has its own min-max; given the statistics of episodes 0 and 1 its
+        // batches must equal those the two-episode dataset makes of it.
+        let both = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::PickCup, 1, 6, 8)])?;
+        let mut alone = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
+        let prompts = PromptEncoder::words_of_tasks();
+        let window = [Sample { window: 3, prompt: 0 }];
+        let before = alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?;
+        alone.restandardize(both.standardizer().clone())?;
+        let (got, want) = (alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?, both.batch(&window, 2, 4, &prompts, &Device::Cpu)?);
+        let diff = |a: &Tensor, b: &Tensor| -> Result<f32> { Ok((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?) };
+        assert!(diff(&got.obs.proprio, &want.obs.proprio)? < 1e-5 && diff(&got.action, &want.action)? < 1e-5);
+        assert!(diff(&before.obs.proprio, &want.obs.proprio)? > 0.1, "the two statistics differ to begin with");
+        Ok(())
+    }
+
+    #[test]
     fn jittered_proprio_moves_each_window_by_one_offset_of_the_given_scale() -> Result<()> {
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
