@@ -39,12 +39,7 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
     let (mut stem, mut encoded): (Vec<Vec<Tensor>>, Vec<Vec<Tensor>>) = (Vec::new(), Vec::new());
     let (mut sampled, mut demo, mut proprio_token) = (Vec::new(), Vec::new(), Vec::new());
     let mut first_proprio: Option<Tensor> = None;
-    let env_actions = |t: &Tensor| -> Result<Tensor> {
-        let rows = t.flatten_to(1)?.to_vec2::<f32>()?;
-        let rows = rows.iter().map(|r| Ok(ckpt.stats.action.destandardize(r)?)).collect::<Result<Vec<_>>>()?;
-        let a = rows[0].len();
-        Ok(Tensor::from_vec(rows.concat(), (t.dim(0)?, t.dim(1)?, a), &dev)?)
-    };
+    let env_actions = |t: &Tensor| ckpt.stats.action.destandardize_tensor(t);
     for (k, chunk) in samples.chunks(CHUNK).enumerate() {
         let picks: Vec<_> = chunk.iter().map(|(_, s)| *s).collect();
         let mut batch = data.batch(&picks, h, n, &ckpt.prompts, &dev)?;
