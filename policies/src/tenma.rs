@@ -151,6 +151,12 @@ pub struct TenmaConfig {
     /// before it existed read as 1.
     #[serde(default = "one_f64")]
     pub timestep_power: f64,
+    /// The decoder's AdaLN conditioning adds the mean of the current frame's encoder tokens
+    /// (through Linear -> GELU -> Linear) to the timestep embedding, so every action token gets
+    /// the observation without first learning where to look by cross-attention, as DiT-Policy
+    /// conditions. Off in the paper's Tenma. Configs written before it existed read as off.
+    #[serde(default)]
+    pub pooled_condition: bool,
     pub sampler: DdimConfig,
     /// Width of the sinusoidal features of the diffusion timestep.
     pub timestep_freq_dim: usize,
@@ -193,6 +199,7 @@ impl TenmaConfig {
             train_timesteps: 1000,
             noise_samples: 1,
             timestep_power: 1.0,
+            pooled_condition: false,
             sampler: DdimConfig {
                 prediction: Prediction::Epsilon,
                 num_inference_steps: 7,
@@ -437,6 +444,8 @@ impl DecoderBlock {
 /// Encoded observations, ready for any number of denoising steps.
 pub struct ObsContext {
     kv: Vec<KeyValue>,
+    /// [B, d], added to the timestep embedding (`TenmaConfig::pooled_condition`).
+    pooled: Option<Tensor>,
     mask: Tensor,
     batch: usize,
 }
@@ -460,6 +469,8 @@ pub struct Tenma {
     /// action projection): an RMSNorm would discard the magnitude of x_t.
     action_embedder: Mlp,
     timestep_embedder: TimestepEmbedder,
+    /// The mean encoder token of the current frame -> part of the AdaLN conditioning.
+    pooled_condition: Option<Mlp>,
     decoder: Vec<DecoderBlock>,
     final_ada: AdaLnZero,
     final_norm: RmsNorm,
@@ -568,6 +579,10 @@ impl Tenma {
                 d,
                 vb.pp("timestep_embedder"),
             )?,
+            pooled_condition: match cfg.pooled_condition {
+                true => Some(Mlp::new(d, d, d, vb.pp("pooled_condition"))?),
+                false => None,
+            },
             decoder: (0..cfg.decoder_layers)
                 .map(|i| DecoderBlock::new(&cfg, vb.pp(format!("decoder.{i}"))))
                 .collect::<Result<_>>()?,
@@ -746,6 +761,10 @@ impl Tenma {
     /// and values, computed once per observation and reused by every denoising step.
     pub fn context(&self, encoded: &Tensor) -> Result<ObsContext> {
         let (b, t, s, d) = encoded.dims4()?;
+        let pooled = match &self.pooled_condition {
+            Some(mlp) => Some(mlp.forward(&encoded.narrow(1, t - 1, 1)?.mean((1, 2))?)?),
+            None => None,
+        };
         let ctx = encoded.reshape((b, t * s, d))?;
         let kv = self
             .decoder
@@ -754,6 +773,7 @@ impl Tenma {
             .collect::<candle_core::Result<_>>()?;
         Ok(ObsContext {
             kv,
+            pooled,
             mask: alignment_mask(&self.cfg, s, &self.device)?,
             batch: b,
         })
@@ -774,7 +794,10 @@ impl Tenma {
             .action_embedder
             .forward(x_t)?
             .broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
-        let c = self.timestep_embedder.forward(t)?;
+        let mut c = self.timestep_embedder.forward(t)?;
+        if let Some(pooled) = &ctx.pooled {
+            c = (c + pooled)?;
+        }
         for (blk, kv) in self.decoder.iter().zip(&ctx.kv) {
             x = blk.forward(&x, &c, kv, &ctx.mask)?;
         }
@@ -836,6 +859,14 @@ impl Policy for Tenma {
                 .map(|kv| kv.repeat_batch(copies))
                 .collect::<candle_core::Result<_>>()?;
             ctx.batch = b * copies;
+            ctx.pooled = match ctx.pooled {
+                Some(p) => Some(
+                    p.unsqueeze(1)?
+                        .broadcast_as((b, copies, p.dim(1)?))?
+                        .reshape((b * copies, ()))?,
+                ),
+                None => None,
+            };
             let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
                 let (_, n, a) = t.dims3()?;
                 t.unsqueeze(1)?
@@ -921,6 +952,7 @@ mod tests {
             train_timesteps: 1000,
             noise_samples: 1,
             timestep_power: 1.0,
+            pooled_condition: false,
             sampler: TenmaConfig::paper().sampler,
             timestep_freq_dim: 16,
             norm_eps: 1e-6,
@@ -1328,18 +1360,24 @@ mod tests {
             keypoints: 3,
             grid_positions: false,
         };
-        for (attention, vision) in [
+        for (attention, vision, pooled_condition) in [
             (
                 EncoderAttention::Factorized,
                 tiny(EncoderAttention::Factorized).vision,
+                false,
             ),
-            (EncoderAttention::Full, tiny(EncoderAttention::Full).vision),
-            (EncoderAttention::Factorized, stem),
+            (
+                EncoderAttention::Full,
+                tiny(EncoderAttention::Full).vision,
+                false,
+            ),
+            (EncoderAttention::Factorized, stem, true),
         ] {
             let cfg = TenmaConfig {
                 encoder_layers: 2,
                 decoder_layers: 2,
                 vision,
+                pooled_condition,
                 ..tiny(attention)
             };
             let model = Tenma::new(cfg, &Device::Cpu)?;
@@ -1392,6 +1430,15 @@ mod tests {
                 keypoint_vars > 0,
                 vision == stem,
                 "{vision:?}: keypoint tokenizer variables"
+            );
+            let pooled_vars = vars
+                .keys()
+                .filter(|k| k.starts_with("pooled_condition."))
+                .count();
+            assert_eq!(
+                pooled_vars,
+                if pooled_condition { 4 } else { 0 },
+                "pooled condition variables"
             );
             assert!(
                 dead.is_empty(),

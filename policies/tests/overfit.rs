@@ -37,6 +37,7 @@ fn config() -> TenmaConfig {
         train_timesteps: 1000,
         noise_samples: 1,
         timestep_power: 1.0,
+        pooled_condition: false,
         sampler: TenmaConfig::paper().sampler,
         timestep_freq_dim: 32,
         norm_eps: 1e-6,

@@ -33,6 +33,8 @@ struct Toy {
     grid: usize,
     /// Spatial-softmax keypoints per camera (0: none).
     keypoints: usize,
+    /// The decoder's conditioning adds the mean encoder token (`TenmaConfig::pooled_condition`).
+    pooled: bool,
     dim: usize,
     layers: usize,
     lr: f64,
@@ -47,6 +49,7 @@ impl Default for Toy {
             image: 32,
             grid: 4,
             keypoints: 0,
+            pooled: false,
             dim: 32,
             layers: 2,
             lr: 2e-3,
@@ -57,7 +60,7 @@ impl Default for Toy {
 
 impl Toy {
     /// The defaults with `TOY_CAMERAS`, `TOY_NOISE` (1: noise distractors), `TOY_IMAGE`,
-    /// `TOY_GRID`, `TOY_KEYPOINTS`, `TOY_DIM`, `TOY_LAYERS`, `TOY_LR` and `TOY_STEPS` applied.
+    /// `TOY_GRID`, `TOY_KEYPOINTS`, `TOY_POOLED` (1: on), `TOY_DIM`, `TOY_LAYERS`, `TOY_LR` and `TOY_STEPS` applied.
     fn from_env() -> Self {
         fn var<T: std::str::FromStr>(name: &str, default: T) -> T {
             std::env::var(name)
@@ -75,6 +78,7 @@ impl Toy {
             image: var("TOY_IMAGE", d.image),
             grid: var("TOY_GRID", d.grid),
             keypoints: var("TOY_KEYPOINTS", d.keypoints),
+            pooled: var("TOY_POOLED", 0u8) == 1,
             dim: var("TOY_DIM", d.dim),
             layers: var("TOY_LAYERS", d.layers),
             lr: var("TOY_LR", d.lr),
@@ -109,6 +113,7 @@ impl Toy {
             },
             encoder_attention: EncoderAttention::Factorized,
             noise_samples: 2,
+            pooled_condition: self.pooled,
             ..TenmaConfig::paper()
         };
         cfg.sampler.prediction = Prediction::Sample;
