@@ -44,12 +44,7 @@ pub enum Bench {
 pub fn run(what: Bench) -> Result<()> {
     match what {
         Bench::Env { steps, size } => env(steps, size),
-        Bench::Policy {
-            profiles,
-            batches,
-            reps,
-            torch,
-        } => crate::policy_bench::bench(&profiles, &batches, reps, torch),
+        Bench::Policy { profiles, batches, reps, torch } => crate::policy_bench::bench(&profiles, &batches, reps, torch),
         Bench::Policies { profile, reps } => crate::policy_bench::compare(&profile, reps),
     }
 }
@@ -62,11 +57,7 @@ fn sway_action(env: &Env, t: usize) -> Vec<f32> {
     for arm in 0..2 {
         let p = &home[arm * per_arm..(arm + 1) * per_arm];
         let phase = t as f32 * 0.2;
-        a.extend([
-            p[13] + 0.05 * phase.sin(),
-            p[14] + 0.05 * phase.cos(),
-            p[15],
-        ]);
+        a.extend([p[13] + 0.05 * phase.sin(), p[14] + 0.05 * phase.cos(), p[15]]);
         a.extend(&p[16..22]);
         a.push(1.0);
     }
@@ -84,15 +75,8 @@ fn env(steps: usize, size: usize) -> Result<()> {
     const REPS: usize = 5;
     let substeps = EnvConfig::default().substeps();
     let cameras = tasks::CAMERAS.len();
-    let mut blind = Env::new(EnvConfig {
-        cameras: vec![],
-        ..EnvConfig::default()
-    })?;
-    let mut seeing = Env::new(EnvConfig {
-        image_width: size,
-        image_height: size,
-        ..EnvConfig::default()
-    })?;
+    let mut blind = Env::new(EnvConfig { cameras: vec![], ..EnvConfig::default() })?;
+    let mut seeing = Env::new(EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() })?;
     let episode = |env: &mut Env| -> Result<()> {
         env.reset(0)?;
         for t in 0..steps {
@@ -127,17 +111,10 @@ fn env(steps: usize, size: usize) -> Result<()> {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let (blind_s, seeing_s, physics_s, render_s) = (
-        median(blind_s),
-        median(seeing_s),
-        median(physics_s),
-        median(render_s),
-    );
+    let (blind_s, seeing_s, physics_s, render_s) = (median(blind_s), median(seeing_s), median(physics_s), median(render_s));
     let raw_s = physics_s + render_s;
 
-    println!(
-        "env benchmark: {steps} control steps x {REPS} interleaved repetitions (medians), {substeps} physics steps per control step, {cameras} cameras at {size}x{size}"
-    );
+    println!("env benchmark: {steps} control steps x {REPS} interleaved repetitions (medians), {substeps} physics steps per control step, {cameras} cameras at {size}x{size}");
     println!("| measurement | ms / control step | control steps/s |");
     println!("|---|---|---|");
     let row = |name: &str, s: f64| println!("| {name} | {:.2} | {:.1} |", s * 1e3, 1.0 / s);
@@ -146,18 +123,9 @@ fn env(steps: usize, size: usize) -> Result<()> {
     row(&format!("raw: {substeps} x mj_step"), physics_s);
     row(&format!("raw: {cameras} camera renders"), render_s);
     row("raw total (physics + renders)", raw_s);
-    println!(
-        "physics steps/s (raw mj_step): {:.0}",
-        substeps as f64 / physics_s
-    );
-    println!(
-        "ms per camera image: {:.2}",
-        render_s * 1e3 / cameras as f64
-    );
+    println!("physics steps/s (raw mj_step): {:.0}", substeps as f64 / physics_s);
+    println!("ms per camera image: {:.2}", render_s * 1e3 / cameras as f64);
     println!("env.step (4 cameras) / raw cost: {:.2}x", seeing_s / raw_s);
-    println!(
-        "env.step (no rendering) / raw physics: {:.2}x",
-        blind_s / physics_s
-    );
+    println!("env.step (no rendering) / raw physics: {:.2}x", blind_s / physics_s);
     Ok(())
 }

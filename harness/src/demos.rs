@@ -58,29 +58,13 @@ pub struct DemoSummary {
     pub failed: usize,
 }
 
-pub fn run(
-    task: TaskName,
-    variant: Variant,
-    episodes: u64,
-    seed_start: u64,
-    image_size: usize,
-    out: &Path,
-) -> Result<DemoSummary> {
+pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, image_size: usize, out: &Path) -> Result<DemoSummary> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let cfg = EnvConfig {
-        image_width: image_size,
-        image_height: image_size,
-        ..EnvConfig::default()
-    };
+    let cfg = EnvConfig { image_width: image_size, image_height: image_size, ..EnvConfig::default() };
     let catalog = Catalog::builtin();
-    let (written, skipped, failed) = (
-        AtomicUsize::new(0),
-        AtomicUsize::new(0),
-        AtomicUsize::new(0),
-    );
+    let (written, skipped, failed) = (AtomicUsize::new(0), AtomicUsize::new(0), AtomicUsize::new(0));
     let bar = ProgressBar::new(episodes).with_style(
-        ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed} eta {eta}")
-            .unwrap(),
+        ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed} eta {eta}").unwrap(),
     );
     bar.set_prefix(format!("demos {}/{}", task.name(), variant.name()));
     (seed_start..seed_start + episodes)
@@ -94,11 +78,8 @@ pub fn run(
                     skipped.fetch_add(1, Ordering::Relaxed);
                     return Ok(());
                 }
-                let env = env
-                    .as_mut()
-                    .map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
-                let episode = record(env, seed)
-                    .with_context(|| format!("{} / {} seed {seed}", task.name(), variant.name()))?;
+                let env = env.as_mut().map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
+                let episode = record(env, seed).with_context(|| format!("{} / {} seed {seed}", task.name(), variant.name()))?;
                 if episode.meta.success {
                     dataset::write_episode(&path, &episode)?;
                     written.fetch_add(1, Ordering::Relaxed);
@@ -110,11 +91,7 @@ pub fn run(
         )
         .collect::<Result<()>>()?;
     bar.finish();
-    let summary = DemoSummary {
-        written: written.into_inner(),
-        skipped_existing: skipped.into_inner(),
-        failed: failed.into_inner(),
-    };
+    let summary = DemoSummary { written: written.into_inner(), skipped_existing: skipped.into_inner(), failed: failed.into_inner() };
     println!(
         "demos {}/{}: {} written, {} already present, {} expert failures not kept, in {}",
         task.name(),
@@ -132,26 +109,11 @@ pub fn inspect(path: &Path) -> Result<()> {
     let episode = dataset::read_episode(path)?;
     let m = &episode.meta;
     println!("{}", path.display());
-    println!(
-        "  task {} / {} seed {}, embodiment {}, success {}",
-        m.task, m.variant, m.seed, m.embodiment, m.success
-    );
+    println!("  task {} / {} seed {}, embodiment {}, success {}", m.task, m.variant, m.seed, m.embodiment, m.success);
     println!("  prompt: \"{}\"", m.prompt);
-    println!(
-        "  {} frames at {} Hz, {} action mode ({} values), {} proprio values",
-        episode.frames.len(),
-        m.control_hz,
-        m.action_mode,
-        m.action_names.len(),
-        m.proprio_names.len()
-    );
+    println!("  {} frames at {} Hz, {} action mode ({} values), {} proprio values", episode.frames.len(), m.control_hz, m.action_mode, m.action_names.len(), m.proprio_names.len());
     if let (Some(first), Some(last)) = (episode.frames.first(), episode.frames.last()) {
-        let sizes: Vec<String> = first
-            .images
-            .iter()
-            .zip(&m.cameras)
-            .map(|(i, c)| format!("{c} {}x{}", i.width, i.height))
-            .collect();
+        let sizes: Vec<String> = first.images.iter().zip(&m.cameras).map(|(i, c)| format!("{c} {}x{}", i.width, i.height)).collect();
         println!("  cameras: {}", sizes.join(", "));
         println!("  time {:.2} s .. {:.2} s", first.time, last.time);
     }
@@ -168,10 +130,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         let summary = run(TaskName::PickCup, Variant::InDistribution, 2, 0, 32, &dir).unwrap();
         assert_eq!(summary.written + summary.failed, 2);
-        assert_eq!(
-            summary.written, 2,
-            "the pick_cup expert should succeed on seeds 0 and 1"
-        );
+        assert_eq!(summary.written, 2, "the pick_cup expert should succeed on seeds 0 and 1");
         let path = episode_path(&dir, TaskName::PickCup, Variant::InDistribution, 0);
         let episode = dataset::read_episode(&path).unwrap();
         assert!(episode.meta.success);
@@ -188,11 +147,7 @@ mod tests {
         let mut env = TaskEnv::new(
             TaskName::PickCup,
             Variant::InDistribution,
-            EnvConfig {
-                image_width: 32,
-                image_height: 32,
-                ..EnvConfig::default()
-            },
+            EnvConfig { image_width: 32, image_height: 32, ..EnvConfig::default() },
             Catalog::builtin(),
         )
         .unwrap();
@@ -207,24 +162,12 @@ mod tests {
         assert_eq!((again.written, again.skipped_existing), (0, 2));
         // An independent reader agrees on the counts.
         let status = std::process::Command::new("python3")
-            .args([concat!(
-                env!("CARGO_MANIFEST_DIR"),
-                "/../scripts/check_mcap.py"
-            )])
+            .args([concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/check_mcap.py")])
             .arg(&path)
-            .args([
-                "--expect-frames",
-                &episode.frames.len().to_string(),
-                "--cameras",
-                &tasks::CAMERAS.join(","),
-            ])
+            .args(["--expect-frames", &episode.frames.len().to_string(), "--cameras", &tasks::CAMERAS.join(",")])
             .status()
             .unwrap();
-        assert!(
-            status.success(),
-            "scripts/check_mcap.py rejected {}",
-            path.display()
-        );
+        assert!(status.success(), "scripts/check_mcap.py rejected {}", path.display());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

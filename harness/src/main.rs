@@ -51,11 +51,7 @@ fn parse_variant(s: &str) -> Result<Variant, String> {
 }
 
 #[derive(Parser)]
-#[command(
-    name = "tenma",
-    version,
-    about = "Tenma-sim: diffusion-transformer robot policies in MuJoCo"
-)]
+#[command(name = "tenma", version, about = "Tenma-sim: diffusion-transformer robot policies in MuJoCo")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -121,7 +117,9 @@ enum Command {
         profile: String,
     },
     /// Print what a recorded MCAP episode holds (read back with the project's reader).
-    Inspect { file: PathBuf },
+    Inspect {
+        file: PathBuf,
+    },
     /// Train a policy on recorded demonstrations (`tenma demos`) into OUT: checkpoints every K
     /// steps under OUT/checkpoints/, resumed from the latest when re-run; EMA weights in OUT/final/.
     Train {
@@ -229,9 +227,7 @@ fn main() -> ExitCode {
         // SAFETY: no other thread exists yet.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", threads) };
     }
-    if matches!(cli.command, Command::Train { .. } | Command::EvalAll { .. })
-        && std::env::var_os("CANDLE_NUM_THREADS").is_none()
-    {
+    if matches!(cli.command, Command::Train { .. } | Command::EvalAll { .. }) && std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // candle's element-wise ops run on a pool of spinning worker threads; with eval's own
         // workers (or anything else on a 2-core machine) they wait for cores more than they
         // work, so these stages run them inline (matmuls still use every core).
@@ -249,81 +245,30 @@ fn main() -> ExitCode {
         unsafe { std::env::set_var("LP_NUM_THREADS", "0") };
     }
     let result = match cli.command {
-        Command::Render {
-            scene: _,
-            task,
-            variant,
-            seed,
-            size,
-            out,
-        } => match task {
+        Command::Render { scene: _, task, variant, seed, size, out } => match task {
             Some(task) => render::task(task, variant, seed, size, &out),
             None => render::scene(seed, size, &out),
         },
         Command::Bench { what } => bench::run(what),
-        Command::Train {
-            profile,
-            config,
-            policy,
-            demos,
-            out,
-            steps,
-        } => train::run(&profile, config.as_deref(), &policy, &demos, &out, steps),
-        Command::EvalAll {
-            profile,
-            config,
-            out,
-        } => train::config::Experiment::resolve(&profile, config.as_deref())
-            .and_then(|exp| pipeline::run(&exp, out.as_deref()).map(|_| ())),
-        Command::Probe {
-            profile,
-            config,
-            policy,
-            checkpoint,
-            over,
-            task,
-            variant,
-            seed_start,
-            episodes,
-        } => train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
-            eval::probe::run(
-                &exp,
-                &policy,
-                &checkpoint,
-                over.as_ref(),
-                task,
-                variant,
-                seed_start..seed_start + episodes,
-            )
-        }),
-        Command::Readout {
-            profile,
-            config,
-            checkpoint,
-            demos,
-            task,
-            out,
-            same_proprio,
-        } => train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
-            eval::readout::run(&exp, &checkpoint, &demos, task, &out, same_proprio)
-        }),
+        Command::Train { profile, config, policy, demos, out, steps } => {
+            train::run(&profile, config.as_deref(), &policy, &demos, &out, steps)
+        }
+        Command::EvalAll { profile, config, out } => {
+            train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| pipeline::run(&exp, out.as_deref()).map(|_| ()))
+        }
+        Command::Probe { profile, config, policy, checkpoint, over, task, variant, seed_start, episodes } => {
+            train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
+                eval::probe::run(&exp, &policy, &checkpoint, over.as_ref(), task, variant, seed_start..seed_start + episodes)
+            })
+        }
+        Command::Readout { profile, config, checkpoint, demos, task, out, same_proprio } => train::config::Experiment::resolve(&profile, config.as_deref())
+            .and_then(|exp| eval::readout::run(&exp, &checkpoint, &demos, task, &out, same_proprio)),
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),
-        Command::Demos {
-            task,
-            variant,
-            episodes,
-            seed_start,
-            image_size,
-            out,
-        } => demos::run(task, variant, episodes, seed_start, image_size, &out).map(|_| ()),
-        Command::ExpertCheck {
-            task,
-            variant,
-            episodes,
-            seed_start,
-            csv,
-        } => {
+        Command::Demos { task, variant, episodes, seed_start, image_size, out } => {
+            demos::run(task, variant, episodes, seed_start, image_size, &out).map(|_| ())
+        }
+        Command::ExpertCheck { task, variant, episodes, seed_start, csv } => {
             let tasks = task.map_or(TaskName::ALL.to_vec(), |t| vec![t]);
             let variants = variant.map_or(Variant::ALL.to_vec(), |v| vec![v]);
             expert_check::run(&tasks, &variants, episodes, seed_start, csv.as_deref())

@@ -59,29 +59,18 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
     let c = &exp.config;
     timed("demos", &mut || {
         for &task in &c.tasks {
-            crate::demos::run(
-                task,
-                Variant::InDistribution,
-                c.demos.per_task,
-                c.demos.seed_start,
-                c.demos.image_size,
-                &layout.demos(),
-            )?;
+            crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, c.demos.image_size, &layout.demos())?;
         }
         Ok(())
     })?;
     timed("train", &mut || {
         for policy in &c.policies {
-            let outcome =
-                trainer::train(exp, policy, &layout.demos(), &layout.train(policy), None)?;
+            let outcome = trainer::train(exp, policy, &layout.demos(), &layout.train(policy), None)?;
             println!(
                 "train {policy}: steps {}..{}, final loss {}, fit MSE {:.4} (zeros: {:.4})",
                 outcome.start_step,
                 outcome.steps,
-                outcome
-                    .log
-                    .last()
-                    .map_or("-".into(), |r| format!("{:.4}", r.loss)),
+                outcome.log.last().map_or("-".into(), |r| format!("{:.4}", r.loss)),
                 outcome.fit.mse,
                 outcome.fit.zero_mse
             );
@@ -90,21 +79,14 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
     })?;
     let (mut rows, mut checkpoints) = (Vec::new(), Vec::new());
     timed("eval", &mut || {
-        checkpoints = c
-            .policies
-            .iter()
-            .map(|p| Checkpoint::open(p, &layout.train(p).join("final")))
-            .collect::<Result<_>>()?;
+        checkpoints = c.policies.iter().map(|p| Checkpoint::open(p, &layout.train(p).join("final"))).collect::<Result<_>>()?;
         rows = eval::run(exp, &checkpoints, &layout.eval())?;
         Ok(())
     })?;
     timed("report", &mut || {
         let paper = profiles::configs_dir().join("../results/paper/sr_table.csv");
         let table = report::write(&rows, &paper, &layout.report())?;
-        write_atomic(
-            &layout.report().join("model_size.csv"),
-            model_sizes(&checkpoints, &rows)?.as_bytes(),
-        )?;
+        write_atomic(&layout.report().join("model_size.csv"), model_sizes(&checkpoints, &rows)?.as_bytes())?;
         println!("{}", table.markdown());
         Ok(())
     })?;
@@ -113,19 +95,8 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
         csv += &format!("{stage},{s:.1}\n");
     }
     write_atomic(&root.join("stage_seconds.csv"), csv.as_bytes())?;
-    println!(
-        "eval-all {}: {}",
-        exp.profile,
-        timings
-            .iter()
-            .map(|(s, t)| format!("{s} {t:.0} s"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
-    println!(
-        "run folder: {} (report/sr_table.md, report/sr_chart.png, eval/rrd/ for failed episodes)",
-        root.display()
-    );
+    println!("eval-all {}: {}", exp.profile, timings.iter().map(|(s, t)| format!("{s} {t:.0} s")).collect::<Vec<_>>().join(", "));
+    println!("run folder: {} (report/sr_table.md, report/sr_chart.png, eval/rrd/ for failed episodes)", root.display());
     Ok(root)
 }
 
@@ -134,51 +105,30 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
 /// measured during eval (with the eval's workers sharing the cores).
 fn model_sizes(checkpoints: &[Checkpoint], rows: &[EpisodeRow]) -> Result<String> {
     let paper_file = profiles::configs_dir().join("../results/paper/model_size.csv");
-    let paper_text = std::fs::read_to_string(&paper_file)
-        .with_context(|| format!("reading {}", paper_file.display()))?;
-    let paper_row = |name: &str| {
-        paper_text
-            .lines()
-            .skip(1)
-            .map(|l| l.split(',').collect::<Vec<_>>())
-            .find(|f| f[0] == name)
-    };
+    let paper_text = std::fs::read_to_string(&paper_file).with_context(|| format!("reading {}", paper_file.display()))?;
+    let paper_row = |name: &str| paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name);
     let mut csv = String::from(
         "policy,trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
     );
     for ckpt in checkpoints {
         let name = report::table::display_name(&ckpt.name);
         let params = ckpt.config().build(&candle_core::Device::Cpu)?.num_params();
-        let acts: Vec<f64> = rows
-            .iter()
-            .filter(|r| r.policy == ckpt.name)
-            .filter_map(|r| r.act_s)
-            .collect();
+        let acts: Vec<f64> = rows.iter().filter(|r| r.policy == ckpt.name).filter_map(|r| r.act_s).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
         let paper = paper_row(name).map_or(",,".to_string(), |f| f[1..].join(","));
-        csv += &format!(
-            "{name},{params},{:.1},{:.2},{},{paper}\n",
-            1e3 * mean,
-            1.0 / mean.max(1e-9),
-            acts.len()
-        );
+        csv += &format!("{name},{params},{:.1},{:.2},{},{paper}\n", 1e3 * mean, 1.0 / mean.max(1e-9), acts.len());
     }
     Ok(csv)
 }
 
 /// Writes the configuration snapshot into a new run folder, or checks an existing one's.
 fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
-    let text = std::fs::read_to_string(&exp.path)
-        .with_context(|| format!("reading {}", exp.path.display()))?;
+    let text = std::fs::read_to_string(&exp.path).with_context(|| format!("reading {}", exp.path.display()))?;
     let policies_dir = profiles::configs_dir().join("policies");
     let mut files = vec![("experiment.toml".to_string(), text)];
     for p in &exp.config.policies {
         let path = policies_dir.join(format!("{p}.toml"));
-        files.push((
-            format!("{p}.toml"),
-            std::fs::read_to_string(&path)
-                .with_context(|| format!("reading {}", path.display()))?,
-        ));
+        files.push((format!("{p}.toml"), std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?));
     }
     let dir = root.join("config");
     for (name, text) in &files {
@@ -229,9 +179,7 @@ fn default_root(profile: &str, rev: &str) -> Result<PathBuf> {
         .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
         .unwrap_or_default();
     existing.retain(|p| {
-        p.file_name()
-            .and_then(|n| n.to_str())
-            .is_some_and(|n| n.starts_with(&format!("{profile}-")) && n.ends_with(&suffix))
+        p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(&format!("{profile}-")) && n.ends_with(&suffix))
     });
     existing.sort();
     if let Some(last) = existing.pop() {
@@ -242,10 +190,7 @@ fn default_root(profile: &str, rev: &str) -> Result<PathBuf> {
 
 /// Today's date (UTC) as YYYY-MM-DD.
 fn today() -> Result<String> {
-    let secs = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .context("the clock is before 1970")?
-        .as_secs();
+    let secs = SystemTime::now().duration_since(UNIX_EPOCH).context("the clock is before 1970")?.as_secs();
     Ok(civil_date((secs / 86_400) as i64))
 }
 

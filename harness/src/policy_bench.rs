@@ -32,24 +32,12 @@ pub fn info(policy: &str, profile: &str) -> Result<()> {
     let model = cfg.build(&Device::Cpu)?;
     println!("{policy}, profile {profile}:");
     println!("{}", serde_json::to_string_pretty(&model.config_json())?);
-    println!(
-        "trainable parameters: {} ({:.2}M)",
-        model.num_params(),
-        model.num_params() as f64 / 1e6
-    );
-    if let PolicyConfig::Tenma(TenmaConfig {
-        vision: VisionInput::Tokens { .. },
-        ..
-    }) = cfg
-    {
+    println!("trainable parameters: {} ({:.2}M)", model.num_params(), model.num_params() as f64 / 1e6);
+    if let PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { .. }, .. }) = cfg {
         println!("plus the frozen image encoder (DINOv2-S: 22M) outside this count");
     }
     if let LanguageInput::Embeddings { dim } = trainer::language_of(&cfg) {
-        let name = if dim == 512 {
-            "T5-small encoder: 35M"
-        } else {
-            "all-MiniLM-L6-v2: 22M"
-        };
+        let name = if dim == 512 { "T5-small encoder: 35M" } else { "all-MiniLM-L6-v2: 22M" };
         println!("plus the frozen language encoder ({name}) outside this count");
     }
     Ok(())
@@ -64,12 +52,8 @@ fn inputs(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Result<(Ob
     let h = cfg.obs_horizon;
     let camera = || -> Result<Camera> {
         Ok(match cfg.vision {
-            VisionInput::Tokens { dim, .. } => {
-                Camera::Tokens(Tensor::randn(0f32, 1.0, (b, h, DINO_TOKENS, dim), dev)?)
-            }
-            VisionInput::Patch { .. } | VisionInput::Stem { .. } => {
-                Camera::Pixels(Tensor::rand(0f32, 1.0, (b, h, 3, image, image), dev)?)
-            }
+            VisionInput::Tokens { dim, .. } => Camera::Tokens(Tensor::randn(0f32, 1.0, (b, h, DINO_TOKENS, dim), dev)?),
+            VisionInput::Patch { .. } | VisionInput::Stem { .. } => Camera::Pixels(Tensor::rand(0f32, 1.0, (b, h, 3, image, image), dev)?),
         })
     };
     let obs = ObsWindow {
@@ -79,14 +63,10 @@ fn inputs(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Result<(Ob
     };
     let mask = Tensor::ones((b, PROMPT_TOKENS), DType::F32, dev)?;
     let prompt = match cfg.language {
-        LanguageInput::Embeddings { dim } => Prompt::Embeddings {
-            embeddings: Tensor::randn(0f32, 1.0, (b, PROMPT_TOKENS, dim), dev)?,
-            mask,
-        },
-        LanguageInput::Learned { .. } => Prompt::Tokens {
-            ids: Tensor::zeros((b, PROMPT_TOKENS), DType::U32, dev)?,
-            mask,
-        },
+        LanguageInput::Embeddings { dim } => {
+            Prompt::Embeddings { embeddings: Tensor::randn(0f32, 1.0, (b, PROMPT_TOKENS, dim), dev)?, mask }
+        }
+        LanguageInput::Learned { .. } => Prompt::Tokens { ids: Tensor::zeros((b, PROMPT_TOKENS), DType::U32, dev)?, mask },
     };
     Ok((obs, prompt))
 }
@@ -122,9 +102,7 @@ pub fn compare(profile: &str, reps: usize) -> Result<()> {
         let cfg = profiles::policy_config(policy, profile)?;
         let model = cfg.build(&dev)?;
         let (obs, prompt) = policy_inputs(&cfg, image, &dev)?;
-        let act_s = time_median(reps, || {
-            model.act(&obs, &prompt).map(|_| ()).map_err(Into::into)
-        })?;
+        let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
         println!(
             "| {policy} | {:.2}M | {act_s:.3} | {:.2} | {:.1} |",
             model.num_params() as f64 / 1e6,
@@ -172,19 +150,10 @@ fn random_batch(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Resu
     })
 }
 
-fn measure(
-    cfg: TenmaConfig,
-    image: usize,
-    batches: &[usize],
-    shards: usize,
-    reps: usize,
-    dev: &Device,
-) -> Result<Measured> {
+fn measure(cfg: TenmaConfig, image: usize, batches: &[usize], shards: usize, reps: usize, dev: &Device) -> Result<Measured> {
     let model = Tenma::new(cfg, dev)?;
     let (obs, prompt) = inputs(&cfg, 1, image, dev)?;
-    let act_s = time_median(reps, || {
-        model.act(&obs, &prompt).map(|_| ()).map_err(Into::into)
-    })?;
+    let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
     let (mut train_step_s, mut sharded_step_s) = (Vec::new(), Vec::new());
     let rng = &mut SmallRng::seed_from_u64(0);
     for &batch in batches {
@@ -193,40 +162,19 @@ fn measure(
         }
         let whole = random_batch(&cfg, batch, image, dev)?;
         let mut trainer = Trainer::new(model.varmap(), OptimConfig::paper())?;
-        train_step_s.push(time_median(reps, || {
-            trainer
-                .step(&model.loss(&whole, rng)?)
-                .map(|_| ())
-                .map_err(Into::into)
-        })?);
-        let parts = (0..shards)
-            .map(|_| random_batch(&cfg, batch / shards, image, dev))
-            .collect::<Result<Vec<_>>>()?;
+        train_step_s.push(time_median(reps, || trainer.step(&model.loss(&whole, rng)?).map(|_| ()).map_err(Into::into))?);
+        let parts = (0..shards).map(|_| random_batch(&cfg, batch / shards, image, dev)).collect::<Result<Vec<_>>>()?;
         sharded_step_s.push(time_median(reps, || {
-            let (loss, grads) = trainer.sharded_gradients(shards, |i| {
-                model.loss(&parts[i], &mut SmallRng::seed_from_u64(i as u64))
-            })?;
+            let (loss, grads) = trainer.sharded_gradients(shards, |i| model.loss(&parts[i], &mut SmallRng::seed_from_u64(i as u64)))?;
             trainer.apply(grads, loss)?;
             Ok(())
         })?);
     }
-    Ok(Measured {
-        params: model.num_params(),
-        act_s,
-        train_step_s,
-        sharded_step_s,
-    })
+    Ok(Measured { params: model.num_params(), act_s, train_step_s, sharded_step_s })
 }
 
 /// The same shapes in PyTorch eager (harness/bench/tenma_torch.py), one process per batch size.
-fn measure_torch(
-    python: &Path,
-    cfg: &TenmaConfig,
-    image: usize,
-    batches: &[usize],
-    reps: usize,
-    threads: usize,
-) -> Result<Measured> {
+fn measure_torch(python: &Path, cfg: &TenmaConfig, image: usize, batches: &[usize], reps: usize, threads: usize) -> Result<Measured> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/tenma_torch.py");
     let mut act_s = Vec::new();
     let mut train_step_s = Vec::new();
@@ -236,45 +184,21 @@ fn measure_torch(
             .arg(&script)
             .args(["--config", &serde_json::to_string(cfg)?])
             .args(["--batch", &batch.to_string(), "--reps", &reps.to_string()])
-            .args([
-                "--cameras",
-                &CAMERAS.to_string(),
-                "--tokens",
-                &DINO_TOKENS.to_string(),
-            ])
-            .args([
-                "--image",
-                &image.to_string(),
-                "--prompt-tokens",
-                &PROMPT_TOKENS.to_string(),
-            ])
+            .args(["--cameras", &CAMERAS.to_string(), "--tokens", &DINO_TOKENS.to_string()])
+            .args(["--image", &image.to_string(), "--prompt-tokens", &PROMPT_TOKENS.to_string()])
             .args(["--threads", &threads.to_string()])
             .output()
             .with_context(|| format!("running {}", python.display()))?;
         if !out.status.success() {
-            bail!(
-                "{} {} failed: {}",
-                python.display(),
-                script.display(),
-                String::from_utf8_lossy(&out.stderr)
-            );
+            bail!("{} {} failed: {}", python.display(), script.display(), String::from_utf8_lossy(&out.stderr));
         }
-        let v: serde_json::Value =
-            serde_json::from_slice(&out.stdout).context("tenma_torch.py output")?;
-        let field = |k: &str| {
-            v[k].as_f64()
-                .with_context(|| format!("tenma_torch.py printed no {k}"))
-        };
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("tenma_torch.py output")?;
+        let field = |k: &str| v[k].as_f64().with_context(|| format!("tenma_torch.py printed no {k}"));
         act_s.push(field("act_s")?);
         train_step_s.push(field("train_step_s")?);
         params = field("params")? as usize;
     }
-    Ok(Measured {
-        params,
-        act_s: median(act_s),
-        train_step_s,
-        sharded_step_s: vec![],
-    })
+    Ok(Measured { params, act_s: median(act_s), train_step_s, sharded_step_s: vec![] })
 }
 
 /// The python for the PyTorch reference: `--torch`, else $TENMA_BENCH_PYTHON, else none.
@@ -282,12 +206,7 @@ fn torch_python(arg: Option<PathBuf>) -> Option<PathBuf> {
     arg.or_else(|| std::env::var_os("TENMA_BENCH_PYTHON").map(PathBuf::from))
 }
 
-pub fn bench(
-    profiles: &[String],
-    batches: &[usize],
-    reps: usize,
-    torch: Option<PathBuf>,
-) -> Result<()> {
+pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<PathBuf>) -> Result<()> {
     let dev = Device::Cpu;
     let threads = candle_core::utils::get_num_threads();
     let torch = torch_python(torch);
@@ -296,13 +215,8 @@ pub fn bench(
          train step = loss + backward + AdamW + EMA; {threads} threads, median of {reps}"
     );
     match &torch {
-        Some(p) => println!(
-            "PyTorch eager f32 reference: {} (same shapes, {threads} threads)",
-            p.display()
-        ),
-        None => println!(
-            "PyTorch reference: skipped (pass --torch PYTHON or set TENMA_BENCH_PYTHON to a python with torch)"
-        ),
+        Some(p) => println!("PyTorch eager f32 reference: {} (same shapes, {threads} threads)", p.display()),
+        None => println!("PyTorch reference: skipped (pass --torch PYTHON or set TENMA_BENCH_PYTHON to a python with torch)"),
     }
     let mut header = "| profile | encoder | trainable params | act (s) | act Hz |".to_string();
     if torch.is_some() {
@@ -313,69 +227,35 @@ pub fn bench(
     for b in batches {
         header += &format!(" train step b={b} (s) | samples/s | {shards} shards (s) | samples/s |");
         if torch.is_some() {
-            header +=
-                &format!(" b={b} PyTorch (s) | candle / PyTorch | {shards} shards / PyTorch |");
+            header += &format!(" b={b} PyTorch (s) | candle / PyTorch | {shards} shards / PyTorch |");
         }
     }
     let mut rows = Vec::new();
     for profile in profiles {
-        let PolicyConfig::Tenma(base) = profiles::policy_config("tenma", profile)? else {
-            unreachable!("tenma's config")
-        };
+        let PolicyConfig::Tenma(base) = profiles::policy_config("tenma", profile)? else { unreachable!("tenma's config") };
         let image = image_size(profile)?;
-        let tokens = base
-            .vision
-            .patch_size()
-            .map_or(DINO_TOKENS, |p| (image / p).pow(2))
-            + base.vision.keypoint_tokens();
+        let tokens = base.vision.patch_size().map_or(DINO_TOKENS, |p| (image / p).pow(2)) + base.vision.keypoint_tokens();
         println!(
             "{profile}: d = {}, {} heads, {} + {} blocks, {image} px cameras, {tokens} tokens per camera, n = {}, {} DDIM steps",
-            base.dim,
-            base.num_heads,
-            base.encoder_layers,
-            base.decoder_layers,
-            base.action_horizon,
-            base.sampler.num_inference_steps
+            base.dim, base.num_heads, base.encoder_layers, base.decoder_layers, base.action_horizon, base.sampler.num_inference_steps
         );
         let mut per_encoder = Vec::new();
-        for (name, attention) in [
-            ("factorized", EncoderAttention::Factorized),
-            ("full attention", EncoderAttention::Full),
-        ] {
-            let cfg = TenmaConfig {
-                encoder_attention: attention,
-                ..base
-            };
+        for (name, attention) in [("factorized", EncoderAttention::Factorized), ("full attention", EncoderAttention::Full)] {
+            let cfg = TenmaConfig { encoder_attention: attention, ..base };
             let m = measure(cfg, image, batches, shards, reps, &dev)?;
-            let t = torch
-                .as_deref()
-                .map(|p| measure_torch(p, &cfg, image, batches, reps, threads))
-                .transpose()?;
+            let t = torch.as_deref().map(|p| measure_torch(p, &cfg, image, batches, reps, threads)).transpose()?;
             if let Some(t) = &t
                 && t.params != m.params
             {
-                bail!(
-                    "{profile} {name}: the PyTorch model has {} parameters, candle's {}: not the same model",
-                    t.params,
-                    m.params
-                );
+                bail!("{profile} {name}: the PyTorch model has {} parameters, candle's {}: not the same model", t.params, m.params);
             }
-            let mut row = format!(
-                "| {profile} | {name} | {:.2}M | {:.3} | {:.2} |",
-                m.params as f64 / 1e6,
-                m.act_s,
-                1.0 / m.act_s
-            );
+            let mut row = format!("| {profile} | {name} | {:.2}M | {:.3} | {:.2} |", m.params as f64 / 1e6, m.act_s, 1.0 / m.act_s);
             if let Some(t) = &t {
                 row += &format!(" {:.3} | {:.2}x |", t.act_s, m.act_s / t.act_s);
             }
             for (i, b) in batches.iter().enumerate() {
                 let (one, sharded) = (m.train_step_s[i], m.sharded_step_s[i]);
-                row += &format!(
-                    " {one:.3} | {:.2} | {sharded:.3} | {:.2} |",
-                    *b as f64 / one,
-                    *b as f64 / sharded
-                );
+                row += &format!(" {one:.3} | {:.2} | {sharded:.3} | {:.2} |", *b as f64 / one, *b as f64 / sharded);
                 if let Some(t) = &t {
                     let py = t.train_step_s[i];
                     row += &format!(" {py:.3} | {:.2}x | {:.2}x |", one / py, sharded / py);
@@ -386,12 +266,7 @@ pub fn bench(
         }
         let (f, full) = (&per_encoder[0], &per_encoder[1]);
         let ratios = |of: &dyn Fn(usize) -> f64| {
-            batches
-                .iter()
-                .enumerate()
-                .map(|(i, b)| format!("b={b} {:.2}x", of(i)))
-                .collect::<Vec<_>>()
-                .join(", ")
+            batches.iter().enumerate().map(|(i, b)| format!("b={b} {:.2}x", of(i))).collect::<Vec<_>>().join(", ")
         };
         println!(
             "{profile}, full / factorized: act latency {:.2}x, train step {}",

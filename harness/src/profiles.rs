@@ -28,17 +28,10 @@ fn merge(base: &mut Value, over: &Value, path: &str) -> Result<()> {
         return Ok(());
     }
     for (key, value) in o {
-        let here = if path.is_empty() {
-            key.clone()
-        } else {
-            format!("{path}.{key}")
-        };
+        let here = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
         match b.get_mut(key) {
             Some(slot) => merge(slot, value, &here)?,
-            None => bail!(
-                "unknown key '{here}' (known: {})",
-                b.keys().cloned().collect::<Vec<_>>().join(", ")
-            ),
+            None => bail!("unknown key '{here}' (known: {})", b.keys().cloned().collect::<Vec<_>>().join(", ")),
         }
     }
     Ok(())
@@ -49,8 +42,7 @@ fn merge(base: &mut Value, over: &Value, path: &str) -> Result<()> {
 pub fn policy_config(policy: &str, profile: &str) -> Result<PolicyConfig> {
     let paper = PolicyConfig::paper(policy)?;
     let path = configs_dir().join(format!("policies/{policy}.toml"));
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     config_from(paper, &text, &path, profile)
 }
 
@@ -62,26 +54,15 @@ pub fn overlay(cfg: &PolicyConfig, over: &Value) -> Result<PolicyConfig> {
     PolicyConfig::from_json(cfg.name(), json).context("invalid value")
 }
 
-fn config_from(
-    paper: PolicyConfig,
-    text: &str,
-    path: &Path,
-    profile: &str,
-) -> Result<PolicyConfig> {
-    let file: toml::Table =
-        toml::from_str(text).with_context(|| format!("parsing {}", path.display()))?;
+fn config_from(paper: PolicyConfig, text: &str, path: &Path, profile: &str) -> Result<PolicyConfig> {
+    let file: toml::Table = toml::from_str(text).with_context(|| format!("parsing {}", path.display()))?;
     let Some(table) = file.get(profile) else {
-        bail!(
-            "{}: no [{profile}] table (profiles: {})",
-            path.display(),
-            file.keys().cloned().collect::<Vec<_>>().join(", ")
-        );
+        bail!("{}: no [{profile}] table (profiles: {})", path.display(), file.keys().cloned().collect::<Vec<_>>().join(", "));
     };
     let mut cfg = paper.config_json();
     let over = serde_json::to_value(table)?;
     merge(&mut cfg, &over, "").with_context(|| format!("{} [{profile}]", path.display()))?;
-    PolicyConfig::from_json(paper.name(), cfg)
-        .with_context(|| format!("{} [{profile}]: invalid value", path.display()))
+    PolicyConfig::from_json(paper.name(), cfg).with_context(|| format!("{} [{profile}]: invalid value", path.display()))
 }
 
 #[cfg(test)]
@@ -94,31 +75,19 @@ mod tests {
             for p in PROFILES {
                 policy_config(policy, p).unwrap();
             }
-            assert_eq!(
-                policy_config(policy, "paper").unwrap(),
-                PolicyConfig::paper(policy).unwrap()
-            );
+            assert_eq!(policy_config(policy, "paper").unwrap(), PolicyConfig::paper(policy).unwrap());
         }
-        let PolicyConfig::Tenma(quick) = policy_config("tenma", "quick").unwrap() else {
-            panic!("tenma's config")
-        };
+        let PolicyConfig::Tenma(quick) = policy_config("tenma", "quick").unwrap() else { panic!("tenma's config") };
         assert_eq!(quick.dim, 128);
     }
 
     #[test]
     fn a_misspelt_key_names_the_file_and_key() {
         let paper = PolicyConfig::paper("tenma").unwrap();
-        let err =
-            config_from(paper, "[quick]\ndimm = 3\n", Path::new("x.toml"), "quick").unwrap_err();
+        let err = config_from(paper, "[quick]\ndimm = 3\n", Path::new("x.toml"), "quick").unwrap_err();
         let msg = format!("{err:#}");
         assert!(msg.contains("x.toml") && msg.contains("dimm"), "{msg}");
-        let err = config_from(
-            paper,
-            "[quick]\ndim = \"big\"\n",
-            Path::new("x.toml"),
-            "quick",
-        )
-        .unwrap_err();
+        let err = config_from(paper, "[quick]\ndim = \"big\"\n", Path::new("x.toml"), "quick").unwrap_err();
         assert!(format!("{err:#}").contains("x.toml [quick]"), "{err:#}");
         assert!(config_from(paper, "[quick]\n", Path::new("x.toml"), "huge").is_err());
     }
@@ -127,28 +96,14 @@ mod tests {
     fn an_overlay_changes_only_its_keys_and_refuses_unknown_ones() {
         let paper = PolicyConfig::paper("tenma").unwrap();
         let over = serde_json::json!({ "sampler": { "spacing": "trailing" } });
-        let PolicyConfig::Tenma(got) = overlay(&paper, &over).unwrap() else {
-            panic!("tenma's config")
-        };
-        let PolicyConfig::Tenma(want) = paper else {
-            panic!("tenma's config")
-        };
+        let PolicyConfig::Tenma(got) = overlay(&paper, &over).unwrap() else { panic!("tenma's config") };
+        let PolicyConfig::Tenma(want) = paper else { panic!("tenma's config") };
         assert_eq!(got.sampler.spacing, policies::diffusion::Spacing::Trailing);
         let mut back = got;
         back.sampler.spacing = want.sampler.spacing;
         assert_eq!(back, want, "only the spacing changes");
-        let err = overlay(
-            &paper,
-            &serde_json::json!({ "sampler": { "spacin": "trailing" } }),
-        )
-        .unwrap_err();
+        let err = overlay(&paper, &serde_json::json!({ "sampler": { "spacin": "trailing" } })).unwrap_err();
         assert!(format!("{err:#}").contains("sampler.spacin"), "{err:#}");
-        assert!(
-            overlay(
-                &paper,
-                &serde_json::json!({ "sampler": { "spacing": "sideways" } })
-            )
-            .is_err()
-        );
+        assert!(overlay(&paper, &serde_json::json!({ "sampler": { "spacing": "sideways" } })).is_err());
     }
 }

@@ -7,17 +7,11 @@ use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{Env, EnvConfig, Image};
 
 fn camera_config(size: usize) -> EnvConfig {
-    EnvConfig {
-        image_width: size,
-        image_height: size,
-        ..EnvConfig::default()
-    }
+    EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() }
 }
 
 fn save(sheet: &Image, out: &Path) -> Result<()> {
-    sheet
-        .save_png(out)
-        .with_context(|| format!("writing {}", out.display()))?;
+    sheet.save_png(out).with_context(|| format!("writing {}", out.display()))?;
     tracing::info!("wrote {} ({}x{})", out.display(), sheet.width, sheet.height);
     Ok(())
 }
@@ -37,21 +31,12 @@ pub fn task(task: TaskName, variant: Variant, seed: u64, size: usize, out: &Path
     let outcome = env.run_expert(seed, |ts, _| frames.push(ts.observation.images.clone()))?;
     let last = env.env_mut().render()?;
     let n = frames.len();
-    let rows = vec![
-        frames[0].clone(),
-        frames[n / 3].clone(),
-        frames[2 * n / 3].clone(),
-        last,
-    ];
+    let rows = vec![frames[0].clone(), frames[n / 3].clone(), frames[2 * n / 3].clone(), last];
     tracing::info!(
         "{} / {} seed {seed}: expert {} after {} steps ({:?})",
         task.name(),
         variant.name(),
-        if outcome.success {
-            "succeeded"
-        } else {
-            "failed"
-        },
+        if outcome.success { "succeeded" } else { "failed" },
         outcome.steps,
         outcome.failed_stage
     );

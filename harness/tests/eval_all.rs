@@ -39,19 +39,12 @@ fn scratch(name: &str) -> PathBuf {
 
 fn eval_all(config: &Path, out: &Path) -> Command {
     let mut cmd = Command::new(TENMA);
-    cmd.args(["eval-all", "--config"])
-        .arg(config)
-        .arg("--out")
-        .arg(out);
+    cmd.args(["eval-all", "--config"]).arg(config).arg("--out").arg(out);
     cmd
 }
 
 fn journal_lines(out: &Path) -> Vec<String> {
-    std::fs::read_to_string(out.join("eval/episodes.jsonl"))
-        .unwrap_or_default()
-        .lines()
-        .map(str::to_string)
-        .collect()
+    std::fs::read_to_string(out.join("eval/episodes.jsonl")).unwrap_or_default().lines().map(str::to_string).collect()
 }
 
 #[test]
@@ -65,27 +58,15 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
     let mut child = eval_all(&config, &out).spawn().unwrap();
     let start = Instant::now();
     while journal_lines(&out).len() < 2 {
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "eval-all ended before it could be interrupted"
-        );
-        assert!(
-            start.elapsed() < Duration::from_secs(900),
-            "no eval progress in 15 minutes"
-        );
+        assert!(child.try_wait().unwrap().is_none(), "eval-all ended before it could be interrupted");
+        assert!(start.elapsed() < Duration::from_secs(900), "no eval progress in 15 minutes");
         std::thread::sleep(Duration::from_millis(20));
     }
     child.kill().unwrap();
     child.wait().unwrap();
     let before = journal_lines(&out).len();
-    assert!(
-        before < EPISODES,
-        "the kill came after the eval had finished ({before} rows)"
-    );
-    assert!(
-        !out.join("report").exists(),
-        "no report from an interrupted eval"
-    );
+    assert!(before < EPISODES, "the kill came after the eval had finished ({before} rows)");
+    assert!(!out.join("report").exists(), "no report from an interrupted eval");
 
     let status = eval_all(&config, &out).status().unwrap();
     assert!(status.success(), "the resumed eval-all failed");
@@ -97,19 +78,10 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
         .map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).unwrap();
             let s = |k: &str| v[k].as_str().unwrap().to_string();
-            (
-                s("policy"),
-                s("task"),
-                s("variant"),
-                v["seed"].as_u64().unwrap(),
-            )
+            (s("policy"), s("task"), s("variant"), v["seed"].as_u64().unwrap())
         })
         .collect();
-    assert_eq!(
-        (lines.len(), keys.len()),
-        (EPISODES, EPISODES),
-        "journal rows and distinct episodes"
-    );
+    assert_eq!((lines.len(), keys.len()), (EPISODES, EPISODES), "journal rows and distinct episodes");
     let table = std::fs::read_to_string(out.join("report/sr_table.csv")).unwrap();
     let counted: u64 = table
         .lines()
@@ -117,53 +89,24 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
         .map(|l| l.split(',').nth(4).unwrap().parse::<u64>().unwrap())
         .sum();
     assert_eq!(counted as usize, EPISODES, "{table}");
-    for f in [
-        "report/episodes.parquet",
-        "report/sr_table.md",
-        "report/sr_chart.png",
-        "report/model_size.csv",
-        "config/experiment.toml",
-        "stage_seconds.csv",
-    ] {
+    for f in ["report/episodes.parquet", "report/sr_table.md", "report/sr_chart.png", "report/model_size.csv", "config/experiment.toml", "stage_seconds.csv"] {
         assert!(out.join(f).is_file(), "{f}");
     }
 
     // Failed episodes (tenma after 30 steps, at least) have recordings the Rerun CLI reads.
-    let failed: Vec<serde_json::Value> = lines
-        .iter()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter(|v| v["success"] == false)
-        .collect();
-    let recorded: Vec<PathBuf> = failed
-        .iter()
-        .filter_map(|v| v["rrd"].as_str())
-        .map(|r| out.join("eval").join(r))
-        .collect();
-    assert!(
-        failed.iter().any(|v| v["policy"] == "tenma"),
-        "the 30-step policy should fail somewhere"
-    );
-    assert!(
-        failed
-            .iter()
-            .all(|v| v["policy"] == "noop" || v["rrd"].is_string()),
-        "every failure but noop's is recorded"
-    );
+    let failed: Vec<serde_json::Value> =
+        lines.iter().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).filter(|v| v["success"] == false).collect();
+    let recorded: Vec<PathBuf> = failed.iter().filter_map(|v| v["rrd"].as_str()).map(|r| out.join("eval").join(r)).collect();
+    assert!(failed.iter().any(|v| v["policy"] == "tenma"), "the 30-step policy should fail somewhere");
+    assert!(failed.iter().all(|v| v["policy"] == "noop" || v["rrd"].is_string()), "every failure but noop's is recorded");
     check_recording(&recorded[0]);
 
     // Another configuration is refused rather than mixed into this run.
-    std::fs::write(
-        &config,
-        EXPERIMENT.replace("episodes_per_cell = 3", "episodes_per_cell = 4"),
-    )
-    .unwrap();
+    std::fs::write(&config, EXPERIMENT.replace("episodes_per_cell = 3", "episodes_per_cell = 4")).unwrap();
     let refused = eval_all(&config, &out).output().unwrap();
     assert!(!refused.status.success());
     let err = String::from_utf8_lossy(&refused.stderr);
-    assert!(
-        err.contains("experiment.toml") && err.contains("another"),
-        "{err}"
-    );
+    assert!(err.contains("experiment.toml") && err.contains("another"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -179,29 +122,12 @@ fn check_recording(rrd: &Path) {
             .env("HOME", std::env::temp_dir()) // no analytics prompt or config in the user's home
             .output()
             .expect("the `rerun` CLI (rerun-sdk from PyPI, installed by `just setup`)");
-        assert!(
-            out.status.success(),
-            "rerun {args:?} {}: {}",
-            rrd.display(),
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert!(out.status.success(), "rerun {args:?} {}: {}", rrd.display(), String::from_utf8_lossy(&out.stderr));
         String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr)
     };
     rerun(&["rrd", "verify"]);
     let printed = rerun(&["rrd", "print", "--verbose"]);
-    for entity in [
-        "/cameras/high",
-        "/cameras/left_wrist",
-        "/proprio/",
-        "/action/",
-        "/world/plan/left",
-        "/failure",
-    ] {
-        assert!(
-            printed.contains(entity),
-            "{entity} not in `rerun rrd print` of {}:\n{}",
-            rrd.display(),
-            &printed[..printed.len().min(3000)]
-        );
+    for entity in ["/cameras/high", "/cameras/left_wrist", "/proprio/", "/action/", "/world/plan/left", "/failure"] {
+        assert!(printed.contains(entity), "{entity} not in `rerun rrd print` of {}:\n{}", rrd.display(), &printed[..printed.len().min(3000)]);
     }
 }

@@ -371,9 +371,7 @@ pub(crate) mod testing {
         // The mean of a few samples, so that one unlucky noise draw of a tiny model does not
         // decide; a sample still has to sit near its own chunk rather than between modes.
         let draws = 4;
-        let chunks = (0..draws)
-            .map(|_| model.act(&eval.obs, &eval.prompt))
-            .collect::<Result<Vec<_>>>()?;
+        let chunks = (0..draws).map(|_| model.act(&eval.obs, &eval.prompt)).collect::<Result<Vec<_>>>()?;
         let sampled = Tensor::stack(&chunks, 0)?.mean(0)?;
         for i in 0..samples {
             let row: Vec<f32> = (0..samples)
@@ -416,10 +414,7 @@ pub(crate) mod testing {
             max_diff(&act(model), &act(fresh)) > 1e-5,
             "training did not change the weights"
         );
-        let loss = |m: &P| -> Result<f32> {
-            Ok(m.loss(&b, &mut SmallRng::seed_from_u64(3))?
-                .to_scalar::<f32>()?)
-        };
+        let loss = |m: &P| -> Result<f32> { Ok(m.loss(&b, &mut SmallRng::seed_from_u64(3))?.to_scalar::<f32>()?) };
         assert_eq!(loss(model)?, loss(&loaded)?);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())

@@ -81,12 +81,7 @@ impl NoiseSchedule {
     /// uniform draw (the same draws as ever); power > 1 favours the noisiest steps, with density
     /// rising as (t/N)^(power - 1), the Beta(power, 1) that pi0 draws its flow-matching times
     /// from. There the noisy chunk tells the network nothing and the observation everything.
-    pub fn sample_timesteps<R: Rng + ?Sized>(
-        &self,
-        rng: &mut R,
-        batch: usize,
-        power: f64,
-    ) -> Vec<usize> {
+    pub fn sample_timesteps<R: Rng + ?Sized>(&self, rng: &mut R, batch: usize, power: f64) -> Vec<usize> {
         let n = self.num_train_timesteps();
         if power == 1.0 {
             return (0..batch).map(|_| rng.random_range(0..n)).collect();
@@ -240,14 +235,8 @@ impl Ddim {
         let a_t = self.alphas_cumprod[t] as f64;
         let a_prev = self.alpha_cumprod_prev(t) as f64;
         let (mut x0, eps) = match self.cfg.prediction {
-            Prediction::Epsilon => (
-                ((x - (out * (1.0 - a_t).sqrt())?)? / a_t.sqrt())?,
-                out.clone(),
-            ),
-            Prediction::Sample => (
-                out.clone(),
-                ((x - (out * a_t.sqrt())?)? / (1.0 - a_t).sqrt())?,
-            ),
+            Prediction::Epsilon => (((x - (out * (1.0 - a_t).sqrt())?)? / a_t.sqrt())?, out.clone()),
+            Prediction::Sample => (out.clone(), ((x - (out * a_t.sqrt())?)? / (1.0 - a_t).sqrt())?),
         };
         if self.cfg.clip_sample {
             let c = self.cfg.clip_sample_range as f64;
@@ -513,11 +502,7 @@ mod tests {
         // diffusers: pred_epsilon from the unclipped x0, then x0 clipped.
         let (a, ap) = (5.157164e-2f64, 1.895044e-1f64);
         let got = d.step(&x0, 852, &x)?.to_vec1::<f32>()?;
-        for ((g, xv), pv) in got
-            .iter()
-            .zip(x.to_vec1::<f32>()?)
-            .zip(x0.to_vec1::<f32>()?)
-        {
+        for ((g, xv), pv) in got.iter().zip(x.to_vec1::<f32>()?).zip(x0.to_vec1::<f32>()?) {
             let (xv, pv) = (xv as f64, pv as f64);
             let eps = (xv - a.sqrt() * pv) / (1.0 - a).sqrt();
             let want = ap.sqrt() * pv.clamp(-1.0, 1.0) + (1.0 - ap).sqrt() * eps;
@@ -539,24 +524,13 @@ mod tests {
         let rng = &mut rand::rngs::SmallRng::seed_from_u64(0);
         let k = 200_000;
         // P(t >= 900) = 1 - 0.9^power; P(t < 100) = 0.1^power.
-        for (power, noisy, clean) in [
-            (1.0, 0.1, 0.1),
-            (1.5, 1.0 - 0.9f64.powf(1.5), 0.1f64.powf(1.5)),
-            (2.0, 0.19, 0.01),
-        ] {
+        for (power, noisy, clean) in [(1.0, 0.1, 0.1), (1.5, 1.0 - 0.9f64.powf(1.5), 0.1f64.powf(1.5)), (2.0, 0.19, 0.01)] {
             let ts = s.sample_timesteps(rng, k, power);
             assert!(ts.iter().all(|&t| t < 1000));
-            let share =
-                |f: &dyn Fn(usize) -> bool| ts.iter().filter(|&&t| f(t)).count() as f64 / k as f64;
+            let share = |f: &dyn Fn(usize) -> bool| ts.iter().filter(|&&t| f(t)).count() as f64 / k as f64;
             let (got_noisy, got_clean) = (share(&|t| t >= 900), share(&|t| t < 100));
-            assert!(
-                (got_noisy - noisy).abs() < 0.004,
-                "power {power}: {got_noisy} of draws at t >= 900, want {noisy}"
-            );
-            assert!(
-                (got_clean - clean).abs() < 0.004,
-                "power {power}: {got_clean} of draws at t < 100, want {clean}"
-            );
+            assert!((got_noisy - noisy).abs() < 0.004, "power {power}: {got_noisy} of draws at t >= 900, want {noisy}");
+            assert!((got_clean - clean).abs() < 0.004, "power {power}: {got_clean} of draws at t < 100, want {clean}");
         }
     }
 

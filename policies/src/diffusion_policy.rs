@@ -31,7 +31,6 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::baseline::BaselineVision;
 use crate::baseline::{
     FeedForward, Gelu, PooledPrompt, check_obs, diffusion_loss, dropout, linear_init,
     masked_proprio, pixels,
@@ -39,6 +38,7 @@ use crate::baseline::{
 use crate::diffusion::{
     Ddim, DdimConfig, Ddpm, DdpmConfig, NoiseSchedule, Prediction, Spacing, timestep_tensor,
 };
+use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
 use crate::encoders::spatial_softmax::SpatialSoftmax;
 use crate::error::{Result, invalid};
@@ -236,11 +236,7 @@ impl Masks {
 #[derive(Debug, Clone)]
 enum CameraEncoder {
     /// The authors': ResNet trunk, spatial softmax keypoints, Linear.
-    ResNet {
-        trunk: ResNet,
-        pool: SpatialSoftmax,
-        proj: Linear,
-    },
+    ResNet { trunk: ResNet, pool: SpatialSoftmax, proj: Linear },
     /// The controlled comparison: a Linear over the camera's k pooled tokens, concatenated.
     Tokens { proj: Linear, per_camera: usize },
 }
@@ -281,10 +277,7 @@ impl DiffusionPolicy {
         if let Sampler::Ddim(c) = cfg.sampler
             && c.prediction != Prediction::Epsilon
         {
-            return Err(invalid(
-                "Diffusion Policy sampler.prediction",
-                "the baselines are trained on the noise (epsilon) only",
-            ));
+            return Err(invalid("Diffusion Policy sampler.prediction", "the baselines are trained on the noise (epsilon) only"));
         }
         if !cfg.n_emb.is_multiple_of(cfg.num_heads) || !(0.0..=1.0).contains(&cfg.crop_ratio) {
             return Err(invalid(
@@ -306,19 +299,12 @@ impl DiffusionPolicy {
                             cfg.num_keypoints,
                             vb.pp("pool"),
                         )?;
-                        let proj = candle_nn::linear(
-                            pool.out_dim(),
-                            cfg.image_feature_dim,
-                            vb.pp("proj"),
-                        )?;
+                        let proj =
+                            candle_nn::linear(pool.out_dim(), cfg.image_feature_dim, vb.pp("proj"))?;
                         CameraEncoder::ResNet { trunk, pool, proj }
                     }
                     BaselineVision::Tokens { dim, per_camera } => CameraEncoder::Tokens {
-                        proj: candle_nn::linear(
-                            per_camera * dim,
-                            cfg.image_feature_dim,
-                            vb.pp("proj"),
-                        )?,
+                        proj: candle_nn::linear(per_camera * dim, cfg.image_feature_dim, vb.pp("proj"))?,
                         per_camera,
                     },
                 })

@@ -21,12 +21,12 @@ use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
-use crate::baseline::BaselineVision;
 use crate::baseline::{
     FeedForward, Gelu, PooledPrompt, check_obs, diffusion_loss, dropout, linear_init,
     masked_proprio, pixels, xavier,
 };
 use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, timestep_tensor};
+use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
 use crate::nn::{
@@ -272,10 +272,7 @@ enum CameraEncoders {
         /// Only when the ResNet's width differs from d (smaller profiles); the authors' 512 = 512.
         proj: Option<Linear>,
     },
-    Tokens {
-        proj: Vec<Linear>,
-        per_camera: usize,
-    },
+    Tokens { proj: Vec<Linear>, per_camera: usize },
 }
 
 pub struct DitContext {
@@ -304,10 +301,7 @@ pub struct DitPolicy {
 impl DitPolicy {
     fn build(cfg: DitPolicyConfig, dev: &Device) -> Result<Self> {
         if cfg.sampler.prediction != Prediction::Epsilon {
-            return Err(invalid(
-                "DiT-Policy sampler.prediction",
-                "the baselines are trained on the noise (epsilon) only",
-            ));
+            return Err(invalid("DiT-Policy sampler.prediction", "the baselines are trained on the noise (epsilon) only"));
         }
         if cfg.encoder_layers != cfg.decoder_layers || cfg.encoder_layers == 0 {
             return Err(invalid(

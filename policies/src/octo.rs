@@ -22,8 +22,8 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
-    BaselineVision, FeedForward, Gelu, check_obs, diffusion_loss, dropout, masked_proprio, pixels,
-    xavier,
+    BaselineVision,
+    FeedForward, Gelu, check_obs, diffusion_loss, dropout, masked_proprio, pixels, xavier,
 };
 use crate::diffusion::{Ddpm, DdpmConfig, DdpmVariance, NoiseSchedule, timestep_tensor};
 use crate::error::{Result, invalid};
@@ -398,9 +398,7 @@ impl Octo {
                 }
                 BaselineVision::Tokens { per_camera, .. } => cam.pooled_tokens(per_camera)?,
             };
-            let tok = self.image_proj[i]
-                .forward(&features)?
-                .reshape((b, h, (), d))?;
+            let tok = self.image_proj[i].forward(&features)?.reshape((b, h, (), d))?;
             per_step.push(tok.broadcast_add(&self.image_pos[i].unsqueeze(0)?)?);
         }
         let prop = self.proprio.forward(&masked_proprio(obs)?)?.unsqueeze(2)?;

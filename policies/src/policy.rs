@@ -27,17 +27,11 @@ impl Camera {
     /// of a controlled comparison gets the same token budget.
     pub fn pooled_tokens(&self, k: usize) -> Result<Tensor> {
         let Camera::Tokens(t) = self else {
-            return Err(crate::error::invalid(
-                "camera",
-                "got pixels, the model is configured for frozen-encoder tokens",
-            ));
+            return Err(crate::error::invalid("camera", "got pixels, the model is configured for frozen-encoder tokens"));
         };
         let (b, h, n, d) = t.dims4()?;
         if k == 0 || !n.is_multiple_of(k) {
-            return Err(crate::error::invalid(
-                "camera",
-                format!("{n} tokens per frame do not pool into {k} equal groups"),
-            ));
+            return Err(crate::error::invalid("camera", format!("{n} tokens per frame do not pool into {k} equal groups")));
         }
         Ok(t.reshape((b, h, k, n / k, d))?.mean(3)?)
     }

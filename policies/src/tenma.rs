@@ -23,9 +23,7 @@ use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
-use crate::diffusion::{
-    Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, denoising_loss, timestep_tensor,
-};
+use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, denoising_loss, timestep_tensor};
 use crate::encoders::patch_stem::PatchStem;
 use crate::error::{Result, invalid};
 use crate::nn::{
@@ -79,9 +77,7 @@ impl VisionInput {
     /// The pixel patch each image token covers, for the pixel inputs (images must divide into it).
     pub fn patch_size(&self) -> Option<usize> {
         match *self {
-            VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. } => {
-                Some(patch_size)
-            }
+            VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. } => Some(patch_size),
             VisionInput::Tokens { .. } => None,
         }
     }
@@ -189,10 +185,7 @@ impl TenmaConfig {
             action_horizon: 16,
             proprio_dim: NUM_SLOTS,
             action_dim: NUM_SLOTS,
-            vision: VisionInput::Tokens {
-                dim: 384,
-                per_camera: None,
-            },
+            vision: VisionInput::Tokens { dim: 384, per_camera: None },
             language: LanguageInput::Embeddings { dim: 512 },
             encoder_attention: EncoderAttention::Factorized,
             obs_alignment: ObsAlignment::Chunked,
@@ -496,12 +489,7 @@ impl Tenma {
         let (d, eps) = (cfg.dim, cfg.norm_eps);
         let (vision_stem, vision_in) = match cfg.vision {
             VisionInput::Patch { patch_size } => (None, 3 * patch_size * patch_size),
-            VisionInput::Stem {
-                patch_size,
-                width,
-                keypoints,
-                ..
-            } => {
+            VisionInput::Stem { patch_size, width, keypoints, .. } => {
                 let stem = PatchStem::new(patch_size, width, keypoints, eps, vb.pp("vision_stem"))?;
                 let c = stem.out_channels();
                 (Some(stem), c)
@@ -611,10 +599,7 @@ impl Tenma {
     /// positions; before the spatial and temporal embeddings).
     pub fn camera_tokens(&self, cam: &Camera) -> Result<Tensor> {
         match (cam, self.cfg.vision) {
-            (
-                Camera::Pixels(px),
-                VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. },
-            ) => {
+            (Camera::Pixels(px), VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. }) => {
                 let (b, t, c, h, w) = px.dims5()?;
                 let p = patch_size;
                 if c != 3 || h % p != 0 || w % p != 0 {
@@ -634,28 +619,16 @@ impl Tenma {
                     return Ok(self.vision_tokenizer.forward(&patches)?);
                 };
                 let out = stem.forward(&px.reshape((b * t, c, h, w))?)?;
-                let mut tokens = self.vision_tokenizer.forward(&out.tokens.reshape((
-                    b,
-                    t,
-                    n,
-                    stem.out_channels(),
-                ))?)?;
-                if let VisionInput::Stem {
-                    grid_positions: true,
-                    ..
-                } = self.cfg.vision
-                {
+                let mut tokens = self
+                    .vision_tokenizer
+                    .forward(&out.tokens.reshape((b, t, n, stem.out_channels()))?)?;
+                if let VisionInput::Stem { grid_positions: true, .. } = self.cfg.vision {
                     let grid = sinusoidal_grid(h / p, w / p, self.cfg.dim, &self.device)?;
                     tokens = tokens.broadcast_add(&grid.reshape((1, 1, n, self.cfg.dim))?)?;
                 }
                 match (out.keypoints, &self.keypoint_tokenizer) {
                     (Some(kp), Some(tokenizer)) => {
-                        let kp = tokenizer.forward(&kp.reshape((
-                            b,
-                            t,
-                            1,
-                            stem.keypoint_features(),
-                        ))?)?;
+                        let kp = tokenizer.forward(&kp.reshape((b, t, 1, stem.keypoint_features()))?)?;
                         Ok(Tensor::cat(&[tokens, kp], 2)?)
                     }
                     _ => Ok(tokens),
@@ -853,42 +826,26 @@ impl Policy for Tenma {
         }
         let mut action = batch.action.clone();
         if copies > 1 {
-            ctx.kv = ctx
-                .kv
-                .iter()
-                .map(|kv| kv.repeat_batch(copies))
-                .collect::<candle_core::Result<_>>()?;
+            ctx.kv = ctx.kv.iter().map(|kv| kv.repeat_batch(copies)).collect::<candle_core::Result<_>>()?;
             ctx.batch = b * copies;
             ctx.pooled = match ctx.pooled {
-                Some(p) => Some(
-                    p.unsqueeze(1)?
-                        .broadcast_as((b, copies, p.dim(1)?))?
-                        .reshape((b * copies, ()))?,
-                ),
+                Some(p) => Some(p.unsqueeze(1)?.broadcast_as((b, copies, p.dim(1)?))?.reshape((b * copies, ()))?),
                 None => None,
             };
             let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
                 let (_, n, a) = t.dims3()?;
-                t.unsqueeze(1)?
-                    .broadcast_as((b, copies, n, a))?
-                    .reshape((b * copies, n, a))
+                t.unsqueeze(1)?.broadcast_as((b, copies, n, a))?.reshape((b * copies, n, a))
             };
             action = repeat(&action)?;
             weight = repeat(&weight)?;
         }
         let bk = b * copies;
-        let ts = self
-            .schedule
-            .sample_timesteps(rng, bk, self.cfg.timestep_power);
+        let ts = self.schedule.sample_timesteps(rng, bk, self.cfg.timestep_power);
         let noise = crate::rng::randn(rng, (bk, n, a), &self.device)?;
         let x_t = self.schedule.add_noise(&action, &noise, &ts)?;
         let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), bk, &self.device)?;
         let pred = self.denoise(&ctx, &x_t, &t)?;
-        Ok(denoising_loss(
-            &pred,
-            self.cfg.sampler.prediction.target(&action, &noise),
-            Some(&weight),
-        )?)
+        Ok(denoising_loss(&pred, self.cfg.sampler.prediction.target(&action, &noise), Some(&weight))?)
     }
 
     /// Encodes once, then runs the DDIM chain from Gaussian noise.
@@ -1057,60 +1014,35 @@ mod tests {
     fn noise_samples_equal_training_on_repeated_windows() -> Result<()> {
         // K noisy copies per window must be exactly the K = 1 loss on a batch where every window
         // appears K times in a row (same weights, same noise stream), and give the same gradients.
-        let cfg = TenmaConfig {
-            noise_samples: 3,
-            ..tiny(EncoderAttention::Factorized)
-        };
+        let cfg = TenmaConfig { noise_samples: 3, ..tiny(EncoderAttention::Factorized) };
         let copies = Tenma::new(cfg, &Device::Cpu)?;
-        let plain = Tenma::new(
-            TenmaConfig {
-                noise_samples: 1,
-                ..cfg
-            },
-            &Device::Cpu,
-        )?;
+        let plain = Tenma::new(TenmaConfig { noise_samples: 1, ..cfg }, &Device::Cpu)?;
         let b = batch(&cfg, 2, &[(8, 8), (8, 8)], 3)?;
         let rep = Tensor::new(&[0u32, 0, 0, 1, 1, 1], &Device::Cpu)?;
         let r = |t: &Tensor| t.index_select(&rep, 0);
-        let Prompt::Tokens { ids, mask } = &b.prompt else {
-            unreachable!("tokens")
-        };
+        let Prompt::Tokens { ids, mask } = &b.prompt else { unreachable!("tokens") };
         let repeated = Batch {
             obs: ObsWindow {
-                cameras: b
-                    .obs
-                    .cameras
-                    .iter()
-                    .map(|c| match c {
-                        Camera::Pixels(p) => Ok(Camera::Pixels(r(p)?)),
-                        _ => unreachable!("pixels"),
-                    })
-                    .collect::<Result<_>>()?,
+                cameras: b.obs.cameras.iter().map(|c| match c {
+                    Camera::Pixels(p) => Ok(Camera::Pixels(r(p)?)),
+                    _ => unreachable!("pixels"),
+                }).collect::<Result<_>>()?,
                 proprio: r(&b.obs.proprio)?,
                 proprio_mask: b.obs.proprio_mask.clone(),
             },
-            prompt: Prompt::Tokens {
-                ids: r(ids)?,
-                mask: r(mask)?,
-            },
+            prompt: Prompt::Tokens { ids: r(ids)?, mask: r(mask)? },
             action: r(&b.action)?,
             action_pad: r(&b.action_pad)?,
             action_mask: None,
         };
         let noise = || SmallRng::seed_from_u64(5);
-        let (lk, l1) = (
-            copies.loss(&b, &mut noise())?,
-            plain.loss(&repeated, &mut noise())?,
-        );
+        let (lk, l1) = (copies.loss(&b, &mut noise())?, plain.loss(&repeated, &mut noise())?);
         let (vk, v1) = (lk.to_scalar::<f32>()?, l1.to_scalar::<f32>()?);
         assert!((vk - v1).abs() <= 1e-5 * v1.abs(), "{vk} vs {v1}");
         let (gk, g1) = (lk.backward()?, l1.backward()?);
         for (name, var) in copies.varmap.data().lock().unwrap().iter() {
             let other = &plain.varmap.data().lock().unwrap()[name];
-            let (a, b) = (
-                gk.get(var.as_tensor()).expect("grad"),
-                g1.get(other.as_tensor()).expect("grad"),
-            );
+            let (a, b) = (gk.get(var.as_tensor()).expect("grad"), g1.get(other.as_tensor()).expect("grad"));
             let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
             assert!(max_diff(a, b) <= 1e-4 * scale, "{name}: gradients differ");
         }
@@ -1119,63 +1051,32 @@ mod tests {
 
     #[test]
     fn a_stem_without_keypoints_serialises_as_before_keypoints_existed() {
-        let plain = VisionInput::Stem {
-            patch_size: 16,
-            width: 16,
-            keypoints: 0,
-            grid_positions: false,
-        };
+        let plain = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 0, grid_positions: false };
         let json = serde_json::to_value(plain).unwrap();
-        assert_eq!(
-            json,
-            serde_json::json!({ "kind": "stem", "patch_size": 16, "width": 16 })
-        );
+        assert_eq!(json, serde_json::json!({ "kind": "stem", "patch_size": 16, "width": 16 }));
         assert_eq!(serde_json::from_value::<VisionInput>(json).unwrap(), plain);
-        let with = VisionInput::Stem {
-            patch_size: 16,
-            width: 16,
-            keypoints: 8,
-            grid_positions: false,
-        };
-        assert_eq!(
-            serde_json::from_value::<VisionInput>(serde_json::to_value(with).unwrap()).unwrap(),
-            with
-        );
+        let with = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 8, grid_positions: false };
+        assert_eq!(serde_json::from_value::<VisionInput>(serde_json::to_value(with).unwrap()).unwrap(), with);
     }
 
     #[test]
     fn shapes_for_1_2_and_4_cameras() -> Result<()> {
         let stem = |keypoints| TenmaConfig {
-            vision: VisionInput::Stem {
-                patch_size: 4,
-                width: 4,
-                keypoints,
-                grid_positions: false,
-            },
+            vision: VisionInput::Stem { patch_size: 4, width: 4, keypoints, grid_positions: false },
             ..tiny(EncoderAttention::Factorized)
         };
-        for cfg in [
-            tiny(EncoderAttention::Factorized),
-            tiny(EncoderAttention::Full),
-            stem(0),
-            stem(3),
-        ] {
+        for cfg in [tiny(EncoderAttention::Factorized), tiny(EncoderAttention::Full), stem(0), stem(3)] {
             let attention = cfg.encoder_attention;
             let model = Tenma::new(cfg, &Device::Cpu)?;
             let extra = cfg.vision.keypoint_tokens();
             for cams in [vec![(8, 8)], vec![(8, 8), (8, 12)], vec![(8, 8); 4]] {
                 let b = batch(&cfg, 2, &cams, 1)?;
-                let tokens: Vec<usize> = cams
-                    .iter()
-                    .map(|(h, w)| (h / 4) * (w / 4) + extra)
-                    .collect();
+                let tokens: Vec<usize> = cams.iter().map(|(h, w)| (h / 4) * (w / 4) + extra).collect();
                 let enc = model.encode(&b.obs, &b.prompt)?;
                 assert_eq!(enc.dims(), &[2, 2, Tenma::tokens_per_timestep(&tokens), 16]);
                 let act = model.act(&b.obs, &b.prompt)?;
                 assert_eq!(act.dims(), &[2, 4, 3]);
-                let loss = model
-                    .loss(&b, &mut SmallRng::seed_from_u64(0))?
-                    .to_scalar::<f32>()?;
+                let loss = model.loss(&b, &mut SmallRng::seed_from_u64(0))?.to_scalar::<f32>()?;
                 assert!(
                     loss.is_finite() && loss > 0.0,
                     "{attention:?} {} cameras: loss {loss}",
@@ -1189,10 +1090,7 @@ mod tests {
     #[test]
     fn precomputed_tokens_embeddings_and_per_sample_masks() -> Result<()> {
         let cfg = TenmaConfig {
-            vision: VisionInput::Tokens {
-                dim: 12,
-                per_camera: None,
-            },
+            vision: VisionInput::Tokens { dim: 12, per_camera: None },
             language: LanguageInput::Embeddings { dim: 6 },
             ..tiny(EncoderAttention::Factorized)
         };
@@ -1230,12 +1128,7 @@ mod tests {
             action_pad: full_action_pad(2, 4, &dev)?,
             action_mask,
         };
-        assert!(
-            model
-                .loss(&batch, &mut SmallRng::seed_from_u64(0))?
-                .to_scalar::<f32>()?
-                .is_finite()
-        );
+        assert!(model.loss(&batch, &mut SmallRng::seed_from_u64(0))?.to_scalar::<f32>()?.is_finite());
         // Inputs that do not match the configuration are refused with a reason.
         let (pixels, _) = inputs(&tiny(EncoderAttention::Factorized), 2, &[(8, 8)], 0)?;
         let m = model
@@ -1354,23 +1247,10 @@ mod tests {
 
     #[test]
     fn every_variable_receives_a_gradient() -> Result<()> {
-        let stem = VisionInput::Stem {
-            patch_size: 4,
-            width: 4,
-            keypoints: 3,
-            grid_positions: false,
-        };
+        let stem = VisionInput::Stem { patch_size: 4, width: 4, keypoints: 3, grid_positions: false };
         for (attention, vision, pooled_condition) in [
-            (
-                EncoderAttention::Factorized,
-                tiny(EncoderAttention::Factorized).vision,
-                false,
-            ),
-            (
-                EncoderAttention::Full,
-                tiny(EncoderAttention::Full).vision,
-                false,
-            ),
+            (EncoderAttention::Factorized, tiny(EncoderAttention::Factorized).vision, false),
+            (EncoderAttention::Full, tiny(EncoderAttention::Full).vision, false),
             (EncoderAttention::Factorized, stem, true),
         ] {
             let cfg = TenmaConfig {
@@ -1412,34 +1292,13 @@ mod tests {
                 .collect();
             dead.sort();
             assert!(vars.len() > 50, "{} variables", vars.len());
-            let stem_vars = vars
-                .keys()
-                .filter(|k| k.starts_with("vision_stem."))
-                .count();
+            let stem_vars = vars.keys().filter(|k| k.starts_with("vision_stem.")).count();
             // Two merge steps (linear weight and bias, norm weight) and the keypoint logits.
-            assert_eq!(
-                stem_vars,
-                if vision == stem { 8 } else { 0 },
-                "{vision:?}: stem variables"
-            );
-            let keypoint_vars = vars
-                .keys()
-                .filter(|k| k.starts_with("keypoint_tokenizer."))
-                .count();
-            assert_eq!(
-                keypoint_vars > 0,
-                vision == stem,
-                "{vision:?}: keypoint tokenizer variables"
-            );
-            let pooled_vars = vars
-                .keys()
-                .filter(|k| k.starts_with("pooled_condition."))
-                .count();
-            assert_eq!(
-                pooled_vars,
-                if pooled_condition { 4 } else { 0 },
-                "pooled condition variables"
-            );
+            assert_eq!(stem_vars, if vision == stem { 8 } else { 0 }, "{vision:?}: stem variables");
+            let keypoint_vars = vars.keys().filter(|k| k.starts_with("keypoint_tokenizer.")).count();
+            assert_eq!(keypoint_vars > 0, vision == stem, "{vision:?}: keypoint tokenizer variables");
+            let pooled_vars = vars.keys().filter(|k| k.starts_with("pooled_condition.")).count();
+            assert_eq!(pooled_vars, if pooled_condition { 4 } else { 0 }, "pooled condition variables");
             assert!(
                 dead.is_empty(),
                 "{attention:?}: {} of {} variables got no gradient: {dead:?}",
@@ -1461,11 +1320,9 @@ mod tests {
             ema_decay: None,
             ..OptimConfig::paper()
         };
-        Trainer::new(model.varmap(), opt)?
-            .step(&model.loss(&b, &mut SmallRng::seed_from_u64(0))?)?; // open the AdaLN-zero gates
+        Trainer::new(model.varmap(), opt)?.step(&model.loss(&b, &mut SmallRng::seed_from_u64(0))?)?; // open the AdaLN-zero gates
         let noise = || SmallRng::seed_from_u64(1); // the same timesteps and noise every time
-        let loss =
-            |m: &Tenma| -> Result<f64> { Ok(m.loss(&b, &mut noise())?.to_scalar::<f32>()? as f64) };
+        let loss = |m: &Tenma| -> Result<f64> { Ok(m.loss(&b, &mut noise())?.to_scalar::<f32>()? as f64) };
         let grads = model.loss(&b, &mut noise())?.backward()?;
         let vars = model.varmap().data().lock().unwrap().clone();
         for name in [

@@ -182,10 +182,7 @@ impl InplaceOp2 for AdamWUpdate<'_> {
         let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
         let theta = &mut theta[start..end];
         if g.len() != theta.len() || m.len() != theta.len() {
-            candle_core::bail!(
-                "{}: gradient, moments and variable differ in size",
-                self.name()
-            );
+            candle_core::bail!("{}: gradient, moments and variable differ in size", self.name());
         }
         for (((t, g), m), v) in theta.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
             *m = self.beta1 * *m + (1.0 - self.beta1) * g;
@@ -213,8 +210,7 @@ impl Trainer {
         // By name, so that the optimizer state can be saved and restored variable by variable.
         let (names, vars): (Vec<String>, Vec<Var>) = {
             let data = varmap.data().lock().expect("varmap poisoned");
-            let mut named: Vec<(String, Var)> =
-                data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            let mut named: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
             named.sort_by(|a, b| a.0.cmp(&b.0));
             named.into_iter().unzip()
         };
@@ -278,11 +274,7 @@ impl Trainer {
                 }
             }
             if let Some(sum) = sum {
-                let mean = if shards == 1 {
-                    sum
-                } else {
-                    (sum / shards as f64)?
-                };
+                let mean = if shards == 1 { sum } else { (sum / shards as f64)? };
                 grads.insert(var.as_tensor(), mean);
             }
         }
@@ -308,11 +300,7 @@ impl Trainer {
         if let Some(ema) = &mut self.ema {
             ema.update(&self.varmap)?;
         }
-        Ok(StepStats {
-            loss,
-            grad_norm,
-            lr,
-        })
+        Ok(StepStats { loss, grad_norm, lr })
     }
 
     pub fn steps_done(&self) -> usize {
@@ -327,60 +315,35 @@ impl Trainer {
     /// exact resumption needs besides the weights and the EMA.
     pub fn optimizer_state(&self) -> Result<(usize, HashMap<String, Tensor>)> {
         let Adam::Fused { moments, .. } = &self.opt else {
-            return Err(invalid(
-                "optimizer state",
-                "only the CPU f32 AdamW can be saved",
-            ));
+            return Err(invalid("optimizer state", "only the CPU f32 AdamW can be saved"));
         };
         let mut out = HashMap::new();
         for ((name, var), (m, v)) in self.names.iter().zip(&self.vars).zip(moments) {
-            out.insert(
-                format!("m.{name}"),
-                Tensor::from_slice(m, var.shape(), &Device::Cpu)?,
-            );
-            out.insert(
-                format!("v.{name}"),
-                Tensor::from_slice(v, var.shape(), &Device::Cpu)?,
-            );
+            out.insert(format!("m.{name}"), Tensor::from_slice(m, var.shape(), &Device::Cpu)?);
+            out.insert(format!("v.{name}"), Tensor::from_slice(v, var.shape(), &Device::Cpu)?);
         }
         Ok((self.step, out))
     }
 
     /// Continues from a state [`Self::optimizer_state`] returned: every variable's moments must
     /// be there with its shape, and the schedule resumes at `step`.
-    pub fn restore_optimizer(
-        &mut self,
-        step: usize,
-        state: &HashMap<String, Tensor>,
-    ) -> Result<()> {
+    pub fn restore_optimizer(&mut self, step: usize, state: &HashMap<String, Tensor>) -> Result<()> {
         let Adam::Fused { moments, steps, .. } = &mut self.opt else {
-            return Err(invalid(
-                "optimizer state",
-                "only the CPU f32 AdamW can be restored",
-            ));
+            return Err(invalid("optimizer state", "only the CPU f32 AdamW can be restored"));
         };
         if state.len() != 2 * self.vars.len() {
-            return Err(invalid(
-                "optimizer state",
-                format!("{} tensors for {} variables", state.len(), self.vars.len()),
-            ));
+            return Err(invalid("optimizer state", format!("{} tensors for {} variables", state.len(), self.vars.len())));
         }
         for ((name, var), (m, v)) in self.names.iter().zip(&self.vars).zip(moments.iter_mut()) {
             for (key, dst) in [(format!("m.{name}"), m), (format!("v.{name}"), v)] {
-                let t = state
-                    .get(&key)
-                    .ok_or_else(|| invalid("optimizer state", format!("no {key}")))?;
+                let t = state.get(&key).ok_or_else(|| invalid("optimizer state", format!("no {key}")))?;
                 if t.shape() != var.shape() {
-                    return Err(invalid(
-                        "optimizer state",
-                        format!("{key} is {:?}, the variable {:?}", t.shape(), var.shape()),
-                    ));
+                    return Err(invalid("optimizer state", format!("{key} is {:?}, the variable {:?}", t.shape(), var.shape())));
                 }
                 *dst = t.flatten_all()?.to_vec1::<f32>()?;
             }
         }
-        *steps = i32::try_from(step)
-            .map_err(|_| invalid("optimizer state", format!("step {step} out of range")))?;
+        *steps = i32::try_from(step).map_err(|_| invalid("optimizer state", format!("step {step} out of range")))?;
         self.step = step;
         Ok(())
     }
@@ -500,10 +463,7 @@ mod tests {
         assert_eq!(grads.get(&w).unwrap().to_vec1::<f32>()?, vec![3.0, 12.0]);
         assert!(grads.get(&unused).is_none());
         let (one, g1) = tr.sharded_gradients(1, shard)?;
-        assert_eq!(
-            (one, g1.get(&w).unwrap().to_vec1::<f32>()?),
-            (10.0, vec![2.0, 12.0])
-        );
+        assert_eq!((one, g1.get(&w).unwrap().to_vec1::<f32>()?), (10.0, vec![2.0, 12.0]));
         assert!(tr.sharded_gradients(0, shard).is_err());
         Ok(())
     }
@@ -563,14 +523,8 @@ mod tests {
     fn a_restored_optimizer_continues_exactly() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(7);
-        let targets: Vec<Tensor> = (0..5)
-            .map(|_| crate::rng::randn(&mut rng, (2, 3), &dev))
-            .collect::<candle_core::Result<_>>()?;
-        let cfg = OptimConfig {
-            lr: 0.05,
-            warmup_steps: 3,
-            ..OptimConfig::paper()
-        };
+        let targets: Vec<Tensor> = (0..5).map(|_| crate::rng::randn(&mut rng, (2, 3), &dev)).collect::<candle_core::Result<_>>()?;
+        let cfg = OptimConfig { lr: 0.05, warmup_steps: 3, ..OptimConfig::paper() };
         let model = |init: &Tensor| -> Result<(VarMap, Tensor)> {
             let vm = VarMap::new();
             vm.get((2, 3), "w", candle_nn::init::ZERO, DType::F32, &dev)?;
@@ -578,11 +532,7 @@ mod tests {
             vm.data().lock().unwrap()["w"].set(init)?;
             Ok((vm, b))
         };
-        let run = |tr: &mut Trainer,
-                   vm: &VarMap,
-                   b: &Tensor,
-                   steps: std::ops::Range<usize>|
-         -> Result<()> {
+        let run = |tr: &mut Trainer, vm: &VarMap, b: &Tensor, steps: std::ops::Range<usize>| -> Result<()> {
             let w = vm.data().lock().unwrap()["w"].as_tensor().clone();
             for k in steps {
                 tr.step(&(w.broadcast_add(b)? - &targets[k])?.sqr()?.sum_all()?)?;
@@ -603,25 +553,14 @@ mod tests {
         resumed.restore_optimizer(step, &state)?;
         run(&mut resumed, &vm2, &b2, 3..5)?;
         for name in ["w", "b"] {
-            let (x, y) = (
-                vm.data().lock().unwrap()[name].as_tensor().clone(),
-                vm2.data().lock().unwrap()[name].as_tensor().clone(),
-            );
-            assert_eq!(
-                x.flatten_all()?.to_vec1::<f32>()?,
-                y.flatten_all()?.to_vec1::<f32>()?,
-                "{name}"
-            );
+            let (x, y) = (vm.data().lock().unwrap()[name].as_tensor().clone(), vm2.data().lock().unwrap()[name].as_tensor().clone());
+            assert_eq!(x.flatten_all()?.to_vec1::<f32>()?, y.flatten_all()?.to_vec1::<f32>()?, "{name}");
         }
         assert_eq!(resumed.steps_done(), 5);
         // A state missing a variable is refused.
         let mut partial = state.clone();
         partial.remove("m.b");
-        assert!(
-            Trainer::new(&vm2, cfg)?
-                .restore_optimizer(3, &partial)
-                .is_err()
-        );
+        assert!(Trainer::new(&vm2, cfg)?.restore_optimizer(3, &partial).is_err());
         Ok(())
     }
 
@@ -652,14 +591,8 @@ mod tests {
             .abs()?
             .max_all()?
             .to_scalar::<f32>()?;
-        let moved = (a.as_tensor() - &init)?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
-        assert!(
-            diff < 1e-6 && moved > 0.01,
-            "differs by {diff}, moved {moved}"
-        );
+        let moved = (a.as_tensor() - &init)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-6 && moved > 0.01, "differs by {diff}, moved {moved}");
         Ok(())
     }
 }

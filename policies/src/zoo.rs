@@ -116,18 +116,11 @@ impl PolicyConfig {
         let own = BaselineVision::Tokens { dim, per_camera };
         match self {
             PolicyConfig::Tenma(c) => PolicyConfig::Tenma(TenmaConfig {
-                vision: VisionInput::Tokens {
-                    dim,
-                    per_camera: Some(per_camera),
-                },
+                vision: VisionInput::Tokens { dim, per_camera: Some(per_camera) },
                 ..c
             }),
-            PolicyConfig::DitPolicy(c) => {
-                PolicyConfig::DitPolicy(DitPolicyConfig { vision: own, ..c })
-            }
-            PolicyConfig::DiffusionPolicy(c) => {
-                PolicyConfig::DiffusionPolicy(DiffusionPolicyConfig { vision: own, ..c })
-            }
+            PolicyConfig::DitPolicy(c) => PolicyConfig::DitPolicy(DitPolicyConfig { vision: own, ..c }),
+            PolicyConfig::DiffusionPolicy(c) => PolicyConfig::DiffusionPolicy(DiffusionPolicyConfig { vision: own, ..c }),
             PolicyConfig::Octo(c) => PolicyConfig::Octo(OctoConfig { vision: own, ..c }),
         }
     }
@@ -268,11 +261,7 @@ mod tests {
         assert_eq!(weights(&reloaded)?, weights(&policy)?);
         let mut wider = small.config_json();
         wider["dim"] = 32.into();
-        assert!(
-            PolicyConfig::from_json("dit_policy", wider)?
-                .load_weights_of(&dir, &dev)
-                .is_err()
-        );
+        assert!(PolicyConfig::from_json("dit_policy", wider)?.load_weights_of(&dir, &dev).is_err());
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

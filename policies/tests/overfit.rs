@@ -3,9 +3,9 @@
 
 use candle_core::{DType, Device, Tensor};
 use policies::Result;
-use policies::diffusion::Prediction;
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use policies::rng::randn;
+use policies::diffusion::Prediction;
 use policies::tenma::{
     EncoderAttention, LanguageInput, ObsAlignment, Tenma, TenmaConfig, VisionInput,
 };

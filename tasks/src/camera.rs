@@ -23,12 +23,7 @@ impl CameraRig {
     pub fn new(sim: &Sim, names: &[&str], width: usize, height: usize) -> Result<Self> {
         let cameras = names
             .iter()
-            .map(|&n| {
-                Ok((
-                    n.to_string(),
-                    sim.id(MjtObjBase::mjOBJ_CAMERA, "camera", n)?,
-                ))
-            })
+            .map(|&n| Ok((n.to_string(), sim.id(MjtObjBase::mjOBJ_CAMERA, "camera", n)?)))
             .collect::<Result<Vec<_>>>()?;
         let renderer = MjRenderer::builder()
             .width(width as u32)
@@ -37,12 +32,7 @@ impl CameraRig {
             .depth(false)
             .build(sim.model())
             .map_err(|e| SimError::Renderer(format!("{e:?}")))?;
-        Ok(CameraRig {
-            renderer,
-            cameras,
-            width,
-            height,
-        })
+        Ok(CameraRig { renderer, cameras, width, height })
     }
 
     pub fn names(&self) -> impl Iterator<Item = &str> {
@@ -58,21 +48,10 @@ impl CameraRig {
         let mut images = Vec::with_capacity(self.cameras.len());
         for &(_, id) in &self.cameras {
             self.renderer.set_camera(MjvCamera::new_fixed(id));
-            self.renderer
-                .sync_data(sim.data_mut())
-                .map_err(|e| SimError::Renderer(format!("{e:?}")))?;
-            self.renderer
-                .render()
-                .map_err(|e| SimError::Renderer(format!("{e:?}")))?;
-            let rgb = self
-                .renderer
-                .rgb_flat()
-                .ok_or_else(|| SimError::Renderer("RGB output disabled".into()))?;
-            images.push(Image {
-                width: self.width,
-                height: self.height,
-                rgb: rgb.to_vec(),
-            });
+            self.renderer.sync_data(sim.data_mut()).map_err(|e| SimError::Renderer(format!("{e:?}")))?;
+            self.renderer.render().map_err(|e| SimError::Renderer(format!("{e:?}")))?;
+            let rgb = self.renderer.rgb_flat().ok_or_else(|| SimError::Renderer("RGB output disabled".into()))?;
+            images.push(Image { width: self.width, height: self.height, rgb: rgb.to_vec() });
         }
         Ok(images)
     }

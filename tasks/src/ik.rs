@@ -21,13 +21,7 @@ pub struct IkParams {
 
 impl Default for IkParams {
     fn default() -> Self {
-        IkParams {
-            damping: 0.03,
-            max_iterations: 200,
-            pos_tolerance: 5e-4,
-            rot_tolerance: 2e-3,
-            max_step: 0.25,
-        }
+        IkParams { damping: 0.03, max_iterations: 200, pos_tolerance: 5e-4, rot_tolerance: 2e-3, max_step: 0.25 }
     }
 }
 
@@ -46,19 +40,10 @@ pub fn forward(kin: &mut Data, arm: &ArmIndex, q: &[f64; DOF]) -> Pose {
         kin.qpos_mut()[arm.qpos[i]] = q[i];
     }
     kin.kinematics();
-    Pose {
-        pos: kin.site_xpos()[arm.tcp_site],
-        rot: kin.site_xmat()[arm.tcp_site],
-    }
+    Pose { pos: kin.site_xpos()[arm.tcp_site], rot: kin.site_xmat()[arm.tcp_site] }
 }
 
-pub fn solve(
-    kin: &mut Data,
-    arm: &ArmIndex,
-    target: &Pose,
-    q_init: &[f64; DOF],
-    params: &IkParams,
-) -> IkSolution {
+pub fn solve(kin: &mut Data, arm: &ArmIndex, target: &Pose, q_init: &[f64; DOF], params: &IkParams) -> IkSolution {
     let mut q = *q_init;
     let mut iterations = 0;
     loop {
@@ -68,13 +53,7 @@ pub fn solve(
         let (pos_error, rot_error) = (norm(ep), norm(er));
         let converged = pos_error < params.pos_tolerance && rot_error < params.rot_tolerance;
         if converged || iterations == params.max_iterations {
-            return IkSolution {
-                q,
-                pos_error,
-                rot_error,
-                iterations,
-                converged,
-            };
+            return IkSolution { q, pos_error, rot_error, iterations, converged };
         }
         iterations += 1;
         kin.com_pos(); // mj_jacSite reads cdof and subtree_com, which mj_comPos computes.
@@ -82,11 +61,7 @@ pub fn solve(
         let err = [ep[0], ep[1], ep[2], er[0], er[1], er[2]];
         let dq = damped_step(&jac, &err, params.damping);
         let largest = dq.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let scale = if largest > params.max_step {
-            params.max_step / largest
-        } else {
-            1.0
-        };
+        let scale = if largest > params.max_step { params.max_step / largest } else { 1.0 };
         for i in 0..DOF {
             q[i] = (q[i] + scale * dq[i]).clamp(arm.range[i][0], arm.range[i][1]);
         }
@@ -130,11 +105,7 @@ fn solve_symmetric_positive(a: [[f64; 6]; 6], b: [f64; 6]) -> [f64; 6] {
     for i in 0..6 {
         for j in 0..=i {
             let s: f64 = a[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
-            l[i][j] = if i == j {
-                s.max(1e-12).sqrt()
-            } else {
-                s / l[j][j]
-            };
+            l[i][j] = if i == j { s.max(1e-12).sqrt() } else { s / l[j][j] };
         }
     }
     let mut y = [0.0; 6];

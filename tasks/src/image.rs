@@ -13,11 +13,7 @@ pub struct Image {
 
 impl Image {
     pub fn new(width: usize, height: usize) -> Self {
-        Image {
-            width,
-            height,
-            rgb: vec![0; width * height * 3],
-        }
+        Image { width, height, rgb: vec![0; width * height * 3] }
     }
 
     pub fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
@@ -48,11 +44,7 @@ impl Image {
         out.rgb.fill(255);
         for (r, row) in rows.iter().enumerate() {
             for (c, tile) in row.iter().enumerate() {
-                out.blit(
-                    tile,
-                    GUTTER + c * (tile_w + GUTTER),
-                    GUTTER + r * (tile_h + GUTTER),
-                );
+                out.blit(tile, GUTTER + c * (tile_w + GUTTER), GUTTER + r * (tile_h + GUTTER));
             }
         }
         out
@@ -63,14 +55,11 @@ impl Image {
         let tmp = path.with_extension("png.tmp");
         {
             let file = std::fs::File::create(&tmp)?;
-            let mut encoder =
-                png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
+            let mut encoder = png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
             encoder.set_color(png::ColorType::Rgb);
             encoder.set_depth(png::BitDepth::Eight);
             let mut writer = encoder.write_header().map_err(std::io::Error::other)?;
-            writer
-                .write_image_data(&self.rgb)
-                .map_err(std::io::Error::other)?;
+            writer.write_image_data(&self.rgb).map_err(std::io::Error::other)?;
             writer.finish().map_err(std::io::Error::other)?;
         }
         std::fs::rename(&tmp, path)

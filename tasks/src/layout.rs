@@ -66,11 +66,7 @@ struct SpecBuilder {
 
 impl SpecBuilder {
     fn new() -> Self {
-        SpecBuilder {
-            min: vec![],
-            max: vec![],
-            names: vec![],
-        }
+        SpecBuilder { min: vec![], max: vec![], names: vec![] }
     }
     fn push(&mut self, name: String, lo: f32, hi: f32) {
         self.names.push(name);
@@ -104,24 +100,12 @@ pub fn proprio_spec() -> ArraySpec {
     for side in Side::BOTH {
         let s = side.name();
         for (i, j) in arm::JOINTS.iter().enumerate() {
-            b.push(
-                format!("{s}.joint_pos.{j}"),
-                arm::JOINT_RANGE[i][0] as f32,
-                arm::JOINT_RANGE[i][1] as f32,
-            );
+            b.push(format!("{s}.joint_pos.{j}"), arm::JOINT_RANGE[i][0] as f32, arm::JOINT_RANGE[i][1] as f32);
         }
         for j in arm::JOINTS {
-            b.push(
-                format!("{s}.joint_vel.{j}"),
-                -MAX_JOINT_SPEED,
-                MAX_JOINT_SPEED,
-            );
+            b.push(format!("{s}.joint_vel.{j}"), -MAX_JOINT_SPEED, MAX_JOINT_SPEED);
         }
-        b.push(
-            format!("{s}.gripper"),
-            0.0,
-            (2.0 * arm::FINGER_TRAVEL) as f32,
-        );
+        b.push(format!("{s}.gripper"), 0.0, (2.0 * arm::FINGER_TRAVEL) as f32);
         b.push_xyz(&format!("{s}.ee_pos"), WORKSPACE_MIN, WORKSPACE_MAX);
         b.push_rot6d(&format!("{s}.ee_rot6d"));
     }
@@ -139,11 +123,7 @@ pub fn action_spec(mode: ActionMode) -> ArraySpec {
             }
             ActionMode::Joint => {
                 for (i, j) in arm::JOINTS.iter().enumerate() {
-                    b.push(
-                        format!("{s}.joint_pos.{j}"),
-                        arm::JOINT_RANGE[i][0] as f32,
-                        arm::JOINT_RANGE[i][1] as f32,
-                    );
+                    b.push(format!("{s}.joint_pos.{j}"), arm::JOINT_RANGE[i][0] as f32, arm::JOINT_RANGE[i][1] as f32);
                 }
             }
         }
@@ -173,15 +153,7 @@ mod tests {
         assert_eq!(action_spec(ActionMode::EndEffector).shape, vec![20]);
         assert_eq!(action_spec(ActionMode::Joint).shape, vec![14]);
         let spec = proprio_spec();
-        assert_eq!(
-            spec.element_names[PROPRIO_PER_ARM],
-            "right.joint_pos.shoulder_pan"
-        );
-        assert!(
-            spec.minimum
-                .iter()
-                .zip(&spec.maximum)
-                .all(|(lo, hi)| lo < hi)
-        );
+        assert_eq!(spec.element_names[PROPRIO_PER_ARM], "right.joint_pos.shoulder_pan");
+        assert!(spec.minimum.iter().zip(&spec.maximum).all(|(lo, hi)| lo < hi));
     }
 }

@@ -12,11 +12,11 @@ pub mod error;
 pub mod ik;
 pub mod image;
 pub mod layout;
-pub mod record;
 pub mod rotation;
+pub mod record;
 pub mod scene;
-pub mod sim;
 pub mod task;
+pub mod sim;
 
 pub use env::{ArmCommand, Env, EnvConfig, Observation, StepInfo, StepType, TimeStep};
 pub use error::SimError;

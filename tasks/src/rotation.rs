@@ -14,11 +14,7 @@ pub fn dot(a: Vec3, b: Vec3) -> f64 {
 }
 
 pub fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 pub fn norm(a: Vec3) -> f64 {
@@ -86,11 +82,7 @@ pub fn rotation_error(target: &Mat3, current: &Mat3) -> Vec3 {
     let angle = cos.acos();
     let axis_scaled = [r[7] - r[5], r[2] - r[6], r[3] - r[1]];
     if angle < 1e-9 {
-        return [
-            axis_scaled[0] / 2.0,
-            axis_scaled[1] / 2.0,
-            axis_scaled[2] / 2.0,
-        ];
+        return [axis_scaled[0] / 2.0, axis_scaled[1] / 2.0, axis_scaled[2] / 2.0];
     }
     let s = angle.sin();
     if s.abs() < 1e-6 {
@@ -134,36 +126,16 @@ pub fn to_quat(m: &Mat3) -> [f64; 4] {
     let tr = m[0] + m[4] + m[8];
     let q = if tr > 0.0 {
         let s = (tr + 1.0).sqrt() * 2.0;
-        [
-            0.25 * s,
-            (m[7] - m[5]) / s,
-            (m[2] - m[6]) / s,
-            (m[3] - m[1]) / s,
-        ]
+        [0.25 * s, (m[7] - m[5]) / s, (m[2] - m[6]) / s, (m[3] - m[1]) / s]
     } else if m[0] > m[4] && m[0] > m[8] {
         let s = (1.0 + m[0] - m[4] - m[8]).sqrt() * 2.0;
-        [
-            (m[7] - m[5]) / s,
-            0.25 * s,
-            (m[1] + m[3]) / s,
-            (m[2] + m[6]) / s,
-        ]
+        [(m[7] - m[5]) / s, 0.25 * s, (m[1] + m[3]) / s, (m[2] + m[6]) / s]
     } else if m[4] > m[8] {
         let s = (1.0 + m[4] - m[0] - m[8]).sqrt() * 2.0;
-        [
-            (m[2] - m[6]) / s,
-            (m[1] + m[3]) / s,
-            0.25 * s,
-            (m[5] + m[7]) / s,
-        ]
+        [(m[2] - m[6]) / s, (m[1] + m[3]) / s, 0.25 * s, (m[5] + m[7]) / s]
     } else {
         let s = (1.0 + m[8] - m[0] - m[4]).sqrt() * 2.0;
-        [
-            (m[3] - m[1]) / s,
-            (m[2] + m[6]) / s,
-            (m[5] + m[7]) / s,
-            0.25 * s,
-        ]
+        [(m[3] - m[1]) / s, (m[2] + m[6]) / s, (m[5] + m[7]) / s, 0.25 * s]
     };
     let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
     [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
@@ -206,10 +178,7 @@ mod tests {
             let target = mul(&axis_angle(axis, angle), &base);
             let err = rotation_error(&target, &base);
             for i in 0..3 {
-                assert!(
-                    (err[i] - axis[i] * angle).abs() < 1e-6,
-                    "angle {angle}: {err:?}"
-                );
+                assert!((err[i] - axis[i] * angle).abs() < 1e-6, "angle {angle}: {err:?}");
             }
         }
     }

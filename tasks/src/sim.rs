@@ -45,10 +45,7 @@ pub struct Sim {
 fn lookup(model: &MjModel, kind: MjtObjBase, kind_name: &'static str, name: &str) -> Result<usize> {
     model
         .name_to_id(kind, name)
-        .ok_or_else(|| SimError::MissingElement {
-            kind: kind_name,
-            name: name.to_string(),
-        })
+        .ok_or_else(|| SimError::MissingElement { kind: kind_name, name: name.to_string() })
 }
 
 impl ArmIndex {
@@ -87,27 +84,16 @@ impl ArmIndex {
 
 impl Sim {
     pub fn from_xml(xml: &str) -> Result<Self> {
-        let mut spec =
-            MjSpec::from_xml_string(xml).map_err(|e| SimError::Compile(e.to_string()))?;
-        let model = spec
-            .compile()
-            .map_err(|e| SimError::Compile(e.to_string()))?;
+        let mut spec = MjSpec::from_xml_string(xml).map_err(|e| SimError::Compile(e.to_string()))?;
+        let model = spec.compile().map_err(|e| SimError::Compile(e.to_string()))?;
         Self::from_parts(spec, model)
     }
 
     fn from_parts(spec: MjSpec, model: MjModel) -> Result<Self> {
-        let arms = [
-            ArmIndex::new(&model, Side::Left)?,
-            ArmIndex::new(&model, Side::Right)?,
-        ];
+        let arms = [ArmIndex::new(&model, Side::Left)?, ArmIndex::new(&model, Side::Right)?];
         let kin = MjData::new(Box::new(model.clone()));
         let data = MjData::new(Box::new(model));
-        Ok(Sim {
-            spec,
-            data,
-            kin,
-            arms,
-        })
+        Ok(Sim { spec, data, kin, arms })
     }
 
     pub fn model(&self) -> &MjModel {
@@ -131,20 +117,8 @@ impl Sim {
     }
 
     /// Inverse kinematics for one arm's tool site, on scratch data: the simulation is untouched.
-    pub fn solve_ik(
-        &mut self,
-        side: Side,
-        target: &Pose,
-        q_init: &[f64; DOF],
-        params: &IkParams,
-    ) -> IkSolution {
-        ik::solve(
-            &mut self.kin,
-            &self.arms[side.index()],
-            target,
-            q_init,
-            params,
-        )
+    pub fn solve_ik(&mut self, side: Side, target: &Pose, q_init: &[f64; DOF], params: &IkParams) -> IkSolution {
+        ik::solve(&mut self.kin, &self.arms[side.index()], target, q_init, params)
     }
 
     /// Forward kinematics of one arm's tool site at joint angles `q`, on scratch data.
@@ -176,10 +150,7 @@ impl Sim {
     }
     pub fn tcp_pose(&self, side: Side) -> Pose {
         let site = self.arm(side).tcp_site;
-        Pose {
-            pos: self.data.site_xpos()[site],
-            rot: self.data.site_xmat()[site],
-        }
+        Pose { pos: self.data.site_xpos()[site], rot: self.data.site_xmat()[site] }
     }
 
     /// Places an arm's joints directly (no dynamics), with zero velocity; call `forward` after.
@@ -212,8 +183,7 @@ impl Sim {
         self.set_gripper_ctrl(side, open);
         let index = self.arms[side.index()].clone();
         for finger in 0..2 {
-            self.data.qpos_mut()[index.finger_qpos[finger]] =
-                open.clamp(0.0, 1.0) * arm::FINGER_TRAVEL;
+            self.data.qpos_mut()[index.finger_qpos[finger]] = open.clamp(0.0, 1.0) * arm::FINGER_TRAVEL;
             self.data.qvel_mut()[index.finger_dof[finger]] = 0.0;
         }
     }
@@ -265,21 +235,11 @@ impl Sim {
         let geom = self
             .spec
             .geom_mut(name)
-            .ok_or_else(|| SimError::MissingElement {
-                kind: "geom",
-                name: name.to_string(),
-            })?;
+            .ok_or_else(|| SimError::MissingElement { kind: "geom", name: name.to_string() })?;
         *geom.size_mut() = size;
-        let model = self
-            .spec
-            .compile()
-            .map_err(|e| SimError::Compile(e.to_string()))?;
-        let (qpos, qvel, ctrl, time) = (
-            self.data.qpos().to_vec(),
-            self.data.qvel().to_vec(),
-            self.data.ctrl().to_vec(),
-            self.data.time(),
-        );
+        let model = self.spec.compile().map_err(|e| SimError::Compile(e.to_string()))?;
+        let (qpos, qvel, ctrl, time) =
+            (self.data.qpos().to_vec(), self.data.qvel().to_vec(), self.data.ctrl().to_vec(), self.data.time());
         let spec = std::mem::replace(&mut self.spec, MjSpec::new());
         *self = Self::from_parts(spec, model)?;
         self.data.qpos_mut().copy_from_slice(&qpos);
@@ -292,39 +252,27 @@ impl Sim {
 
     /// World position and orientation of a body's frame.
     pub fn body_pose(&self, body: usize) -> Pose {
-        Pose {
-            pos: self.data.xpos()[body],
-            rot: self.data.xmat()[body],
-        }
+        Pose { pos: self.data.xpos()[body], rot: self.data.xmat()[body] }
     }
 
     /// Whether any contact touches both a geom of body `a` and a geom of body `b`.
     pub fn bodies_touch(&self, a: usize, b: usize) -> bool {
         let geom_body = self.model().geom_bodyid();
         self.data.contact().iter().any(|c| {
-            let (b1, b2) = (
-                geom_body[c.geom1 as usize] as usize,
-                geom_body[c.geom2 as usize] as usize,
-            );
+            let (b1, b2) = (geom_body[c.geom1 as usize] as usize, geom_body[c.geom2 as usize] as usize);
             (b1 == a && b2 == b) || (b1 == b && b2 == a)
         })
     }
 
     /// Whether each of an arm's two finger pads touches body `body`: a two-sided grasp.
     pub fn pads_touch(&self, side: Side, body: usize) -> bool {
-        self.arm(side)
-            .finger_bodies
-            .iter()
-            .all(|&f| self.bodies_touch(f, body))
+        self.arm(side).finger_bodies.iter().all(|&f| self.bodies_touch(f, body))
     }
 
     /// Puts a free-jointed body at `pos` with orientation `quat` (w, x, y, z), at rest.
     pub fn place_free_body(&mut self, body: usize, pos: Vec3, quat: [f64; 4]) {
         let joint = self.model().body_jntadr()[body] as usize;
-        let (qadr, dadr) = (
-            self.model().jnt_qposadr()[joint] as usize,
-            self.model().jnt_dofadr()[joint] as usize,
-        );
+        let (qadr, dadr) = (self.model().jnt_qposadr()[joint] as usize, self.model().jnt_dofadr()[joint] as usize);
         let qpos = self.data.qpos_mut();
         qpos[qadr..qadr + 3].copy_from_slice(&pos);
         qpos[qadr + 3..qadr + 7].copy_from_slice(&quat);
@@ -333,10 +281,6 @@ impl Sim {
 
     /// Whether every entry of the physics state is finite.
     pub fn state_is_finite(&self) -> bool {
-        self.data
-            .qpos()
-            .iter()
-            .chain(self.data.qvel())
-            .all(|v| v.is_finite())
+        self.data.qpos().iter().chain(self.data.qvel()).all(|v| v.is_finite())
     }
 }

@@ -2,39 +2,24 @@
 //! determinism and the scripted experts.
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
-use tasks::EnvConfig;
 use tasks::arm::Side;
 use tasks::task::expert::{ArmTarget, encode};
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
+use tasks::EnvConfig;
 
 const UPRIGHT: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
 
 fn blind(task: TaskName, variant: Variant) -> TaskEnv {
-    TaskEnv::new(
-        task,
-        variant,
-        EnvConfig {
-            cameras: vec![],
-            ..EnvConfig::default()
-        },
-        Catalog::builtin(),
-    )
-    .unwrap()
+    TaskEnv::new(task, variant, EnvConfig { cameras: vec![], ..EnvConfig::default() }, Catalog::builtin()).unwrap()
 }
 
 /// Holds both arms where they are with the jaws open.
 fn hold(env: &TaskEnv) -> Vec<f32> {
-    encode(&Side::BOTH.map(|s| ArmTarget {
-        pose: env.env().sim().tcp_pose(s),
-        gripper: 1.0,
-    }))
+    encode(&Side::BOTH.map(|s| ArmTarget { pose: env.env().sim().tcp_pose(s), gripper: 1.0 }))
 }
 
 fn body(env: &TaskEnv, name: &str) -> usize {
-    env.env()
-        .sim()
-        .id(MjtObjBase::mjOBJ_BODY, "body", name)
-        .unwrap()
+    env.env().sim().id(MjtObjBase::mjOBJ_BODY, "body", name).unwrap()
 }
 
 fn hold_steps(env: &mut TaskEnv, n: usize) -> bool {
@@ -50,21 +35,12 @@ fn pick_cup_needs_a_lifted_grasp() {
     // Lifted but not grasped: teleported 15 cm up, it falls back and never counts.
     let cup = body(&env, "cup");
     let pos = env.env().sim().body_pose(cup).pos;
-    env.env_mut()
-        .sim_mut()
-        .place_free_body(cup, [pos[0], pos[1], pos[2] + 0.15], UPRIGHT);
-    assert!(
-        !hold_steps(&mut env, 15),
-        "a cup in the air without a grasp counted as picked"
-    );
+    env.env_mut().sim_mut().place_free_body(cup, [pos[0], pos[1], pos[2] + 0.15], UPRIGHT);
+    assert!(!hold_steps(&mut env, 15), "a cup in the air without a grasp counted as picked");
     assert!(!env.progress().stages[1], "no grasp happened");
 
     let outcome = env.run_expert(0, |_, _| {}).unwrap();
-    assert!(
-        outcome.success,
-        "expert failed at {:?}",
-        outcome.failed_stage
-    );
+    assert!(outcome.success, "expert failed at {:?}", outcome.failed_stage);
     assert!(env.progress().stages.iter().all(|&s| s));
     let cup = body(&env, "cup");
     assert!(env.env().sim().body_pose(cup).pos[2] > tasks::scene::TABLE_HEIGHT + 0.1);
@@ -79,30 +55,15 @@ fn pour_counts_beans_inside_the_bowl() {
         let bowl = env.env().sim().body_pose(body(&env, "bowl")).pos;
         for k in 0..beans {
             let id = body(&env, &format!("bean_{k}"));
-            let (dx, dy) = (
-                (k % 3) as f64 * 0.02 - 0.02,
-                (k / 3 % 3) as f64 * 0.02 - 0.02,
-            );
+            let (dx, dy) = ((k % 3) as f64 * 0.02 - 0.02, (k / 3 % 3) as f64 * 0.02 - 0.02);
             let pos = if inside {
-                [
-                    bowl[0] + dx,
-                    bowl[1] + dy,
-                    bowl[2] + 0.02 + (k / 9) as f64 * 0.02,
-                ]
+                [bowl[0] + dx, bowl[1] + dy, bowl[2] + 0.02 + (k / 9) as f64 * 0.02]
             } else {
-                [
-                    bowl[0] + dx - 0.2,
-                    bowl[1] + dy,
-                    bowl[2] + 0.01 + (k / 9) as f64 * 0.02,
-                ]
+                [bowl[0] + dx - 0.2, bowl[1] + dy, bowl[2] + 0.01 + (k / 9) as f64 * 0.02]
             };
             env.env_mut().sim_mut().place_free_body(id, pos, UPRIGHT);
         }
-        assert_eq!(
-            hold_steps(&mut env, 15),
-            expect,
-            "beans inside the bowl: {inside}"
-        );
+        assert_eq!(hold_steps(&mut env, 15), expect, "beans inside the bowl: {inside}");
     }
 }
 
@@ -117,83 +78,39 @@ fn geom_top(env: &TaskEnv, geom: &str) -> [f64; 3] {
 fn place_pan_succeeds_on_the_rack_not_on_the_table() {
     let mut env = blind(TaskName::PlacePan, Variant::InDistribution);
     env.reset(4).unwrap();
-    assert!(
-        !hold_steps(&mut env, 15),
-        "a pan resting on the table counted as placed"
-    );
+    assert!(!hold_steps(&mut env, 15), "a pan resting on the table counted as placed");
     let pan = body(&env, "pan");
     let top = geom_top(&env, "rack_top");
-    env.env_mut()
-        .sim_mut()
-        .place_free_body(pan, [top[0], top[1], top[2] + 0.002], UPRIGHT);
-    assert!(
-        hold_steps(&mut env, 15),
-        "a pan resting on the rack did not count"
-    );
+    env.env_mut().sim_mut().place_free_body(pan, [top[0], top[1], top[2] + 0.002], UPRIGHT);
+    assert!(hold_steps(&mut env, 15), "a pan resting on the rack did not count");
 }
 
 #[test]
 fn stirring_expert_stirs_twice_inside_the_bowl() {
     let mut env = blind(TaskName::Stirring, Variant::InDistribution);
     let outcome = env.run_expert(1, |_, _| {}).unwrap();
-    assert!(
-        outcome.success,
-        "expert failed at {:?}",
-        outcome.failed_stage
-    );
+    assert!(outcome.success, "expert failed at {:?}", outcome.failed_stage);
     assert!(env.progress().stages.iter().all(|&s| s));
 }
 
 #[test]
 fn variant_object_sets_are_disjoint() {
     let c = Catalog::builtin();
-    fn check<T: PartialEq + std::fmt::Debug>(
-        family: &str,
-        ind: &[T],
-        shift: &[T],
-        name: impl Fn(&T) -> &str,
-    ) {
-        assert!(
-            ind.len() >= 3 && shift.len() >= 3,
-            "{family}: at least 3 instances per variant"
-        );
+    fn check<T: PartialEq + std::fmt::Debug>(family: &str, ind: &[T], shift: &[T], name: impl Fn(&T) -> &str) {
+        assert!(ind.len() >= 3 && shift.len() >= 3, "{family}: at least 3 instances per variant");
         for a in ind {
             for b in shift {
-                assert!(
-                    a != b && name(a) != name(b),
-                    "{family}: {a:?} is in both variants"
-                );
+                assert!(a != b && name(a) != name(b), "{family}: {a:?} is in both variants");
             }
         }
     }
-    check("cup", &c.cup.in_distribution, &c.cup.object_shift, |x| {
-        &x.name
-    });
-    check(
-        "container",
-        &c.container.in_distribution,
-        &c.container.object_shift,
-        |x| &x.name,
-    );
-    check("bowl", &c.bowl.in_distribution, &c.bowl.object_shift, |x| {
-        &x.name
-    });
-    check("pan", &c.pan.in_distribution, &c.pan.object_shift, |x| {
-        &x.name
-    });
-    check("rack", &c.rack.in_distribution, &c.rack.object_shift, |x| {
-        &x.name
-    });
-    check(
-        "spoon",
-        &c.spoon.in_distribution,
-        &c.spoon.object_shift,
-        |x| &x.name,
-    );
-    assert_eq!(
-        c.cup.for_variant(Variant::SceneShift),
-        &c.cup.in_distribution[..]
-    );
+    check("cup", &c.cup.in_distribution, &c.cup.object_shift, |x| &x.name);
+    check("container", &c.container.in_distribution, &c.container.object_shift, |x| &x.name);
+    check("bowl", &c.bowl.in_distribution, &c.bowl.object_shift, |x| &x.name);
+    check("pan", &c.pan.in_distribution, &c.pan.object_shift, |x| &x.name);
+    check("rack", &c.rack.in_distribution, &c.rack.object_shift, |x| &x.name);
+    check("spoon", &c.spoon.in_distribution, &c.spoon.object_shift, |x| &x.name);
+    assert_eq!(c.cup.for_variant(Variant::SceneShift), &c.cup.in_distribution[..]);
 }
 
 #[test]
@@ -202,10 +119,7 @@ fn one_task_variant_seed_gives_identical_episodes() {
         let run = || {
             let mut env = blind(task, Variant::SceneShift);
             let mut trace = Vec::new();
-            env.run_expert(5, |ts, a| {
-                trace.push((ts.observation.proprio.clone(), a.to_vec()))
-            })
-            .unwrap();
+            env.run_expert(5, |ts, a| trace.push((ts.observation.proprio.clone(), a.to_vec()))).unwrap();
             trace
         };
         let (a, b) = (run(), run());
@@ -216,31 +130,15 @@ fn one_task_variant_seed_gives_identical_episodes() {
 
 #[test]
 fn scene_shift_changes_what_the_cameras_see() {
-    let cfg = EnvConfig {
-        image_width: 48,
-        image_height: 48,
-        ..EnvConfig::default()
-    };
+    let cfg = EnvConfig { image_width: 48, image_height: 48, ..EnvConfig::default() };
     let first_images = |variant| {
-        let mut env =
-            TaskEnv::new(TaskName::PickCup, variant, cfg.clone(), Catalog::builtin()).unwrap();
+        let mut env = TaskEnv::new(TaskName::PickCup, variant, cfg.clone(), Catalog::builtin()).unwrap();
         env.reset(3).unwrap().0.observation.images
     };
-    let (plain, shifted) = (
-        first_images(Variant::InDistribution),
-        first_images(Variant::SceneShift),
-    );
-    let diff: f64 = plain[0]
-        .rgb
-        .iter()
-        .zip(&shifted[0].rgb)
-        .map(|(&a, &b)| (a as f64 - b as f64).abs())
-        .sum::<f64>()
+    let (plain, shifted) = (first_images(Variant::InDistribution), first_images(Variant::SceneShift));
+    let diff: f64 = plain[0].rgb.iter().zip(&shifted[0].rgb).map(|(&a, &b)| (a as f64 - b as f64).abs()).sum::<f64>()
         / plain[0].rgb.len() as f64;
-    assert!(
-        diff > 10.0,
-        "scene_shift looks like in_distribution from 'high' (mean difference {diff:.1})"
-    );
+    assert!(diff > 10.0, "scene_shift looks like in_distribution from 'high' (mean difference {diff:.1})");
 }
 
 #[test]
@@ -250,13 +148,7 @@ fn experts_succeed_on_the_first_seeds_of_every_cell() {
             let mut env = blind(task, variant);
             for seed in 0..3 {
                 let outcome = env.run_expert(seed, |_, _| {}).unwrap();
-                assert!(
-                    outcome.success,
-                    "{} / {} seed {seed}: expert failed at {:?}",
-                    task.name(),
-                    variant.name(),
-                    outcome.failed_stage
-                );
+                assert!(outcome.success, "{} / {} seed {seed}: expert failed at {:?}", task.name(), variant.name(), outcome.failed_stage);
                 assert!(outcome.steps <= env.task().max_steps());
             }
         }

@@ -104,16 +104,7 @@ impl<'a> PolicyController<'a> {
             ),
             Some(_) => None,
             None => Some(
-                images
-                    .iter()
-                    .map(|img| {
-                        Ok(Tensor::from_vec(
-                            chw(img),
-                            (3, img.height, img.width),
-                            &self.device,
-                        )?)
-                    })
-                    .collect::<Result<_>>()?,
+                images.iter().map(|img| Ok(Tensor::from_vec(chw(img), (3, img.height, img.width), &self.device)?)).collect::<Result<_>>()?,
             ),
         };
         let proprio = self.stats.state.standardize(&ts.observation.proprio)?;
@@ -131,30 +122,15 @@ impl<'a> PolicyController<'a> {
 
     fn window(&self) -> Result<ObsWindow> {
         let (h, dev) = (self.obs_horizon, &self.device);
-        let frames = self
-            .history
-            .iter()
-            .map(|(cams, _)| {
-                cams.as_ref()
-                    .context("a frame of the window was not encoded")
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let frames = self.history.iter().map(|(cams, _)| cams.as_ref().context("a frame of the window was not encoded")).collect::<Result<Vec<_>>>()?;
         let cameras = (0..frames[0].len())
             .map(|c| {
                 let steps: Vec<&Tensor> = frames.iter().map(|cams| &cams[c]).collect();
                 let window = Tensor::stack(&steps, 0)?.unsqueeze(0)?;
-                Ok(if self.encoder.is_some() {
-                    Camera::Tokens(window)
-                } else {
-                    Camera::Pixels(window)
-                })
+                Ok(if self.encoder.is_some() { Camera::Tokens(window) } else { Camera::Pixels(window) })
             })
             .collect::<Result<_>>()?;
-        let proprio: Vec<f32> = self
-            .history
-            .iter()
-            .flat_map(|(_, p)| p.iter().copied())
-            .collect();
+        let proprio: Vec<f32> = self.history.iter().flat_map(|(_, p)| p.iter().copied()).collect();
         Ok(ObsWindow {
             cameras,
             proprio: Tensor::from_vec(proprio, (1, h, NUM_SLOTS), dev)?,
@@ -173,16 +149,8 @@ impl<'a> PolicyController<'a> {
         self.seconds += start.elapsed().as_secs_f64();
         self.calls += 1;
         let rows = chunk.squeeze(0)?.to_vec2::<f32>()?;
-        let actions = rows
-            .iter()
-            .map(|r| Ok(self.stats.action.destandardize(r)?))
-            .collect::<Result<Vec<_>>>()?;
-        if let Some((index, value)) = actions
-            .iter()
-            .flatten()
-            .enumerate()
-            .find(|(_, v)| !v.is_finite())
-        {
+        let actions = rows.iter().map(|r| Ok(self.stats.action.destandardize(r)?)).collect::<Result<Vec<_>>>()?;
+        if let Some((index, value)) = actions.iter().flatten().enumerate().find(|(_, v)| !v.is_finite()) {
             bail!("the policy predicted a non-finite action ({value} at flat index {index})");
         }
         self.queue = actions.iter().take(self.execute).cloned().collect();
@@ -213,9 +181,7 @@ impl Controller for PolicyController<'_> {
         if self.queue.is_empty() {
             self.replan(ts)?;
         }
-        self.queue
-            .pop_front()
-            .context("a chunk holds at least one action")
+        self.queue.pop_front().context("a chunk holds at least one action")
     }
 
     fn take_plan(&mut self) -> Option<Vec<Vec<f32>>> {
@@ -268,11 +234,7 @@ fn hold_action(proprio: &[f32]) -> Vec<f32> {
         .flat_map(|arm| {
             // [joint_pos 6, joint_vel 6, gripper, ee_pos 3, ee_rot6d 6] -> [ee_pos, ee_rot6d, gripper].
             let opening = (arm[12] as f64 / (2.0 * FINGER_TRAVEL)).clamp(0.0, 1.0) as f32;
-            arm[13..22]
-                .iter()
-                .copied()
-                .chain([opening])
-                .collect::<Vec<_>>()
+            arm[13..22].iter().copied().chain([opening]).collect::<Vec<_>>()
         })
         .collect()
 }
@@ -285,10 +247,7 @@ mod tests {
     use tasks::task::{Catalog, TaskName, Variant};
 
     fn blind_env(task: TaskName) -> TaskEnv {
-        let cfg = EnvConfig {
-            cameras: vec![],
-            ..EnvConfig::default()
-        };
+        let cfg = EnvConfig { cameras: vec![], ..EnvConfig::default() };
         TaskEnv::new(task, Variant::InDistribution, cfg, Catalog::builtin()).unwrap()
     }
 
@@ -307,20 +266,11 @@ mod tests {
         let start = env.env().proprio();
         let ended = rollout(&mut env, &mut noop, 3, None)?;
         let end = env.env().proprio();
-        assert!(
-            !ended.success && ended.steps == env.task().max_steps(),
-            "{:?}",
-            ended.failure
-        );
+        assert!(!ended.success && ended.steps == env.task().max_steps(), "{:?}", ended.failure);
         assert_eq!(ended.failure.as_deref(), Some(env.task().stages()[0]));
         for arm in 0..2 {
             let tcp = |p: &[f32]| p[arm * PROPRIO_PER_ARM + 13..][..3].to_vec();
-            let moved: f32 = tcp(&start)
-                .iter()
-                .zip(tcp(&end))
-                .map(|(a, b)| (a - b).powi(2))
-                .sum::<f32>()
-                .sqrt();
+            let moved: f32 = tcp(&start).iter().zip(tcp(&end)).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
             assert!(moved < 0.01, "arm {arm} drifted {moved} m under noop");
         }
         Ok(())

@@ -41,12 +41,7 @@ pub type Key = (String, String, String, u64);
 
 impl EpisodeRow {
     pub fn key(&self) -> Key {
-        (
-            self.policy.clone(),
-            self.task.clone(),
-            self.variant.clone(),
-            self.seed,
-        )
+        (self.policy.clone(), self.task.clone(), self.variant.clone(), self.seed)
     }
 }
 
@@ -59,19 +54,10 @@ impl Journal {
     /// Opens (creating) the journal in `dir` and returns the rows already in it, one per key.
     pub fn open(dir: &Path) -> Result<(Self, Vec<EpisodeRow>)> {
         let path = dir.join(FILE);
-        let (rows, good_len) = if path.exists() {
-            read_rows(&path)?
-        } else {
-            (vec![], 0)
-        };
-        let file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
+        let (rows, good_len) = if path.exists() { read_rows(&path)? } else { (vec![], 0) };
+        let file = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
         // Cut a torn last line off, so the next row starts on a line of its own.
-        file.set_len(good_len)
-            .with_context(|| format!("truncating {}", path.display()))?;
+        file.set_len(good_len).with_context(|| format!("truncating {}", path.display()))?;
         Ok((Self { path, file }, rows))
     }
 
@@ -79,30 +65,22 @@ impl Journal {
     pub fn append(&mut self, row: &EpisodeRow) -> Result<()> {
         let mut line = serde_json::to_string(row)?;
         line.push('\n');
-        self.file
-            .write_all(line.as_bytes())
-            .and_then(|_| self.file.sync_data())
-            .with_context(|| format!("appending to {}", self.path.display()))
+        self.file.write_all(line.as_bytes()).and_then(|_| self.file.sync_data()).with_context(|| format!("appending to {}", self.path.display()))
     }
 }
 
 /// The rows of a journal (first of each key) and the byte length of its whole lines.
 pub fn read_rows(path: &Path) -> Result<(Vec<EpisodeRow>, u64)> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let (mut rows, mut seen, mut good) = (Vec::new(), BTreeSet::new(), 0u64);
     let mut lines = text.split_inclusive('\n').enumerate().peekable();
     while let Some((i, line)) = lines.next() {
         let last = lines.peek().is_none();
         if last && !line.ends_with('\n') {
-            tracing::warn!(
-                "{}: dropping a torn last line (an interrupted write)",
-                path.display()
-            );
+            tracing::warn!("{}: dropping a torn last line (an interrupted write)", path.display());
             break;
         }
-        let row: EpisodeRow = serde_json::from_str(line.trim_end())
-            .with_context(|| format!("{}: line {} is not an episode row", path.display(), i + 1))?;
+        let row: EpisodeRow = serde_json::from_str(line.trim_end()).with_context(|| format!("{}: line {} is not an episode row", path.display(), i + 1))?;
         good += line.len() as u64;
         if seen.insert(row.key()) {
             rows.push(row);
@@ -148,10 +126,7 @@ mod tests {
         assert_eq!(rows, vec![row(0, true), row(1, false)]);
         j.append(&row(2, true))?;
         let (rows, _) = read_rows(&dir.join(FILE))?;
-        assert_eq!(
-            rows.iter().map(|r| r.seed).collect::<Vec<_>>(),
-            vec![0, 1, 2]
-        );
+        assert_eq!(rows.iter().map(|r| r.seed).collect::<Vec<_>>(), vec![0, 1, 2]);
         // A damaged line in the middle is an error naming the file and line, not a silent skip.
         std::fs::write(dir.join(FILE), "garbage\n")?;
         let err = format!("{:#}", Journal::open(&dir).err().unwrap());

@@ -14,8 +14,8 @@ pub mod recording;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -30,8 +30,8 @@ use tasks::{EnvConfig, StepType};
 use crate::train::checkpoint;
 use crate::train::config::Experiment;
 use crate::train::embodiment::EMBODIMENT;
-use crate::train::features::{self, EncoderSpec, FrozenImageEncoder};
 use crate::train::language::{self, PromptEncoder};
+use crate::train::features::{self, EncoderSpec, FrozenImageEncoder};
 use crate::train::trainer::{frozen_encoder_of, inputs_of};
 use controller::{Controller, EXPERT, ExpertController, NOOP, NoopController, PolicyController};
 use journal::{EpisodeRow, Journal};
@@ -48,34 +48,19 @@ pub struct Job {
 
 impl Job {
     fn key(&self) -> journal::Key {
-        (
-            self.policy.clone(),
-            self.task.name().into(),
-            self.variant.name().into(),
-            self.seed,
-        )
+        (self.policy.clone(), self.task.name().into(), self.variant.name().into(), self.seed)
     }
 }
 
 /// Every episode of the experiment's eval: its policies, then the two bounds.
 pub fn jobs(exp: &Experiment) -> Vec<Job> {
     let e = &exp.config.eval;
-    let names = exp
-        .config
-        .policies
-        .iter()
-        .map(String::as_str)
-        .chain([EXPERT, NOOP]);
+    let names = exp.config.policies.iter().map(String::as_str).chain([EXPERT, NOOP]);
     names
         .flat_map(|policy| {
             exp.config.tasks.iter().flat_map(move |&task| {
                 e.variants.iter().flat_map(move |&variant| {
-                    (e.seed_start..e.seed_start + e.episodes_per_cell).map(move |seed| Job {
-                        policy: policy.to_string(),
-                        task,
-                        variant,
-                        seed,
-                    })
+                    (e.seed_start..e.seed_start + e.episodes_per_cell).map(move |seed| Job { policy: policy.to_string(), task, variant, seed })
                 })
             })
         })
@@ -101,30 +86,19 @@ impl Checkpoint {
     /// trained with (its config.json), not configs/policies/ as it reads now: a policy file
     /// edited while a run trains does not change what that run evaluates.
     pub fn open(name: &str, dir: &Path) -> Result<Self> {
-        let config = checkpoint_config(dir)
-            .with_context(|| format!("opening the checkpoint {}", dir.display()))?;
+        let config = checkpoint_config(dir).with_context(|| format!("opening the checkpoint {}", dir.display()))?;
         if config.name() != name {
-            bail!(
-                "{}: holds a {} checkpoint, not {name}",
-                dir.display(),
-                config.name()
-            );
+            bail!("{}: holds a {} checkpoint, not {name}", dir.display(), config.name());
         }
         // Fails early, naming the file, if the weights do not fit the configuration.
-        config
-            .load(dir, &Device::Cpu)
-            .with_context(|| format!("loading {}", dir.display()))?;
+        config.load(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))?;
         let stats = checkpoint::read(dir)?.standardizer.get(EMBODIMENT)?.clone();
         let (language, _) = inputs_of(&config);
         let prompts = PromptEncoder::for_model(language, &Device::Cpu)?;
         if !language::read_spec(dir)?.same_encoding(prompts.spec()) {
-            bail!(
-                "{}: the prompts were encoded differently in training (language.json)",
-                dir.display()
-            );
+            bail!("{}: the prompts were encoded differently in training (language.json)", dir.display());
         }
-        let encoder: Option<Arc<dyn FrozenImageEncoder>> =
-            frozen_encoder_of(&config)?.map(Arc::from);
+        let encoder: Option<Arc<dyn FrozenImageEncoder>> = frozen_encoder_of(&config)?.map(Arc::from);
         let trained = EncoderSpec::read(dir)?;
         if trained.as_ref() != encoder.as_ref().map(|e| e.spec()) {
             bail!(
@@ -135,27 +109,16 @@ impl Checkpoint {
                 features::FILE
             );
         }
-        Ok(Self {
-            name: name.into(),
-            dir: dir.to_path_buf(),
-            config,
-            stats,
-            prompts,
-            encoder,
-            overridden: false,
-        })
+        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts, encoder, overridden: false })
     }
 
     /// The same weights under a configuration with `over`'s keys changed, for settings that
     /// only matter at inference (the sampler's spacing or step count); a change the weights do
     /// not fit fails here, naming the checkpoint.
     pub fn with_override(mut self, over: &serde_json::Value) -> Result<Self> {
-        self.config = crate::profiles::overlay(&self.config, over).with_context(|| {
-            format!("{}: overriding its config with {over}", self.dir.display())
-        })?;
+        self.config = crate::profiles::overlay(&self.config, over).with_context(|| format!("{}: overriding its config with {over}", self.dir.display()))?;
         self.overridden = true;
-        self.load()
-            .with_context(|| format!("loading {} with {over}", self.dir.display()))?;
+        self.load().with_context(|| format!("loading {} with {over}", self.dir.display()))?;
         Ok(self)
     }
 
@@ -179,84 +142,46 @@ pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], out: &Path) -> Result<V
     let all = jobs(exp);
     let (journal, done) = Journal::open(out)?;
     let done: HashMap<journal::Key, EpisodeRow> = done.into_iter().map(|r| (r.key(), r)).collect();
-    let todo: Vec<&Job> = all
-        .iter()
-        .filter(|j| !done.contains_key(&j.key()))
-        .collect();
+    let todo: Vec<&Job> = all.iter().filter(|j| !done.contains_key(&j.key())).collect();
     for job in &todo {
-        if job.policy != EXPERT
-            && job.policy != NOOP
-            && !checkpoints.iter().any(|c| c.name == job.policy)
-        {
+        if job.policy != EXPERT && job.policy != NOOP && !checkpoints.iter().any(|c| c.name == job.policy) {
             bail!("no checkpoint given for policy '{}'", job.policy);
         }
     }
-    tracing::info!(
-        "eval: {} episodes, {} already in {}",
-        all.len(),
-        all.len() - todo.len(),
-        out.join(journal::FILE).display()
-    );
+    tracing::info!("eval: {} episodes, {} already in {}", all.len(), all.len() - todo.len(), out.join(journal::FILE).display());
 
     let bar = ProgressBar::new(all.len() as u64).with_style(
-        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} {elapsed} eta {eta} {msg}")
-            .expect("valid template"),
+        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} {elapsed} eta {eta} {msg}").expect("valid template"),
     );
     bar.set_position((all.len() - todo.len()) as u64);
     let journal = Mutex::new(journal);
     let (next, failed) = (AtomicUsize::new(0), AtomicBool::new(false));
     let successes: Mutex<BTreeMap<String, (usize, usize)>> = Mutex::new(BTreeMap::new());
     let workers = rayon::current_num_threads().min(todo.len()).max(1);
-    (0..workers)
-        .into_par_iter()
-        .try_for_each(|_| -> Result<()> {
-            let mut worker = Worker::new(exp, checkpoints);
-            while !failed.load(Ordering::Relaxed) {
-                let Some(job) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else {
-                    break;
-                };
-                let row = worker.episode(job, out).with_context(|| {
-                    format!(
-                        "{} on {} / {} seed {}",
-                        job.policy,
-                        job.task.name(),
-                        job.variant.name(),
-                        job.seed
-                    )
-                });
-                let row = row.inspect_err(|_| failed.store(true, Ordering::Relaxed))?;
-                journal.lock().expect("journal lock").append(&row)?;
-                let mut s = successes.lock().expect("tally lock");
-                let t = s.entry(row.policy.clone()).or_default();
-                *t = (t.0 + row.success as usize, t.1 + 1);
-                bar.set_message(
-                    s.iter()
-                        .map(|(p, (k, n))| format!("{p} {k}/{n}"))
-                        .collect::<Vec<_>>()
-                        .join(" "),
-                );
-                bar.inc(1);
-                // Without a terminal the bar is hidden: say where the eval is every tenth.
-                let tenth = (all.len() as u64 / 10).max(1);
-                if bar.is_hidden() && bar.position() % tenth == 0 {
-                    tracing::info!(
-                        "eval {}/{} episodes ({:.0?}); successes this run: {}",
-                        bar.position(),
-                        all.len(),
-                        bar.elapsed(),
-                        bar.message()
-                    );
-                }
+    (0..workers).into_par_iter().try_for_each(|_| -> Result<()> {
+        let mut worker = Worker::new(exp, checkpoints);
+        while !failed.load(Ordering::Relaxed) {
+            let Some(job) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
+            let row = worker.episode(job, out).with_context(|| format!("{} on {} / {} seed {}", job.policy, job.task.name(), job.variant.name(), job.seed));
+            let row = row.inspect_err(|_| failed.store(true, Ordering::Relaxed))?;
+            journal.lock().expect("journal lock").append(&row)?;
+            let mut s = successes.lock().expect("tally lock");
+            let t = s.entry(row.policy.clone()).or_default();
+            *t = (t.0 + row.success as usize, t.1 + 1);
+            bar.set_message(s.iter().map(|(p, (k, n))| format!("{p} {k}/{n}")).collect::<Vec<_>>().join(" "));
+            bar.inc(1);
+            // Without a terminal the bar is hidden: say where the eval is every tenth.
+            let tenth = (all.len() as u64 / 10).max(1);
+            if bar.is_hidden() && bar.position() % tenth == 0 {
+                tracing::info!("eval {}/{} episodes ({:.0?}); successes this run: {}", bar.position(), all.len(), bar.elapsed(), bar.message());
             }
-            Ok(())
-        })?;
+        }
+        Ok(())
+    })?;
     bar.finish_and_clear();
     let (rows, _) = journal::read_rows(&out.join(journal::FILE))?;
     let wanted: std::collections::HashSet<journal::Key> = all.iter().map(Job::key).collect();
-    Ok(rows
-        .into_iter()
-        .filter(|r| wanted.contains(&r.key()))
-        .collect())
+    Ok(rows.into_iter().filter(|r| wanted.contains(&r.key())).collect())
 }
 
 /// One rayon thread's environments and policy copies.
@@ -271,13 +196,7 @@ struct Worker<'a> {
 
 impl<'a> Worker<'a> {
     fn new(exp: &'a Experiment, checkpoints: &'a [Checkpoint]) -> Self {
-        Self {
-            exp,
-            checkpoints,
-            catalog: Catalog::builtin(),
-            envs: HashMap::new(),
-            models: HashMap::new(),
-        }
+        Self { exp, checkpoints, catalog: Catalog::builtin(), envs: HashMap::new(), models: HashMap::new() }
     }
 
     fn episode(&mut self, job: &Job, out: &Path) -> Result<EpisodeRow> {
@@ -294,14 +213,7 @@ impl<'a> Worker<'a> {
             (Some(c), _) => {
                 let model = self.models[&c.name].as_ref();
                 let encoder = c.encoder.as_deref();
-                Box::new(PolicyController::new(
-                    model,
-                    &c.stats,
-                    &c.prompts,
-                    encoder,
-                    c.config.obs_horizon(),
-                    exp.config.eval.execute_steps,
-                ))
+                Box::new(PolicyController::new(model, &c.stats, &c.prompts, encoder, c.config.obs_horizon(), exp.config.eval.execute_steps))
             }
             (None, EXPERT) => Box::new(ExpertController::default()),
             (None, _) => Box::new(NoopController::default()),
@@ -309,18 +221,11 @@ impl<'a> Worker<'a> {
         let size = exp.config.demos.image_size;
         let key = (job.task, job.variant, rendered);
         if !self.envs.contains_key(&key) {
-            let mut cfg = EnvConfig {
-                image_width: size,
-                image_height: size,
-                ..EnvConfig::default()
-            };
+            let mut cfg = EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() };
             if !rendered {
                 cfg.cameras.clear();
             }
-            self.envs.insert(
-                key,
-                TaskEnv::new(job.task, job.variant, cfg, self.catalog.clone())?,
-            );
+            self.envs.insert(key, TaskEnv::new(job.task, job.variant, cfg, self.catalog.clone())?);
         }
         let env = self.envs.get_mut(&key).expect("inserted above");
         let mut trace = rendered.then(Trace::default);
@@ -341,35 +246,11 @@ impl<'a> Worker<'a> {
             rrd: None,
         };
         if let (Some(trace), Some(failure)) = (trace, &ended.failure) {
-            let rel = format!(
-                "rrd/{}/{}_{}_{:06}.rrd",
-                job.policy,
-                job.task.name(),
-                job.variant.name(),
-                job.seed
-            );
-            let title = format!(
-                "{} on {} / {} seed {} ({})",
-                job.policy,
-                job.task.name(),
-                job.variant.name(),
-                job.seed,
-                ended.prompt
-            );
+            let rel = format!("rrd/{}/{}_{}_{:06}.rrd", job.policy, job.task.name(), job.variant.name(), job.seed);
+            let title = format!("{} on {} / {} seed {} ({})", job.policy, job.task.name(), job.variant.name(), job.seed, ended.prompt);
             let cameras = env.env().config().cameras.clone();
-            let reason = format!(
-                "failed after {} steps: stage '{failure}' not reached",
-                ended.steps
-            );
-            recording::write(
-                &out.join(&rel),
-                &trace,
-                &Summary {
-                    title,
-                    cameras: &cameras,
-                    failure: reason,
-                },
-            )?;
+            let reason = format!("failed after {} steps: stage '{failure}' not reached", ended.steps);
+            recording::write(&out.join(&rel), &trace, &Summary { title, cameras: &cameras, failure: reason })?;
             row.rrd = Some(rel);
         }
         Ok(row)
@@ -386,12 +267,7 @@ pub struct Ended {
 }
 
 /// Runs one episode of `seed` under `ctl` until success or the task's step limit.
-pub fn rollout(
-    env: &mut TaskEnv,
-    ctl: &mut dyn Controller,
-    seed: u64,
-    mut trace: Option<&mut Trace>,
-) -> Result<Ended> {
+pub fn rollout(env: &mut TaskEnv, ctl: &mut dyn Controller, seed: u64, mut trace: Option<&mut Trace>) -> Result<Ended> {
     let (mut ts, prompt) = env.reset(seed)?;
     ctl.reset(env, prompt, seed)?;
     let names = env.task().stages();
@@ -407,13 +283,7 @@ pub fn rollout(
         }
         ts = env.step(&action)?;
         steps += 1;
-        for (i, (&now, was)) in env
-            .progress()
-            .stages
-            .iter()
-            .zip(reached.iter_mut())
-            .enumerate()
-        {
+        for (i, (&now, was)) in env.progress().stages.iter().zip(reached.iter_mut()).enumerate() {
             if now && !*was {
                 *was = true;
                 if let Some(t) = trace.as_deref_mut() {
@@ -429,10 +299,5 @@ pub fn rollout(
     } else {
         env.progress().failed_stage(names).map(str::to_string)
     };
-    Ok(Ended {
-        success: ts.success,
-        steps,
-        failure,
-        prompt,
-    })
+    Ok(Ended { success: ts.success, steps, failure, prompt })
 }

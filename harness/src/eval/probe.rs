@@ -15,10 +15,10 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use tasks::EnvConfig;
 use tasks::arm::Side;
 use tasks::layout::{self, ActionMode};
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
+use tasks::EnvConfig;
 
 use super::controller::{ExpertController, PolicyController};
 use super::recording::Trace;
@@ -44,30 +44,21 @@ pub struct SeedProbe {
 }
 
 fn index(names: &[String], name: &str) -> usize {
-    names
-        .iter()
-        .position(|n| n == name)
-        .unwrap_or_else(|| panic!("layout has no element '{name}'"))
+    names.iter().position(|n| n == name).unwrap_or_else(|| panic!("layout has no element '{name}'"))
 }
 
 /// Positions of one arm's end-effector target in every action row.
 fn target(actions: &[Vec<f32>], side: Side) -> Vec<[f64; 3]> {
     let names = layout::action_spec(ActionMode::EndEffector).element_names;
     let i = index(&names, &format!("{}.ee_pos.x", side.name()));
-    actions
-        .iter()
-        .map(|a| [a[i] as f64, a[i + 1] as f64, a[i + 2] as f64])
-        .collect()
+    actions.iter().map(|a| [a[i] as f64, a[i + 1] as f64, a[i + 2] as f64]).collect()
 }
 
 /// Tool-centre-point positions of one arm in every proprio row.
 fn tcp(proprio: &[Vec<f32>], side: Side) -> Vec<[f64; 3]> {
     let names = layout::proprio_spec().element_names;
     let i = index(&names, &format!("{}.ee_pos.x", side.name()));
-    proprio
-        .iter()
-        .map(|p| [p[i] as f64, p[i + 1] as f64, p[i + 2] as f64])
-        .collect()
+    proprio.iter().map(|p| [p[i] as f64, p[i + 1] as f64, p[i + 2] as f64]).collect()
 }
 
 fn gripper(actions: &[Vec<f32>], side: Side) -> Vec<f32> {
@@ -86,78 +77,30 @@ fn travel(points: &[[f64; 3]]) -> f64 {
 }
 
 fn busier_arm(proprio: &[Vec<f32>]) -> Side {
-    if travel(&tcp(proprio, Side::Left)) >= travel(&tcp(proprio, Side::Right)) {
-        Side::Left
-    } else {
-        Side::Right
-    }
+    if travel(&tcp(proprio, Side::Left)) >= travel(&tcp(proprio, Side::Right)) { Side::Left } else { Side::Right }
 }
 
 /// Compares `checkpoint`'s rollouts with the expert's on `seeds` of (task, variant).
-pub fn probe(
-    exp: &Experiment,
-    checkpoint: &Checkpoint,
-    task: TaskName,
-    variant: Variant,
-    seeds: std::ops::Range<u64>,
-) -> Result<Vec<SeedProbe>> {
+pub fn probe(exp: &Experiment, checkpoint: &Checkpoint, task: TaskName, variant: Variant, seeds: std::ops::Range<u64>) -> Result<Vec<SeedProbe>> {
     let size = exp.config.demos.image_size;
-    let cfg = EnvConfig {
-        image_width: size,
-        image_height: size,
-        ..EnvConfig::default()
-    };
+    let cfg = EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() };
     let mut env = TaskEnv::new(task, variant, cfg, Catalog::builtin())?;
     let model = checkpoint.load()?;
-    let (h, execute) = (
-        checkpoint.config.obs_horizon(),
-        exp.config.eval.execute_steps,
-    );
+    let (h, execute) = (checkpoint.config.obs_horizon(), exp.config.eval.execute_steps);
     let mut out = Vec::new();
     for seed in seeds {
         let mut expert = Trace::default();
-        rollout(
-            &mut env,
-            &mut ExpertController::default(),
-            seed,
-            Some(&mut expert),
-        )
-        .with_context(|| format!("expert on seed {seed}"))?;
+        rollout(&mut env, &mut ExpertController::default(), seed, Some(&mut expert)).with_context(|| format!("expert on seed {seed}"))?;
         let mut policy = Trace::default();
-        let mut ctl = PolicyController::new(
-            model.as_ref(),
-            &checkpoint.stats,
-            &checkpoint.prompts,
-            checkpoint.encoder.as_deref(),
-            h,
-            execute,
-        );
-        let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy))
-            .with_context(|| format!("policy on seed {seed}"))?;
-        let (expert_actions, expert_proprio, policy_proprio) =
-            (expert.actions(), expert.proprio(), policy.proprio());
+        let mut ctl = PolicyController::new(model.as_ref(), &checkpoint.stats, &checkpoint.prompts, checkpoint.encoder.as_deref(), h, execute);
+        let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy)).with_context(|| format!("policy on seed {seed}"))?;
+        let (expert_actions, expert_proprio, policy_proprio) = (expert.actions(), expert.proprio(), policy.proprio());
         let arm = busier_arm(&expert_proprio);
-        let chunk = policy
-            .plans()
-            .first()
-            .map(|(_, c)| target(c, arm))
-            .context("the policy planned no chunk")?;
+        let chunk = policy.plans().first().map(|(_, c)| target(c, arm)).context("the policy planned no chunk")?;
         let expected = target(&expert_actions, arm);
-        let errors: Vec<f64> = chunk
-            .iter()
-            .zip(&expected)
-            .map(|(a, b)| dist(*a, *b))
-            .collect();
-        let grasp = gripper(&expert_actions, arm)
-            .iter()
-            .position(|&g| g < 0.5)
-            .map(|k| tcp(&expert_proprio, arm)[k]);
-        let closest = grasp.map(|g| {
-            tcp(&policy_proprio, arm)
-                .iter()
-                .map(|p| dist(*p, g))
-                .fold(f64::INFINITY, f64::min)
-        });
+        let errors: Vec<f64> = chunk.iter().zip(&expected).map(|(a, b)| dist(*a, *b)).collect();
+        let grasp = gripper(&expert_actions, arm).iter().position(|&g| g < 0.5).map(|k| tcp(&expert_proprio, arm)[k]);
+        let closest = grasp.map(|g| tcp(&policy_proprio, arm).iter().map(|p| dist(*p, g)).fold(f64::INFINITY, f64::min));
         out.push(SeedProbe {
             seed,
             success: ended.success,
@@ -179,12 +122,8 @@ fn scene_blind_errors(rows: &[SeedProbe]) -> Vec<Option<f64>> {
     rows.iter()
         .enumerate()
         .map(|(i, r)| {
-            let others: Vec<&SeedProbe> = rows
-                .iter()
-                .enumerate()
-                .filter(|&(j, o)| j != i && o.expert_arm == r.expert_arm)
-                .map(|(_, o)| o)
-                .collect();
+            let others: Vec<&SeedProbe> =
+                rows.iter().enumerate().filter(|&(j, o)| j != i && o.expert_arm == r.expert_arm).map(|(_, o)| o).collect();
             if others.is_empty() {
                 return None;
             }
@@ -193,12 +132,8 @@ fn scene_blind_errors(rows: &[SeedProbe]) -> Vec<Option<f64>> {
                 .iter()
                 .enumerate()
                 .map(|(k, p)| {
-                    let at_k: Vec<[f64; 3]> = others
-                        .iter()
-                        .filter_map(|o| o.expert_chunk.get(k).copied())
-                        .collect();
-                    let mean =
-                        |d: usize| at_k.iter().map(|q| q[d]).sum::<f64>() / at_k.len() as f64;
+                    let at_k: Vec<[f64; 3]> = others.iter().filter_map(|o| o.expert_chunk.get(k).copied()).collect();
+                    let mean = |d: usize| at_k.iter().map(|q| q[d]).sum::<f64>() / at_k.len() as f64;
                     dist(*p, [mean(0), mean(1), mean(2)])
                 })
                 .collect();
@@ -224,15 +159,8 @@ pub fn run(
     let rows = probe(exp, &ckpt, task, variant, seeds)?;
     let cm = |m: f64| format!("{:.1}", 100.0 * m);
     let with = over.map_or(String::new(), |o| format!(" with {o}"));
-    println!(
-        "{policy} vs expert on {} / {} ({}{with}); distances in cm",
-        task.name(),
-        variant.name(),
-        checkpoint.display()
-    );
-    println!(
-        "| seed | success | failed stage | expert arm | policy arm | first chunk | scene-blind chunk | first chunk end | closest to grasp |"
-    );
+    println!("{policy} vs expert on {} / {} ({}{with}); distances in cm", task.name(), variant.name(), checkpoint.display());
+    println!("| seed | success | failed stage | expert arm | policy arm | first chunk | scene-blind chunk | first chunk end | closest to grasp |");
     println!("|---|---|---|---|---|---|---|---|---|");
     let blind = scene_blind_errors(&rows);
     for (r, b) in rows.iter().zip(&blind) {
@@ -261,20 +189,9 @@ pub fn run(
         rows.iter().filter(|r| r.expert_arm == r.policy_arm).count(),
         rows.len(),
         cm(mean(&|r| r.first_chunk)),
-        if blind.is_empty() {
-            "-".into()
-        } else {
-            format!("{} cm", cm(blind.iter().sum::<f64>() / blind.len() as f64))
-        },
+        if blind.is_empty() { "-".into() } else { format!("{} cm", cm(blind.iter().sum::<f64>() / blind.len() as f64)) },
         cm(mean(&|r| r.first_chunk_end)),
-        if grasps.is_empty() {
-            "-".into()
-        } else {
-            format!(
-                "{} cm",
-                cm(grasps.iter().sum::<f64>() / grasps.len() as f64)
-            )
-        }
+        if grasps.is_empty() { "-".into() } else { format!("{} cm", cm(grasps.iter().sum::<f64>() / grasps.len() as f64)) }
     );
     Ok(())
 }
@@ -286,25 +203,14 @@ mod tests {
 
     #[test]
     fn reads_each_arms_targets_tool_centre_points_and_grippers_by_name() {
-        let row: Vec<f32> = (0..ActionMode::EndEffector.dim())
-            .map(|i| i as f32)
-            .collect();
+        let row: Vec<f32> = (0..ActionMode::EndEffector.dim()).map(|i| i as f32).collect();
         // Per arm: position (3), 6-D rotation, gripper.
-        assert_eq!(
-            target(std::slice::from_ref(&row), Side::Left),
-            vec![[0.0, 1.0, 2.0]]
-        );
-        assert_eq!(
-            target(std::slice::from_ref(&row), Side::Right),
-            vec![[10.0, 11.0, 12.0]]
-        );
+        assert_eq!(target(std::slice::from_ref(&row), Side::Left), vec![[0.0, 1.0, 2.0]]);
+        assert_eq!(target(std::slice::from_ref(&row), Side::Right), vec![[10.0, 11.0, 12.0]]);
         assert_eq!(gripper(std::slice::from_ref(&row), Side::Right), vec![19.0]);
         let proprio: Vec<f32> = (0..layout::PROPRIO_DIM).map(|i| i as f32).collect();
         let i = (2 * DOF + 1) as f64;
-        assert_eq!(
-            tcp(std::slice::from_ref(&proprio), Side::Left),
-            vec![[i, i + 1.0, i + 2.0]]
-        );
+        assert_eq!(tcp(std::slice::from_ref(&proprio), Side::Left), vec![[i, i + 1.0, i + 2.0]]);
     }
 
     #[test]
@@ -338,10 +244,7 @@ mod tests {
     #[test]
     fn the_busier_arm_is_the_one_whose_tool_centre_point_travels_farther() {
         let names = layout::proprio_spec().element_names;
-        let (l, r) = (
-            index(&names, "left.ee_pos.x"),
-            index(&names, "right.ee_pos.x"),
-        );
+        let (l, r) = (index(&names, "left.ee_pos.x"), index(&names, "right.ee_pos.x"));
         let rows: Vec<Vec<f32>> = (0..5)
             .map(|k| {
                 let mut p = vec![0f32; layout::PROPRIO_DIM];

@@ -72,24 +72,15 @@ pub fn write_episodes(rows: &[EpisodeRow], dir: &Path) -> Result<()> {
 /// Successes and episode counts per (policy, task, variant), read from a parquet file.
 pub fn cells(parquet: &Path) -> Result<Vec<Cell>> {
     let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
-    let df = ParquetReader::new(file)
-        .finish()
-        .map_err(anyhow::Error::from)
-        .with_context(|| format!("reading {}", parquet.display()))?;
+    let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
     let keys = ["policy", "task", "variant"];
     let mut cells = Vec::new();
     for group in df.partition_by_stable(keys, true)? {
         let key = |name: &str| -> Result<String> {
             let col = group.column(name)?.as_materialized_series().clone();
-            col.str()?
-                .get(0)
-                .map(str::to_string)
-                .with_context(|| format!("{}: a null {name}", parquet.display()))
+            col.str()?.get(0).map(str::to_string).with_context(|| format!("{}: a null {name}", parquet.display()))
         };
-        let success = group
-            .column("success")?
-            .as_materialized_series()
-            .cast(&DataType::UInt32)?;
+        let success = group.column("success")?.as_materialized_series().cast(&DataType::UInt32)?;
         cells.push(Cell {
             policy: key("policy")?,
             task: key("task")?,
@@ -124,17 +115,9 @@ mod tests {
     fn wilson_matches_reference_values() {
         // Reference values: Wilson score interval, z = 1.96 (e.g. statsmodels proportion_confint
         // method="wilson").
-        for (k, n, lo, hi) in [
-            (0, 10, 0.0, 0.2775),
-            (5, 10, 0.2366, 0.7634),
-            (10, 10, 0.7225, 1.0),
-            (1, 20, 0.0089, 0.2361),
-        ] {
+        for (k, n, lo, hi) in [(0, 10, 0.0, 0.2775), (5, 10, 0.2366, 0.7634), (10, 10, 0.7225, 1.0), (1, 20, 0.0089, 0.2361)] {
             let (l, h) = wilson(k, n, 1.96);
-            assert!(
-                (l - lo).abs() < 5e-4 && (h - hi).abs() < 5e-4,
-                "{k}/{n}: [{l:.4}, {h:.4}]"
-            );
+            assert!((l - lo).abs() < 5e-4 && (h - hi).abs() < 5e-4, "{k}/{n}: [{l:.4}, {h:.4}]");
         }
     }
 
@@ -152,31 +135,13 @@ mod tests {
             act_s: None,
             rrd: None,
         };
-        let rows = vec![
-            row("tenma", "pick_cup", 0, true),
-            row("tenma", "pick_cup", 1, false),
-            row("tenma", "pour", 0, true),
-            row("noop", "pour", 0, false),
-        ];
+        let rows = vec![row("tenma", "pick_cup", 0, true), row("tenma", "pick_cup", 1, false), row("tenma", "pour", 0, true), row("noop", "pour", 0, false)];
         let dir = std::env::temp_dir().join(format!("tenma-report-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         write_episodes(&rows, &dir)?;
         let cells = cells(&dir.join(EPISODES_FILE))?;
-        let c = |p: &str, t: &str, k, n| Cell {
-            policy: p.into(),
-            task: t.into(),
-            axis: "in_distribution".into(),
-            successes: k,
-            episodes: n,
-        };
-        assert_eq!(
-            cells,
-            vec![
-                c("noop", "pour", 0, 1),
-                c("tenma", "pick_cup", 1, 2),
-                c("tenma", "pour", 1, 1)
-            ]
-        );
+        let c = |p: &str, t: &str, k, n| Cell { policy: p.into(), task: t.into(), axis: "in_distribution".into(), successes: k, episodes: n };
+        assert_eq!(cells, vec![c("noop", "pour", 0, 1), c("tenma", "pick_cup", 1, 2), c("tenma", "pour", 1, 1)]);
         std::fs::remove_dir_all(&dir)?;
         Ok(())
     }

@@ -15,17 +15,9 @@ use super::{Cell, wilson};
 const Z95: f64 = 1.959_964;
 
 /// The paper's row order and names.
-pub const TASKS: [(&str, &str); 4] = [
-    ("pour", "Pour"),
-    ("pick_cup", "PickCup"),
-    ("place_pan", "PlacePan"),
-    ("stirring", "Stirring"),
-];
-pub const AXES: [(&str, &str); 3] = [
-    ("in_distribution", "In-distribution"),
-    ("object_shift", "Object shift"),
-    ("scene_shift", "Scene shift"),
-];
+pub const TASKS: [(&str, &str); 4] = [("pour", "Pour"), ("pick_cup", "PickCup"), ("place_pan", "PlacePan"), ("stirring", "Stirring")];
+pub const AXES: [(&str, &str); 3] =
+    [("in_distribution", "In-distribution"), ("object_shift", "Object shift"), ("scene_shift", "Scene shift")];
 
 /// Our policy names and the paper's; `expert` and `noop` are our bounds (not in the paper).
 pub fn display_name(policy: &str) -> &str {
@@ -46,34 +38,17 @@ pub type PaperTable = BTreeMap<(String, String, String), f64>;
 /// Reads `sr_table.csv` (task, axis, policy, sr_percent) with polars.
 pub fn read_paper(path: &Path) -> Result<PaperTable> {
     let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let df = CsvReader::new(file)
-        .finish()
-        .map_err(anyhow::Error::from)
-        .with_context(|| format!("reading {}", path.display()))?;
+    let df = CsvReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", path.display()))?;
     let col = |name: &str| -> Result<Series> {
-        Ok(df
-            .column(name)
-            .with_context(|| format!("{}: no column '{name}'", path.display()))?
-            .as_materialized_series()
-            .clone())
+        Ok(df.column(name).with_context(|| format!("{}: no column '{name}'", path.display()))?.as_materialized_series().clone())
     };
     let (task, axis, policy) = (col("task")?, col("axis")?, col("policy")?);
     let sr = col("sr_percent")?.cast(&DataType::Float64)?;
     let (task, axis, policy, sr) = (task.str()?, axis.str()?, policy.str()?, sr.f64()?);
     let mut table = PaperTable::new();
     for i in 0..df.height() {
-        let text = |s: &StringChunked| {
-            s.get(i)
-                .map(str::to_string)
-                .with_context(|| format!("{}: empty field on row {}", path.display(), i + 1))
-        };
-        let value = sr.get(i).with_context(|| {
-            format!(
-                "{}: row {}: sr_percent is not a number",
-                path.display(),
-                i + 1
-            )
-        })?;
+        let text = |s: &StringChunked| s.get(i).map(str::to_string).with_context(|| format!("{}: empty field on row {}", path.display(), i + 1));
+        let value = sr.get(i).with_context(|| format!("{}: row {}: sr_percent is not a number", path.display(), i + 1))?;
         table.insert((text(task)?, text(axis)?, text(policy)?), value);
     }
     Ok(table)
@@ -89,24 +64,14 @@ pub struct Entry {
 
 impl Entry {
     pub fn sr(&self) -> f64 {
-        if self.episodes == 0 {
-            0.0
-        } else {
-            self.successes as f64 / self.episodes as f64
-        }
+        if self.episodes == 0 { 0.0 } else { self.successes as f64 / self.episodes as f64 }
     }
     pub fn interval(&self) -> (f64, f64) {
         wilson(self.successes, self.episodes, Z95)
     }
     fn ours(&self) -> String {
         let (lo, hi) = self.interval();
-        format!(
-            "{:.0}% [{:.0}, {:.0}] ({})",
-            100.0 * self.sr(),
-            100.0 * lo,
-            100.0 * hi,
-            self.episodes
-        )
+        format!("{:.0}% [{:.0}, {:.0}] ({})", 100.0 * self.sr(), 100.0 * lo, 100.0 * hi, self.episodes)
     }
     fn paper_text(&self) -> String {
         self.paper.map_or("-".into(), |p| format!("{p:.1}%"))
@@ -134,33 +99,18 @@ impl SrTable {
         policies.sort_by_key(|p| (p == "expert" || p == "noop", p == "noop", p.clone()));
         let mut entries = BTreeMap::new();
         for c in cells {
-            let Some(&(_, task)) = TASKS.iter().find(|(n, _)| *n == c.task) else {
-                continue;
-            };
-            let paper = paper
-                .get(&(
-                    task.to_string(),
-                    c.axis.clone(),
-                    display_name(&c.policy).to_string(),
-                ))
-                .copied();
+            let Some(&(_, task)) = TASKS.iter().find(|(n, _)| *n == c.task) else { continue };
+            let paper = paper.get(&(task.to_string(), c.axis.clone(), display_name(&c.policy).to_string())).copied();
             entries.insert(
                 (task.to_string(), c.axis.clone(), c.policy.clone()),
-                Entry {
-                    successes: c.successes,
-                    episodes: c.episodes,
-                    paper,
-                },
+                Entry { successes: c.successes, episodes: c.episodes, paper },
             );
         }
         // The average pools the tasks' episodes (equal counts per task make it the mean of the
         // task SRs, as the paper's); the paper's average is recomputed from its task cells.
         for (axis, _) in AXES {
             for p in &policies {
-                let tasks: Vec<&Entry> = TASKS
-                    .iter()
-                    .filter_map(|(_, t)| entries.get(&(t.to_string(), axis.to_string(), p.clone())))
-                    .collect();
+                let tasks: Vec<&Entry> = TASKS.iter().filter_map(|(_, t)| entries.get(&(t.to_string(), axis.to_string(), p.clone()))).collect();
                 if tasks.is_empty() {
                     continue;
                 }
@@ -168,8 +118,7 @@ impl SrTable {
                 let avg = Entry {
                     successes: tasks.iter().map(|e| e.successes).sum(),
                     episodes: tasks.iter().map(|e| e.episodes).sum(),
-                    paper: (papers.len() == TASKS.len())
-                        .then(|| papers.iter().sum::<f64>() / papers.len() as f64),
+                    paper: (papers.len() == TASKS.len()).then(|| papers.iter().sum::<f64>() / papers.len() as f64),
                 };
                 entries.insert((AVERAGE.to_string(), axis.to_string(), p.clone()), avg);
             }
@@ -182,8 +131,7 @@ impl SrTable {
     }
 
     pub fn get(&self, row: &str, axis: &str, policy: &str) -> Option<&Entry> {
-        self.entries
-            .get(&(row.to_string(), axis.to_string(), policy.to_string()))
+        self.entries.get(&(row.to_string(), axis.to_string(), policy.to_string()))
     }
 
     /// Long format, one line per (task or Average, axis, policy).
@@ -219,13 +167,7 @@ impl SrTable {
         );
         for (axis, title) in AXES {
             // Only the tasks and axes the experiment evaluated.
-            let rows: Vec<&str> = Self::rows()
-                .filter(|row| {
-                    self.policies
-                        .iter()
-                        .any(|p| self.get(row, axis, p).is_some())
-                })
-                .collect();
+            let rows: Vec<&str> = Self::rows().filter(|row| self.policies.iter().any(|p| self.get(row, axis, p).is_some())).collect();
             if rows.is_empty() {
                 continue;
             }
@@ -237,13 +179,7 @@ impl SrTable {
             md += &"---|---|".repeat(self.policies.len());
             md += "\n";
             for &row in &rows {
-                let bold = |s: String| {
-                    if row == AVERAGE {
-                        format!("**{s}**")
-                    } else {
-                        s
-                    }
-                };
+                let bold = |s: String| if row == AVERAGE { format!("**{s}**") } else { s };
                 md += &format!("| {} |", bold(row.to_string()));
                 for p in &self.policies {
                     match self.get(row, axis, p) {
@@ -264,60 +200,26 @@ mod tests {
 
     #[test]
     fn averages_pool_the_tasks_and_paper_numbers_line_up() {
-        let cell = |task: &str, k, n| Cell {
-            policy: "tenma".into(),
-            task: task.into(),
-            axis: "in_distribution".into(),
-            successes: k,
-            episodes: n,
-        };
-        let cells = vec![
-            cell("pour", 2, 4),
-            cell("pick_cup", 4, 4),
-            cell("place_pan", 0, 4),
-            cell("stirring", 1, 4),
-        ];
+        let cell = |task: &str, k, n| Cell { policy: "tenma".into(), task: task.into(), axis: "in_distribution".into(), successes: k, episodes: n };
+        let cells = vec![cell("pour", 2, 4), cell("pick_cup", 4, 4), cell("place_pan", 0, 4), cell("stirring", 1, 4)];
         let mut paper = PaperTable::new();
-        for (t, v) in [
-            ("Pour", 90.0),
-            ("PickCup", 100.0),
-            ("PlacePan", 80.0),
-            ("Stirring", 70.0),
-        ] {
+        for (t, v) in [("Pour", 90.0), ("PickCup", 100.0), ("PlacePan", 80.0), ("Stirring", 70.0)] {
             paper.insert((t.into(), "in_distribution".into(), "Tenma".into()), v);
         }
         let table = SrTable::new(&cells, &paper);
         let avg = table.get(AVERAGE, "in_distribution", "tenma").unwrap();
         assert_eq!((avg.successes, avg.episodes), (7, 16));
         assert_eq!(avg.paper, Some(85.0));
-        assert_eq!(
-            table
-                .get("PickCup", "in_distribution", "tenma")
-                .unwrap()
-                .paper,
-            Some(100.0)
-        );
+        assert_eq!(table.get("PickCup", "in_distribution", "tenma").unwrap().paper, Some(100.0));
         let md = table.markdown();
-        assert!(
-            md.contains("| PickCup | 100% [51, 100] (4) | 100.0% |"),
-            "{md}"
-        );
-        assert!(
-            table
-                .csv()
-                .contains("Average,in_distribution,Tenma,7,16,43.75,")
-        );
+        assert!(md.contains("| PickCup | 100% [51, 100] (4) | 100.0% |"), "{md}");
+        assert!(table.csv().contains("Average,in_distribution,Tenma,7,16,43.75,"));
     }
 
     #[test]
     fn the_shipped_paper_table_reads() {
-        let paper =
-            read_paper(&crate::profiles::configs_dir().join("../results/paper/sr_table.csv"))
-                .unwrap();
+        let paper = read_paper(&crate::profiles::configs_dir().join("../results/paper/sr_table.csv")).unwrap();
         assert_eq!(paper.len(), 4 * 3 * 4);
-        assert_eq!(
-            paper[&("PickCup".into(), "in_distribution".into(), "Tenma".into())],
-            100.0
-        );
+        assert_eq!(paper[&("PickCup".into(), "in_distribution".into(), "Tenma".into())], 100.0);
     }
 }

@@ -52,17 +52,13 @@ pub struct LogRow {
 pub fn log_csv(rows: &[LogRow]) -> String {
     let mut s = format!("{LOG_HEADER}\n");
     for r in rows {
-        s += &format!(
-            "{},{},{},{:e},{:.2}\n",
-            r.step, r.loss, r.grad_norm, r.lr, r.samples_per_s
-        );
+        s += &format!("{},{},{},{:e},{:.2}\n", r.step, r.loss, r.grad_norm, r.lr, r.samples_per_s);
     }
     s
 }
 
 pub fn read_log(path: &Path) -> Result<Vec<LogRow>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
     if lines.next() != Some(LOG_HEADER) {
         bail!("{}: header is not '{LOG_HEADER}'", path.display());
@@ -72,9 +68,7 @@ pub fn read_log(path: &Path) -> Result<Vec<LogRow>> {
         .map(|(i, line)| {
             let f: Vec<&str> = line.split(',').collect();
             let parsed = (|| -> Option<LogRow> {
-                let [step, loss, grad_norm, lr, sps] = f[..] else {
-                    return None;
-                };
+                let [step, loss, grad_norm, lr, sps] = f[..] else { return None };
                 Some(LogRow {
                     step: step.parse().ok()?,
                     loss: loss.parse().ok()?,
@@ -83,9 +77,7 @@ pub fn read_log(path: &Path) -> Result<Vec<LogRow>> {
                     samples_per_s: sps.parse().ok()?,
                 })
             })();
-            parsed.with_context(|| {
-                format!("{} line {}: malformed row '{line}'", path.display(), i + 2)
-            })
+            parsed.with_context(|| format!("{} line {}: malformed row '{line}'", path.display(), i + 2))
         })
         .collect()
 }
@@ -106,12 +98,8 @@ pub fn latest(out: &Path) -> Result<Option<(usize, PathBuf)>> {
     }
     let mut best = None;
     for entry in std::fs::read_dir(&dir).with_context(|| format!("listing {}", dir.display()))? {
-        let path = entry
-            .with_context(|| format!("listing {}", dir.display()))?
-            .path();
-        let step = path
-            .file_name()
-            .and_then(|n| n.to_str()?.strip_prefix("step_")?.parse::<usize>().ok());
+        let path = entry.with_context(|| format!("listing {}", dir.display()))?.path();
+        let step = path.file_name().and_then(|n| n.to_str()?.strip_prefix("step_")?.parse::<usize>().ok());
         if let Some(step) = step
             && path.join(STATE_FILE).is_file()
             && best.as_ref().is_none_or(|(s, _)| step > *s)
@@ -138,20 +126,14 @@ pub struct Snapshot<'a> {
 
 /// Writes `dir` whole: into a temporary sibling first, renamed over any earlier `dir`.
 pub fn write(dir: &Path, snap: &Snapshot) -> Result<()> {
-    let name = dir
-        .file_name()
-        .context("checkpoint path has no name")?
-        .to_string_lossy();
+    let name = dir.file_name().context("checkpoint path has no name")?.to_string_lossy();
     let tmp = dir.with_file_name(format!(".{name}.tmp"));
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)
-            .with_context(|| format!("removing stale {}", tmp.display()))?;
+        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing stale {}", tmp.display()))?;
     }
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let varmap = snap.policy.varmap();
-    varmap
-        .save(tmp.join(LIVE_WEIGHTS))
-        .with_context(|| format!("writing {}", tmp.join(LIVE_WEIGHTS).display()))?;
+    varmap.save(tmp.join(LIVE_WEIGHTS)).with_context(|| format!("writing {}", tmp.join(LIVE_WEIGHTS).display()))?;
     // The evaluated weights are the EMA's: swap them in to save, then put the live ones back.
     let live = Weights::capture(varmap)?;
     snap.ema.apply(varmap)?;
@@ -167,15 +149,11 @@ pub fn write(dir: &Path, snap: &Snapshot) -> Result<()> {
     }
     std::fs::write(tmp.join(LOG_FILE), log_csv(snap.log))?;
     // The state file goes last: `latest` only trusts directories that have it.
-    std::fs::write(
-        tmp.join(STATE_FILE),
-        serde_json::to_string_pretty(snap.state)?,
-    )?;
+    std::fs::write(tmp.join(STATE_FILE), serde_json::to_string_pretty(snap.state)?)?;
     if dir.exists() {
         std::fs::remove_dir_all(dir).with_context(|| format!("replacing {}", dir.display()))?;
     }
-    std::fs::rename(&tmp, dir)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))
+    std::fs::rename(&tmp, dir).with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))
 }
 
 /// A checkpoint read back for resuming.
@@ -186,20 +164,13 @@ pub struct Restored {
 }
 
 pub fn read(dir: &Path) -> Result<Restored> {
-    let read = |f: &str| {
-        std::fs::read_to_string(dir.join(f))
-            .with_context(|| format!("reading {}", dir.join(f).display()))
-    };
-    let state: TrainState = serde_json::from_str(&read(STATE_FILE)?)
-        .with_context(|| format!("parsing {}", dir.join(STATE_FILE).display()))?;
-    let standardizer = Standardizer::from_json(&read(STATS_FILE)?)
-        .with_context(|| format!("parsing {}", dir.join(STATS_FILE).display()))?;
+    let read = |f: &str| std::fs::read_to_string(dir.join(f)).with_context(|| format!("reading {}", dir.join(f).display()));
+    let state: TrainState =
+        serde_json::from_str(&read(STATE_FILE)?).with_context(|| format!("parsing {}", dir.join(STATE_FILE).display()))?;
+    let standardizer =
+        Standardizer::from_json(&read(STATS_FILE)?).with_context(|| format!("parsing {}", dir.join(STATS_FILE).display()))?;
     let log = read_log(&dir.join(LOG_FILE))?;
-    Ok(Restored {
-        state,
-        standardizer,
-        log,
-    })
+    Ok(Restored { state, standardizer, log })
 }
 
 /// A checkpoint's AdamW moments, or `None` for one written before they were saved.
@@ -208,22 +179,17 @@ pub fn read_optimizer(dir: &Path) -> Result<Option<HashMap<String, Tensor>>> {
     if !path.exists() {
         return Ok(None);
     }
-    Ok(Some(
-        candle_core::safetensors::load(&path, &Device::Cpu)
-            .with_context(|| format!("reading {}", path.display()))?,
-    ))
+    Ok(Some(candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| format!("reading {}", path.display()))?))
 }
 
 /// Loads a checkpoint's EMA weights into the policy's variables.
 pub fn load_ema(dir: &Path, policy: &dyn Policy) -> Result<()> {
-    load_weights(&dir.join(WEIGHTS_FILE), policy.varmap())
-        .with_context(|| format!("loading {}", dir.display()))
+    load_weights(&dir.join(WEIGHTS_FILE), policy.varmap()).with_context(|| format!("loading {}", dir.display()))
 }
 
 /// Loads a checkpoint's live (training) weights into the policy's variables.
 pub fn load_live(dir: &Path, policy: &dyn Policy) -> Result<()> {
-    load_weights(&dir.join(LIVE_WEIGHTS), policy.varmap())
-        .with_context(|| format!("loading {}", dir.display()))
+    load_weights(&dir.join(LIVE_WEIGHTS), policy.varmap()).with_context(|| format!("loading {}", dir.display()))
 }
 
 #[cfg(test)]
@@ -233,20 +199,8 @@ mod tests {
     #[test]
     fn log_round_trips() -> Result<()> {
         let rows = vec![
-            LogRow {
-                step: 1,
-                loss: 1.25,
-                grad_norm: 3.5,
-                lr: 1e-5,
-                samples_per_s: 12.5,
-            },
-            LogRow {
-                step: 2,
-                loss: 0.75,
-                grad_norm: 0.125,
-                lr: 2e-5,
-                samples_per_s: 13.0,
-            },
+            LogRow { step: 1, loss: 1.25, grad_norm: 3.5, lr: 1e-5, samples_per_s: 12.5 },
+            LogRow { step: 2, loss: 0.75, grad_norm: 0.125, lr: 2e-5, samples_per_s: 13.0 },
         ];
         let path = std::env::temp_dir().join(format!("tenma-log-{}.csv", std::process::id()));
         std::fs::write(&path, log_csv(&rows))?;

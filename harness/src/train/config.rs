@@ -138,11 +138,7 @@ impl Default for ExperimentConfig {
 
 impl Default for DemosConfig {
     fn default() -> Self {
-        Self {
-            per_task: 50,
-            seed_start: 0,
-            image_size: 96,
-        }
+        Self { per_task: 50, seed_start: 0, image_size: 96 }
     }
 }
 
@@ -171,12 +167,7 @@ impl Default for TrainConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self {
-            variants: Variant::ALL.to_vec(),
-            episodes_per_cell: 50,
-            seed_start: 1_000_000,
-            execute_steps: 8,
-        }
+        Self { variants: Variant::ALL.to_vec(), episodes_per_cell: 50, seed_start: 1_000_000, execute_steps: 8 }
     }
 }
 
@@ -191,11 +182,7 @@ pub struct Experiment {
 impl Experiment {
     /// The profile's shipped file, `configs/experiment/<profile>.toml`.
     pub fn load(profile: &str) -> Result<Self> {
-        Self::from_file(
-            &profiles::configs_dir()
-                .join("experiment")
-                .join(format!("{profile}.toml")),
-        )
+        Self::from_file(&profiles::configs_dir().join("experiment").join(format!("{profile}.toml")))
     }
 
     /// `config` if given, else the profile's shipped file.
@@ -208,24 +195,15 @@ impl Experiment {
 
     /// Any experiment file; its stem is the profile name.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading experiment config {}", path.display()))?;
-        let profile = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading experiment config {}", path.display()))?;
+        let profile = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         Self::parse(&text, path, &profile)
     }
 
     fn parse(text: &str, path: &Path, profile: &str) -> Result<Self> {
         // toml's message names the key and shows the offending line.
-        let config: ExperimentConfig = toml::from_str(text)
-            .with_context(|| format!("{}: invalid experiment config", path.display()))?;
-        let exp = Self {
-            profile: profile.to_string(),
-            path: path.to_path_buf(),
-            config,
-        };
+        let config: ExperimentConfig = toml::from_str(text).with_context(|| format!("{}: invalid experiment config", path.display()))?;
+        let exp = Self { profile: profile.to_string(), path: path.to_path_buf(), config };
         exp.validate()?;
         Ok(exp)
     }
@@ -255,60 +233,33 @@ impl Experiment {
             bail!("{file}: train.lr must be positive, got {}", c.train.lr);
         }
         if !(0.0..1.0).contains(&c.train.proprio_dropout) {
-            bail!(
-                "{file}: train.proprio_dropout must be in [0, 1), got {}",
-                c.train.proprio_dropout
-            );
+            bail!("{file}: train.proprio_dropout must be in [0, 1), got {}", c.train.proprio_dropout);
         }
         if !(c.train.proprio_noise >= 0.0 && c.train.proprio_noise.is_finite()) {
-            bail!(
-                "{file}: train.proprio_noise must be a finite number >= 0, got {}",
-                c.train.proprio_noise
-            );
+            bail!("{file}: train.proprio_noise must be a finite number >= 0, got {}", c.train.proprio_noise);
         }
         if !(0.0..1.0).contains(&c.train.first_frames) {
-            bail!(
-                "{file}: train.first_frames must be in [0, 1), got {}",
-                c.train.first_frames
-            );
+            bail!("{file}: train.first_frames must be in [0, 1), got {}", c.train.first_frames);
         }
         if 2 * c.train.image_shift >= c.demos.image_size {
-            bail!(
-                "{file}: train.image_shift must be below half of demos.image_size ({}), got {}",
-                c.demos.image_size,
-                c.train.image_shift
-            );
+            bail!("{file}: train.image_shift must be below half of demos.image_size ({}), got {}", c.demos.image_size, c.train.image_shift);
         }
         if c.train.shards == 0 || !c.train.batch_size.is_multiple_of(c.train.shards) {
-            bail!(
-                "{file}: train.shards must be at least 1 and divide train.batch_size ({}), got {}",
-                c.train.batch_size,
-                c.train.shards
-            );
+            bail!("{file}: train.shards must be at least 1 and divide train.batch_size ({}), got {}", c.train.batch_size, c.train.shards);
         }
         if !(0.0..1.0).contains(&c.train.ema_decay) {
-            bail!(
-                "{file}: train.ema_decay must be in [0, 1), got {}",
-                c.train.ema_decay
-            );
+            bail!("{file}: train.ema_decay must be in [0, 1), got {}", c.train.ema_decay);
         }
         if let Some(p) = &c.model_profile
             && !profiles::PROFILES.contains(&p.as_str())
         {
-            bail!(
-                "{file}: model_profile '{p}' is not one of {:?}",
-                profiles::PROFILES
-            );
+            bail!("{file}: model_profile '{p}' is not one of {:?}", profiles::PROFILES);
         }
         for policy in c.model.keys() {
             if !c.policies.contains(policy) {
-                bail!(
-                    "{file}: [model.{policy}] is not one of the experiment's policies {:?}",
-                    c.policies
-                );
+                bail!("{file}: [model.{policy}] is not one of the experiment's policies {:?}", c.policies);
             }
-            self.policy_config(policy)
-                .with_context(|| format!("{file}: [model.{policy}]"))?;
+            self.policy_config(policy).with_context(|| format!("{file}: [model.{policy}]"))?;
         }
         Ok(())
     }
@@ -325,10 +276,7 @@ impl Experiment {
 
     /// The table of `configs/policies/<policy>.toml` this experiment's models use.
     pub fn model_profile(&self) -> &str {
-        self.config
-            .model_profile
-            .as_deref()
-            .unwrap_or(&self.profile)
+        self.config.model_profile.as_deref().unwrap_or(&self.profile)
     }
 }
 
@@ -341,20 +289,13 @@ mod tests {
         for p in profiles::PROFILES {
             let exp = Experiment::load(p).unwrap();
             assert_eq!(exp.model_profile(), p);
-            assert!(
-                exp.config.train.warmup_steps < exp.config.train.steps,
-                "{p}"
-            );
+            assert!(exp.config.train.warmup_steps < exp.config.train.steps, "{p}");
         }
         let ablations = profiles::configs_dir().join("experiment/ablations");
         for entry in std::fs::read_dir(&ablations).unwrap() {
             let path = entry.unwrap().path();
             let exp = Experiment::from_file(&path).unwrap();
-            assert!(
-                profiles::PROFILES.contains(&exp.model_profile()),
-                "{}",
-                path.display()
-            );
+            assert!(profiles::PROFILES.contains(&exp.model_profile()), "{}", path.display());
         }
     }
 
@@ -366,32 +307,20 @@ mod tests {
         assert_eq!(exp.config.tasks, TaskName::ALL.to_vec());
         assert_eq!(exp.model_profile(), "e");
         assert_eq!(exp.config.controlled, None);
-        let controlled = Experiment::parse(
-            "[controlled]\ntokens_per_camera = 4\n",
-            Path::new("e.toml"),
-            "e",
-        )
-        .unwrap();
-        assert_eq!(
-            controlled.config.controlled.map(|c| c.tokens_per_camera),
-            Some(4)
-        );
+        let controlled = Experiment::parse("[controlled]\ntokens_per_camera = 4\n", Path::new("e.toml"), "e").unwrap();
+        assert_eq!(controlled.config.controlled.map(|c| c.tokens_per_camera), Some(4));
     }
 
     #[test]
     fn a_model_table_changes_only_its_keys_of_the_profile() {
         let text = "model_profile = \"quick\"\n[model.tenma]\nnoise_samples = 1\n";
         let exp = Experiment::parse(text, Path::new("e.toml"), "e").unwrap();
-        let (PolicyConfig::Tenma(got), PolicyConfig::Tenma(mut want)) = (
-            exp.policy_config("tenma").unwrap(),
-            profiles::policy_config("tenma", "quick").unwrap(),
-        ) else {
+        let (PolicyConfig::Tenma(got), PolicyConfig::Tenma(mut want)) =
+            (exp.policy_config("tenma").unwrap(), profiles::policy_config("tenma", "quick").unwrap())
+        else {
             panic!("tenma's config")
         };
-        assert_ne!(
-            want.noise_samples, 1,
-            "the profile must differ for this test to mean anything"
-        );
+        assert_ne!(want.noise_samples, 1, "the profile must differ for this test to mean anything");
         want.noise_samples = 1;
         assert_eq!(got, want);
     }
@@ -404,37 +333,20 @@ mod tests {
             ("[eval]\nepisodes = 3\n", "episodes"),
             ("tasks = [\"pick_cups\"]\n", "pick_cups"),
             ("[controlled]\ntokens = 4\n", "tokens"),
-            (
-                "[controlled]\ntokens_per_camera = 0\n",
-                "controlled.tokens_per_camera",
-            ),
+            ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
             ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
             ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
             ("[train]\nproprio_noise = -1.0\n", "train.proprio_noise"),
             ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
-            (
-                "model_profile = \"quick\"\n[model.tenma]\nnoise_sample = 1\n",
-                "noise_sample",
-            ),
-            (
-                "model_profile = \"quick\"\n[model.octo]\nnoise_samples = 1\n",
-                "model.octo",
-            ),
+            ("model_profile = \"quick\"\n[model.tenma]\nnoise_sample = 1\n", "noise_sample"),
+            ("model_profile = \"quick\"\n[model.octo]\nnoise_samples = 1\n", "model.octo"),
         ] {
-            let err =
-                Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
+            let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
             let msg = format!("{err:#}");
-            assert!(
-                msg.contains("configs/experiment/x.toml") && msg.contains(key),
-                "{msg}"
-            );
+            assert!(msg.contains("configs/experiment/x.toml") && msg.contains(key), "{msg}");
         }
-        let err =
-            Experiment::parse("[train]\nbatch_size = 0\n", Path::new("x.toml"), "x").unwrap_err();
-        assert!(
-            format!("{err:#}").contains("x.toml: train.batch_size"),
-            "{err:#}"
-        );
+        let err = Experiment::parse("[train]\nbatch_size = 0\n", Path::new("x.toml"), "x").unwrap_err();
+        assert!(format!("{err:#}").contains("x.toml: train.batch_size"), "{err:#}");
     }
 }

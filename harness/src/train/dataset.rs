@@ -39,9 +39,7 @@ pub struct Window {
 pub fn window(len: usize, t: usize, h: usize, n: usize) -> Window {
     assert!(t < len, "window at {t} of a {len}-frame episode");
     let obs = (0..h).map(|i| (t + i + 1).saturating_sub(h)).collect();
-    let (actions, pad) = (t..t + n)
-        .map(|k| if k < len { (k, 1.0) } else { (len - 1, 0.0) })
-        .unzip();
+    let (actions, pad) = (t..t + n).map(|k| if k < len { (k, 1.0) } else { (len - 1, 0.0) }).unzip();
     Window { obs, actions, pad }
 }
 
@@ -114,36 +112,21 @@ impl Dataset {
                 && seeds.contains(&r.meta.seed)
                 && TaskName::parse(&r.meta.task).is_some_and(|t| tasks.contains(&t))
         });
-        records.sort_by(|(_, a), (_, b)| {
-            (&a.meta.task, a.meta.seed).cmp(&(&b.meta.task, b.meta.seed))
-        });
+        records.sort_by(|(_, a), (_, b)| (&a.meta.task, a.meta.seed).cmp(&(&b.meta.task, b.meta.seed)));
         let mut kept: BTreeMap<TaskName, u64> = BTreeMap::new();
-        records.iter().for_each(|(_, r)| {
-            *kept
-                .entry(TaskName::parse(&r.meta.task).expect("filtered"))
-                .or_default() += 1
-        });
+        records.iter().for_each(|(_, r)| *kept.entry(TaskName::parse(&r.meta.task).expect("filtered")).or_default() += 1);
         let wanted = seeds.end - seeds.start;
         for &task in tasks {
             match kept.get(&task).copied().unwrap_or(0) {
-                0 => bail!(
-                    "{}: no in_distribution episodes of task {} with seeds {seeds:?}",
-                    dir.display(),
-                    task.name()
-                ),
+                0 => bail!("{}: no in_distribution episodes of task {} with seeds {seeds:?}", dir.display(), task.name()),
                 k if k < wanted => {
-                    tracing::warn!(
-                        "{}: {k} episodes of {} with seeds {seeds:?} (the config asks for {wanted})",
-                        dir.display(),
-                        task.name()
-                    )
+                    tracing::warn!("{}: {k} episodes of {} with seeds {seeds:?} (the config asks for {wanted})", dir.display(), task.name())
                 }
                 _ => {}
             }
         }
         let (paths, records): (Vec<_>, Vec<_>) = records.into_iter().unzip();
-        Self::from_records(records)
-            .with_context(|| format!("demos in {} ({} files)", dir.display(), paths.len()))
+        Self::from_records(records).with_context(|| format!("demos in {} ({} files)", dir.display(), paths.len()))
     }
 
     /// Builds the dataset and fits the standardizer's statistics over all its frames.
@@ -152,11 +135,7 @@ impl Dataset {
             bail!("no frames to train on");
         };
         let cameras = first.images.len();
-        let image_size = first
-            .images
-            .first()
-            .map(|i| (i.width, i.height))
-            .context("episodes have no camera images")?;
+        let image_size = first.images.first().map(|i| (i.width, i.height)).context("episodes have no camera images")?;
         for r in &records {
             let m = &r.meta;
             let name = format!("{} seed {}", m.task, m.seed);
@@ -165,14 +144,8 @@ impl Dataset {
                 bail!("{name}: no frames");
             }
             for (k, f) in r.frames.iter().enumerate() {
-                if f.images.len() != cameras
-                    || f.images.iter().any(|i| (i.width, i.height) != image_size)
-                {
-                    bail!(
-                        "{name} frame {k}: expected {cameras} cameras of {}x{} like the first episode",
-                        image_size.0,
-                        image_size.1
-                    );
+                if f.images.len() != cameras || f.images.iter().any(|i| (i.width, i.height) != image_size) {
+                    bail!("{name} frame {k}: expected {cameras} cameras of {}x{} like the first episode", image_size.0, image_size.1);
                 }
             }
         }
@@ -187,8 +160,7 @@ impl Dataset {
         let episodes = records
             .into_iter()
             .map(|r| {
-                let task = TaskName::parse(&r.meta.task)
-                    .with_context(|| format!("unknown task '{}'", r.meta.task))?;
+                let task = TaskName::parse(&r.meta.task).with_context(|| format!("unknown task '{}'", r.meta.task))?;
                 let id = format!("{}_{}_{:06}", r.meta.task, r.meta.variant, r.meta.seed);
                 let (mut images, mut proprio, mut action) = (vec![], vec![], vec![]);
                 for f in r.frames {
@@ -196,22 +168,10 @@ impl Dataset {
                     action.push(stats.action.standardize(&f.action)?);
                     images.push(f.images);
                 }
-                Ok(Episode {
-                    id,
-                    task,
-                    prompts: task.create().prompts(),
-                    images,
-                    proprio,
-                    action,
-                    tokens: None,
-                })
+                Ok(Episode { id, task, prompts: task.create().prompts(), images, proprio, action, tokens: None })
             })
             .collect::<Result<Vec<_>>>()?;
-        let windows: Vec<(usize, usize)> = episodes
-            .iter()
-            .enumerate()
-            .flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t)))
-            .collect();
+        let windows: Vec<(usize, usize)> = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t))).collect();
         let by_task = |keep: fn(usize) -> bool| {
             let mut lists: BTreeMap<TaskName, Vec<usize>> = BTreeMap::new();
             for (w, &(e, _)) in windows.iter().enumerate().filter(|(_, (_, t))| keep(*t)) {
@@ -220,39 +180,20 @@ impl Dataset {
             lists.into_values().collect::<Vec<_>>()
         };
         let (windows_by_task, starts_by_task) = (by_task(|_| true), by_task(|t| t == 0));
-        Ok(Self {
-            episodes,
-            windows,
-            windows_by_task,
-            starts_by_task,
-            standardizer,
-            cameras,
-            image_size,
-        })
+        Ok(Self { episodes, windows, windows_by_task, starts_by_task, standardizer, cameras, image_size })
     }
 
     /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
     /// when missing); batches then carry `Camera::Tokens`.
     pub fn attach_tokens(&mut self, cache: &FeatureCache) -> Result<()> {
-        let tokens = cache.fill(
-            self.episodes
-                .iter()
-                .map(|e| (e.id.as_str(), e.images.as_slice())),
-        )?;
-        self.episodes
-            .iter_mut()
-            .zip(tokens)
-            .for_each(|(e, t)| e.tokens = Some(t));
+        let tokens = cache.fill(self.episodes.iter().map(|e| (e.id.as_str(), e.images.as_slice())))?;
+        self.episodes.iter_mut().zip(tokens).for_each(|(e, t)| e.tokens = Some(t));
         Ok(())
     }
 
     /// The width D of the attached tokens, if any.
     pub fn token_dim(&self) -> Option<usize> {
-        self.episodes
-            .first()?
-            .tokens
-            .as_ref()
-            .and_then(|t| t.dims().last().copied())
+        self.episodes.first()?.tokens.as_ref().and_then(|t| t.dims().last().copied())
     }
 
     /// Re-expresses every frame in `standardizer`'s units instead of the statistics fitted to
@@ -276,9 +217,7 @@ impl Dataset {
     }
 
     fn stats(&self) -> &EmbodimentStats {
-        self.standardizer
-            .get(EMBODIMENT)
-            .expect("fitted at construction")
+        self.standardizer.get(EMBODIMENT).expect("fitted at construction")
     }
 
     pub fn num_episodes(&self) -> usize {
@@ -296,9 +235,7 @@ impl Dataset {
     /// Tasks present, each with its episode count.
     pub fn task_counts(&self) -> BTreeMap<TaskName, usize> {
         let mut counts = BTreeMap::new();
-        self.episodes
-            .iter()
-            .for_each(|e| *counts.entry(e.task).or_default() += 1);
+        self.episodes.iter().for_each(|e| *counts.entry(e.task).or_default() += 1);
         counts
     }
 
@@ -315,9 +252,7 @@ impl Dataset {
                 }
             }
         }
-        cams.into_iter()
-            .map(|c| Ok(Camera::Pixels(Tensor::from_vec(c, (b, h, 3, hh, w), dev)?)))
-            .collect()
+        cams.into_iter().map(|c| Ok(Camera::Pixels(Tensor::from_vec(c, (b, h, 3, hh, w), dev)?))).collect()
     }
 
     /// Per camera, the windows' frames as [B, h, N, D] frozen-encoder tokens.
@@ -326,30 +261,14 @@ impl Dataset {
             .iter()
             .map(|&s| {
                 let ep = &self.episodes[self.windows[s.window].0];
-                let tokens = ep
-                    .tokens
-                    .as_ref()
-                    .context("every episode has tokens once attached")?;
-                let frames: Vec<u32> = self
-                    .window_of(s, h, 1)
-                    .obs
-                    .iter()
-                    .map(|&f| f as u32)
-                    .collect();
+                let tokens = ep.tokens.as_ref().context("every episode has tokens once attached")?;
+                let frames: Vec<u32> = self.window_of(s, h, 1).obs.iter().map(|&f| f as u32).collect();
                 Ok(tokens.index_select(&Tensor::new(frames, tokens.device())?, 0)?)
             })
             .collect::<Result<Vec<_>>>()?;
         // [B, h, cameras, N, D]
-        let all = Tensor::stack(&windows, 0)?
-            .to_dtype(candle_core::DType::F32)?
-            .to_device(dev)?;
-        (0..self.cameras)
-            .map(|c| {
-                Ok(Camera::Tokens(
-                    all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?,
-                ))
-            })
-            .collect()
+        let all = Tensor::stack(&windows, 0)?.to_dtype(candle_core::DType::F32)?.to_device(dev)?;
+        (0..self.cameras).map(|c| Ok(Camera::Tokens(all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?))).collect()
     }
 
     /// `b` windows drawn with replacement, task-balanced: a task uniformly, then one of its
@@ -362,16 +281,9 @@ impl Dataset {
             .map(|_| {
                 let task = rng.random_range(0..self.windows_by_task.len());
                 // The coin is tossed only when on: off draws the same sequence as before the option.
-                let from = if first_frames > 0.0 && rng.random_bool(first_frames) {
-                    &self.starts_by_task
-                } else {
-                    &self.windows_by_task
-                };
+                let from = if first_frames > 0.0 && rng.random_bool(first_frames) { &self.starts_by_task } else { &self.windows_by_task };
                 let task = &from[task];
-                Sample {
-                    window: task[rng.random_range(0..task.len())],
-                    prompt: rng.random_range(0..10),
-                }
+                Sample { window: task[rng.random_range(0..task.len())], prompt: rng.random_range(0..10) }
             })
             .collect()
     }
@@ -382,15 +294,7 @@ impl Dataset {
         self.starts_by_task
             .iter()
             .flatten()
-            .map(|&w| {
-                (
-                    self.episodes[self.windows[w].0].id.as_str(),
-                    Sample {
-                        window: w,
-                        prompt: 0,
-                    },
-                )
-            })
+            .map(|&w| (self.episodes[self.windows[w].0].id.as_str(), Sample { window: w, prompt: 0 }))
             .collect()
     }
 
@@ -400,31 +304,17 @@ impl Dataset {
     /// not count as spread.
     pub fn initial_state_spread(&self) -> Vec<f32> {
         let mut by_task: BTreeMap<TaskName, Vec<&[f32]>> = BTreeMap::new();
-        self.episodes
-            .iter()
-            .for_each(|e| by_task.entry(e.task).or_default().push(&e.proprio[0]));
+        self.episodes.iter().for_each(|e| by_task.entry(e.task).or_default().push(&e.proprio[0]));
         let (mut sum_sq, mut dof) = (vec![0f64; NUM_SLOTS], 0usize);
         for firsts in by_task.values() {
             let n = firsts.len() as f64;
             for (k, acc) in sum_sq.iter_mut().enumerate() {
                 let mean = firsts.iter().map(|p| p[k] as f64).sum::<f64>() / n;
-                *acc += firsts
-                    .iter()
-                    .map(|p| (p[k] as f64 - mean).powi(2))
-                    .sum::<f64>();
+                *acc += firsts.iter().map(|p| (p[k] as f64 - mean).powi(2)).sum::<f64>();
             }
             dof += firsts.len() - 1;
         }
-        sum_sq
-            .iter()
-            .map(|s| {
-                if dof == 0 {
-                    0.0
-                } else {
-                    (s / dof as f64).sqrt() as f32
-                }
-            })
-            .collect()
+        sum_sq.iter().map(|s| if dof == 0 { 0.0 } else { (s / dof as f64).sqrt() as f32 }).collect()
     }
 
     /// The prompt of a sample: paraphrase `prompt` of its task.
@@ -439,29 +329,15 @@ impl Dataset {
     }
 
     /// A training batch of h-step observations and n-step standardized action chunks.
-    pub fn batch(
-        &self,
-        samples: &[Sample],
-        h: usize,
-        n: usize,
-        prompts: &PromptEncoder,
-        dev: &Device,
-    ) -> Result<Batch> {
+    pub fn batch(&self, samples: &[Sample], h: usize, n: usize, prompts: &PromptEncoder, dev: &Device) -> Result<Batch> {
         let b = samples.len();
         let mut proprio = Vec::with_capacity(b * h * NUM_SLOTS);
-        let (mut action, mut pad) = (
-            Vec::with_capacity(b * n * NUM_SLOTS),
-            Vec::with_capacity(b * n),
-        );
+        let (mut action, mut pad) = (Vec::with_capacity(b * n * NUM_SLOTS), Vec::with_capacity(b * n));
         for &s in samples {
             let ep = &self.episodes[self.windows[s.window].0];
             let win = self.window_of(s, h, n);
-            win.obs
-                .iter()
-                .for_each(|&f| proprio.extend_from_slice(&ep.proprio[f]));
-            win.actions
-                .iter()
-                .for_each(|&f| action.extend_from_slice(&ep.action[f]));
+            win.obs.iter().for_each(|&f| proprio.extend_from_slice(&ep.proprio[f]));
+            win.actions.iter().for_each(|&f| action.extend_from_slice(&ep.action[f]));
             pad.extend_from_slice(&win.pad);
         }
         let cameras = if self.episodes.first().is_some_and(|e| e.tokens.is_some()) {
@@ -492,9 +368,7 @@ impl Dataset {
 /// the object is and which arm should go; on the hidden windows nothing else can.
 pub fn hide_proprio(batch: &mut Batch, p: f64, rng: &mut impl Rng) -> Result<()> {
     let b = batch.action.dim(0)?;
-    let keep: Vec<f32> = (0..b)
-        .map(|_| if rng.random_bool(p) { 0.0 } else { 1.0 })
-        .collect();
+    let keep: Vec<f32> = (0..b).map(|_| if rng.random_bool(p) { 0.0 } else { 1.0 }).collect();
     let keep = Tensor::from_vec(keep, (b, 1), batch.action.device())?;
     batch.obs.proprio_mask = keep.broadcast_mul(&batch.obs.proprio_mask.unsqueeze(0)?)?;
     Ok(())
@@ -508,14 +382,9 @@ pub fn hide_proprio(batch: &mut Batch, p: f64, rng: &mut impl Rng) -> Result<()>
 pub fn jitter_proprio(batch: &mut Batch, scale: &[f32], rng: &mut impl Rng) -> Result<()> {
     let (b, _, p) = batch.obs.proprio.dims3()?;
     if scale.len() != p {
-        bail!(
-            "proprio noise: {} slot scales for {p} proprio slots",
-            scale.len()
-        );
+        bail!("proprio noise: {} slot scales for {p} proprio slots", scale.len());
     }
-    let offsets: Vec<f32> = (0..b * p)
-        .map(|i| scale[i % p] * policies::rng::normal_f32(rng))
-        .collect();
+    let offsets: Vec<f32> = (0..b * p).map(|i| scale[i % p] * policies::rng::normal_f32(rng)).collect();
     let offsets = Tensor::from_vec(offsets, (b, 1, p), batch.obs.proprio.device())?;
     batch.obs.proprio = batch.obs.proprio.broadcast_add(&offsets)?;
     Ok(())
@@ -537,8 +406,7 @@ pub fn shift_images(batch: &mut Batch, max: usize, rng: &mut impl Rng) -> Result
         let window = t * c * h * w;
         for (s, d) in src.chunks_exact(window).zip(dst.chunks_exact_mut(window)) {
             let (dx, dy) = (rng.random_range(-m..=m), rng.random_range(-m..=m));
-            let from =
-                |i: usize, n: usize, by: i64| (i as i64 + by).clamp(0, n as i64 - 1) as usize;
+            let from = |i: usize, n: usize, by: i64| (i as i64 + by).clamp(0, n as i64 - 1) as usize;
             for (sp, dp) in s.chunks_exact(h * w).zip(d.chunks_exact_mut(h * w)) {
                 for y in 0..h {
                     let row = &sp[from(y, h, dy) * w..][..w];
@@ -580,18 +448,10 @@ pub(crate) mod tests {
             .map(|k| Frame {
                 time: k as f64 * 0.1,
                 images: (0..tasks::CAMERAS.len())
-                    .map(|c| Image {
-                        width: size,
-                        height: size,
-                        rgb: [k as u8, c as u8, 255].repeat(size * size),
-                    })
+                    .map(|c| Image { width: size, height: size, rgb: [k as u8, c as u8, 255].repeat(size * size) })
                     .collect(),
-                proprio: (0..layout::PROPRIO_DIM)
-                    .map(|d| k as f32 * 0.01 + d as f32 + seed as f32)
-                    .collect(),
-                action: (0..20)
-                    .map(|d| (k as f32 * 0.1 + d as f32).sin() + seed as f32 * 0.1)
-                    .collect(),
+                proprio: (0..layout::PROPRIO_DIM).map(|d| k as f32 * 0.01 + d as f32 + seed as f32).collect(),
+                action: (0..20).map(|d| (k as f32 * 0.1 + d as f32).sin() + seed as f32 * 0.1).collect(),
             })
             .collect();
         EpisodeRecord { meta, frames }
@@ -610,28 +470,18 @@ pub(crate) mod tests {
         assert_eq!(w.actions, vec![8, 9, 9, 9]);
         assert_eq!(w.pad, vec![1.0, 1.0, 0.0, 0.0]);
         let w = window(3, 2, 2, 4);
-        assert_eq!(
-            (w.actions, w.pad),
-            (vec![2, 2, 2, 2], vec![1.0, 0.0, 0.0, 0.0])
-        );
+        assert_eq!((w.actions, w.pad), (vec![2, 2, 2, 2], vec![1.0, 0.0, 0.0, 0.0]));
     }
 
     #[test]
     fn sampling_balances_tasks_whatever_their_episode_lengths() -> Result<()> {
         // pick_cup has 4 windows, pour 40: uniform windows would give pick_cup 1 in 11.
-        let ds = Dataset::from_records(vec![
-            synthetic(TaskName::PickCup, 0, 4, 8),
-            synthetic(TaskName::Pour, 1, 40, 8),
-        ])?;
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)])?;
         let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000, 0.0);
         let pick_cup = samples.iter().filter(|s| s.window < 4).count();
-        assert!(
-            (1800..2200).contains(&pick_cup),
-            "{pick_cup} of 4000 draws from pick_cup"
-        );
+        assert!((1800..2200).contains(&pick_cup), "{pick_cup} of 4000 draws from pick_cup");
         // Every window of both tasks is drawn.
-        let distinct: std::collections::BTreeSet<usize> =
-            samples.iter().map(|s| s.window).collect();
+        let distinct: std::collections::BTreeSet<usize> = samples.iter().map(|s| s.window).collect();
         assert_eq!(distinct.len(), 44);
         Ok(())
     }
@@ -640,50 +490,29 @@ pub(crate) mod tests {
     fn shifted_images_move_whole_windows_by_at_most_the_given_pixels() -> Result<()> {
         let (b, t, h, w) = (64, 2, 8, 8);
         // Pixel (y, x) of frame k holds 100 k + 10 y + x, so a shift is readable from the values.
-        let v: Vec<f32> = (0..b * t * 3 * h * w)
-            .map(|i| ((i / (3 * h * w)) % t * 100 + (i % (h * w)) / w * 10 + i % w) as f32)
-            .collect();
+        let v: Vec<f32> = (0..b * t * 3 * h * w).map(|i| ((i / (3 * h * w)) % t * 100 + (i % (h * w)) / w * 10 + i % w) as f32).collect();
         let px = Tensor::from_vec(v, (b, t, 3, h, w), &Device::Cpu)?;
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(4);
-        let mut batch = ds.batch(
-            &ds.sample(&mut rng, b, 0.0),
-            t,
-            4,
-            &PromptEncoder::words_of_tasks(),
-            &Device::Cpu,
-        )?;
+        let mut batch = ds.batch(&ds.sample(&mut rng, b, 0.0), t, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
         batch.obs.cameras = vec![Camera::Pixels(px)];
         shift_images(&mut batch, 2, &mut rng)?;
-        let Camera::Pixels(out) = &batch.obs.cameras[0] else {
-            unreachable!()
-        };
+        let Camera::Pixels(out) = &batch.obs.cameras[0] else { unreachable!() };
         let out = out.flatten_all()?.to_vec1::<f32>()?;
         let mut shifts = std::collections::BTreeSet::new();
         for (i, window) in out.chunks_exact(t * 3 * h * w).enumerate() {
             // Pixel (4, 4) is far enough from the edges to show the shift unclamped.
             let centre = window[4 * w + 4] as i64;
             let (dy, dx) = (centre / 10 - 4, centre % 10 - 4);
-            assert!(
-                dx.abs() <= 2 && dy.abs() <= 2,
-                "window {i} moved by ({dx}, {dy})"
-            );
+            assert!(dx.abs() <= 2 && dy.abs() <= 2, "window {i} moved by ({dx}, {dy})");
             shifts.insert((dx, dy));
             for (j, &got) in window.iter().enumerate() {
                 let (k, y, x) = (j / (3 * h * w), (j % (h * w)) / w, j % w);
                 let (sy, sx) = ((y as i64 + dy).clamp(0, 7), (x as i64 + dx).clamp(0, 7));
-                assert_eq!(
-                    got,
-                    (k as i64 * 100 + sy * 10 + sx) as f32,
-                    "window {i}, frame {k}, pixel ({y}, {x})"
-                );
+                assert_eq!(got, (k as i64 * 100 + sy * 10 + sx) as f32, "window {i}, frame {k}, pixel ({y}, {x})");
             }
         }
-        assert!(
-            shifts.len() > 10,
-            "only {} distinct shifts over {b} windows",
-            shifts.len()
-        );
+        assert!(shifts.len() > 10, "only {} distinct shifts over {b} windows", shifts.len());
         Ok(())
     }
 
@@ -692,27 +521,14 @@ pub(crate) mod tests {
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16)])?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
         let samples = ds.sample(&mut rng, 400, 0.0);
-        let mut batch = ds.batch(
-            &samples,
-            2,
-            4,
-            &PromptEncoder::words_of_tasks(),
-            &Device::Cpu,
-        )?;
+        let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
         let full = batch.obs.proprio_mask.to_vec1::<f32>()?;
         hide_proprio(&mut batch, 0.3, &mut rng)?;
         let rows = batch.obs.proprio_mask.to_vec2::<f32>()?;
         assert_eq!(rows.len(), 400);
-        assert!(
-            rows.iter()
-                .all(|r| r == &full || r.iter().all(|&v| v == 0.0)),
-            "rows are kept or hidden whole"
-        );
+        assert!(rows.iter().all(|r| r == &full || r.iter().all(|&v| v == 0.0)), "rows are kept or hidden whole");
         let hidden = rows.iter().filter(|r| r.iter().all(|&v| v == 0.0)).count();
-        assert!(
-            (90..150).contains(&hidden),
-            "{hidden} of 400 hidden at p = 0.3"
-        );
+        assert!((90..150).contains(&hidden), "{hidden} of 400 hidden at p = 0.3");
         Ok(())
     }
 
@@ -722,10 +538,7 @@ pub(crate) mod tests {
         // of pick_cup and seed 10 of pour (6 frames each) a slot's raw range is d..d + 10.05, so
         // min-max scaling multiplies by 2 / 10.05; pick_cup's three first states have a standard
         // deviation of 1 (raw), pour's single one adds an offset but no spread.
-        let records = (0..3)
-            .map(|s| synthetic(TaskName::PickCup, s, 6, 8))
-            .chain([synthetic(TaskName::Pour, 10, 6, 8)])
-            .collect();
+        let records = (0..3).map(|s| synthetic(TaskName::PickCup, s, 6, 8)).chain([synthetic(TaskName::Pour, 10, 6, 8)]).collect();
         let ds = Dataset::from_records(records)?;
         let used = &ds.stats().state.slots;
         let spread = ds.initial_state_spread();
@@ -741,33 +554,16 @@ pub(crate) mod tests {
     fn restandardized_episodes_read_as_under_the_given_statistics() -> Result<()> {
         // Episode 0 alone has its own min-max; given the statistics of episodes 0 and 1 its
         // batches must equal those the two-episode dataset makes of it.
-        let both = Dataset::from_records(vec![
-            synthetic(TaskName::PickCup, 0, 6, 8),
-            synthetic(TaskName::PickCup, 1, 6, 8),
-        ])?;
+        let both = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::PickCup, 1, 6, 8)])?;
         let mut alone = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
         let prompts = PromptEncoder::words_of_tasks();
-        let window = [Sample {
-            window: 3,
-            prompt: 0,
-        }];
+        let window = [Sample { window: 3, prompt: 0 }];
         let before = alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?;
         alone.restandardize(both.standardizer().clone())?;
-        let (got, want) = (
-            alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?,
-            both.batch(&window, 2, 4, &prompts, &Device::Cpu)?,
-        );
-        let diff = |a: &Tensor, b: &Tensor| -> Result<f32> {
-            Ok((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?)
-        };
-        assert!(
-            diff(&got.obs.proprio, &want.obs.proprio)? < 1e-5
-                && diff(&got.action, &want.action)? < 1e-5
-        );
-        assert!(
-            diff(&before.obs.proprio, &want.obs.proprio)? > 0.1,
-            "the two statistics differ to begin with"
-        );
+        let (got, want) = (alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?, both.batch(&window, 2, 4, &prompts, &Device::Cpu)?);
+        let diff = |a: &Tensor, b: &Tensor| -> Result<f32> { Ok((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?) };
+        assert!(diff(&got.obs.proprio, &want.obs.proprio)? < 1e-5 && diff(&got.action, &want.action)? < 1e-5);
+        assert!(diff(&before.obs.proprio, &want.obs.proprio)? > 0.1, "the two statistics differ to begin with");
         Ok(())
     }
 
@@ -776,13 +572,7 @@ pub(crate) mod tests {
         let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
         let samples = ds.sample(&mut rng, 400, 0.0);
-        let mut batch = ds.batch(
-            &samples,
-            2,
-            4,
-            &PromptEncoder::words_of_tasks(),
-            &Device::Cpu,
-        )?;
+        let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
         let before = batch.obs.proprio.clone();
         let mut scale = vec![0f32; NUM_SLOTS];
         scale[3] = 0.5;
@@ -790,131 +580,55 @@ pub(crate) mod tests {
         let moved = (&batch.obs.proprio - &before)?.to_vec3::<f32>()?;
         let offsets: Vec<f32> = moved.iter().map(|w| w[0][3]).collect();
         for w in &moved {
-            assert!(
-                w[0].iter().zip(&w[1]).all(|(a, b)| (a - b).abs() < 1e-5),
-                "both frames of a window move alike"
-            );
-            assert!(
-                w[0].iter().enumerate().all(|(k, &v)| k == 3 || v == 0.0),
-                "only slot 3 moves"
-            );
+            assert!(w[0].iter().zip(&w[1]).all(|(a, b)| (a - b).abs() < 1e-5), "both frames of a window move alike");
+            assert!(w[0].iter().enumerate().all(|(k, &v)| k == 3 || v == 0.0), "only slot 3 moves");
         }
         let std = (offsets.iter().map(|v| v * v).sum::<f32>() / offsets.len() as f32).sqrt();
-        assert!(
-            (0.45..0.55).contains(&std),
-            "offset deviation {std} for scale 0.5"
-        );
+        assert!((0.45..0.55).contains(&std), "offset deviation {std} for scale 0.5");
         assert!(jitter_proprio(&mut batch, &scale[..10], &mut rng).is_err());
         Ok(())
     }
 
     #[test]
     fn batches_carry_the_window_frames_and_masks() -> Result<()> {
-        let ds = Dataset::from_records(vec![
-            synthetic(TaskName::PickCup, 0, 6, 16),
-            synthetic(TaskName::Pour, 1, 5, 16),
-        ])?;
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)])?;
         assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 11));
         // Window 5 is frame 5 of episode 0 (its last), window 6 frame 0 of episode 1.
-        let samples = [
-            Sample {
-                window: 5,
-                prompt: 3,
-            },
-            Sample {
-                window: 6,
-                prompt: 0,
-            },
-        ];
+        let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
         let prompts = PromptEncoder::words_of_tasks();
         let batch = ds.batch(&samples, 2, 4, &prompts, &Device::Cpu)?;
-        assert_eq!(
-            batch.action_pad.to_vec2::<f32>()?,
-            vec![vec![1.0, 0.0, 0.0, 0.0], vec![1.0; 4]]
-        );
-        let Camera::Pixels(px) = &batch.obs.cameras[1] else {
-            panic!("pixels")
-        };
+        assert_eq!(batch.action_pad.to_vec2::<f32>()?, vec![vec![1.0, 0.0, 0.0, 0.0], vec![1.0; 4]]);
+        let Camera::Pixels(px) = &batch.obs.cameras[1] else { panic!("pixels") };
         assert_eq!(px.dims(), &[2, 2, 3, 16, 16]);
         // Red holds the frame index, green the camera, blue is 255: [0, 1] after scaling.
-        let red = px
-            .narrow(2, 0, 1)?
-            .mean((2, 3, 4))?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let red = px.narrow(2, 0, 1)?.mean((2, 3, 4))?.flatten_all()?.to_vec1::<f32>()?;
         for (got, frame) in red.iter().zip([4.0, 5.0, 0.0, 0.0]) {
-            assert!(
-                (got - frame / 255.0).abs() < 1e-6,
-                "frames 4, 5 and clamped 0, 0: {red:?}"
-            );
+            assert!((got - frame / 255.0).abs() < 1e-6, "frames 4, 5 and clamped 0, 0: {red:?}");
         }
-        assert_eq!(
-            px.narrow(2, 1, 1)?
-                .flatten_all()?
-                .max(0)?
-                .to_scalar::<f32>()?,
-            1.0 / 255.0
-        );
-        assert_eq!(
-            px.narrow(2, 2, 1)?
-                .flatten_all()?
-                .min(0)?
-                .to_scalar::<f32>()?,
-            1.0
-        );
+        assert_eq!(px.narrow(2, 1, 1)?.flatten_all()?.max(0)?.to_scalar::<f32>()?, 1.0 / 255.0);
+        assert_eq!(px.narrow(2, 2, 1)?.flatten_all()?.min(0)?.to_scalar::<f32>()?, 1.0);
         // The padded action steps repeat the last real one.
         let a = batch.action.to_vec3::<f32>()?;
         assert_eq!(a[0][1], a[0][0]);
-        assert_eq!(
-            ds.prompt(samples[0]),
-            TaskName::PickCup.create().prompts()[3]
-        );
+        assert_eq!(ds.prompt(samples[0]), TaskName::PickCup.create().prompts()[3]);
         let mask = batch.action_mask.unwrap().to_vec1::<f32>()?;
         assert_eq!(mask.iter().sum::<f32>(), 20.0);
-        assert_eq!(
-            batch.obs.proprio_mask.to_vec1::<f32>()?.iter().sum::<f32>(),
-            44.0
-        );
+        assert_eq!(batch.obs.proprio_mask.to_vec1::<f32>()?.iter().sum::<f32>(), 44.0);
         Ok(())
     }
 
     #[test]
     fn attached_tokens_replace_the_pixels_frame_for_frame() -> Result<()> {
-        let mut ds = Dataset::from_records(vec![
-            synthetic(TaskName::PickCup, 0, 6, 16),
-            synthetic(TaskName::Pour, 1, 5, 16),
-        ])?;
-        let root =
-            std::env::temp_dir().join(format!("tenma-dataset-tokens-{}", std::process::id()));
+        let mut ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)])?;
+        let root = std::env::temp_dir().join(format!("tenma-dataset-tokens-{}", std::process::id()));
         let encoder = crate::train::features::tests::PoolEncoder::new(1.0);
         ds.attach_tokens(&FeatureCache::new(&root, &encoder))?;
-        let samples = [
-            Sample {
-                window: 5,
-                prompt: 3,
-            },
-            Sample {
-                window: 6,
-                prompt: 0,
-            },
-        ];
-        let batch = ds.batch(
-            &samples,
-            2,
-            4,
-            &PromptEncoder::words_of_tasks(),
-            &Device::Cpu,
-        )?;
-        let Camera::Tokens(t) = &batch.obs.cameras[1] else {
-            panic!("tokens once attached")
-        };
+        let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
+        let batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
+        let Camera::Tokens(t) = &batch.obs.cameras[1] else { panic!("tokens once attached") };
         assert_eq!(t.dims(), &[2, 2, 4, 3]);
         // The pooled red channel is the frame index: frames 4, 5 of episode 0, then 0, 0 of episode 1.
-        let red = t
-            .narrow(3, 0, 1)?
-            .mean((2, 3))?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let red = t.narrow(3, 0, 1)?.mean((2, 3))?.flatten_all()?.to_vec1::<f32>()?;
         for (got, frame) in red.iter().zip([4.0, 5.0, 0.0, 0.0]) {
             assert!((got - frame / 255.0).abs() < 1e-4, "{red:?}");
         }
@@ -924,26 +638,15 @@ pub(crate) mod tests {
 
     #[test]
     fn standardizer_round_trips_the_dataset() -> Result<()> {
-        let records = vec![
-            synthetic(TaskName::PickCup, 0, 7, 16),
-            synthetic(TaskName::Stirring, 3, 9, 16),
-        ];
+        let records = vec![synthetic(TaskName::PickCup, 0, 7, 16), synthetic(TaskName::Stirring, 3, 9, 16)];
         let ds = Dataset::from_records(records.clone())?;
         let stats = ds.standardizer().get(EMBODIMENT)?;
         let json = Standardizer::from_json(&ds.standardizer().to_json()?)?;
         assert_eq!(&json, ds.standardizer());
         for (r, ep) in records.iter().zip(&ds.episodes) {
             for (f, (p, a)) in r.frames.iter().zip(ep.proprio.iter().zip(&ep.action)) {
-                assert!(
-                    p.iter()
-                        .chain(a)
-                        .all(|v| (-1.0 - 1e-5..=1.0 + 1e-5).contains(v)),
-                    "outside [-1, 1]"
-                );
-                for (raw, back) in [
-                    (&f.proprio, stats.state.destandardize(p)?),
-                    (&f.action, stats.action.destandardize(a)?),
-                ] {
+                assert!(p.iter().chain(a).all(|v| (-1.0 - 1e-5..=1.0 + 1e-5).contains(v)), "outside [-1, 1]");
+                for (raw, back) in [(&f.proprio, stats.state.destandardize(p)?), (&f.action, stats.action.destandardize(a)?)] {
                     for (x, y) in raw.iter().zip(back) {
                         assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "{x} vs {y}");
                     }
@@ -964,12 +667,7 @@ pub(crate) mod tests {
         ])?;
         let starts = [0, 20, 40];
         let n = 8000;
-        let at_start = |f| {
-            ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(3), n, f)
-                .iter()
-                .filter(|s| starts.contains(&s.window))
-                .count()
-        };
+        let at_start = |f| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(3), n, f).iter().filter(|s| starts.contains(&s.window)).count();
         let uniform = at_start(0.0) as f64 / n as f64;
         assert!((0.02..0.05).contains(&uniform), "{uniform}");
         // 0.3 of the draws at a start, plus 0.7 of the uniform share.
@@ -979,30 +677,13 @@ pub(crate) mod tests {
         let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(4), n, 0.5);
         assert!(samples.iter().any(|s| s.window == 0) && samples.iter().any(|s| s.window == 20));
         let pick_cup = samples.iter().filter(|s| s.window < 40).count();
-        assert!(
-            (3700..4300).contains(&pick_cup),
-            "{pick_cup} of {n} draws from pick_cup"
-        );
+        assert!((3700..4300).contains(&pick_cup), "{pick_cup} of {n} draws from pick_cup");
         // One first frame per episode, with its episode's id, for `tenma readout`.
         let firsts = ds.first_frame_samples();
-        assert_eq!(
-            firsts.iter().map(|(_, s)| s.window).collect::<Vec<_>>(),
-            starts
-        );
-        assert!(
-            firsts
-                .iter()
-                .all(|(_, s)| ds.window_of(*s, 2, 4).obs == [0, 0]),
-            "every window at its episode's first frame"
-        );
+        assert_eq!(firsts.iter().map(|(_, s)| s.window).collect::<Vec<_>>(), starts);
+        assert!(firsts.iter().all(|(_, s)| ds.window_of(*s, 2, 4).obs == [0, 0]), "every window at its episode's first frame");
         let ids: Vec<&str> = firsts.iter().map(|(id, _)| *id).collect();
-        assert!(
-            ids[0].starts_with("pick_cup")
-                && ids[0].ends_with('0')
-                && ids[2].starts_with("pour")
-                && ids[2].ends_with('2'),
-            "{ids:?}"
-        );
+        assert!(ids[0].starts_with("pick_cup") && ids[0].ends_with('0') && ids[2].starts_with("pour") && ids[2].ends_with('2'), "{ids:?}");
         Ok(())
     }
 
@@ -1021,23 +702,14 @@ pub(crate) mod tests {
         std::fs::create_dir_all(&dir)?;
         let mut shifted = synthetic(TaskName::PickCup, 1, 4, 16);
         shifted.meta.variant = Variant::ObjectShift.name().into();
-        let episodes = [
-            synthetic(TaskName::PickCup, 0, 4, 16),
-            synthetic(TaskName::PickCup, 1, 5, 16),
-            synthetic(TaskName::PickCup, 2, 6, 16),
-        ];
+        let episodes = [synthetic(TaskName::PickCup, 0, 4, 16), synthetic(TaskName::PickCup, 1, 5, 16), synthetic(TaskName::PickCup, 2, 6, 16)];
         for (k, e) in episodes.iter().chain([&shifted]).enumerate() {
             crate::dataset::write_episode(&dir.join(format!("{k}.mcap")), e)?;
         }
         let ds = Dataset::load(&dir, &[TaskName::PickCup], 0..2)?;
         assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 9));
-        let err = Dataset::load(&dir, &[TaskName::PickCup, TaskName::Pour], 0..2)
-            .err()
-            .unwrap();
-        assert!(
-            format!("{err:#}").contains("no in_distribution episodes of task pour"),
-            "{err:#}"
-        );
+        let err = Dataset::load(&dir, &[TaskName::PickCup, TaskName::Pour], 0..2).err().unwrap();
+        assert!(format!("{err:#}").contains("no in_distribution episodes of task pour"), "{err:#}");
         std::fs::remove_dir_all(&dir)?;
         Ok(())
     }
@@ -1047,9 +719,6 @@ pub(crate) mod tests {
         let mut r = synthetic(TaskName::PickCup, 0, 4, 16);
         r.meta.action_mode = "joint".into();
         let err = Dataset::from_records(vec![r]).err().unwrap();
-        assert!(
-            format!("{err:#}").contains("pick_cup seed 0: action_mode 'joint'"),
-            "{err:#}"
-        );
+        assert!(format!("{err:#}").contains("pick_cup seed 0: action_mode 'joint'"), "{err:#}");
     }
 }

@@ -2,8 +2,8 @@
 
 use anyhow::{Result, bail};
 use policies::standardizer::{Embodiment, Field, SlotKind};
-use tasks::EpisodeMeta;
 use tasks::layout::{self, ActionMode};
+use tasks::EpisodeMeta;
 
 pub use crate::demos::EMBODIMENT;
 
@@ -23,36 +23,19 @@ pub fn bimanual_fr5() -> Embodiment {
         })
         .collect();
     let action = (0..2)
-        .flat_map(|arm| {
-            [
-                field(arm, SlotKind::EePos, 3),
-                field(arm, SlotKind::EeRot6d, 6),
-                field(arm, SlotKind::Gripper, 1),
-            ]
-        })
+        .flat_map(|arm| [field(arm, SlotKind::EePos, 3), field(arm, SlotKind::EeRot6d, 6), field(arm, SlotKind::Gripper, 1)])
         .collect();
-    Embodiment {
-        id: EMBODIMENT.to_string(),
-        state,
-        action,
-    }
+    Embodiment { id: EMBODIMENT.to_string(), state, action }
 }
 
 /// Refuses an episode whose vectors are not laid out as [`bimanual_fr5`] assumes: the names
 /// recorded in the file must be exactly those of the layout.
 pub fn check_layout(meta: &EpisodeMeta) -> Result<()> {
     if meta.embodiment != EMBODIMENT {
-        bail!(
-            "embodiment '{}', training knows only '{EMBODIMENT}'",
-            meta.embodiment
-        );
+        bail!("embodiment '{}', training knows only '{EMBODIMENT}'", meta.embodiment);
     }
     if meta.action_mode != ActionMode::EndEffector.name() {
-        bail!(
-            "action_mode '{}', training expects '{}'",
-            meta.action_mode,
-            ActionMode::EndEffector.name()
-        );
+        bail!("action_mode '{}', training expects '{}'", meta.action_mode, ActionMode::EndEffector.name());
     }
     if meta.proprio_names != layout::proprio_spec().element_names {
         bail!("proprio_names differ from the {EMBODIMENT} proprio layout");

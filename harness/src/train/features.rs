@@ -54,8 +54,7 @@ impl EncoderSpec {
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
-        std::fs::write(dir.join(FILE), serde_json::to_string_pretty(self)?)
-            .with_context(|| format!("writing {}", dir.join(FILE).display()))
+        std::fs::write(dir.join(FILE), serde_json::to_string_pretty(self)?).with_context(|| format!("writing {}", dir.join(FILE).display()))
     }
 
     /// The spec a checkpoint was trained with, if it was trained on frozen-encoder tokens.
@@ -64,11 +63,8 @@ impl EncoderSpec {
         if !path.is_file() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("reading {}", path.display()))?;
-        Ok(Some(
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?,
-        ))
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        Ok(Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?))
     }
 }
 
@@ -81,17 +77,9 @@ pub struct Dinov2Small {
 impl Dinov2Small {
     pub fn load() -> Result<Self> {
         let given = std::env::var_os(DINOV2_ENV).map(PathBuf::from);
-        let file = dinov2::resolve_weights(given.as_deref())
-            .with_context(|| format!("the frozen image encoder (set {DINOV2_ENV})"))?;
-        let model = Dinov2::load(&file, Dinov2Config::small(), &Device::Cpu)
-            .with_context(|| format!("loading {}", file.display()))?;
-        Ok(Self {
-            model,
-            spec: EncoderSpec {
-                name: "dinov2_small".into(),
-                weights_sha256: sha256_file(&file)?,
-            },
-        })
+        let file = dinov2::resolve_weights(given.as_deref()).with_context(|| format!("the frozen image encoder (set {DINOV2_ENV})"))?;
+        let model = Dinov2::load(&file, Dinov2Config::small(), &Device::Cpu).with_context(|| format!("loading {}", file.display()))?;
+        Ok(Self { model, spec: EncoderSpec { name: "dinov2_small".into(), weights_sha256: sha256_file(&file)? } })
     }
 }
 
@@ -105,13 +93,10 @@ impl FrozenImageEncoder for Dinov2Small {
 }
 
 pub fn sha256_file(path: &Path) -> Result<String> {
-    let mut file =
-        std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let (mut hasher, mut buf) = (Sha256::new(), vec![0u8; 1 << 20]);
     loop {
-        let n = file
-            .read(&mut buf)
-            .with_context(|| format!("reading {}", path.display()))?;
+        let n = file.read(&mut buf).with_context(|| format!("reading {}", path.display()))?;
         if n == 0 {
             break;
         }
@@ -164,17 +149,11 @@ pub struct FeatureCache<'a> {
 
 impl<'a> FeatureCache<'a> {
     pub fn new(root: &Path, encoder: &'a dyn FrozenImageEncoder) -> Self {
-        Self {
-            dir: encoder.spec().dir(root),
-            encoder,
-        }
+        Self { dir: encoder.spec().dir(root), encoder }
     }
 
     fn path(&self, episode: &str, images: &[Vec<Image>]) -> PathBuf {
-        self.dir.join(format!(
-            "{episode}-{}.safetensors",
-            &images_sha256(images)[..16]
-        ))
+        self.dir.join(format!("{episode}-{}.safetensors", &images_sha256(images)[..16]))
     }
 
     /// Tokens [frames, cameras, N, D] (f16) of the episode named `episode` with these images:
@@ -182,40 +161,22 @@ impl<'a> FeatureCache<'a> {
     pub fn tokens(&self, episode: &str, images: &[Vec<Image>]) -> Result<Tensor> {
         let path = self.path(episode, images);
         if path.is_file() {
-            let mut t = candle_core::safetensors::load(&path, &Device::Cpu)
-                .with_context(|| format!("reading cached tokens {}", path.display()))?;
-            let tokens = t
-                .remove("tokens")
-                .with_context(|| format!("{}: no 'tokens' tensor", path.display()))?;
+            let mut t = candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| format!("reading cached tokens {}", path.display()))?;
+            let tokens = t.remove("tokens").with_context(|| format!("{}: no 'tokens' tensor", path.display()))?;
             match tokens.dims() {
-                [f, c, _, _] if *f == images.len() && *c == images.first().map_or(0, Vec::len) => {
-                    return Ok(tokens);
-                }
-                dims => bail!(
-                    "{}: tokens {dims:?} do not match the episode's {} frames; delete the file to recompute it",
-                    path.display(),
-                    images.len()
-                ),
+                [f, c, _, _] if *f == images.len() && *c == images.first().map_or(0, Vec::len) => return Ok(tokens),
+                dims => bail!("{}: tokens {dims:?} do not match the episode's {} frames; delete the file to recompute it", path.display(), images.len()),
             }
         }
         let tokens = encode_frames(self.encoder, images)?.to_dtype(DType::F16)?;
-        crate::fsutil::save_safetensors_atomic(
-            &path,
-            &std::collections::HashMap::from([("tokens".to_string(), tokens.clone())]),
-        )?;
+        crate::fsutil::save_safetensors_atomic(&path, &std::collections::HashMap::from([("tokens".to_string(), tokens.clone())]))?;
         Ok(tokens)
     }
 
     /// Tokens of every episode, `(name, images)`, with a progress bar over episodes.
-    pub fn fill<'e>(
-        &self,
-        episodes: impl ExactSizeIterator<Item = (&'e str, &'e [Vec<Image>])>,
-    ) -> Result<Vec<Tensor>> {
+    pub fn fill<'e>(&self, episodes: impl ExactSizeIterator<Item = (&'e str, &'e [Vec<Image>])>) -> Result<Vec<Tensor>> {
         let bar = ProgressBar::new(episodes.len() as u64).with_style(
-            ProgressStyle::with_template(
-                "features {prefix} [{bar:30}] {pos}/{len} episodes {elapsed} eta {eta}",
-            )
-            .expect("valid template"),
+            ProgressStyle::with_template("features {prefix} [{bar:30}] {pos}/{len} episodes {elapsed} eta {eta}").expect("valid template"),
         );
         bar.set_prefix(self.encoder.spec().name.clone());
         let out = episodes.map(|(name, images)| {
@@ -243,15 +204,8 @@ pub(crate) mod tests {
 
     impl PoolEncoder {
         pub fn new(scale: f64) -> Self {
-            let spec = EncoderSpec {
-                name: "pool".into(),
-                weights_sha256: hex(&Sha256::digest(scale.to_le_bytes())),
-            };
-            Self {
-                spec,
-                scale,
-                calls: Default::default(),
-            }
+            let spec = EncoderSpec { name: "pool".into(), weights_sha256: hex(&Sha256::digest(scale.to_le_bytes())) };
+            Self { spec, scale, calls: Default::default() }
         }
     }
 
@@ -262,25 +216,14 @@ pub(crate) mod tests {
         fn encode(&self, pixels: &Tensor) -> Result<Tensor> {
             self.calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
             let (n, c, h, w) = pixels.dims4()?;
-            let pooled = pixels
-                .reshape((n, c, 2, h / 2, 2, w / 2))?
-                .mean(5)?
-                .mean(3)?;
+            let pooled = pixels.reshape((n, c, 2, h / 2, 2, w / 2))?.mean(5)?.mean(3)?;
             Ok((pooled.reshape((n, c, 4))?.transpose(1, 2)?.contiguous()? * self.scale)?)
         }
     }
 
     fn frames(len: usize, cams: usize, salt: u8) -> Vec<Vec<Image>> {
         (0..len)
-            .map(|f| {
-                (0..cams)
-                    .map(|c| Image {
-                        width: 4,
-                        height: 4,
-                        rgb: vec![(f * 10 + c) as u8 + salt; 48],
-                    })
-                    .collect()
-            })
+            .map(|f| (0..cams).map(|c| Image { width: 4, height: 4, rgb: vec![(f * 10 + c) as u8 + salt; 48] }).collect())
             .collect()
     }
 
@@ -294,60 +237,29 @@ pub(crate) mod tests {
         let first = cache.tokens("pick_cup_in_distribution_000001", &ep)?;
         assert_eq!(first.dims(), &[40, 2, 4, 3]);
         // Frame 7, camera 1: every pixel is 71/255, so every token is that value in f16.
-        let v = first
-            .get(7)?
-            .get(1)?
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let v = first.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         assert!(v.iter().all(|x| (x - 71.0 / 255.0).abs() < 1e-3), "{v:?}");
-        assert_eq!(
-            enc.calls.load(std::sync::atomic::Ordering::SeqCst),
-            3,
-            "80 images in chunks of 32"
-        );
+        assert_eq!(enc.calls.load(std::sync::atomic::Ordering::SeqCst), 3, "80 images in chunks of 32");
 
         // The same episode again: read back, the encoder not called.
         let again = cache.tokens("pick_cup_in_distribution_000001", &ep)?;
         assert_eq!(enc.calls.load(std::sync::atomic::Ordering::SeqCst), 3);
         assert_eq!(
-            (first.to_dtype(DType::F32)? - again.to_dtype(DType::F32)?)?
-                .abs()?
-                .max_all()?
-                .to_scalar::<f32>()?,
+            (first.to_dtype(DType::F32)? - again.to_dtype(DType::F32)?)?.abs()?.max_all()?.to_scalar::<f32>()?,
             0.0
         );
 
         // Re-recorded images or other weights: new entries, never the stale tokens.
         let changed = cache.tokens("pick_cup_in_distribution_000001", &frames(40, 2, 1))?;
         assert_eq!(enc.calls.load(std::sync::atomic::Ordering::SeqCst), 6);
-        assert!(
-            changed
-                .get(7)?
-                .get(1)?
-                .to_dtype(DType::F32)?
-                .flatten_all()?
-                .to_vec1::<f32>()?[0]
-                > v[0]
-        );
+        assert!(changed.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?[0] > v[0]);
         let other = PoolEncoder::new(2.0);
-        let doubled =
-            FeatureCache::new(&root, &other).tokens("pick_cup_in_distribution_000001", &ep)?;
-        let d = doubled
-            .get(7)?
-            .get(1)?
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let doubled = FeatureCache::new(&root, &other).tokens("pick_cup_in_distribution_000001", &ep)?;
+        let d = doubled.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         assert!((d[0] - 2.0 * v[0]).abs() < 1e-3);
         let files: Vec<_> = walk(&root);
         assert_eq!(files.len(), 3, "{files:?}");
-        assert!(
-            files
-                .iter()
-                .all(|f| f.extension().is_some_and(|e| e == "safetensors")),
-            "no temporary file left: {files:?}"
-        );
+        assert!(files.iter().all(|f| f.extension().is_some_and(|e| e == "safetensors")), "no temporary file left: {files:?}");
         std::fs::remove_dir_all(&root)?;
         Ok(())
     }

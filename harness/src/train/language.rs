@@ -27,16 +27,11 @@ const UNKNOWN: u32 = 1;
 
 /// Every task's paraphrases, in a fixed order.
 fn all_prompts() -> Vec<&'static str> {
-    TaskName::ALL
-        .iter()
-        .flat_map(|t| t.create().prompts())
-        .collect()
+    TaskName::ALL.iter().flat_map(|t| t.create().prompts()).collect()
 }
 
 fn words(text: &str) -> impl Iterator<Item = String> + '_ {
-    text.split(|c: char| !c.is_alphanumeric())
-        .filter(|w| !w.is_empty())
-        .map(str::to_lowercase)
+    text.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(str::to_lowercase)
 }
 
 /// What `language.json` records.
@@ -63,8 +58,7 @@ impl PromptSpec {
 /// The spec a checkpoint directory was trained with.
 pub fn read_spec(dir: &Path) -> Result<PromptSpec> {
     let path = dir.join(FILE);
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
@@ -90,15 +84,8 @@ impl PromptEncoder {
     }
 
     fn words(vocab: Vec<String>) -> Self {
-        let ids = vocab
-            .iter()
-            .enumerate()
-            .map(|(i, w)| (w.clone(), i as u32 + 2))
-            .collect();
-        Self {
-            spec: PromptSpec::Words { vocab },
-            kind: Kind::Words(ids),
-        }
+        let ids = vocab.iter().enumerate().map(|(i, w)| (w.clone(), i as u32 + 2)).collect();
+        Self { spec: PromptSpec::Words { vocab }, kind: Kind::Words(ids) }
     }
 
     /// The encoder the model's language input calls for.
@@ -106,14 +93,9 @@ impl PromptEncoder {
         match language {
             LanguageInput::Learned { vocab_size, .. } => {
                 let enc = Self::words_of_tasks();
-                let PromptSpec::Words { vocab } = &enc.spec else {
-                    unreachable!("built as words")
-                };
+                let PromptSpec::Words { vocab } = &enc.spec else { unreachable!("built as words") };
                 if vocab.len() + 2 > vocab_size {
-                    bail!(
-                        "the task prompts have {} words (+ padding and unknown), more than language.vocab_size = {vocab_size}",
-                        vocab.len()
-                    );
+                    bail!("the task prompts have {} words (+ padding and unknown), more than language.vocab_size = {vocab_size}", vocab.len());
                 }
                 Ok(enc)
             }
@@ -149,12 +131,7 @@ impl PromptEncoder {
             .enumerate()
             .map(|(i, (&p, len))| Ok((p, emb.get(i)?.narrow(0, 0, len as usize)?)))
             .collect::<Result<_>>()?;
-        Ok(Self {
-            spec: PromptSpec::Minilm {
-                dir: dir.to_path_buf(),
-            },
-            kind: Kind::Frozen(cache),
-        })
+        Ok(Self { spec: PromptSpec::Minilm { dir: dir.to_path_buf() }, kind: Kind::Frozen(cache) })
     }
 
     pub fn spec(&self) -> &PromptSpec {
@@ -166,41 +143,22 @@ impl PromptEncoder {
         let b = prompts.len();
         match &self.kind {
             Kind::Words(ids) => {
-                let seqs: Vec<Vec<u32>> = prompts
-                    .iter()
-                    .map(|p| {
-                        words(p)
-                            .map(|w| ids.get(&w).copied().unwrap_or(UNKNOWN))
-                            .collect()
-                    })
-                    .collect();
+                let seqs: Vec<Vec<u32>> =
+                    prompts.iter().map(|p| words(p).map(|w| ids.get(&w).copied().unwrap_or(UNKNOWN)).collect()).collect();
                 let l = seqs.iter().map(Vec::len).max().unwrap_or(0).max(1);
                 let (mut flat, mut mask) = (vec![PAD; b * l], vec![0f32; b * l]);
                 for (i, s) in seqs.iter().enumerate() {
                     flat[i * l..][..s.len()].copy_from_slice(s);
                     mask[i * l..][..s.len()].fill(1.0);
                 }
-                Ok(Prompt::Tokens {
-                    ids: Tensor::from_vec(flat, (b, l), dev)?,
-                    mask: Tensor::from_vec(mask, (b, l), dev)?,
-                })
+                Ok(Prompt::Tokens { ids: Tensor::from_vec(flat, (b, l), dev)?, mask: Tensor::from_vec(mask, (b, l), dev)? })
             }
             Kind::Frozen(cache) => {
                 let rows = prompts
                     .iter()
-                    .map(|p| {
-                        cache.get(p).with_context(|| {
-                            format!("prompt {p:?} is not one of the tasks' paraphrases")
-                        })
-                    })
+                    .map(|p| cache.get(p).with_context(|| format!("prompt {p:?} is not one of the tasks' paraphrases")))
                     .collect::<Result<Vec<_>>>()?;
-                let l = rows
-                    .iter()
-                    .map(|r| r.dim(0))
-                    .collect::<candle_core::Result<Vec<_>>>()?
-                    .into_iter()
-                    .max()
-                    .unwrap_or(1);
+                let l = rows.iter().map(|r| r.dim(0)).collect::<candle_core::Result<Vec<_>>>()?.into_iter().max().unwrap_or(1);
                 let d = rows[0].dim(1)?;
                 let (mut padded, mut mask) = (Vec::with_capacity(b), vec![0f32; b * l]);
                 for (i, r) in rows.iter().enumerate() {
@@ -210,20 +168,14 @@ impl PromptEncoder {
                 }
                 let embeddings = Tensor::stack(&padded, 0)?.to_dtype(DType::F32)?;
                 debug_assert_eq!(embeddings.dims(), &[b, l, d]);
-                Ok(Prompt::Embeddings {
-                    embeddings,
-                    mask: Tensor::from_vec(mask, (b, l), dev)?,
-                })
+                Ok(Prompt::Embeddings { embeddings, mask: Tensor::from_vec(mask, (b, l), dev)? })
             }
         }
     }
 
     /// Writes `dir/language.json`.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        write_atomic(
-            &dir.join(FILE),
-            serde_json::to_string_pretty(&self.spec)?.as_bytes(),
-        )
+        write_atomic(&dir.join(FILE), serde_json::to_string_pretty(&self.spec)?.as_bytes())
     }
 }
 
@@ -234,60 +186,27 @@ mod tests {
     #[test]
     fn word_ids_cover_every_paraphrase() -> Result<()> {
         let enc = PromptEncoder::words_of_tasks();
-        let PromptSpec::Words { vocab } = enc.spec() else {
-            panic!("words")
-        };
-        assert!(
-            vocab.len() < 126,
-            "{} words fit the smoke profile's vocab_size 128",
-            vocab.len()
-        );
-        let Prompt::Tokens { ids, mask } = enc.encode(
-            &["pick up the cup", "Pick up the CUP, please"],
-            &Device::Cpu,
-        )?
-        else {
+        let PromptSpec::Words { vocab } = enc.spec() else { panic!("words") };
+        assert!(vocab.len() < 126, "{} words fit the smoke profile's vocab_size 128", vocab.len());
+        let Prompt::Tokens { ids, mask } = enc.encode(&["pick up the cup", "Pick up the CUP, please"], &Device::Cpu)? else {
             panic!("tokens")
         };
         let (ids, mask) = (ids.to_vec2::<u32>()?, mask.to_vec2::<f32>()?);
         assert_eq!(mask, vec![vec![1.0, 1.0, 1.0, 1.0, 0.0], vec![1.0; 5]]);
-        assert_eq!(
-            ids[0][..4],
-            ids[1][..4],
-            "case and punctuation do not matter"
-        );
+        assert_eq!(ids[0][..4], ids[1][..4], "case and punctuation do not matter");
         assert_eq!((ids[0][4], ids[1][4]), (PAD, UNKNOWN));
         for p in all_prompts() {
-            let Prompt::Tokens { ids, .. } = enc.encode(&[p], &Device::Cpu)? else {
-                panic!("tokens")
-            };
-            assert!(
-                !ids.flatten_all()?.to_vec1::<u32>()?.contains(&UNKNOWN),
-                "{p}"
-            );
+            let Prompt::Tokens { ids, .. } = enc.encode(&[p], &Device::Cpu)? else { panic!("tokens") };
+            assert!(!ids.flatten_all()?.to_vec1::<u32>()?.contains(&UNKNOWN), "{p}");
         }
         let dir = std::env::temp_dir().join(format!("tenma-language-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         enc.save(&dir)?;
         assert!(read_spec(&dir)?.same_encoding(enc.spec()));
-        assert!(!read_spec(&dir)?.same_encoding(&PromptSpec::Words {
-            vocab: vec!["cup".into()]
-        }));
+        assert!(!read_spec(&dir)?.same_encoding(&PromptSpec::Words { vocab: vec!["cup".into()] }));
         std::fs::remove_dir_all(dir)?;
-        let too_small = PromptEncoder::for_model(
-            LanguageInput::Learned {
-                vocab_size: 8,
-                dim: 4,
-            },
-            &Device::Cpu,
-        );
-        assert!(
-            too_small
-                .err()
-                .unwrap()
-                .to_string()
-                .contains("vocab_size = 8")
-        );
+        let too_small = PromptEncoder::for_model(LanguageInput::Learned { vocab_size: 8, dim: 4 }, &Device::Cpu);
+        assert!(too_small.err().unwrap().to_string().contains("vocab_size = 8"));
         Ok(())
     }
 }

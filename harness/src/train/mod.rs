@@ -18,14 +18,7 @@ use config::Experiment;
 
 /// The CLI entry: trains `policy` of the experiment `config` (a file) or else `profile` (a
 /// shipped one) and prints where it went.
-pub fn run(
-    profile: &str,
-    config: Option<&Path>,
-    policy: &str,
-    demos: &Path,
-    out: &Path,
-    steps: Option<usize>,
-) -> Result<()> {
+pub fn run(profile: &str, config: Option<&Path>, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<()> {
     let exp = Experiment::resolve(profile, config)?;
     let profile = &exp.profile;
     let outcome = trainer::train(&exp, policy, demos, out, steps)?;

@@ -12,8 +12,8 @@ use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use policies::tenma::{LanguageInput, TenmaConfig};
-use policies::train::{LrDecay, OptimConfig, Trainer};
 use policies::zoo::{BoxedPolicy, PolicyConfig};
+use policies::train::{LrDecay, OptimConfig, Trainer};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde_json::json;
@@ -88,9 +88,7 @@ fn optim_config(exp: &Experiment) -> OptimConfig {
         ema_decay: Some(t.ema_decay),
         decay: match t.lr_schedule {
             LrSchedule::Constant => LrDecay::Constant,
-            LrSchedule::Cosine => LrDecay::Cosine {
-                total_steps: t.steps,
-            },
+            LrSchedule::Cosine => LrDecay::Cosine { total_steps: t.steps },
         },
         ..OptimConfig::paper()
     }
@@ -120,12 +118,7 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     if c.train.shards > 1 {
         doc["shards"] = json!(c.train.shards);
     }
-    let hash = doc
-        .to_string()
-        .bytes()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-        });
+    let hash = doc.to_string().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
     format!("{hash:016x}")
 }
 
@@ -141,33 +134,17 @@ fn step_seed(seed: u64, step: usize) -> u64 {
 
 fn finite(step: usize, what: &str, value: f32) -> Result<()> {
     if !value.is_finite() {
-        bail!(
-            "training diverged: {what} is {value} at step {step}; the last good checkpoint is the latest under checkpoints/"
-        );
+        bail!("training diverged: {what} is {value} at step {step}; the last good checkpoint is the latest under checkpoints/");
     }
     Ok(())
 }
 
 /// Trains `policy` of the experiment on the episodes in `demos`, into `out`; `steps` overrides
 /// the config's step count.
-pub fn train(
-    exp: &Experiment,
-    policy: &str,
-    demos: &Path,
-    out: &Path,
-    steps: Option<usize>,
-) -> Result<Outcome> {
+pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<Outcome> {
     let model_cfg = model_config(exp, policy)?;
     let encoder = frozen_encoder_of(&model_cfg)?;
-    train_with(
-        exp,
-        policy,
-        &model_cfg,
-        demos,
-        out,
-        steps,
-        encoder.as_deref(),
-    )
+    train_with(exp, policy, &model_cfg, demos, out, steps, encoder.as_deref())
 }
 
 /// [`train`] with the model configuration and the frozen image encoder given (the one token
@@ -182,29 +159,17 @@ pub fn train_with(
     encoder: Option<&dyn FrozenImageEncoder>,
 ) -> Result<Outcome> {
     if !exp.config.policies.iter().any(|p| p == policy) {
-        bail!(
-            "{}: policy '{policy}' is not in policies = {:?}",
-            exp.path.display(),
-            exp.config.policies
-        );
+        bail!("{}: policy '{policy}' is not in policies = {:?}", exp.path.display(), exp.config.policies);
     }
     let c = &exp.config;
     let total = steps.unwrap_or(c.train.steps);
     let (language, patch_size) = inputs_of(model_cfg);
     let dev = Device::Cpu;
     let prompts = PromptEncoder::for_model(language, &dev)?;
-    let mut data = Dataset::load(
-        demos,
-        &c.tasks,
-        c.demos.seed_start..c.demos.seed_start + c.demos.per_task,
-    )?;
+    let mut data = Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?;
     let (w, h) = data.image_size();
     if (w, h) != (c.demos.image_size, c.demos.image_size) {
-        bail!(
-            "{}: images are {w}x{h}, the experiment's demos.image_size is {}",
-            demos.display(),
-            c.demos.image_size
-        );
+        bail!("{}: images are {w}x{h}, the experiment's demos.image_size is {}", demos.display(), c.demos.image_size);
     }
     if let Some(p) = patch_size
         && w % p != 0
@@ -214,32 +179,17 @@ pub fn train_with(
     let vision = match (model_cfg.token_dim(), encoder) {
         (Some(dim), Some(enc)) => {
             let cache = demos.join(features::DIR);
-            data.attach_tokens(&FeatureCache::new(&cache, enc))
-                .with_context(|| format!("frozen-encoder tokens under {}", cache.display()))?;
+            data.attach_tokens(&FeatureCache::new(&cache, enc)).with_context(|| format!("frozen-encoder tokens under {}", cache.display()))?;
             match data.token_dim() {
-                Some(d) if d != dim => bail!(
-                    "{} gives {d}-wide tokens; the model's vision.dim is {dim}",
-                    enc.spec().name
-                ),
+                Some(d) if d != dim => bail!("{} gives {d}-wide tokens; the model's vision.dim is {dim}", enc.spec().name),
                 _ => Some(enc.spec().clone()),
             }
         }
-        (Some(_), None) => {
-            bail!("policy '{policy}' takes frozen image-encoder tokens, but no encoder was given")
-        }
+        (Some(_), None) => bail!("policy '{policy}' takes frozen image-encoder tokens, but no encoder was given"),
         (None, _) => None,
     };
-    let counts: Vec<String> = data
-        .task_counts()
-        .iter()
-        .map(|(t, n)| format!("{} {n}", t.name()))
-        .collect();
-    tracing::info!(
-        "dataset: {} episodes ({}), {} windows, {w}x{h} images",
-        data.num_episodes(),
-        counts.join(", "),
-        data.num_windows()
-    );
+    let counts: Vec<String> = data.task_counts().iter().map(|(t, n)| format!("{} {n}", t.name())).collect();
+    tracing::info!("dataset: {} episodes ({}), {} windows, {w}x{h} images", data.num_episodes(), counts.join(", "), data.num_windows());
 
     let hash = config_hash(exp, policy, model_cfg);
     let model = model_cfg.build(&dev)?;
@@ -255,29 +205,16 @@ pub fn train_with(
                 );
             }
             if step > total {
-                bail!(
-                    "{} is past the requested {total} steps: use another --out or more --steps",
-                    dir.display()
-                );
+                bail!("{} is past the requested {total} steps: use another --out or more --steps", dir.display());
             }
             if !language::read_spec(&dir)?.same_encoding(prompts.spec()) {
-                bail!(
-                    "{}: prompts were encoded differently (language.json differs)",
-                    dir.display()
-                );
+                bail!("{}: prompts were encoded differently (language.json differs)", dir.display());
             }
             if EncoderSpec::read(&dir)? != vision {
-                bail!(
-                    "{}: the cameras were encoded differently ({} differs)",
-                    dir.display(),
-                    features::FILE
-                );
+                bail!("{}: the cameras were encoded differently ({} differs)", dir.display(), features::FILE);
             }
             if &restored.standardizer != data.standardizer() {
-                bail!(
-                    "{}: the demonstrations changed since this checkpoint (standardizer statistics differ)",
-                    dir.display()
-                );
+                bail!("{}: the demonstrations changed since this checkpoint (standardizer statistics differ)", dir.display());
             }
             // The EMA starts from the checkpoint's EMA weights, then the live weights go in.
             checkpoint::load_ema(&dir, model.as_ref())?;
@@ -285,14 +222,9 @@ pub fn train_with(
             checkpoint::load_live(&dir, model.as_ref())?;
             let mut state = restored.state;
             match checkpoint::read_optimizer(&dir)? {
-                Some(moments) => trainer
-                    .restore_optimizer(step, &moments)
-                    .with_context(|| format!("resuming from {}", dir.display()))?,
+                Some(moments) => trainer.restore_optimizer(step, &moments).with_context(|| format!("resuming from {}", dir.display()))?,
                 None if step < total => {
-                    tracing::warn!(
-                        "{} holds no optimizer state (an older checkpoint): AdamW and the lr warmup restart",
-                        dir.display()
-                    )
+                    tracing::warn!("{} holds no optimizer state (an older checkpoint): AdamW and the lr warmup restart", dir.display())
                 }
                 None => {}
             }
@@ -303,47 +235,24 @@ pub fn train_with(
             (state, restored.log, trainer)
         }
         None => {
-            let state = TrainState {
-                step: 0,
-                config_hash: hash,
-                policy: policy.into(),
-                profile: exp.profile.clone(),
-                resumed_at: vec![],
-            };
+            let state =
+                TrainState { step: 0, config_hash: hash, policy: policy.into(), profile: exp.profile.clone(), resumed_at: vec![] };
             (state, vec![], Trainer::new(model.varmap(), optim)?)
         }
     };
     let start = state.step;
-    tracing::info!(
-        "{policy} ({} trainable parameters): steps {start}..{total}, batch {}",
-        model.num_params(),
-        c.train.batch_size
-    );
+    tracing::info!("{policy} ({} trainable parameters): steps {start}..{total}, batch {}", model.num_params(), c.train.batch_size);
 
     let bar = ProgressBar::new(total as u64).with_style(
-        ProgressStyle::with_template(
-            "train {prefix} [{bar:30}] {pos}/{len} {elapsed} eta {eta} {msg}",
-        )
-        .expect("valid template"),
+        ProgressStyle::with_template("train {prefix} [{bar:30}] {pos}/{len} {elapsed} eta {eta} {msg}").expect("valid template"),
     );
     bar.set_prefix(policy.to_string());
     bar.set_position(start as u64);
-    let (oh, an, b) = (
-        model_cfg.obs_horizon(),
-        model_cfg.action_horizon(),
-        c.train.batch_size,
-    );
-    let noise_scale: Vec<f32> = data
-        .initial_state_spread()
-        .iter()
-        .map(|s| s * c.train.proprio_noise as f32)
-        .collect();
+    let (oh, an, b) = (model_cfg.obs_horizon(), model_cfg.action_horizon(), c.train.batch_size);
+    let noise_scale: Vec<f32> = data.initial_state_spread().iter().map(|s| s * c.train.proprio_noise as f32).collect();
     if c.train.proprio_noise > 0.0 {
         let fmt: Vec<String> = noise_scale.iter().map(|s| format!("{s:.3}")).collect();
-        tracing::info!(
-            "proprio noise per canonical slot (standardized units): [{}]",
-            fmt.join(", ")
-        );
+        tracing::info!("proprio noise per canonical slot (standardized units): [{}]", fmt.join(", "));
     }
     let mut smoothed: Option<f32> = None;
     let loop_start = Instant::now();
@@ -372,91 +281,38 @@ pub fn train_with(
             })
             .collect::<Result<Vec<_>>>()?;
         let (loss, grads) = trainer
-            .sharded_gradients(shards.len(), |i| {
-                model.loss(&shards[i].0, &mut SmallRng::seed_from_u64(shards[i].1))
-            })
+            .sharded_gradients(shards.len(), |i| model.loss(&shards[i].0, &mut SmallRng::seed_from_u64(shards[i].1)))
             .with_context(|| format!("step {step}"))?;
         finite(step, "the loss", loss)?;
-        let stats = trainer
-            .apply(grads, loss)
-            .with_context(|| format!("step {step}"))?;
+        let stats = trainer.apply(grads, loss).with_context(|| format!("step {step}"))?;
         finite(step, "the gradient norm", stats.grad_norm)?;
         let samples_per_s = b as f64 / t0.elapsed().as_secs_f64();
-        log.push(LogRow {
-            step,
-            loss: stats.loss,
-            grad_norm: stats.grad_norm,
-            lr: stats.lr,
-            samples_per_s,
-        });
+        log.push(LogRow { step, loss: stats.loss, grad_norm: stats.grad_norm, lr: stats.lr, samples_per_s });
         let s = smoothed.map_or(stats.loss, |m| 0.9 * m + 0.1 * stats.loss);
         smoothed = Some(s);
         bar.set_position(step as u64);
         bar.set_message(format!("loss {s:.4} | {samples_per_s:.1} samples/s"));
         // Without a terminal the bar is hidden: say where training is every twentieth.
         if bar.is_hidden() && step % (total / 20).max(1) == 0 {
-            tracing::info!(
-                "train {policy} {step}/{total} ({:.0?}, eta {:.0?}): {}",
-                bar.elapsed(),
-                bar.eta(),
-                bar.message()
-            );
+            tracing::info!("train {policy} {step}/{total} ({:.0?}, eta {:.0?}): {}", bar.elapsed(), bar.eta(), bar.message());
         }
         state.step = step;
         if step % c.train.checkpoint_every == 0 || step == total {
             let dir = checkpoint::step_dir(out, step);
-            write_snapshot(
-                &dir,
-                &model,
-                &trainer,
-                &data,
-                &prompts,
-                vision.as_ref(),
-                &state,
-                &log,
-            )?;
-            bar.suspend(|| {
-                tracing::info!(
-                    "step {step}: loss {:.4} (smoothed {s:.4}), checkpoint {}",
-                    stats.loss,
-                    dir.display()
-                )
-            });
+            write_snapshot(&dir, &model, &trainer, &data, &prompts, vision.as_ref(), &state, &log)?;
+            bar.suspend(|| tracing::info!("step {step}: loss {:.4} (smoothed {s:.4}), checkpoint {}", stats.loss, dir.display()));
         }
     }
     bar.finish_and_clear();
     let loop_seconds = loop_start.elapsed().as_secs_f64();
     let final_dir = out.join("final");
-    write_snapshot(
-        &final_dir,
-        &model,
-        &trainer,
-        &data,
-        &prompts,
-        vision.as_ref(),
-        &state,
-        &log,
-    )?;
-    write_atomic(
-        &out.join(checkpoint::LOG_FILE),
-        checkpoint::log_csv(&log).as_bytes(),
-    )?;
+    write_snapshot(&final_dir, &model, &trainer, &data, &prompts, vision.as_ref(), &state, &log)?;
+    write_atomic(&out.join(checkpoint::LOG_FILE), checkpoint::log_csv(&log).as_bytes())?;
     // Scored with the EMA weights, as evaluation will use them.
-    trainer
-        .ema()
-        .context("the trainer keeps an EMA")?
-        .weights()
-        .apply(model.varmap())?;
+    trainer.ema().context("the trainer keeps an EMA")?.weights().apply(model.varmap())?;
     model.reseed(c.seed);
     let fit = fit::fit_error(model.as_ref(), &data, &prompts, oh, an, c.seed)?;
-    Ok(Outcome {
-        start_step: start,
-        steps: total,
-        final_dir,
-        log,
-        loop_seconds,
-        fit,
-    })
+    Ok(Outcome { start_step: start, steps: total, final_dir, log, loop_seconds, fit })
 }
 
 fn write_snapshot(
@@ -471,16 +327,7 @@ fn write_snapshot(
 ) -> Result<()> {
     let ema = trainer.ema().context("the trainer keeps an EMA")?.weights();
     let (_, optimizer) = trainer.optimizer_state()?;
-    let snap = Snapshot {
-        policy: model.as_ref(),
-        ema,
-        optimizer: &optimizer,
-        standardizer: data.standardizer(),
-        prompts,
-        vision,
-        state,
-        log,
-    };
+    let snap = Snapshot { policy: model.as_ref(), ema, optimizer: &optimizer, standardizer: data.standardizer(), prompts, vision, state, log };
     checkpoint::write(dir, &snap).with_context(|| format!("writing checkpoint {}", dir.display()))
 }
 
@@ -498,11 +345,7 @@ mod tests {
         (t.lr_schedule, t.steps, t.warmup_steps) = (LrSchedule::Cosine, 110, 10);
         let (lr, optim) = (t.lr, optim_config(&exp));
         assert_eq!(optim.lr_at(9), lr);
-        assert!(
-            (optim.lr_at(60) - lr / 2.0).abs() < 1e-12,
-            "{}",
-            optim.lr_at(60)
-        );
+        assert!((optim.lr_at(60) - lr / 2.0).abs() < 1e-12, "{}", optim.lr_at(60));
         assert!(optim.lr_at(110) < 1e-15);
         exp.config.train.lr_schedule = LrSchedule::Constant;
         assert_eq!(optim_config(&exp).lr_at(110), lr);
@@ -514,12 +357,7 @@ mod tests {
         assert!(finite(3, "the loss", 0.5).is_ok());
         let msg = finite(17, "the loss", f32::NAN).unwrap_err().to_string();
         assert!(msg.contains("NaN at step 17"), "{msg}");
-        assert!(
-            finite(2, "the gradient norm", f32::INFINITY)
-                .unwrap_err()
-                .to_string()
-                .contains("inf at step 2")
-        );
+        assert!(finite(2, "the gradient norm", f32::INFINITY).unwrap_err().to_string().contains("inf at step 2"));
     }
 
     /// The controlled comparison: every policy, configured by the experiment, takes the same
@@ -530,9 +368,7 @@ mod tests {
         use policies::policy::{Batch, Camera, ObsWindow};
         use policies::standardizer::NUM_SLOTS;
         let mut exp = Experiment::load("smoke")?;
-        exp.config.controlled = Some(crate::train::config::ControlledConfig {
-            tokens_per_camera: 2,
-        });
+        exp.config.controlled = Some(crate::train::config::ControlledConfig { tokens_per_camera: 2 });
         let dev = Device::Cpu;
         for name in policies::zoo::POLICIES {
             let own = crate::profiles::policy_config(name, "smoke")?;
@@ -542,38 +378,19 @@ mod tests {
             // Shared tokens 6 wide, 4 per frame pooled to 2, for the four cameras.
             let cfg = own.with_controlled_vision(6, 2).with_seed(1);
             let model = cfg.build(&dev)?;
-            let names: Vec<String> = model
-                .varmap()
-                .data()
-                .lock()
-                .unwrap()
-                .keys()
-                .cloned()
-                .collect();
+            let names: Vec<String> = model.varmap().data().lock().unwrap().keys().cloned().collect();
             assert!(
-                !names.iter().any(|n| [
-                    "backbone",
-                    "stem",
-                    "conv",
-                    "vision_proj",
-                    "pool.",
-                    "layer1"
-                ]
-                .iter()
-                .any(|k| n.contains(k))),
+                !names.iter().any(|n| ["backbone", "stem", "conv", "vision_proj", "pool.", "layer1"].iter().any(|k| n.contains(k))),
                 "{name} kept image-encoder weights: {names:?}"
             );
             let (b, h, n) = (2, cfg.obs_horizon(), cfg.action_horizon());
             let tokens = || Tensor::randn(0f32, 1.0, (b, h, 4, 6), &dev);
             let obs = ObsWindow {
-                cameras: (0..4)
-                    .map(|_| Ok(Camera::Tokens(tokens()?)))
-                    .collect::<Result<_>>()?,
+                cameras: (0..4).map(|_| Ok(Camera::Tokens(tokens()?))).collect::<Result<_>>()?,
                 proprio: Tensor::randn(0f32, 1.0, (b, h, NUM_SLOTS), &dev)?,
                 proprio_mask: Tensor::ones(NUM_SLOTS, candle_core::DType::F32, &dev)?,
             };
-            let prompt = PromptEncoder::for_model(language_of(&cfg), &dev)?
-                .encode(&["pick up the cup", "pour the beans"], &dev)?;
+            let prompt = PromptEncoder::for_model(language_of(&cfg), &dev)?.encode(&["pick up the cup", "pour the beans"], &dev)?;
             let batch = Batch {
                 obs,
                 prompt,
@@ -584,32 +401,14 @@ mod tests {
             let loss = model.loss(&batch, &mut SmallRng::seed_from_u64(3))?;
             let grads = loss.backward()?;
             let vars = model.varmap().data().lock().unwrap();
-            let missing: Vec<&String> = vars
-                .iter()
-                .filter(|(_, v)| grads.get(v.as_tensor()).is_none())
-                .map(|(k, _)| k)
-                .collect();
+            let missing: Vec<&String> = vars.iter().filter(|(_, v)| grads.get(v.as_tensor()).is_none()).map(|(k, _)| k).collect();
             assert!(missing.is_empty(), "{name}: no gradient for {missing:?}");
             drop(vars);
-            assert_eq!(
-                model.act(&batch.obs, &batch.prompt)?.dims(),
-                &[b, n, NUM_SLOTS],
-                "{name}"
-            );
+            assert_eq!(model.act(&batch.obs, &batch.prompt)?.dims(), &[b, n, NUM_SLOTS], "{name}");
             // Pixels are refused, naming what the model expects.
-            let px = Camera::Pixels(Tensor::zeros(
-                (b, h, 3, 32, 32),
-                candle_core::DType::F32,
-                &dev,
-            )?);
-            let pixels = ObsWindow {
-                cameras: vec![px; 4],
-                ..batch.obs.clone()
-            };
-            assert!(
-                model.act(&pixels, &batch.prompt).is_err(),
-                "{name} took pixels"
-            );
+            let px = Camera::Pixels(Tensor::zeros((b, h, 3, 32, 32), candle_core::DType::F32, &dev)?);
+            let pixels = ObsWindow { cameras: vec![px; 4], ..batch.obs.clone() };
+            assert!(model.act(&pixels, &batch.prompt).is_err(), "{name} took pixels");
         }
         Ok(())
     }
@@ -630,16 +429,8 @@ mod tests {
         exp.config.tasks = vec![TaskName::PickCup];
         exp.config.demos.image_size = 32;
         exp.config.train.batch_size = 4;
-        let PolicyConfig::Tenma(base) = model_config(&exp, "tenma")? else {
-            unreachable!("tenma")
-        };
-        let cfg = PolicyConfig::Tenma(TenmaConfig {
-            vision: VisionInput::Tokens {
-                dim: 3,
-                per_camera: None,
-            },
-            ..base
-        });
+        let PolicyConfig::Tenma(base) = model_config(&exp, "tenma")? else { unreachable!("tenma") };
+        let cfg = PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim: 3, per_camera: None }, ..base });
         let encoder = PoolEncoder::new(1.0);
         let frames: usize = std::fs::read_dir(&demos)?
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -650,76 +441,29 @@ mod tests {
         let run = root.join("run");
         train_with(&exp, "tenma", &cfg, &demos, &run, Some(2), Some(&encoder))?;
         let calls = encoder.calls.load(Ordering::SeqCst);
-        assert!(
-            calls > 0 && calls <= (frames * 4).div_ceil(32) + 2,
-            "{calls} encoder calls for {frames} frames"
-        );
-        assert_eq!(
-            EncoderSpec::read(&run.join("final"))?.as_ref(),
-            Some(encoder.spec())
-        );
+        assert!(calls > 0 && calls <= (frames * 4).div_ceil(32) + 2, "{calls} encoder calls for {frames} frames");
+        assert_eq!(EncoderSpec::read(&run.join("final"))?.as_ref(), Some(encoder.spec()));
         // A second run reads the cache instead of encoding again.
-        train_with(
-            &exp,
-            "tenma",
-            &cfg,
-            &demos,
-            &root.join("again"),
-            Some(1),
-            Some(&encoder),
-        )?;
-        assert_eq!(
-            encoder.calls.load(Ordering::SeqCst),
-            calls,
-            "the cache was not reused"
-        );
+        train_with(&exp, "tenma", &cfg, &demos, &root.join("again"), Some(1), Some(&encoder))?;
+        assert_eq!(encoder.calls.load(Ordering::SeqCst), calls, "the cache was not reused");
         // Resuming with another encoder's tokens is refused.
         let other = PoolEncoder::new(2.0);
         let err = train_with(&exp, "tenma", &cfg, &demos, &run, Some(3), Some(&other)).unwrap_err();
-        assert!(
-            format!("{err:#}").contains("encoded differently"),
-            "{err:#}"
-        );
+        assert!(format!("{err:#}").contains("encoded differently"), "{err:#}");
 
         let model = cfg.load(&run.join("final"), &Device::Cpu)?;
-        let stats = checkpoint::read(&run.join("final"))?
-            .standardizer
-            .get(crate::train::embodiment::EMBODIMENT)?
-            .clone();
+        let stats = checkpoint::read(&run.join("final"))?.standardizer.get(crate::train::embodiment::EMBODIMENT)?.clone();
         let prompts = PromptEncoder::for_model(language_of(&cfg), &Device::Cpu)?;
         let execute = exp.config.eval.execute_steps;
-        let mut ctl = PolicyController::new(
-            model.as_ref(),
-            &stats,
-            &prompts,
-            Some(&encoder),
-            cfg.obs_horizon(),
-            execute,
-        );
-        let env_cfg = tasks::EnvConfig {
-            image_width: 32,
-            image_height: 32,
-            ..tasks::EnvConfig::default()
-        };
-        let mut env = tasks::task::TaskEnv::new(
-            TaskName::PickCup,
-            Variant::InDistribution,
-            env_cfg,
-            tasks::task::Catalog::builtin(),
-        )?;
+        let mut ctl = PolicyController::new(model.as_ref(), &stats, &prompts, Some(&encoder), cfg.obs_horizon(), execute);
+        let env_cfg = tasks::EnvConfig { image_width: 32, image_height: 32, ..tasks::EnvConfig::default() };
+        let mut env = tasks::task::TaskEnv::new(TaskName::PickCup, Variant::InDistribution, env_cfg, tasks::task::Catalog::builtin())?;
         let before = encoder.calls.load(Ordering::SeqCst);
         let ended = crate::eval::rollout(&mut env, &mut ctl, 7, None)?;
         let (_, replans) = crate::eval::controller::Controller::inference(&ctl);
         let encoded = encoder.calls.load(Ordering::SeqCst) - before;
-        assert!(
-            ended.steps > execute && replans == ended.steps.div_ceil(execute),
-            "{} steps, {replans} chunks",
-            ended.steps
-        );
-        assert!(
-            encoded >= replans && encoded <= replans * cfg.obs_horizon(),
-            "{encoded} frames encoded for {replans} chunks"
-        );
+        assert!(ended.steps > execute && replans == ended.steps.div_ceil(execute), "{} steps, {replans} chunks", ended.steps);
+        assert!(encoded >= replans && encoded <= replans * cfg.obs_horizon(), "{encoded} frames encoded for {replans} chunks");
         std::fs::remove_dir_all(&root)?;
         Ok(())
     }
@@ -740,51 +484,24 @@ mod tests {
 
         let first = train(&exp, "tenma", &demos, &out, Some(3))?;
         assert_eq!((first.start_step, first.log.len()), (0, 3));
-        assert!(
-            first
-                .log
-                .iter()
-                .all(|r| r.loss.is_finite() && r.grad_norm.is_finite())
-        );
-        for dir in [
-            checkpoint::step_dir(&out, 2),
-            checkpoint::step_dir(&out, 3),
-            out.join("final"),
-        ] {
-            for f in [
-                "config.json",
-                "model.safetensors",
-                "live.safetensors",
-                "optimizer.safetensors",
-                "standardizer.json",
-                "language.json",
-                "train_state.json",
-            ] {
+        assert!(first.log.iter().all(|r| r.loss.is_finite() && r.grad_norm.is_finite()));
+        for dir in [checkpoint::step_dir(&out, 2), checkpoint::step_dir(&out, 3), out.join("final")] {
+            for f in ["config.json", "model.safetensors", "live.safetensors", "optimizer.safetensors", "standardizer.json", "language.json", "train_state.json"] {
                 assert!(dir.join(f).is_file(), "{}", dir.join(f).display());
             }
         }
         let cfg = model_config(&exp, "tenma")?;
         let reloaded = cfg.load(&out.join("final"), &Device::Cpu)?;
         assert_eq!(reloaded.num_params(), cfg.build(&Device::Cpu)?.num_params());
-        assert!(
-            first.fit.mse.is_finite() && first.fit.zero_mse > 0.0,
-            "{:?}",
-            first.fit
-        );
+        assert!(first.fit.mse.is_finite() && first.fit.zero_mse > 0.0, "{:?}", first.fit);
 
         // Longer: resumes at 3 and adds steps 4 and 5 only.
         let more = train(&exp, "tenma", &demos, &out, Some(5))?;
         assert_eq!(more.start_step, 3);
-        let steps: Vec<usize> = checkpoint::read_log(&out.join("train_log.csv"))?
-            .iter()
-            .map(|r| r.step)
-            .collect();
+        let steps: Vec<usize> = checkpoint::read_log(&out.join("train_log.csv"))?.iter().map(|r| r.step).collect();
         assert_eq!(steps, vec![1, 2, 3, 4, 5]);
         let key = |r: &LogRow| (r.step, r.loss, r.grad_norm, r.lr);
-        assert!(
-            first.log.iter().map(key).eq(more.log[..3].iter().map(key)),
-            "earlier rows kept as they were"
-        );
+        assert!(first.log.iter().map(key).eq(more.log[..3].iter().map(key)), "earlier rows kept as they were");
         assert_eq!(latest(&out)?.map(|(s, _)| s), Some(5));
 
         // A run killed after step 4's checkpoint restarts there; a finished one does nothing.
@@ -799,24 +516,12 @@ mod tests {
 
         // The interrupted-and-resumed run took the very steps of an uninterrupted one.
         let straight = train(&exp, "tenma", &demos, &root.join("straight"), Some(5))?;
-        assert!(
-            straight
-                .log
-                .iter()
-                .map(key)
-                .eq(checkpoint::read_log(&out.join("train_log.csv"))?
-                    .iter()
-                    .map(key)),
-            "resumed != straight"
-        );
+        assert!(straight.log.iter().map(key).eq(checkpoint::read_log(&out.join("train_log.csv"))?.iter().map(key)), "resumed != straight");
 
         // Another schedule is refused rather than mixed into this run.
         exp.config.train.lr *= 2.0;
         let err = train(&exp, "tenma", &demos, &out, Some(6)).unwrap_err();
-        assert!(
-            format!("{err:#}").contains("another configuration"),
-            "{err:#}"
-        );
+        assert!(format!("{err:#}").contains("another configuration"), "{err:#}");
         std::fs::remove_dir_all(&root)?;
         Ok(())
     }

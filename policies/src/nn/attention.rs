@@ -112,14 +112,9 @@ impl KeyValue {
     pub fn repeat_batch(&self, copies: usize) -> Result<KeyValue> {
         let repeat = |t: &Tensor| -> Result<Tensor> {
             let (b, h, n, d) = t.dims4()?;
-            t.unsqueeze(1)?
-                .broadcast_as((b, copies, h, n, d))?
-                .reshape((b * copies, h, n, d))
+            t.unsqueeze(1)?.broadcast_as((b, copies, h, n, d))?.reshape((b * copies, h, n, d))
         };
-        Ok(KeyValue {
-            k: repeat(&self.k)?,
-            v: repeat(&self.v)?,
-        })
+        Ok(KeyValue { k: repeat(&self.k)?, v: repeat(&self.v)? })
     }
 }
 

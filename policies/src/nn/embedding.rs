@@ -38,12 +38,8 @@ pub fn sinusoidal_range(n: usize, dim: usize, dev: &Device) -> Result<Tensor> {
 /// 2-D sin-cos position embedding), so a cell's column is a linear read-out of its embedding.
 pub fn sinusoidal_grid(rows: usize, cols: usize, dim: usize, dev: &Device) -> Result<Tensor> {
     let half = dim / 2;
-    let r = sinusoidal_range(rows, half, dev)?
-        .unsqueeze(1)?
-        .broadcast_as((rows, cols, half))?;
-    let c = sinusoidal_range(cols, dim - half, dev)?
-        .unsqueeze(0)?
-        .broadcast_as((rows, cols, dim - half))?;
+    let r = sinusoidal_range(rows, half, dev)?.unsqueeze(1)?.broadcast_as((rows, cols, half))?;
+    let c = sinusoidal_range(cols, dim - half, dev)?.unsqueeze(0)?.broadcast_as((rows, cols, dim - half))?;
     Tensor::cat(&[r, c], D::Minus1)?.reshape((rows * cols, dim))
 }
 
@@ -81,10 +77,7 @@ mod tests {
     fn grid_cells_embed_their_row_then_their_column() -> Result<()> {
         let dev = Device::Cpu;
         let grid = sinusoidal_grid(2, 3, 8, &dev)?.to_vec2::<f32>()?;
-        let (rows, cols) = (
-            sinusoidal_range(2, 4, &dev)?.to_vec2::<f32>()?,
-            sinusoidal_range(3, 4, &dev)?.to_vec2::<f32>()?,
-        );
+        let (rows, cols) = (sinusoidal_range(2, 4, &dev)?.to_vec2::<f32>()?, sinusoidal_range(3, 4, &dev)?.to_vec2::<f32>()?);
         for (cell, e) in grid.iter().enumerate() {
             let (r, c) = (cell / 3, cell % 3);
             assert_eq!(e[..4], rows[r][..], "cell {cell}: row part");

@@ -87,10 +87,7 @@ mod tests {
         for x in grid(-87.0, 88.0) {
             let want = (x as f64).exp();
             let got = exp(x) as f64;
-            assert!(
-                ((got - want) / want).abs() < 2.5e-7,
-                "exp({x}) = {got}, want {want}"
-            );
+            assert!(((got - want) / want).abs() < 2.5e-7, "exp({x}) = {got}, want {want}");
         }
         assert_eq!(exp(0.0), 1.0);
         assert_eq!(exp(-1e9), 0.0);
@@ -104,10 +101,7 @@ mod tests {
             let want = candle_core::cpu::erf::erf_f64(x as f64);
             let got = erf(x) as f64;
             assert!((got - want).abs() < 5e-7, "erf({x}) = {got}, want {want}");
-            assert!(
-                x.abs() < 1e-3 || ((got - want) / want).abs() < 5e-7,
-                "erf({x}) = {got}, want {want}"
-            );
+            assert!(x.abs() < 1e-3 || ((got - want) / want).abs() < 5e-7, "erf({x}) = {got}, want {want}");
         }
         assert_eq!(erf(0.0), 0.0);
         assert!((erf(40.0) - 1.0).abs() < 5e-7 && (erf(-40.0) + 1.0).abs() < 5e-7);

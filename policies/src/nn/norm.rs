@@ -86,17 +86,9 @@ fn layer_norm_composite(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<
 }
 
 /// The rows of `x` as [rows, d] with d the length of the (1-D) parameter.
-fn rows<'a>(
-    x: &'a [f32],
-    xl: &Layout,
-    d: usize,
-    op: &str,
-) -> Result<std::slice::ChunksExact<'a, f32>> {
+fn rows<'a>(x: &'a [f32], xl: &Layout, d: usize, op: &str) -> Result<std::slice::ChunksExact<'a, f32>> {
     if xl.shape().dims().last() != Some(&d) {
-        candle_core::bail!(
-            "{op}: input {:?} does not end in the parameter width {d}",
-            xl.shape()
-        );
+        candle_core::bail!("{op}: input {:?} does not end in the parameter width {d}", xl.shape());
     }
     Ok(x.chunks_exact(d))
 }
@@ -141,10 +133,7 @@ impl CustomOp2 for RmsNormOp {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, w) = (
-            f32_data(xs, xl, self.name())?,
-            f32_data(ws, wl, self.name())?,
-        );
+        let (x, w) = (f32_data(xs, xl, self.name())?, f32_data(ws, wl, self.name())?);
         let mut y = vec![0f32; x.len()];
         for (x, y) in rows(x, xl, w.len(), self.name())?.zip(y.chunks_exact_mut(w.len())) {
             let r = inv_rms(x, self.eps);
@@ -199,12 +188,7 @@ impl CustomOp3 for RmsNormBwd {
             .zip(dx.chunks_exact_mut(d))
         {
             let r = inv_rms(x, self.eps);
-            let dot = x
-                .iter()
-                .zip(g)
-                .zip(w)
-                .map(|((x, g), w)| x * g * w)
-                .sum::<f32>();
+            let dot = x.iter().zip(g).zip(w).map(|((x, g), w)| x * g * w).sum::<f32>();
             let c = r * r * r * dot / d as f32;
             for i in 0..d {
                 dx[i] = r * g[i] * w[i] - c * x[i];

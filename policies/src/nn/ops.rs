@@ -92,10 +92,7 @@ impl CustomOp2 for SoftmaxBwd {
         gs: &CpuStorage,
         gl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (y, g) = (
-            f32_data(ys, yl, self.name())?,
-            f32_data(gs, gl, self.name())?,
-        );
+        let (y, g) = (f32_data(ys, yl, self.name())?, f32_data(gs, gl, self.name())?);
         let dim = last_dim(yl);
         let mut dx = vec![0f32; y.len()];
         for ((y, g), dx) in y
@@ -160,12 +157,7 @@ impl CustomOp2 for ScaledMaskedSoftmax {
             candle_core::bail!("{}: only f32 masks", self.name())
         };
         if ml.shape() != sl.shape() {
-            candle_core::bail!(
-                "{}: mask {:?} for scores {:?}",
-                self.name(),
-                ml.shape(),
-                sl.shape()
-            );
+            candle_core::bail!("{}: mask {:?} for scores {:?}", self.name(), ml.shape(), sl.shape());
         }
         let dim = last_dim(sl);
         let mstride = ml.stride().last().copied().unwrap_or(1);
@@ -201,12 +193,9 @@ impl CustomOp2 for ScaledMaskedSoftmax {
 /// the scores (see [`super::additive_mask`]). Differentiable in the scores on every device.
 pub fn scaled_masked_softmax(scores: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
     match mask {
-        Some(m) if fused_cpu(&[scores, m]) => scores.contiguous()?.apply_op2(
-            &m.broadcast_as(scores.shape())?,
-            ScaledMaskedSoftmax {
-                scale: scale as f32,
-            },
-        ),
+        Some(m) if fused_cpu(&[scores, m]) => scores
+            .contiguous()?
+            .apply_op2(&m.broadcast_as(scores.shape())?, ScaledMaskedSoftmax { scale: scale as f32 }),
         Some(m) => softmax_last_dim(&(scores * scale)?.broadcast_add(m)?),
         None if fused_cpu(&[scores]) => scores.contiguous()?.apply_op1(SoftmaxLastDim {
             scale: scale as f32,
@@ -264,10 +253,7 @@ impl CustomOp2 for GeluErfBwd {
         gs: &CpuStorage,
         gl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, g) = (
-            f32_data(xs, xl, self.name())?,
-            f32_data(gs, gl, self.name())?,
-        );
+        let (x, g) = (f32_data(xs, xl, self.name())?, f32_data(gs, gl, self.name())?);
         let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
         let mut dx = vec![0f32; x.len()];
         vectorized(|| {
@@ -305,17 +291,9 @@ impl CustomOp2 for BiasAdd {
         bs: &CpuStorage,
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (y, b) = (
-            f32_data(ys, yl, self.name())?,
-            f32_data(bs, bl, self.name())?,
-        );
+        let (y, b) = (f32_data(ys, yl, self.name())?, f32_data(bs, bl, self.name())?);
         if b.len() != last_dim(yl) {
-            candle_core::bail!(
-                "{}: bias {:?} for input {:?}",
-                self.name(),
-                bl.shape(),
-                yl.shape()
-            );
+            candle_core::bail!("{}: bias {:?} for input {:?}", self.name(), bl.shape(), yl.shape());
         }
         let mut out = vec![0f32; y.len()];
         vectorized(|| {
@@ -461,10 +439,7 @@ pub(crate) mod tests {
         let gf = (fused * &probe)?.sum_all()?.backward()?;
         let gc = (composite * &probe)?.sum_all()?.backward()?;
         for v in [&y, &b] {
-            let (a, c) = (
-                gf.get(v.as_tensor()).unwrap(),
-                gc.get(v.as_tensor()).unwrap(),
-            );
+            let (a, c) = (gf.get(v.as_tensor()).unwrap(), gc.get(v.as_tensor()).unwrap());
             assert_eq!(a.dims(), v.dims());
             assert_close(a, c, 1e-5)?;
         }

@@ -35,14 +35,8 @@ pub struct Plan {
 impl Plan {
     /// A plan that starts where the arms are now, jaws open.
     pub fn from_current(sim: &Sim) -> Self {
-        let start = Side::BOTH.map(|s| ArmTarget {
-            pose: sim.tcp_pose(s),
-            gripper: 1.0,
-        });
-        Plan {
-            start,
-            segments: Vec::new(),
-        }
+        let start = Side::BOTH.map(|s| ArmTarget { pose: sim.tcp_pose(s), gripper: 1.0 });
+        Plan { start, segments: Vec::new() }
     }
 
     /// The targets at the end of the plan so far (what the next segment starts from).
@@ -51,13 +45,7 @@ impl Plan {
     }
 
     /// Appends a segment that moves `side` to `target` and holds the other arm.
-    pub fn arm(
-        &mut self,
-        side: Side,
-        target: ArmTarget,
-        steps: usize,
-        label: &'static str,
-    ) -> &mut Self {
+    pub fn arm(&mut self, side: Side, target: ArmTarget, steps: usize, label: &'static str) -> &mut Self {
         let mut to = self.last();
         to[side.index()] = target;
         self.segments.push(Segment { to, steps, label });
@@ -71,13 +59,7 @@ impl Plan {
     }
 
     /// Holds everything still, changing only `side`'s gripper.
-    pub fn grip(
-        &mut self,
-        side: Side,
-        gripper: f64,
-        steps: usize,
-        label: &'static str,
-    ) -> &mut Self {
+    pub fn grip(&mut self, side: Side, gripper: f64, steps: usize, label: &'static str) -> &mut Self {
         let mut target = self.last()[side.index()];
         target.gripper = gripper;
         self.arm(side, target, steps, label)
@@ -99,11 +81,7 @@ pub fn interpolate(a: &Pose, b: &Pose, s: f64) -> Pose {
     let pos = std::array::from_fn(|i| a.pos[i] + s * (b.pos[i] - a.pos[i]));
     let w = rotation_error(&b.rot, &a.rot);
     let angle = norm(w);
-    let rot = if angle < 1e-12 {
-        a.rot
-    } else {
-        mul(&axis_angle(w, s * angle), &a.rot)
-    };
+    let rot = if angle < 1e-12 { a.rot } else { mul(&axis_angle(w, s * angle), &a.rot) };
     Pose { pos, rot }
 }
 
@@ -124,8 +102,7 @@ impl ScriptedExpert {
 
     /// Label of the segment the next action belongs to.
     pub fn phase(&self) -> &'static str {
-        self.locate()
-            .map_or("done", |(i, _)| self.plan.segments[i].label)
+        self.locate().map_or("done", |(i, _)| self.plan.segments[i].label)
     }
 
     fn locate(&self) -> Option<(usize, usize)> {
@@ -143,11 +120,7 @@ impl ScriptedExpert {
     pub fn act(&mut self) -> Vec<f32> {
         let targets = match self.locate() {
             Some((i, t)) => {
-                let from = if i == 0 {
-                    self.plan.start
-                } else {
-                    self.plan.segments[i - 1].to
-                };
+                let from = if i == 0 { self.plan.start } else { self.plan.segments[i - 1].to };
                 let seg = &self.plan.segments[i];
                 let s = min_jerk((t + 1) as f64 / seg.steps as f64);
                 std::array::from_fn(|a| ArmTarget {
@@ -185,9 +158,7 @@ pub fn jaw_across(angle: f64, symmetry: f64, near: &Mat3) -> Mat3 {
     // tool_down(yaw) has its y axis at yaw - pi/2.
     let base = angle + std::f64::consts::FRAC_PI_2;
     let current = yaw_of(near);
-    let wrap = |a: f64| {
-        (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
-    };
+    let wrap = |a: f64| (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
     let k = (wrap(current - base) / symmetry).round();
     tool_down(base + k * symmetry)
 }
@@ -205,23 +176,11 @@ const STEADY_PRESS: f64 = 0.002;
 /// the palm stays clear of whatever the other arm does inside the bowl.
 pub fn steady_bowl(plan: &mut Plan, holder: Side, bowl_pos: Vec3, bowl: &Vessel) {
     let toward_holder = if holder == Side::Left { 1.0 } else { -1.0 };
-    let rim = [
-        bowl_pos[0],
-        bowl_pos[1] + toward_holder * (bowl.radius - bowl.wall / 2.0),
-        bowl_pos[2] + bowl.height,
-    ];
-    let rot = jaw_across(
-        0.0,
-        std::f64::consts::PI,
-        &plan.start[holder.index()].pose.rot,
-    );
+    let rim = [bowl_pos[0], bowl_pos[1] + toward_holder * (bowl.radius - bowl.wall / 2.0), bowl_pos[2] + bowl.height];
+    let rot = jaw_across(0.0, std::f64::consts::PI, &plan.start[holder.index()].pose.rot);
     let press = offset(rim, [0.0, 0.0, TCP_TO_PAD_TIP - STEADY_PRESS]);
-    let at = |pos| ArmTarget {
-        pose: Pose { pos, rot },
-        gripper: 0.0,
-    };
-    plan.arm(holder, at(offset(press, [0.0, 0.0, 0.06])), 14, "steady")
-        .arm(holder, at(press), 8, "steady");
+    let at = |pos| ArmTarget { pose: Pose { pos, rot }, gripper: 0.0 };
+    plan.arm(holder, at(offset(press, [0.0, 0.0, 0.06])), 14, "steady").arm(holder, at(press), 8, "steady");
 }
 
 #[cfg(test)]
@@ -241,14 +200,8 @@ mod tests {
 
     #[test]
     fn interpolation_follows_the_geodesic() {
-        let a = Pose {
-            pos: [0.0; 3],
-            rot: IDENTITY,
-        };
-        let b = Pose {
-            pos: [1.0, 2.0, 3.0],
-            rot: axis_angle([0.0, 0.0, 1.0], 1.2),
-        };
+        let a = Pose { pos: [0.0; 3], rot: IDENTITY };
+        let b = Pose { pos: [1.0, 2.0, 3.0], rot: axis_angle([0.0, 0.0, 1.0], 1.2) };
         let mid = interpolate(&a, &b, 0.5);
         assert_eq!(mid.pos, [0.5, 1.0, 1.5]);
         assert!(angle_between(&mid.rot, &axis_angle([0.0, 0.0, 1.0], 0.6)) < 1e-9);
@@ -260,9 +213,6 @@ mod tests {
         let near = tool_down(0.3);
         let rot = jaw_across(1.0, std::f64::consts::PI, &near);
         let jaw = crate::rotation::column(&rot, 1);
-        assert!(
-            (jaw[0].abs() - 1f64.cos().abs()).abs() < 1e-9
-                && (jaw[1].abs() - 1f64.sin().abs()).abs() < 1e-9
-        );
+        assert!((jaw[0].abs() - 1f64.cos().abs()).abs() < 1e-9 && (jaw[1].abs() - 1f64.sin().abs()).abs() < 1e-9);
     }
 }

@@ -33,12 +33,7 @@ pub enum TaskName {
 }
 
 impl TaskName {
-    pub const ALL: [TaskName; 4] = [
-        TaskName::PickCup,
-        TaskName::Pour,
-        TaskName::PlacePan,
-        TaskName::Stirring,
-    ];
+    pub const ALL: [TaskName; 4] = [TaskName::PickCup, TaskName::Pour, TaskName::PlacePan, TaskName::Stirring];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -78,10 +73,7 @@ impl Progress {
         for (s, n) in stages.iter_mut().zip(now) {
             *s |= n;
         }
-        Progress {
-            stages: stages.to_vec(),
-            success: stages[N - 1],
-        }
+        Progress { stages: stages.to_vec(), success: stages[N - 1] }
     }
 
     /// The first stage not reached: the failure reason of an unsuccessful episode.
@@ -89,12 +81,7 @@ impl Progress {
         if self.success {
             return None;
         }
-        Some(
-            self.stages
-                .iter()
-                .position(|&s| !s)
-                .map_or("success", |i| names[i]),
-        )
+        Some(self.stages.iter().position(|&s| !s).map_or("success", |i| names[i]))
     }
 }
 
@@ -107,13 +94,7 @@ pub trait Task {
     /// Names of the stages, in order; the last is the success condition itself.
     fn stages(&self) -> &'static [&'static str];
     /// Samples this episode's objects and layout (from the variant's instances) into the scene.
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    );
+    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng);
     /// Called on the compiled, reset scene: look up ids, clear timers and counters.
     fn bind(&mut self, sim: &Sim) -> Result<()>;
     /// Checks the simulator state after a control step and updates the stage flags.
@@ -140,18 +121,9 @@ pub struct TaskEnv {
 impl TaskEnv {
     pub fn new(task: TaskName, variant: Variant, cfg: EnvConfig, catalog: Catalog) -> Result<Self> {
         let task = task.create();
-        let cfg = EnvConfig {
-            max_steps: task.max_steps(),
-            ..cfg
-        };
+        let cfg = EnvConfig { max_steps: task.max_steps(), ..cfg };
         let env = Env::new(cfg)?;
-        Ok(TaskEnv {
-            env,
-            task,
-            catalog,
-            variant,
-            progress: Progress::default(),
-        })
+        Ok(TaskEnv { env, task, catalog, variant, progress: Progress::default() })
     }
 
     pub fn env(&self) -> &Env {
@@ -177,8 +149,7 @@ impl TaskEnv {
         let cfg = self.env.config();
         let mut scene = SceneXml::new(params, [cfg.image_width, cfg.image_height]);
         scene.add_body(self.catalog.distractors(self.variant, &mut rng));
-        self.task
-            .build(&mut scene, &self.catalog, self.variant, &mut rng);
+        self.task.build(&mut scene, &self.catalog, self.variant, &mut rng);
         self.env.load_scene(&scene)?;
         let ts = self.env.reset(seed)?;
         self.task.bind(self.env.sim())?;
@@ -207,11 +178,7 @@ impl TaskEnv {
     /// Runs the scripted expert on the episode of `seed` until success or the step limit.
     /// `on_step(observation time step, action)` sees every observation with the action taken
     /// from it, which is what a demonstration records.
-    pub fn run_expert(
-        &mut self,
-        seed: u64,
-        mut on_step: impl FnMut(&TimeStep, &[f32]),
-    ) -> Result<Outcome> {
+    pub fn run_expert(&mut self, seed: u64, mut on_step: impl FnMut(&TimeStep, &[f32])) -> Result<Outcome> {
         let (mut ts, prompt) = self.reset(seed)?;
         let mut expert = self.expert();
         let mut steps = 0;
@@ -242,11 +209,7 @@ pub struct Outcome {
 
 /// The arm that does this episode's task, and the sign of y on its half of the table.
 pub fn random_side(rng: &mut ChaCha8Rng) -> (Side, f64) {
-    if rng.random_bool(0.5) {
-        (Side::Left, 1.0)
-    } else {
-        (Side::Right, -1.0)
-    }
+    if rng.random_bool(0.5) { (Side::Left, 1.0) } else { (Side::Right, -1.0) }
 }
 
 /// Height of a point above the table top.

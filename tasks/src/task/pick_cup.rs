@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::Cup;
-use super::{Catalog, Progress, Task, TaskName, Variant, above_table, random_side};
+use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::scene::{SceneXml, TABLE_HEIGHT};
@@ -80,13 +80,7 @@ impl Task for PickCup {
         STAGES
     }
 
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    ) {
+    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
         let cup = catalog.cup.sample(variant, rng).clone();
         let (side, sign) = random_side(rng);
         let offset = catalog.layout_offset(variant, rng);
@@ -110,17 +104,8 @@ impl Task for PickCup {
 
     fn update(&mut self, sim: &Sim) -> Progress {
         let (reached, grasped, lifted) = self.check(sim);
-        self.held_for = if grasped && lifted {
-            self.held_for + 1
-        } else {
-            0
-        };
-        let now = [
-            reached,
-            grasped,
-            grasped && lifted,
-            self.held_for >= HOLD_STEPS,
-        ];
+        self.held_for = if grasped && lifted { self.held_for + 1 } else { 0 };
+        let now = [reached, grasped, grasped && lifted, self.held_for >= HOLD_STEPS];
         Progress::latch(&mut self.stages, now)
     }
 
@@ -137,25 +122,12 @@ impl Task for PickCup {
         let grasp_z = (pos[2]).max(TABLE_HEIGHT + 0.03);
         let grasp = [pos[0], pos[1], grasp_z];
         let above = offset(grasp, [0.0, 0.0, cup.half_height + 0.08]);
-        let at = |p, gripper| ArmTarget {
-            pose: Pose { pos: p, rot },
-            gripper,
-        };
+        let at = |p, gripper| ArmTarget { pose: Pose { pos: p, rot }, gripper };
         plan.arm(side, at(above, 1.0), 14, "approach")
             .arm(side, at(grasp, 1.0), 10, "descend")
             .grip(side, 0.0, 6, "close")
-            .arm(
-                side,
-                at(offset(grasp, [0.0, 0.0, LIFT_HEIGHT + 0.08]), 0.0),
-                12,
-                "lift",
-            )
-            .arm(
-                side,
-                at(offset(grasp, [0.0, 0.0, LIFT_HEIGHT + 0.08]), 0.0),
-                16,
-                "hold",
-            );
+            .arm(side, at(offset(grasp, [0.0, 0.0, LIFT_HEIGHT + 0.08]), 0.0), 12, "lift")
+            .arm(side, at(offset(grasp, [0.0, 0.0, LIFT_HEIGHT + 0.08]), 0.0), 16, "hold");
         plan
     }
 }

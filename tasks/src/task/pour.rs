@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::Vessel;
 use super::variant::Beans;
-use super::{Catalog, Progress, Task, TaskName, Variant, above_table, random_side};
+use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{axis_angle, column, cross, dot, mul, mul_vec, normalize, sub, transpose};
@@ -76,11 +76,7 @@ impl Pour {
             .map(|k| {
                 let (layer, slot) = (k / 4, k % 4);
                 let (sx, sy) = [(-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)][slot];
-                [
-                    base[0] + sx * half,
-                    base[1] + sy * half,
-                    base[2] + container.wall + beans.radius + 0.001 + layer as f64 * pitch,
-                ]
+                [base[0] + sx * half, base[1] + sy * half, base[2] + container.wall + beans.radius + 0.001 + layer as f64 * pitch]
             })
             .collect()
     }
@@ -122,33 +118,16 @@ impl Task for Pour {
         STAGES
     }
 
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    ) {
+    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
         let container = catalog.container.sample(variant, rng).clone();
         let bowl = catalog.bowl.sample(variant, rng).clone();
         let (side, sign) = random_side(rng);
         let o = catalog.layout_offset(variant, rng);
-        let c_pos = [
-            rng.random_range(-0.14..-0.06) + o[0],
-            sign * rng.random_range(0.1..0.16) + o[1],
-            TABLE_HEIGHT,
-        ];
-        let b_pos = [
-            rng.random_range(0.06..0.12) + o[0],
-            sign * rng.random_range(-0.04..0.04) + o[1],
-            TABLE_HEIGHT,
-        ];
+        let c_pos = [rng.random_range(-0.14..-0.06) + o[0], sign * rng.random_range(0.1..0.16) + o[1], TABLE_HEIGHT];
+        let b_pos = [rng.random_range(0.06..0.12) + o[0], sign * rng.random_range(-0.04..0.04) + o[1], TABLE_HEIGHT];
         scene.add_body(container.mjcf("container", c_pos, true));
         scene.add_body(bowl.mjcf("bowl", b_pos, true));
-        for (k, p) in Self::bean_positions(&container, &catalog.beans, c_pos)
-            .into_iter()
-            .enumerate()
-        {
+        for (k, p) in Self::bean_positions(&container, &catalog.beans, c_pos).into_iter().enumerate() {
             scene.add_body(bean_mjcf(k, &catalog.beans, p));
         }
         self.beans = catalog.beans.count;
@@ -161,9 +140,7 @@ impl Task for Pour {
         let body = |n: &str| sim.id(MjtObjBase::mjOBJ_BODY, "body", n);
         self.container_body = body("container")?;
         self.bowl_body = body("bowl")?;
-        self.bean_bodies = (0..self.beans)
-            .map(|k| body(&format!("bean_{k}")))
-            .collect::<Result<_>>()?;
+        self.bean_bodies = (0..self.beans).map(|k| body(&format!("bean_{k}"))).collect::<Result<_>>()?;
         self.stages = [false; 4];
         self.settled_for = 0;
         Ok(())
@@ -192,10 +169,7 @@ impl Task for Pour {
         let rot = jaw_across(0.0, std::f64::consts::FRAC_PI_2, &home.rot);
         // Grip the upper part of the container's wall.
         let grasp = [c_pos[0], c_pos[1], c_pos[2] + 0.6 * container.height];
-        let at = |p, rot, gripper| ArmTarget {
-            pose: Pose { pos: p, rot },
-            gripper,
-        };
+        let at = |p, rot, gripper| ArmTarget { pose: Pose { pos: p, rot }, gripper };
         let carry_z = b_pos[2] + bowl.height + 0.05 + 0.6 * container.height;
         // Tip about the jaw axis: the mouth then swings out past the palm's thin side, where no
         // finger blocks it (tipping the other way pours over a finger). The pads' patch
@@ -204,40 +178,23 @@ impl Task for Pour {
         let axis = column(&rot, 1);
         let swing = normalize(cross(axis, [0.0, 0.0, 1.0]));
         let toward = normalize([b_pos[0] - c_pos[0], b_pos[1] - c_pos[1], 0.0]);
-        let tilt = if dot(swing, toward) >= 0.0 {
-            TILT
-        } else {
-            -TILT
-        };
+        let tilt = if dot(swing, toward) >= 0.0 { TILT } else { -TILT };
         let tilted = mul(&axis_angle(axis, tilt), &rot);
         // Beans leave over the lowest point of the rim: the edge on the swing side, 0.4 of the
         // height above the grasp. Place the tool so that, once tipped, that edge is over the
         // bowl's centre.
         let side_sign = dot(swing, toward).signum();
-        let lip = std::array::from_fn(|i| {
-            side_sign * container.radius * swing[i]
-                + if i == 2 { 0.4 * container.height } else { 0.0 }
-        });
+        let lip = std::array::from_fn(|i| side_sign * container.radius * swing[i] + if i == 2 { 0.4 * container.height } else { 0.0 });
         let lip = mul_vec(&axis_angle(axis, tilt), lip);
         let pour = [b_pos[0] - lip[0], b_pos[1] - lip[1], carry_z];
-        plan.arm(
-            side,
-            at(offset(grasp, [0.0, 0.0, 0.09]), rot, 1.0),
-            14,
-            "approach",
-        )
-        .arm(side, at(grasp, rot, 1.0), 10, "descend")
-        .grip(side, 0.0, 6, "close")
-        .arm(
-            side,
-            at([grasp[0], grasp[1], carry_z], rot, 0.0),
-            12,
-            "lift",
-        )
-        .arm(side, at(pour, rot, 0.0), 16, "carry")
-        .arm(side, at(pour, tilted, 0.0), 16, "tilt")
-        // Held tipped to the end: righting it again flings out the last beans.
-        .arm(side, at(pour, tilted, 0.0), 30, "empty");
+        plan.arm(side, at(offset(grasp, [0.0, 0.0, 0.09]), rot, 1.0), 14, "approach")
+            .arm(side, at(grasp, rot, 1.0), 10, "descend")
+            .grip(side, 0.0, 6, "close")
+            .arm(side, at([grasp[0], grasp[1], carry_z], rot, 0.0), 12, "lift")
+            .arm(side, at(pour, rot, 0.0), 16, "carry")
+            .arm(side, at(pour, tilted, 0.0), 16, "tilt")
+            // Held tipped to the end: righting it again flings out the last beans.
+            .arm(side, at(pour, tilted, 0.0), 30, "empty");
         plan
     }
 }

@@ -15,9 +15,7 @@ use super::objects::{Spoon, Vessel};
 use super::{Catalog, Progress, Task, TaskName, Variant, random_side};
 use crate::arm::Side;
 use crate::error::Result;
-use crate::rotation::{
-    axis_angle, column, cross, from_columns, mul, mul_vec, normalize, sub, to_quat, transpose,
-};
+use crate::rotation::{axis_angle, column, cross, from_columns, mul, mul_vec, normalize, sub, to_quat, transpose};
 use crate::scene::{SceneXml, TABLE_HEIGHT};
 use crate::sim::{Pose, Sim};
 
@@ -59,8 +57,7 @@ impl RevolutionCounter {
         let angle = point[1].atan2(point[0]);
         if let Some(last) = self.last_angle {
             // The shortest signed difference: steps are far below half a turn.
-            self.swept += (angle - last + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-                - std::f64::consts::PI;
+            self.swept += (angle - last + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
         }
         self.last_angle = Some(angle);
     }
@@ -123,24 +120,14 @@ impl Task for Stirring {
         STAGES
     }
 
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    ) {
+    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
         let spoon = catalog.spoon.sample(variant, rng).clone();
         let bowl = catalog.bowl.sample(variant, rng).clone();
         let (side, sign) = random_side(rng);
         let o = catalog.layout_offset(variant, rng);
         // The spoon lies along x with its tip toward the far side and its head flat on the
         // table; the handle rises by `slope` to rest on the prop at 0.9 of its length.
-        let tip = [
-            rng.random_range(0.02..0.08) + o[0],
-            sign * rng.random_range(0.12..0.17) + o[1],
-            TABLE_HEIGHT + 0.0045,
-        ];
+        let tip = [rng.random_range(0.02..0.08) + o[0], sign * rng.random_range(0.12..0.17) + o[1], TABLE_HEIGHT + 0.0045];
         let slope = (PROP_HEIGHT / (0.9 * spoon.length)).asin();
         let handle = [-slope.cos(), 0.0, slope.sin()];
         let width = [0.0, 1.0, 0.0];
@@ -153,11 +140,7 @@ impl Task for Stirring {
             TABLE_HEIGHT + prop_half,
         ));
         scene.add_body(spoon.mjcf("spoon", tip, quat));
-        let bowl_pos = [
-            rng.random_range(0.1..0.15) + o[0],
-            -sign * rng.random_range(0.0..0.05) + o[1],
-            TABLE_HEIGHT,
-        ];
+        let bowl_pos = [rng.random_range(0.1..0.15) + o[0], -sign * rng.random_range(0.0..0.05) + o[1], TABLE_HEIGHT];
         scene.add_body(bowl.mjcf("bowl", bowl_pos, true));
         self.spoon = Some(spoon);
         self.bowl = Some(bowl);
@@ -179,12 +162,7 @@ impl Task for Stirring {
         let inside = self.bowl().contains(tip);
         let stirring = held && inside;
         self.revolutions.update(tip, stirring);
-        let now = [
-            held,
-            stirring,
-            self.revolutions() >= 1.0,
-            self.revolutions() >= REVOLUTIONS,
-        ];
+        let now = [held, stirring, self.revolutions() >= 1.0, self.revolutions() >= REVOLUTIONS];
         Progress::latch(&mut self.stages, now)
     }
 
@@ -200,15 +178,8 @@ impl Task for Stirring {
         let home = plan.start[side.index()].pose;
         let grip = offset(tip, axis.map(|a| a * GRIP_AT * spoon.length));
         let heading = axis[1].atan2(axis[0]);
-        let rot = jaw_across(
-            heading + std::f64::consts::FRAC_PI_2,
-            std::f64::consts::PI,
-            &home.rot,
-        );
-        let at = |p, rot, gripper| ArmTarget {
-            pose: Pose { pos: p, rot },
-            gripper,
-        };
+        let rot = jaw_across(heading + std::f64::consts::FRAC_PI_2, std::f64::consts::PI, &home.rot);
+        let at = |p, rot, gripper| ArmTarget { pose: Pose { pos: p, rot }, gripper };
         let lift = offset(grip, [0.0, 0.0, 0.12]);
         // Turn about the jaw axis until the handle points straight up: the tip then hangs below
         // the tool. Choose the turn's sign by where it sends the tip.
@@ -216,45 +187,27 @@ impl Task for Stirring {
         let tip_from_grip = sub(tip, grip);
         let down = |angle: f64| mul_vec(&axis_angle(jaw, angle), normalize(tip_from_grip))[2];
         let tilt = std::f64::consts::FRAC_PI_2 - (normalize(tip_from_grip)[2]).asin().abs();
-        let tilt = if down(tilt) < down(-tilt) {
-            tilt
-        } else {
-            -tilt
-        };
+        let tilt = if down(tilt) < down(-tilt) { tilt } else { -tilt };
         let turned = mul(&axis_angle(jaw, tilt), &rot);
         let hang = mul_vec(&axis_angle(jaw, tilt), tip_from_grip);
         // Stir the tip on a circle inside the bowl, 1.5 cm above its floor.
         let radius = (bowl.inner() - spoon.head_half_size[0] - 0.02).max(0.015);
         let tip_z = bowl_pos[2] + bowl.wall + 0.015;
-        let tool_at =
-            |tip_xy: [f64; 2], z: f64| [tip_xy[0] - hang[0], tip_xy[1] - hang[1], z - hang[2]];
+        let tool_at = |tip_xy: [f64; 2], z: f64| [tip_xy[0] - hang[0], tip_xy[1] - hang[1], z - hang[2]];
         let start_xy = [bowl_pos[0] + radius, bowl_pos[1]];
         steady_bowl(&mut plan, side.other(), bowl_pos, bowl);
-        plan.arm(
-            side,
-            at(offset(grip, [0.0, 0.0, 0.08]), rot, 1.0),
-            14,
-            "approach",
-        )
-        .arm(side, at(grip, rot, 1.0), 10, "descend")
-        .grip(side, 0.0, 6, "close")
-        .arm(side, at(lift, rot, 0.0), 10, "lift")
-        .arm(side, at(lift, turned, 0.0), 14, "turn")
-        .arm(
-            side,
-            at(tool_at(start_xy, tip_z + bowl.height + 0.04), turned, 0.0),
-            16,
-            "carry",
-        )
-        .arm(side, at(tool_at(start_xy, tip_z), turned, 0.0), 10, "dip");
+        plan.arm(side, at(offset(grip, [0.0, 0.0, 0.08]), rot, 1.0), 14, "approach")
+            .arm(side, at(grip, rot, 1.0), 10, "descend")
+            .grip(side, 0.0, 6, "close")
+            .arm(side, at(lift, rot, 0.0), 10, "lift")
+            .arm(side, at(lift, turned, 0.0), 14, "turn")
+            .arm(side, at(tool_at(start_xy, tip_z + bowl.height + 0.04), turned, 0.0), 16, "carry")
+            .arm(side, at(tool_at(start_xy, tip_z), turned, 0.0), 10, "dip");
         let per_rev = 16;
         let revolutions = 3.0;
         for k in 1..=(per_rev as f64 * revolutions) as usize {
             let a = k as f64 * std::f64::consts::TAU / per_rev as f64;
-            let xy = [
-                bowl_pos[0] + radius * a.cos(),
-                bowl_pos[1] + radius * a.sin(),
-            ];
+            let xy = [bowl_pos[0] + radius * a.cos(), bowl_pos[1] + radius * a.sin()];
             plan.arm(side, at(tool_at(xy, tip_z), turned, 0.0), 2, "stir");
         }
         plan
@@ -278,37 +231,15 @@ mod tests {
     fn revolutions_count_inside_the_bowl_only() {
         let bowl = Catalog::builtin().bowl.in_distribution[0].clone();
         let mut inside = RevolutionCounter::default();
-        circle(
-            &mut inside,
-            2.25,
-            0.5 * bowl.inner(),
-            0.5 * bowl.height,
-            &bowl,
-        );
-        assert!(
-            (inside.revolutions() - 2.25).abs() < 1e-9,
-            "{}",
-            inside.revolutions()
-        );
+        circle(&mut inside, 2.25, 0.5 * bowl.inner(), 0.5 * bowl.height, &bowl);
+        assert!((inside.revolutions() - 2.25).abs() < 1e-9, "{}", inside.revolutions());
 
         let mut above_rim = RevolutionCounter::default();
-        circle(
-            &mut above_rim,
-            3.0,
-            0.5 * bowl.inner(),
-            bowl.height + 0.02,
-            &bowl,
-        );
+        circle(&mut above_rim, 3.0, 0.5 * bowl.inner(), bowl.height + 0.02, &bowl);
         assert_eq!(above_rim.revolutions(), 0.0);
 
         let mut outside_wall = RevolutionCounter::default();
-        circle(
-            &mut outside_wall,
-            3.0,
-            bowl.radius + 0.02,
-            0.5 * bowl.height,
-            &bowl,
-        );
+        circle(&mut outside_wall, 3.0, bowl.radius + 0.02, 0.5 * bowl.height, &bowl);
         assert_eq!(outside_wall.revolutions(), 0.0);
 
         // Back and forth does not add up to turns.
