@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Which arm a pick_cup checkpoint's sampled first chunk moves, against the demonstrated one, on
+# three sets of first-frame windows: the run's training demos, the same with every window given
+# one episode's proprioception (`--same-proprio`: what is left is read from the cameras), and
+# held-out demos (made beforehand with `tenma demos --task pick_cup --episodes 40 --seed-start
+# 1000000 --image-size 64 --out HELDOUT`).
+#
+# usage: scripts/arm_choice.sh RUN CHECKPOINT CONFIG HELDOUT
+#   RUN         an eval-all run folder (its demos/ and train/tenma/)
+#   CHECKPOINT  a step number (train/tenma/checkpoints/step_N) or `final`
+#   CONFIG      the experiment file the run was started with
+#   HELDOUT     the folder of held-out pick_cup demos
+set -euo pipefail
+[ $# -eq 4 ] || { sed -n 2,12p "$0" >&2; exit 2; }
+run=$1 step=$2 config=$3 heldout=$4
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+tenma="$root/target/debug/tenma"
+ckpt="$run/train/tenma/checkpoints/step_$step"
+[ "$step" = final ] && ckpt="$run/train/tenma/final"
+[ -d "$ckpt" ] || { echo "no checkpoint $ckpt" >&2; exit 1; }
+tmp="$(mktemp -d)"
+trap 'rm -rf "$tmp"' EXIT
+# The held-out demos through the same experiment file, but with their own seeds and count
+# (readout reads the episodes the experiment's [demos] names).
+count=$(ls "$heldout"/pick_cup_in_distribution_*.mcap | wc -l)
+first=$(ls "$heldout"/pick_cup_in_distribution_*.mcap | head -1 | sed 's/.*_0*\([0-9][0-9]*\)\.mcap$/\1/')
+grep -v '^seed_start' "$config" | sed "s/^per_task = .*/per_task = $count\nseed_start = $first/" > "$tmp/heldout.toml"
+for set in training same-proprio held-out; do
+  case $set in
+    training) "$tenma" readout --config "$config" --checkpoint "$ckpt" --demos "$run/demos" --task pick_cup --out "$tmp/r.safetensors" >"$tmp/log" 2>&1; demos=$run/demos ;;
+    same-proprio) "$tenma" readout --config "$config" --checkpoint "$ckpt" --demos "$run/demos" --task pick_cup --out "$tmp/r.safetensors" --same-proprio >"$tmp/log" 2>&1; demos=$run/demos ;;
+    held-out) "$tenma" readout --config "$tmp/heldout.toml" --checkpoint "$ckpt" --demos "$heldout" --task pick_cup --out "$tmp/r.safetensors" >"$tmp/log" 2>&1; demos=$heldout ;;
+  esac || { cat "$tmp/log" >&2; exit 1; }
+  echo "$set: $(python3 "$root/scripts/first_frame_side.py" "$demos" --features "$tmp/r.safetensors" | sed -n 2p)"
+done
