@@ -1013,38 +1013,41 @@ mod tests {
     #[test]
     fn noise_samples_equal_training_on_repeated_windows() -> Result<()> {
         // K noisy copies per window must be exactly the K = 1 loss on a batch where every window
-        // appears K times in a row (same weights, same noise stream), and give the same gradients.
-        let cfg = TenmaConfig { noise_samples: 3, ..tiny(EncoderAttention::Factorized) };
-        let copies = Tenma::new(cfg, &Device::Cpu)?;
-        let plain = Tenma::new(TenmaConfig { noise_samples: 1, ..cfg }, &Device::Cpu)?;
-        let b = batch(&cfg, 2, &[(8, 8), (8, 8)], 3)?;
-        let rep = Tensor::new(&[0u32, 0, 0, 1, 1, 1], &Device::Cpu)?;
-        let r = |t: &Tensor| t.index_select(&rep, 0);
-        let Prompt::Tokens { ids, mask } = &b.prompt else { unreachable!("tokens") };
-        let repeated = Batch {
-            obs: ObsWindow {
-                cameras: b.obs.cameras.iter().map(|c| match c {
-                    Camera::Pixels(p) => Ok(Camera::Pixels(r(p)?)),
-                    _ => unreachable!("pixels"),
-                }).collect::<Result<_>>()?,
-                proprio: r(&b.obs.proprio)?,
-                proprio_mask: b.obs.proprio_mask.clone(),
-            },
-            prompt: Prompt::Tokens { ids: r(ids)?, mask: r(mask)? },
-            action: r(&b.action)?,
-            action_pad: r(&b.action_pad)?,
-            action_mask: None,
-        };
-        let noise = || SmallRng::seed_from_u64(5);
-        let (lk, l1) = (copies.loss(&b, &mut noise())?, plain.loss(&repeated, &mut noise())?);
-        let (vk, v1) = (lk.to_scalar::<f32>()?, l1.to_scalar::<f32>()?);
-        assert!((vk - v1).abs() <= 1e-5 * v1.abs(), "{vk} vs {v1}");
-        let (gk, g1) = (lk.backward()?, l1.backward()?);
-        for (name, var) in copies.varmap.data().lock().unwrap().iter() {
-            let other = &plain.varmap.data().lock().unwrap()[name];
-            let (a, b) = (gk.get(var.as_tensor()).expect("grad"), g1.get(other.as_tensor()).expect("grad"));
-            let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
-            assert!(max_diff(a, b) <= 1e-4 * scale, "{name}: gradients differ");
+        // appears K times in a row (same weights, same noise stream), and give the same gradients;
+        // with the pooled conditioning too, which is repeated per copy like the keys and values.
+        for pooled_condition in [false, true] {
+            let cfg = TenmaConfig { noise_samples: 3, pooled_condition, ..tiny(EncoderAttention::Factorized) };
+            let copies = Tenma::new(cfg, &Device::Cpu)?;
+            let plain = Tenma::new(TenmaConfig { noise_samples: 1, ..cfg }, &Device::Cpu)?;
+            let b = batch(&cfg, 2, &[(8, 8), (8, 8)], 3)?;
+            let rep = Tensor::new(&[0u32, 0, 0, 1, 1, 1], &Device::Cpu)?;
+            let r = |t: &Tensor| t.index_select(&rep, 0);
+            let Prompt::Tokens { ids, mask } = &b.prompt else { unreachable!("tokens") };
+            let repeated = Batch {
+                obs: ObsWindow {
+                    cameras: b.obs.cameras.iter().map(|c| match c {
+                        Camera::Pixels(p) => Ok(Camera::Pixels(r(p)?)),
+                        _ => unreachable!("pixels"),
+                    }).collect::<Result<_>>()?,
+                    proprio: r(&b.obs.proprio)?,
+                    proprio_mask: b.obs.proprio_mask.clone(),
+                },
+                prompt: Prompt::Tokens { ids: r(ids)?, mask: r(mask)? },
+                action: r(&b.action)?,
+                action_pad: r(&b.action_pad)?,
+                action_mask: None,
+            };
+            let noise = || SmallRng::seed_from_u64(5);
+            let (lk, l1) = (copies.loss(&b, &mut noise())?, plain.loss(&repeated, &mut noise())?);
+            let (vk, v1) = (lk.to_scalar::<f32>()?, l1.to_scalar::<f32>()?);
+            assert!((vk - v1).abs() <= 1e-5 * v1.abs(), "pooled {pooled_condition}: {vk} vs {v1}");
+            let (gk, g1) = (lk.backward()?, l1.backward()?);
+            for (name, var) in copies.varmap.data().lock().unwrap().iter() {
+                let other = &plain.varmap.data().lock().unwrap()[name];
+                let (a, b) = (gk.get(var.as_tensor()).expect("grad"), g1.get(other.as_tensor()).expect("grad"));
+                let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
+                assert!(max_diff(a, b) <= 1e-4 * scale, "pooled {pooled_condition}: {name}: gradients differ");
+            }
         }
         Ok(())
     }
