@@ -25,11 +25,13 @@ trap 'rm -rf "$tmp"' EXIT
 count=$(ls "$heldout"/pick_cup_in_distribution_*.mcap | wc -l)
 first=$(ls "$heldout"/pick_cup_in_distribution_*.mcap | head -1 | sed 's/.*_0*\([0-9][0-9]*\)\.mcap$/\1/')
 grep -v '^seed_start' "$config" | sed "s/^per_task = .*/per_task = $count\nseed_start = $first/" > "$tmp/heldout.toml"
-for set in training same-proprio held-out; do
-  case $set in
-    training) "$tenma" readout --config "$config" --checkpoint "$ckpt" --demos "$run/demos" --task pick_cup --out "$tmp/r.safetensors" >"$tmp/log" 2>&1; demos=$run/demos ;;
-    same-proprio) "$tenma" readout --config "$config" --checkpoint "$ckpt" --demos "$run/demos" --task pick_cup --out "$tmp/r.safetensors" --same-proprio >"$tmp/log" 2>&1; demos=$run/demos ;;
-    held-out) "$tenma" readout --config "$tmp/heldout.toml" --checkpoint "$ckpt" --demos "$heldout" --task pick_cup --out "$tmp/r.safetensors" >"$tmp/log" 2>&1; demos=$heldout ;;
-  esac || { cat "$tmp/log" >&2; exit 1; }
-  echo "$set: $(python3 "$root/scripts/first_frame_side.py" "$demos" --features "$tmp/r.safetensors" | sed -n 2p)"
-done
+# readout CONFIG DEMOS [--same-proprio]: the first-chunk arm line for those demos' windows.
+readout() {
+  "$tenma" readout --config "$1" --checkpoint "$ckpt" --demos "$2" --task pick_cup --out "$tmp/r.safetensors" "${@:3}" >"$tmp/log" 2>&1 \
+    || { cat "$tmp/log" >&2; exit 1; }
+  python3 "$root/scripts/first_frame_side.py" "$2" --features "$tmp/r.safetensors" | sed -n 2p
+}
+# Assigned before printing, so that a failed read-out stops the script (set -e).
+line=$(readout "$config" "$run/demos"); echo "training: $line"
+line=$(readout "$config" "$run/demos" --same-proprio); echo "same-proprio: $line"
+line=$(readout "$tmp/heldout.toml" "$heldout"); echo "held-out: $line"
