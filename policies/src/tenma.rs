@@ -567,10 +567,10 @@ impl Tenma {
                 d,
                 vb.pp("timestep_embedder"),
             )?,
-            pooled_condition: match cfg.pooled_condition {
-                true => Some(Mlp::new(d, d, d, vb.pp("pooled_condition"))?),
-                false => None,
-            },
+            pooled_condition: cfg
+                .pooled_condition
+                .then(|| Mlp::new(d, d, d, vb.pp("pooled_condition")))
+                .transpose()?,
             decoder: (0..cfg.decoder_layers)
                 .map(|i| DecoderBlock::new(&cfg, vb.pp(format!("decoder.{i}"))))
                 .collect::<Result<_>>()?,
@@ -734,10 +734,11 @@ impl Tenma {
     /// and values, computed once per observation and reused by every denoising step.
     pub fn context(&self, encoded: &Tensor) -> Result<ObsContext> {
         let (b, t, s, d) = encoded.dims4()?;
-        let pooled = match &self.pooled_condition {
-            Some(mlp) => Some(mlp.forward(&encoded.narrow(1, t - 1, 1)?.mean((1, 2))?)?),
-            None => None,
-        };
+        let pooled = self
+            .pooled_condition
+            .as_ref()
+            .map(|mlp| mlp.forward(&encoded.narrow(1, t - 1, 1)?.mean((1, 2))?))
+            .transpose()?;
         let ctx = encoded.reshape((b, t * s, d))?;
         let kv = self
             .decoder
@@ -828,10 +829,10 @@ impl Policy for Tenma {
         if copies > 1 {
             ctx.kv = ctx.kv.iter().map(|kv| kv.repeat_batch(copies)).collect::<candle_core::Result<_>>()?;
             ctx.batch = b * copies;
-            ctx.pooled = match ctx.pooled {
-                Some(p) => Some(p.unsqueeze(1)?.broadcast_as((b, copies, p.dim(1)?))?.reshape((b * copies, ()))?),
-                None => None,
-            };
+            ctx.pooled = ctx
+                .pooled
+                .map(|p| p.unsqueeze(1)?.broadcast_as((b, copies, p.dim(1)?))?.reshape((b * copies, ())))
+                .transpose()?;
             let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
                 let (_, n, a) = t.dims3()?;
                 t.unsqueeze(1)?.broadcast_as((b, copies, n, a))?.reshape((b * copies, n, a))

@@ -7,11 +7,12 @@ use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::expert::{ArmTarget, Plan, jaw_across, offset};
-use super::objects::Cup;
+use super::expert::{ArmTarget, Plan, jaw_across, offset, yaw_of};
+use super::objects::{Cup, Profile};
 use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
 use crate::arm::Side;
 use crate::error::Result;
+use crate::ik::tool_down;
 use crate::scene::{SceneXml, TABLE_HEIGHT};
 use crate::sim::{Pose, Sim};
 
@@ -115,9 +116,13 @@ impl Task for PickCup {
         let pos = sim.body_pose(self.body).pos;
         let mut plan = Plan::from_current(sim);
         let home = plan.start[side.index()].pose;
-        // The jaw closes across the cup's x axis or, by the cup's 90-degree symmetry (exact for a
-        // square cup, any angle would do for a round one), whichever turns the wrist least.
-        let rot = jaw_across(self.yaw, std::f64::consts::FRAC_PI_2, &home.rot);
+        // A round cup looks the same at every yaw, so the wrist keeps its heading: turning it by
+        // the cup's hidden yaw would put noise no camera shows into the demonstrations. A square
+        // cup's jaw closes across its faces, whichever pair turns the wrist least.
+        let rot = match cup.profile {
+            Profile::Round => tool_down(yaw_of(&home.rot)),
+            Profile::Square => jaw_across(self.yaw, std::f64::consts::FRAC_PI_2, &home.rot),
+        };
         // Pads centred on the cup's body, but never lower than 3 cm above the table for the tips.
         let grasp_z = (pos[2]).max(TABLE_HEIGHT + 0.03);
         let grasp = [pos[0], pos[1], grasp_z];
