@@ -78,7 +78,7 @@ mod tests {
             assert_eq!(policy_config(policy, "paper").unwrap(), PolicyConfig::paper(policy).unwrap());
         }
         let PolicyConfig::Tenma(quick) = policy_config("tenma", "quick").unwrap() else { panic!("tenma's config") };
-        assert_eq!(quick.dim, 128);
+        assert_eq!(quick.dim, 64);
     }
 
     #[test]

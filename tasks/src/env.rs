@@ -30,7 +30,10 @@ pub struct EnvConfig {
     pub action_mode: ActionMode,
     /// The episode ends (step type `Last`) after this many control steps.
     pub max_steps: usize,
-    /// Uniform noise (radians) on the home joint angles at reset.
+    /// Uniform noise (radians) on the home joint angles at reset. Small: every camera sees the
+    /// arms, so a larger jitter (0.03 rad moved a wrist camera's view by pixels) names each
+    /// scene in the images, and a policy trained on a hundred scenes memorised that instead of
+    /// reading where the object stands (results/ablations/pick_cup_small/).
     pub initial_joint_noise: f64,
     pub scene: SceneParams,
 }
@@ -45,7 +48,7 @@ impl Default for EnvConfig {
             physics_dt: 0.002,
             action_mode: ActionMode::EndEffector,
             max_steps: 400,
-            initial_joint_noise: 0.03,
+            initial_joint_noise: 0.005,
             scene: SceneParams::default(),
         }
     }
