@@ -31,9 +31,9 @@ pub struct EnvConfig {
     /// The episode ends (step type `Last`) after this many control steps.
     pub max_steps: usize,
     /// Uniform noise (radians) on the home joint angles at reset. Small: every camera sees the
-    /// arms, so a larger jitter (0.03 rad moved a wrist camera's view by pixels) names each
-    /// scene in the images, and a policy trained on a hundred scenes memorised that instead of
-    /// reading where the object stands (results/ablations/pick_cup_small/).
+    /// arms, so a larger jitter (0.03 rad per joint moves a wrist camera by centimetres) names
+    /// each scene in the images, and a policy trained on a hundred scenes memorised that instead
+    /// of reading where the object stands (results/ablations/pick_cup_small/).
     pub initial_joint_noise: f64,
     pub scene: SceneParams,
 }
