@@ -76,7 +76,7 @@ fn env(steps: usize, size: usize) -> Result<()> {
     let substeps = EnvConfig::default().substeps();
     let cameras = tasks::CAMERAS.len();
     let mut blind = Env::new(EnvConfig { cameras: vec![], ..EnvConfig::default() })?;
-    let mut seeing = Env::new(EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() })?;
+    let mut seeing = Env::new(EnvConfig::with_image_size(size))?;
     let episode = |env: &mut Env| -> Result<()> {
         env.reset(0)?;
         for t in 0..steps {

@@ -58,9 +58,8 @@ pub struct DemoSummary {
     pub failed: usize,
 }
 
-pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, image_size: usize, out: &Path) -> Result<DemoSummary> {
+pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg: &EnvConfig, out: &Path) -> Result<DemoSummary> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let cfg = EnvConfig { image_width: image_size, image_height: image_size, ..EnvConfig::default() };
     let catalog = Catalog::builtin();
     let (written, skipped, failed) = (AtomicUsize::new(0), AtomicUsize::new(0), AtomicUsize::new(0));
     let bar = ProgressBar::new(episodes).with_style(
@@ -128,7 +127,8 @@ mod tests {
     fn demos_are_written_read_back_and_resumed() {
         let dir = std::env::temp_dir().join(format!("tenma-demos-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let summary = run(TaskName::PickCup, Variant::InDistribution, 2, 0, 32, &dir).unwrap();
+        let cfg = EnvConfig::with_image_size(32);
+        let summary = run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir).unwrap();
         assert_eq!(summary.written + summary.failed, 2);
         assert_eq!(summary.written, 2, "the pick_cup expert should succeed on seeds 0 and 1");
         let path = episode_path(&dir, TaskName::PickCup, Variant::InDistribution, 0);
@@ -144,13 +144,7 @@ mod tests {
         }
         // The same seed re-recorded gives the same episode: identical arrays, and times equal up
         // to MCAP's nanosecond timestamps.
-        let mut env = TaskEnv::new(
-            TaskName::PickCup,
-            Variant::InDistribution,
-            EnvConfig { image_width: 32, image_height: 32, ..EnvConfig::default() },
-            Catalog::builtin(),
-        )
-        .unwrap();
+        let mut env = TaskEnv::new(TaskName::PickCup, Variant::InDistribution, cfg.clone(), Catalog::builtin()).unwrap();
         let again = record(&mut env, 0).unwrap().frames;
         assert_eq!(again.len(), episode.frames.len());
         for (a, b) in again.iter().zip(&episode.frames) {
@@ -158,7 +152,7 @@ mod tests {
             assert!((a.time - b.time).abs() < 1e-9);
         }
         // A second run finds both files and records nothing.
-        let again = run(TaskName::PickCup, Variant::InDistribution, 2, 0, 32, &dir).unwrap();
+        let again = run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir).unwrap();
         assert_eq!((again.written, again.skipped_existing), (0, 2));
         // An independent reader agrees on the counts.
         let status = std::process::Command::new("python3")

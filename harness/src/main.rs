@@ -266,7 +266,7 @@ fn main() -> ExitCode {
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, out } => {
-            demos::run(task, variant, episodes, seed_start, image_size, &out).map(|_| ())
+            demos::run(task, variant, episodes, seed_start, &tasks::EnvConfig::with_image_size(image_size), &out).map(|_| ())
         }
         Command::ExpertCheck { task, variant, episodes, seed_start, csv } => {
             let tasks = task.map_or(TaskName::ALL.to_vec(), |t| vec![t]);

@@ -59,7 +59,7 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
     let c = &exp.config;
     timed("demos", &mut || {
         for &task in &c.tasks {
-            crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, c.demos.image_size, &layout.demos())?;
+            crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, &c.demos.env(), &layout.demos())?;
         }
         Ok(())
     })?;

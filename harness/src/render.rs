@@ -6,10 +6,6 @@ use anyhow::{Context, Result};
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{Env, EnvConfig, Image};
 
-fn camera_config(size: usize) -> EnvConfig {
-    EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() }
-}
-
 fn save(sheet: &Image, out: &Path) -> Result<()> {
     sheet.save_png(out).with_context(|| format!("writing {}", out.display()))?;
     tracing::info!("wrote {} ({}x{})", out.display(), sheet.width, sheet.height);
@@ -18,7 +14,7 @@ fn save(sheet: &Image, out: &Path) -> Result<()> {
 
 /// The four camera views of the bare bimanual robot, side by side.
 pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
-    let mut env = Env::new(camera_config(size)).context("building the bimanual scene")?;
+    let mut env = Env::new(EnvConfig::with_image_size(size)).context("building the bimanual scene")?;
     let ts = env.reset(seed)?;
     save(&Image::grid(&[ts.observation.images]), out)
 }
@@ -26,7 +22,7 @@ pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
 /// A contact sheet of a task episode: one row per moment (reset, then three moments of the
 /// expert's episode), one column per camera.
 pub fn task(task: TaskName, variant: Variant, seed: u64, size: usize, out: &Path) -> Result<()> {
-    let mut env = TaskEnv::new(task, variant, camera_config(size), Catalog::builtin())?;
+    let mut env = TaskEnv::new(task, variant, EnvConfig::with_image_size(size), Catalog::builtin())?;
     let mut frames: Vec<Vec<Image>> = Vec::new();
     let outcome = env.run_expert(seed, |ts, _| frames.push(ts.observation.images.clone()))?;
     let last = env.env_mut().render()?;

@@ -55,6 +55,11 @@ impl Default for EnvConfig {
 }
 
 impl EnvConfig {
+    /// The default environment with square camera images of `size` pixels.
+    pub fn with_image_size(size: usize) -> Self {
+        EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() }
+    }
+
     /// Physics steps per control step.
     pub fn substeps(&self) -> usize {
         (1.0 / (self.control_hz * self.physics_dt)).round() as usize

@@ -183,7 +183,7 @@ fn wrist_cameras_move_with_their_arms() {
 
 #[test]
 fn scene_edits_take_effect() {
-    let mut env = Env::new(EnvConfig { image_width: 64, image_height: 64, ..EnvConfig::default() }).unwrap();
+    let mut env = Env::new(EnvConfig::with_image_size(64)).unwrap();
     let before = env.reset(0).unwrap().observation.images;
     env.sim_mut().set_material_rgba("table", [0.1, 0.6, 0.2, 1.0]).unwrap();
     let recoloured = env.render().unwrap();

@@ -130,7 +130,7 @@ fn one_task_variant_seed_gives_identical_episodes() {
 
 #[test]
 fn scene_shift_changes_what_the_cameras_see() {
-    let cfg = EnvConfig { image_width: 48, image_height: 48, ..EnvConfig::default() };
+    let cfg = EnvConfig::with_image_size(48);
     let first_images = |variant| {
         let mut env = TaskEnv::new(TaskName::PickCup, variant, cfg.clone(), Catalog::builtin()).unwrap();
         env.reset(3).unwrap().0.observation.images

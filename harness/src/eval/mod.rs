@@ -25,7 +25,7 @@ use policies::standardizer::EmbodimentStats;
 use policies::zoo::{BoxedPolicy, PolicyConfig, checkpoint_config};
 use rayon::prelude::*;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
-use tasks::{EnvConfig, StepType};
+use tasks::StepType;
 
 use crate::train::checkpoint;
 use crate::train::config::Experiment;
@@ -218,10 +218,9 @@ impl<'a> Worker<'a> {
             (None, EXPERT) => Box::new(ExpertController::default()),
             (None, _) => Box::new(NoopController::default()),
         };
-        let size = exp.config.demos.image_size;
         let key = (job.task, job.variant, rendered);
         if !self.envs.contains_key(&key) {
-            let mut cfg = EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() };
+            let mut cfg = exp.config.demos.env();
             if !rendered {
                 cfg.cameras.clear();
             }

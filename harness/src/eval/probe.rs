@@ -18,7 +18,6 @@ use anyhow::{Context, Result};
 use tasks::arm::Side;
 use tasks::layout::{self, ActionMode};
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
-use tasks::EnvConfig;
 
 use super::controller::{ExpertController, PolicyController};
 use super::recording::Trace;
@@ -82,9 +81,7 @@ fn busier_arm(proprio: &[Vec<f32>]) -> Side {
 
 /// Compares `checkpoint`'s rollouts with the expert's on `seeds` of (task, variant).
 pub fn probe(exp: &Experiment, checkpoint: &Checkpoint, task: TaskName, variant: Variant, seeds: std::ops::Range<u64>) -> Result<Vec<SeedProbe>> {
-    let size = exp.config.demos.image_size;
-    let cfg = EnvConfig { image_width: size, image_height: size, ..EnvConfig::default() };
-    let mut env = TaskEnv::new(task, variant, cfg, Catalog::builtin())?;
+    let mut env = TaskEnv::new(task, variant, exp.config.demos.env(), Catalog::builtin())?;
     let model = checkpoint.load()?;
     let (h, execute) = (checkpoint.config.obs_horizon(), exp.config.eval.execute_steps);
     let mut out = Vec::new();

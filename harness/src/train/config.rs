@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
+use tasks::EnvConfig;
 use tasks::task::{TaskName, Variant};
 
 use policies::zoo::PolicyConfig;
@@ -56,6 +57,9 @@ pub struct DemosConfig {
     pub seed_start: u64,
     /// Width and height of every camera image.
     pub image_size: usize,
+    /// Uniform noise (radians) on the arms' home joint angles at every reset, of the
+    /// demonstrations and of the eval episodes alike (`EnvConfig::initial_joint_noise`).
+    pub reset_joint_noise: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -138,7 +142,14 @@ impl Default for ExperimentConfig {
 
 impl Default for DemosConfig {
     fn default() -> Self {
-        Self { per_task: 50, seed_start: 0, image_size: 96 }
+        Self { per_task: 50, seed_start: 0, image_size: 96, reset_joint_noise: EnvConfig::default().initial_joint_noise }
+    }
+}
+
+impl DemosConfig {
+    /// The environment every demonstration and eval episode of the experiment runs in.
+    pub fn env(&self) -> EnvConfig {
+        EnvConfig { initial_joint_noise: self.reset_joint_noise, ..EnvConfig::with_image_size(self.image_size) }
     }
 }
 
@@ -238,6 +249,9 @@ impl Experiment {
         if !(c.train.proprio_noise >= 0.0 && c.train.proprio_noise.is_finite()) {
             bail!("{file}: train.proprio_noise must be a finite number >= 0, got {}", c.train.proprio_noise);
         }
+        if !(c.demos.reset_joint_noise >= 0.0 && c.demos.reset_joint_noise.is_finite()) {
+            bail!("{file}: demos.reset_joint_noise must be a finite number >= 0, got {}", c.demos.reset_joint_noise);
+        }
         if !(0.0..1.0).contains(&c.train.first_frames) {
             bail!("{file}: train.first_frames must be in [0, 1), got {}", c.train.first_frames);
         }
@@ -307,6 +321,10 @@ mod tests {
         assert_eq!(exp.config.tasks, TaskName::ALL.to_vec());
         assert_eq!(exp.model_profile(), "e");
         assert_eq!(exp.config.controlled, None);
+        assert_eq!(exp.config.demos.env().initial_joint_noise, EnvConfig::default().initial_joint_noise);
+        let jittered = Experiment::parse("[demos]\nimage_size = 32\nreset_joint_noise = 0.03\n", Path::new("e.toml"), "e").unwrap();
+        let env = jittered.config.demos.env();
+        assert_eq!((env.image_width, env.image_height, env.initial_joint_noise), (32, 32, 0.03));
         let controlled = Experiment::parse("[controlled]\ntokens_per_camera = 4\n", Path::new("e.toml"), "e").unwrap();
         assert_eq!(controlled.config.controlled.map(|c| c.tokens_per_camera), Some(4));
     }
@@ -338,6 +356,7 @@ mod tests {
             ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
             ("[train]\nproprio_noise = -1.0\n", "train.proprio_noise"),
+            ("[demos]\nreset_joint_noise = -0.01\n", "demos.reset_joint_noise"),
             ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
             ("model_profile = \"quick\"\n[model.tenma]\nnoise_sample = 1\n", "noise_sample"),
             ("model_profile = \"quick\"\n[model.octo]\nnoise_samples = 1\n", "model.octo"),

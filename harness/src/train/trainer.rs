@@ -424,7 +424,7 @@ mod tests {
         let root = std::env::temp_dir().join(format!("tenma-train-tokens-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         let demos = root.join("demos");
-        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, 32, &demos)?;
+        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos)?;
         let mut exp = Experiment::load("smoke")?;
         exp.config.tasks = vec![TaskName::PickCup];
         exp.config.demos.image_size = 32;
@@ -456,7 +456,7 @@ mod tests {
         let prompts = PromptEncoder::for_model(language_of(&cfg), &Device::Cpu)?;
         let execute = exp.config.eval.execute_steps;
         let mut ctl = PolicyController::new(model.as_ref(), &stats, &prompts, Some(&encoder), cfg.obs_horizon(), execute);
-        let env_cfg = tasks::EnvConfig { image_width: 32, image_height: 32, ..tasks::EnvConfig::default() };
+        let env_cfg = tasks::EnvConfig::with_image_size(32);
         let mut env = tasks::task::TaskEnv::new(TaskName::PickCup, Variant::InDistribution, env_cfg, tasks::task::Catalog::builtin())?;
         let before = encoder.calls.load(Ordering::SeqCst);
         let ended = crate::eval::rollout(&mut env, &mut ctl, 7, None)?;
@@ -475,7 +475,7 @@ mod tests {
         let root = std::env::temp_dir().join(format!("tenma-train-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         let (demos, out) = (root.join("demos"), root.join("run"));
-        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, 32, &demos)?;
+        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos)?;
         let mut exp = Experiment::load("smoke")?;
         exp.config.tasks = vec![TaskName::PickCup];
         exp.config.demos.image_size = 32;
