@@ -98,11 +98,16 @@ fn optim_config(exp: &Experiment) -> OptimConfig {
 /// resumes but another model, data selection or schedule does not.
 pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> String {
     let c = &exp.config;
+    let mut demos = json!(c.demos);
+    // Only when changed from the default, and the train options below only when on, so runs
+    // started before the option existed still resume.
+    if c.demos.reset_joint_noise == tasks::EnvConfig::default().initial_joint_noise {
+        demos.as_object_mut().map(|d| d.remove("reset_joint_noise"));
+    }
     let mut doc = json!({
         "policy": policy, "model": model.config_json(), "optim": optim_config(exp), "batch_size": c.train.batch_size,
-        "tasks": c.tasks, "demos": c.demos, "seed": c.seed,
+        "tasks": c.tasks, "demos": demos, "seed": c.seed,
     });
-    // Only when on, so runs started before the option existed still resume.
     if c.train.proprio_dropout > 0.0 {
         doc["proprio_dropout"] = json!(c.train.proprio_dropout);
     }
@@ -349,6 +354,18 @@ mod tests {
         assert!(optim.lr_at(110) < 1e-15);
         exp.config.train.lr_schedule = LrSchedule::Constant;
         assert_eq!(optim_config(&exp).lr_at(110), lr);
+        Ok(())
+    }
+
+    #[test]
+    fn the_hash_ignores_the_run_length_but_not_the_reset_noise() -> Result<()> {
+        let mut exp = Experiment::load("smoke")?;
+        let model = exp.policy_config("tenma")?;
+        let base = config_hash(&exp, "tenma", &model);
+        exp.config.train.steps += 100;
+        assert_eq!(config_hash(&exp, "tenma", &model), base, "a longer run resumes");
+        exp.config.demos.reset_joint_noise = 0.03;
+        assert_ne!(config_hash(&exp, "tenma", &model), base, "demos from another reset do not");
         Ok(())
     }
 
