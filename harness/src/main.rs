@@ -236,11 +236,11 @@ fn main() -> ExitCode {
     }
     if std::env::var_os("LP_NUM_THREADS").is_none() {
         // Mesa 22.3's llvmpipe (Debian 12's software renderer) hands each frame to rasterizer
-        // threads and, while they finish it, scans the frame's resource list from the rendering
-        // thread: two runs here segfaulted in that scan (swrast_dri.so, llvmpipe's resource-reference
-        // lookup), one in the demos stage after 100 episodes. With 0 it rasterizes in the rendering
-        // thread; `tenma bench env --size 64` showed no change in ms per image (3.3-3.5 vs
-        // 3.0-3.3), as our own workers already keep the cores busy.
+        // threads and scans the frame's resource list from the rendering thread: runs here
+        // segfaulted in that scan, and one did again with 0 rasterizer threads, which is why
+        // every GL call now also holds one process-wide lock (`tasks::camera`). With 0 it
+        // rasterizes in the rendering thread; `tenma bench env --size 64` showed no change in ms
+        // per image (3.3-3.5 vs 3.0-3.3), as our own workers already keep the cores busy.
         // SAFETY: no other thread exists yet.
         unsafe { std::env::set_var("LP_NUM_THREADS", "0") };
     }

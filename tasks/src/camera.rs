@@ -4,6 +4,9 @@
 //! after another. Shadows and multisampling are off in the scene's `<visual>` settings: with
 //! MuJoCo's defaults a 96x96 image costs 10x more on a software rasteriser.
 
+use std::mem::ManuallyDrop;
+use std::sync::{Mutex, MutexGuard};
+
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
@@ -12,8 +15,24 @@ use crate::error::{Result, SimError};
 use crate::image::Image;
 use crate::sim::Sim;
 
+/// Held by every GL call of the process: making, drawing with and dropping a renderer.
+///
+/// Mesa 22.3's llvmpipe (Debian 12's software renderer) crashed with two contexts drawing at
+/// once on different threads: two crashes on one VM in a day (the latest in an eval with a worker
+/// per core), both at the same instruction (swrast_dri.so+0x6e00dc), which walks the resources a
+/// context's queued scene references and read a scene pointer that was garbage. The latest ran
+/// with rasterizer threads off (`LP_NUM_THREADS=0`), so what raced was the other context's
+/// thread. Rendering is a small part of a worker's step, so serialising it costs little.
+static GL: Mutex<()> = Mutex::new(());
+
+fn gl_lock() -> MutexGuard<'static, ()> {
+    // A panic while drawing leaves no GL state half-changed that another context shares.
+    GL.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 pub struct CameraRig {
-    renderer: MjRenderer,
+    /// Dropped in `Drop` under the GL lock.
+    renderer: ManuallyDrop<MjRenderer>,
     cameras: Vec<(String, usize)>,
     width: usize,
     height: usize,
@@ -25,14 +44,17 @@ impl CameraRig {
             .iter()
             .map(|&n| Ok((n.to_string(), sim.id(MjtObjBase::mjOBJ_CAMERA, "camera", n)?)))
             .collect::<Result<Vec<_>>>()?;
-        let renderer = MjRenderer::builder()
-            .width(width as u32)
-            .height(height as u32)
-            .rgb(true)
-            .depth(false)
-            .build(sim.model())
-            .map_err(|e| SimError::Renderer(format!("{e:?}")))?;
-        Ok(CameraRig { renderer, cameras, width, height })
+        let renderer = {
+            let _gl = gl_lock();
+            MjRenderer::builder()
+                .width(width as u32)
+                .height(height as u32)
+                .rgb(true)
+                .depth(false)
+                .build(sim.model())
+                .map_err(|e| SimError::Renderer(format!("{e:?}")))?
+        };
+        Ok(CameraRig { renderer: ManuallyDrop::new(renderer), cameras, width, height })
     }
 
     pub fn names(&self) -> impl Iterator<Item = &str> {
@@ -46,6 +68,7 @@ impl CameraRig {
     /// Renders every camera of the rig at the current state, in the rig's order.
     pub fn render(&mut self, sim: &mut Sim) -> Result<Vec<Image>> {
         let mut images = Vec::with_capacity(self.cameras.len());
+        let _gl = gl_lock();
         for &(_, id) in &self.cameras {
             self.renderer.set_camera(MjvCamera::new_fixed(id));
             self.renderer.sync_data(sim.data_mut()).map_err(|e| SimError::Renderer(format!("{e:?}")))?;
@@ -54,5 +77,13 @@ impl CameraRig {
             images.push(Image { width: self.width, height: self.height, rgb: rgb.to_vec() });
         }
         Ok(images)
+    }
+}
+
+impl Drop for CameraRig {
+    fn drop(&mut self) {
+        let _gl = gl_lock();
+        // SAFETY: dropped once, here; the rig is not used afterwards.
+        unsafe { ManuallyDrop::drop(&mut self.renderer) };
     }
 }
