@@ -7,7 +7,7 @@
 //! weights across every 2-pixel position, which is what a policy trained from scratch on a few
 //! thousand windows needs to localize an object. Why not 3 x 3 convolutions (Octo's SmallStem):
 //! candle's CPU backward of a strided convolution is a direct loop, and such a stem made a quick
-//! training step at least 40% slower (measured in results/quick/README.md); this one is matmuls.
+//! training step at least 40% slower (measured in results/quick/third-run/README.md); this one is matmuls.
 //!
 //! Optional keypoints (spatial softmax, as robomimic's and Diffusion Policy's image encoders): K
 //! maps of logits over the 4-pixel cells, each read out as its expected (x, y). A p-pixel token
