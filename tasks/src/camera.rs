@@ -22,11 +22,12 @@ use crate::sim::Sim;
 /// per core), both at the same instruction (swrast_dri.so+0x6e00dc), which walks the resources a
 /// context's queued scene references and read a scene pointer that was garbage. The latest ran
 /// with rasterizer threads off (`LP_NUM_THREADS=0`), so what raced was the other context's
-/// thread. Rendering is a small part of a worker's step, so serialising it costs little.
+/// thread. What serialising costs two workers is not measured yet: at 64 px the four cameras
+/// take ~13 ms of a control step (`tenma bench env --size 64`: 3.0-3.5 ms per image).
 static GL: Mutex<()> = Mutex::new(());
 
 fn gl_lock() -> MutexGuard<'static, ()> {
-    // A panic while drawing leaves no GL state half-changed that another context shares.
+    // A panic in another thread's draw must not stop this one from drawing.
     GL.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
