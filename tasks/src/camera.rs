@@ -22,8 +22,10 @@ use crate::sim::Sim;
 /// per core), both at the same instruction (swrast_dri.so+0x6e00dc), which walks the resources a
 /// context's queued scene references and read a scene pointer that was garbage. The latest ran
 /// with rasterizer threads off (`LP_NUM_THREADS=0`), so what raced was the other context's
-/// thread. What serialising costs two workers is not measured yet: at 64 px the four cameras
-/// take ~13 ms of a control step (`tenma bench env --size 64`: 3.0-3.5 ms per image).
+/// thread. The lock's price: drawing is most of a demonstration's time, so two workers record
+/// 1.6x slower (24 pick_cup demos at 64 px, `tenma demos`, one after another on the 2-core VM:
+/// 18.7-20.6 s without it, 30.7-31.4 s with it; locking only `render`, not the scene update, cost
+/// the same). Rendering each worker in a process of its own would avoid both; not done yet.
 static GL: Mutex<()> = Mutex::new(());
 
 fn gl_lock() -> MutexGuard<'static, ()> {
