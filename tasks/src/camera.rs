@@ -24,8 +24,8 @@ use crate::sim::Sim;
 /// with rasterizer threads off (`LP_NUM_THREADS=0`), so what raced was the other context's
 /// thread. The lock's price: drawing is most of a demonstration's time, so two workers record
 /// 1.6x slower (24 pick_cup demos at 64 px, `tenma demos`, one after another on the 2-core VM:
-/// 18.7-20.6 s without it, 30.7-31.4 s with it; locking only `render`, not the scene update, cost
-/// the same). Rendering each worker in a process of its own would avoid both; not done yet.
+/// 18.7-20.6 s without it, 30.7-31.3 s with it; locking only `render`, not the scene update, cost
+/// the same: 31.4 and 34.1 s). Rendering each worker in a process of its own would avoid both; not done yet.
 static GL: Mutex<()> = Mutex::new(());
 
 fn gl_lock() -> MutexGuard<'static, ()> {

@@ -362,6 +362,8 @@ mod tests {
         let mut exp = Experiment::load("smoke")?;
         let model = exp.policy_config("tenma")?;
         let base = config_hash(&exp, "tenma", &model);
+        // Smoke's schedule is constant; a cosine one ends at train.steps, so there the length is
+        // part of the schedule.
         exp.config.train.steps += 100;
         assert_eq!(config_hash(&exp, "tenma", &model), base, "a longer run resumes");
         exp.config.demos.reset_joint_noise = 0.03;
