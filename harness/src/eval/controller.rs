@@ -275,4 +275,18 @@ mod tests {
         }
         Ok(())
     }
+
+    /// The eval runs the expert without cameras and replays a failed episode with them for its
+    /// recording; that replay must be the same episode.
+    #[test]
+    fn the_expert_does_the_same_with_and_without_cameras() -> Result<()> {
+        // pour: twelve beans tumbling out of a tipped container, the most contact-rich task.
+        let mut blind = blind_env(TaskName::Pour);
+        let mut seen = TaskEnv::new(TaskName::Pour, Variant::InDistribution, EnvConfig::with_image_size(32), Catalog::builtin())?;
+        let a = rollout(&mut blind, &mut ExpertController::default(), 5, None)?;
+        let b = rollout(&mut seen, &mut ExpertController::default(), 5, None)?;
+        assert_eq!((a.success, a.steps), (b.success, b.steps));
+        assert_eq!(blind.env().proprio(), seen.env().proprio());
+        Ok(())
+    }
 }

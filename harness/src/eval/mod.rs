@@ -207,8 +207,6 @@ impl<'a> Worker<'a> {
         {
             self.models.insert(c.name.clone(), c.load()?);
         }
-        // `noop` never looks, so it runs without cameras; its failures are not recorded.
-        let rendered = job.policy != NOOP;
         let mut ctl: Box<dyn Controller + '_> = match (checkpoint, job.policy.as_str()) {
             (Some(c), _) => {
                 let model = self.models[&c.name].as_ref();
@@ -218,16 +216,12 @@ impl<'a> Worker<'a> {
             (None, EXPERT) => Box::new(ExpertController::default()),
             (None, _) => Box::new(NoopController::default()),
         };
-        let key = (job.task, job.variant, rendered);
-        if !self.envs.contains_key(&key) {
-            let mut cfg = exp.config.demos.env();
-            if !rendered {
-                cfg.cameras.clear();
-            }
-            self.envs.insert(key, TaskEnv::new(job.task, job.variant, cfg, self.catalog.clone())?);
-        }
-        let env = self.envs.get_mut(&key).expect("inserted above");
-        let mut trace = rendered.then(Trace::default);
+        // The bounds never look, so they run without cameras (drawing is most of an episode's
+        // time). A failed expert episode runs again with them for its recording: the same seed
+        // and actions give the same physics. noop's failures are not recorded.
+        let looks = checkpoint.is_some();
+        let env = task_env(&mut self.envs, &self.catalog, exp, job, looks)?;
+        let mut trace = looks.then(Trace::default);
         let start = Instant::now();
         let ended = rollout(env, ctl.as_mut(), job.seed, trace.as_mut())?;
         let wall_s = start.elapsed().as_secs_f64();
@@ -244,7 +238,21 @@ impl<'a> Worker<'a> {
             act_s: (calls > 0).then(|| act_seconds / calls as f64),
             rrd: None,
         };
-        if let (Some(trace), Some(failure)) = (trace, &ended.failure) {
+        if let Some(failure) = &ended.failure
+            && job.policy != NOOP
+        {
+            let env = task_env(&mut self.envs, &self.catalog, exp, job, true)?;
+            let trace = match trace {
+                Some(trace) => trace,
+                None => {
+                    let mut trace = Trace::default();
+                    let again = rollout(env, ctl.as_mut(), job.seed, Some(&mut trace))?;
+                    if (again.steps, &again.failure) != (ended.steps, &ended.failure) {
+                        bail!("replaying with cameras ended after {} steps at {:?}, not {} at {failure:?}", again.steps, again.failure, ended.steps);
+                    }
+                    trace
+                }
+            };
             let rel = format!("rrd/{}/{}_{}_{:06}.rrd", job.policy, job.task.name(), job.variant.name(), job.seed);
             let title = format!("{} on {} / {} seed {} ({})", job.policy, job.task.name(), job.variant.name(), job.seed, ended.prompt);
             let cameras = env.env().config().cameras.clone();
@@ -254,6 +262,25 @@ impl<'a> Worker<'a> {
         }
         Ok(row)
     }
+}
+
+/// The worker's environment for `job`'s (task, variant), with the experiment's cameras or none.
+fn task_env<'e>(
+    envs: &'e mut HashMap<(TaskName, Variant, bool), TaskEnv>,
+    catalog: &Catalog,
+    exp: &Experiment,
+    job: &Job,
+    rendered: bool,
+) -> Result<&'e mut TaskEnv> {
+    let key = (job.task, job.variant, rendered);
+    if !envs.contains_key(&key) {
+        let mut cfg = exp.config.demos.env();
+        if !rendered {
+            cfg.cameras.clear();
+        }
+        envs.insert(key, TaskEnv::new(job.task, job.variant, cfg, catalog.clone())?);
+    }
+    Ok(envs.get_mut(&key).expect("inserted above"))
 }
 
 /// How a rollout ended.
