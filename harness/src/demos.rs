@@ -4,12 +4,16 @@
 //! counted and reported. Re-running skips episodes whose file already exists, so an interrupted
 //! run resumes where it stopped.
 
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
 
-use anyhow::{Context, Result};
-use indicatif::{ParallelProgressIterator, ProgressBar, ProgressStyle};
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use tasks::layout;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{EnvConfig, EpisodeMeta, EpisodeRecord, Frame};
@@ -58,39 +62,90 @@ pub struct DemoSummary {
     pub failed: usize,
 }
 
-pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg: &EnvConfig, out: &Path) -> Result<DemoSummary> {
+/// Where the episodes are recorded.
+pub enum Recorder {
+    /// On rayon's threads in this process: their renderers draw one at a time (`tasks::camera`).
+    InProcess,
+    /// In one child process of the `tenma` binary `exe` per worker, each with its own GL state,
+    /// so drawing (most of a demo step) runs on every core at once.
+    Processes { exe: PathBuf, workers: usize },
+}
+
+impl Recorder {
+    /// Child processes of this binary, one per rayon thread; with one thread, this process.
+    pub fn processes() -> Result<Self> {
+        let workers = rayon::current_num_threads();
+        if workers == 1 {
+            return Ok(Recorder::InProcess);
+        }
+        let exe = std::env::current_exe().context("locating the tenma binary to run demo workers")?;
+        Ok(Recorder::Processes { exe, workers })
+    }
+}
+
+/// What one demo worker process records: `tenma record-demos --spec JSON`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct WorkerSpec {
+    pub task: String,
+    pub variant: String,
+    pub seeds: Vec<u64>,
+    pub env: EnvConfig,
+    pub out: PathBuf,
+}
+
+/// The outcome of one seed: written, or the expert failed and nothing was kept.
+fn record_seed(env: &mut TaskEnv, seed: u64, out: &Path) -> Result<bool> {
+    let (task, variant) = (env.task().name(), env.variant());
+    let episode = record(env, seed).with_context(|| format!("{} / {} seed {seed}", task.name(), variant.name()))?;
+    if episode.meta.success {
+        dataset::write_episode(&episode_path(out, task, variant, seed), &episode)?;
+    }
+    Ok(episode.meta.success)
+}
+
+/// Records `episodes` seeds from `seed_start`; seeds whose file exists are skipped.
+pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg: &EnvConfig, out: &Path, recorder: &Recorder) -> Result<DemoSummary> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let catalog = Catalog::builtin();
-    let (written, skipped, failed) = (AtomicUsize::new(0), AtomicUsize::new(0), AtomicUsize::new(0));
+    let seeds: Vec<u64> = (seed_start..seed_start + episodes).filter(|&s| !episode_path(out, task, variant, s).exists()).collect();
     let bar = ProgressBar::new(episodes).with_style(
         ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed} eta {eta}").unwrap(),
     );
     bar.set_prefix(format!("demos {}/{}", task.name(), variant.name()));
-    (seed_start..seed_start + episodes)
-        .into_par_iter()
-        .progress_with(bar.clone())
-        .map_init(
-            || TaskEnv::new(task, variant, cfg.clone(), catalog.clone()),
-            |env, seed| -> Result<()> {
-                let path = episode_path(out, task, variant, seed);
-                if path.exists() {
-                    skipped.fetch_add(1, Ordering::Relaxed);
-                    return Ok(());
-                }
-                let env = env.as_mut().map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
-                let episode = record(env, seed).with_context(|| format!("{} / {} seed {seed}", task.name(), variant.name()))?;
-                if episode.meta.success {
-                    dataset::write_episode(&path, &episode)?;
-                    written.fetch_add(1, Ordering::Relaxed);
-                } else {
-                    failed.fetch_add(1, Ordering::Relaxed);
-                }
-                Ok(())
-            },
-        )
-        .collect::<Result<()>>()?;
+    bar.set_position(episodes - seeds.len() as u64);
+    let (written, failed) = (AtomicUsize::new(0), AtomicUsize::new(0));
+    let tally = |kept: bool| {
+        if kept { &written } else { &failed }.fetch_add(1, Ordering::Relaxed);
+        bar.inc(1);
+    };
+    match recorder {
+        Recorder::InProcess => {
+            let catalog = Catalog::builtin();
+            seeds
+                .par_iter()
+                .map_init(
+                    || TaskEnv::new(task, variant, cfg.clone(), catalog.clone()),
+                    |env, &seed| -> Result<()> {
+                        let env = env.as_mut().map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
+                        tally(record_seed(env, seed, out)?);
+                        Ok(())
+                    },
+                )
+                .collect::<Result<()>>()?;
+        }
+        Recorder::Processes { exe, workers } => {
+            let shares: Vec<Vec<u64>> = (0..*workers).map(|w| seeds.iter().copied().skip(w).step_by(*workers).collect()).collect();
+            let specs = shares.into_iter().filter(|s| !s.is_empty()).map(|seeds| WorkerSpec {
+                task: task.name().into(),
+                variant: variant.name().into(),
+                seeds,
+                env: cfg.clone(),
+                out: out.to_path_buf(),
+            });
+            run_workers(exe, specs.collect(), &tally)?;
+        }
+    }
     bar.finish();
-    let summary = DemoSummary { written: written.into_inner(), skipped_existing: skipped.into_inner(), failed: failed.into_inner() };
+    let summary = DemoSummary { written: written.into_inner(), skipped_existing: episodes as usize - seeds.len(), failed: failed.into_inner() };
     println!(
         "demos {}/{}: {} written, {} already present, {} expert failures not kept, in {}",
         task.name(),
@@ -101,6 +156,74 @@ pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg
         out.display()
     );
     Ok(summary)
+}
+
+/// Runs one `record-demos` child per spec; each prints `kept SEED` or `failed SEED` per episode,
+/// which `tally` counts. The first child to fail stops the others (finished files stay).
+fn run_workers(exe: &Path, specs: Vec<WorkerSpec>, tally: &(dyn Fn(bool) + Sync)) -> Result<()> {
+    let mut children = Vec::new();
+    for spec in &specs {
+        let child = Command::new(exe)
+            .arg("record-demos")
+            .arg("--spec")
+            .arg(serde_json::to_string(spec)?)
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("starting the demo worker {}", exe.display()))?;
+        children.push(child);
+    }
+    let outputs: Vec<_> = children.iter_mut().map(|c| c.stdout.take().expect("piped above")).collect();
+    std::thread::scope(|scope| -> Result<()> {
+        for stdout in outputs {
+            scope.spawn(move || {
+                for line in BufReader::new(stdout).lines().map_while(std::io::Result::ok) {
+                    match line.split_once(' ') {
+                        Some(("kept", _)) => tally(true),
+                        Some(("failed", _)) => tally(false),
+                        _ => {}
+                    }
+                }
+            });
+        }
+        let mut running: Vec<_> = children.iter_mut().zip(&specs).collect();
+        while !running.is_empty() {
+            let mut still = Vec::new();
+            for (child, spec) in running {
+                match child.try_wait()? {
+                    None => still.push((child, spec)),
+                    Some(status) if status.success() => {}
+                    Some(status) => {
+                        for (other, _) in &mut still {
+                            let _ = other.kill();
+                        }
+                        bail!("the demo worker for {} seeds from {} ({} / {}) exited with {status}; its error is above", spec.seeds.len(), spec.seeds[0], spec.task, spec.variant);
+                    }
+                }
+            }
+            running = still;
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        Ok(())
+    })
+    .inspect_err(|_| {
+        for child in &mut children {
+            let _ = child.kill();
+        }
+    })
+}
+
+/// The body of a demo worker process: records its seeds one after another.
+pub fn work(spec: &WorkerSpec) -> Result<()> {
+    let task = TaskName::parse(&spec.task).with_context(|| format!("unknown task '{}'", spec.task))?;
+    let variant = Variant::parse(&spec.variant).with_context(|| format!("unknown variant '{}'", spec.variant))?;
+    let mut env = TaskEnv::new(task, variant, spec.env.clone(), Catalog::builtin()).with_context(|| format!("building {}", task.name()))?;
+    let mut stdout = std::io::stdout().lock();
+    for &seed in &spec.seeds {
+        let kept = record_seed(&mut env, seed, &spec.out)?;
+        writeln!(stdout, "{} {seed}", if kept { "kept" } else { "failed" })?;
+        stdout.flush()?;
+    }
+    Ok(())
 }
 
 /// Prints an episode's metadata and a summary of its frames.
@@ -128,7 +251,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("tenma-demos-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let cfg = EnvConfig::with_image_size(32);
-        let summary = run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir).unwrap();
+        let summary = run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir, &Recorder::InProcess).unwrap();
         assert_eq!(summary.written + summary.failed, 2);
         assert_eq!(summary.written, 2, "the pick_cup expert should succeed on seeds 0 and 1");
         let path = episode_path(&dir, TaskName::PickCup, Variant::InDistribution, 0);
@@ -152,7 +275,7 @@ mod tests {
             assert!((a.time - b.time).abs() < 1e-9);
         }
         // A second run finds both files and records nothing.
-        let again = run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir).unwrap();
+        let again = run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir, &Recorder::InProcess).unwrap();
         assert_eq!((again.written, again.skipped_existing), (0, 2));
         // An independent reader agrees on the counts.
         let status = std::process::Command::new("python3")
@@ -162,6 +285,36 @@ mod tests {
             .status()
             .unwrap();
         assert!(status.success(), "scripts/check_mcap.py rejected {}", path.display());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The parent's side of the worker protocol, with shell scripts standing in for `tenma
+    /// record-demos` (the real workers run in `tests/eval_all.rs` and `just test`'s smoke run).
+    #[test]
+    fn workers_are_counted_by_their_lines_and_a_failing_one_fails_the_stage() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("tenma-workers-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let script = |name: &str, body: &str| {
+            let path = dir.join(name);
+            std::fs::write(&path, format!("#!/bin/sh\n{body}\n")).unwrap();
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
+            path
+        };
+        let spec = |seeds: Vec<u64>| WorkerSpec { task: "pick_cup".into(), variant: "in_distribution".into(), seeds, env: EnvConfig::default(), out: dir.clone() };
+        let counts = std::sync::Mutex::new((0, 0));
+        let tally = |kept: bool| {
+            let mut c = counts.lock().unwrap();
+            if kept { c.0 += 1 } else { c.1 += 1 }
+        };
+
+        let fine = script("fine.sh", "echo kept 1; echo failed 2; echo kept 3");
+        run_workers(&fine, vec![spec(vec![1, 2, 3]), spec(vec![4])], &tally).unwrap();
+        assert_eq!(*counts.lock().unwrap(), (4, 2), "two workers, each two kept and one failed");
+
+        let broken = script("broken.sh", "echo kept 9; exit 3");
+        let err = run_workers(&broken, vec![spec(vec![9])], &tally).unwrap_err().to_string();
+        assert!(err.contains("exited with") && err.contains("seeds from 9"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

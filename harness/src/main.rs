@@ -43,6 +43,10 @@ fn parse_json(s: &str) -> Result<serde_json::Value, String> {
     }
 }
 
+fn parse_worker_spec(s: &str) -> Result<demos::WorkerSpec, String> {
+    serde_json::from_str(s).map_err(|e| format!("not a demo worker spec: {e}"))
+}
+
 fn parse_variant(s: &str) -> Result<Variant, String> {
     Variant::parse(s).ok_or_else(|| {
         let names: Vec<_> = Variant::ALL.iter().map(|v| v.name()).collect();
@@ -108,6 +112,12 @@ enum Command {
         image_size: usize,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// One demo worker process of `demos` and `eval-all` (not for direct use).
+    #[command(hide = true)]
+    RecordDemos {
+        #[arg(long, value_parser = parse_worker_spec)]
+        spec: demos::WorkerSpec,
     },
     /// Print a policy's resolved configuration and parameter count for a profile.
     Info {
@@ -266,8 +276,10 @@ fn main() -> ExitCode {
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, out } => {
-            demos::run(task, variant, episodes, seed_start, &tasks::EnvConfig::with_image_size(image_size), &out).map(|_| ())
+            let cfg = tasks::EnvConfig::with_image_size(image_size);
+            demos::Recorder::processes().and_then(|r| demos::run(task, variant, episodes, seed_start, &cfg, &out, &r)).map(|_| ())
         }
+        Command::RecordDemos { spec } => demos::work(&spec),
         Command::ExpertCheck { task, variant, episodes, seed_start, csv } => {
             let tasks = task.map_or(TaskName::ALL.to_vec(), |t| vec![t]);
             let variants = variant.map_or(Variant::ALL.to_vec(), |v| vec![v]);

@@ -58,8 +58,9 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
     };
     let c = &exp.config;
     timed("demos", &mut || {
+        let recorder = crate::demos::Recorder::processes()?;
         for &task in &c.tasks {
-            crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, &c.demos.env(), &layout.demos())?;
+            crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, &c.demos.env(), &layout.demos(), &recorder)?;
         }
         Ok(())
     })?;

@@ -443,7 +443,7 @@ mod tests {
         let root = std::env::temp_dir().join(format!("tenma-train-tokens-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         let demos = root.join("demos");
-        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos)?;
+        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos, &crate::demos::Recorder::InProcess)?;
         let mut exp = Experiment::load("smoke")?;
         exp.config.tasks = vec![TaskName::PickCup];
         exp.config.demos.image_size = 32;
@@ -494,7 +494,7 @@ mod tests {
         let root = std::env::temp_dir().join(format!("tenma-train-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         let (demos, out) = (root.join("demos"), root.join("run"));
-        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos)?;
+        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos, &crate::demos::Recorder::InProcess)?;
         let mut exp = Experiment::load("smoke")?;
         exp.config.tasks = vec![TaskName::PickCup];
         exp.config.demos.image_size = 32;
