@@ -12,12 +12,11 @@ better than that means the input does not hold the cup's position linearly.
     scripts/first_frame_grasp.py DEMOS_DIR [--features FILE]
 """
 
-import glob
 import sys
 
 import numpy as np
 
-from first_frame_side import ARM_OFFSETS, CAMERAS, APPROACH, read_episode, read_safetensors
+from first_frame_side import APPROACH, ARM_OFFSETS, CAMERAS, demo_paths, features_by_episode, read_episode
 
 GRIPPER = 9  # an arm's gripper command within its ten action values
 
@@ -55,11 +54,7 @@ def cross_validated_error(x, y, arms, folds=5, lams=(1e-1, 1.0, 10.0, 100.0)):
 
 
 def main():
-    if len(sys.argv) not in (2, 4) or (len(sys.argv) == 4 and sys.argv[2] != "--features"):
-        sys.exit("usage: first_frame_grasp.py DEMOS_DIR [--features FILE]")
-    paths = sorted(glob.glob(f"{sys.argv[1]}/pick_cup_in_distribution_*.mcap"))
-    if not paths:
-        sys.exit(f"no pick_cup_in_distribution_*.mcap in {sys.argv[1]}")
+    paths = demo_paths("first_frame_grasp.py")
     pixels, targets, arms = {c: [] for c in CAMERAS}, [], []
     for path in paths:
         first, actions = read_episode(path)
@@ -71,13 +66,7 @@ def main():
     y, arms = np.stack(targets), np.array(arms)
     print(f"{len(y)} episodes; grasp points spread {100 * y.std(0)} cm (x, y)")
     if len(sys.argv) == 4:
-        feats = read_safetensors(sys.argv[3])
-        seeds = [int(p.rsplit("_", 1)[1].split(".")[0]) for p in paths]
-        row = {int(s): i for i, s in enumerate(feats["seed"])}
-        missing = [s for s in seeds if s not in row]
-        if missing:
-            sys.exit(f"{sys.argv[3]} has no features for seeds {missing[:5]}")
-        order = [row[s] for s in seeds]
+        feats, order = features_by_episode(sys.argv[3], paths)
         inputs = {f"{kind} {c}": feats[f"{kind}.{i}"][order] for kind in ("stem", "encoder") for i, c in enumerate(CAMERAS)}
     else:
         inputs = {f"pixels {c}": np.stack(pixels[c]) for c in CAMERAS}

@@ -83,12 +83,29 @@ def read_safetensors(path):
     return out
 
 
-def main():
+def demo_paths(script):
+    """The pick_cup demos named by `script DEMOS_DIR [--features FILE]`, in seed order."""
     if len(sys.argv) not in (2, 4) or (len(sys.argv) == 4 and sys.argv[2] != "--features"):
-        sys.exit("usage: first_frame_side.py DEMOS_DIR [--features FILE]")
+        sys.exit(f"usage: {script} DEMOS_DIR [--features FILE]")
     paths = sorted(glob.glob(f"{sys.argv[1]}/pick_cup_in_distribution_*.mcap"))
     if not paths:
         sys.exit(f"no pick_cup_in_distribution_*.mcap in {sys.argv[1]}")
+    return paths
+
+
+def features_by_episode(path, episodes):
+    """`tenma readout`'s features at `path`, and the row of each of the `episodes` (by seed)."""
+    feats = read_safetensors(path)
+    seeds = [int(p.rsplit("_", 1)[1].split(".")[0]) for p in episodes]
+    row = {int(s): i for i, s in enumerate(feats["seed"])}
+    missing = [s for s in seeds if s not in row]
+    if missing:
+        sys.exit(f"{path} has no features for seeds {missing[:5]}")
+    return feats, [row[s] for s in seeds]
+
+
+def main():
+    paths = demo_paths("first_frame_side.py")
     pixels, labels = {c: [] for c in CAMERAS}, []
     for path in paths:
         first, actions = read_episode(path)
@@ -100,13 +117,7 @@ def main():
     y = np.array(labels)
     print(f"{len(y)} episodes, right arm in {y.mean():.0%}; chance accuracy {max(y.mean(), 1 - y.mean()):.2f}")
     if len(sys.argv) == 4:
-        feats = read_safetensors(sys.argv[3])
-        seed_of = [int(p.rsplit("_", 1)[1].split(".")[0]) for p in paths]
-        row = {int(s): i for i, s in enumerate(feats["seed"])}
-        missing = [s for s in seed_of if s not in row]
-        if missing:
-            sys.exit(f"{sys.argv[3]} has no features for seeds {missing[:5]}")
-        order = [row[s] for s in seed_of]
+        feats, order = features_by_episode(sys.argv[3], paths)
         if "chunk" in feats:
             # The model's first chunk on its own training windows against the demonstrated one.
             arm = lambda c: np.argmax([np.linalg.norm(c[:, -1, k:k + 3] - c[:, 0, k:k + 3], axis=1) for k in ARM_OFFSETS], axis=0)
