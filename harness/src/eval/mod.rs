@@ -216,7 +216,7 @@ impl<'a> Worker<'a> {
             (None, EXPERT) => Box::new(ExpertController::default()),
             (None, _) => Box::new(NoopController::default()),
         };
-        // The bounds never look, so they run without cameras (drawing is most of an episode's
+        // The bounds never look, so they run without cameras (drawing is a large part of an episode's
         // time). A failed expert episode runs again with them for its recording: the same seed
         // and actions give the same physics. noop's failures are not recorded.
         let looks = checkpoint.is_some();
