@@ -16,15 +16,14 @@ import sys
 
 import numpy as np
 
-from first_frame_side import APPROACH, ARM_OFFSETS, CAMERAS, demo_paths, features_by_episode, read_episode
+from first_frame_side import ARM_OFFSETS, CAMERAS, active_arm, demo_paths, features_by_episode, read_episode
 
 GRIPPER = 9  # an arm's gripper command within its ten action values
 
 
 def grasp_point(actions):
     """The active arm (0 left, 1 right) and (x, y) of its target where its gripper first closes."""
-    end = min(APPROACH, len(actions) - 1)
-    arm = int(np.argmax([np.linalg.norm(actions[end, k:k + 3] - actions[0, k:k + 3]) for k in ARM_OFFSETS]))
+    arm = active_arm(actions)
     off = ARM_OFFSETS[arm]
     closed = np.flatnonzero(actions[:, off + GRIPPER] < 0.5)
     if len(closed) == 0:
@@ -34,7 +33,9 @@ def grasp_point(actions):
 
 def cross_validated_error(x, y, arms, folds=5, lams=(1e-1, 1.0, 10.0, 100.0)):
     """Held-out RMS error (cm) of ridge regression at its best penalty, and of the training mean
-    of the episodes with the same arm (what a policy that knows only the arm would aim at)."""
+    of the episodes with the same arm (what a policy that knows only the arm would aim at).
+    The penalty is chosen on the same folds it is scored on, so the error is slightly optimistic
+    (the best of four)."""
     best, baseline = np.inf, []
     for lam in lams:
         errors = []

@@ -50,6 +50,13 @@ def read_episode(path):
     return first, np.stack(actions)
 
 
+def active_arm(actions):
+    """0 (left) or 1 (right): the arm whose end-effector target moves most over the approach."""
+    end = min(APPROACH, len(actions) - 1)
+    moved = [np.linalg.norm(actions[end, k:k + 3] - actions[0, k:k + 3]) for k in ARM_OFFSETS]
+    return int(np.argmax(moved))
+
+
 def cross_validated_accuracy(x, y, folds=5, lam=1e-2, iters=400, lr=0.5):
     """Mean held-out accuracy of logistic regression (full-batch gradient descent)."""
     accuracies = []
@@ -109,9 +116,7 @@ def main():
     pixels, labels = {c: [] for c in CAMERAS}, []
     for path in paths:
         first, actions = read_episode(path)
-        end = min(APPROACH, len(actions) - 1)
-        moved = [np.linalg.norm(actions[end, k:k + 3] - actions[0, k:k + 3]) for k in ARM_OFFSETS]
-        labels.append(int(np.argmax(moved)))
+        labels.append(active_arm(actions))
         for c in CAMERAS:
             pixels[c].append(first[c].astype(np.float32).ravel() / 255.0)
     y = np.array(labels)
