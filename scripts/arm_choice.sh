@@ -3,7 +3,7 @@
 # three sets of first-frame windows: the run's training demos, the same with every window given
 # one episode's proprioception (`--same-proprio`: what is left is read from the cameras), and
 # held-out demos (made beforehand with `tenma demos --task pick_cup --episodes 40 --seed-start
-# 1000000 --image-size 64 --out HELDOUT`).
+# 1000000 --config CONFIG --out HELDOUT`, in the run's environment).
 #
 # usage: scripts/arm_choice.sh RUN CHECKPOINT CONFIG HELDOUT
 #   RUN         an eval-all run folder (its demos/ and train/tenma/)

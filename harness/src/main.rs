@@ -110,6 +110,10 @@ enum Command {
         /// Width and height of each camera image.
         #[arg(long, default_value_t = 96)]
         image_size: usize,
+        /// Record in an experiment file's environment ([demos] image size, reset noise, camera)
+        /// instead, so that held-out demos match a run's.
+        #[arg(long, conflicts_with = "image_size")]
+        config: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -275,9 +279,13 @@ fn main() -> ExitCode {
             .and_then(|exp| eval::readout::run(&exp, &checkpoint, &demos, task, &out, same_proprio)),
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),
-        Command::Demos { task, variant, episodes, seed_start, image_size, out } => {
-            let cfg = tasks::EnvConfig::with_image_size(image_size);
-            demos::Recorder::processes().and_then(|r| demos::run(task, variant, episodes, seed_start, &cfg, &out, &r)).map(|_| ())
+        Command::Demos { task, variant, episodes, seed_start, image_size, config, out } => {
+            let cfg = match config {
+                Some(path) => train::config::Experiment::from_file(&path).map(|exp| exp.config.demos.env()),
+                None => Ok(tasks::EnvConfig::with_image_size(image_size)),
+            };
+            cfg.and_then(|cfg| demos::Recorder::processes().and_then(|r| demos::run(task, variant, episodes, seed_start, &cfg, &out, &r)))
+                .map(|_| ())
         }
         Command::RecordDemos { spec } => demos::work(&spec),
         Command::ExpertCheck { task, variant, episodes, seed_start, csv } => {

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use tasks::EnvConfig;
+use tasks::scene::CameraPose;
 use tasks::task::{TaskName, Variant};
 
 use policies::zoo::PolicyConfig;
@@ -60,6 +61,11 @@ pub struct DemosConfig {
     /// Uniform noise (radians) on the arms' home joint angles at every reset, of the
     /// demonstrations and of the eval episodes alike (`EnvConfig::initial_joint_noise`).
     pub reset_joint_noise: f64,
+    /// Where the overhead `high` camera stands and looks, and its field of view, for the
+    /// demonstrations and eval episodes alike; unset = the scene's default
+    /// (`tasks::SceneParams::default`). scene_shift jitters it as it does the default.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub high_camera: Option<CameraPose>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -142,14 +148,24 @@ impl Default for ExperimentConfig {
 
 impl Default for DemosConfig {
     fn default() -> Self {
-        Self { per_task: 50, seed_start: 0, image_size: 96, reset_joint_noise: EnvConfig::default().initial_joint_noise }
+        Self {
+            per_task: 50,
+            seed_start: 0,
+            image_size: 96,
+            reset_joint_noise: EnvConfig::default().initial_joint_noise,
+            high_camera: None,
+        }
     }
 }
 
 impl DemosConfig {
     /// The environment every demonstration and eval episode of the experiment runs in.
     pub fn env(&self) -> EnvConfig {
-        EnvConfig { initial_joint_noise: self.reset_joint_noise, ..EnvConfig::with_image_size(self.image_size) }
+        let mut env = EnvConfig { initial_joint_noise: self.reset_joint_noise, ..EnvConfig::with_image_size(self.image_size) };
+        if let Some(pose) = &self.high_camera {
+            env.scene.high_camera = pose.clone();
+        }
+        env
     }
 }
 
@@ -252,6 +268,16 @@ impl Experiment {
         if !(c.demos.reset_joint_noise >= 0.0 && c.demos.reset_joint_noise.is_finite()) {
             bail!("{file}: demos.reset_joint_noise must be a finite number >= 0, got {}", c.demos.reset_joint_noise);
         }
+        if let Some(cam) = &c.demos.high_camera {
+            let finite = cam.pos.iter().chain(&cam.target).all(|v| v.is_finite());
+            // look_at_xyaxes takes the world's z as up: a camera looking straight down has none.
+            let sideways = (cam.target[0] - cam.pos[0]).abs() + (cam.target[1] - cam.pos[1]).abs() > 1e-6;
+            if !(finite && sideways && cam.fovy > 0.0 && cam.fovy < 180.0) {
+                bail!(
+                    "{file}: demos.high_camera needs finite pos and target that differ in x or y and a fovy in (0, 180) degrees, got {cam:?}"
+                );
+            }
+        }
         if !(0.0..1.0).contains(&c.train.first_frames) {
             bail!("{file}: train.first_frames must be in [0, 1), got {}", c.train.first_frames);
         }
@@ -325,6 +351,10 @@ mod tests {
         let jittered = Experiment::parse("[demos]\nimage_size = 32\nreset_joint_noise = 0.03\n", Path::new("e.toml"), "e").unwrap();
         let env = jittered.config.demos.env();
         assert_eq!((env.image_width, env.image_height, env.initial_joint_noise), (32, 32, 0.03));
+        assert_eq!(env.scene.high_camera, tasks::SceneParams::default().high_camera);
+        let zoomed = "[demos.high_camera]\npos = [-0.3, 0.0, 1.9]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n";
+        let zoomed = Experiment::parse(zoomed, Path::new("e.toml"), "e").unwrap();
+        assert_eq!(zoomed.config.demos.env().scene.high_camera, CameraPose { pos: [-0.3, 0.0, 1.9], target: [0.0, 0.0, 0.75], fovy: 30.0 });
         let controlled = Experiment::parse("[controlled]\ntokens_per_camera = 4\n", Path::new("e.toml"), "e").unwrap();
         assert_eq!(controlled.config.controlled.map(|c| c.tokens_per_camera), Some(4));
     }
@@ -357,6 +387,9 @@ mod tests {
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
             ("[train]\nproprio_noise = -1.0\n", "train.proprio_noise"),
             ("[demos]\nreset_joint_noise = -0.01\n", "demos.reset_joint_noise"),
+            ("[demos.high_camera]\npos = [0.0, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n", "demos.high_camera"),
+            ("[demos.high_camera]\npos = [-0.3, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfovy = 0.0\n", "demos.high_camera"),
+            ("[demos.high_camera]\npos = [-0.3, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfov = 30.0\n", "fov"),
             ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
             ("model_profile = \"quick\"\n[model.tenma]\nnoise_sample = 1\n", "noise_sample"),
             ("model_profile = \"quick\"\n[model.octo]\nnoise_samples = 1\n", "model.octo"),

@@ -358,7 +358,7 @@ mod tests {
     }
 
     #[test]
-    fn the_hash_ignores_the_run_length_but_not_the_reset_noise() -> Result<()> {
+    fn the_hash_ignores_the_run_length_but_not_the_scene() -> Result<()> {
         let mut exp = Experiment::load("smoke")?;
         let model = exp.policy_config("tenma")?;
         let base = config_hash(&exp, "tenma", &model);
@@ -367,7 +367,12 @@ mod tests {
         exp.config.train.steps += 100;
         assert_eq!(config_hash(&exp, "tenma", &model), base, "a longer run resumes");
         exp.config.demos.reset_joint_noise = 0.03;
-        assert_ne!(config_hash(&exp, "tenma", &model), base, "demos from another reset do not");
+        let reset = config_hash(&exp, "tenma", &model);
+        assert_ne!(reset, base, "demos from another reset do not");
+        let mut cam = tasks::SceneParams::default().high_camera;
+        cam.fovy /= 2.0;
+        exp.config.demos.high_camera = Some(cam);
+        assert_ne!(config_hash(&exp, "tenma", &model), reset, "nor demos seen through another camera");
         Ok(())
     }
 

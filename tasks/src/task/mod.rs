@@ -145,8 +145,8 @@ impl TaskEnv {
     /// Builds and resets the episode of `seed`; returns the first time step and the prompt.
     pub fn reset(&mut self, seed: u64) -> Result<(TimeStep, &'static str)> {
         let mut rng = episode_rng(self.task.name(), self.variant, seed);
-        let params = self.catalog.scene(self.variant, &mut rng);
         let cfg = self.env.config();
+        let params = self.catalog.scene(self.variant, &cfg.scene, &mut rng);
         let mut scene = SceneXml::new(params, [cfg.image_width, cfg.image_height]);
         scene.add_body(self.catalog.distractors(self.variant, &mut rng));
         self.task.build(&mut scene, &self.catalog, self.variant, &mut rng);

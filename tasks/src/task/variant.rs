@@ -130,9 +130,10 @@ impl Catalog {
         Ok(catalog)
     }
 
-    /// Scene parameters of an episode: the defaults, or for scene_shift a seeded perturbation.
-    pub fn scene(&self, variant: Variant, rng: &mut ChaCha8Rng) -> SceneParams {
-        let mut p = SceneParams::default();
+    /// Scene parameters of an episode: the environment's `base` scene, or for scene_shift a
+    /// seeded perturbation of it.
+    pub fn scene(&self, variant: Variant, base: &SceneParams, rng: &mut ChaCha8Rng) -> SceneParams {
+        let mut p = base.clone();
         if variant != Variant::SceneShift {
             return p;
         }
