@@ -141,6 +141,22 @@ fn scene_shift_changes_what_the_cameras_see() {
     assert!(diff > 10.0, "scene_shift looks like in_distribution from 'high' (mean difference {diff:.1})");
 }
 
+/// An experiment that places the overhead camera (`EnvConfig::scene`) sees through it in every
+/// episode, and the other cameras see what they did.
+#[test]
+fn an_episode_sees_through_the_configured_cameras() {
+    let first_images = |cfg: EnvConfig| {
+        let mut env = TaskEnv::new(TaskName::PickCup, Variant::InDistribution, cfg, Catalog::builtin()).unwrap();
+        env.reset(3).unwrap().0.observation.images
+    };
+    let plain = EnvConfig::with_image_size(48);
+    let mut zoomed = plain.clone();
+    zoomed.scene.high_camera.fovy /= 2.0;
+    let (a, b) = (first_images(plain), first_images(zoomed));
+    assert_ne!(a[0].rgb, b[0].rgb, "'high' must show the configured camera's view");
+    assert_eq!(a[1..], b[1..], "the other cameras must not move");
+}
+
 #[test]
 fn experts_succeed_on_the_first_seeds_of_every_cell() {
     for task in TaskName::ALL {
