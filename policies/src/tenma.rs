@@ -62,7 +62,29 @@ pub enum VisionInput {
         dim: usize,
         #[serde(default, skip_serializing_if = "Option::is_none")]
         per_camera: Option<usize>,
+        /// Left out of the JSON when DINOv2-S, so configurations written before the choice
+        /// existed (and the run hashes made from them) stay the same.
+        #[serde(default, skip_serializing_if = "FrozenEncoder::is_dinov2")]
+        encoder: FrozenEncoder,
     },
+}
+
+/// Which frozen image encoder makes the tokens of [`VisionInput::Tokens`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrozenEncoder {
+    /// The paper's DINOv2-S (384 wide, one token per 14x14 pixels).
+    #[default]
+    Dinov2Small,
+    /// ImageNet EfficientNet-Lite0's stride-16 features (112 wide,
+    /// [`crate::encoders::efficientnet`]), whose weights a package registry carries.
+    EfficientnetLite0,
+}
+
+impl FrozenEncoder {
+    fn is_dinov2(&self) -> bool {
+        *self == FrozenEncoder::Dinov2Small
+    }
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -185,7 +207,7 @@ impl TenmaConfig {
             action_horizon: 16,
             proprio_dim: NUM_SLOTS,
             action_dim: NUM_SLOTS,
-            vision: VisionInput::Tokens { dim: 384, per_camera: None },
+            vision: VisionInput::Tokens { dim: 384, per_camera: None, encoder: FrozenEncoder::Dinov2Small },
             language: LanguageInput::Embeddings { dim: 512 },
             encoder_attention: EncoderAttention::Factorized,
             obs_alignment: ObsAlignment::Chunked,
@@ -1094,7 +1116,7 @@ mod tests {
     #[test]
     fn precomputed_tokens_embeddings_and_per_sample_masks() -> Result<()> {
         let cfg = TenmaConfig {
-            vision: VisionInput::Tokens { dim: 12, per_camera: None },
+            vision: VisionInput::Tokens { dim: 12, per_camera: None, encoder: FrozenEncoder::Dinov2Small },
             language: LanguageInput::Embeddings { dim: 6 },
             ..tiny(EncoderAttention::Factorized)
         };

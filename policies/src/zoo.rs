@@ -12,7 +12,7 @@ use crate::dit_policy::{DitPolicy, DitPolicyConfig};
 use crate::error::{Error, Result, invalid};
 use crate::octo::{Octo, OctoConfig};
 use crate::policy::{CONFIG_FILE, LoadablePolicy, Policy};
-use crate::tenma::{Tenma, TenmaConfig, VisionInput};
+use crate::tenma::{FrozenEncoder, Tenma, TenmaConfig, VisionInput};
 
 pub type BoxedPolicy = Box<dyn Policy + Send + Sync>;
 
@@ -116,7 +116,7 @@ impl PolicyConfig {
         let own = BaselineVision::Tokens { dim, per_camera };
         match self {
             PolicyConfig::Tenma(c) => PolicyConfig::Tenma(TenmaConfig {
-                vision: VisionInput::Tokens { dim, per_camera: Some(per_camera) },
+                vision: VisionInput::Tokens { dim, per_camera: Some(per_camera), encoder: FrozenEncoder::Dinov2Small },
                 ..c
             }),
             PolicyConfig::DitPolicy(c) => PolicyConfig::DitPolicy(DitPolicyConfig { vision: own, ..c }),
@@ -139,6 +139,15 @@ impl PolicyConfig {
             PolicyConfig::DitPolicy(c) => baseline(c.vision),
             PolicyConfig::DiffusionPolicy(c) => baseline(c.vision),
             PolicyConfig::Octo(c) => baseline(c.vision),
+        }
+    }
+
+    /// The frozen image encoder whose tokens the policy takes, if it takes tokens (the
+    /// baselines' controlled comparison always uses DINOv2-S's).
+    pub fn frozen_encoder(&self) -> Option<FrozenEncoder> {
+        match self {
+            PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { encoder, .. }, .. }) => Some(*encoder),
+            _ => self.token_dim().map(|_| FrozenEncoder::Dinov2Small),
         }
     }
 

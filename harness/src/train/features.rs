@@ -15,6 +15,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
 use policies::encoders::dinov2::{self, Dinov2, Dinov2Config};
+use policies::encoders::efficientnet::EfficientNetLite0;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tasks::Image;
@@ -23,6 +24,8 @@ use super::dataset::to_chw;
 
 /// Where the DINOv2-S weights are looked up (else the Hugging Face cache).
 pub const DINOV2_ENV: &str = "TENMA_DINOV2";
+/// Where the converted EfficientNet-Lite0 weights are looked up (else `just setup`'s copy).
+pub const EFFICIENTNET_ENV: &str = "TENMA_EFFICIENTNET";
 /// Written next to the weights of every checkpoint trained on cached tokens: which encoder.
 pub const FILE: &str = "vision.json";
 /// Width of DINOv2-S's tokens.
@@ -84,6 +87,34 @@ impl Dinov2Small {
 }
 
 impl FrozenImageEncoder for Dinov2Small {
+    fn spec(&self) -> &EncoderSpec {
+        &self.spec
+    }
+    fn encode(&self, pixels: &Tensor) -> Result<Tensor> {
+        Ok(self.model.forward(pixels)?)
+    }
+}
+
+/// ImageNet EfficientNet-Lite0's stride-16 features, frozen, from `$TENMA_EFFICIENTNET` or where
+/// `just setup` converts them (`third_party/efficientnet/efficientnet_lite0.safetensors`).
+pub struct EfficientNetLite0Encoder {
+    model: EfficientNetLite0,
+    spec: EncoderSpec,
+}
+
+impl EfficientNetLite0Encoder {
+    pub fn load() -> Result<Self> {
+        let unpacked = || crate::profiles::configs_dir().join("../third_party/efficientnet/efficientnet_lite0.safetensors");
+        let file = std::env::var_os(EFFICIENTNET_ENV).map(PathBuf::from).unwrap_or_else(unpacked);
+        if !file.is_file() {
+            bail!("the frozen image encoder: no EfficientNet-Lite0 weights at {} (run `just setup`, or set {EFFICIENTNET_ENV})", file.display());
+        }
+        let model = EfficientNetLite0::load(&file, &Device::Cpu).with_context(|| format!("loading {}", file.display()))?;
+        Ok(Self { model, spec: EncoderSpec { name: "efficientnet_lite0".into(), weights_sha256: sha256_file(&file)? } })
+    }
+}
+
+impl FrozenImageEncoder for EfficientNetLite0Encoder {
     fn spec(&self) -> &EncoderSpec {
         &self.spec
     }

@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use policies::tenma::{LanguageInput, TenmaConfig};
+use policies::tenma::{FrozenEncoder, LanguageInput, TenmaConfig};
 use policies::zoo::{BoxedPolicy, PolicyConfig};
 use policies::train::{LrDecay, OptimConfig, Trainer};
 use rand::SeedableRng;
@@ -21,7 +21,7 @@ use serde_json::json;
 use super::checkpoint::{self, LogRow, Snapshot, TrainState};
 use super::config::{Experiment, LrSchedule};
 use super::dataset::{self, Dataset};
-use super::features::{self, Dinov2Small, EncoderSpec, FeatureCache, FrozenImageEncoder};
+use super::features::{self, Dinov2Small, EfficientNetLite0Encoder, EncoderSpec, FeatureCache, FrozenImageEncoder};
 use super::fit::{self, FitError};
 use super::language::{self, PromptEncoder};
 use crate::fsutil::write_atomic;
@@ -70,10 +70,11 @@ pub fn inputs_of(cfg: &PolicyConfig) -> (LanguageInput, Option<usize>) {
     (language_of(cfg), patch)
 }
 
-/// The frozen image encoder a policy needs (DINOv2-S for token inputs), loaded.
+/// The frozen image encoder a policy's token inputs come from, loaded.
 pub fn frozen_encoder_of(cfg: &PolicyConfig) -> Result<Option<Box<dyn FrozenImageEncoder>>> {
-    Ok(match cfg.token_dim() {
-        Some(_) => Some(Box::new(Dinov2Small::load()?)),
+    Ok(match cfg.frozen_encoder() {
+        Some(FrozenEncoder::Dinov2Small) => Some(Box::new(Dinov2Small::load()?)),
+        Some(FrozenEncoder::EfficientnetLite0) => Some(Box::new(EfficientNetLite0Encoder::load()?)),
         None => None,
     })
 }
@@ -454,7 +455,7 @@ mod tests {
         exp.config.demos.image_size = 32;
         exp.config.train.batch_size = 4;
         let PolicyConfig::Tenma(base) = model_config(&exp, "tenma")? else { unreachable!("tenma") };
-        let cfg = PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim: 3, per_camera: None }, ..base });
+        let cfg = PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim: 3, per_camera: None, encoder: FrozenEncoder::Dinov2Small }, ..base });
         let encoder = PoolEncoder::new(1.0);
         let frames: usize = std::fs::read_dir(&demos)?
             .filter_map(|e| e.ok().map(|e| e.path()))

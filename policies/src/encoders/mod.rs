@@ -3,6 +3,7 @@
 
 pub mod patch_stem;
 pub mod dinov2;
+pub mod efficientnet;
 pub mod minilm;
 pub mod pool;
 pub mod resnet;

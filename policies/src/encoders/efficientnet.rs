@@ -1,0 +1,144 @@
+//! EfficientNet-Lite0 (Tan & Le 2019, the Lite variant: no squeeze-excitation, ReLU6), frozen,
+//! returning the feature map of its last stride-16 stage as tokens: one per 16x16 pixels, 112
+//! wide. It stands in for the paper's DINOv2-S where no registry carries DINOv2's weights: an
+//! ImageNet-pretrained trunk whose features place a small object where a stem trained from
+//! scratch on a hundred scenes does not (results/ablations/pick_cup_small/, section 9).
+//!
+//! Weights: the `efficientnet_pytorch` layout (`_conv_stem`, `_bn0`, `_blocks.<i>._expand_conv`,
+//! `_depthwise_conv`, `_project_conv`, `_bn0/1/2`), converted to safetensors by `just setup`.
+//! BatchNorm is folded into each convolution at load (inference statistics, eps 1e-3), and every
+//! convolution pads as TensorFlow's `SAME` does (more on the bottom/right for stride 2), as the
+//! model was trained.
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+
+/// BatchNorm's epsilon in the reference implementation.
+const BN_EPS: f64 = 1e-3;
+/// ImageNet channel statistics the trunk was trained on (RGB in [0, 1]).
+const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// One stage of MBConv blocks: (repeats, kernel, stride of its first block, expansion, output
+/// channels), EfficientNet-B0's table, which Lite0 keeps.
+const STAGES: [(usize, usize, usize, usize, usize); 7] =
+    [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80), (3, 5, 1, 6, 112), (4, 5, 2, 6, 192), (1, 3, 1, 6, 320)];
+/// Stages run to reach the tokens: through the 112-channel one (stride 16).
+const TOKEN_STAGES: usize = 5;
+/// Width of the tokens.
+pub const TOKEN_DIM: usize = 112;
+/// Pixels per token side.
+pub const TOKEN_STRIDE: usize = 16;
+
+/// A convolution with BatchNorm folded in and TensorFlow `SAME` padding.
+struct SameConv {
+    conv: Conv2d,
+    kernel: usize,
+    stride: usize,
+}
+
+impl SameConv {
+    /// `conv` (weight [out, in / groups, k, k], no bias) followed by BatchNorm `bn`.
+    fn load(vb: &VarBuilder, conv: &str, bn: &str, shape: (usize, usize, usize), stride: usize, groups: usize) -> Result<Self> {
+        let (out, inp, k) = shape;
+        let w = vb.get((out, inp / groups, k, k), &format!("{conv}.weight"))?;
+        let bn = vb.pp(bn);
+        let (gamma, beta) = (bn.get(out, "weight")?, bn.get(out, "bias")?);
+        let (mean, var) = (bn.get(out, "running_mean")?, bn.get(out, "running_var")?);
+        let scale = (gamma / (var + BN_EPS)?.sqrt()?)?;
+        let bias = (beta - (mean * &scale)?)?;
+        let w = w.broadcast_mul(&scale.reshape((out, 1, 1, 1))?)?;
+        let cfg = Conv2dConfig { stride, groups, ..Default::default() };
+        Ok(Self { conv: Conv2d::new(w, Some(bias), cfg), kernel: k, stride })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let pad = |size: usize| {
+            let out = size.div_ceil(self.stride);
+            ((out - 1) * self.stride + self.kernel).saturating_sub(size)
+        };
+        let (_, _, h, w) = x.dims4()?;
+        let (ph, pw) = (pad(h), pad(w));
+        let x = x.pad_with_zeros(2, ph / 2, ph - ph / 2)?.pad_with_zeros(3, pw / 2, pw - pw / 2)?;
+        self.conv.forward(&x)
+    }
+}
+
+fn relu6(x: &Tensor) -> Result<Tensor> {
+    x.clamp(0f32, 6f32)
+}
+
+/// Inverted residual: 1x1 expansion (absent at expansion 1), depthwise kxk, 1x1 projection,
+/// and the skip when the shape is kept.
+struct MbConv {
+    expand: Option<SameConv>,
+    depthwise: SameConv,
+    project: SameConv,
+    residual: bool,
+}
+
+impl MbConv {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        if let Some(e) = &self.expand {
+            h = relu6(&e.forward(&h)?)?;
+        }
+        h = relu6(&self.depthwise.forward(&h)?)?;
+        h = self.project.forward(&h)?;
+        if self.residual { h + x } else { Ok(h) }
+    }
+}
+
+/// The frozen trunk up to its stride-16 tokens.
+pub struct EfficientNetLite0 {
+    stem: SameConv,
+    blocks: Vec<MbConv>,
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl EfficientNetLite0 {
+    pub fn new(vb: VarBuilder) -> Result<Self> {
+        let stem = SameConv::load(&vb, "_conv_stem", "_bn0", (32, 3, 3), 2, 1)?;
+        let (mut blocks, mut cin) = (Vec::new(), 32);
+        for &(repeats, k, stride, expansion, cout) in &STAGES[..TOKEN_STAGES] {
+            for r in 0..repeats {
+                let p = format!("_blocks.{}", blocks.len());
+                let hidden = cin * expansion;
+                let expand = (expansion != 1).then(|| SameConv::load(&vb, &format!("{p}._expand_conv"), &format!("{p}._bn0"), (hidden, cin, 1), 1, 1)).transpose()?;
+                let s = if r == 0 { stride } else { 1 };
+                let depthwise = SameConv::load(&vb, &format!("{p}._depthwise_conv"), &format!("{p}._bn1"), (hidden, hidden, k), s, hidden)?;
+                let project = SameConv::load(&vb, &format!("{p}._project_conv"), &format!("{p}._bn2"), (cout, hidden, 1), 1, 1)?;
+                blocks.push(MbConv { expand, depthwise, project, residual: s == 1 && cin == cout });
+                cin = cout;
+            }
+        }
+        let dev = vb.device();
+        let stat = |v: [f32; 3]| Tensor::new(&v, dev)?.reshape((1, 3, 1, 1));
+        Ok(Self { stem, blocks, mean: stat(MEAN)?, std: stat(STD)? })
+    }
+
+    /// Loads the converted safetensors file `just setup` writes.
+    pub fn load(path: &Path, dev: &Device) -> Result<Self> {
+        // SAFETY: the file is not modified while mapped (it is read once, here).
+        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[path], DType::F32, dev)? };
+        Self::new(vb)
+    }
+
+    /// The feature map [B, 112, H/16, W/16] of RGB [B, 3, H, W] in [0, 1].
+    pub fn feature_map(&self, pixels: &Tensor) -> Result<Tensor> {
+        let x = pixels.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        let mut x = relu6(&self.stem.forward(&x)?)?;
+        for b in &self.blocks {
+            x = b.forward(&x)?;
+        }
+        Ok(x)
+    }
+
+    /// Tokens [B, (H/16)(W/16), 112], row-major over the map.
+    pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
+        self.feature_map(pixels)?.flatten_from(2)?.transpose(1, 2)?.contiguous()
+    }
+}
