@@ -37,6 +37,9 @@ struct SameConv {
     conv: Conv2d,
     kernel: usize,
     stride: usize,
+    /// One filter per channel: run as k² shifted multiply-adds, since candle's grouped
+    /// convolution runs one convolution per group (hundreds per layer here).
+    depthwise: bool,
 }
 
 impl SameConv {
@@ -51,7 +54,32 @@ impl SameConv {
         let bias = (beta - (mean * &scale)?)?;
         let w = w.broadcast_mul(&scale.reshape((out, 1, 1, 1))?)?;
         let cfg = Conv2dConfig { stride, groups, ..Default::default() };
-        Ok(Self { conv: Conv2d::new(w, Some(bias), cfg), kernel: k, stride })
+        Ok(Self { conv: Conv2d::new(w, Some(bias), cfg), kernel: k, stride, depthwise: groups > 1 && groups == out && groups == inp })
+    }
+
+    /// The depthwise convolution of the padded `x` [B, C, H + pad, W + pad]: the stride-1
+    /// result, subsampled for stride 2 (its odd side padded by one so it splits into pairs).
+    fn depthwise(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, hp, wp) = x.dims4()?;
+        let k = self.kernel;
+        let (h1, w1) = (hp + 1 - k, wp + 1 - k);
+        let w = self.conv.weight();
+        let mut out = self.conv.bias().expect("folded BatchNorm gives a bias").reshape((1, c, 1, 1))?.broadcast_as((b, c, h1, w1))?.contiguous()?;
+        for i in 0..k {
+            for j in 0..k {
+                let tap = w.narrow(2, i, 1)?.narrow(3, j, 1)?.reshape((1, c, 1, 1))?;
+                out = (out + x.narrow(2, i, h1)?.narrow(3, j, w1)?.broadcast_mul(&tap)?)?;
+            }
+        }
+        match self.stride {
+            1 => Ok(out),
+            2 => {
+                let out = out.pad_with_zeros(2, 0, h1 % 2)?.pad_with_zeros(3, 0, w1 % 2)?;
+                let (ho, wo) = (h1.div_ceil(2), w1.div_ceil(2));
+                out.reshape((b, c, ho, 2, wo, 2))?.narrow(3, 0, 1)?.narrow(5, 0, 1)?.reshape((b, c, ho, wo))
+            }
+            s => candle_core::bail!("depthwise stride {s}: only 1 and 2 occur in EfficientNet"),
+        }
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -62,7 +90,18 @@ impl SameConv {
         let (_, _, h, w) = x.dims4()?;
         let (ph, pw) = (pad(h), pad(w));
         let x = x.pad_with_zeros(2, ph / 2, ph - ph / 2)?.pad_with_zeros(3, pw / 2, pw - pw / 2)?;
-        self.conv.forward(&x)
+        if self.depthwise {
+            self.depthwise(&x)
+        } else if self.kernel == 1 && self.stride == 1 {
+            // A pointwise convolution is one matmul over the channels ([O, C] x [B, C, HW]),
+            // several times faster than candle's CPU convolution at these sizes.
+            let (b, c, h, w) = x.dims4()?;
+            let weight = self.conv.weight().reshape((self.conv.weight().dim(0)?, c))?;
+            let bias = self.conv.bias().expect("folded BatchNorm gives a bias").reshape((1, (), 1))?;
+            weight.broadcast_matmul(&x.reshape((b, c, h * w))?)?.broadcast_add(&bias)?.reshape((b, (), h, w))
+        } else {
+            self.conv.forward(&x)
+        }
     }
 }
 
