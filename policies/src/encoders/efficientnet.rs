@@ -17,20 +17,18 @@ use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 /// BatchNorm's epsilon in the reference implementation.
 const BN_EPS: f64 = 1e-3;
-/// ImageNet channel statistics the trunk was trained on (RGB in [0, 1]).
+/// ImageNet channel statistics (RGB in [0, 1]), `efficientnet_pytorch`'s input convention.
+/// TensorFlow's Lite checkpoints take (x - 0.5) / 0.5 instead; which one this port was trained
+/// with is not documented, and the read-out of results/ablations/pick_cup_small/ used these.
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-/// One stage of MBConv blocks: (repeats, kernel, stride of its first block, expansion, output
-/// channels), EfficientNet-B0's table, which Lite0 keeps.
-const STAGES: [(usize, usize, usize, usize, usize); 7] =
-    [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80), (3, 5, 1, 6, 112), (4, 5, 2, 6, 192), (1, 3, 1, 6, 320)];
-/// Stages run to reach the tokens: through the 112-channel one (stride 16).
-const TOKEN_STAGES: usize = 5;
+/// The stages of MBConv blocks up to the tokens (EfficientNet-B0's table, which Lite0 keeps;
+/// its last two stages, 192 and 320 channels at stride 32, are not run): (repeats, kernel,
+/// stride of the first block, expansion, output channels).
+const STAGES: [(usize, usize, usize, usize, usize); 5] = [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80), (3, 5, 1, 6, 112)];
 /// Width of the tokens.
 pub const TOKEN_DIM: usize = 112;
-/// Pixels per token side.
-pub const TOKEN_STRIDE: usize = 16;
 
 /// A convolution with BatchNorm folded in and TensorFlow `SAME` padding.
 struct SameConv {
@@ -38,7 +36,8 @@ struct SameConv {
     kernel: usize,
     stride: usize,
     /// One filter per channel: run as k² shifted multiply-adds, since candle's grouped
-    /// convolution runs one convolution per group (hundreds per layer here).
+    /// convolution runs one convolution per group (hundreds per layer here; a 10-episode
+    /// feature fill took 29.1 s this way, 33.6 through the grouped convolution).
     depthwise: bool,
 }
 
@@ -93,8 +92,9 @@ impl SameConv {
         if self.depthwise {
             self.depthwise(&x)
         } else if self.kernel == 1 && self.stride == 1 {
-            // A pointwise convolution is one matmul over the channels ([O, C] x [B, C, HW]),
-            // several times faster than candle's CPU convolution at these sizes.
+            // A pointwise convolution is one matmul over the channels ([O, C] x [B, C, HW]):
+            // with it a 10-episode feature fill took 24.1 s instead of 29.1 through candle's
+            // CPU convolution.
             let (b, c, h, w) = x.dims4()?;
             let weight = self.conv.weight().reshape((self.conv.weight().dim(0)?, c))?;
             let bias = self.conv.bias().expect("folded BatchNorm gives a bias").reshape((1, (), 1))?;
@@ -142,7 +142,7 @@ impl EfficientNetLite0 {
     pub fn new(vb: VarBuilder) -> Result<Self> {
         let stem = SameConv::load(&vb, "_conv_stem", "_bn0", (32, 3, 3), 2, 1)?;
         let (mut blocks, mut cin) = (Vec::new(), 32);
-        for &(repeats, k, stride, expansion, cout) in &STAGES[..TOKEN_STAGES] {
+        for &(repeats, k, stride, expansion, cout) in &STAGES {
             for r in 0..repeats {
                 let p = format!("_blocks.{}", blocks.len());
                 let hidden = cin * expansion;
