@@ -202,6 +202,28 @@ mod tests {
     use crate::dit_policy::DitPolicyConfig;
 
     #[test]
+    fn token_inputs_name_their_frozen_encoder_and_dinov2_stays_implicit() -> Result<()> {
+        let paper = PolicyConfig::paper("tenma")?;
+        assert_eq!(paper.frozen_encoder(), Some(FrozenEncoder::Dinov2Small));
+        // Configurations (and run hashes) from before the choice existed stay the same.
+        assert!(paper.config_json()["vision"].get("encoder").is_none(), "{}", paper.config_json()["vision"]);
+        let mut json = paper.config_json();
+        json["vision"] = serde_json::json!({ "kind": "tokens", "dim": 112, "encoder": "efficientnet_lite0" });
+        let effnet = PolicyConfig::from_json("tenma", json)?;
+        assert_eq!(effnet.frozen_encoder(), Some(FrozenEncoder::EfficientnetLite0));
+        assert_eq!(effnet.token_dim(), Some(112));
+        assert_eq!(PolicyConfig::from_json("tenma", effnet.config_json())?, effnet);
+        let mut bad = paper.config_json();
+        bad["vision"] = serde_json::json!({ "kind": "tokens", "dim": 112, "encoder": "dinov3" });
+        assert!(PolicyConfig::from_json("tenma", bad).is_err(), "an unknown encoder is refused");
+        // The baselines' controlled comparison keeps DINOv2-S's tokens.
+        let dit = PolicyConfig::paper("dit_policy")?.with_controlled_vision(384, 4);
+        assert_eq!(dit.frozen_encoder(), Some(FrozenEncoder::Dinov2Small));
+        assert_eq!(PolicyConfig::paper("dit_policy")?.frozen_encoder(), None);
+        Ok(())
+    }
+
+    #[test]
     fn zoo_builds_saves_and_loads_every_policy_by_name() -> Result<()> {
         let dev = Device::Cpu;
         for name in POLICIES {
