@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
 use policies::encoders::dinov2::{self, Dinov2, Dinov2Config};
 use policies::encoders::efficientnet::EfficientNetLite0;
 use serde::{Deserialize, Serialize};
@@ -204,18 +205,24 @@ impl<'a> FeatureCache<'a> {
         Ok(tokens)
     }
 
-    /// Tokens of every episode, `(name, images)`, with a progress bar over episodes.
+    /// Tokens of every episode, `(name, images)`, in order, with a progress bar over episodes.
+    /// Episodes are encoded in parallel: training sets candle's element-wise ops to run in the
+    /// calling thread (`CANDLE_NUM_THREADS=1`, harness/src/main.rs), so one episode at a time
+    /// would leave a core idle.
     pub fn fill<'e>(&self, episodes: impl ExactSizeIterator<Item = (&'e str, &'e [Vec<Image>])>) -> Result<Vec<Tensor>> {
         let bar = ProgressBar::new(episodes.len() as u64).with_style(
             ProgressStyle::with_template("features {prefix} [{bar:30}] {pos}/{len} episodes {elapsed} eta {eta}").expect("valid template"),
         );
         bar.set_prefix(self.encoder.spec().name.clone());
-        let out = episodes.map(|(name, images)| {
-            let t = self.tokens(name, images);
-            bar.inc(1);
-            t
-        });
-        let out = out.collect::<Result<Vec<_>>>();
+        let episodes: Vec<_> = episodes.collect();
+        let out = episodes
+            .par_iter()
+            .map(|&(name, images)| {
+                let t = self.tokens(name, images);
+                bar.inc(1);
+                t
+            })
+            .collect::<Result<Vec<_>>>();
         bar.finish_and_clear();
         out
     }
