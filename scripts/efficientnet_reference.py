@@ -15,27 +15,15 @@
 WEIGHTS: the safetensors file `just setup` converts (third_party/efficientnet/).
 """
 
-import json
-import struct
 import sys
 
 import numpy as np
 
+from first_frame_side import read_safetensors
+
 STAGES = [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80), (3, 5, 1, 6, 112)]
 MEAN = np.array([0.485, 0.456, 0.406]).reshape(1, 3, 1, 1)
 STD = np.array([0.229, 0.224, 0.225]).reshape(1, 3, 1, 1)
-
-
-def read_safetensors(path):
-    with open(path, "rb") as f:
-        (n,) = struct.unpack("<Q", f.read(8))
-        header = json.loads(f.read(n))
-        data = f.read()
-    kinds = {"F32": np.float32, "I64": np.int64}
-    return {
-        k: np.frombuffer(data[v["data_offsets"][0]:v["data_offsets"][1]], dtype=kinds[v["dtype"]]).reshape(v["shape"]).astype(np.float64)
-        for k, v in header.items() if k != "__metadata__"
-    }
 
 
 def conv(x, w, stride, depthwise=False):
@@ -108,12 +96,16 @@ def grasp(weights, demos):
         print(f"stage {stage} ({width} wide) {c}: held-out error {err:.1f} cm (the arm's mean grasp point: {mean:.1f} cm)")
 
 
+def read_weights(path):
+    return {k: v.astype(np.float64) for k, v in read_safetensors(path).items()}
+
+
 def main():
     if len(sys.argv) == 5 and sys.argv[1] == "tokens":
-        out = tokens(read_safetensors(sys.argv[2]), np.load(sys.argv[3]).astype(np.float64))
+        out = tokens(read_weights(sys.argv[2]), np.load(sys.argv[3]).astype(np.float64))
         np.save(sys.argv[4], out.astype(np.float32))
     elif len(sys.argv) == 4 and sys.argv[1] == "grasp":
-        grasp(read_safetensors(sys.argv[2]), sys.argv[3])
+        grasp(read_weights(sys.argv[2]), sys.argv[3])
     else:
         sys.exit(__doc__)
 
