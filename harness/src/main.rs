@@ -63,11 +63,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Render the four cameras of the bare scene (`--scene bimanual`) side by side, or a contact
-    /// sheet of a task episode (`--task T --variant V`: reset and three moments of the expert).
+    /// Render the four cameras of the bare scene (`--scene bimanual`) side by side, a contact sheet
+    /// of the pretraining robots (`--scene embodiments`: one row each, its cameras), or one of a
+    /// task episode (`--task T --variant V`: reset and three moments of the expert).
     Render {
         /// The bare scene; ignored when --task is given.
-        #[arg(long, default_value = "bimanual", value_parser = ["bimanual"])]
+        #[arg(long, default_value = "bimanual", value_parser = ["bimanual", "embodiments"])]
         scene: String,
         #[arg(long, value_parser = parse_task)]
         task: Option<TaskName>,
@@ -259,9 +260,10 @@ fn main() -> ExitCode {
         unsafe { std::env::set_var("LP_NUM_THREADS", "0") };
     }
     let result = match cli.command {
-        Command::Render { scene: _, task, variant, seed, size, out } => match task {
-            Some(task) => render::task(task, variant, seed, size, &out),
-            None => render::scene(seed, size, &out),
+        Command::Render { scene, task, variant, seed, size, out } => match (task, scene.as_str()) {
+            (Some(task), _) => render::task(task, variant, seed, size, &out),
+            (None, "embodiments") => render::embodiments(size, &out),
+            (None, _) => render::scene(seed, size, &out),
         },
         Command::Bench { what } => bench::run(what),
         Command::Train { profile, config, policy, demos, out, steps } => {

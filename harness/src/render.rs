@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use tasks::embodiment::{Robot, RobotSim, robots_dir};
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{Env, EnvConfig, Image};
 
@@ -17,6 +18,22 @@ pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
     let mut env = Env::new(EnvConfig::with_image_size(size)).context("building the bimanual scene")?;
     let ts = env.reset(seed)?;
     save(&Image::grid(&[ts.observation.images]), out)
+}
+
+/// A contact sheet of the pretraining embodiments: one row per robot, its observation cameras
+/// left to right, at its joints' zero with the gripper open.
+pub fn embodiments(size: usize, out: &Path) -> Result<()> {
+    let mut rows = Vec::new();
+    for robot in Robot::ALL {
+        let mut sim = RobotSim::new(robot, &robots_dir()).with_context(|| format!("composing {} (run `just setup`)", robot.id()))?;
+        for (a, arm) in sim.spec().arms.clone().iter().enumerate() {
+            sim.place(a, &vec![0.0; arm.joints.len()], 1.0);
+        }
+        let mut rig = sim.camera_rig(size, size)?;
+        rows.push(rig.render(sim.data_mut())?);
+        tracing::info!("row {}: {} ({} cameras)", rows.len(), robot.id(), rows.last().map_or(0, Vec::len));
+    }
+    save(&Image::grid(&rows), out)
 }
 
 /// A contact sheet of a task episode: one row per moment (reset, then three moments of the

@@ -13,7 +13,7 @@ use mujoco_rs::wrappers::mj_model::MjtObjBase;
 
 use crate::error::{Result, SimError};
 use crate::image::Image;
-use crate::sim::Sim;
+use crate::sim::Data;
 
 /// Held by every GL call of the process: making, drawing with and dropping a renderer.
 ///
@@ -44,10 +44,17 @@ pub struct CameraRig {
 }
 
 impl CameraRig {
-    pub fn new(sim: &Sim, names: &[&str], width: usize, height: usize) -> Result<Self> {
+    /// A renderer for `model`'s cameras `names`, which any data of a model with those cameras
+    /// can be drawn with (the bimanual scene, or a pretraining embodiment's).
+    pub fn new(model: &MjModel, names: &[&str], width: usize, height: usize) -> Result<Self> {
         let cameras = names
             .iter()
-            .map(|&n| Ok((n.to_string(), sim.id(MjtObjBase::mjOBJ_CAMERA, "camera", n)?)))
+            .map(|&n| {
+                let id = model
+                    .name_to_id(MjtObjBase::mjOBJ_CAMERA, n)
+                    .ok_or_else(|| SimError::MissingElement { kind: "camera", name: n.to_string() })?;
+                Ok((n.to_string(), id))
+            })
             .collect::<Result<Vec<_>>>()?;
         let renderer = {
             let _gl = gl_lock();
@@ -56,7 +63,7 @@ impl CameraRig {
                 .height(height as u32)
                 .rgb(true)
                 .depth(false)
-                .build(sim.model())
+                .build(model)
                 .map_err(|e| SimError::Renderer(format!("{e:?}")))?
         };
         Ok(CameraRig { renderer: ManuallyDrop::new(renderer), cameras, width, height })
@@ -71,12 +78,12 @@ impl CameraRig {
     }
 
     /// Renders every camera of the rig at the current state, in the rig's order.
-    pub fn render(&mut self, sim: &mut Sim) -> Result<Vec<Image>> {
+    pub fn render(&mut self, data: &mut Data) -> Result<Vec<Image>> {
         let mut images = Vec::with_capacity(self.cameras.len());
         let _gl = gl_lock();
         for &(_, id) in &self.cameras {
             self.renderer.set_camera(MjvCamera::new_fixed(id));
-            self.renderer.sync_data(sim.data_mut()).map_err(|e| SimError::Renderer(format!("{e:?}")))?;
+            self.renderer.sync_data(data).map_err(|e| SimError::Renderer(format!("{e:?}")))?;
             self.renderer.render().map_err(|e| SimError::Renderer(format!("{e:?}")))?;
             let rgb = self.renderer.rgb_flat().ok_or_else(|| SimError::Renderer("RGB output disabled".into()))?;
             images.push(Image { width: self.width, height: self.height, rgb: rgb.to_vec() });

@@ -160,7 +160,7 @@ impl Env {
             None
         } else {
             let names: Vec<&str> = cfg.cameras.iter().map(String::as_str).collect();
-            Some(CameraRig::new(&sim, &names, cfg.image_width, cfg.image_height)?)
+            Some(CameraRig::new(sim.model(), &names, cfg.image_width, cfg.image_height)?)
         };
         Ok(Env { cfg, sim, rig, ik: IkParams::default(), targets: [arm::HOME; 2], step: 0, running: false })
     }
@@ -306,7 +306,7 @@ impl Env {
     /// Renders the configured cameras at the current state.
     pub fn render(&mut self) -> Result<Vec<Image>> {
         match &mut self.rig {
-            Some(rig) => rig.render(&mut self.sim),
+            Some(rig) => rig.render(self.sim.data_mut()),
             None => Ok(Vec::new()),
         }
     }

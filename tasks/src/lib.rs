@@ -1,12 +1,13 @@
 //! MuJoCo simulation layer of Tenma-sim: the bimanual kitchen-table scene, the 6-DOF arms with
 //! parallel-jaw grippers, four observation cameras, damped least-squares IK and a dm_env-style
-//! environment.
+//! environment; `embodiment` composes the other robots of cross-embodiment pretraining.
 //!
 //! Layering: `scene` writes MJCF, `sim` owns the compiled model and names, `ik` and `camera`
 //! work on a `Sim`, and `env` puts them together behind `reset` / `step`.
 
 pub mod arm;
 pub mod camera;
+pub mod embodiment;
 pub mod env;
 pub mod error;
 pub mod ik;

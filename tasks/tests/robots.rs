@@ -19,6 +19,8 @@ fn every_robot_model_compiles_with_the_reference_sizes() {
         ("robotiq_2f85/2f85.xml", 8, 8, 1, 0, 15),
         ("jaco/jaco_arm.xml", 6, 6, 0, 0, 8),
         ("jaco/jaco_hand.xml", 3, 3, 0, 0, 8),
+        ("panda/robot.xml", 7, 7, 7, 2, 11),
+        ("panda/panda_gripper.xml", 2, 2, 2, 0, 7),
     ];
     for (file, nq, nv, nu, ncam, nbody) in expected {
         let path = robots_dir().join(file);
@@ -26,7 +28,7 @@ fn every_robot_model_compiles_with_the_reference_sizes() {
         let m = model.ffi();
         assert_eq!((m.nq, m.nv, m.nu, m.ncam, m.nbody), (nq, nv, nu, ncam, nbody), "{file}: (nq, nv, nu, ncam, nbody)");
     }
-    for licence in ["aloha", "ur5e", "robotiq_2f85", "jaco"] {
+    for licence in ["aloha", "ur5e", "robotiq_2f85", "jaco", "panda"] {
         assert!(robots_dir().join(licence).join("LICENSE").is_file(), "{licence} has its licence beside it");
     }
 }
