@@ -21,13 +21,13 @@ pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
 }
 
 /// A contact sheet of the pretraining embodiments: one row per robot, its observation cameras
-/// left to right, at its joints' zero with the gripper open.
+/// left to right, at its home pose with the gripper open.
 pub fn embodiments(size: usize, out: &Path) -> Result<()> {
     let mut rows = Vec::new();
     for robot in Robot::ALL {
         let mut sim = RobotSim::new(robot, &robots_dir()).with_context(|| format!("composing {} (run `just setup`)", robot.id()))?;
         for (a, arm) in sim.spec().arms.clone().iter().enumerate() {
-            sim.place(a, &vec![0.0; arm.joints.len()], 1.0);
+            sim.place(a, &arm.home, 1.0);
         }
         let mut rig = sim.camera_rig(size, size)?;
         rows.push(rig.render(sim.data_mut())?);

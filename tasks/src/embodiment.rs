@@ -64,6 +64,8 @@ pub struct ArmSpec {
     pub gripper: Vec<GripperJoint>,
     /// The tool-centre-point site, where the model has one: its pose is recorded.
     pub tcp_site: Option<String>,
+    /// The ready pose, gripper open: where episodes start and what the contact sheet shows.
+    pub home: Vec<f64>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -102,6 +104,8 @@ impl Robot {
                         // The two fingers slide apart: one towards +y, one towards -y.
                         gripper: vec![grip(format!("{p}left_finger"), 0.057, 0.021), grip(format!("{p}right_finger"), -0.057, -0.021)],
                         tcp_site: None,
+                        // The scene's own keyframe (ACT's start pose).
+                        home: vec![0.0, -0.96, 1.16, 0.0, -0.3, 0.0],
                     }
                 };
                 RobotSpec {
@@ -117,9 +121,11 @@ impl Robot {
                     joints: names("arm/", &["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7"]),
                     gripper: vec![grip("gripper/finger_joint1".into(), 0.04, 0.0), grip("gripper/finger_joint2".into(), -0.04, 0.0)],
                     tcp_site: Some("gripper/grip_site".into()),
+                    // robosuite's `Panda.init_qpos`.
+                    home: vec![0.0, PI / 16.0, 0.0, -PI / 2.0 - PI / 3.0, 0.0, PI - 0.2, PI / 4.0],
                 }],
                 action_mode: ActionMode::Joint,
-                cameras: strings(&["arm/robotview", "arm/eye_in_hand"]),
+                cameras: strings(&["front", "arm/eye_in_hand"]),
             },
             Robot::Ur5eRobotiq => RobotSpec {
                 robot: self,
@@ -128,6 +134,9 @@ impl Robot {
                     // The linkage is driven through both driver joints (0 open, 0.8 closed).
                     gripper: vec![grip("gripper/right_driver_joint".into(), 0.0, 0.8), grip("gripper/left_driver_joint".into(), 0.0, 0.8)],
                     tcp_site: Some("gripper/pinch".into()),
+                    // Menagerie's `home` keyframe turned to face the table (the base is mounted
+                    // rotated by pi): the tool 0.33 m above the table, pointing down.
+                    home: vec![PI, -PI / 2.0, PI / 2.0, -PI / 2.0, -PI / 2.0, 0.0],
                 }],
                 action_mode: ActionMode::EndEffector,
                 cameras: strings(&["front", "side"]),
@@ -138,6 +147,9 @@ impl Robot {
                     joints: names("arm/", &["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6"]),
                     gripper: ["finger_1", "finger_2", "finger_3"].iter().map(|f| grip(format!("gripper/{f}"), 0.15, 1.35)).collect(),
                     tcp_site: Some("gripper/pinchsite".into()),
+                    // dm_control's XML has none (and joint 2's limits exclude zero): the shoulder
+                    // leaning forward, the elbow bent down, the hand above the table.
+                    home: vec![0.0, 0.8 * PI, 1.6 * PI, PI, PI / 2.0, 0.0],
                 }],
                 action_mode: ActionMode::Joint,
                 cameras: strings(&["front"]),
@@ -148,6 +160,7 @@ impl Robot {
                     joints: arm::JOINTS.iter().map(|j| format!("arm/{}", arm::joint_name(Side::Right, j))).collect(),
                     gripper: (0..2).map(|f| grip(format!("arm/{}", arm::finger_joint(Side::Right, f)), arm::FINGER_TRAVEL, 0.0)).collect(),
                     tcp_site: Some(format!("arm/{}", arm::tcp_site(Side::Right))),
+                    home: arm::HOME.to_vec(),
                 }],
                 action_mode: ActionMode::EndEffector,
                 cameras: vec!["front".into(), format!("arm/{}", arm::wrist_camera(Side::Right))],
@@ -177,7 +190,7 @@ impl Robot {
                 spec
             }
             Robot::FrankaPanda => {
-                let mut world = on_table("", &[], load("panda/robot.xml")?)?;
+                let mut world = on_table("", &[("front", FRONT)], load("panda/robot.xml")?)?;
                 let mut hand = load("panda/panda_gripper.xml")?;
                 let wrist = world.body_mut("arm/right_hand").ok_or_else(|| missing("body", "arm/right_hand"))?;
                 wrist.attach_by_deep_copy(&mut hand, "gripper/", "").map_err(|e| attach_error("the Panda hand", e))?;
@@ -185,7 +198,7 @@ impl Robot {
             }
             Robot::Ur5eRobotiq => {
                 let options = r#"<option integrator="implicitfast" cone="elliptic" impratio="10"/>"#;
-                let mut world = on_table(options, &[("front", [1.2, 0.0, 0.7]), ("side", [0.1, -1.2, 0.6])], load("ur5e/ur5e.xml")?)?;
+                let mut world = on_table(options, &[("front", FRONT), ("side", [0.45, -1.0, 0.55])], load("ur5e/ur5e.xml")?)?;
                 let mut hand = load("robotiq_2f85/2f85.xml")?;
                 let wrist = world.site_mut("arm/attachment_site").ok_or_else(|| missing("site", "arm/attachment_site"))?;
                 wrist.attach_by_deep_copy(&mut hand, "gripper/", "").map_err(|e| attach_error("the 2F-85", e))?;
@@ -193,7 +206,7 @@ impl Robot {
             }
             Robot::KinovaJaco => {
                 let options = r#"<option><flag nativeccd="disable"/></option>"#;
-                let mut world = on_table(options, &[("front", [1.2, 0.0, 0.7])], load("jaco/jaco_arm.xml")?)?;
+                let mut world = on_table(options, &[("front", FRONT)], load("jaco/jaco_arm.xml")?)?;
                 let mut hand = load("jaco/jaco_hand.xml")?;
                 let wrist = world.site_mut("arm/wristsite").ok_or_else(|| missing("site", "arm/wristsite"))?;
                 wrist.attach_by_deep_copy(&mut hand, "gripper/", "").map_err(|e| attach_error("the Jaco hand", e))?;
@@ -210,10 +223,16 @@ impl Robot {
                 let arm = MjSpec::from_xml_string(&xml).map_err(|e| SimError::Compile(e.to_string()))?;
                 // The main scene's physics options (scene.rs).
                 let options = r#"<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="5"/>"#;
-                on_table(options, &[("front", [1.2, 0.0, 0.7])], arm)?
+                on_table(options, &[("front", FRONT)], arm)?
             }
         };
-        spec.compile().map_err(|e| SimError::Compile(format!("{}: {e}", self.id())))
+        let mut model = spec.compile().map_err(|e| SimError::Compile(format!("{}: {e}", self.id())))?;
+        // Sites are frames for code (robosuite's Panda draws its grip site as a red sphere and a
+        // green line in the hand camera's view): no camera sees them.
+        for rgba in model.site_rgba_mut() {
+            rgba[3] = 0.0;
+        }
+        Ok(model)
     }
 }
 
@@ -225,14 +244,22 @@ fn attach_error(what: &str, e: MjEditError) -> SimError {
     SimError::Compile(format!("attaching {what}: {e}"))
 }
 
+/// The front camera of the single-arm robots, relative to the mount: beyond the table's far
+/// edge, looking back over the workspace at the hand's height (the arms' home poses hold their
+/// tools 0.2-0.35 m above the table).
+const FRONT: [f64; 3] = [1.2, 0.0, 0.75];
+
+/// Where the single-arm robots' cameras look, relative to the mount: the middle of the reach.
+const WORKSPACE: [f64; 3] = [0.45, 0.0, 0.1];
+
 /// Where the single-arm robots stand: at the middle of the table's near edge, facing +x.
 const MOUNT: [f64; 3] = [-TABLE_HALF[0] + 0.1, 0.0, TABLE_HEIGHT];
 
 /// A world with physics `options` (MJCF), a table and `cameras` (name, position relative to the
-/// mount, all looking at the table's centre), with `arm` attached at the mount under `arm/`.
+/// mount, all looking at [`WORKSPACE`]), with `arm` attached at the mount under `arm/`.
 fn on_table(options: &str, cameras: &[(&str, [f64; 3])], mut arm: MjSpec) -> Result<MjSpec> {
     let [mx, my, mz] = MOUNT;
-    let target = [0.0, 0.0, TABLE_HEIGHT];
+    let target = [mx + WORKSPACE[0], my + WORKSPACE[1], mz + WORKSPACE[2]];
     let cams: String = cameras
         .iter()
         .map(|(name, [x, y, z])| {

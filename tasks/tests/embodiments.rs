@@ -24,9 +24,12 @@ fn every_embodiment_composes_with_its_joints_gripper_and_cameras() {
         let id = robot.id();
         assert_eq!((model.ffi().nq as usize, model.ffi().nu as usize), (nq, nu), "{id}: (nq, nu)");
         for arm in &spec.arms {
-            for j in &arm.joints {
+            assert_eq!(arm.home.len(), arm.joints.len(), "{id}: a home angle per joint");
+            for (j, home) in arm.joints.iter().zip(&arm.home) {
                 let jid = model.name_to_id(MjtObjBase::mjOBJ_JOINT, j).unwrap_or_else(|| panic!("{id}: no joint {j}"));
                 assert_eq!(model.jnt_type()[jid], MjtJoint::mjJNT_HINGE, "{id}: {j} is a hinge");
+                let [lo, hi] = model.jnt_range()[jid];
+                assert!(!model.jnt_limited()[jid] || (lo..=hi).contains(home), "{id}: {j} home {home} outside [{lo}, {hi}]");
             }
             for g in &arm.gripper {
                 let jid = model.name_to_id(MjtObjBase::mjOBJ_JOINT, &g.joint).unwrap_or_else(|| panic!("{id}: no joint {}", g.joint));
@@ -125,5 +128,23 @@ fn the_single_fr5_arm_has_the_main_arms_kinematics() {
     let (want, got) = (tool_in_base(&main, ""), tool_in_base(&build(Robot::Fr5Single), "arm/"));
     for k in 0..3 {
         assert!((want[k] - got[k]).abs() < 1e-9, "tool in base frame: bimanual {want:?}, single {got:?}");
+    }
+}
+
+/// At home every observation camera of every embodiment draws a picture with something in it
+/// (at joint zero the single FR5 arm's wrist camera looked into the black sky).
+#[test]
+fn every_embodiment_camera_sees_something_at_home() {
+    for robot in Robot::ALL {
+        let mut sim = RobotSim::new(robot, &robots_dir()).unwrap();
+        for (a, arm) in sim.spec().arms.clone().iter().enumerate() {
+            sim.place(a, &arm.home, 1.0);
+        }
+        let mut rig = sim.camera_rig(64, 64).unwrap();
+        let images = rig.render(sim.data_mut()).unwrap();
+        assert_eq!(images.len(), sim.spec().cameras.len(), "{}: one image per camera", robot.id());
+        for (image, name) in images.iter().zip(&sim.spec().cameras) {
+            assert!(image.contrast() > 5.0, "{} {name} looks blank (contrast {:.2})", robot.id(), image.contrast());
+        }
     }
 }
