@@ -20,10 +20,11 @@ use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use crate::arm::{self, Side};
 use crate::camera::CameraRig;
 use crate::error::{Result, SimError};
+use crate::ik::{self, Chain, Goal, IkParams, IkSolution};
 use crate::layout::ActionMode;
 use crate::rotation::{look_at_xyaxes, to_rot6d};
 use crate::scene::{TABLE_HALF, TABLE_HEIGHT};
-use crate::sim::Data;
+use crate::sim::{Data, Pose};
 
 /// Where `just setup` unpacks the robot models (overridden by `$TENMA_ROBOTS`).
 pub fn robots_dir() -> PathBuf {
@@ -292,11 +293,19 @@ struct ArmIndex {
     tcp: Option<usize>,
 }
 
+impl ArmIndex {
+    fn chain(&self) -> Option<Chain<'_>> {
+        self.tcp.map(|site| Chain { qpos: &self.qpos, dof: &self.dof, range: &self.range, site })
+    }
+}
+
 /// An embodiment's composed model and a state of it: placed by joints, read as proprioception.
 pub struct RobotSim {
     spec: RobotSpec,
     arms: Vec<ArmIndex>,
     data: Data,
+    /// Scratch data for kinematic queries (IK) that must not disturb the state.
+    kin: Data,
 }
 
 impl RobotSim {
@@ -324,9 +333,10 @@ impl RobotSim {
                 })
             })
             .collect::<Result<_>>()?;
+        let kin = MjData::new(Box::new(model.clone()));
         let mut data = MjData::new(Box::new(model));
         data.forward();
-        Ok(Self { spec, arms, data })
+        Ok(Self { spec, arms, data, kin })
     }
 
     pub fn spec(&self) -> &RobotSpec {
@@ -367,6 +377,20 @@ impl RobotSim {
             self.data.qpos_mut()[a] = closed + opening * (open - closed);
         }
         self.data.forward();
+    }
+
+    /// The pose of arm `arm`'s tool site at joint angles `q`, on scratch data (the state is
+    /// untouched); `None` for an arm without a tool site.
+    pub fn tool_pose_at(&mut self, arm: usize, q: &[f64]) -> Option<Pose> {
+        let chain = self.arms[arm].chain()?;
+        Some(ik::forward(&mut self.kin, chain, q))
+    }
+
+    /// Joint angles of arm `arm` that put its tool site at `target` (its whole pose or only its
+    /// position), on scratch data; `None` for an arm without a tool site.
+    pub fn solve_ik(&mut self, arm: usize, goal: Goal, target: &Pose, q_init: &[f64], params: &IkParams) -> Option<IkSolution> {
+        let chain = self.arms[arm].chain()?;
+        Some(ik::solve(&mut self.kin, chain, goal, target, q_init, params))
     }
 
     /// The proprio vector of the current state (see the module's docs for the layout).

@@ -257,7 +257,7 @@ impl Env {
                     let solution = self.sim.solve_ik(side, &pose, &self.targets[i], &self.ik);
                     pos_err[i] = solution.pos_error;
                     rot_err[i] = solution.rot_error;
-                    (solution.q, gripper)
+                    (solution.q.try_into().expect("a solution has an angle per joint of the arm"), gripper)
                 }
                 ArmCommand::Joint { q, gripper } => {
                     let range = self.sim.arm(side).range;

@@ -5,8 +5,11 @@
 
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::{MjtJoint, MjtObjBase};
+use rand::{Rng, SeedableRng};
 use tasks::ActionMode;
 use tasks::embodiment::{Robot, RobotSim, robots_dir};
+use tasks::ik::{Goal, IkParams};
+use tasks::rotation::{angle_between, norm, sub};
 
 fn build(robot: Robot) -> MjModel {
     robot.build(&robots_dir()).unwrap_or_else(|e| panic!("{}: {e} (run `just setup`)", robot.id()))
@@ -145,6 +148,45 @@ fn every_embodiment_camera_sees_something_at_home() {
         assert_eq!(images.len(), sim.spec().cameras.len(), "{}: one image per camera", robot.id());
         for (image, name) in images.iter().zip(&sim.spec().cameras) {
             assert!(image.contrast() > 5.0, "{} {name} looks blank (contrast {:.2})", robot.id(), image.contrast());
+        }
+    }
+}
+
+/// IK on every arm with a tool site, whole pose and position only: targets that a configuration
+/// near home attains (so they are reachable) are reached from home.
+#[test]
+fn ik_reaches_reachable_targets_on_every_embodiment() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let params = IkParams::default();
+    for robot in Robot::ALL {
+        let mut sim = RobotSim::new(robot, &robots_dir()).unwrap();
+        for (a, arm) in sim.spec().arms.clone().iter().enumerate() {
+            if arm.tcp_site.is_none() {
+                assert!(sim.tool_pose_at(a, &arm.home).is_none(), "{}: no tool site, no IK", robot.id());
+                continue;
+            }
+            let ranges = sim.joint_ranges(a).to_vec();
+            let mut worst = (0.0f64, 0.0f64);
+            for trial in 0..20 {
+                let q: Vec<f64> = arm.home.iter().zip(&ranges).map(|(h, [lo, hi])| (h + rng.random_range(-0.5..0.5)).clamp(lo + 0.05, hi - 0.05)).collect();
+                let target = sim.tool_pose_at(a, &q).unwrap();
+                let goal = if trial % 2 == 0 { Goal::Pose } else { Goal::Position };
+                let solution = sim.solve_ik(a, goal, &target, &arm.home, &params).unwrap();
+                assert_eq!(solution.q.len(), arm.joints.len());
+                let reached = sim.tool_pose_at(a, &solution.q).unwrap();
+                let (pos_err, rot_err) = (norm(sub(reached.pos, target.pos)), angle_between(&reached.rot, &target.rot));
+                assert!(
+                    pos_err < 5e-3 && (goal == Goal::Position || rot_err < 2f64.to_radians()),
+                    "{} {goal:?}: target {:?} missed by {:.2} mm, {:.2} deg after {} iterations",
+                    robot.id(),
+                    target.pos,
+                    pos_err * 1e3,
+                    rot_err.to_degrees(),
+                    solution.iterations
+                );
+                worst = (worst.0.max(pos_err), if goal == Goal::Pose { worst.1.max(rot_err) } else { worst.1 });
+            }
+            eprintln!("{}: worst IK error {:.3} mm, {:.3} deg", robot.id(), worst.0 * 1e3, worst.1.to_degrees());
         }
     }
 }

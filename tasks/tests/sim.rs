@@ -40,7 +40,7 @@ fn ik_reaches_random_reachable_targets_per_arm() {
             });
             let target = sim.forward_kinematics(side, &q);
             let solution = sim.solve_ik(side, &target, &arm::HOME, &params);
-            let reached = sim.forward_kinematics(side, &solution.q);
+            let reached = sim.forward_kinematics(side, &solution.q.clone().try_into().unwrap());
             let pos_err = norm(sub(reached.pos, target.pos));
             let rot_err = angle_between(&reached.rot, &target.rot);
             assert!(
