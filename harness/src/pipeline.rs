@@ -143,9 +143,15 @@ fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
             Err(_) => write_atomic(&path, text.as_bytes())?,
         }
     }
+    // One line per start at another revision than the last: a resumed run says which code made
+    // its earlier stages.
     let rev_file = root.join("revision.txt");
-    if !rev_file.exists() {
-        write_atomic(&rev_file, format!("{rev}\n").as_bytes())?;
+    let old = std::fs::read_to_string(&rev_file).unwrap_or_default();
+    if old.lines().last() != Some(rev) {
+        if let Some(last) = old.lines().last() {
+            tracing::warn!("{} was last started at revision {last}; this start runs {rev}, and the stages done before keep the older code's results", root.display());
+        }
+        write_atomic(&rev_file, format!("{old}{rev}\n").as_bytes())?;
     }
     Ok(())
 }

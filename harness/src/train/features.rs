@@ -2,10 +2,10 @@
 //! runs once per recorded frame instead of once per training step, and later runs, resumes and
 //! other policies with the same encoder reuse its tokens.
 //!
-//! The key is (encoder, weights hash, episode, frame). One safetensors file per episode holds
-//! `tokens` [frames, cameras, N, D] in f16 (row = frame), at
-//! `<root>/<encoder>-<weights sha256, 16 hex>/<task>_<variant>_<seed>-<images sha256, 16 hex>.safetensors`:
-//! new weights or re-recorded images get new files instead of stale tokens. Each file is written
+//! The key is (encoder, its code's output revision, weights hash, episode, frame). One
+//! safetensors file per episode holds `tokens` [frames, cameras, N, D] in f16 (row = frame), at
+//! `<root>/<encoder>-r<revision>-<weights sha256, 16 hex>/<task>_<variant>_<seed>-<images sha256, 16 hex>.safetensors`:
+//! changed encoder code, new weights or re-recorded images get new files instead of stale tokens. Each file is written
 //! under a temporary name and renamed, so an interrupted fill resumes at the first missing episode.
 
 use std::io::Read;
@@ -16,7 +16,7 @@ use candle_core::{DType, Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use policies::encoders::dinov2::{self, Dinov2, Dinov2Config};
-use policies::encoders::efficientnet::EfficientNetLite0;
+use policies::encoders::efficientnet::{self, EfficientNetLite0};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tasks::Image;
@@ -47,6 +47,9 @@ pub trait FrozenImageEncoder: Send + Sync {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EncoderSpec {
     pub name: String,
+    /// The encoder code's `OUTPUT_REVISION` (0 in files written before it was recorded).
+    #[serde(default)]
+    pub revision: u32,
     /// sha256 of the weights file, hex.
     pub weights_sha256: String,
 }
@@ -54,7 +57,7 @@ pub struct EncoderSpec {
 impl EncoderSpec {
     /// The cache folder of this encoder under `root`.
     fn dir(&self, root: &Path) -> PathBuf {
-        root.join(format!("{}-{}", self.name, &self.weights_sha256[..16]))
+        root.join(format!("{}-r{}-{}", self.name, self.revision, &self.weights_sha256[..16]))
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
@@ -83,7 +86,7 @@ impl Dinov2Small {
         let given = std::env::var_os(DINOV2_ENV).map(PathBuf::from);
         let file = dinov2::resolve_weights(given.as_deref()).with_context(|| format!("the frozen image encoder (set {DINOV2_ENV})"))?;
         let model = Dinov2::load(&file, Dinov2Config::small(), &Device::Cpu).with_context(|| format!("loading {}", file.display()))?;
-        Ok(Self { model, spec: EncoderSpec { name: "dinov2_small".into(), weights_sha256: sha256_file(&file)? } })
+        Ok(Self { model, spec: EncoderSpec { name: "dinov2_small".into(), revision: dinov2::OUTPUT_REVISION, weights_sha256: sha256_file(&file)? } })
     }
 }
 
@@ -111,7 +114,7 @@ impl EfficientNetLite0Encoder {
             bail!("the frozen image encoder: no EfficientNet-Lite0 weights at {} (run `just setup`, or set {EFFICIENTNET_ENV})", file.display());
         }
         let model = EfficientNetLite0::load(&file, &Device::Cpu).with_context(|| format!("loading {}", file.display()))?;
-        Ok(Self { model, spec: EncoderSpec { name: "efficientnet_lite0".into(), weights_sha256: sha256_file(&file)? } })
+        Ok(Self { model, spec: EncoderSpec { name: "efficientnet_lite0".into(), revision: efficientnet::OUTPUT_REVISION, weights_sha256: sha256_file(&file)? } })
     }
 }
 
@@ -242,7 +245,7 @@ pub(crate) mod tests {
 
     impl PoolEncoder {
         pub fn new(scale: f64) -> Self {
-            let spec = EncoderSpec { name: "pool".into(), weights_sha256: hex(&Sha256::digest(scale.to_le_bytes())) };
+            let spec = EncoderSpec { name: "pool".into(), revision: 1, weights_sha256: hex(&Sha256::digest(scale.to_le_bytes())) };
             Self { spec, scale, calls: Default::default() }
         }
     }
@@ -266,7 +269,7 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn tokens_are_computed_once_and_keyed_by_weights_and_images() -> Result<()> {
+    fn tokens_are_computed_once_and_keyed_by_encoder_revision_weights_and_images() -> Result<()> {
         let root = std::env::temp_dir().join(format!("tenma-features-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         let enc = PoolEncoder::new(1.0);
@@ -295,8 +298,13 @@ pub(crate) mod tests {
         let doubled = FeatureCache::new(&root, &other).tokens("pick_cup_in_distribution_000001", &ep)?;
         let d = doubled.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         assert!((d[0] - 2.0 * v[0]).abs() < 1e-3);
+        // The same weights through changed encoder code: a new entry too.
+        let mut revised = PoolEncoder::new(1.0);
+        revised.spec.revision = 2;
+        FeatureCache::new(&root, &revised).tokens("pick_cup_in_distribution_000001", &ep)?;
+        assert_eq!(revised.calls.load(std::sync::atomic::Ordering::SeqCst), 3, "recomputed, not read from revision 1's file");
         let files: Vec<_> = walk(&root);
-        assert_eq!(files.len(), 3, "{files:?}");
+        assert_eq!(files.len(), 4, "{files:?}");
         assert!(files.iter().all(|f| f.extension().is_some_and(|e| e == "safetensors")), "no temporary file left: {files:?}");
         std::fs::remove_dir_all(&root)?;
         Ok(())

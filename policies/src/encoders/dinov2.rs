@@ -57,6 +57,9 @@ impl Dinov2Config {
     }
 }
 
+/// Bumped whenever this code gives other tokens for the same weights and images (see
+/// `efficientnet::OUTPUT_REVISION`).
+pub const OUTPUT_REVISION: u32 = 1;
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
