@@ -32,13 +32,13 @@ render out="results/scene.png" seed="0": build
     {{target}}/release/tenma render --scene bimanual --seed {{seed}} --out {{out}}
 
 # Contact sheets of every (task, variant): reset and three moments of the expert's episode; and
-# one of the pretraining embodiments at home, their cameras in a row.
+# one of the pretraining embodiments, their cameras at reach's reset and after its expert.
 contact-sheets seed="0": build
     mkdir -p results/contact_sheets
     for t in pick_cup pour place_pan stirring; do for v in in_distribution object_shift scene_shift; do \
         {{target}}/release/tenma render --task $t --variant $v --seed {{seed}} --size 128 --out results/contact_sheets/${t}_${v}.png; \
     done; done
-    {{target}}/release/tenma render --scene embodiments --size 128 --out results/contact_sheets/embodiments.png
+    {{target}}/release/tenma render --scene embodiments --seed {{seed}} --size 128 --out results/contact_sheets/embodiments.png
 
 # Scripted-expert success per (task, variant) over `episodes` seeds.
 expert-check episodes="100": build

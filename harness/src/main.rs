@@ -64,7 +64,8 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Render the four cameras of the bare scene (`--scene bimanual`) side by side, a contact sheet
-    /// of the pretraining robots (`--scene embodiments`: one row each, its cameras), or one of a
+    /// of the pretraining robots (`--scene embodiments`: one row each, its cameras at reach's
+    /// reset and after its expert), or one of a
     /// task episode (`--task T --variant V`: reset and three moments of the expert).
     Render {
         /// The bare scene; ignored when --task is given.
@@ -97,6 +98,9 @@ enum Command {
         /// Also write one row per episode to this CSV file.
         #[arg(long)]
         csv: Option<PathBuf>,
+        /// The pretraining embodiments' experts (reach) instead of the four tasks'.
+        #[arg(long, conflicts_with_all = ["task", "variant", "csv"])]
+        pretraining: bool,
     },
     /// Record scripted-expert episodes as MCAP files (successful ones kept, failures counted).
     Demos {
@@ -262,7 +266,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Render { scene, task, variant, seed, size, out } => match (task, scene.as_str()) {
             (Some(task), _) => render::task(task, variant, seed, size, &out),
-            (None, "embodiments") => render::embodiments(size, &out),
+            (None, "embodiments") => render::embodiments(seed, size, &out),
             (None, _) => render::scene(seed, size, &out),
         },
         Command::Bench { what } => bench::run(what),
@@ -290,7 +294,8 @@ fn main() -> ExitCode {
                 .map(|_| ())
         }
         Command::RecordDemos { spec } => demos::work(&spec),
-        Command::ExpertCheck { task, variant, episodes, seed_start, csv } => {
+        Command::ExpertCheck { pretraining: true, episodes, seed_start, .. } => expert_check::run_pretraining(episodes, seed_start),
+        Command::ExpertCheck { task, variant, episodes, seed_start, csv, pretraining: false } => {
             let tasks = task.map_or(TaskName::ALL.to_vec(), |t| vec![t]);
             let variants = variant.map_or(Variant::ALL.to_vec(), |v| vec![v]);
             expert_check::run(&tasks, &variants, episodes, seed_start, csv.as_deref())

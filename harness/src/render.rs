@@ -4,6 +4,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use tasks::embodiment::{Robot, RobotSim, robots_dir};
+use tasks::pretraining::Reach;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{Env, EnvConfig, Image};
 
@@ -21,17 +22,32 @@ pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
 }
 
 /// A contact sheet of the pretraining embodiments: one row per robot, its observation cameras
-/// left to right, at its home pose with the gripper open.
-pub fn embodiments(size: usize, out: &Path) -> Result<()> {
+/// left to right at home (gripper open), then, where it has the reach task, the same cameras
+/// after the reach expert's episode of `seed` (its red marker placed at reset).
+pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
     let mut rows = Vec::new();
     for robot in Robot::ALL {
-        let mut sim = RobotSim::new(robot, &robots_dir()).with_context(|| format!("composing {} (run `just setup`)", robot.id()))?;
-        for (a, arm) in sim.spec().arms.clone().iter().enumerate() {
-            sim.place(a, &arm.home, 1.0);
-        }
-        let mut rig = sim.camera_rig(size, size)?;
-        rows.push(rig.render(sim.data_mut())?);
-        tracing::info!("row {}: {} ({} cameras)", rows.len(), robot.id(), rows.last().map_or(0, Vec::len));
+        let context = || format!("composing {} (run `just setup`)", robot.id());
+        let row = match Reach::new(robot) {
+            Ok(mut reach) => {
+                reach.reset(seed)?;
+                let mut rig = reach.sim().camera_rig(size, size)?;
+                let mut row = rig.render(reach.sim_mut().data_mut())?;
+                let outcome = reach.run_expert(seed)?;
+                row.extend(rig.render(reach.sim_mut().data_mut())?);
+                tracing::info!("{}: reach seed {seed} {} ({:.1} mm from the marker)", robot.id(), if outcome.success { "succeeded" } else { "failed" }, outcome.distance * 1e3);
+                row
+            }
+            Err(_) => {
+                let mut sim = RobotSim::new(robot, &robots_dir()).with_context(context)?;
+                for (a, arm) in sim.spec().arms.clone().iter().enumerate() {
+                    sim.place(a, &arm.home, 1.0);
+                }
+                let mut rig = sim.camera_rig(size, size)?;
+                rig.render(sim.data_mut())?
+            }
+        };
+        rows.push(row);
     }
     save(&Image::grid(&rows), out)
 }

@@ -228,6 +228,10 @@ impl Robot {
             }
         };
         let mut model = spec.compile().map_err(|e| SimError::Compile(format!("{}: {e}", self.id())))?;
+        // The robots' own actuators (torque motors, servos of several gains, none at all) are
+        // off: `RobotSim::step_toward` drives every joint the same way.
+        // SAFETY: a flag of the options, which sizes and addresses do not depend on.
+        unsafe { model.ffi_mut().opt.disableflags |= mujoco_rs::mujoco_c::mjtDisableBit::mjDSBL_ACTUATION as i32 };
         // Sites are frames for code (robosuite's Panda draws its grip site as a red sphere and a
         // green line in the hand camera's view): no camera sees them.
         for rgba in model.site_rgba_mut() {
@@ -253,6 +257,13 @@ const FRONT: [f64; 3] = [1.2, 0.0, 0.75];
 /// Where the single-arm robots' cameras look, relative to the mount: the middle of the reach.
 const WORKSPACE: [f64; 3] = [0.45, 0.0, 0.1];
 
+/// Control steps per second of the pretraining embodiments.
+pub const CONTROL_HZ: f64 = 20.0;
+
+/// The mocap marker of the single-arm worlds that pretraining tasks put where the tool should
+/// go (it collides with nothing).
+pub const TARGET: &str = "target";
+
 /// Where the single-arm robots stand: at the middle of the table's near edge, facing +x.
 const MOUNT: [f64; 3] = [-TABLE_HALF[0] + 0.1, 0.0, TABLE_HEIGHT];
 
@@ -275,7 +286,9 @@ fn on_table(options: &str, cameras: &[(&str, [f64; 3])], mut arm: MjSpec) -> Res
          <light directional=\"true\" pos=\"0 0 3\" dir=\"0 0 -1\"/>\
          <geom name=\"floor\" type=\"plane\" size=\"3 3 0.1\" rgba=\"0.5 0.5 0.5 1\"/>\
          <geom name=\"table\" type=\"box\" size=\"{tx} {ty} 0.02\" pos=\"0 0 {}\" rgba=\"0.6 0.45 0.3 1\"/>\
-         <site name=\"mount\" pos=\"{mx} {my} {mz}\"/>{cams}</worldbody></mujoco>",
+         <site name=\"mount\" pos=\"{mx} {my} {mz}\"/>{cams}\
+         <body name=\"{TARGET}\" mocap=\"true\" pos=\"0 0 -1\"><geom name=\"{TARGET}\" type=\"sphere\" size=\"0.02\" \
+         rgba=\"0.9 0.15 0.15 1\" contype=\"0\" conaffinity=\"0\"/></body></worldbody></mujoco>",
         TABLE_HEIGHT - 0.02
     );
     let mut world = MjSpec::from_xml_string(&xml).map_err(|e| SimError::Compile(e.to_string()))?;
@@ -284,12 +297,26 @@ fn on_table(options: &str, cameras: &[(&str, [f64; 3])], mut arm: MjSpec) -> Res
     Ok(world)
 }
 
+/// Model indices of one gripper joint, and its open and closed positions.
+struct GripperIndex {
+    qpos: usize,
+    dof: usize,
+    open: f64,
+    closed: f64,
+}
+
+impl GripperIndex {
+    fn position(&self, opening: f64) -> f64 {
+        self.closed + opening * (self.open - self.closed)
+    }
+}
+
 /// Model indices of one arm's recorded quantities.
 struct ArmIndex {
     qpos: Vec<usize>,
     dof: Vec<usize>,
     range: Vec<[f64; 2]>,
-    gripper: Vec<(usize, f64, f64)>,
+    gripper: Vec<GripperIndex>,
     tcp: Option<usize>,
 }
 
@@ -306,6 +333,10 @@ pub struct RobotSim {
     data: Data,
     /// Scratch data for kinematic queries (IK) that must not disturb the state.
     kin: Data,
+    /// The mocap index of the [`TARGET`] marker, in the worlds that have one.
+    target: Option<usize>,
+    /// Physics steps per control step.
+    substeps: usize,
 }
 
 impl RobotSim {
@@ -321,7 +352,11 @@ impl RobotSim {
                 let gripper = arm
                     .gripper
                     .iter()
-                    .map(|g| Ok((model.jnt_qposadr()[joint(&g.joint)?] as usize, g.open, g.closed)))
+                    .map(|g| {
+                        let id = joint(&g.joint)?;
+                        let (qpos, dof) = (model.jnt_qposadr()[id] as usize, model.jnt_dofadr()[id] as usize);
+                        Ok(GripperIndex { qpos, dof, open: g.open, closed: g.closed })
+                    })
                     .collect::<Result<Vec<_>>>()?;
                 Ok(ArmIndex {
                     qpos: ids.iter().map(|&i| model.jnt_qposadr()[i] as usize).collect(),
@@ -333,10 +368,14 @@ impl RobotSim {
                 })
             })
             .collect::<Result<_>>()?;
+        let target = model
+            .name_to_id(MjtObjBase::mjOBJ_BODY, TARGET)
+            .and_then(|b| usize::try_from(model.body_mocapid()[b]).ok());
+        let substeps = ((1.0 / CONTROL_HZ) / model.ffi().opt.timestep).round().max(1.0) as usize;
         let kin = MjData::new(Box::new(model.clone()));
         let mut data = MjData::new(Box::new(model));
         data.forward();
-        Ok(Self { spec, arms, data, kin })
+        Ok(Self { spec, arms, data, kin, target, substeps })
     }
 
     pub fn spec(&self) -> &RobotSpec {
@@ -373,8 +412,9 @@ impl RobotSim {
         for &d in &index.dof {
             self.data.qvel_mut()[d] = 0.0;
         }
-        for &(a, open, closed) in &index.gripper {
-            self.data.qpos_mut()[a] = closed + opening * (open - closed);
+        for g in &index.gripper {
+            self.data.qpos_mut()[g.qpos] = g.position(opening);
+            self.data.qvel_mut()[g.dof] = 0.0;
         }
         self.data.forward();
     }
@@ -393,6 +433,63 @@ impl RobotSim {
         Some(ik::solve(&mut self.kin, chain, goal, target, q_init, params))
     }
 
+    /// The current pose of arm `arm`'s tool site; `None` for an arm without one.
+    pub fn tool_pose(&self, arm: usize) -> Option<Pose> {
+        let site = self.arms[arm].tcp?;
+        Some(Pose { pos: self.data.site_xpos()[site], rot: self.data.site_xmat()[site] })
+    }
+
+    /// The joint angles of arm `arm`.
+    pub fn arm_q(&self, arm: usize) -> Vec<f64> {
+        self.arms[arm].qpos.iter().map(|&a| self.data.qpos()[a]).collect()
+    }
+
+    /// Moves the [`TARGET`] marker; an error in a world without one (ALOHA's own scene).
+    pub fn set_target(&mut self, pos: [f64; 3]) -> Result<()> {
+        let mocap = self.target.ok_or_else(|| missing("mocap body", TARGET))?;
+        self.data.mocap_pos_mut()[mocap] = pos;
+        self.data.forward();
+        Ok(())
+    }
+
+    /// One control step (1 / [`CONTROL_HZ`] s of physics) towards joint targets `q[arm]` and
+    /// gripper openings `opening[arm]`.
+    ///
+    /// One controller for every embodiment, whatever actuators its files define (the build
+    /// disables them): joint-space PD plus the bias forces (gravity, Coriolis), applied as
+    /// generalised forces, each joint's gains scaled by its diagonal of the mass matrix so that
+    /// every joint of every robot settles at the same rate (critically damped, 4 Hz).
+    pub fn step_toward(&mut self, q: &[Vec<f64>], opening: &[f64]) {
+        const OMEGA: f64 = 2.0 * PI * 4.0;
+        let nv = self.data.model().ffi().nv as usize;
+        let mut mass = vec![0.0; nv * nv];
+        let goals: Vec<(usize, usize, f64)> = self
+            .arms
+            .iter()
+            .enumerate()
+            .flat_map(|(a, arm)| {
+                let joints = arm.qpos.iter().zip(&arm.dof).zip(&q[a]).map(|((&p, &d), &g)| (p, d, g));
+                joints.chain(arm.gripper.iter().map(move |g| (g.qpos, g.dof, g.position(opening[a])))).collect::<Vec<_>>()
+            })
+            .collect();
+        for _ in 0..self.substeps {
+            // Positions and velocities first (bias forces, mass matrix), then the forces, then the
+            // integration: the forces are those of the state being integrated.
+            self.data.step1();
+            // SAFETY: the model and data pointers are live and `mass` holds nv x nv values.
+            unsafe { mujoco_rs::mujoco_c::mj_fullM(self.data.model().ffi(), self.data.ffi(), mass.as_mut_ptr()) };
+            let (qpos, qvel) = (self.data.qpos().to_vec(), self.data.qvel().to_vec());
+            // Gravity that the model's own `gravcomp` bodies (the FR5 arm's) already cancel
+            // passively is not cancelled twice.
+            let bias: Vec<f64> = self.data.qfrc_bias().iter().zip(self.data.qfrc_gravcomp()).map(|(b, g)| b - g).collect();
+            let applied = self.data.qfrc_applied_mut();
+            for &(p, d, goal) in &goals {
+                applied[d] = bias[d] + mass[d * nv + d] * (OMEGA * OMEGA * (goal - qpos[p]) - 2.0 * OMEGA * qvel[d]);
+            }
+            self.data.step2();
+        }
+    }
+
     /// The proprio vector of the current state (see the module's docs for the layout).
     pub fn proprio(&self) -> Vec<f32> {
         let (qpos, qvel) = (self.data.qpos(), self.data.qvel());
@@ -400,7 +497,7 @@ impl RobotSim {
         for arm in &self.arms {
             out.extend(arm.qpos.iter().map(|&a| qpos[a] as f32));
             out.extend(arm.dof.iter().map(|&a| qvel[a] as f32));
-            let opening = arm.gripper.iter().map(|&(a, open, closed)| (qpos[a] - closed) / (open - closed)).sum::<f64>() / arm.gripper.len() as f64;
+            let opening = arm.gripper.iter().map(|g| (qpos[g.qpos] - g.closed) / (g.open - g.closed)).sum::<f64>() / arm.gripper.len() as f64;
             out.push(opening as f32);
             if let Some(site) = arm.tcp {
                 out.extend(self.data.site_xpos()[site].iter().map(|&v| v as f32));

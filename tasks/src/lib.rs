@@ -13,6 +13,7 @@ pub mod error;
 pub mod ik;
 pub mod image;
 pub mod layout;
+pub mod pretraining;
 pub mod rotation;
 pub mod record;
 pub mod scene;

@@ -190,3 +190,32 @@ fn ik_reaches_reachable_targets_on_every_embodiment() {
         }
     }
 }
+
+/// The reach expert succeeds on at least 90% of seeds on every embodiment with a tool site,
+/// judged from the simulated tool's distance to the marker; holding home instead does not.
+#[test]
+fn the_reach_expert_succeeds_on_every_single_arm_embodiment() {
+    use tasks::pretraining::{REACH_STEPS, Reach};
+    const SEEDS: u64 = 20;
+    for robot in Robot::ALL {
+        let Ok(mut reach) = Reach::new(robot) else {
+            assert_eq!(robot, Robot::AlohaViperX, "only ALOHA lacks a tool site");
+            continue;
+        };
+        let (mut expert, mut still, mut worst) = (0, 0, 0.0f64);
+        for seed in 0..SEEDS {
+            let outcome = reach.run_expert(seed).unwrap();
+            expert += outcome.success as u32;
+            worst = worst.max(outcome.distance);
+            reach.reset(seed).unwrap();
+            let home = reach.sim().arm_q(0);
+            for _ in 0..REACH_STEPS {
+                reach.step(&home);
+            }
+            still += reach.outcome().success as u32;
+        }
+        eprintln!("{}: reach expert {expert}/{SEEDS} (worst distance {:.1} mm), holding home {still}/{SEEDS}", robot.id(), worst * 1e3);
+        assert!(expert as f64 >= 0.9 * SEEDS as f64, "{}: the expert reached {expert}/{SEEDS}", robot.id());
+        assert!(still <= 2, "{}: holding home reached {still}/{SEEDS}", robot.id());
+    }
+}

@@ -1,0 +1,117 @@
+//! Tabletop pretraining tasks on the other embodiments (`embodiment`), each with its scripted
+//! expert, success read from the simulator. So far `reach`: bring the tool to a red marker
+//! somewhere over the table.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::embodiment::{Robot, RobotSim, robots_dir};
+use crate::error::{Result, SimError};
+use crate::ik::{Goal, IkParams};
+use crate::rotation::{norm, sub};
+use crate::scene::{TABLE_HALF, TABLE_HEIGHT};
+
+/// Reach succeeds with the tool site this close to the marker at the episode's end (metres).
+pub const REACH_TOLERANCE: f64 = 0.02;
+/// Control steps of a reach episode: 3 s.
+pub const REACH_STEPS: usize = 60;
+/// Control steps the expert takes to get there (2 s), holding still after.
+const EXPERT_MOVE_STEPS: usize = 40;
+/// Where markers go, relative to the table's near edge centre (x forward, z up from the top):
+/// in front of the robot, between a hand's width and a forearm's height above the table.
+const MARKER_BOX: [[f64; 2]; 3] = [[0.3, 0.6], [-0.25, 0.25], [0.08, 0.3]];
+
+/// How one episode ended.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReachOutcome {
+    pub success: bool,
+    /// The tool's distance from the marker at the end (metres).
+    pub distance: f64,
+}
+
+/// Reach with a single-arm embodiment's arm 0.
+pub struct Reach {
+    sim: RobotSim,
+    marker: [f64; 3],
+}
+
+impl Reach {
+    /// Fails for embodiments without a tool site or a marker (ALOHA's own scene, for now).
+    pub fn new(robot: Robot) -> Result<Self> {
+        let sim = RobotSim::new(robot, &robots_dir())?;
+        if sim.spec().arms[0].tcp_site.is_none() {
+            return Err(SimError::MissingElement { kind: "tool site", name: format!("{} arm 0", robot.id()) });
+        }
+        Ok(Reach { sim, marker: [0.0; 3] })
+    }
+
+    pub fn sim(&self) -> &RobotSim {
+        &self.sim
+    }
+
+    pub fn sim_mut(&mut self) -> &mut RobotSim {
+        &mut self.sim
+    }
+
+    pub fn marker(&self) -> [f64; 3] {
+        self.marker
+    }
+
+    /// The arms at home, grippers open, and a marker drawn from `seed` where the arm can put its
+    /// tool (a draw that position-only IK from home cannot reach is drawn again).
+    pub fn reset(&mut self, seed: u64) -> Result<()> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for (a, arm) in self.sim.spec().arms.clone().iter().enumerate() {
+            self.sim.place(a, &arm.home, 1.0);
+        }
+        let home = self.sim.spec().arms[0].home.clone();
+        for _ in 0..50 {
+            let [x, y, z] = MARKER_BOX.map(|[lo, hi]| rng.random_range(lo..hi));
+            let marker = [-TABLE_HALF[0] + x, y, TABLE_HEIGHT + z];
+            let target = crate::sim::Pose { pos: marker, rot: self.sim.tool_pose(0).expect("checked in new").rot };
+            let reachable = self.sim.solve_ik(0, Goal::Position, &target, &home, &IkParams::default()).is_some_and(|s| s.converged);
+            if reachable {
+                self.marker = marker;
+                return self.sim.set_target(marker);
+            }
+        }
+        Err(SimError::Compile(format!("{}: no reachable marker in 50 draws of seed {seed}", self.sim.spec().robot.id())))
+    }
+
+    /// One control step towards arm 0's joint targets `q` with the gripper open.
+    pub fn step(&mut self, q: &[f64]) {
+        let mut targets: Vec<Vec<f64>> = (0..self.sim.spec().arms.len()).map(|a| self.sim.arm_q(a)).collect();
+        targets[0] = q.to_vec();
+        let open = vec![1.0; targets.len()];
+        self.sim.step_toward(&targets, &open);
+    }
+
+    pub fn outcome(&self) -> ReachOutcome {
+        let distance = norm(sub(self.sim.tool_pose(0).expect("checked in new").pos, self.marker));
+        ReachOutcome { success: distance < REACH_TOLERANCE, distance }
+    }
+
+    /// The scripted expert's joint targets, one per control step: position-only IK for the
+    /// marker, reached along a minimum-jerk path in joint space, then held.
+    pub fn expert_plan(&mut self) -> Vec<Vec<f64>> {
+        let start = self.sim.arm_q(0);
+        let target = crate::sim::Pose { pos: self.marker, rot: self.sim.tool_pose(0).expect("checked in new").rot };
+        let goal = self.sim.solve_ik(0, Goal::Position, &target, &start, &IkParams::default()).expect("checked in new").q;
+        (1..=REACH_STEPS)
+            .map(|t| {
+                let s = (t as f64 / EXPERT_MOVE_STEPS as f64).min(1.0);
+                let blend = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s);
+                start.iter().zip(&goal).map(|(a, b)| a + blend * (b - a)).collect()
+            })
+            .collect()
+    }
+
+    /// Resets to `seed` and runs the expert to the episode's end.
+    pub fn run_expert(&mut self, seed: u64) -> Result<ReachOutcome> {
+        self.reset(seed)?;
+        for q in self.expert_plan() {
+            self.step(&q);
+        }
+        Ok(self.outcome())
+    }
+}
