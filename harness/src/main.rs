@@ -17,6 +17,7 @@ mod expert_check;
 mod fsutil;
 mod pipeline;
 mod policy_bench;
+mod pretraining;
 mod profiles;
 mod render;
 mod report;
@@ -101,6 +102,19 @@ enum Command {
         /// The pretraining embodiments' experts (reach) instead of the four tasks'.
         #[arg(long, conflicts_with_all = ["task", "variant", "csv"])]
         pretraining: bool,
+    },
+    /// Record the cross-embodiment pretraining corpus: reach episodes of every embodiment with
+    /// a tool site, as MCAP files like `demos` writes (successful ones kept).
+    PretrainingDemos {
+        #[arg(long)]
+        episodes: u64,
+        #[arg(long, default_value_t = 0)]
+        seed_start: u64,
+        /// Width and height of each camera image in pixels.
+        #[arg(long, default_value_t = 64)]
+        image_size: usize,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Record scripted-expert episodes as MCAP files (successful ones kept, failures counted).
     Demos {
@@ -294,6 +308,9 @@ fn main() -> ExitCode {
                 .map(|_| ())
         }
         Command::RecordDemos { spec } => demos::work(&spec),
+        Command::PretrainingDemos { episodes, seed_start, image_size, out } => {
+            pretraining::run(episodes, seed_start, image_size, &out).map(|_| ())
+        }
         Command::ExpertCheck { pretraining: true, episodes, seed_start, .. } => expert_check::run_pretraining(episodes, seed_start),
         Command::ExpertCheck { task, variant, episodes, seed_start, csv, pretraining: false } => {
             let tasks = task.map_or(TaskName::ALL.to_vec(), |t| vec![t]);

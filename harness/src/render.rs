@@ -40,9 +40,7 @@ pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
             }
             Err(_) => {
                 let mut sim = RobotSim::new(robot, &robots_dir()).with_context(context)?;
-                for (a, arm) in sim.spec().arms.clone().iter().enumerate() {
-                    sim.place(a, &arm.home, 1.0);
-                }
+                sim.reset_home();
                 let mut rig = sim.camera_rig(size, size)?;
                 rig.render(sim.data_mut())?
             }

@@ -78,6 +78,46 @@ pub struct RobotSpec {
     pub cameras: Vec<String>,
 }
 
+impl RobotSpec {
+    /// Element names of `RobotSim::proprio`'s vector, in the main robot's style
+    /// (`arm0.joint_pos.<joint>`, `arm0.gripper`, `arm0.ee_pos.x`, `arm0.ee_rot6d.0`, ...).
+    pub fn proprio_names(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        for (a, arm) in self.arms.iter().enumerate() {
+            names.extend(arm.joints.iter().map(|j| format!("arm{a}.joint_pos.{}", short(j))));
+            names.extend(arm.joints.iter().map(|j| format!("arm{a}.joint_vel.{}", short(j))));
+            names.push(format!("arm{a}.gripper"));
+            if arm.tcp_site.is_some() {
+                names.extend(tool_pose_names(a));
+            }
+        }
+        names
+    }
+
+    /// Element names of the actions (`RobotSim::action_for`'s vector).
+    pub fn action_names(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        for (a, arm) in self.arms.iter().enumerate() {
+            match self.action_mode {
+                ActionMode::Joint => names.extend(arm.joints.iter().map(|j| format!("arm{a}.joint_pos.{}", short(j)))),
+                ActionMode::EndEffector => names.extend(tool_pose_names(a)),
+            }
+            names.push(format!("arm{a}.gripper"));
+        }
+        names
+    }
+}
+
+/// A joint's name without the prefixes that composing the model gave it.
+fn short(joint: &str) -> &str {
+    joint.rsplit('/').next().unwrap_or(joint)
+}
+
+fn tool_pose_names(arm: usize) -> impl Iterator<Item = String> {
+    let pos = ["x", "y", "z"].map(|axis| format!("arm{arm}.ee_pos.{axis}"));
+    pos.into_iter().chain((0..6).map(move |i| format!("arm{arm}.ee_rot6d.{i}")))
+}
+
 impl Robot {
     pub const ALL: [Robot; 5] = [Robot::AlohaViperX, Robot::FrankaPanda, Robot::Ur5eRobotiq, Robot::KinovaJaco, Robot::Fr5Single];
 
@@ -396,6 +436,16 @@ impl RobotSim {
         CameraRig::new(self.data.model(), &names, width, height)
     }
 
+    /// Back to the model's initial state (every joint, velocity, warm start and the clock), then
+    /// every arm at home with its gripper open: an episode never inherits the last one's state
+    /// (the 2F-85's passive linkage joints, for one, are not placed by `place`).
+    pub fn reset_home(&mut self) {
+        self.data.reset();
+        for (a, arm) in self.spec.arms.clone().iter().enumerate() {
+            self.place(a, &arm.home, 1.0);
+        }
+    }
+
     /// The joint limits of arm `arm`, per joint ([-pi, pi] for a continuous joint).
     pub fn joint_ranges(&self, arm: usize) -> &[[f64; 2]] {
         &self.arms[arm].range
@@ -431,6 +481,24 @@ impl RobotSim {
     pub fn solve_ik(&mut self, arm: usize, goal: Goal, target: &Pose, q_init: &[f64], params: &IkParams) -> Option<IkSolution> {
         let chain = self.arms[arm].chain()?;
         Some(ik::solve(&mut self.kin, chain, goal, target, q_init, params))
+    }
+
+    /// The action that commands joint targets `q[arm]` and openings `opening[arm]` in the
+    /// embodiment's action space: the targets themselves, or the tool pose they put the tool at.
+    pub fn action_for(&mut self, q: &[Vec<f64>], opening: &[f64]) -> Vec<f32> {
+        let mut out = Vec::new();
+        for a in 0..self.arms.len() {
+            match self.spec.action_mode {
+                ActionMode::Joint => out.extend(q[a].iter().map(|&v| v as f32)),
+                ActionMode::EndEffector => {
+                    let pose = self.tool_pose_at(a, &q[a]).expect("end-effector embodiments have tool sites");
+                    out.extend(pose.pos.iter().map(|&v| v as f32));
+                    out.extend(to_rot6d(&pose.rot).iter().map(|&v| v as f32));
+                }
+            }
+            out.push(opening[a] as f32);
+        }
+        out
     }
 
     /// The current pose of arm `arm`'s tool site; `None` for an arm without one.

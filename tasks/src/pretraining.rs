@@ -5,7 +5,9 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::embodiment::{Robot, RobotSim, robots_dir};
+use crate::camera::CameraRig;
+use crate::embodiment::{CONTROL_HZ, Robot, RobotSim, robots_dir};
+use crate::record::{EpisodeMeta, EpisodeRecord, Frame};
 use crate::error::{Result, SimError};
 use crate::ik::{Goal, IkParams};
 use crate::rotation::{norm, sub};
@@ -20,6 +22,20 @@ const EXPERT_MOVE_STEPS: usize = 40;
 /// Where markers go, relative to the table's near edge centre (x forward, z up from the top):
 /// in front of the robot, between a hand's width and a forearm's height above the table.
 const MARKER_BOX: [[f64; 2]; 3] = [[0.3, 0.6], [-0.25, 0.25], [0.08, 0.3]];
+
+/// Reach's instructions; an episode's is drawn by its seed.
+pub const REACH_PROMPTS: [&str; 10] = [
+    "reach the red ball",
+    "move the gripper to the red sphere",
+    "touch the red marker",
+    "put your hand on the red ball",
+    "go to the red dot",
+    "bring the tool to the red sphere",
+    "reach for the red target",
+    "move the gripper onto the red ball",
+    "place the end effector at the red marker",
+    "reach out to the red sphere",
+];
 
 /// How one episode ended.
 #[derive(Clone, Debug, PartialEq)]
@@ -61,9 +77,7 @@ impl Reach {
     /// tool (a draw that position-only IK from home cannot reach is drawn again).
     pub fn reset(&mut self, seed: u64) -> Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        for (a, arm) in self.sim.spec().arms.clone().iter().enumerate() {
-            self.sim.place(a, &arm.home, 1.0);
-        }
+        self.sim.reset_home();
         let home = self.sim.spec().arms[0].home.clone();
         for _ in 0..50 {
             let [x, y, z] = MARKER_BOX.map(|[lo, hi]| rng.random_range(lo..hi));
@@ -80,10 +94,16 @@ impl Reach {
 
     /// One control step towards arm 0's joint targets `q` with the gripper open.
     pub fn step(&mut self, q: &[f64]) {
+        let (targets, open) = self.commands(q);
+        self.sim.step_toward(&targets, &open);
+    }
+
+    /// Every arm's joint targets and openings: arm 0 to `q`, any other held where it is.
+    fn commands(&self, q: &[f64]) -> (Vec<Vec<f64>>, Vec<f64>) {
         let mut targets: Vec<Vec<f64>> = (0..self.sim.spec().arms.len()).map(|a| self.sim.arm_q(a)).collect();
         targets[0] = q.to_vec();
         let open = vec![1.0; targets.len()];
-        self.sim.step_toward(&targets, &open);
+        (targets, open)
     }
 
     pub fn outcome(&self) -> ReachOutcome {
@@ -104,6 +124,36 @@ impl Reach {
                 start.iter().zip(&goal).map(|(a, b)| a + blend * (b - a)).collect()
             })
             .collect()
+    }
+
+    /// The expert's episode of `seed` as a demonstration: per control step the cameras of `rig`
+    /// (made by `self.sim().camera_rig`), the proprioception, and the action in the
+    /// embodiment's own action space.
+    pub fn record(&mut self, seed: u64, rig: &mut CameraRig) -> Result<EpisodeRecord> {
+        self.reset(seed)?;
+        let mut frames = Vec::with_capacity(REACH_STEPS);
+        for q in self.expert_plan() {
+            let (targets, open) = self.commands(&q);
+            let images = rig.render(self.sim.data_mut())?;
+            let action = self.sim.action_for(&targets, &open);
+            frames.push(Frame { time: self.sim.data().time(), images, proprio: self.sim.proprio(), action });
+            self.sim.step_toward(&targets, &open);
+        }
+        let spec = self.sim.spec();
+        let meta = EpisodeMeta {
+            task: "reach".into(),
+            variant: "in_distribution".into(),
+            seed,
+            embodiment: spec.robot.id().into(),
+            prompt: REACH_PROMPTS[(seed % REACH_PROMPTS.len() as u64) as usize].into(),
+            control_hz: CONTROL_HZ,
+            action_mode: spec.action_mode.name().into(),
+            cameras: spec.cameras.clone(),
+            proprio_names: spec.proprio_names(),
+            action_names: spec.action_names(),
+            success: self.outcome().success,
+        };
+        Ok(EpisodeRecord { meta, frames })
     }
 
     /// Resets to `seed` and runs the expert to the episode's end.

@@ -140,9 +140,7 @@ fn the_single_fr5_arm_has_the_main_arms_kinematics() {
 fn every_embodiment_camera_sees_something_at_home() {
     for robot in Robot::ALL {
         let mut sim = RobotSim::new(robot, &robots_dir()).unwrap();
-        for (a, arm) in sim.spec().arms.clone().iter().enumerate() {
-            sim.place(a, &arm.home, 1.0);
-        }
+        sim.reset_home();
         let mut rig = sim.camera_rig(64, 64).unwrap();
         let images = rig.render(sim.data_mut()).unwrap();
         assert_eq!(images.len(), sim.spec().cameras.len(), "{}: one image per camera", robot.id());

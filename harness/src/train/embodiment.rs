@@ -33,8 +33,6 @@ pub fn bimanual_fr5() -> Embodiment {
 /// A pretraining embodiment's layouts (tasks::embodiment's module docs): per arm, state
 /// `[joint_pos, joint_vel, gripper]` then the tool pose where it records one; action
 /// `[joint_pos, gripper]` or `[ee_pos, ee_rot6d, gripper]`. A single arm fills arm slot 0.
-// Only its test uses it until the pretraining corpus is recorded (issue #4).
-#[allow(dead_code)]
 pub fn pretraining(spec: &RobotSpec) -> Embodiment {
     let field = |arm, kind, count| Field { arm, kind, count };
     let (mut state, mut action) = (Vec::new(), Vec::new());

@@ -1,0 +1,128 @@
+//! `tenma pretraining-demos`: the simulated cross-embodiment corpus, scripted-expert episodes of
+//! the pretraining tasks (`tasks::pretraining`) on every embodiment that has them, one MCAP file
+//! per episode in the main demonstrations' format.
+//!
+//! As with `tenma demos`, only successful episodes are kept and a re-run skips the files that
+//! exist. Each embodiment's recorded vectors must add up to its standardizer layout
+//! (`train::embodiment::pretraining`), checked before anything is written.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use policies::standardizer::Field;
+use tasks::embodiment::Robot;
+use tasks::pretraining::Reach;
+use tasks::EpisodeMeta;
+
+use crate::dataset;
+use crate::train::embodiment::pretraining;
+
+pub fn episode_path(dir: &Path, robot: Robot, seed: u64) -> PathBuf {
+    dir.join(format!("reach_{}_{seed:06}.mcap", robot.id()))
+}
+
+/// What one embodiment's recording did.
+#[derive(Debug, Default, PartialEq, Eq)]
+pub struct CorpusSummary {
+    pub written: usize,
+    pub failed: usize,
+    pub skipped_existing: usize,
+}
+
+/// Records `episodes` reach episodes from `seed_start` per embodiment with reach, cameras of
+/// `size` px, into `out`; one summary per embodiment recorded.
+pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path) -> Result<Vec<(Robot, CorpusSummary)>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
+    let mut summaries = Vec::new();
+    for robot in Robot::ALL {
+        let Ok(mut reach) = Reach::new(robot) else {
+            tracing::info!("{}: no reach task yet (no tool site), nothing recorded", robot.id());
+            continue;
+        };
+        let mut rig = reach.sim().camera_rig(size, size)?;
+        let mut summary = CorpusSummary::default();
+        let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/reach", robot.id()));
+        for seed in seed_start..seed_start + episodes {
+            bar.inc(1);
+            let path = episode_path(out, robot, seed);
+            if path.exists() {
+                summary.skipped_existing += 1;
+                continue;
+            }
+            let episode = reach.record(seed, &mut rig).with_context(|| format!("{} / reach seed {seed}", robot.id()))?;
+            check_layout(&episode.meta, episode.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())))?;
+            if episode.meta.success {
+                dataset::write_episode(&path, &episode)?;
+                summary.written += 1;
+            } else {
+                summary.failed += 1;
+            }
+        }
+        bar.finish();
+        println!("{}: reach {} written, {} failed (not kept), {} already there", robot.id(), summary.written, summary.failed, summary.skipped_existing);
+        summaries.push((robot, summary));
+    }
+    Ok(summaries)
+}
+
+/// Refuses an episode whose vectors are not the sizes its embodiment's standardizer layout maps.
+fn check_layout(meta: &EpisodeMeta, (proprio, action): (usize, usize)) -> Result<()> {
+    let robot = Robot::ALL.into_iter().find(|r| r.id() == meta.embodiment).with_context(|| format!("unknown embodiment '{}'", meta.embodiment))?;
+    let layout = pretraining(&robot.spec());
+    let count = |fields: &[Field]| fields.iter().map(|f| f.count).sum::<usize>();
+    for (what, names, values, mapped) in [
+        ("proprio", &meta.proprio_names, proprio, count(&layout.state)),
+        ("action", &meta.action_names, action, count(&layout.action)),
+    ] {
+        if names.len() != values || values != mapped {
+            bail!("{}: {what} has {values} values and {} names, its standardizer layout maps {mapped}", meta.embodiment, names.len());
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two reach episodes per embodiment: written, read back identical, laid out as the
+    /// standardizer maps them, and skipped by a second run.
+    #[test]
+    fn the_corpus_is_recorded_read_back_and_resumed() -> Result<()> {
+        let dir = std::env::temp_dir().join(format!("tenma-corpus-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let summaries = run(2, 0, 24, &dir)?;
+        assert_eq!(summaries.len(), 4, "every embodiment but ALOHA has reach");
+        for (robot, summary) in &summaries {
+            assert_eq!(summary, &CorpusSummary { written: 2, failed: 0, skipped_existing: 0 }, "{}", robot.id());
+            let episode = dataset::read_episode(&episode_path(&dir, *robot, 1))?;
+            let spec = robot.spec();
+            assert_eq!((episode.meta.embodiment.as_str(), episode.meta.task.as_str()), (robot.id(), "reach"));
+            assert_eq!(episode.meta.cameras, spec.cameras);
+            assert_eq!(episode.frames.len(), tasks::pretraining::REACH_STEPS);
+            let mut reach = Reach::new(*robot)?;
+            let mut rig = reach.sim().camera_rig(24, 24)?;
+            let again = reach.record(1, &mut rig)?;
+            assert_eq!(again.meta, episode.meta);
+            for (a, b) in again.frames.iter().zip(&episode.frames) {
+                assert!(a.images == b.images && a.proprio == b.proprio && a.action == b.action, "{}: frames differ", robot.id());
+                assert_eq!(b.images.len(), spec.cameras.len());
+            }
+            // The last action commands where the tool ended up: the expert holds still there.
+            let (last, proprio) = (&episode.frames.last().unwrap().action, &episode.frames.last().unwrap().proprio);
+            assert_eq!(*last.last().unwrap(), 1.0, "gripper open");
+            if spec.action_mode == tasks::ActionMode::EndEffector {
+                let n = spec.arms[0].joints.len();
+                for k in 0..3 {
+                    assert!((last[k] - proprio[2 * n + 1 + k]).abs() < 5e-3, "{}: commanded and reached tool positions", robot.id());
+                }
+            }
+        }
+        let again = run(2, 0, 24, &dir)?;
+        assert!(again.iter().all(|(_, s)| s == &CorpusSummary { written: 0, failed: 0, skipped_existing: 2 }));
+        std::fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
+}
