@@ -89,7 +89,7 @@ impl Reach {
                 return self.sim.set_target(marker);
             }
         }
-        Err(SimError::Compile(format!("{}: no reachable marker in 50 draws of seed {seed}", self.sim.spec().robot.id())))
+        Err(SimError::Config(format!("{}: no reachable marker in 50 draws of seed {seed} (reach's marker box is out of this arm's reach)", self.sim.spec().robot.id())))
     }
 
     /// One control step towards arm 0's joint targets `q` with the gripper open.
