@@ -105,7 +105,7 @@ pub fn run_pretraining(episodes: u64, seed_start: u64) -> Result<()> {
     println!("| embodiment | task | success | rate | median / worst final distance (mm) |");
     println!("|---|---|---|---|---|");
     for robot in Robot::ALL {
-        if Reach::new(robot).is_err() {
+        if !Reach::supports(robot) {
             println!("| {} | reach | - | - | no tool site yet |", robot.id());
             continue;
         }

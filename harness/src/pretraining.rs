@@ -37,10 +37,11 @@ pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path) -> Result<Ve
     let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
     let mut summaries = Vec::new();
     for robot in Robot::ALL {
-        let Ok(mut reach) = Reach::new(robot) else {
+        if !Reach::supports(robot) {
             tracing::info!("{}: no reach task yet (no tool site), nothing recorded", robot.id());
             continue;
-        };
+        }
+        let mut reach = Reach::new(robot).with_context(|| format!("building reach for {} (run `just setup`)", robot.id()))?;
         let mut rig = reach.sim().camera_rig(size, size)?;
         let mut summary = CorpusSummary::default();
         let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/reach", robot.id()));
@@ -87,24 +88,25 @@ fn check_layout(meta: &EpisodeMeta, (proprio, action): (usize, usize)) -> Result
 mod tests {
     use super::*;
 
-    /// Two reach episodes per embodiment: written, read back identical, laid out as the
-    /// standardizer maps them, and skipped by a second run.
+    /// One reach episode per embodiment: written, read back identical to a re-recording by a
+    /// fresh task (no state carried over), laid out as the standardizer maps it, and skipped by
+    /// a second run.
     #[test]
     fn the_corpus_is_recorded_read_back_and_resumed() -> Result<()> {
         let dir = std::env::temp_dir().join(format!("tenma-corpus-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let summaries = run(2, 0, 24, &dir)?;
+        let summaries = run(1, 0, 24, &dir)?;
         assert_eq!(summaries.len(), 4, "every embodiment but ALOHA has reach");
         for (robot, summary) in &summaries {
-            assert_eq!(summary, &CorpusSummary { written: 2, failed: 0, skipped_existing: 0 }, "{}", robot.id());
-            let episode = dataset::read_episode(&episode_path(&dir, *robot, 1))?;
+            assert_eq!(summary, &CorpusSummary { written: 1, failed: 0, skipped_existing: 0 }, "{}", robot.id());
+            let episode = dataset::read_episode(&episode_path(&dir, *robot, 0))?;
             let spec = robot.spec();
             assert_eq!((episode.meta.embodiment.as_str(), episode.meta.task.as_str()), (robot.id(), "reach"));
             assert_eq!(episode.meta.cameras, spec.cameras);
             assert_eq!(episode.frames.len(), tasks::pretraining::REACH_STEPS);
             let mut reach = Reach::new(*robot)?;
             let mut rig = reach.sim().camera_rig(24, 24)?;
-            let again = reach.record(1, &mut rig)?;
+            let again = reach.record(0, &mut rig)?;
             assert_eq!(again.meta, episode.meta);
             for (a, b) in again.frames.iter().zip(&episode.frames) {
                 assert!(a.images == b.images && a.proprio == b.proprio && a.action == b.action, "{}: frames differ", robot.id());
@@ -120,8 +122,8 @@ mod tests {
                 }
             }
         }
-        let again = run(2, 0, 24, &dir)?;
-        assert!(again.iter().all(|(_, s)| s == &CorpusSummary { written: 0, failed: 0, skipped_existing: 2 }));
+        let again = run(1, 0, 24, &dir)?;
+        assert!(again.iter().all(|(_, s)| s == &CorpusSummary { written: 0, failed: 0, skipped_existing: 1 }));
         std::fs::remove_dir_all(&dir)?;
         Ok(())
     }

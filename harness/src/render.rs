@@ -28,22 +28,20 @@ pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
     let mut rows = Vec::new();
     for robot in Robot::ALL {
         let context = || format!("composing {} (run `just setup`)", robot.id());
-        let row = match Reach::new(robot) {
-            Ok(mut reach) => {
-                reach.reset(seed)?;
-                let mut rig = reach.sim().camera_rig(size, size)?;
-                let mut row = rig.render(reach.sim_mut().data_mut())?;
-                let outcome = reach.run_expert(seed)?;
-                row.extend(rig.render(reach.sim_mut().data_mut())?);
-                tracing::info!("{}: reach seed {seed} {} ({:.1} mm from the marker)", robot.id(), if outcome.success { "succeeded" } else { "failed" }, outcome.distance * 1e3);
-                row
-            }
-            Err(_) => {
-                let mut sim = RobotSim::new(robot, &robots_dir()).with_context(context)?;
-                sim.reset_home();
-                let mut rig = sim.camera_rig(size, size)?;
-                rig.render(sim.data_mut())?
-            }
+        let row = if Reach::supports(robot) {
+            let mut reach = Reach::new(robot).with_context(context)?;
+            reach.reset(seed)?;
+            let mut rig = reach.sim().camera_rig(size, size)?;
+            let mut row = rig.render(reach.sim_mut().data_mut())?;
+            let outcome = reach.run_expert(seed)?;
+            row.extend(rig.render(reach.sim_mut().data_mut())?);
+            tracing::info!("{}: reach seed {seed} {} ({:.1} mm from the marker)", robot.id(), if outcome.success { "succeeded" } else { "failed" }, outcome.distance * 1e3);
+            row
+        } else {
+            let mut sim = RobotSim::new(robot, &robots_dir()).with_context(context)?;
+            sim.reset_home();
+            let mut rig = sim.camera_rig(size, size)?;
+            rig.render(sim.data_mut())?
         };
         rows.push(row);
     }

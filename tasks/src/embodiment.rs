@@ -269,9 +269,16 @@ impl Robot {
         };
         let mut model = spec.compile().map_err(|e| SimError::Compile(format!("{}: {e}", self.id())))?;
         // The robots' own actuators (torque motors, servos of several gains, none at all) are
-        // off: `RobotSim::step_toward` drives every joint the same way.
-        // SAFETY: a flag of the options, which sizes and addresses do not depend on.
-        unsafe { model.ffi_mut().opt.disableflags |= mujoco_rs::mujoco_c::mjtDisableBit::mjDSBL_ACTUATION as i32 };
+        // off: `RobotSim::step_toward` drives every joint the same way. No shadows and no
+        // multisampling, as in the main scene (`scene.rs`): with them a reach episode's frames
+        // took ~0.3 s each to draw on the software rasteriser.
+        // SAFETY: scalar options and visual settings, which no size or address depends on.
+        unsafe {
+            let m = model.ffi_mut();
+            m.opt.disableflags |= mujoco_rs::mujoco_c::mjtDisableBit::mjDSBL_ACTUATION as i32;
+            m.vis.quality.shadowsize = 0;
+            m.vis.quality.offsamples = 0;
+        }
         // Sites are frames for code (robosuite's Panda draws its grip site as a red sphere and a
         // green line in the hand camera's view): no camera sees them.
         for rgba in model.site_rgba_mut() {

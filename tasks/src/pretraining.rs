@@ -52,12 +52,18 @@ pub struct Reach {
 }
 
 impl Reach {
-    /// Fails for embodiments without a tool site or a marker (ALOHA's own scene, for now).
+    /// Whether `robot` has reach: arm 0 needs a tool site (ALOHA's arms have none yet).
+    pub fn supports(robot: Robot) -> bool {
+        robot.spec().arms[0].tcp_site.is_some()
+    }
+
+    /// Fails for an embodiment without reach (see [`Reach::supports`]) or whose model cannot be
+    /// built.
     pub fn new(robot: Robot) -> Result<Self> {
-        let sim = RobotSim::new(robot, &robots_dir())?;
-        if sim.spec().arms[0].tcp_site.is_none() {
+        if !Self::supports(robot) {
             return Err(SimError::MissingElement { kind: "tool site", name: format!("{} arm 0", robot.id()) });
         }
+        let sim = RobotSim::new(robot, &robots_dir())?;
         Ok(Reach { sim, marker: [0.0; 3] })
     }
 

@@ -196,10 +196,11 @@ fn the_reach_expert_succeeds_on_every_single_arm_embodiment() {
     use tasks::pretraining::{REACH_STEPS, Reach};
     const SEEDS: u64 = 20;
     for robot in Robot::ALL {
-        let Ok(mut reach) = Reach::new(robot) else {
+        if !Reach::supports(robot) {
             assert_eq!(robot, Robot::AlohaViperX, "only ALOHA lacks a tool site");
             continue;
-        };
+        }
+        let mut reach = Reach::new(robot).unwrap();
         let (mut expert, mut still, mut worst) = (0, 0, 0.0f64);
         for seed in 0..SEEDS {
             let outcome = reach.run_expert(seed).unwrap();
