@@ -53,7 +53,7 @@ pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path) -> Result<Ve
                 continue;
             }
             let episode = reach.record(seed, &mut rig).with_context(|| format!("{} / reach seed {seed}", robot.id()))?;
-            check_layout(&episode.meta, episode.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())))?;
+            check_layout(robot, &episode.meta, episode.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())))?;
             if episode.meta.success {
                 dataset::write_episode(&path, &episode)?;
                 summary.written += 1;
@@ -69,8 +69,7 @@ pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path) -> Result<Ve
 }
 
 /// Refuses an episode whose vectors are not the sizes its embodiment's standardizer layout maps.
-fn check_layout(meta: &EpisodeMeta, (proprio, action): (usize, usize)) -> Result<()> {
-    let robot = Robot::ALL.into_iter().find(|r| r.id() == meta.embodiment).with_context(|| format!("unknown embodiment '{}'", meta.embodiment))?;
+fn check_layout(robot: Robot, meta: &EpisodeMeta, (proprio, action): (usize, usize)) -> Result<()> {
     let layout = pretraining(&robot.spec());
     let count = |fields: &[Field]| fields.iter().map(|f| f.count).sum::<usize>();
     for (what, names, values, mapped) in [

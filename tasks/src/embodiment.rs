@@ -547,19 +547,23 @@ impl RobotSim {
                 joints.chain(arm.gripper.iter().map(move |g| (g.qpos, g.dof, g.position(opening[a])))).collect::<Vec<_>>()
             })
             .collect();
+        let mut forces = vec![0.0; goals.len()];
         for _ in 0..self.substeps {
             // Positions and velocities first (bias forces, mass matrix), then the forces, then the
             // integration: the forces are those of the state being integrated.
             self.data.step1();
             // SAFETY: the model and data pointers are live and `mass` holds nv x nv values.
             unsafe { mujoco_rs::mujoco_c::mj_fullM(self.data.model().ffi(), self.data.ffi(), mass.as_mut_ptr()) };
-            let (qpos, qvel) = (self.data.qpos().to_vec(), self.data.qvel().to_vec());
+            let d = &self.data;
             // Gravity that the model's own `gravcomp` bodies (the FR5 arm's) already cancel
             // passively is not cancelled twice.
-            let bias: Vec<f64> = self.data.qfrc_bias().iter().zip(self.data.qfrc_gravcomp()).map(|(b, g)| b - g).collect();
+            let bias = |v: usize| d.qfrc_bias()[v] - d.qfrc_gravcomp()[v];
+            for (force, &(p, v, goal)) in forces.iter_mut().zip(&goals) {
+                *force = bias(v) + mass[v * nv + v] * (OMEGA * OMEGA * (goal - d.qpos()[p]) - 2.0 * OMEGA * d.qvel()[v]);
+            }
             let applied = self.data.qfrc_applied_mut();
-            for &(p, d, goal) in &goals {
-                applied[d] = bias[d] + mass[d * nv + d] * (OMEGA * OMEGA * (goal - qpos[p]) - 2.0 * OMEGA * qvel[d]);
+            for (&force, &(_, v, _)) in forces.iter().zip(&goals) {
+                applied[v] = force;
             }
             self.data.step2();
         }

@@ -49,6 +49,8 @@ pub struct ReachOutcome {
 pub struct Reach {
     sim: RobotSim,
     marker: [f64; 3],
+    /// Arm 0's joint angles that put the tool at the marker, found when the marker was drawn.
+    goal: Vec<f64>,
 }
 
 impl Reach {
@@ -64,7 +66,7 @@ impl Reach {
             return Err(SimError::MissingElement { kind: "tool site", name: format!("{} arm 0", robot.id()) });
         }
         let sim = RobotSim::new(robot, &robots_dir())?;
-        Ok(Reach { sim, marker: [0.0; 3] })
+        Ok(Reach { sim, marker: [0.0; 3], goal: Vec::new() })
     }
 
     pub fn sim(&self) -> &RobotSim {
@@ -89,9 +91,9 @@ impl Reach {
             let [x, y, z] = MARKER_BOX.map(|[lo, hi]| rng.random_range(lo..hi));
             let marker = [-TABLE_HALF[0] + x, y, TABLE_HEIGHT + z];
             let target = crate::sim::Pose { pos: marker, rot: self.sim.tool_pose(0).expect("checked in new").rot };
-            let reachable = self.sim.solve_ik(0, Goal::Position, &target, &home, &IkParams::default()).is_some_and(|s| s.converged);
-            if reachable {
-                self.marker = marker;
+            let solution = self.sim.solve_ik(0, Goal::Position, &target, &home, &IkParams::default()).expect("checked in new");
+            if solution.converged {
+                (self.marker, self.goal) = (marker, solution.q);
                 return self.sim.set_target(marker);
             }
         }
@@ -117,17 +119,16 @@ impl Reach {
         ReachOutcome { success: distance < REACH_TOLERANCE, distance }
     }
 
-    /// The scripted expert's joint targets, one per control step: position-only IK for the
-    /// marker, reached along a minimum-jerk path in joint space, then held.
-    pub fn expert_plan(&mut self) -> Vec<Vec<f64>> {
-        let start = self.sim.arm_q(0);
-        let target = crate::sim::Pose { pos: self.marker, rot: self.sim.tool_pose(0).expect("checked in new").rot };
-        let goal = self.sim.solve_ik(0, Goal::Position, &target, &start, &IkParams::default()).expect("checked in new").q;
+    /// The scripted expert's joint targets, one per control step from reset: the position-only
+    /// IK solution for the marker (found at reset), reached along a minimum-jerk path in joint
+    /// space, then held.
+    pub fn expert_plan(&self) -> Vec<Vec<f64>> {
+        let (start, goal) = (self.sim.arm_q(0), &self.goal);
         (1..=REACH_STEPS)
             .map(|t| {
                 let s = (t as f64 / EXPERT_MOVE_STEPS as f64).min(1.0);
                 let blend = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s);
-                start.iter().zip(&goal).map(|(a, b)| a + blend * (b - a)).collect()
+                start.iter().zip(goal).map(|(a, b)| a + blend * (b - a)).collect()
             })
             .collect()
     }
