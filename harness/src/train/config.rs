@@ -102,6 +102,12 @@ pub struct TrainConfig {
     /// proprioception tells, so uniform windows give that decision one window in 47 on pick_cup
     /// (its demos' mean length) and fewer on the longer tasks.
     pub first_frames: f64,
+    /// Relative sampling weight per task, a task not named weighing 1 (`Dataset::
+    /// with_task_weights`); empty = every task alike (the paper trains on its mixture as
+    /// recorded). Lets a short schedule spend its steps where the tasks are hard instead of on
+    /// one it already solves.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub task_weights: BTreeMap<TaskName, f64>,
     /// Each step's batch is split into this many equal parts whose forward and backward passes
     /// run in parallel, one per core, and whose gradients are averaged (`Trainer::
     /// sharded_gradients`); 1 = one pass over the whole batch. A fixed number rather than the
@@ -186,6 +192,7 @@ impl Default for TrainConfig {
             proprio_noise: 0.0,
             image_shift: 0,
             first_frames: 0.0,
+            task_weights: BTreeMap::new(),
             shards: 1,
             checkpoint_every: 5_000,
         }
@@ -280,6 +287,14 @@ impl Experiment {
         }
         if !(0.0..1.0).contains(&c.train.first_frames) {
             bail!("{file}: train.first_frames must be in [0, 1), got {}", c.train.first_frames);
+        }
+        for (task, w) in &c.train.task_weights {
+            if !c.tasks.contains(task) {
+                bail!("{file}: train.task_weights names {task:?}, which is not one of the experiment's tasks {:?}", c.tasks);
+            }
+            if !(*w > 0.0 && w.is_finite()) {
+                bail!("{file}: train.task_weights.{task:?} must be a finite number > 0, got {w}");
+            }
         }
         if 2 * c.train.image_shift >= c.demos.image_size {
             bail!("{file}: train.image_shift must be below half of demos.image_size ({}), got {}", c.demos.image_size, c.train.image_shift);
@@ -384,6 +399,9 @@ mod tests {
             ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
             ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
             ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
+            ("[train]\ntask_weights = { pick_cup = 0.0 }\n", "train.task_weights"),
+            ("tasks = [\"pour\"]\n[train]\ntask_weights = { pick_cup = 2.0 }\n", "train.task_weights"),
+            ("[train]\ntask_weights = { juggle = 2.0 }\n", "juggle"),
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
             ("[train]\nproprio_noise = -1.0\n", "train.proprio_noise"),
             ("[demos]\nreset_joint_noise = -0.01\n", "demos.reset_joint_noise"),

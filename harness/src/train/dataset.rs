@@ -85,6 +85,10 @@ pub struct Dataset {
     windows_by_task: Vec<Vec<usize>>,
     /// The same, only the windows at an episode's first frame.
     starts_by_task: Vec<Vec<usize>>,
+    /// The task of each list above.
+    tasks: Vec<TaskName>,
+    /// Cumulative sampling weights over `tasks`, ending at 1; `None` = every task alike.
+    task_cdf: Option<Vec<f64>>,
     standardizer: Standardizer,
     cameras: usize,
     /// Width and height of every image.
@@ -177,10 +181,41 @@ impl Dataset {
             for (w, &(e, _)) in windows.iter().enumerate().filter(|(_, (_, t))| keep(*t)) {
                 lists.entry(episodes[e].task).or_default().push(w);
             }
-            lists.into_values().collect::<Vec<_>>()
+            lists
         };
         let (windows_by_task, starts_by_task) = (by_task(|_| true), by_task(|t| t == 0));
-        Ok(Self { episodes, windows, windows_by_task, starts_by_task, standardizer, cameras, image_size })
+        let tasks = windows_by_task.keys().copied().collect();
+        let (windows_by_task, starts_by_task) = (windows_by_task.into_values().collect(), starts_by_task.into_values().collect());
+        Ok(Self { episodes, windows, windows_by_task, starts_by_task, tasks, task_cdf: None, standardizer, cameras, image_size })
+    }
+
+    /// Draws tasks in proportion to `weights` (`[train] task_weights`; a task not named weighs
+    /// 1) instead of alike. Empty weights keep the draws as they were.
+    pub fn with_task_weights(mut self, weights: &BTreeMap<TaskName, f64>) -> Result<Self> {
+        if weights.is_empty() {
+            return Ok(self);
+        }
+        if let Some(t) = weights.keys().find(|t| !self.tasks.contains(t)) {
+            bail!("task weight for {t:?}, which has no training episodes (tasks here: {:?})", self.tasks);
+        }
+        let w: Vec<f64> = self.tasks.iter().map(|t| weights.get(t).copied().unwrap_or(1.0)).collect();
+        let total: f64 = w.iter().sum();
+        self.task_cdf = Some(w.iter().scan(0.0, |acc, x| {
+            *acc += x / total;
+            Some(*acc)
+        }).collect());
+        Ok(self)
+    }
+
+    /// The index of a task drawn with the dataset's task weights.
+    fn draw_task(&self, rng: &mut impl Rng) -> usize {
+        match &self.task_cdf {
+            None => rng.random_range(0..self.tasks.len()),
+            Some(cdf) => {
+                let u: f64 = rng.random();
+                cdf.iter().position(|&c| u < c).unwrap_or(cdf.len() - 1)
+            }
+        }
     }
 
     /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
@@ -271,15 +306,16 @@ impl Dataset {
         (0..self.cameras).map(|c| Ok(Camera::Tokens(all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?))).collect()
     }
 
-    /// `b` windows drawn with replacement, task-balanced: a task uniformly, then one of its
-    /// windows uniformly, each with a uniformly drawn paraphrase. Drawing windows uniformly
-    /// instead would train each task in proportion to its episode length (stirring's episodes
-    /// are 3.6 times pick_cup's), while the SR table weighs every task the same. With probability
-    /// `first_frames` the window is one at an episode's first frame (`[train] first_frames`).
+    /// `b` windows drawn with replacement, task-balanced: a task uniformly (or by the task
+    /// weights, `with_task_weights`), then one of its windows uniformly, each with a uniformly
+    /// drawn paraphrase. Drawing windows uniformly instead would train each task in proportion
+    /// to its episode length (stirring's episodes are 3.6 times pick_cup's), while the SR table
+    /// weighs every task the same. With probability `first_frames` the window is one at an
+    /// episode's first frame (`[train] first_frames`).
     pub fn sample(&self, rng: &mut impl Rng, b: usize, first_frames: f64) -> Vec<Sample> {
         (0..b)
             .map(|_| {
-                let task = rng.random_range(0..self.windows_by_task.len());
+                let task = self.draw_task(rng);
                 // The coin is tossed only when on: off draws the same sequence as before the option.
                 let from = if first_frames > 0.0 && rng.random_bool(first_frames) { &self.starts_by_task } else { &self.windows_by_task };
                 let task = &from[task];
@@ -483,6 +519,24 @@ pub(crate) mod tests {
         // Every window of both tasks is drawn.
         let distinct: std::collections::BTreeSet<usize> = samples.iter().map(|s| s.window).collect();
         assert_eq!(distinct.len(), 44);
+        Ok(())
+    }
+
+    #[test]
+    fn task_weights_set_each_tasks_share_of_the_draws() -> Result<()> {
+        let records = || vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)];
+        let ds = Dataset::from_records(records())?.with_task_weights(&BTreeMap::from([(TaskName::PickCup, 3.0)]))?;
+        let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000, 0.0);
+        let pick_cup = samples.iter().filter(|s| s.window < 4).count();
+        assert!((2850..3150).contains(&pick_cup), "{pick_cup} of 4000 draws from pick_cup, weight 3 of 4");
+        // No weights: the draws are those of an unweighted dataset, sample for sample.
+        let plain = Dataset::from_records(records())?;
+        let unweighted = plain.with_task_weights(&BTreeMap::new())?;
+        let draw = |d: &Dataset| d.sample(&mut rand::rngs::SmallRng::seed_from_u64(9), 50, 0.3);
+        assert_eq!(draw(&unweighted), draw(&Dataset::from_records(records())?));
+        // A weight for a task without episodes is refused.
+        let err = Dataset::from_records(records())?.with_task_weights(&BTreeMap::from([(TaskName::Stirring, 2.0)])).err().unwrap();
+        assert!(err.to_string().contains("Stirring"), "{err}");
         Ok(())
     }
 

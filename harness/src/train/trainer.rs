@@ -121,6 +121,9 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     if c.train.first_frames > 0.0 {
         doc["first_frames"] = json!(c.train.first_frames);
     }
+    if !c.train.task_weights.is_empty() {
+        doc["task_weights"] = json!(c.train.task_weights);
+    }
     if c.train.shards > 1 {
         doc["shards"] = json!(c.train.shards);
     }
@@ -172,7 +175,7 @@ pub fn train_with(
     let (language, patch_size) = inputs_of(model_cfg);
     let dev = Device::Cpu;
     let prompts = PromptEncoder::for_model(language, &dev)?;
-    let mut data = Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?;
+    let mut data = Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?.with_task_weights(&c.train.task_weights)?;
     let (w, h) = data.image_size();
     if (w, h) != (c.demos.image_size, c.demos.image_size) {
         bail!("{}: images are {w}x{h}, the experiment's demos.image_size is {}", demos.display(), c.demos.image_size);
