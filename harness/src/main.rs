@@ -171,6 +171,13 @@ enum Command {
         /// Train to this many steps instead of the profile's.
         #[arg(long)]
         steps: Option<usize>,
+        /// Pretrain: DEMOS is the cross-embodiment corpus (`tenma pretraining-demos`), and the
+        /// experiment's [pretraining] table gives its size and step count.
+        #[arg(long, conflicts_with = "from")]
+        pretrain: bool,
+        /// Fine-tune: start from the EMA weights of this pretraining checkpoint (its `final/`).
+        #[arg(long)]
+        from: Option<PathBuf>,
     },
     /// The whole experiment of a profile: demos -> train every policy -> eval (policies, the
     /// scripted expert and a no-op bound) -> report (SR table, chart). Re-run the same command
@@ -284,8 +291,13 @@ fn main() -> ExitCode {
             (None, _) => render::scene(seed, size, &out),
         },
         Command::Bench { what } => bench::run(what),
-        Command::Train { profile, config, policy, demos, out, steps } => {
-            train::run(&profile, config.as_deref(), &policy, &demos, &out, steps)
+        Command::Train { profile, config, policy, demos, out, steps, pretrain, from } => {
+            let stage = match (&from, pretrain) {
+                (Some(dir), _) => train::trainer::Stage::FineTune { from: dir },
+                (None, true) => train::trainer::Stage::Pretrain,
+                (None, false) => train::trainer::Stage::Scratch,
+            };
+            train::run(&profile, config.as_deref(), &policy, &demos, &out, steps, stage)
         }
         Command::EvalAll { profile, config, out } => {
             train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| pipeline::run(&exp, out.as_deref()).map(|_| ()))

@@ -1,5 +1,7 @@
 //! `tenma eval-all`: demos -> train every policy -> eval -> report, into one run folder,
-//! `results/runs/<profile>-<date>-<rev>/` by default.
+//! `results/runs/<profile>-<date>-<rev>/` by default. With `[pretraining]` the demos stage also
+//! records the cross-embodiment corpus, a pretrain stage trains its policies on it, and the
+//! train stage fine-tunes those on the tasks as rows of their own (`<policy>_pretrained`).
 //!
 //! Every stage resumes: demos already recorded, training steps already checkpointed and
 //! episodes already in the eval journal are not redone, so a killed run is re-run with the
@@ -16,8 +18,8 @@ use crate::eval::{self, Checkpoint, journal::EpisodeRow};
 use crate::fsutil::write_atomic;
 use crate::profiles;
 use crate::report;
-use crate::train::config::Experiment;
-use crate::train::trainer;
+use crate::train::config::{Experiment, base_policy};
+use crate::train::trainer::{self, Stage};
 
 pub struct Layout {
     pub root: PathBuf,
@@ -26,6 +28,13 @@ pub struct Layout {
 impl Layout {
     pub fn demos(&self) -> PathBuf {
         self.root.join("demos")
+    }
+    /// The cross-embodiment corpus (`[pretraining]`).
+    pub fn corpus(&self) -> PathBuf {
+        self.root.join("pretraining-demos")
+    }
+    pub fn pretrain(&self, policy: &str) -> PathBuf {
+        self.root.join("pretrain").join(policy)
     }
     pub fn train(&self, policy: &str) -> PathBuf {
         self.root.join("train").join(policy)
@@ -62,25 +71,33 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
         for &task in &c.tasks {
             crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, &c.demos.env(), &layout.demos(), &recorder)?;
         }
+        if let Some(p) = &c.pretraining {
+            crate::pretraining::run(p.episodes, 0, c.demos.image_size, &layout.corpus())?;
+        }
         Ok(())
     })?;
+    if let Some(pre) = exp.pretraining_stage() {
+        timed("pretrain", &mut || {
+            for policy in &c.pretraining.as_ref().expect("a pretraining stage has its table").policies {
+                let outcome = trainer::train(&pre, policy, &layout.corpus(), &layout.pretrain(policy), None, Stage::Pretrain)?;
+                print_outcome(&format!("pretrain {policy}"), &outcome);
+            }
+            Ok(())
+        })?;
+    }
     timed("train", &mut || {
-        for policy in &c.policies {
-            let outcome = trainer::train(exp, policy, &layout.demos(), &layout.train(policy), None)?;
-            println!(
-                "train {policy}: steps {}..{}, final loss {}, fit MSE {:.4} (zeros: {:.4})",
-                outcome.start_step,
-                outcome.steps,
-                outcome.log.last().map_or("-".into(), |r| format!("{:.4}", r.loss)),
-                outcome.fit.mse,
-                outcome.fit.zero_mse
-            );
+        for row in c.rows() {
+            let policy = base_policy(&row);
+            let from = layout.pretrain(policy).join("final");
+            let stage = if row == policy { Stage::Scratch } else { Stage::FineTune { from: &from } };
+            let outcome = trainer::train(exp, policy, &layout.demos(), &layout.train(&row), None, stage)?;
+            print_outcome(&format!("train {row}"), &outcome);
         }
         Ok(())
     })?;
     let (mut rows, mut checkpoints) = (Vec::new(), Vec::new());
     timed("eval", &mut || {
-        checkpoints = c.policies.iter().map(|p| Checkpoint::open(p, &layout.train(p).join("final"))).collect::<Result<_>>()?;
+        checkpoints = c.rows().iter().map(|p| Checkpoint::open(p, &layout.train(p).join("final"))).collect::<Result<_>>()?;
         rows = eval::run(exp, &checkpoints, &layout.eval())?;
         Ok(())
     })?;
@@ -101,6 +118,17 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
     Ok(root)
 }
 
+fn print_outcome(what: &str, outcome: &trainer::Outcome) {
+    println!(
+        "{what}: steps {}..{}, final loss {}, fit MSE {:.4} (zeros: {:.4})",
+        outcome.start_step,
+        outcome.steps,
+        outcome.log.last().map_or("-".into(), |r| format!("{:.4}", r.loss)),
+        outcome.fit.mse,
+        outcome.fit.zero_mse
+    );
+}
+
 /// The model-size / inference table of this machine beside the paper's (`model_size.csv`:
 /// params, inference Hz, hardware): trainable parameters, and the mean time per predicted chunk
 /// measured during eval (with the eval's workers sharing the cores).
@@ -116,7 +144,7 @@ fn model_sizes(checkpoints: &[Checkpoint], rows: &[EpisodeRow]) -> Result<String
         let params = ckpt.config().build(&candle_core::Device::Cpu)?.num_params();
         let acts: Vec<f64> = rows.iter().filter(|r| r.policy == ckpt.name).filter_map(|r| r.act_s).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
-        let paper = paper_row(name).map_or(",,".to_string(), |f| f[1..].join(","));
+        let paper = paper_row(&name).map_or(",,".to_string(), |f| f[1..].join(","));
         csv += &format!("{name},{params},{:.1},{:.2},{},{paper}\n", 1e3 * mean, 1.0 / mean.max(1e-9), acts.len());
     }
     Ok(csv)

@@ -132,6 +132,10 @@ impl Robot {
         }
     }
 
+    pub fn parse(id: &str) -> Option<Robot> {
+        Self::ALL.into_iter().find(|r| r.id() == id)
+    }
+
     pub fn spec(self) -> RobotSpec {
         let names = |prefix: &str, joints: &[&str]| joints.iter().map(|j| format!("{prefix}{j}")).collect::<Vec<_>>();
         let grip = |joint: String, open: f64, closed: f64| GripperJoint { joint, open, closed };

@@ -13,6 +13,33 @@ use crate::ik::{Goal, IkParams};
 use crate::rotation::{norm, sub};
 use crate::scene::{TABLE_HALF, TABLE_HEIGHT};
 
+/// The pretraining tasks, as episodes name them (`EpisodeMeta::task`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum PretrainingTask {
+    Reach,
+}
+
+impl PretrainingTask {
+    pub const ALL: [PretrainingTask; 1] = [PretrainingTask::Reach];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            PretrainingTask::Reach => "reach",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.name() == s)
+    }
+
+    /// The task's ten instructions.
+    pub fn prompts(self) -> [&'static str; 10] {
+        match self {
+            PretrainingTask::Reach => REACH_PROMPTS,
+        }
+    }
+}
+
 /// Reach succeeds with the tool site this close to the marker at the episode's end (metres).
 pub const REACH_TOLERANCE: f64 = 0.02;
 /// Control steps of a reach episode: 3 s.
@@ -148,7 +175,7 @@ impl Reach {
         }
         let spec = self.sim.spec();
         let meta = EpisodeMeta {
-            task: "reach".into(),
+            task: PretrainingTask::Reach.name().into(),
             variant: "in_distribution".into(),
             seed,
             embodiment: spec.robot.id().into(),

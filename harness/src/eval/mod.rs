@@ -55,7 +55,8 @@ impl Job {
 /// Every episode of the experiment's eval: its policies, then the two bounds.
 pub fn jobs(exp: &Experiment) -> Vec<Job> {
     let e = &exp.config.eval;
-    let names = exp.config.policies.iter().map(String::as_str).chain([EXPERT, NOOP]);
+    let rows = exp.config.rows();
+    let names = rows.iter().map(String::as_str).chain([EXPERT, NOOP]);
     names
         .flat_map(|policy| {
             exp.config.tasks.iter().flat_map(move |&task| {
@@ -87,7 +88,7 @@ impl Checkpoint {
     /// edited while a run trains does not change what that run evaluates.
     pub fn open(name: &str, dir: &Path) -> Result<Self> {
         let config = checkpoint_config(dir).with_context(|| format!("opening the checkpoint {}", dir.display()))?;
-        if config.name() != name {
+        if config.name() != crate::train::config::base_policy(name) {
             bail!("{}: holds a {} checkpoint, not {name}", dir.display(), config.name());
         }
         // Fails early, naming the file, if the weights do not fit the configuration.

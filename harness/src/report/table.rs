@@ -20,8 +20,10 @@ pub const AXES: [(&str, &str); 3] =
     [("in_distribution", "In-distribution"), ("object_shift", "Object shift"), ("scene_shift", "Scene shift")];
 
 /// Our policy names and the paper's; `expert` and `noop` are our bounds (not in the paper).
-pub fn display_name(policy: &str) -> &str {
-    match policy {
+/// A pretrained row (`tenma_pretrained`) is its policy's name with " (pretrained)".
+pub fn display_name(policy: &str) -> String {
+    let base = crate::train::config::base_policy(policy);
+    let name = match base {
         "tenma" => "Tenma",
         "dit_policy" => "DiT-Policy",
         "diffusion_policy" => "Diffusion Policy",
@@ -29,7 +31,8 @@ pub fn display_name(policy: &str) -> &str {
         "expert" => "Expert (scripted)",
         "noop" => "No-op",
         other => other,
-    }
+    };
+    if base == policy { name.to_string() } else { format!("{name} (pretrained)") }
 }
 
 /// One entry of the paper's table: (task, axis, policy) in the paper's names, SR in percent.
@@ -100,7 +103,7 @@ impl SrTable {
         let mut entries = BTreeMap::new();
         for c in cells {
             let Some(&(_, task)) = TASKS.iter().find(|(n, _)| *n == c.task) else { continue };
-            let paper = paper.get(&(task.to_string(), c.axis.clone(), display_name(&c.policy).to_string())).copied();
+            let paper = paper.get(&(task.to_string(), c.axis.clone(), display_name(crate::train::config::base_policy(&c.policy)))).copied();
             entries.insert(
                 (task.to_string(), c.axis.clone(), c.policy.clone()),
                 Entry { successes: c.successes, episodes: c.episodes, paper },

@@ -36,6 +36,11 @@ pub struct ExperimentConfig {
     pub demos: DemosConfig,
     pub train: TrainConfig,
     pub eval: EvalConfig,
+    /// The cross-embodiment curriculum: when present, each of its policies is also pretrained
+    /// on the simulated corpus and fine-tuned on the tasks, evaluated as one more row
+    /// (`<policy>_pretrained`) beside the one trained on the tasks alone.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pretraining: Option<PretrainingConfig>,
     /// The controlled comparison: when present, every policy sees the same frozen image
     /// encoder's tokens (DINOv2-S) with the same budget per camera instead of its own encoder,
     /// so the table compares architectures alone.
@@ -47,6 +52,34 @@ pub struct ExperimentConfig {
 pub struct ControlledConfig {
     /// Tokens per camera and frame, each the mean of an equal share of the encoder's tokens.
     pub tokens_per_camera: usize,
+}
+
+/// The pretraining corpus and schedule (`ExperimentConfig::pretraining`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainingConfig {
+    /// Policies of the experiment that get a pretrained row.
+    pub policies: Vec<String>,
+    /// Corpus size: scripted-expert episodes per embodiment and pretraining task (seeds from 0),
+    /// recorded at `demos.image_size` (`tenma pretraining-demos`).
+    pub episodes: u64,
+    /// Pretraining steps on the corpus, with `[train]`'s batch, optimizer and schedule; the
+    /// fine-tune then takes `train.steps`, as many as the row without pretraining.
+    pub steps: usize,
+}
+
+impl Default for PretrainingConfig {
+    fn default() -> Self {
+        Self { policies: vec!["tenma".into()], episodes: 100, steps: 5_000 }
+    }
+}
+
+/// The suffix of a pretrained row's policy name.
+pub const PRETRAINED: &str = "_pretrained";
+
+/// The policy a row of the table runs: `tenma` for both `tenma` and `tenma_pretrained`.
+pub fn base_policy(row: &str) -> &str {
+    row.strip_suffix(PRETRAINED).unwrap_or(row)
 }
 
 /// Scripted-expert demonstrations (always the in-distribution variant, as in the paper).
@@ -147,6 +180,7 @@ impl Default for ExperimentConfig {
             demos: DemosConfig::default(),
             train: TrainConfig::default(),
             eval: EvalConfig::default(),
+            pretraining: None,
             controlled: None,
         }
     }
@@ -213,7 +247,25 @@ pub struct Experiment {
     pub config: ExperimentConfig,
 }
 
+impl ExperimentConfig {
+    /// The table's policy rows: every policy, then each pretrained one.
+    pub fn rows(&self) -> Vec<String> {
+        let pretrained = self.pretraining.iter().flat_map(|p| p.policies.iter().map(|n| format!("{n}{PRETRAINED}")));
+        self.policies.iter().cloned().chain(pretrained).collect()
+    }
+}
+
 impl Experiment {
+    /// The experiment the pretraining stage runs: `[pretraining]`'s step count on the same
+    /// batch, optimizer and schedule, no task weights (the corpus has none of the tasks).
+    pub fn pretraining_stage(&self) -> Option<Experiment> {
+        let p = self.config.pretraining.as_ref()?;
+        let mut exp = self.clone();
+        exp.config.train.steps = p.steps;
+        exp.config.train.task_weights.clear();
+        Some(exp)
+    }
+
     /// The profile's shipped file, `configs/experiment/<profile>.toml`.
     pub fn load(profile: &str) -> Result<Self> {
         Self::from_file(&profiles::configs_dir().join("experiment").join(format!("{profile}.toml")))
@@ -259,6 +311,14 @@ impl Experiment {
         }
         if c.policies.is_empty() {
             bail!("{file}: policies is empty");
+        }
+        if let Some(p) = &c.pretraining {
+            if let Some(policy) = p.policies.iter().find(|n| !c.policies.contains(n)) {
+                bail!("{file}: pretraining.policies names '{policy}', which is not one of the experiment's policies {:?}", c.policies);
+            }
+            if p.episodes == 0 || p.steps == 0 {
+                bail!("{file}: pretraining.episodes and pretraining.steps must be at least 1");
+            }
         }
         if c.controlled.is_some_and(|k| k.tokens_per_camera == 0) {
             bail!("{file}: controlled.tokens_per_camera must be at least 1");
@@ -402,6 +462,9 @@ mod tests {
             ("[train]\ntask_weights = { pick_cup = 0.0 }\n", "train.task_weights"),
             ("tasks = [\"pour\"]\n[train]\ntask_weights = { pick_cup = 2.0 }\n", "train.task_weights"),
             ("[train]\ntask_weights = { juggle = 2.0 }\n", "juggle"),
+            ("[pretraining]\npolicies = [\"octo\"]\n", "pretraining.policies"),
+            ("[pretraining]\nsteps = 0\n", "pretraining.steps"),
+            ("[pretraining]\nepisode = 3\n", "episode"),
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
             ("[train]\nproprio_noise = -1.0\n", "train.proprio_noise"),
             ("[demos]\nreset_joint_noise = -0.01\n", "demos.reset_joint_noise"),

@@ -17,6 +17,7 @@ use policies::standardizer::{EmbodimentStats, NUM_SLOTS, Standardizer};
 use rand::Rng;
 use rayon::prelude::*;
 use tasks::task::{TaskName, Variant};
+use tasks::pretraining::PretrainingTask;
 use tasks::{EpisodeRecord, Image};
 
 use super::embodiment::{self, EMBODIMENT};
@@ -43,6 +44,18 @@ pub fn window(len: usize, t: usize, h: usize, n: usize) -> Window {
     Window { obs, actions, pad }
 }
 
+/// Every `*.mcap` episode in `dir`, read in parallel, in file-name order.
+fn read_dir_episodes(dir: &Path) -> Result<Vec<(PathBuf, EpisodeRecord)>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading demos folder {}", dir.display()))?
+        .map(|e| e.map(|e| e.path()))
+        .collect::<std::io::Result<_>>()
+        .with_context(|| format!("listing {}", dir.display()))?;
+    files.retain(|p| p.extension().is_some_and(|e| e == "mcap"));
+    files.sort();
+    files.par_iter().map(|p| read_episode(p).map(|r| (p.clone(), r))).collect()
+}
+
 /// An RGB8 image (HWC) as the policies take it: CHW f32 in [0, 1], written into `dst`.
 pub fn to_chw(img: &Image, dst: &mut [f32]) {
     let plane = img.width * img.height;
@@ -53,11 +66,42 @@ pub fn to_chw(img: &Image, dst: &mut [f32]) {
     }
 }
 
+/// A task of the main robot or of the pretraining corpus. Main tasks order first, in
+/// `TaskName` order, so a main dataset draws its tasks as it always has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum TaskId {
+    Main(TaskName),
+    Pretraining(PretrainingTask),
+}
+
+impl TaskId {
+    pub fn parse(name: &str) -> Option<Self> {
+        TaskName::parse(name).map(TaskId::Main).or_else(|| PretrainingTask::parse(name).map(TaskId::Pretraining))
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskId::Main(t) => t.name(),
+            TaskId::Pretraining(t) => t.name(),
+        }
+    }
+
+    fn prompts(self) -> [&'static str; 10] {
+        match self {
+            TaskId::Main(t) => t.create().prompts(),
+            TaskId::Pretraining(t) => t.prompts(),
+        }
+    }
+}
+
 /// One episode as training holds it.
 struct Episode {
-    /// `<task>_<variant>_<seed>`, as its MCAP file is named.
+    /// As its MCAP file is named: `<task>_<variant>_<seed>` on the main robot,
+    /// `<task>_<embodiment>_<seed>` in the pretraining corpus.
     id: String,
-    task: TaskName,
+    task: TaskId,
+    /// Index into `Dataset::embodiments`.
+    embodiment: usize,
     /// The task's ten paraphrases, one drawn per window.
     prompts: [&'static str; 10],
     /// `images[frame][camera]`, as recorded.
@@ -77,20 +121,37 @@ pub struct Sample {
     pub prompt: usize,
 }
 
+/// The windows of one task on one embodiment.
+struct Group {
+    embodiment: usize,
+    task: TaskId,
+    /// Indices into `Dataset::windows`.
+    windows: Vec<usize>,
+    /// The same, only the windows at an episode's first frame.
+    starts: Vec<usize>,
+    /// Relative sampling weight among its embodiment's groups.
+    weight: f64,
+}
+
+/// An embodiment present in the dataset.
+struct EmbodimentInfo {
+    id: String,
+    cameras: usize,
+}
+
 pub struct Dataset {
     episodes: Vec<Episode>,
     /// (episode, t) of every window.
     windows: Vec<(usize, usize)>,
-    /// Indices into `windows`, one list per task present.
-    windows_by_task: Vec<Vec<usize>>,
-    /// The same, only the windows at an episode's first frame.
-    starts_by_task: Vec<Vec<usize>>,
-    /// The task of each list above.
-    tasks: Vec<TaskName>,
-    /// Cumulative sampling weights over `tasks`, ending at 1; `None` = every task alike.
-    task_cdf: Option<Vec<f64>>,
+    /// In id order; one for the main tasks, several in the pretraining corpus.
+    embodiments: Vec<EmbodimentInfo>,
+    /// One per (embodiment, task) present, in that order.
+    groups: Vec<Group>,
+    /// Per embodiment, the indices of its groups.
+    groups_of: Vec<Vec<usize>>,
+    /// Whether group weights were set (`with_task_weights`); if not, groups are drawn alike.
+    weighted: bool,
     standardizer: Standardizer,
-    cameras: usize,
     /// Width and height of every image.
     image_size: (usize, usize),
 }
@@ -100,17 +161,7 @@ impl Dataset {
     /// in `seeds` (the range `tenma demos --seed-start --episodes` recorded; failed expert
     /// episodes were not kept, so a task may have fewer).
     pub fn load(dir: &Path, tasks: &[TaskName], seeds: Range<u64>) -> Result<Self> {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-            .with_context(|| format!("reading demos folder {}", dir.display()))?
-            .map(|e| e.map(|e| e.path()))
-            .collect::<std::io::Result<_>>()
-            .with_context(|| format!("listing {}", dir.display()))?;
-        files.retain(|p| p.extension().is_some_and(|e| e == "mcap"));
-        files.sort();
-        let mut records = files
-            .par_iter()
-            .map(|p| read_episode(p).map(|r| (p.clone(), r)))
-            .collect::<Result<Vec<_>>>()?;
+        let mut records = read_dir_episodes(dir)?;
         records.retain(|(_, r)| {
             r.meta.variant == Variant::InDistribution.name()
                 && seeds.contains(&r.meta.seed)
@@ -133,60 +184,87 @@ impl Dataset {
         Self::from_records(records).with_context(|| format!("demos in {} ({} files)", dir.display(), paths.len()))
     }
 
-    /// Builds the dataset and fits the standardizer's statistics over all its frames.
+    /// Reads the pretraining corpus in `dir` (`tenma pretraining-demos`): every episode of a
+    /// pretraining task whose seed is in `seeds`, on whichever embodiments recorded it.
+    pub fn load_corpus(dir: &Path, seeds: Range<u64>) -> Result<Self> {
+        let mut records = read_dir_episodes(dir)?;
+        records.retain(|(_, r)| seeds.contains(&r.meta.seed) && PretrainingTask::parse(&r.meta.task).is_some());
+        if records.is_empty() {
+            bail!("{}: no pretraining episodes with seeds {seeds:?} (record them with `tenma pretraining-demos`)", dir.display());
+        }
+        let (paths, records): (Vec<_>, Vec<_>) = records.into_iter().unzip();
+        Self::from_records(records).with_context(|| format!("pretraining corpus in {} ({} files)", dir.display(), paths.len()))
+    }
+
+    /// Builds the dataset and fits the standardizer's statistics over all its frames, per
+    /// embodiment.
     pub fn from_records(records: Vec<EpisodeRecord>) -> Result<Self> {
         let Some(first) = records.first().and_then(|r| r.frames.first()) else {
             bail!("no frames to train on");
         };
-        let cameras = first.images.len();
         let image_size = first.images.first().map(|i| (i.width, i.height)).context("episodes have no camera images")?;
+        let mut by_embodiment: BTreeMap<&str, Vec<&EpisodeRecord>> = BTreeMap::new();
         for r in &records {
             let m = &r.meta;
-            let name = format!("{} seed {}", m.task, m.seed);
-            embodiment::check_layout(m).with_context(|| name.clone())?;
+            let name = format!("{} on {} seed {}", m.task, m.embodiment, m.seed);
+            TaskId::parse(&m.task).with_context(|| format!("{name}: unknown task"))?;
             if r.frames.is_empty() {
                 bail!("{name}: no frames");
             }
+            let cameras = by_embodiment.get(m.embodiment.as_str()).map_or(r.frames[0].images.len(), |e| e[0].frames[0].images.len());
             for (k, f) in r.frames.iter().enumerate() {
                 if f.images.len() != cameras || f.images.iter().any(|i| (i.width, i.height) != image_size) {
                     bail!("{name} frame {k}: expected {cameras} cameras of {}x{} like the first episode", image_size.0, image_size.1);
                 }
             }
+            by_embodiment.entry(m.embodiment.as_str()).or_default().push(r);
         }
         let mut standardizer = Standardizer::default();
-        let frames = || records.iter().flat_map(|r| &r.frames);
-        standardizer.fit(
-            embodiment::bimanual_fr5(),
-            frames().map(|f| f.proprio.as_slice()),
-            frames().map(|f| f.action.as_slice()),
-        )?;
-        let stats = standardizer.get(EMBODIMENT)?.clone();
+        let mut embodiments = Vec::new();
+        for (id, recs) in &by_embodiment {
+            let layout = embodiment::layout_of(&recs[0].meta).with_context(|| format!("{} seed {}", recs[0].meta.task, recs[0].meta.seed))?;
+            for r in recs {
+                if r.meta.proprio_names != recs[0].meta.proprio_names || r.meta.action_names != recs[0].meta.action_names {
+                    bail!("{} seed {} on {id}: its layout differs from that embodiment's other episodes", r.meta.task, r.meta.seed);
+                }
+            }
+            let frames = || recs.iter().flat_map(|r| &r.frames);
+            standardizer.fit(layout, frames().map(|f| f.proprio.as_slice()), frames().map(|f| f.action.as_slice()))?;
+            embodiments.push(EmbodimentInfo { id: id.to_string(), cameras: recs[0].frames[0].images.len() });
+        }
+        let index_of = |id: &str| embodiments.iter().position(|e| e.id == id).expect("every embodiment listed");
         let episodes = records
             .into_iter()
             .map(|r| {
-                let task = TaskName::parse(&r.meta.task).with_context(|| format!("unknown task '{}'", r.meta.task))?;
-                let id = format!("{}_{}_{:06}", r.meta.task, r.meta.variant, r.meta.seed);
+                let task = TaskId::parse(&r.meta.task).expect("checked above");
+                let e = index_of(&r.meta.embodiment);
+                let stats = standardizer.get(&r.meta.embodiment)?;
+                let id = match task {
+                    TaskId::Main(_) => format!("{}_{}_{:06}", r.meta.task, r.meta.variant, r.meta.seed),
+                    TaskId::Pretraining(_) => format!("{}_{}_{:06}", r.meta.task, r.meta.embodiment, r.meta.seed),
+                };
                 let (mut images, mut proprio, mut action) = (vec![], vec![], vec![]);
                 for f in r.frames {
                     proprio.push(stats.state.standardize(&f.proprio)?);
                     action.push(stats.action.standardize(&f.action)?);
                     images.push(f.images);
                 }
-                Ok(Episode { id, task, prompts: task.create().prompts(), images, proprio, action, tokens: None })
+                Ok(Episode { id, task, embodiment: e, prompts: task.prompts(), images, proprio, action, tokens: None })
             })
             .collect::<Result<Vec<_>>>()?;
         let windows: Vec<(usize, usize)> = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t))).collect();
-        let by_task = |keep: fn(usize) -> bool| {
-            let mut lists: BTreeMap<TaskName, Vec<usize>> = BTreeMap::new();
-            for (w, &(e, _)) in windows.iter().enumerate().filter(|(_, (_, t))| keep(*t)) {
-                lists.entry(episodes[e].task).or_default().push(w);
+        let mut lists: BTreeMap<(usize, TaskId), (Vec<usize>, Vec<usize>)> = BTreeMap::new();
+        for (w, &(e, t)) in windows.iter().enumerate() {
+            let (all, starts) = lists.entry((episodes[e].embodiment, episodes[e].task)).or_default();
+            all.push(w);
+            if t == 0 {
+                starts.push(w);
             }
-            lists
-        };
-        let (windows_by_task, starts_by_task) = (by_task(|_| true), by_task(|t| t == 0));
-        let tasks = windows_by_task.keys().copied().collect();
-        let (windows_by_task, starts_by_task) = (windows_by_task.into_values().collect(), starts_by_task.into_values().collect());
-        Ok(Self { episodes, windows, windows_by_task, starts_by_task, tasks, task_cdf: None, standardizer, cameras, image_size })
+        }
+        let groups: Vec<Group> =
+            lists.into_iter().map(|((embodiment, task), (windows, starts))| Group { embodiment, task, windows, starts, weight: 1.0 }).collect();
+        let groups_of = (0..embodiments.len()).map(|e| (0..groups.len()).filter(|&g| groups[g].embodiment == e).collect()).collect();
+        Ok(Self { episodes, windows, embodiments, groups, groups_of, weighted: false, standardizer, image_size })
     }
 
     /// Draws tasks in proportion to `weights` (`[train] task_weights`; a task not named weighs
@@ -195,27 +273,36 @@ impl Dataset {
         if weights.is_empty() {
             return Ok(self);
         }
-        if let Some(t) = weights.keys().find(|t| !self.tasks.contains(t)) {
-            bail!("task weight for {t:?}, which has no training episodes (tasks here: {:?})", self.tasks);
+        for (&task, &w) in weights {
+            let mut found = false;
+            for g in self.groups.iter_mut().filter(|g| g.task == TaskId::Main(task)) {
+                (g.weight, found) = (w, true);
+            }
+            if !found {
+                let here: Vec<&str> = self.groups.iter().map(|g| g.task.name()).collect();
+                bail!("task weight for {}, which has no training episodes (tasks here: {here:?})", task.name());
+            }
         }
-        let w: Vec<f64> = self.tasks.iter().map(|t| weights.get(t).copied().unwrap_or(1.0)).collect();
-        let total: f64 = w.iter().sum();
-        self.task_cdf = Some(w.iter().scan(0.0, |acc, x| {
-            *acc += x / total;
-            Some(*acc)
-        }).collect());
+        self.weighted = true;
         Ok(self)
     }
 
-    /// The index of a task drawn with the dataset's task weights.
-    fn draw_task(&self, rng: &mut impl Rng) -> usize {
-        match &self.task_cdf {
-            None => rng.random_range(0..self.tasks.len()),
-            Some(cdf) => {
-                let u: f64 = rng.random();
-                cdf.iter().position(|&c| u < c).unwrap_or(cdf.len() - 1)
-            }
-        }
+    /// One of embodiment `e`'s groups, drawn alike or by the task weights.
+    fn draw_group(&self, e: usize, rng: &mut impl Rng) -> &Group {
+        let ids = &self.groups_of[e];
+        let k = if self.weighted {
+            let (u, total) = (rng.random::<f64>(), ids.iter().map(|&g| self.groups[g].weight).sum::<f64>());
+            let mut cumulative = 0.0;
+            ids.iter()
+                .position(|&g| {
+                    cumulative += self.groups[g].weight / total;
+                    u < cumulative
+                })
+                .unwrap_or(ids.len() - 1)
+        } else {
+            rng.random_range(0..ids.len())
+        };
+        &self.groups[ids[k]]
     }
 
     /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
@@ -233,8 +320,12 @@ impl Dataset {
 
     /// Re-expresses every frame in `standardizer`'s units instead of the statistics fitted to
     /// these episodes: held-out episodes given to a trained model as its training data were.
+    /// Main-robot datasets only.
     pub fn restandardize(&mut self, standardizer: Standardizer) -> Result<()> {
-        let (old, new) = (self.stats().clone(), standardizer.get(EMBODIMENT)?.clone());
+        if self.embodiments.len() != 1 || self.embodiments[0].id != EMBODIMENT {
+            bail!("restandardizing is for {EMBODIMENT} episodes alone");
+        }
+        let (old, new) = (self.stats(0).clone(), standardizer.get(EMBODIMENT)?.clone());
         for ep in &mut self.episodes {
             for row in &mut ep.proprio {
                 *row = new.state.standardize(&old.state.destandardize(row)?)?;
@@ -251,8 +342,9 @@ impl Dataset {
         &self.standardizer
     }
 
-    fn stats(&self) -> &EmbodimentStats {
-        self.standardizer.get(EMBODIMENT).expect("fitted at construction")
+    /// Embodiment `e`'s statistics.
+    fn stats(&self, e: usize) -> &EmbodimentStats {
+        self.standardizer.get(&self.embodiments[e].id).expect("fitted at construction")
     }
 
     pub fn num_episodes(&self) -> usize {
@@ -267,18 +359,21 @@ impl Dataset {
         self.image_size
     }
 
-    /// Tasks present, each with its episode count.
-    pub fn task_counts(&self) -> BTreeMap<TaskName, usize> {
-        let mut counts = BTreeMap::new();
-        self.episodes.iter().for_each(|e| *counts.entry(e.task).or_default() += 1);
-        counts
+    /// Tasks present, each with its episode count (`<embodiment>/<task>` when several
+    /// embodiments are).
+    pub fn task_counts(&self) -> Vec<(String, usize)> {
+        let mut counts: BTreeMap<(usize, TaskId), usize> = BTreeMap::new();
+        self.episodes.iter().for_each(|e| *counts.entry((e.embodiment, e.task)).or_default() += 1);
+        let label = |e: usize, t: TaskId| if self.embodiments.len() > 1 { format!("{}/{}", self.embodiments[e].id, t.name()) } else { t.name().into() };
+        counts.into_iter().map(|((e, t), n)| (label(e, t), n)).collect()
     }
 
     /// Per camera, the windows' frames as [B, h, 3, H, W] pixels in [0, 1].
     fn pixel_cameras(&self, samples: &[Sample], h: usize, dev: &Device) -> Result<Vec<Camera>> {
         let (b, (w, hh)) = (samples.len(), self.image_size);
         let plane = w * hh;
-        let mut cams = vec![vec![0f32; b * h * 3 * plane]; self.cameras];
+        let cameras = samples.first().map_or(0, |&s| self.embodiments[self.embodiment_of(s)].cameras);
+        let mut cams = vec![vec![0f32; b * h * 3 * plane]; cameras];
         for (i, &s) in samples.iter().enumerate() {
             let ep = &self.episodes[self.windows[s.window].0];
             for (k, &f) in self.window_of(s, h, 1).obs.iter().enumerate() {
@@ -303,7 +398,7 @@ impl Dataset {
             .collect::<Result<Vec<_>>>()?;
         // [B, h, cameras, N, D]
         let all = Tensor::stack(&windows, 0)?.to_dtype(candle_core::DType::F32)?.to_device(dev)?;
-        (0..self.cameras).map(|c| Ok(Camera::Tokens(all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?))).collect()
+        (0..all.dim(2)?).map(|c| Ok(Camera::Tokens(all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?))).collect()
     }
 
     /// `b` windows drawn with replacement, task-balanced: a task uniformly (or by the task
@@ -312,35 +407,43 @@ impl Dataset {
     /// to its episode length (stirring's episodes are 3.6 times pick_cup's), while the SR table
     /// weighs every task the same. With probability `first_frames` the window is one at an
     /// episode's first frame (`[train] first_frames`).
+    ///
+    /// With several embodiments (the pretraining corpus) all `b` come from one, drawn alike:
+    /// embodiments differ in camera count, and a batch holds one set of cameras.
     pub fn sample(&self, rng: &mut impl Rng, b: usize, first_frames: f64) -> Vec<Sample> {
+        let e = if self.embodiments.len() > 1 { rng.random_range(0..self.embodiments.len()) } else { 0 };
         (0..b)
             .map(|_| {
-                let task = self.draw_task(rng);
+                let group = self.draw_group(e, rng);
                 // The coin is tossed only when on: off draws the same sequence as before the option.
-                let from = if first_frames > 0.0 && rng.random_bool(first_frames) { &self.starts_by_task } else { &self.windows_by_task };
-                let task = &from[task];
-                Sample { window: task[rng.random_range(0..task.len())], prompt: rng.random_range(0..10) }
+                let from = if first_frames > 0.0 && rng.random_bool(first_frames) { &group.starts } else { &group.windows };
+                Sample { window: from[rng.random_range(0..from.len())], prompt: rng.random_range(0..10) }
             })
             .collect()
+    }
+
+    /// The embodiment index of a sample's episode.
+    fn embodiment_of(&self, s: Sample) -> usize {
+        self.episodes[self.windows[s.window].0].embodiment
     }
 
     /// Every episode's first-frame window with its first paraphrase, beside the episode's id
     /// (`<task>_<variant>_<seed>`, as its MCAP file is named), in the dataset's episode order.
     pub fn first_frame_samples(&self) -> Vec<(&str, Sample)> {
-        self.starts_by_task
+        self.groups
             .iter()
-            .flatten()
+            .flat_map(|g| &g.starts)
             .map(|&w| (self.episodes[self.windows[w].0].id.as_str(), Sample { window: w, prompt: 0 }))
             .collect()
     }
 
     /// Per canonical slot, the spread (standard deviation) of the episodes' first standardized
     /// states around their task's mean: how much the seeded reset, and the scene, move each
-    /// slot before anything happens. Pooled within tasks, so tasks that start differently do
-    /// not count as spread.
+    /// slot before anything happens. Pooled within tasks (of one embodiment), so tasks that
+    /// start differently do not count as spread.
     pub fn initial_state_spread(&self) -> Vec<f32> {
-        let mut by_task: BTreeMap<TaskName, Vec<&[f32]>> = BTreeMap::new();
-        self.episodes.iter().for_each(|e| by_task.entry(e.task).or_default().push(&e.proprio[0]));
+        let mut by_task: BTreeMap<(usize, TaskId), Vec<&[f32]>> = BTreeMap::new();
+        self.episodes.iter().for_each(|e| by_task.entry((e.embodiment, e.task)).or_default().push(&e.proprio[0]));
         let (mut sum_sq, mut dof) = (vec![0f64; NUM_SLOTS], 0usize);
         for firsts in by_task.values() {
             let n = firsts.len() as f64;
@@ -364,9 +467,14 @@ impl Dataset {
         window(self.episodes[e].images.len(), t, h, n)
     }
 
-    /// A training batch of h-step observations and n-step standardized action chunks.
+    /// A training batch of h-step observations and n-step standardized action chunks; the
+    /// samples must share one embodiment (as [`Dataset::sample`] draws them).
     pub fn batch(&self, samples: &[Sample], h: usize, n: usize, prompts: &PromptEncoder, dev: &Device) -> Result<Batch> {
         let b = samples.len();
+        let e = samples.first().map_or(0, |&s| self.embodiment_of(s));
+        if samples.iter().any(|&s| self.embodiment_of(s) != e) {
+            bail!("a batch mixes embodiments; their cameras and slots differ");
+        }
         let mut proprio = Vec::with_capacity(b * h * NUM_SLOTS);
         let (mut action, mut pad) = (Vec::with_capacity(b * n * NUM_SLOTS), Vec::with_capacity(b * n));
         for &s in samples {
@@ -381,7 +489,7 @@ impl Dataset {
         } else {
             self.pixel_cameras(samples, h, dev)?
         };
-        let stats = self.stats();
+        let stats = self.stats(e);
         let texts: Vec<&str> = samples.iter().map(|&s| self.prompt(s)).collect();
         Ok(Batch {
             obs: ObsWindow {
@@ -522,6 +630,75 @@ pub(crate) mod tests {
         Ok(())
     }
 
+    /// A reach episode of `robot` in its recorded layout, values varying with the frame.
+    fn synthetic_reach(robot: tasks::embodiment::Robot, seed: u64, len: usize, size: usize) -> EpisodeRecord {
+        let spec = robot.spec();
+        let (p, a) = (spec.proprio_names().len(), spec.action_names().len());
+        let meta = EpisodeMeta {
+            task: PretrainingTask::Reach.name().into(),
+            variant: Variant::InDistribution.name().into(),
+            seed,
+            embodiment: robot.id().into(),
+            prompt: PretrainingTask::Reach.prompts()[0].into(),
+            control_hz: 20.0,
+            action_mode: spec.action_mode.name().into(),
+            cameras: spec.cameras.clone(),
+            proprio_names: spec.proprio_names(),
+            action_names: spec.action_names(),
+            success: true,
+        };
+        let frames = (0..len)
+            .map(|k| Frame {
+                time: k as f64 * 0.05,
+                images: (0..spec.cameras.len()).map(|c| Image { width: size, height: size, rgb: [k as u8, c as u8, 9].repeat(size * size) }).collect(),
+                proprio: (0..p).map(|d| (k + d) as f32 * 0.1 + seed as f32).collect(),
+                action: (0..a).map(|d| (k as f32 * 0.2 + d as f32).cos() + seed as f32).collect(),
+            })
+            .collect();
+        EpisodeRecord { meta, frames }
+    }
+
+    /// The corpus: every batch holds one embodiment, with that embodiment's cameras and its
+    /// own slots masked in; every embodiment is drawn.
+    #[test]
+    fn corpus_batches_hold_one_embodiment_each() -> Result<()> {
+        use tasks::embodiment::Robot;
+        let robots = [Robot::FrankaPanda, Robot::Ur5eRobotiq, Robot::KinovaJaco, Robot::Fr5Single];
+        let records = robots.iter().flat_map(|&r| (0..2).map(move |seed| synthetic_reach(r, seed, 5, 8))).collect();
+        let ds = Dataset::from_records(records)?;
+        let labels: Vec<String> = ds.task_counts().into_iter().map(|(t, n)| format!("{t} {n}")).collect();
+        assert_eq!(labels.len(), 4, "{labels:?}");
+        assert!(labels.contains(&"kinova_jaco/reach 2".to_string()), "{labels:?}");
+        let prompts = PromptEncoder::words_of_tasks();
+        let mut seen = std::collections::BTreeSet::new();
+        for seed in 0..40 {
+            let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(seed), 6, 0.3);
+            let e = ds.embodiment_of(samples[0]);
+            assert!(samples.iter().all(|&s| ds.embodiment_of(s) == e));
+            seen.insert(e);
+            let batch = ds.batch(&samples, 2, 4, &prompts, &Device::Cpu)?;
+            let spec = Robot::parse(&ds.embodiments[e].id).unwrap().spec();
+            assert_eq!(batch.obs.cameras.len(), spec.cameras.len(), "{}", spec.robot.id());
+            let want = ds.standardizer().get(spec.robot.id())?.state.mask();
+            assert_eq!(batch.obs.proprio_mask.to_vec1::<f32>()?, want);
+            assert!(samples.iter().all(|&s| PretrainingTask::Reach.prompts().contains(&ds.prompt(s))));
+        }
+        // Every word of reach's prompts is in the shared vocabulary (id 1 = unknown).
+        let policies::policy::Prompt::Tokens { ids, .. } = prompts.encode(&PretrainingTask::Reach.prompts(), &Device::Cpu)? else {
+            panic!("words encode to token ids")
+        };
+        assert!(!ids.flatten_all()?.to_vec1::<u32>()?.contains(&1));
+        assert_eq!(seen.len(), 4, "every embodiment is drawn");
+        // Mixing embodiments in one batch is refused; so is an embodiment nobody knows.
+        let mixed = [Sample { window: 0, prompt: 0 }, Sample { window: ds.num_windows() - 1, prompt: 0 }];
+        assert!(ds.batch(&mixed, 2, 4, &prompts, &Device::Cpu).is_err());
+        let mut stranger = synthetic_reach(Robot::FrankaPanda, 0, 3, 8);
+        stranger.meta.embodiment = "baxter".into();
+        let err = format!("{:#}", Dataset::from_records(vec![stranger]).err().unwrap());
+        assert!(err.contains("baxter"), "{err}");
+        Ok(())
+    }
+
     #[test]
     fn task_weights_set_each_tasks_share_of_the_draws() -> Result<()> {
         let records = || vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)];
@@ -536,7 +713,7 @@ pub(crate) mod tests {
         assert_eq!(draw(&unweighted), draw(&Dataset::from_records(records())?));
         // A weight for a task without episodes is refused.
         let err = Dataset::from_records(records())?.with_task_weights(&BTreeMap::from([(TaskName::Stirring, 2.0)])).err().unwrap();
-        assert!(err.to_string().contains("Stirring"), "{err}");
+        assert!(err.to_string().contains("stirring"), "{err}");
         Ok(())
     }
 
@@ -594,7 +771,7 @@ pub(crate) mod tests {
         // deviation of 1 (raw), pour's single one adds an offset but no spread.
         let records = (0..3).map(|s| synthetic(TaskName::PickCup, s, 6, 8)).chain([synthetic(TaskName::Pour, 10, 6, 8)]).collect();
         let ds = Dataset::from_records(records)?;
-        let used = &ds.stats().state.slots;
+        let used = &ds.stats(0).state.slots;
         let spread = ds.initial_state_spread();
         assert_eq!(spread.len(), NUM_SLOTS);
         for (k, got) in spread.iter().enumerate() {

@@ -1,9 +1,9 @@
 //! How each embodiment's recorded vectors map onto the standardizer's canonical slots: the
 //! main bimanual FR5-class robot, and the pretraining embodiments of `tasks::embodiment`.
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use policies::standardizer::{Embodiment, Field, SlotKind};
-use tasks::embodiment::RobotSpec;
+use tasks::embodiment::{Robot, RobotSpec};
 use tasks::layout::{self, ActionMode};
 use tasks::EpisodeMeta;
 
@@ -49,6 +49,27 @@ pub fn pretraining(spec: &RobotSpec) -> Embodiment {
         action.push(field(a, SlotKind::Gripper, 1));
     }
     Embodiment { id: spec.robot.id().to_string(), state, action }
+}
+
+/// The standardizer layout of an episode's embodiment, the main robot's or a pretraining
+/// one's, once its recorded names are exactly those the layout assumes.
+pub fn layout_of(meta: &EpisodeMeta) -> Result<Embodiment> {
+    if meta.embodiment == EMBODIMENT {
+        check_layout(meta)?;
+        return Ok(bimanual_fr5());
+    }
+    let robot = Robot::parse(&meta.embodiment).with_context(|| {
+        let known: Vec<&str> = std::iter::once(EMBODIMENT).chain(Robot::ALL.map(Robot::id)).collect();
+        format!("embodiment '{}' is none of {known:?}", meta.embodiment)
+    })?;
+    let spec = robot.spec();
+    if meta.action_mode != spec.action_mode.name() {
+        bail!("{}: action_mode '{}', its model acts in '{}'", meta.embodiment, meta.action_mode, spec.action_mode.name());
+    }
+    if meta.proprio_names != spec.proprio_names() || meta.action_names != spec.action_names() {
+        bail!("{}: proprio_names or action_names differ from its model's layout (tasks::embodiment)", meta.embodiment);
+    }
+    Ok(pretraining(&spec))
 }
 
 /// Refuses an episode whose vectors are not laid out as [`bimanual_fr5`] assumes: the names

@@ -13,6 +13,7 @@ use policies::encoders::minilm::MiniLm;
 use policies::policy::Prompt;
 use policies::tenma::LanguageInput;
 use serde::{Deserialize, Serialize};
+use tasks::pretraining::PretrainingTask;
 use tasks::task::TaskName;
 
 use crate::fsutil::write_atomic;
@@ -25,9 +26,11 @@ pub const FILE: &str = "language.json";
 const PAD: u32 = 0;
 const UNKNOWN: u32 = 1;
 
-/// Every task's paraphrases, in a fixed order.
+/// Every task's paraphrases, the pretraining corpus's too (so a pretrained model and its
+/// fine-tune share one vocabulary), in a fixed order.
 fn all_prompts() -> Vec<&'static str> {
-    TaskName::ALL.iter().flat_map(|t| t.create().prompts()).collect()
+    let pretraining = PretrainingTask::ALL.into_iter().flat_map(PretrainingTask::prompts);
+    TaskName::ALL.iter().flat_map(|t| t.create().prompts()).chain(pretraining).collect()
 }
 
 fn words(text: &str) -> impl Iterator<Item = String> + '_ {
@@ -74,8 +77,8 @@ enum Kind {
 }
 
 impl PromptEncoder {
-    /// The word vocabulary of all four tasks' paraphrases (all tasks, whatever the experiment
-    /// trains on, so ids do not depend on the task selection).
+    /// The word vocabulary of every task's paraphrases, the pretraining tasks' included (all
+    /// tasks, whatever the experiment trains on, so ids do not depend on the task selection).
     pub fn words_of_tasks() -> Self {
         let mut vocab: Vec<String> = all_prompts().into_iter().flat_map(words).collect();
         vocab.sort();

@@ -12,16 +12,19 @@ pub mod trainer;
 
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 
 use config::Experiment;
 
 /// The CLI entry: trains `policy` of the experiment `config` (a file) or else `profile` (a
 /// shipped one) and prints where it went.
-pub fn run(profile: &str, config: Option<&Path>, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<()> {
-    let exp = Experiment::resolve(profile, config)?;
+pub fn run(profile: &str, config: Option<&Path>, policy: &str, demos: &Path, out: &Path, steps: Option<usize>, stage: trainer::Stage) -> Result<()> {
+    let mut exp = Experiment::resolve(profile, config)?;
+    if let trainer::Stage::Pretrain = stage {
+        exp = exp.pretraining_stage().with_context(|| format!("{}: --pretrain needs a [pretraining] table", exp.path.display()))?;
+    }
     let profile = &exp.profile;
-    let outcome = trainer::train(&exp, policy, demos, out, steps)?;
+    let outcome = trainer::train(&exp, policy, demos, out, steps, stage)?;
     let done = outcome.steps - outcome.start_step;
     let (first, last) = (outcome.log.first(), outcome.log.last());
     println!(

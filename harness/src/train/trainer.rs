@@ -127,8 +127,30 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     if c.train.shards > 1 {
         doc["shards"] = json!(c.train.shards);
     }
-    let hash = doc.to_string().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    fnv_hex(&doc.to_string())
+}
+
+/// 64-bit FNV-1a of `text`, as 16 hex digits: stable across Rust versions, unlike `Hasher`s.
+fn fnv_hex(text: &str) -> String {
+    let hash = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
     format!("{hash:016x}")
+}
+
+/// The configuration hash of a run of `stage`: the pretraining run's also names its corpus size,
+/// a fine-tune's the pretraining checkpoint it starts from (whose model must be this one).
+fn stage_hash(base: String, exp: &Experiment, stage: Stage, model_cfg: &PolicyConfig) -> Result<String> {
+    let extra = match stage {
+        Stage::Scratch => return Ok(base),
+        Stage::Pretrain => json!({ "stage": "pretrain", "corpus_episodes": exp.config.pretraining.as_ref().map(|p| p.episodes) }),
+        Stage::FineTune { from } => {
+            let pretrained = policies::zoo::checkpoint_config(from).with_context(|| format!("the pretrained checkpoint {}", from.display()))?;
+            if pretrained.config_json() != model_cfg.config_json() {
+                bail!("{}: the pretrained model's configuration differs from the one to fine-tune", from.display());
+            }
+            json!({ "stage": "fine_tune", "from": checkpoint::read(from)?.state.config_hash })
+        }
+    };
+    Ok(fnv_hex(&format!("{base}{extra}")))
 }
 
 /// The diffusion noise of shard `i` of the step whose seed is `seed` (shard 0: `seed` itself).
@@ -148,12 +170,25 @@ fn finite(step: usize, what: &str, value: f32) -> Result<()> {
     Ok(())
 }
 
+/// Where a training run's episodes come from and where its weights start: the
+/// cross-embodiment curriculum is a [`Stage::Pretrain`] run, then a [`Stage::FineTune`] one.
+#[derive(Debug, Clone, Copy)]
+pub enum Stage<'a> {
+    /// The experiment's tasks, from freshly initialised weights.
+    Scratch,
+    /// The pretraining corpus (`[pretraining]`; the demos folder given is the corpus's), from
+    /// freshly initialised weights; run it with [`Experiment::pretraining_stage`].
+    Pretrain,
+    /// The experiment's tasks, from the EMA weights of the pretraining run's checkpoint here.
+    FineTune { from: &'a Path },
+}
+
 /// Trains `policy` of the experiment on the episodes in `demos`, into `out`; `steps` overrides
 /// the config's step count.
-pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Option<usize>) -> Result<Outcome> {
+pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Option<usize>, stage: Stage) -> Result<Outcome> {
     let model_cfg = model_config(exp, policy)?;
     let encoder = frozen_encoder_of(&model_cfg)?;
-    train_with(exp, policy, &model_cfg, demos, out, steps, encoder.as_deref())
+    train_with(exp, policy, &model_cfg, demos, out, steps, encoder.as_deref(), stage)
 }
 
 /// [`train`] with the model configuration and the frozen image encoder given (the one token
@@ -166,6 +201,7 @@ pub fn train_with(
     out: &Path,
     steps: Option<usize>,
     encoder: Option<&dyn FrozenImageEncoder>,
+    stage: Stage,
 ) -> Result<Outcome> {
     if !exp.config.policies.iter().any(|p| p == policy) {
         bail!("{}: policy '{policy}' is not in policies = {:?}", exp.path.display(), exp.config.policies);
@@ -175,7 +211,15 @@ pub fn train_with(
     let (language, patch_size) = inputs_of(model_cfg);
     let dev = Device::Cpu;
     let prompts = PromptEncoder::for_model(language, &dev)?;
-    let mut data = Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?.with_task_weights(&c.train.task_weights)?;
+    let mut data = match stage {
+        Stage::Pretrain => {
+            let p = c.pretraining.as_ref().with_context(|| format!("{}: pretraining needs a [pretraining] table", exp.path.display()))?;
+            Dataset::load_corpus(demos, 0..p.episodes)?
+        }
+        Stage::Scratch | Stage::FineTune { .. } => {
+            Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?.with_task_weights(&c.train.task_weights)?
+        }
+    };
     let (w, h) = data.image_size();
     if (w, h) != (c.demos.image_size, c.demos.image_size) {
         bail!("{}: images are {w}x{h}, the experiment's demos.image_size is {}", demos.display(), c.demos.image_size);
@@ -197,10 +241,10 @@ pub fn train_with(
         (Some(_), None) => bail!("policy '{policy}' takes frozen image-encoder tokens, but no encoder was given"),
         (None, _) => None,
     };
-    let counts: Vec<String> = data.task_counts().iter().map(|(t, n)| format!("{} {n}", t.name())).collect();
+    let counts: Vec<String> = data.task_counts().iter().map(|(t, n)| format!("{t} {n}")).collect();
     tracing::info!("dataset: {} episodes ({}), {} windows, {w}x{h} images", data.num_episodes(), counts.join(", "), data.num_windows());
 
-    let hash = config_hash(exp, policy, model_cfg);
+    let hash = stage_hash(config_hash(exp, policy, model_cfg), exp, stage, model_cfg)?;
     let model = model_cfg.build(&dev)?;
     let optim = optim_config(exp);
     let (mut state, mut log, mut trainer) = match checkpoint::latest(out)? {
@@ -244,6 +288,10 @@ pub fn train_with(
             (state, restored.log, trainer)
         }
         None => {
+            if let Stage::FineTune { from } = stage {
+                checkpoint::load_ema(from, model.as_ref())?;
+                tracing::info!("{policy}: fine-tuning from the pretrained weights of {}", from.display());
+            }
             let state =
                 TrainState { step: 0, config_hash: hash, policy: policy.into(), profile: exp.profile.clone(), resumed_at: vec![] };
             (state, vec![], Trainer::new(model.varmap(), optim)?)
@@ -467,16 +515,16 @@ mod tests {
             .sum::<Result<usize>>()?;
 
         let run = root.join("run");
-        train_with(&exp, "tenma", &cfg, &demos, &run, Some(2), Some(&encoder))?;
+        train_with(&exp, "tenma", &cfg, &demos, &run, Some(2), Some(&encoder), Stage::Scratch)?;
         let calls = encoder.calls.load(Ordering::SeqCst);
         assert!(calls > 0 && calls <= (frames * 4).div_ceil(32) + 2, "{calls} encoder calls for {frames} frames");
         assert_eq!(EncoderSpec::read(&run.join("final"))?.as_ref(), Some(encoder.spec()));
         // A second run reads the cache instead of encoding again.
-        train_with(&exp, "tenma", &cfg, &demos, &root.join("again"), Some(1), Some(&encoder))?;
+        train_with(&exp, "tenma", &cfg, &demos, &root.join("again"), Some(1), Some(&encoder), Stage::Scratch)?;
         assert_eq!(encoder.calls.load(Ordering::SeqCst), calls, "the cache was not reused");
         // Resuming with another encoder's tokens is refused.
         let other = PoolEncoder::new(2.0);
-        let err = train_with(&exp, "tenma", &cfg, &demos, &run, Some(3), Some(&other)).unwrap_err();
+        let err = train_with(&exp, "tenma", &cfg, &demos, &run, Some(3), Some(&other), Stage::Scratch).unwrap_err();
         assert!(format!("{err:#}").contains("encoded differently"), "{err:#}");
 
         let model = cfg.load(&run.join("final"), &Device::Cpu)?;
@@ -510,7 +558,7 @@ mod tests {
         exp.config.train.batch_size = 4;
         exp.config.train.checkpoint_every = 2;
 
-        let first = train(&exp, "tenma", &demos, &out, Some(3))?;
+        let first = train(&exp, "tenma", &demos, &out, Some(3), Stage::Scratch)?;
         assert_eq!((first.start_step, first.log.len()), (0, 3));
         assert!(first.log.iter().all(|r| r.loss.is_finite() && r.grad_norm.is_finite()));
         for dir in [checkpoint::step_dir(&out, 2), checkpoint::step_dir(&out, 3), out.join("final")] {
@@ -524,7 +572,7 @@ mod tests {
         assert!(first.fit.mse.is_finite() && first.fit.zero_mse > 0.0, "{:?}", first.fit);
 
         // Longer: resumes at 3 and adds steps 4 and 5 only.
-        let more = train(&exp, "tenma", &demos, &out, Some(5))?;
+        let more = train(&exp, "tenma", &demos, &out, Some(5), Stage::Scratch)?;
         assert_eq!(more.start_step, 3);
         let steps: Vec<usize> = checkpoint::read_log(&out.join("train_log.csv"))?.iter().map(|r| r.step).collect();
         assert_eq!(steps, vec![1, 2, 3, 4, 5]);
@@ -535,21 +583,70 @@ mod tests {
         // A run killed after step 4's checkpoint restarts there; a finished one does nothing.
         std::fs::remove_dir_all(checkpoint::step_dir(&out, 5))?;
         std::fs::remove_dir_all(out.join("final"))?;
-        let again = train(&exp, "tenma", &demos, &out, Some(5))?;
+        let again = train(&exp, "tenma", &demos, &out, Some(5), Stage::Scratch)?;
         assert_eq!((again.start_step, again.log.len()), (4, 5));
         let state = checkpoint::read(&out.join("final"))?.state;
         assert_eq!((state.step, state.resumed_at.clone()), (5, vec![3, 4]));
-        let done = train(&exp, "tenma", &demos, &out, Some(5))?;
+        let done = train(&exp, "tenma", &demos, &out, Some(5), Stage::Scratch)?;
         assert_eq!((done.start_step, done.log.len()), (5, 5));
 
         // The interrupted-and-resumed run took the very steps of an uninterrupted one.
-        let straight = train(&exp, "tenma", &demos, &root.join("straight"), Some(5))?;
+        let straight = train(&exp, "tenma", &demos, &root.join("straight"), Some(5), Stage::Scratch)?;
         assert!(straight.log.iter().map(key).eq(checkpoint::read_log(&out.join("train_log.csv"))?.iter().map(key)), "resumed != straight");
 
         // Another schedule is refused rather than mixed into this run.
         exp.config.train.lr *= 2.0;
-        let err = train(&exp, "tenma", &demos, &out, Some(6)).unwrap_err();
+        let err = train(&exp, "tenma", &demos, &out, Some(6), Stage::Scratch).unwrap_err();
         assert!(format!("{err:#}").contains("another configuration"), "{err:#}");
+        std::fs::remove_dir_all(&root)?;
+        Ok(())
+    }
+    /// The curriculum: pretraining on a recorded corpus of every embodiment, then a fine-tune
+    /// that starts from the pretrained EMA weights exactly (a run from scratch starts
+    /// elsewhere), refusing a pretrained model of another configuration.
+    #[test]
+    fn pretrains_on_the_corpus_then_fine_tunes_from_it() -> Result<()> {
+        use crate::train::config::PretrainingConfig;
+        let root = std::env::temp_dir().join(format!("tenma-curriculum-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let (corpus, demos) = (root.join("corpus"), root.join("demos"));
+        let recorded = crate::pretraining::run(1, 0, 32, &corpus)?;
+        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos, &crate::demos::Recorder::InProcess)?;
+        let mut exp = Experiment::load("smoke")?;
+        exp.config.tasks = vec![TaskName::PickCup];
+        exp.config.demos.image_size = 32;
+        exp.config.train.batch_size = 4;
+        // At full rate from the first step, so that pretraining moves the weights well away from
+        // their initialisation (which a run from scratch shares).
+        exp.config.train.warmup_steps = 0;
+        exp.config.pretraining = Some(PretrainingConfig { episodes: 1, steps: 4, ..Default::default() });
+
+        let pre = train(&exp.pretraining_stage().unwrap(), "tenma", &corpus, &root.join("pre"), None, Stage::Pretrain)?;
+        assert_eq!((pre.start_step, pre.steps), (0, 4));
+        let stats = checkpoint::read(&pre.final_dir)?.standardizer;
+        for (robot, _) in &recorded {
+            stats.get(robot.id())?;
+        }
+        // Zero steps: the final weights are those training starts from.
+        let ft = train(&exp, "tenma", &demos, &root.join("ft"), Some(0), Stage::FineTune { from: &pre.final_dir })?;
+        let scratch = train(&exp, "tenma", &demos, &root.join("scratch"), Some(0), Stage::Scratch)?;
+        let weights = |dir: &Path| candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu);
+        let (pre_w, ft_w, scratch_w) = (weights(&pre.final_dir)?, weights(&ft.final_dir)?, weights(&scratch.final_dir)?);
+        let dist = |a: &std::collections::HashMap<String, candle_core::Tensor>| -> Result<f32> {
+            let mut sum = 0f32;
+            for (name, t) in &pre_w {
+                sum += (t - &a[name])?.sqr()?.sum_all()?.to_scalar::<f32>()?;
+            }
+            Ok(sum.sqrt())
+        };
+        let (near, far) = (dist(&ft_w)?, dist(&scratch_w)?);
+        assert!(near == 0.0 && far > 0.1, "fine-tune {near} and scratch {far} from the pretrained weights");
+        // The fine-tune resumes and trains on; a pretrained model of another size is refused.
+        let more = train(&exp, "tenma", &demos, &root.join("ft"), Some(2), Stage::FineTune { from: &pre.final_dir })?;
+        assert_eq!((more.start_step, more.log.len()), (0, 2));
+        exp.config.model.insert("tenma".into(), toml::toml! { dim = 16 });
+        let err = train(&exp, "tenma", &demos, &root.join("ft2"), Some(1), Stage::FineTune { from: &pre.final_dir }).unwrap_err();
+        assert!(format!("{err:#}").contains("configuration differs"), "{err:#}");
         std::fs::remove_dir_all(&root)?;
         Ok(())
     }
