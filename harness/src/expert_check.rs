@@ -105,10 +105,6 @@ pub fn run_pretraining(episodes: u64, seed_start: u64) -> Result<()> {
     println!("| embodiment | task | success | rate | median / worst final distance (mm) |");
     println!("|---|---|---|---|---|");
     for robot in Robot::ALL {
-        if !Reach::supports(robot) {
-            println!("| {} | reach | - | - | no tool site yet |", robot.id());
-            continue;
-        }
         let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/reach", robot.id()));
         let mut outcomes = seeds
             .par_iter()

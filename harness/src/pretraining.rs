@@ -37,10 +37,6 @@ pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path) -> Result<Ve
     let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
     let mut summaries = Vec::new();
     for robot in Robot::ALL {
-        if !Reach::supports(robot) {
-            tracing::info!("{}: no reach task yet (no tool site), nothing recorded", robot.id());
-            continue;
-        }
         let mut reach = Reach::new(robot).with_context(|| format!("building reach for {} (run `just setup`)", robot.id()))?;
         let mut rig = reach.sim().camera_rig(size, size)?;
         let mut summary = CorpusSummary::default();
@@ -95,7 +91,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("tenma-corpus-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let summaries = run(1, 0, 24, &dir)?;
-        assert_eq!(summaries.len(), 4, "every embodiment but ALOHA has reach");
+        assert_eq!(summaries.len(), Robot::ALL.len(), "every embodiment has reach");
         for (robot, summary) in &summaries {
             assert_eq!(summary, &CorpusSummary { written: 1, failed: 0, skipped_existing: 0 }, "{}", robot.id());
             let episode = dataset::read_episode(&episode_path(&dir, *robot, 0))?;

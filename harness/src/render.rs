@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use tasks::embodiment::{Robot, RobotSim, robots_dir};
+use tasks::embodiment::Robot;
 use tasks::pretraining::Reach;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{Env, EnvConfig, Image};
@@ -22,27 +22,18 @@ pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
 }
 
 /// A contact sheet of the pretraining embodiments: one row per robot, its observation cameras
-/// left to right at home (gripper open), then, where it has the reach task, the same cameras
-/// after the reach expert's episode of `seed` (its red marker placed at reset).
+/// left to right at reset (home, gripper open, the reach marker of `seed` placed), then the same
+/// cameras after the reach expert's episode.
 pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
     let mut rows = Vec::new();
     for robot in Robot::ALL {
-        let context = || format!("composing {} (run `just setup`)", robot.id());
-        let row = if Reach::supports(robot) {
-            let mut reach = Reach::new(robot).with_context(context)?;
-            reach.reset(seed)?;
-            let mut rig = reach.sim().camera_rig(size, size)?;
-            let mut row = rig.render(reach.sim_mut().data_mut())?;
-            let outcome = reach.run_expert(seed)?;
-            row.extend(rig.render(reach.sim_mut().data_mut())?);
-            tracing::info!("{}: reach seed {seed} {} ({:.1} mm from the marker)", robot.id(), if outcome.success { "succeeded" } else { "failed" }, outcome.distance * 1e3);
-            row
-        } else {
-            let mut sim = RobotSim::new(robot, &robots_dir()).with_context(context)?;
-            sim.reset_home();
-            let mut rig = sim.camera_rig(size, size)?;
-            rig.render(sim.data_mut())?
-        };
+        let mut reach = Reach::new(robot).with_context(|| format!("composing {} (run `just setup`)", robot.id()))?;
+        reach.reset(seed)?;
+        let mut rig = reach.sim().camera_rig(size, size)?;
+        let mut row = rig.render(reach.sim_mut().data_mut())?;
+        let outcome = reach.run_expert(seed)?;
+        row.extend(rig.render(reach.sim_mut().data_mut())?);
+        tracing::info!("{}: reach seed {seed} {} ({:.1} mm from the marker)", robot.id(), if outcome.success { "succeeded" } else { "failed" }, outcome.distance * 1e3);
         rows.push(row);
     }
     save(&Image::grid(&rows), out)

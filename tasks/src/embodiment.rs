@@ -76,6 +76,9 @@ pub struct RobotSpec {
     pub action_mode: ActionMode,
     /// The observation cameras, by name in the composed model.
     pub cameras: Vec<String>,
+    /// Where pretraining tasks measure their target boxes from (world frame): 10 cm behind arm
+    /// 0's base, at the table top; the arm faces +x from it.
+    pub task_origin: [f64; 3],
 }
 
 impl RobotSpec {
@@ -148,7 +151,9 @@ impl Robot {
                         joints: names(&p, &["waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate"]),
                         // The two fingers slide apart: one towards +y, one towards -y.
                         gripper: vec![grip(format!("{p}left_finger"), 0.057, 0.021), grip(format!("{p}right_finger"), -0.057, -0.021)],
-                        tcp_site: None,
+                        // The calibration point ACT's scene marks between the fingertips, 15 cm
+                        // along the gripper link.
+                        tcp_site: Some(format!("cali_{side}_site1")),
                         // The scene's own keyframe (ACT's start pose).
                         home: vec![0.0, -0.96, 1.16, 0.0, -0.3, 0.0],
                     }
@@ -158,6 +163,8 @@ impl Robot {
                     arms: vec![viperx("left"), viperx("right")],
                     action_mode: ActionMode::Joint,
                     cameras: strings(&["top", "angle", "left_wrist", "right_wrist"]),
+                    // The left arm's base stands at (-0.469, 0.5) on the table top (z = 0).
+                    task_origin: [-0.569, 0.5, 0.0],
                 }
             }
             Robot::FrankaPanda => RobotSpec {
@@ -171,6 +178,7 @@ impl Robot {
                 }],
                 action_mode: ActionMode::Joint,
                 cameras: strings(&["front", "arm/eye_in_hand"]),
+                task_origin: ON_TABLE_TASK_ORIGIN,
             },
             Robot::Ur5eRobotiq => RobotSpec {
                 robot: self,
@@ -185,6 +193,7 @@ impl Robot {
                 }],
                 action_mode: ActionMode::EndEffector,
                 cameras: strings(&["front", "side"]),
+                task_origin: ON_TABLE_TASK_ORIGIN,
             },
             Robot::KinovaJaco => RobotSpec {
                 robot: self,
@@ -198,6 +207,7 @@ impl Robot {
                 }],
                 action_mode: ActionMode::Joint,
                 cameras: strings(&["front"]),
+                task_origin: ON_TABLE_TASK_ORIGIN,
             },
             Robot::Fr5Single => RobotSpec {
                 robot: self,
@@ -209,6 +219,7 @@ impl Robot {
                 }],
                 action_mode: ActionMode::EndEffector,
                 cameras: vec!["front".into(), format!("arm/{}", arm::wrist_camera(Side::Right))],
+                task_origin: ON_TABLE_TASK_ORIGIN,
             },
         }
     }
@@ -232,6 +243,16 @@ impl Robot {
                 let cube = spec.body_mut("box").ok_or_else(|| missing("body", "box"))?;
                 // SAFETY: the cube is deleted once and no handle into the spec is kept.
                 unsafe { cube.delete() }.map_err(|e| SimError::Compile(format!("deleting ALOHA's cube: {e}")))?;
+                // The pretraining tasks' marker, as `on_table` adds it.
+                let marker = spec.world_body_mut().add_body().with_name(TARGET).with_mocap(true).with_pos([0.0, 0.0, -1.0]);
+                marker
+                    .add_geom()
+                    .with_name(TARGET)
+                    .with_type(MjtGeomBase::mjGEOM_SPHERE)
+                    .with_size([0.02, 0.0, 0.0])
+                    .with_rgba([0.9, 0.15, 0.15, 1.0])
+                    .with_contype(0)
+                    .with_conaffinity(0);
                 spec
             }
             Robot::FrankaPanda => {
@@ -283,6 +304,12 @@ impl Robot {
             m.vis.quality.shadowsize = 0;
             m.vis.quality.offsamples = 0;
         }
+        if self == Robot::AlohaViperX {
+            // ACT's scene holds its arms against their 800-1600 kp servos with 30-60 N m of joint
+            // friction; with the servos off, that friction stalls the shared controller 0.2-0.3
+            // rad short of its targets at the waist and shoulder.
+            model.dof_frictionloss_mut().fill(0.0);
+        }
         // Sites are frames for code (robosuite's Panda draws its grip site as a red sphere and a
         // green line in the hand camera's view): no camera sees them.
         for rgba in model.site_rgba_mut() {
@@ -317,6 +344,9 @@ pub const TARGET: &str = "target";
 
 /// Where the single-arm robots stand: at the middle of the table's near edge, facing +x.
 const MOUNT: [f64; 3] = [-TABLE_HALF[0] + 0.1, 0.0, TABLE_HEIGHT];
+
+/// `RobotSpec::task_origin` of the single-arm robots: the table's near edge.
+const ON_TABLE_TASK_ORIGIN: [f64; 3] = [MOUNT[0] - 0.1, MOUNT[1], MOUNT[2]];
 
 /// A world with physics `options` (MJCF), a table and `cameras` (name, position relative to the
 /// mount, all looking at [`WORKSPACE`]), with `arm` attached at the mount under `arm/`.

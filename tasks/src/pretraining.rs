@@ -11,7 +11,6 @@ use crate::record::{EpisodeMeta, EpisodeRecord, Frame};
 use crate::error::{Result, SimError};
 use crate::ik::{Goal, IkParams};
 use crate::rotation::{norm, sub};
-use crate::scene::{TABLE_HALF, TABLE_HEIGHT};
 
 /// The pretraining tasks, as episodes name them (`EpisodeMeta::task`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -46,8 +45,8 @@ pub const REACH_TOLERANCE: f64 = 0.02;
 pub const REACH_STEPS: usize = 60;
 /// Control steps the expert takes to get there (2 s), holding still after.
 const EXPERT_MOVE_STEPS: usize = 40;
-/// Where markers go, relative to the table's near edge centre (x forward, z up from the top):
-/// in front of the robot, between a hand's width and a forearm's height above the table.
+/// Where markers go, relative to the embodiment's `task_origin` (x forward, z up from the table
+/// top): in front of the arm, between a hand's width and a forearm's height above the table.
 const MARKER_BOX: [[f64; 2]; 3] = [[0.3, 0.6], [-0.25, 0.25], [0.08, 0.3]];
 
 /// Reach's instructions; an episode's is drawn by its seed.
@@ -81,15 +80,9 @@ pub struct Reach {
 }
 
 impl Reach {
-    /// Whether `robot` has reach: arm 0 needs a tool site (ALOHA's arms have none yet).
-    pub fn supports(robot: Robot) -> bool {
-        robot.spec().arms[0].tcp_site.is_some()
-    }
-
-    /// Fails for an embodiment without reach (see [`Reach::supports`]) or whose model cannot be
-    /// built.
+    /// Fails for an embodiment whose arm 0 has no tool site or whose model cannot be built.
     pub fn new(robot: Robot) -> Result<Self> {
-        if !Self::supports(robot) {
+        if robot.spec().arms[0].tcp_site.is_none() {
             return Err(SimError::MissingElement { kind: "tool site", name: format!("{} arm 0", robot.id()) });
         }
         let sim = RobotSim::new(robot, &robots_dir())?;
@@ -116,7 +109,8 @@ impl Reach {
         let home = self.sim.spec().arms[0].home.clone();
         for _ in 0..50 {
             let [x, y, z] = MARKER_BOX.map(|[lo, hi]| rng.random_range(lo..hi));
-            let marker = [-TABLE_HALF[0] + x, y, TABLE_HEIGHT + z];
+            let [ox, oy, oz] = self.sim.spec().task_origin;
+            let marker = [ox + x, oy + y, oz + z];
             let target = crate::sim::Pose { pos: marker, rot: self.sim.tool_pose(0).expect("checked in new").rot };
             let solution = self.sim.solve_ik(0, Goal::Position, &target, &home, &IkParams::default()).expect("checked in new");
             if solution.converged {

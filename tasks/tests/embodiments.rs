@@ -189,17 +189,13 @@ fn ik_reaches_reachable_targets_on_every_embodiment() {
     }
 }
 
-/// The reach expert succeeds on at least 90% of seeds on every embodiment with a tool site,
-/// judged from the simulated tool's distance to the marker; holding home instead does not.
+/// The reach expert succeeds on at least 90% of seeds on every embodiment, judged from the
+/// simulated tool's distance to the marker; holding home instead does not.
 #[test]
-fn the_reach_expert_succeeds_on_every_single_arm_embodiment() {
+fn the_reach_expert_succeeds_on_every_embodiment() {
     use tasks::pretraining::{REACH_STEPS, Reach};
     const SEEDS: u64 = 20;
     for robot in Robot::ALL {
-        if !Reach::supports(robot) {
-            assert_eq!(robot, Robot::AlohaViperX, "only ALOHA lacks a tool site");
-            continue;
-        }
         let mut reach = Reach::new(robot).unwrap();
         let (mut expert, mut still, mut worst) = (0, 0, 0.0f64);
         for seed in 0..SEEDS {
