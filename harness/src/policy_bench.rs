@@ -40,7 +40,26 @@ pub fn info(policy: &str, profile: &str) -> Result<()> {
         let name = if dim == 512 { "T5-small encoder: 35M" } else { "all-MiniLM-L6-v2: 22M" };
         println!("plus the frozen language encoder ({name}) outside this count");
     }
+    if let PolicyConfig::Tenma(tenma) = cfg {
+        println!("\n{}", projector_growth(tenma)?);
+    }
     Ok(())
+}
+
+/// Tenma's trainable parameters with the standardizer's one set of embodiment layers against one
+/// set per embodiment (`embodiment_projectors`), for 1 to all of the embodiments the harness
+/// knows: what each embodiment adds.
+pub fn projector_growth(cfg: TenmaConfig) -> Result<String> {
+    let params = |k: usize| -> Result<usize> {
+        Ok(PolicyConfig::Tenma(TenmaConfig { embodiment_projectors: k, ..cfg }).build(&Device::Cpu)?.num_params())
+    };
+    let shared = params(0)?;
+    let mut md = String::from("| embodiments | standardizer (shared layers) | per-embodiment projectors | growth |\n|---|---|---|---|\n");
+    for k in 1..=crate::train::embodiment::ids().len() {
+        let own = params(k)?;
+        md += &format!("| {k} | {shared} | {own} | +{} ({:+.1}%) |\n", own - shared, 100.0 * (own - shared) as f64 / shared as f64);
+    }
+    Ok(md)
 }
 
 /// The camera side the profile's experiment records its demos at, which pixel inputs have.
@@ -60,6 +79,7 @@ fn inputs(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Result<(Ob
         cameras: (0..CAMERAS).map(|_| camera()).collect::<Result<_>>()?,
         proprio: Tensor::rand(-1f32, 1.0, (b, h, cfg.proprio_dim), dev)?,
         proprio_mask: Tensor::ones(cfg.proprio_dim, DType::F32, dev)?,
+        embodiment: None,
     };
     let mask = Tensor::ones((b, PROMPT_TOKENS), DType::F32, dev)?;
     let prompt = match cfg.language {

@@ -278,6 +278,7 @@ pub(crate) mod testing {
                 cameras,
                 proprio,
                 proprio_mask: Tensor::from_vec(mask, s.proprio_dim, &dev)?,
+                embodiment: None,
             },
             prompt: Prompt::Tokens {
                 ids: Tensor::from_vec(ids, (b, 3), &dev)?,

@@ -27,6 +27,7 @@
 //!     cameras: vec![Camera::Pixels(Tensor::full(0.5f32, (b, h, 3, 16, 16), &dev)?)],
 //!     proprio: Tensor::zeros((b, h, 6), DType::F32, &dev)?, // standardized
 //!     proprio_mask: Tensor::ones(6, DType::F32, &dev)?,     // [P] or [B, P]
+//!     embodiment: None,
 //! };
 //! let prompt = Prompt::Tokens {
 //!     ids: Tensor::zeros((b, 3), DType::U32, &dev)?,

@@ -47,6 +47,9 @@ pub struct ObsWindow {
     /// Active proprio slots (1 active, 0 inactive): [P] for one embodiment, [B, P] for a batch
     /// that mixes embodiments.
     pub proprio_mask: Tensor,
+    /// Which embodiment the window comes from, for a model with layers per embodiment (Tenma's
+    /// `embodiment_projectors`); the others ignore it.
+    pub embodiment: Option<usize>,
 }
 
 /// The language instruction.

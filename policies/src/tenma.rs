@@ -175,6 +175,13 @@ pub struct TenmaConfig {
     /// conditions. Off in the paper's Tenma. Configs written before it existed read as off.
     #[serde(default)]
     pub pooled_condition: bool,
+    /// 0 (the paper): one proprio tokenizer, noisy-action embedder and output head for every
+    /// embodiment, which the standardizer's canonical slots make possible. k > 0: one of each per
+    /// embodiment, for k embodiments indexed by `ObsWindow::embodiment`, as Pi0 and GR00T give
+    /// each robot its own projections; the variant the standardizer is compared against.
+    /// Configs written before it existed read as 0.
+    #[serde(default)]
+    pub embodiment_projectors: usize,
     pub sampler: DdimConfig,
     /// Width of the sinusoidal features of the diffusion timestep.
     pub timestep_freq_dim: usize,
@@ -215,6 +222,7 @@ impl TenmaConfig {
             noise_samples: 1,
             timestep_power: 1.0,
             pooled_condition: false,
+            embodiment_projectors: 0,
             sampler: DdimConfig {
                 prediction: Prediction::Epsilon,
                 num_inference_steps: 7,
@@ -463,6 +471,31 @@ pub struct ObsContext {
     pooled: Option<Tensor>,
     mask: Tensor,
     batch: usize,
+    /// Index into `Tenma::projectors` of the observations' embodiment.
+    projectors: usize,
+}
+
+/// The layers that meet an embodiment's own vectors: proprioception in, noisy actions in,
+/// denoised actions out.
+struct Projectors {
+    /// [proprio * mask, mask] -> one token.
+    proprio: Tokenizer,
+    /// Noisy actions enter through Linear -> GELU -> Linear without a norm (as DiT-Policy's
+    /// action projection): an RMSNorm would discard the magnitude of x_t.
+    action_embedder: Mlp,
+    head: Mlp,
+}
+
+impl Projectors {
+    /// Named `proprio_tokenizer<suffix>`, `action_embedder<suffix>` and `head<suffix>`.
+    fn new(cfg: &TenmaConfig, vb: VarBuilder, suffix: &str) -> Result<Self> {
+        let d = cfg.dim;
+        Ok(Self {
+            proprio: Tokenizer::new(2 * cfg.proprio_dim, d, cfg.norm_eps, vb.pp(format!("proprio_tokenizer{suffix}")))?,
+            action_embedder: Mlp::new(cfg.action_dim, d, d, vb.pp(format!("action_embedder{suffix}")))?,
+            head: Mlp::new(d, d, cfg.action_dim, vb.pp(format!("head{suffix}")))?,
+        })
+    }
 }
 
 pub struct Tenma {
@@ -475,21 +508,19 @@ pub struct Tenma {
     /// The stem's keypoint coordinates of one camera frame -> one token.
     keypoint_tokenizer: Option<Tokenizer>,
     modality_token: Tensor,
-    proprio_tokenizer: Tokenizer,
+    /// The embodiment-specific layers: one set, or one per embodiment (`embodiment_projectors`).
+    projectors: Vec<Projectors>,
     language_embedding: Option<Embedding>,
     language_tokenizer: Tokenizer,
     encoder: Encoder,
     encoder_norm: RmsNorm,
-    /// Noisy actions enter through Linear -> GELU -> Linear without a norm (as DiT-Policy's
-    /// action projection): an RMSNorm would discard the magnitude of x_t.
-    action_embedder: Mlp,
+
     timestep_embedder: TimestepEmbedder,
     /// The mean encoder token of the current frame -> part of the AdaLN conditioning.
     pooled_condition: Option<Mlp>,
     decoder: Vec<DecoderBlock>,
     final_ada: AdaLnZero,
     final_norm: RmsNorm,
-    head: Mlp,
     schedule: NoiseSchedule,
     sampler: Ddim,
     rng: Mutex<SmallRng>,
@@ -573,17 +604,14 @@ impl Tenma {
             vision_tokenizer: Tokenizer::new(vision_in, d, eps, vb.pp("vision_tokenizer"))?,
             keypoint_tokenizer,
             modality_token,
-            proprio_tokenizer: Tokenizer::new(
-                2 * cfg.proprio_dim,
-                d,
-                eps,
-                vb.pp("proprio_tokenizer"),
-            )?,
+            projectors: match cfg.embodiment_projectors {
+                0 => vec![Projectors::new(&cfg, vb.clone(), "")?],
+                k => (0..k).map(|e| Projectors::new(&cfg, vb.clone(), &format!(".{e}"))).collect::<Result<_>>()?,
+            },
             language_embedding,
             language_tokenizer: Tokenizer::new(language_in, d, eps, vb.pp("language_tokenizer"))?,
             encoder,
             encoder_norm: RmsNorm::new(d, eps, vb.pp("encoder_norm"))?,
-            action_embedder: Mlp::new(cfg.action_dim, d, d, vb.pp("action_embedder"))?,
             timestep_embedder: TimestepEmbedder::new(
                 cfg.timestep_freq_dim,
                 d,
@@ -598,7 +626,6 @@ impl Tenma {
                 .collect::<Result<_>>()?,
             final_ada: AdaLnZero::new(d, d, 2, vb.pp("final_ada"))?,
             final_norm: RmsNorm::new(d, eps, vb.pp("final_norm"))?,
-            head: Mlp::new(d, d, cfg.action_dim, vb.pp("head"))?,
             schedule,
             sampler,
             rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
@@ -719,7 +746,8 @@ impl Tenma {
             .unsqueeze(1)?
             .broadcast_as((b, t, p))?;
         let proprio = Tensor::cat(&[obs.proprio.broadcast_mul(&mask)?, mask.contiguous()?], 2)?;
-        parts.push(self.proprio_tokenizer.forward(&proprio)?.unsqueeze(2)?);
+        let projectors = self.projectors_of(obs.embodiment)?;
+        parts.push(projectors.proprio.forward(&proprio)?.unsqueeze(2)?);
         let x = Tensor::cat(&parts, 2)?;
         let s = x.dim(2)?;
         let spatial = sinusoidal_range(s, d, &self.device)?.reshape((1, 1, s, d))?;
@@ -754,7 +782,28 @@ impl Tenma {
 
     /// Prepares encoder output [B, T, S, d] for the decoder: each block's cross-attention keys
     /// and values, computed once per observation and reused by every denoising step.
-    pub fn context(&self, encoded: &Tensor) -> Result<ObsContext> {
+    /// Trainable parameters of one set of embodiment-specific layers (all sets are the same size).
+    pub fn projectors_params(&self) -> usize {
+        let data = self.varmap.data().lock().expect("varmap poisoned");
+        let own = |n: &str| ["proprio_tokenizer.", "action_embedder.", "head."].iter().any(|p| n.starts_with(p));
+        data.iter().filter(|(n, _)| own(n)).map(|(_, v)| v.elem_count()).sum::<usize>() / self.projectors.len()
+    }
+
+    /// The embodiment-specific layers for observations of `embodiment`.
+    fn projectors_index(&self, embodiment: Option<usize>) -> Result<usize> {
+        match (self.cfg.embodiment_projectors, embodiment) {
+            (0, _) => Ok(0),
+            (k, Some(e)) if e < k => Ok(e),
+            (k, e) => Err(invalid("embodiment", format!("{e:?}, this model has a projector for each of embodiments 0..{k}"))),
+        }
+    }
+
+    fn projectors_of(&self, embodiment: Option<usize>) -> Result<&Projectors> {
+        Ok(&self.projectors[self.projectors_index(embodiment)?])
+    }
+
+    /// The decoder's view of encoded observations of `embodiment` (`ObsWindow::embodiment`).
+    pub fn context(&self, encoded: &Tensor, embodiment: Option<usize>) -> Result<ObsContext> {
         let (b, t, s, d) = encoded.dims4()?;
         let pooled = self
             .pooled_condition
@@ -772,6 +821,7 @@ impl Tenma {
             pooled,
             mask: alignment_mask(&self.cfg, s, &self.device)?,
             batch: b,
+            projectors: self.projectors_index(embodiment)?,
         })
     }
 
@@ -785,8 +835,8 @@ impl Tenma {
                 format!("batch {b} for a context of batch {}", ctx.batch),
             ));
         }
-        let d = self.cfg.dim;
-        let mut x = self
+        let (d, projectors) = (self.cfg.dim, &self.projectors[ctx.projectors]);
+        let mut x = projectors
             .action_embedder
             .forward(x_t)?
             .broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
@@ -798,7 +848,7 @@ impl Tenma {
             x = blk.forward(&x, &c, kv, &ctx.mask)?;
         }
         let m = self.final_ada.forward(&c)?;
-        Ok(self
+        Ok(projectors
             .head
             .forward(&modulate(&self.final_norm.forward(&x)?, &m[0], &m[1])?)?)
     }
@@ -842,7 +892,7 @@ impl Policy for Tenma {
     fn loss(&self, batch: &crate::policy::Batch, rng: &mut SmallRng) -> Result<Tensor> {
         let (b, n, a) = self.check_actions(&batch.action)?;
         let copies = self.cfg.noise_samples;
-        let mut ctx = self.context(&self.encode(&batch.obs, &batch.prompt)?)?;
+        let mut ctx = self.context(&self.encode(&batch.obs, &batch.prompt)?, batch.obs.embodiment)?;
         let mut weight = batch.action_pad.to_dtype(DType::F32)?.reshape((b, n, 1))?;
         if let Some(m) = &batch.action_mask {
             weight = weight.broadcast_mul(&per_sample(m, b, a, "action mask")?.unsqueeze(1)?)?;
@@ -873,7 +923,7 @@ impl Policy for Tenma {
 
     /// Encodes once, then runs the DDIM chain from Gaussian noise.
     fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor> {
-        let ctx = self.context(&self.encode(obs, prompt)?)?;
+        let ctx = self.context(&self.encode(obs, prompt)?, obs.embodiment)?;
         let b = ctx.batch;
         let x = {
             let mut rng = self.rng.lock().expect("rng poisoned");
@@ -933,6 +983,7 @@ mod tests {
             noise_samples: 1,
             timestep_power: 1.0,
             pooled_condition: false,
+            embodiment_projectors: 0,
             sampler: TenmaConfig::paper().sampler,
             timestep_freq_dim: 16,
             norm_eps: 1e-6,
@@ -978,6 +1029,7 @@ mod tests {
                 cameras,
                 proprio,
                 proprio_mask,
+                embodiment: None,
             },
             prompt,
         ))
@@ -1030,6 +1082,7 @@ mod tests {
             cameras,
             proprio: mix(&obs.proprio, &other.proprio)?,
             proprio_mask: obs.proprio_mask.clone(),
+            embodiment: obs.embodiment,
         })
     }
 
@@ -1054,6 +1107,7 @@ mod tests {
                     }).collect::<Result<_>>()?,
                     proprio: r(&b.obs.proprio)?,
                     proprio_mask: b.obs.proprio_mask.clone(),
+                    embodiment: b.obs.embodiment,
                 },
                 prompt: Prompt::Tokens { ids: r(ids)?, mask: r(mask)? },
                 action: r(&b.action)?,
@@ -1083,6 +1137,42 @@ mod tests {
         assert_eq!(serde_json::from_value::<VisionInput>(json).unwrap(), plain);
         let with = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 8, grid_positions: false };
         assert_eq!(serde_json::from_value::<VisionInput>(serde_json::to_value(with).unwrap()).unwrap(), with);
+    }
+
+    /// The per-embodiment variant: each embodiment's windows go through its own proprio
+    /// tokenizer, action embedder and head (named `.k`), so the same window as another
+    /// embodiment's gives another chunk; each embodiment adds exactly one set's parameters, and
+    /// a window that names no embodiment, or one past the count, is refused.
+    #[test]
+    fn per_embodiment_projectors_route_each_embodiment_through_its_own_layers() -> Result<()> {
+        let shared = Tenma::new(tiny(EncoderAttention::Factorized), &Device::Cpu)?;
+        let per = |k| Tenma::new(TenmaConfig { embodiment_projectors: k, ..tiny(EncoderAttention::Factorized) }, &Device::Cpu);
+        let (one, three) = (per(1)?, per(3)?);
+        let set = shared.projectors_params();
+        assert_eq!(one.num_params(), shared.num_params());
+        assert_eq!(three.num_params(), shared.num_params() + 2 * set);
+        let names: Vec<String> = three.varmap().data().lock().unwrap().keys().cloned().collect();
+        assert!(names.iter().any(|n| n.starts_with("head.2.")) && !names.iter().any(|n| n.starts_with("head.3")), "{names:?}");
+        let mut b = batch(&tiny(EncoderAttention::Factorized), 2, &[(8, 8)], 1)?;
+        let chunk = |m: &Tenma, obs: &ObsWindow| -> Result<Vec<f32>> {
+            m.reseed(5);
+            Ok(m.act(obs, &b.prompt)?.flatten_all()?.to_vec1()?)
+        };
+        b.obs.embodiment = Some(0);
+        let first = chunk(&three, &b.obs)?;
+        let mut other = b.obs.clone();
+        other.embodiment = Some(2);
+        assert_ne!(first, chunk(&three, &other)?, "embodiments 0 and 2 share their layers");
+        assert_eq!(first, chunk(&three, &b.obs)?);
+        for bad in [None, Some(3)] {
+            let obs = ObsWindow { embodiment: bad, ..b.obs.clone() };
+            let err = three.act(&obs, &b.prompt).unwrap_err().to_string();
+            assert!(err.contains("embodiment"), "{err}");
+        }
+        // The shared model ignores which embodiment a window names.
+        let plain = ObsWindow { embodiment: None, ..b.obs.clone() };
+        assert_eq!(chunk(&shared, &b.obs)?, chunk(&shared, &plain)?);
+        Ok(())
     }
 
     #[test]
@@ -1135,6 +1225,7 @@ mod tests {
             cameras,
             proprio: randn(&mut rng, (2, 2, 6), &dev)?,
             proprio_mask: masks,
+            embodiment: None,
         };
         let prompt = Prompt::Embeddings {
             embeddings: randn(&mut rng, (2, 4, 6), &dev)?,
@@ -1171,6 +1262,7 @@ mod tests {
         assert!(m.contains("pixels") && m.contains("Tokens"), "{m}");
         let bad = ObsWindow {
             proprio_mask: Tensor::ones(5, DType::F32, &dev)?,
+            embodiment: None,
             ..obs
         };
         assert!(
@@ -1430,7 +1522,7 @@ mod tests {
         let x = (b.action.clone() * 2.0)?;
         let out = |m: &Tenma| {
             m.denoise(
-                &m.context(&m.encode(&b.obs, &b.prompt).unwrap()).unwrap(),
+                &m.context(&m.encode(&b.obs, &b.prompt).unwrap(), b.obs.embodiment).unwrap(),
                 &x,
                 &t,
             )

@@ -38,6 +38,7 @@ fn config() -> TenmaConfig {
         noise_samples: 1,
         timestep_power: 1.0,
         pooled_condition: false,
+        embodiment_projectors: 0,
         sampler: TenmaConfig::paper().sampler,
         timestep_freq_dim: 32,
         norm_eps: 1e-6,
@@ -74,6 +75,7 @@ fn dataset(cfg: &TenmaConfig, copies: usize) -> Result<Batch> {
             cameras: vec![Camera::Pixels(pixels)],
             proprio,
             proprio_mask: Tensor::ones(p, DType::F32, &dev)?,
+            embodiment: None,
         },
         prompt: Prompt::Tokens {
             ids: Tensor::from_vec(ids, (b, 2), &dev)?,

@@ -132,6 +132,7 @@ impl Toy {
                 cameras,
                 proprio: Tensor::zeros((b, h, cfg.proprio_dim), DType::F32, &dev)?,
                 proprio_mask: Tensor::ones(cfg.proprio_dim, DType::F32, &dev)?,
+                embodiment: None,
             },
             prompt: Prompt::Tokens {
                 ids: Tensor::zeros((b, 2), DType::U32, &dev)?,

@@ -496,6 +496,7 @@ impl Dataset {
                 cameras,
                 proprio: Tensor::from_vec(proprio, (b, h, NUM_SLOTS), dev)?,
                 proprio_mask: stats.state.mask_tensor(dev)?,
+                embodiment: Some(embodiment::index(&self.embodiments[e].id)?),
             },
             prompt: prompts.encode(&texts, dev)?,
             action: Tensor::from_vec(action, (b, n, NUM_SLOTS), dev)?,

@@ -51,6 +51,17 @@ pub fn pretraining(spec: &RobotSpec) -> Embodiment {
     Embodiment { id: spec.robot.id().to_string(), state, action }
 }
 
+/// Every embodiment a model may see, in the order that numbers them for per-embodiment layers
+/// (`ObsWindow::embodiment`, Tenma's `embodiment_projectors`): the main robot first.
+pub fn ids() -> Vec<&'static str> {
+    std::iter::once(EMBODIMENT).chain(Robot::ALL.map(Robot::id)).collect()
+}
+
+/// The number of embodiment `id` in [`ids`].
+pub fn index(id: &str) -> Result<usize> {
+    ids().iter().position(|&i| i == id).with_context(|| format!("embodiment '{id}' is none of {:?}", ids()))
+}
+
 /// The standardizer layout of an episode's embodiment, the main robot's or a pretraining
 /// one's, once its recorded names are exactly those the layout assumes.
 pub fn layout_of(meta: &EpisodeMeta) -> Result<Embodiment> {
@@ -58,10 +69,7 @@ pub fn layout_of(meta: &EpisodeMeta) -> Result<Embodiment> {
         check_layout(meta)?;
         return Ok(bimanual_fr5());
     }
-    let robot = Robot::parse(&meta.embodiment).with_context(|| {
-        let known: Vec<&str> = std::iter::once(EMBODIMENT).chain(Robot::ALL.map(Robot::id)).collect();
-        format!("embodiment '{}' is none of {known:?}", meta.embodiment)
-    })?;
+    let robot = Robot::parse(&meta.embodiment).with_context(|| format!("embodiment '{}' is none of {:?}", meta.embodiment, ids()))?;
     let spec = robot.spec();
     if meta.action_mode != spec.action_mode.name() {
         bail!("{}: action_mode '{}', its model acts in '{}'", meta.embodiment, meta.action_mode, spec.action_mode.name());

@@ -58,7 +58,7 @@ mod tests {
         let dev = Device::Cpu;
         let z = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &dev);
         let batch = Batch {
-            obs: ObsWindow { cameras: vec![Camera::Pixels(z(&[1, 1, 3, 2, 2])?)], proprio: z(&[1, 1, 2])?, proprio_mask: z(&[2])? },
+            obs: ObsWindow { cameras: vec![Camera::Pixels(z(&[1, 1, 3, 2, 2])?)], proprio: z(&[1, 1, 2])?, proprio_mask: z(&[2])?, embodiment: None },
             prompt: Prompt::Tokens { ids: Tensor::zeros((1, 1), DType::U32, &dev)?, mask: z(&[1, 1])? },
             action: z(&[1, 2, 2])?,
             action_pad: Tensor::new(&[[1f32, 0.0]], &dev)?,

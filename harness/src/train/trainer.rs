@@ -465,6 +465,7 @@ mod tests {
                 cameras: (0..4).map(|_| Ok(Camera::Tokens(tokens()?))).collect::<Result<_>>()?,
                 proprio: Tensor::randn(0f32, 1.0, (b, h, NUM_SLOTS), &dev)?,
                 proprio_mask: Tensor::ones(NUM_SLOTS, candle_core::DType::F32, &dev)?,
+                embodiment: None,
             };
             let prompt = PromptEncoder::for_model(language_of(&cfg), &dev)?.encode(&["pick up the cup", "pour the beans"], &dev)?;
             let batch = Batch {
