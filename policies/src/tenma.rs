@@ -239,6 +239,16 @@ impl TenmaConfig {
     }
 }
 
+/// One layer named plainly (`k` = 0), or one per embodiment named `.0`, `.1`, ... The callers
+/// make each kind where the shared one always was, so a shared model draws its initial weights
+/// as it did before the variant existed.
+fn per_embodiment<T>(k: usize, make: impl Fn(String) -> candle_core::Result<T>) -> candle_core::Result<Vec<T>> {
+    match k {
+        0 => Ok(vec![make(String::new())?]),
+        k => (0..k).map(|e| make(format!(".{e}"))).collect(),
+    }
+}
+
 fn attn_cfg(cfg: &TenmaConfig) -> AttentionConfig {
     AttentionConfig {
         dim: cfg.dim,
@@ -475,29 +485,6 @@ pub struct ObsContext {
     projectors: usize,
 }
 
-/// The layers that meet an embodiment's own vectors: proprioception in, noisy actions in,
-/// denoised actions out.
-struct Projectors {
-    /// [proprio * mask, mask] -> one token.
-    proprio: Tokenizer,
-    /// Noisy actions enter through Linear -> GELU -> Linear without a norm (as DiT-Policy's
-    /// action projection): an RMSNorm would discard the magnitude of x_t.
-    action_embedder: Mlp,
-    head: Mlp,
-}
-
-impl Projectors {
-    /// Named `proprio_tokenizer<suffix>`, `action_embedder<suffix>` and `head<suffix>`.
-    fn new(cfg: &TenmaConfig, vb: VarBuilder, suffix: &str) -> Result<Self> {
-        let d = cfg.dim;
-        Ok(Self {
-            proprio: Tokenizer::new(2 * cfg.proprio_dim, d, cfg.norm_eps, vb.pp(format!("proprio_tokenizer{suffix}")))?,
-            action_embedder: Mlp::new(cfg.action_dim, d, d, vb.pp(format!("action_embedder{suffix}")))?,
-            head: Mlp::new(d, d, cfg.action_dim, vb.pp(format!("head{suffix}")))?,
-        })
-    }
-}
-
 pub struct Tenma {
     cfg: TenmaConfig,
     varmap: VarMap,
@@ -508,19 +495,24 @@ pub struct Tenma {
     /// The stem's keypoint coordinates of one camera frame -> one token.
     keypoint_tokenizer: Option<Tokenizer>,
     modality_token: Tensor,
-    /// The embodiment-specific layers: one set, or one per embodiment (`embodiment_projectors`).
-    projectors: Vec<Projectors>,
+    /// [proprio * mask, mask] -> one token. This and the next two are the layers that meet an
+    /// embodiment's own vectors: one each, or one per embodiment (`embodiment_projectors`),
+    /// indexed alike.
+    proprio_tokenizers: Vec<Tokenizer>,
     language_embedding: Option<Embedding>,
     language_tokenizer: Tokenizer,
     encoder: Encoder,
     encoder_norm: RmsNorm,
-
+    /// Noisy actions enter through Linear -> GELU -> Linear without a norm (as DiT-Policy's
+    /// action projection): an RMSNorm would discard the magnitude of x_t.
+    action_embedders: Vec<Mlp>,
     timestep_embedder: TimestepEmbedder,
     /// The mean encoder token of the current frame -> part of the AdaLN conditioning.
     pooled_condition: Option<Mlp>,
     decoder: Vec<DecoderBlock>,
     final_ada: AdaLnZero,
     final_norm: RmsNorm,
+    heads: Vec<Mlp>,
     schedule: NoiseSchedule,
     sampler: Ddim,
     rng: Mutex<SmallRng>,
@@ -540,6 +532,7 @@ impl Tenma {
         let varmap = VarMap::new();
         let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, dev);
         let (d, eps) = (cfg.dim, cfg.norm_eps);
+        let k = cfg.embodiment_projectors;
         let (vision_stem, vision_in) = match cfg.vision {
             VisionInput::Patch { patch_size } => (None, 3 * patch_size * patch_size),
             VisionInput::Stem { patch_size, width, keypoints, .. } => {
@@ -604,14 +597,12 @@ impl Tenma {
             vision_tokenizer: Tokenizer::new(vision_in, d, eps, vb.pp("vision_tokenizer"))?,
             keypoint_tokenizer,
             modality_token,
-            projectors: match cfg.embodiment_projectors {
-                0 => vec![Projectors::new(&cfg, vb.clone(), "")?],
-                k => (0..k).map(|e| Projectors::new(&cfg, vb.clone(), &format!(".{e}"))).collect::<Result<_>>()?,
-            },
+            proprio_tokenizers: per_embodiment(k, |name| Tokenizer::new(2 * cfg.proprio_dim, d, eps, vb.pp(format!("proprio_tokenizer{name}"))))?,
             language_embedding,
             language_tokenizer: Tokenizer::new(language_in, d, eps, vb.pp("language_tokenizer"))?,
             encoder,
             encoder_norm: RmsNorm::new(d, eps, vb.pp("encoder_norm"))?,
+            action_embedders: per_embodiment(k, |name| Mlp::new(cfg.action_dim, d, d, vb.pp(format!("action_embedder{name}"))))?,
             timestep_embedder: TimestepEmbedder::new(
                 cfg.timestep_freq_dim,
                 d,
@@ -626,6 +617,7 @@ impl Tenma {
                 .collect::<Result<_>>()?,
             final_ada: AdaLnZero::new(d, d, 2, vb.pp("final_ada"))?,
             final_norm: RmsNorm::new(d, eps, vb.pp("final_norm"))?,
+            heads: per_embodiment(k, |name| Mlp::new(d, d, cfg.action_dim, vb.pp(format!("head{name}"))))?,
             schedule,
             sampler,
             rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
@@ -746,8 +738,8 @@ impl Tenma {
             .unsqueeze(1)?
             .broadcast_as((b, t, p))?;
         let proprio = Tensor::cat(&[obs.proprio.broadcast_mul(&mask)?, mask.contiguous()?], 2)?;
-        let projectors = self.projectors_of(obs.embodiment)?;
-        parts.push(projectors.proprio.forward(&proprio)?.unsqueeze(2)?);
+        let e = self.projectors_index(obs.embodiment)?;
+        parts.push(self.proprio_tokenizers[e].forward(&proprio)?.unsqueeze(2)?);
         let x = Tensor::cat(&parts, 2)?;
         let s = x.dim(2)?;
         let spatial = sinusoidal_range(s, d, &self.device)?.reshape((1, 1, s, d))?;
@@ -786,7 +778,7 @@ impl Tenma {
     pub fn projectors_params(&self) -> usize {
         let data = self.varmap.data().lock().expect("varmap poisoned");
         let own = |n: &str| ["proprio_tokenizer.", "action_embedder.", "head."].iter().any(|p| n.starts_with(p));
-        data.iter().filter(|(n, _)| own(n)).map(|(_, v)| v.elem_count()).sum::<usize>() / self.projectors.len()
+        data.iter().filter(|(n, _)| own(n)).map(|(_, v)| v.elem_count()).sum::<usize>() / self.heads.len()
     }
 
     /// The embodiment-specific layers for observations of `embodiment`.
@@ -796,10 +788,6 @@ impl Tenma {
             (k, Some(e)) if e < k => Ok(e),
             (k, e) => Err(invalid("embodiment", format!("{e:?}, this model has a projector for each of embodiments 0..{k}"))),
         }
-    }
-
-    fn projectors_of(&self, embodiment: Option<usize>) -> Result<&Projectors> {
-        Ok(&self.projectors[self.projectors_index(embodiment)?])
     }
 
     /// The decoder's view of encoded observations of `embodiment` (`ObsWindow::embodiment`).
@@ -835,9 +823,8 @@ impl Tenma {
                 format!("batch {b} for a context of batch {}", ctx.batch),
             ));
         }
-        let (d, projectors) = (self.cfg.dim, &self.projectors[ctx.projectors]);
-        let mut x = projectors
-            .action_embedder
+        let d = self.cfg.dim;
+        let mut x = self.action_embedders[ctx.projectors]
             .forward(x_t)?
             .broadcast_add(&sinusoidal_range(n, d, &self.device)?)?;
         let mut c = self.timestep_embedder.forward(t)?;
@@ -848,8 +835,7 @@ impl Tenma {
             x = blk.forward(&x, &c, kv, &ctx.mask)?;
         }
         let m = self.final_ada.forward(&c)?;
-        Ok(projectors
-            .head
+        Ok(self.heads[ctx.projectors]
             .forward(&modulate(&self.final_norm.forward(&x)?, &m[0], &m[1])?)?)
     }
 
