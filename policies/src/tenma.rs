@@ -481,7 +481,8 @@ pub struct ObsContext {
     pooled: Option<Tensor>,
     mask: Tensor,
     batch: usize,
-    /// Index into `Tenma::projectors` of the observations' embodiment.
+    /// Which of the embodiment-specific layers (`Tenma::heads` and the others) the observations'
+    /// embodiment goes through.
     projectors: usize,
 }
 
@@ -772,8 +773,6 @@ impl Tenma {
         Ok(self.encoder_norm.forward(&x)?)
     }
 
-    /// Prepares encoder output [B, T, S, d] for the decoder: each block's cross-attention keys
-    /// and values, computed once per observation and reused by every denoising step.
     /// Trainable parameters of one set of embodiment-specific layers (all sets are the same size).
     pub fn projectors_params(&self) -> usize {
         let data = self.varmap.data().lock().expect("varmap poisoned");
@@ -781,7 +780,7 @@ impl Tenma {
         data.iter().filter(|(n, _)| own(n)).map(|(_, v)| v.elem_count()).sum::<usize>() / self.heads.len()
     }
 
-    /// The embodiment-specific layers for observations of `embodiment`.
+    /// Which of the embodiment-specific layers observations of `embodiment` go through.
     fn projectors_index(&self, embodiment: Option<usize>) -> Result<usize> {
         match (self.cfg.embodiment_projectors, embodiment) {
             (0, _) => Ok(0),
@@ -790,7 +789,9 @@ impl Tenma {
         }
     }
 
-    /// The decoder's view of encoded observations of `embodiment` (`ObsWindow::embodiment`).
+    /// Prepares encoder output [B, T, S, d] of observations of `embodiment`
+    /// (`ObsWindow::embodiment`) for the decoder: each block's cross-attention keys and values,
+    /// computed once per observation and reused by every denoising step.
     pub fn context(&self, encoded: &Tensor, embodiment: Option<usize>) -> Result<ObsContext> {
         let (b, t, s, d) = encoded.dims4()?;
         let pooled = self
