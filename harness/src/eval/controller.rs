@@ -135,7 +135,7 @@ impl<'a> PolicyController<'a> {
             cameras,
             proprio: Tensor::from_vec(proprio, (1, h, NUM_SLOTS), dev)?,
             proprio_mask: self.stats.state.mask_tensor(dev)?,
-            embodiment: Some(crate::train::embodiment::index(crate::train::embodiment::EMBODIMENT)?),
+            embodiment: Some(crate::train::embodiment::MAIN_NUMBER),
         })
     }
 

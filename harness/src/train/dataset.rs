@@ -136,6 +136,8 @@ struct Group {
 /// An embodiment present in the dataset.
 struct EmbodimentInfo {
     id: String,
+    /// Its number for per-embodiment layers (`embodiment::index`).
+    number: usize,
     cameras: usize,
 }
 
@@ -230,7 +232,7 @@ impl Dataset {
             }
             let frames = || recs.iter().flat_map(|r| &r.frames);
             standardizer.fit(layout, frames().map(|f| f.proprio.as_slice()), frames().map(|f| f.action.as_slice()))?;
-            embodiments.push(EmbodimentInfo { id: id.to_string(), cameras: recs[0].frames[0].images.len() });
+            embodiments.push(EmbodimentInfo { id: id.to_string(), number: embodiment::index(id)?, cameras: recs[0].frames[0].images.len() });
         }
         let index_of = |id: &str| embodiments.iter().position(|e| e.id == id).expect("every embodiment listed");
         let episodes = records
@@ -496,7 +498,7 @@ impl Dataset {
                 cameras,
                 proprio: Tensor::from_vec(proprio, (b, h, NUM_SLOTS), dev)?,
                 proprio_mask: stats.state.mask_tensor(dev)?,
-                embodiment: Some(embodiment::index(&self.embodiments[e].id)?),
+                embodiment: Some(self.embodiments[e].number),
             },
             prompt: prompts.encode(&texts, dev)?,
             action: Tensor::from_vec(action, (b, n, NUM_SLOTS), dev)?,

@@ -57,6 +57,9 @@ pub fn ids() -> Vec<&'static str> {
     std::iter::once(EMBODIMENT).chain(Robot::ALL.map(Robot::id)).collect()
 }
 
+/// The main robot's number in [`ids`].
+pub const MAIN_NUMBER: usize = 0;
+
 /// The number of embodiment `id` in [`ids`].
 pub fn index(id: &str) -> Result<usize> {
     ids().iter().position(|&i| i == id).with_context(|| format!("embodiment '{id}' is none of {:?}", ids()))
@@ -101,6 +104,13 @@ pub fn check_layout(meta: &EpisodeMeta) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn embodiments_are_numbered_main_robot_first() {
+        assert_eq!(index(EMBODIMENT).unwrap(), MAIN_NUMBER);
+        assert_eq!(ids().len(), 1 + Robot::ALL.len());
+        assert!(index("baxter").is_err());
+    }
 
     #[test]
     fn mapping_covers_the_layouts() {

@@ -499,13 +499,7 @@ mod tests {
         use crate::train::features::tests::PoolEncoder;
         use std::sync::atomic::Ordering;
         let root = std::env::temp_dir().join(format!("tenma-train-tokens-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&root);
-        let demos = root.join("demos");
-        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos, &crate::demos::Recorder::InProcess)?;
-        let mut exp = Experiment::load("smoke")?;
-        exp.config.tasks = vec![TaskName::PickCup];
-        exp.config.demos.image_size = 32;
-        exp.config.train.batch_size = 4;
+        let (demos, exp) = pick_cup_smoke(&root)?;
         let PolicyConfig::Tenma(base) = model_config(&exp, "tenma")? else { unreachable!("tenma") };
         let cfg = PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { dim: 3, per_camera: None, encoder: FrozenEncoder::Dinov2Small }, ..base });
         let encoder = PoolEncoder::new(1.0);
@@ -547,16 +541,24 @@ mod tests {
 
     /// Real expert demonstrations, a few smoke steps, a checkpoint, and resumes that do not redo
     /// finished steps.
-    #[test]
-    fn trains_checkpoints_and_resumes() -> Result<()> {
-        let root = std::env::temp_dir().join(format!("tenma-train-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&root);
-        let (demos, out) = (root.join("demos"), root.join("run"));
+    /// Two recorded pick_cup demos at 32 px in `root/demos`, and the smoke experiment narrowed
+    /// to them with batches of 4.
+    fn pick_cup_smoke(root: &Path) -> Result<(PathBuf, Experiment)> {
+        let _ = std::fs::remove_dir_all(root);
+        let demos = root.join("demos");
         crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos, &crate::demos::Recorder::InProcess)?;
         let mut exp = Experiment::load("smoke")?;
         exp.config.tasks = vec![TaskName::PickCup];
         exp.config.demos.image_size = 32;
         exp.config.train.batch_size = 4;
+        Ok((demos, exp))
+    }
+
+    #[test]
+    fn trains_checkpoints_and_resumes() -> Result<()> {
+        let root = std::env::temp_dir().join(format!("tenma-train-{}", std::process::id()));
+        let (demos, mut exp) = pick_cup_smoke(&root)?;
+        let out = root.join("run");
         exp.config.train.checkpoint_every = 2;
 
         let first = train(&exp, "tenma", &demos, &out, Some(3), Stage::Scratch)?;
@@ -609,14 +611,9 @@ mod tests {
     fn pretrains_on_the_corpus_then_fine_tunes_from_it() -> Result<()> {
         use crate::train::config::PretrainingConfig;
         let root = std::env::temp_dir().join(format!("tenma-curriculum-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&root);
-        let (corpus, demos) = (root.join("corpus"), root.join("demos"));
+        let (demos, mut exp) = pick_cup_smoke(&root)?;
+        let corpus = root.join("corpus");
         let recorded = crate::pretraining::run(1, 0, 32, &corpus)?;
-        crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos, &crate::demos::Recorder::InProcess)?;
-        let mut exp = Experiment::load("smoke")?;
-        exp.config.tasks = vec![TaskName::PickCup];
-        exp.config.demos.image_size = 32;
-        exp.config.train.batch_size = 4;
         // At full rate from the first step, so that pretraining moves the weights well away from
         // their initialisation (which a run from scratch shares).
         exp.config.train.warmup_steps = 0;
