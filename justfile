@@ -53,6 +53,13 @@ demos task variant episodes out: build
 bench what="env": build
     {{target}}/release/tenma bench {{what}}
 
+# The optional PyTorch reference for `just bench policy`: torch (PyPI, several GB with its CUDA
+# libraries, unused on CPU) in .venv-bench; then `TENMA_BENCH_PYTHON=.venv-bench/bin/python`.
+bench-venv:
+    python3 -m venv .venv-bench
+    .venv-bench/bin/pip install --progress-bar off torch numpy
+    .venv-bench/bin/python -c 'import torch; print("torch", torch.__version__)'
+
 # Train on recorded demos: `just train smoke data/demos results/runs/train-smoke` (resumes).
 train profile demos out: build
     {{target}}/release/tenma train --profile {{profile}} --demos {{demos}} --out {{out}}
