@@ -94,37 +94,42 @@ pub fn run(tasks: &[TaskName], variants: &[Variant], episodes: u64, seed_start: 
     Ok(())
 }
 
-/// `--pretraining`: the reach expert on every embodiment that has a tool site, one progress bar
-/// per embodiment; prints successes and the tool's final distance from the marker.
+/// `--pretraining`: every pretraining task's expert on every embodiment, one progress bar each;
+/// prints successes and the final distance success is judged on (the tool's from the marker for
+/// reach, the cube's for push).
 pub fn run_pretraining(episodes: u64, seed_start: u64) -> Result<()> {
     use tasks::embodiment::Robot;
-    use tasks::pretraining::Reach;
+    use tasks::pretraining::PretrainingTask;
     let seeds: Vec<u64> = (seed_start..seed_start + episodes).collect();
     let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
-    println!("pretraining expert check: reach, seeds {seed_start}..{}", seed_start + episodes);
+    println!("pretraining expert check: seeds {seed_start}..{}", seed_start + episodes);
     println!("| embodiment | task | success | rate | median / worst final distance (mm) |");
     println!("|---|---|---|---|---|");
     for robot in Robot::ALL {
-        let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/reach", robot.id()));
-        let mut outcomes = seeds
-            .par_iter()
-            .progress_with(bar.clone())
-            .map_init(|| Reach::new(robot), |reach, &seed| -> Result<_> {
-                let reach = reach.as_mut().map_err(|e| anyhow::anyhow!("building reach for {}: {e}", robot.id()))?;
-                reach.run_expert(seed).with_context(|| format!("{} / reach seed {seed}", robot.id()))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        bar.finish();
-        outcomes.sort_by(|a, b| a.distance.total_cmp(&b.distance));
-        let n = outcomes.len();
-        let ok = outcomes.iter().filter(|o| o.success).count();
-        println!(
-            "| {} | reach | {ok}/{n} | {:.1}% | {:.1} / {:.1} |",
-            robot.id(),
-            100.0 * ok as f64 / n.max(1) as f64,
-            1e3 * outcomes[n / 2].distance,
-            1e3 * outcomes[n - 1].distance
-        );
+        for task in PretrainingTask::ALL {
+            let name = task.name();
+            let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/{name}", robot.id()));
+            let mut outcomes = seeds
+                .par_iter()
+                .progress_with(bar.clone())
+                .map_init(|| task.create(robot), |episode, &seed| -> Result<_> {
+                    let episode = episode.as_mut().map_err(|e| anyhow::anyhow!("building {name} for {}: {e}", robot.id()))?;
+                    episode.run_expert(seed).with_context(|| format!("{} / {name} seed {seed}", robot.id()))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            bar.finish();
+            outcomes.sort_by(|a, b| a.distance.total_cmp(&b.distance));
+            let n = outcomes.len();
+            let ok = outcomes.iter().filter(|o| o.success).count();
+            let corpus = if task.supports(robot) { "" } else { " (not in the corpus)" };
+            println!(
+                "| {} | {name}{corpus} | {ok}/{n} | {:.1}% | {:.1} / {:.1} |",
+                robot.id(),
+                100.0 * ok as f64 / n.max(1) as f64,
+                1e3 * outcomes[n / 2].distance,
+                1e3 * outcomes[n - 1].distance
+            );
+        }
     }
     Ok(())
 }

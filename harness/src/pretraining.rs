@@ -1,6 +1,6 @@
 //! `tenma pretraining-demos`: the simulated cross-embodiment corpus, scripted-expert episodes of
-//! the pretraining tasks (`tasks::pretraining`) on every embodiment that has them, one MCAP file
-//! per episode in the main demonstrations' format.
+//! every pretraining task (`tasks::pretraining`) on every embodiment, one MCAP file per episode
+//! (`<task>_<embodiment>_<seed>.mcap`) in the main demonstrations' format.
 //!
 //! As with `tenma demos`, only successful episodes are kept and a re-run skips the files that
 //! exist. Each embodiment's recorded vectors must add up to its standardizer layout
@@ -12,17 +12,17 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use policies::standardizer::Field;
 use tasks::embodiment::Robot;
-use tasks::pretraining::Reach;
+use tasks::pretraining::PretrainingTask;
 use tasks::EpisodeMeta;
 
 use crate::dataset;
 use crate::train::embodiment::pretraining;
 
-pub fn episode_path(dir: &Path, robot: Robot, seed: u64) -> PathBuf {
-    dir.join(format!("reach_{}_{seed:06}.mcap", robot.id()))
+pub fn episode_path(dir: &Path, task: PretrainingTask, robot: Robot, seed: u64) -> PathBuf {
+    dir.join(format!("{}_{}_{seed:06}.mcap", task.name(), robot.id()))
 }
 
-/// What one embodiment's recording did.
+/// What recording one task on one embodiment did.
 #[derive(Debug, Default, PartialEq, Eq)]
 pub struct CorpusSummary {
     pub written: usize,
@@ -30,36 +30,37 @@ pub struct CorpusSummary {
     pub skipped_existing: usize,
 }
 
-/// Records `episodes` reach episodes from `seed_start` per embodiment with reach, cameras of
-/// `size` px, into `out`; one summary per embodiment recorded.
-pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path) -> Result<Vec<(Robot, CorpusSummary)>> {
+/// Records `episodes` episodes from `seed_start` of every pretraining task on every embodiment,
+/// cameras of `size` px, into `out`; one summary per (embodiment, task).
+pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path) -> Result<Vec<(Robot, PretrainingTask, CorpusSummary)>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
     let mut summaries = Vec::new();
-    for robot in Robot::ALL {
-        let mut reach = Reach::new(robot).with_context(|| format!("building reach for {} (run `just setup`)", robot.id()))?;
-        let mut rig = reach.sim().camera_rig(size, size)?;
+    for (robot, task) in tasks::pretraining::corpus() {
+        let name = task.name();
+        let mut episode = task.create(robot).with_context(|| format!("building {name} for {} (run `just setup`)", robot.id()))?;
+        let mut rig = episode.sim().camera_rig(size, size)?;
         let mut summary = CorpusSummary::default();
-        let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/reach", robot.id()));
+        let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/{name}", robot.id()));
         for seed in seed_start..seed_start + episodes {
             bar.inc(1);
-            let path = episode_path(out, robot, seed);
+            let path = episode_path(out, task, robot, seed);
             if path.exists() {
                 summary.skipped_existing += 1;
                 continue;
             }
-            let episode = reach.record(seed, &mut rig).with_context(|| format!("{} / reach seed {seed}", robot.id()))?;
-            check_layout(robot, &episode.meta, episode.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())))?;
-            if episode.meta.success {
-                dataset::write_episode(&path, &episode)?;
+            let record = episode.record(seed, &mut rig).with_context(|| format!("{} / {name} seed {seed}", robot.id()))?;
+            check_layout(robot, &record.meta, record.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())))?;
+            if record.meta.success {
+                dataset::write_episode(&path, &record)?;
                 summary.written += 1;
             } else {
                 summary.failed += 1;
             }
         }
         bar.finish();
-        println!("{}: reach {} written, {} failed (not kept), {} already there", robot.id(), summary.written, summary.failed, summary.skipped_existing);
-        summaries.push((robot, summary));
+        println!("{}: {name} {} written, {} failed (not kept), {} already there", robot.id(), summary.written, summary.failed, summary.skipped_existing);
+        summaries.push((robot, task, summary));
     }
     Ok(summaries)
 }
@@ -83,33 +84,35 @@ fn check_layout(robot: Robot, meta: &EpisodeMeta, (proprio, action): (usize, usi
 mod tests {
     use super::*;
 
-    /// One reach episode per embodiment: written, read back identical to a re-recording by a
-    /// fresh task (no state carried over), laid out as the standardizer maps it, and skipped by
-    /// a second run.
+    /// One episode of every task per embodiment: written, read back identical to a re-recording
+    /// by a fresh task (no state carried over), laid out as the standardizer maps it, and skipped
+    /// by a second run.
     #[test]
     fn the_corpus_is_recorded_read_back_and_resumed() -> Result<()> {
         let dir = std::env::temp_dir().join(format!("tenma-corpus-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let summaries = run(1, 0, 24, &dir)?;
-        assert_eq!(summaries.len(), Robot::ALL.len(), "every embodiment has reach");
-        for (robot, summary) in &summaries {
-            assert_eq!(summary, &CorpusSummary { written: 1, failed: 0, skipped_existing: 0 }, "{}", robot.id());
-            let episode = dataset::read_episode(&episode_path(&dir, *robot, 0))?;
+        assert_eq!(summaries.len(), tasks::pretraining::corpus().count());
+        for (robot, task, summary) in &summaries {
+            assert_eq!(summary, &CorpusSummary { written: 1, failed: 0, skipped_existing: 0 }, "{} {}", robot.id(), task.name());
+            let episode = dataset::read_episode(&episode_path(&dir, *task, *robot, 0))?;
             let spec = robot.spec();
-            assert_eq!((episode.meta.embodiment.as_str(), episode.meta.task.as_str()), (robot.id(), "reach"));
+            assert_eq!((episode.meta.embodiment.as_str(), episode.meta.task.as_str()), (robot.id(), task.name()));
             assert_eq!(episode.meta.cameras, spec.cameras);
-            assert_eq!(episode.frames.len(), tasks::pretraining::REACH_STEPS);
-            let mut reach = Reach::new(*robot)?;
-            let mut rig = reach.sim().camera_rig(24, 24)?;
-            let again = reach.record(0, &mut rig)?;
+            assert_eq!(episode.frames.len(), task.steps());
+            let mut fresh = task.create(*robot)?;
+            let mut rig = fresh.sim().camera_rig(24, 24)?;
+            let again = fresh.record(0, &mut rig)?;
             assert_eq!(again.meta, episode.meta);
             for (a, b) in again.frames.iter().zip(&episode.frames) {
-                assert!(a.images == b.images && a.proprio == b.proprio && a.action == b.action, "{}: frames differ", robot.id());
+                assert!(a.images == b.images && a.proprio == b.proprio && a.action == b.action, "{} {}: frames differ", robot.id(), task.name());
                 assert_eq!(b.images.len(), spec.cameras.len());
             }
-            // The last action commands where the tool ended up: the expert holds still there.
+            // The last action commands where the tool ended up: the expert holds still there,
+            // with the gripper open for reach and closed for push.
             let (last, proprio) = (&episode.frames.last().unwrap().action, &episode.frames.last().unwrap().proprio);
-            assert_eq!(*last.last().unwrap(), 1.0, "gripper open");
+            let opening = if *task == PretrainingTask::Reach { 1.0 } else { 0.0 };
+            assert_eq!(last[spec.action_names().iter().position(|n| n == "arm0.gripper").unwrap()], opening);
             if spec.action_mode == tasks::ActionMode::EndEffector {
                 let n = spec.arms[0].joints.len();
                 for k in 0..3 {
@@ -118,7 +121,7 @@ mod tests {
             }
         }
         let again = run(1, 0, 24, &dir)?;
-        assert!(again.iter().all(|(_, s)| s == &CorpusSummary { written: 0, failed: 0, skipped_existing: 1 }));
+        assert!(again.iter().all(|(_, _, s)| s == &CorpusSummary { written: 0, failed: 0, skipped_existing: 1 }));
         std::fs::remove_dir_all(&dir)?;
         Ok(())
     }

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use tasks::embodiment::Robot;
-use tasks::pretraining::Reach;
+use tasks::pretraining::PretrainingTask;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{Env, EnvConfig, Image};
 
@@ -22,18 +22,24 @@ pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
 }
 
 /// A contact sheet of the pretraining embodiments: one row per robot, its observation cameras
-/// left to right at reset (home, gripper open, the reach marker of `seed` placed), then the same
-/// cameras after the reach expert's episode.
+/// left to right at reset of reach (home, gripper open, the marker of `seed` placed), after the
+/// reach expert's episode, then after the push expert's.
 pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
     let mut rows = Vec::new();
     for robot in Robot::ALL {
-        let mut reach = Reach::new(robot).with_context(|| format!("composing {} (run `just setup`)", robot.id()))?;
-        reach.reset(seed)?;
-        let mut rig = reach.sim().camera_rig(size, size)?;
-        let mut row = rig.render(reach.sim_mut().data_mut())?;
-        let outcome = reach.run_expert(seed)?;
-        row.extend(rig.render(reach.sim_mut().data_mut())?);
-        tracing::info!("{}: reach seed {seed} {} ({:.1} mm from the marker)", robot.id(), if outcome.success { "succeeded" } else { "failed" }, outcome.distance * 1e3);
+        let mut row = Vec::new();
+        for task in PretrainingTask::ALL {
+            let mut episode = task.create(robot).with_context(|| format!("composing {} (run `just setup`)", robot.id()))?;
+            let mut rig = episode.sim().camera_rig(size, size)?;
+            if task == PretrainingTask::Reach {
+                episode.reset(seed)?;
+                row.extend(rig.render(episode.sim_mut().data_mut())?);
+            }
+            let outcome = episode.run_expert(seed)?;
+            row.extend(rig.render(episode.sim_mut().data_mut())?);
+            let verdict = if outcome.success { "succeeded" } else { "failed" };
+            tracing::info!("{}: {} seed {seed} {verdict} ({:.1} mm from the marker)", robot.id(), task.name(), outcome.distance * 1e3);
+        }
         rows.push(row);
     }
     save(&Image::grid(&rows), out)

@@ -7,8 +7,8 @@
 //! count (4 / 2 / 1).
 //!
 //! Every embodiment records per arm `[joint_pos(n), joint_vel(n), gripper(1)]`, followed by
-//! `[ee_pos(3), ee_rot6d(6)]` where its model has a tool-centre-point site (all but ALOHA, which
-//! records joint states only, as ACT does). Gripper values are openings in [0, 1] (1 = open)
+//! `[ee_pos(3), ee_rot6d(6)]` where its model has a tool-centre-point site (every one here;
+//! ALOHA's is the calibration point of ACT's scene). Gripper values are openings in [0, 1] (1 = open)
 //! whatever the mechanism, so that one standardizer slot means the same thing on every robot.
 
 use std::f64::consts::PI;
@@ -228,7 +228,9 @@ impl Robot {
     /// attached at the wrist, on a table with the spec's cameras. Single arms are attached under
     /// `arm/` and their grippers under `gripper/`, into a world that carries the physics options
     /// of both parts (MuJoCo keeps the parent's options on an attach).
-    pub fn build(self, dir: &Path) -> Result<MjModel> {
+    /// The composed model; with `object`, also the pretraining tasks' [`OBJECT`] cube, free on
+    /// the table.
+    pub fn build(self, dir: &Path, object: bool) -> Result<MjModel> {
         let load = |file: &str| {
             let path = dir.join(file);
             if !path.is_file() {
@@ -243,16 +245,19 @@ impl Robot {
                 let cube = spec.body_mut("box").ok_or_else(|| missing("body", "box"))?;
                 // SAFETY: the cube is deleted once and no handle into the spec is kept.
                 unsafe { cube.delete() }.map_err(|e| SimError::Compile(format!("deleting ALOHA's cube: {e}")))?;
-                // The pretraining tasks' marker, as `on_table` adds it.
-                let marker = spec.world_body_mut().add_body().with_name(TARGET).with_mocap(true).with_pos([0.0, 0.0, -1.0]);
-                marker
+                add_marker(&mut spec);
+                // The tabletop mesh's contacts spun a light cube around on their own; an unseen
+                // box of the mesh's extent (x +-0.61, y +-0.381 about 0.6, z -0.03..0) collides
+                // instead.
+                let table = spec.geom_mut("table").ok_or_else(|| missing("geom", "table"))?;
+                table.with_contype(0).with_conaffinity(0);
+                spec.world_body_mut()
                     .add_geom()
-                    .with_name(TARGET)
-                    .with_type(MjtGeomBase::mjGEOM_SPHERE)
-                    .with_size([0.02, 0.0, 0.0])
-                    .with_rgba([0.9, 0.15, 0.15, 1.0])
-                    .with_contype(0)
-                    .with_conaffinity(0);
+                    .with_name("table_top")
+                    .with_type(MjtGeomBase::mjGEOM_BOX)
+                    .with_size([0.6096, 0.381, 0.015])
+                    .with_pos([0.0, 0.6, -0.015])
+                    .with_group(3);
                 spec
             }
             Robot::FrankaPanda => {
@@ -292,6 +297,16 @@ impl Robot {
                 on_table(options, &[("front", FRONT)], arm)?
             }
         };
+        if object {
+            let [x, y, z] = self.spec().task_origin;
+            // 50 g, its inertia given outright: ALOHA's compiler takes inertia from geom groups
+            // 4-5 only, which cameras do not draw.
+            let (mass, edge) = (0.05, 2.0 * OBJECT_HALF);
+            let cube = spec.world_body_mut().add_body().with_name(OBJECT).with_pos([x + 0.45, y, z + OBJECT_HALF]);
+            cube.with_mass(mass).with_ipos([0.0; 3]).with_inertia([mass * edge * edge / 6.0; 3]).with_explicitinertial(true);
+            cube.add_free_joint().with_name(OBJECT);
+            cube.add_geom().with_name(OBJECT).with_type(MjtGeomBase::mjGEOM_BOX).with_size([OBJECT_HALF; 3]).with_rgba([0.2, 0.4, 0.9, 1.0]);
+        }
         let mut model = spec.compile().map_err(|e| SimError::Compile(format!("{}: {e}", self.id())))?;
         // The robots' own actuators (torque motors, servos of several gains, none at all) are
         // off: `RobotSim::step_toward` drives every joint the same way. No shadows and no
@@ -338,9 +353,27 @@ const WORKSPACE: [f64; 3] = [0.45, 0.0, 0.1];
 /// Control steps per second of the pretraining embodiments.
 pub const CONTROL_HZ: f64 = 20.0;
 
-/// The mocap marker of the single-arm worlds that pretraining tasks put where the tool should
-/// go (it collides with nothing).
+/// The mocap marker that pretraining tasks put where the tool (or the object) should go; it
+/// collides with nothing.
 pub const TARGET: &str = "target";
+
+/// The free cube of the pretraining tasks that move an object (`Robot::build`'s `object`).
+pub const OBJECT: &str = "object";
+/// Half the cube's edge (metres).
+pub const OBJECT_HALF: f64 = 0.025;
+
+/// Adds the [`TARGET`] marker to a world, parked below the floor.
+fn add_marker(spec: &mut MjSpec) {
+    let marker = spec.world_body_mut().add_body().with_name(TARGET).with_mocap(true).with_pos([0.0, 0.0, -1.0]);
+    marker
+        .add_geom()
+        .with_name(TARGET)
+        .with_type(MjtGeomBase::mjGEOM_SPHERE)
+        .with_size([0.02, 0.0, 0.0])
+        .with_rgba([0.9, 0.15, 0.15, 1.0])
+        .with_contype(0)
+        .with_conaffinity(0);
+}
 
 /// Where the single-arm robots stand: at the middle of the table's near edge, facing +x.
 const MOUNT: [f64; 3] = [-TABLE_HALF[0] + 0.1, 0.0, TABLE_HEIGHT];
@@ -367,12 +400,11 @@ fn on_table(options: &str, cameras: &[(&str, [f64; 3])], mut arm: MjSpec) -> Res
          <light directional=\"true\" pos=\"0 0 3\" dir=\"0 0 -1\"/>\
          <geom name=\"floor\" type=\"plane\" size=\"3 3 0.1\" rgba=\"0.5 0.5 0.5 1\"/>\
          <geom name=\"table\" type=\"box\" size=\"{tx} {ty} 0.02\" pos=\"0 0 {}\" rgba=\"0.6 0.45 0.3 1\"/>\
-         <site name=\"mount\" pos=\"{mx} {my} {mz}\"/>{cams}\
-         <body name=\"{TARGET}\" mocap=\"true\" pos=\"0 0 -1\"><geom name=\"{TARGET}\" type=\"sphere\" size=\"0.02\" \
-         rgba=\"0.9 0.15 0.15 1\" contype=\"0\" conaffinity=\"0\"/></body></worldbody></mujoco>",
+         <site name=\"mount\" pos=\"{mx} {my} {mz}\"/>{cams}</worldbody></mujoco>",
         TABLE_HEIGHT - 0.02
     );
     let mut world = MjSpec::from_xml_string(&xml).map_err(|e| SimError::Compile(e.to_string()))?;
+    add_marker(&mut world);
     let mount = world.site_mut("mount").expect("the world above has a mount site");
     mount.attach_by_deep_copy(&mut arm, "arm/", "").map_err(|e| attach_error("the arm to the table", e))?;
     Ok(world)
@@ -414,15 +446,26 @@ pub struct RobotSim {
     data: Data,
     /// Scratch data for kinematic queries (IK) that must not disturb the state.
     kin: Data,
-    /// The mocap index of the [`TARGET`] marker, in the worlds that have one.
-    target: Option<usize>,
+    /// The mocap index of the [`TARGET`] marker.
+    target: usize,
+    /// The qpos and dof addresses of the [`OBJECT`]'s free joint, in a world that has it.
+    object: Option<(usize, usize)>,
     /// Physics steps per control step.
     substeps: usize,
 }
 
 impl RobotSim {
     pub fn new(robot: Robot, dir: &Path) -> Result<Self> {
-        let (spec, model) = (robot.spec(), robot.build(dir)?);
+        Self::build(robot, dir, false)
+    }
+
+    /// The embodiment with the [`OBJECT`] cube on its table.
+    pub fn with_object(robot: Robot, dir: &Path) -> Result<Self> {
+        Self::build(robot, dir, true)
+    }
+
+    fn build(robot: Robot, dir: &Path, object: bool) -> Result<Self> {
+        let (spec, model) = (robot.spec(), robot.build(dir, object)?);
         let find = |kind, kind_name: &'static str, name: &str| model.name_to_id(kind, name).ok_or_else(|| missing(kind_name, name));
         let joint = |name: &str| find(MjtObjBase::mjOBJ_JOINT, "joint", name);
         let arms = spec
@@ -449,14 +492,16 @@ impl RobotSim {
                 })
             })
             .collect::<Result<_>>()?;
-        let target = model
-            .name_to_id(MjtObjBase::mjOBJ_BODY, TARGET)
-            .and_then(|b| usize::try_from(model.body_mocapid()[b]).ok());
+        let target = find(MjtObjBase::mjOBJ_BODY, "mocap body", TARGET)?;
+        let target = usize::try_from(model.body_mocapid()[target]).map_err(|_| missing("mocap body", TARGET))?;
+        let object = object
+            .then(|| joint(OBJECT).map(|j| (model.jnt_qposadr()[j] as usize, model.jnt_dofadr()[j] as usize)))
+            .transpose()?;
         let substeps = ((1.0 / CONTROL_HZ) / model.ffi().opt.timestep).round().max(1.0) as usize;
         let kin = MjData::new(Box::new(model.clone()));
         let mut data = MjData::new(Box::new(model));
         data.forward();
-        Ok(Self { spec, arms, data, kin, target, substeps })
+        Ok(Self { spec, arms, data, kin, target, object, substeps })
     }
 
     pub fn spec(&self) -> &RobotSpec {
@@ -553,12 +598,27 @@ impl RobotSim {
         self.arms[arm].qpos.iter().map(|&a| self.data.qpos()[a]).collect()
     }
 
-    /// Moves the [`TARGET`] marker; an error in a world without one (ALOHA's own scene).
-    pub fn set_target(&mut self, pos: [f64; 3]) -> Result<()> {
-        let mocap = self.target.ok_or_else(|| missing("mocap body", TARGET))?;
-        self.data.mocap_pos_mut()[mocap] = pos;
+    /// Moves the [`TARGET`] marker.
+    pub fn set_target(&mut self, pos: [f64; 3]) {
+        self.data.mocap_pos_mut()[self.target] = pos;
+        self.data.forward();
+    }
+
+    /// Puts the [`OBJECT`] cube at rest at `pos`, square to the world; an error in a world
+    /// without it.
+    pub fn place_object(&mut self, pos: [f64; 3]) -> Result<()> {
+        let (q, v) = self.object.ok_or_else(|| missing("joint", OBJECT))?;
+        self.data.qpos_mut()[q..q + 7].copy_from_slice(&[pos[0], pos[1], pos[2], 1.0, 0.0, 0.0, 0.0]);
+        self.data.qvel_mut()[v..v + 6].fill(0.0);
         self.data.forward();
         Ok(())
+    }
+
+    /// Where the [`OBJECT`] cube's centre is; `None` in a world without it.
+    pub fn object_pos(&self) -> Option<[f64; 3]> {
+        let (q, _) = self.object?;
+        let p = self.data.qpos();
+        Some([p[q], p[q + 1], p[q + 2]])
     }
 
     /// One control step (1 / [`CONTROL_HZ`] s of physics) towards joint targets `q[arm]` and

@@ -12,7 +12,7 @@ use tasks::ik::{Goal, IkParams};
 use tasks::rotation::{angle_between, norm, sub};
 
 fn build(robot: Robot) -> MjModel {
-    robot.build(&robots_dir()).unwrap_or_else(|e| panic!("{}: {e} (run `just setup`)", robot.id()))
+    robot.build(&robots_dir(), false).unwrap_or_else(|e| panic!("{}: {e} (run `just setup`)", robot.id()))
 }
 
 #[test]
@@ -189,28 +189,29 @@ fn ik_reaches_reachable_targets_on_every_embodiment() {
     }
 }
 
-/// The reach expert succeeds on at least 90% of seeds on every embodiment, judged from the
-/// simulated tool's distance to the marker; holding home instead does not.
+/// Every pretraining task's expert succeeds on at least 90% of seeds on every embodiment whose
+/// corpus holds it, judged from the simulator (the tool's or the cube's distance to the marker);
+/// holding home with the gripper open instead does not.
 #[test]
-fn the_reach_expert_succeeds_on_every_embodiment() {
-    use tasks::pretraining::{REACH_STEPS, Reach};
+fn every_pretraining_expert_succeeds_on_every_embodiment() {
     const SEEDS: u64 = 20;
-    for robot in Robot::ALL {
-        let mut reach = Reach::new(robot).unwrap();
+    for (robot, task) in tasks::pretraining::corpus() {
+        let mut episode = task.create(robot).unwrap();
         let (mut expert, mut still, mut worst) = (0, 0, 0.0f64);
         for seed in 0..SEEDS {
-            let outcome = reach.run_expert(seed).unwrap();
+            let outcome = episode.run_expert(seed).unwrap();
             expert += outcome.success as u32;
             worst = worst.max(outcome.distance);
-            reach.reset(seed).unwrap();
-            let home = reach.sim().arm_q(0);
-            for _ in 0..REACH_STEPS {
-                reach.step(&home);
+            episode.reset(seed).unwrap();
+            let home = (episode.sim().arm_q(0), 1.0);
+            for _ in 0..task.steps() {
+                episode.step(&home);
             }
-            still += reach.outcome().success as u32;
+            still += episode.outcome().success as u32;
         }
-        eprintln!("{}: reach expert {expert}/{SEEDS} (worst distance {:.1} mm), holding home {still}/{SEEDS}", robot.id(), worst * 1e3);
-        assert!(expert as f64 >= 0.9 * SEEDS as f64, "{}: the expert reached {expert}/{SEEDS}", robot.id());
-        assert!(still <= 2, "{}: holding home reached {still}/{SEEDS}", robot.id());
+        let (name, id) = (task.name(), robot.id());
+        eprintln!("{id}: {name} expert {expert}/{SEEDS} (worst distance {:.1} mm), holding home {still}/{SEEDS}", worst * 1e3);
+        assert!(expert as f64 >= 0.9 * SEEDS as f64, "{id}: the {name} expert succeeded {expert}/{SEEDS}");
+        assert!(still <= 2, "{id}: holding home succeeded at {name} {still}/{SEEDS}");
     }
 }

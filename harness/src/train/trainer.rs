@@ -622,7 +622,7 @@ mod tests {
         let pre = train(&exp.pretraining_stage().unwrap(), "tenma", &corpus, &root.join("pre"), None, Stage::Pretrain)?;
         assert_eq!((pre.start_step, pre.steps), (0, 4));
         let stats = checkpoint::read(&pre.final_dir)?.standardizer;
-        for (robot, _) in &recorded {
+        for (robot, _, _) in &recorded {
             stats.get(robot.id())?;
         }
         // Zero steps: the final weights are those training starts from.
