@@ -109,9 +109,10 @@ mod tests {
                 assert_eq!(b.images.len(), spec.cameras.len());
             }
             // The last action commands where the tool ended up: the expert holds still there,
-            // with the gripper open for reach and closed for push.
+            // with the gripper open where it has let go (reach, place) and closed where it
+            // pushes or holds (push, pick).
             let (last, proprio) = (&episode.frames.last().unwrap().action, &episode.frames.last().unwrap().proprio);
-            let opening = if *task == PretrainingTask::Reach { 1.0 } else { 0.0 };
+            let opening = if matches!(task, PretrainingTask::Reach | PretrainingTask::Place) { 1.0 } else { 0.0 };
             assert_eq!(last[spec.action_names().iter().position(|n| n == "arm0.gripper").unwrap()], opening);
             if spec.action_mode == tasks::ActionMode::EndEffector {
                 let n = spec.arms[0].joints.len();

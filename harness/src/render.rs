@@ -22,8 +22,8 @@ pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
 }
 
 /// A contact sheet of the pretraining embodiments: one row per robot, its observation cameras
-/// left to right at reset of reach (home, gripper open, the marker of `seed` placed), after the
-/// reach expert's episode, then after the push expert's.
+/// left to right at reset of reach (home, gripper open, the marker of `seed` placed), then after
+/// each task's expert episode (reach, push, pick, place), whether or not the corpus holds it.
 pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
     let mut rows = Vec::new();
     for robot in Robot::ALL {
