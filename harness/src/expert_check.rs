@@ -95,8 +95,8 @@ pub fn run(tasks: &[TaskName], variants: &[Variant], episodes: u64, seed_start: 
 }
 
 /// `--pretraining`: every pretraining task's expert on every embodiment, one progress bar each;
-/// prints successes and the final distance success is judged on (the tool's from the marker for
-/// reach, the cube's for push).
+/// prints successes and the final distance success is judged on (`tasks::pretraining::Outcome`),
+/// marking the pairs the corpus leaves out.
 pub fn run_pretraining(episodes: u64, seed_start: u64) -> Result<()> {
     use tasks::embodiment::Robot;
     use tasks::pretraining::PretrainingTask;

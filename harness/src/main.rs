@@ -66,7 +66,7 @@ struct Cli {
 enum Command {
     /// Render the four cameras of the bare scene (`--scene bimanual`) side by side, a contact sheet
     /// of the pretraining robots (`--scene embodiments`: one row each, its cameras at reach's
-    /// reset and after its expert), or one of a
+    /// reset and after each task's expert), or one of a
     /// task episode (`--task T --variant V`: reset and three moments of the expert).
     Render {
         /// The bare scene; ignored when --task is given.
@@ -99,12 +99,12 @@ enum Command {
         /// Also write one row per episode to this CSV file.
         #[arg(long)]
         csv: Option<PathBuf>,
-        /// The pretraining embodiments' experts (reach) instead of the four tasks'.
+        /// The pretraining embodiments' experts (reach, push, pick, place) instead of the four tasks'.
         #[arg(long, conflicts_with_all = ["task", "variant", "csv"])]
         pretraining: bool,
     },
-    /// Record the cross-embodiment pretraining corpus: reach episodes of every embodiment with
-    /// a tool site, as MCAP files like `demos` writes (successful ones kept).
+    /// Record the cross-embodiment pretraining corpus: episodes of every (embodiment, task) pair
+    /// it holds, as MCAP files like `demos` writes (successful ones kept).
     PretrainingDemos {
         #[arg(long)]
         episodes: u64,
