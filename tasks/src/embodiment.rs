@@ -227,9 +227,8 @@ impl Robot {
     /// The composed model: the robot's own files from `dir` (see [`robots_dir`]), its gripper
     /// attached at the wrist, on a table with the spec's cameras. Single arms are attached under
     /// `arm/` and their grippers under `gripper/`, into a world that carries the physics options
-    /// of both parts (MuJoCo keeps the parent's options on an attach).
-    /// The composed model; with `object`, also the pretraining tasks' [`OBJECT`] cube, free on
-    /// the table.
+    /// of both parts (MuJoCo keeps the parent's options on an attach). With `object`, also the
+    /// pretraining tasks' [`OBJECT`] cube, free on the table.
     pub fn build(self, dir: &Path, object: bool) -> Result<MjModel> {
         let load = |file: &str| {
             let path = dir.join(file);

@@ -32,8 +32,8 @@ const PUSH_SPEED: f64 = 0.0025;
 /// Sideways, the aim sits off the cube's centre by this many times the cube's drift off the push
 /// line, towards the line (a negative gain on the drift): pushed off-centre, the cube turns and
 /// slides back to the line. Expert check runs while tuning: a gain of 0 (behind the centre) kept
-/// ALOHA 10/20 and Panda 7/20, +1 (away from the line) ALOHA 3/10 and Panda 0/10, -3 ALOHA, Panda,
-/// UR5e and FR5 at 39-40 of 40.
+/// ALOHA 10/20 and Panda 7/20, +1 (away from the line, at twice this speed) ALOHA 3/10 and Panda
+/// 0/10, -3 (with the back-off below) ALOHA, Panda, UR5e and FR5 at 39-40 of 40.
 const STEER: f64 = -3.0;
 /// The expert stops pushing once the cube's centre is this close to the marker along the push
 /// (metres).
