@@ -5,8 +5,8 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{CUBE_BOX, Command, Outcome, PretrainingTask, TabletopTask, draw_near_origin, plan_segments};
-use crate::embodiment::{OBJECT_HALF, RobotSim};
+use super::{Command, Outcome, PretrainingTask, TabletopTask, plan_segments, reset_with_cube};
+use crate::embodiment::RobotSim;
 use crate::error::{Result, SimError};
 
 /// Pick succeeds with the cube's centre at least this far above where it started at the
@@ -105,10 +105,7 @@ impl TabletopTask for Carry {
     fn reset(&mut self, seed: u64) -> Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         for _ in 0..50 {
-            self.sim.reset_home();
-            let mut cube = draw_near_origin(&self.sim, &mut rng, CUBE_BOX);
-            cube[2] += OBJECT_HALF;
-            self.sim.place_object(cube)?;
+            let cube = reset_with_cube(&mut self.sim, &mut rng)?;
             let goal = match self.task {
                 PretrainingTask::Place => {
                     let side = rng.random_range(PLACE_SIDE[0]..PLACE_SIDE[1]) * if rng.random_bool(0.5) { 1.0 } else { -1.0 };

@@ -104,6 +104,16 @@ pub fn corpus() -> impl Iterator<Item = (Robot, PretrainingTask)> {
 /// Where the cube starts, relative to the embodiment's `task_origin` (x forward, y left).
 const CUBE_BOX: [[f64; 2]; 2] = [[0.3, 0.45], [-0.15, 0.15]];
 
+/// The arms at home and the cube at rest on the table where the next draw of `rng` puts it in
+/// [`CUBE_BOX`]; returns the cube's centre.
+pub(crate) fn reset_with_cube(sim: &mut RobotSim, rng: &mut ChaCha8Rng) -> Result<[f64; 3]> {
+    sim.reset_home();
+    let mut cube = draw_near_origin(sim, rng, CUBE_BOX);
+    cube[2] += crate::embodiment::OBJECT_HALF;
+    sim.place_object(cube)?;
+    Ok(cube)
+}
+
 /// How one episode ended.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Outcome {

@@ -4,7 +4,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{CUBE_BOX, Command, Outcome, PretrainingTask, TabletopTask, draw_near_origin, plan_segments, solve};
+use super::{Command, Outcome, PretrainingTask, TabletopTask, plan_segments, reset_with_cube, solve};
 use crate::embodiment::{OBJECT_HALF, RobotSim};
 use crate::error::{Result, SimError};
 use crate::rotation::Mat3;
@@ -98,10 +98,7 @@ impl TabletopTask for Push {
     fn reset(&mut self, seed: u64) -> Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         for _ in 0..50 {
-            self.sim.reset_home();
-            let mut cube = draw_near_origin(&self.sim, &mut rng, CUBE_BOX);
-            cube[2] += OBJECT_HALF;
-            self.sim.place_object(cube)?;
+            let cube = reset_with_cube(&mut self.sim, &mut rng)?;
             self.goal = [cube[0] + PUSH_DISTANCE, cube[1], cube[2]];
             self.sim.set_target(self.goal);
             let start = [cube[0] - STANDOFF, cube[1], cube[2] + PUSH_LIFT];
