@@ -1,7 +1,8 @@
 //! The cross-embodiment standardizer (paper, "Proprioceptive & Action Data Standardization"):
 //! every embodiment's state and action vectors are placed into one fixed table of canonical slots
 //! with a binary mask of active slots, then min-max scaled to [-1, 1] with statistics kept per
-//! embodiment id. The inverse is exact, for deployment.
+//! embodiment id (or per embodiment and task, [`StatsScope::Task`]). The inverse is exact, for
+//! deployment.
 
 use std::collections::BTreeMap;
 
@@ -257,17 +258,53 @@ pub struct EmbodimentStats {
     pub action: Scaler,
 }
 
-/// The per-embodiment statistics store, keyed by embodiment id (serialisable as JSON).
+/// Whose data one set of statistics is fitted over.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StatsScope {
+    /// All of an embodiment's episodes, whatever the task (the paper's standardizer).
+    #[default]
+    Embodiment,
+    /// Each (embodiment, task) dataset's own episodes, as Octo and OpenVLA normalise per
+    /// dataset. Why: min-max scaling over several tasks stretches one task's small workspace
+    /// into a corner of [-1, 1], and the same error in the model's output then moves the tool
+    /// further (pick_cup's y actions span 0.10 m, the four tasks' 0.38 m).
+    Task,
+}
+
+/// The statistics store, keyed by embodiment id or, under [`StatsScope::Task`],
+/// `embodiment/task` ([`Self::key`]); serialisable as JSON.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Standardizer {
+    /// Absent in files written before per-task statistics existed, which were per embodiment.
+    #[serde(default)]
+    pub scope: StatsScope,
     pub embodiments: BTreeMap<String, EmbodimentStats>,
 }
 
 impl Standardizer {
+    pub fn new(scope: StatsScope) -> Self {
+        Self { scope, embodiments: BTreeMap::new() }
+    }
+
+    /// Where the statistics of `task`'s episodes on `embodiment` are kept.
+    pub fn key(&self, embodiment: &str, task: &str) -> String {
+        match self.scope {
+            StatsScope::Embodiment => embodiment.to_string(),
+            StatsScope::Task => format!("{embodiment}/{task}"),
+        }
+    }
+
+    /// The statistics that `task`'s episodes on `embodiment` are scaled by.
+    pub fn for_task(&self, embodiment: &str, task: &str) -> Result<&EmbodimentStats> {
+        self.get(&self.key(embodiment, task))
+    }
+
     /// Computes and stores the min/max of `states` and `actions` (rows in the embodiment's own
-    /// layouts), replacing earlier statistics for the same id.
+    /// layouts) under `key` ([`Self::key`]), replacing earlier statistics there.
     pub fn fit<'a, 'b>(
         &mut self,
+        key: &str,
         embodiment: Embodiment,
         states: impl IntoIterator<Item = &'a [f32]>,
         actions: impl IntoIterator<Item = &'b [f32]>,
@@ -282,16 +319,15 @@ impl Standardizer {
             actions,
             "action data",
         )?;
-        let id = embodiment.id.clone();
         self.embodiments.insert(
-            id.clone(),
+            key.to_string(),
             EmbodimentStats {
                 embodiment,
                 state,
                 action,
             },
         );
-        Ok(&self.embodiments[&id])
+        Ok(&self.embodiments[key])
     }
 
     pub fn get(&self, id: &str) -> Result<&EmbodimentStats> {
@@ -389,6 +425,7 @@ mod tests {
         let (states, actions) = (rows(20, 14, 99), rows(20, 10, 3));
         let mut st = Standardizer::default();
         let stats = st.fit(
+            "bimanual",
             bimanual(),
             states.iter().map(|r| r.as_slice()),
             actions.iter().map(|r| r.as_slice()),
@@ -430,6 +467,7 @@ mod tests {
         let mut st = Standardizer::default();
         let stats = st
             .fit(
+                "bimanual",
                 bimanual(),
                 states.iter().map(|r| r.as_slice()),
                 actions.iter().map(|r| r.as_slice()),
@@ -457,6 +495,7 @@ mod tests {
         let (states, actions) = (rows(8, 14, 99), rows(8, 10, 99));
         let mut st = Standardizer::default();
         st.fit(
+            "bimanual",
             bimanual(),
             states.iter().map(|r| r.as_slice()),
             actions.iter().map(|r| r.as_slice()),
@@ -495,9 +534,34 @@ mod tests {
         };
         assert!(
             Standardizer::default()
-                .fit(bad, [[0f32; 8].as_slice()], [])
+                .fit("x", bad, [[0f32; 8].as_slice()], [])
                 .is_err()
         );
+        Ok(())
+    }
+
+    #[test]
+    fn per_task_statistics_are_kept_apart_and_survive_json() -> Result<()> {
+        let mut st = Standardizer::new(StatsScope::Task);
+        let (narrow, wide) = (rows(6, 10, 3), rows(6, 10, 99));
+        let states = rows(6, 14, 2);
+        let fit = |st: &mut Standardizer, task: &str, actions: &[Vec<f32>]| -> Result<()> {
+            let key = st.key("bimanual", task);
+            st.fit(&key, bimanual(), states.iter().map(|r| r.as_slice()), actions.iter().map(|r| r.as_slice()))?;
+            Ok(())
+        };
+        fit(&mut st, "pick_cup", &narrow)?;
+        fit(&mut st, "pour", &wide)?;
+        let st = Standardizer::from_json(&st.to_json()?)?;
+        assert_eq!(st.scope, StatsScope::Task);
+        let (a, b) = (st.for_task("bimanual", "pick_cup")?, st.for_task("bimanual", "pour")?);
+        assert_ne!(a.action.scale, b.action.scale, "each task scaled by its own range");
+        assert_eq!(a.action.mask(), b.action.mask(), "one embodiment, one mask");
+        let err = st.for_task("bimanual", "stirring").unwrap_err().to_string();
+        assert!(err.contains("bimanual/stirring") && err.contains("bimanual/pick_cup"), "{err}");
+        // A file from before scopes existed reads as per embodiment.
+        let old = Standardizer::from_json(r#"{"embodiments": {}}"#)?;
+        assert_eq!((old.scope, old.key("bimanual", "pour")), (StatsScope::Embodiment, "bimanual".to_string()));
         Ok(())
     }
 }

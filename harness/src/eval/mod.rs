@@ -21,7 +21,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use policies::standardizer::EmbodimentStats;
+use policies::standardizer::{EmbodimentStats, Standardizer};
 use policies::zoo::{BoxedPolicy, PolicyConfig, checkpoint_config};
 use rayon::prelude::*;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
@@ -74,7 +74,7 @@ pub struct Checkpoint {
     pub name: String,
     pub dir: PathBuf,
     config: PolicyConfig,
-    stats: EmbodimentStats,
+    standardizer: Standardizer,
     prompts: PromptEncoder,
     /// The frozen image encoder of a policy trained on its tokens.
     encoder: Option<Arc<dyn FrozenImageEncoder>>,
@@ -93,7 +93,7 @@ impl Checkpoint {
         }
         // Fails early, naming the file, if the weights do not fit the configuration.
         config.load(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))?;
-        let stats = checkpoint::read(dir)?.standardizer.get(EMBODIMENT)?.clone();
+        let standardizer = checkpoint::read(dir)?.standardizer;
         let (language, _) = inputs_of(&config);
         let prompts = PromptEncoder::for_model(language, &Device::Cpu)?;
         if !language::read_spec(dir)?.same_encoding(prompts.spec()) {
@@ -110,7 +110,12 @@ impl Checkpoint {
                 features::FILE
             );
         }
-        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, stats, prompts, encoder, overridden: false })
+        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, standardizer, prompts, encoder, overridden: false })
+    }
+
+    /// The statistics the policy reads and writes `task`'s states and actions in.
+    pub fn stats(&self, task: TaskName) -> Result<&EmbodimentStats> {
+        self.standardizer.for_task(EMBODIMENT, task.name()).with_context(|| format!("{}: statistics for {}", self.dir.display(), task.name()))
     }
 
     /// The same weights under a configuration with `over`'s keys changed, for settings that
@@ -212,7 +217,7 @@ impl<'a> Worker<'a> {
             (Some(c), _) => {
                 let model = self.models[&c.name].as_ref();
                 let encoder = c.encoder.as_deref();
-                Box::new(PolicyController::new(model, &c.stats, &c.prompts, encoder, c.config.obs_horizon(), exp.config.eval.execute_steps))
+                Box::new(PolicyController::new(model, c.stats(job.task)?, &c.prompts, encoder, c.config.obs_horizon(), exp.config.eval.execute_steps))
             }
             (None, EXPERT) => Box::new(ExpertController::default()),
             (None, _) => Box::new(NoopController::default()),

@@ -89,7 +89,7 @@ pub fn probe(exp: &Experiment, checkpoint: &Checkpoint, task: TaskName, variant:
         let mut expert = Trace::default();
         rollout(&mut env, &mut ExpertController::default(), seed, Some(&mut expert)).with_context(|| format!("expert on seed {seed}"))?;
         let mut policy = Trace::default();
-        let mut ctl = PolicyController::new(model.as_ref(), &checkpoint.stats, &checkpoint.prompts, checkpoint.encoder.as_deref(), h, execute);
+        let mut ctl = PolicyController::new(model.as_ref(), checkpoint.stats(task)?, &checkpoint.prompts, checkpoint.encoder.as_deref(), h, execute);
         let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy)).with_context(|| format!("policy on seed {seed}"))?;
         let (expert_actions, expert_proprio, policy_proprio) = (expert.actions(), expert.proprio(), policy.proprio());
         let arm = busier_arm(&expert_proprio);

@@ -28,7 +28,7 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
     let ckpt = Checkpoint::open("tenma", checkpoint)?;
     let model = Tenma::load(checkpoint, &Device::Cpu).with_context(|| format!("loading {}", checkpoint.display()))?;
     let c = &exp.config.demos;
-    let mut data = Dataset::load(demos, &[task], c.seed_start..c.seed_start + c.per_task)?;
+    let mut data = Dataset::load(demos, &[task], c.seed_start..c.seed_start + c.per_task, exp.config.train.stats_scope)?;
     data.restandardize(crate::train::checkpoint::read(checkpoint)?.standardizer)?;
     let samples = data.first_frame_samples();
     if samples.is_empty() {
@@ -39,7 +39,8 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
     let (mut stem, mut encoded): (Vec<Vec<Tensor>>, Vec<Vec<Tensor>>) = (Vec::new(), Vec::new());
     let (mut sampled, mut demo, mut proprio_token) = (Vec::new(), Vec::new(), Vec::new());
     let mut first_proprio: Option<Tensor> = None;
-    let env_actions = |t: &Tensor| ckpt.stats.action.destandardize_tensor(t);
+    let stats = ckpt.stats(task)?;
+    let env_actions = |t: &Tensor| stats.action.destandardize_tensor(t);
     for (k, chunk) in samples.chunks(CHUNK).enumerate() {
         let picks: Vec<_> = chunk.iter().map(|(_, s)| *s).collect();
         let mut batch = data.batch(&picks, h, n, &ckpt.prompts, &dev)?;

@@ -13,6 +13,7 @@ use tasks::EnvConfig;
 use tasks::scene::CameraPose;
 use tasks::task::{TaskName, Variant};
 
+use policies::standardizer::StatsScope;
 use policies::zoo::PolicyConfig;
 
 use crate::profiles;
@@ -141,6 +142,11 @@ pub struct TrainConfig {
     /// one it already solves.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub task_weights: BTreeMap<TaskName, f64>,
+    /// Whose min-max statistics scale the demos' states and actions: `embodiment` (the paper's
+    /// standardizer, all tasks on one scale) or `task` (each task's own, chosen again by the
+    /// evaluated task at inference; `policies::standardizer::StatsScope` says why). The
+    /// pretraining corpus is always per embodiment.
+    pub stats_scope: StatsScope,
     /// Each step's batch is split into this many equal parts whose forward and backward passes
     /// run in parallel, one per core, and whose gradients are averaged (`Trainer::
     /// sharded_gradients`); 1 = one pass over the whole batch. A fixed number rather than the
@@ -227,6 +233,7 @@ impl Default for TrainConfig {
             image_shift: 0,
             first_frames: 0.0,
             task_weights: BTreeMap::new(),
+            stats_scope: StatsScope::Embodiment,
             shards: 1,
             checkpoint_every: 5_000,
         }

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use policies::policy::{Batch, Camera, ObsWindow};
-use policies::standardizer::{EmbodimentStats, NUM_SLOTS, Standardizer};
+use policies::standardizer::{EmbodimentStats, NUM_SLOTS, Standardizer, StatsScope};
 use rand::Rng;
 use rayon::prelude::*;
 use tasks::task::{TaskName, Variant};
@@ -162,7 +162,8 @@ impl Dataset {
     /// Reads every `*.mcap` in `dir`, keeping in-distribution episodes of `tasks` whose seeds are
     /// in `seeds` (the range `tenma demos --seed-start --episodes` recorded; failed expert
     /// episodes were not kept, so a task may have fewer).
-    pub fn load(dir: &Path, tasks: &[TaskName], seeds: Range<u64>) -> Result<Self> {
+    /// `scope`: whose statistics scale the episodes (`[train] stats_scope`).
+    pub fn load(dir: &Path, tasks: &[TaskName], seeds: Range<u64>, scope: StatsScope) -> Result<Self> {
         let mut records = read_dir_episodes(dir)?;
         records.retain(|(_, r)| {
             r.meta.variant == Variant::InDistribution.name()
@@ -183,7 +184,7 @@ impl Dataset {
             }
         }
         let (paths, records): (Vec<_>, Vec<_>) = records.into_iter().unzip();
-        Self::from_records(records).with_context(|| format!("demos in {} ({} files)", dir.display(), paths.len()))
+        Self::from_records(records, scope).with_context(|| format!("demos in {} ({} files)", dir.display(), paths.len()))
     }
 
     /// Reads the pretraining corpus in `dir` (`tenma pretraining-demos`): every episode of a
@@ -195,12 +196,13 @@ impl Dataset {
             bail!("{}: no pretraining episodes with seeds {seeds:?} (record them with `tenma pretraining-demos`)", dir.display());
         }
         let (paths, records): (Vec<_>, Vec<_>) = records.into_iter().unzip();
-        Self::from_records(records).with_context(|| format!("pretraining corpus in {} ({} files)", dir.display(), paths.len()))
+        // Per embodiment: the corpus is where one embodiment's several tasks share a scale.
+        Self::from_records(records, StatsScope::Embodiment).with_context(|| format!("pretraining corpus in {} ({} files)", dir.display(), paths.len()))
     }
 
     /// Builds the dataset and fits the standardizer's statistics over all its frames, per
-    /// embodiment.
-    pub fn from_records(records: Vec<EpisodeRecord>) -> Result<Self> {
+    /// embodiment or per (embodiment, task) as `scope` says.
+    pub fn from_records(records: Vec<EpisodeRecord>, scope: StatsScope) -> Result<Self> {
         let Some(first) = records.first().and_then(|r| r.frames.first()) else {
             bail!("no frames to train on");
         };
@@ -221,7 +223,7 @@ impl Dataset {
             }
             by_embodiment.entry(m.embodiment.as_str()).or_default().push(r);
         }
-        let mut standardizer = Standardizer::default();
+        let mut standardizer = Standardizer::new(scope);
         let mut embodiments = Vec::new();
         for (id, recs) in &by_embodiment {
             let layout = embodiment::layout_of(&recs[0].meta).with_context(|| format!("{} seed {}", recs[0].meta.task, recs[0].meta.seed))?;
@@ -230,8 +232,12 @@ impl Dataset {
                     bail!("{} seed {} on {id}: its layout differs from that embodiment's other episodes", r.meta.task, r.meta.seed);
                 }
             }
-            let frames = || recs.iter().flat_map(|r| &r.frames);
-            standardizer.fit(layout, frames().map(|f| f.proprio.as_slice()), frames().map(|f| f.action.as_slice()))?;
+            let mut groups: BTreeMap<String, Vec<&EpisodeRecord>> = BTreeMap::new();
+            recs.iter().for_each(|r| groups.entry(standardizer.key(id, &r.meta.task)).or_default().push(r));
+            for (key, group) in &groups {
+                let frames = || group.iter().flat_map(|r| &r.frames);
+                standardizer.fit(key, layout.clone(), frames().map(|f| f.proprio.as_slice()), frames().map(|f| f.action.as_slice()))?;
+            }
             embodiments.push(EmbodimentInfo { id: id.to_string(), number: embodiment::index(id)?, cameras: recs[0].frames[0].images.len() });
         }
         let index_of = |id: &str| embodiments.iter().position(|e| e.id == id).expect("every embodiment listed");
@@ -240,7 +246,7 @@ impl Dataset {
             .map(|r| {
                 let task = TaskId::parse(&r.meta.task).expect("checked above");
                 let e = index_of(&r.meta.embodiment);
-                let stats = standardizer.get(&r.meta.embodiment)?;
+                let stats = standardizer.for_task(&r.meta.embodiment, &r.meta.task)?;
                 let id = match task {
                     TaskId::Main(_) => format!("{}_{}_{:06}", r.meta.task, r.meta.variant, r.meta.seed),
                     TaskId::Pretraining(_) => format!("{}_{}_{:06}", r.meta.task, r.meta.embodiment, r.meta.seed),
@@ -327,8 +333,9 @@ impl Dataset {
         if self.embodiments.len() != 1 || self.embodiments[0].id != EMBODIMENT {
             bail!("restandardizing is for {EMBODIMENT} episodes alone");
         }
-        let (old, new) = (self.stats(0).clone(), standardizer.get(EMBODIMENT)?.clone());
         for ep in &mut self.episodes {
+            let task = ep.task.name();
+            let (old, new) = (self.standardizer.for_task(EMBODIMENT, task)?, standardizer.for_task(EMBODIMENT, task)?);
             for row in &mut ep.proprio {
                 *row = new.state.standardize(&old.state.destandardize(row)?)?;
             }
@@ -344,9 +351,9 @@ impl Dataset {
         &self.standardizer
     }
 
-    /// Embodiment `e`'s statistics.
-    fn stats(&self, e: usize) -> &EmbodimentStats {
-        self.standardizer.get(&self.embodiments[e].id).expect("fitted at construction")
+    /// The statistics `ep` is scaled by.
+    fn stats(&self, ep: &Episode) -> &EmbodimentStats {
+        self.standardizer.for_task(&self.embodiments[ep.embodiment].id, ep.task.name()).expect("fitted at construction")
     }
 
     pub fn num_episodes(&self) -> usize {
@@ -439,23 +446,35 @@ impl Dataset {
             .collect()
     }
 
-    /// Per canonical slot, the spread (standard deviation) of the episodes' first standardized
-    /// states around their task's mean: how much the seeded reset, and the scene, move each
-    /// slot before anything happens. Pooled within tasks (of one embodiment), so tasks that
-    /// start differently do not count as spread.
-    pub fn initial_state_spread(&self) -> Vec<f32> {
-        let mut by_task: BTreeMap<(usize, TaskId), Vec<&[f32]>> = BTreeMap::new();
-        self.episodes.iter().for_each(|e| by_task.entry((e.embodiment, e.task)).or_default().push(&e.proprio[0]));
-        let (mut sum_sq, mut dof) = (vec![0f64; NUM_SLOTS], 0usize);
-        for firsts in by_task.values() {
+    /// Per statistics key (`Standardizer::key`) and canonical slot, the spread (standard
+    /// deviation) of the episodes' first standardized states around their task's mean: how
+    /// much the seeded reset, and the scene, move each slot before anything happens. Pooled
+    /// within the tasks that share one scale, so tasks that start differently do not count as
+    /// spread.
+    pub fn initial_state_spread(&self) -> BTreeMap<String, Vec<f32>> {
+        let mut by_task: BTreeMap<(String, TaskId), Vec<&[f32]>> = BTreeMap::new();
+        self.episodes.iter().for_each(|e| by_task.entry((self.stats_key(e), e.task)).or_default().push(&e.proprio[0]));
+        let mut pooled: BTreeMap<String, (Vec<f64>, usize)> = BTreeMap::new();
+        for ((key, _), firsts) in &by_task {
+            let (sum_sq, dof) = pooled.entry(key.clone()).or_insert_with(|| (vec![0f64; NUM_SLOTS], 0));
             let n = firsts.len() as f64;
             for (k, acc) in sum_sq.iter_mut().enumerate() {
                 let mean = firsts.iter().map(|p| p[k] as f64).sum::<f64>() / n;
                 *acc += firsts.iter().map(|p| (p[k] as f64 - mean).powi(2)).sum::<f64>();
             }
-            dof += firsts.len() - 1;
+            *dof += firsts.len() - 1;
         }
-        sum_sq.iter().map(|s| if dof == 0 { 0.0 } else { (s / dof as f64).sqrt() as f32 }).collect()
+        let deviation = |(sum_sq, dof): (Vec<f64>, usize)| sum_sq.iter().map(|s| if dof == 0 { 0.0 } else { (s / dof as f64).sqrt() as f32 }).collect();
+        pooled.into_iter().map(|(key, acc)| (key, deviation(acc))).collect()
+    }
+
+    /// The statistics key sample `s` is scaled under, as [`Self::initial_state_spread`] names it.
+    pub fn stats_key_of(&self, s: Sample) -> String {
+        self.stats_key(&self.episodes[self.windows[s.window].0])
+    }
+
+    fn stats_key(&self, ep: &Episode) -> String {
+        self.standardizer.key(&self.embodiments[ep.embodiment].id, ep.task.name())
     }
 
     /// The prompt of a sample: paraphrase `prompt` of its task.
@@ -491,7 +510,8 @@ impl Dataset {
         } else {
             self.pixel_cameras(samples, h, dev)?
         };
-        let stats = self.stats(e);
+        // One embodiment, so one mask, whichever task's statistics it is read from.
+        let stats = self.stats(&self.episodes[self.windows[samples.first().context("an empty batch")?.window].0]);
         let texts: Vec<&str> = samples.iter().map(|&s| self.prompt(s)).collect();
         Ok(Batch {
             obs: ObsWindow {
@@ -522,16 +542,17 @@ pub fn hide_proprio(batch: &mut Batch, p: f64, rng: &mut impl Rng) -> Result<()>
 }
 
 /// Initial-state noise augmentation: each window's proprioception [B, h, slots] moves by its
-/// own Gaussian offset, `scale[k]` standard deviations in slot k, the same at all h frames (so
-/// the window's velocity, the difference between its frames, is kept). With `scale` a multiple
-/// of [`Dataset::initial_state_spread`], a state says where the arm is, to within that spread,
-/// but no longer which episode it came from.
+/// own Gaussian offset, `scale[w * slots + k]` standard deviations in window w's slot k, the
+/// same at all h frames (so the window's velocity, the difference between its frames, is
+/// kept). With each window's scale a multiple of its statistics' row of
+/// [`Dataset::initial_state_spread`], a state says where the arm is, to within that spread, but
+/// no longer which episode it came from.
 pub fn jitter_proprio(batch: &mut Batch, scale: &[f32], rng: &mut impl Rng) -> Result<()> {
     let (b, _, p) = batch.obs.proprio.dims3()?;
-    if scale.len() != p {
-        bail!("proprio noise: {} slot scales for {p} proprio slots", scale.len());
+    if scale.len() != b * p {
+        bail!("proprio noise: {} slot scales for {b} windows of {p} proprio slots", scale.len());
     }
-    let offsets: Vec<f32> = (0..b * p).map(|i| scale[i % p] * policies::rng::normal_f32(rng)).collect();
+    let offsets: Vec<f32> = scale.iter().map(|s| s * policies::rng::normal_f32(rng)).collect();
     let offsets = Tensor::from_vec(offsets, (b, 1, p), batch.obs.proprio.device())?;
     batch.obs.proprio = batch.obs.proprio.broadcast_add(&offsets)?;
     Ok(())
@@ -623,7 +644,7 @@ pub(crate) mod tests {
     #[test]
     fn sampling_balances_tasks_whatever_their_episode_lengths() -> Result<()> {
         // pick_cup has 4 windows, pour 40: uniform windows would give pick_cup 1 in 11.
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)])?;
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)], StatsScope::Embodiment)?;
         let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000, 0.0);
         let pick_cup = samples.iter().filter(|s| s.window < 4).count();
         assert!((1800..2200).contains(&pick_cup), "{pick_cup} of 4000 draws from pick_cup");
@@ -668,7 +689,7 @@ pub(crate) mod tests {
         use tasks::embodiment::Robot;
         let robots = [Robot::FrankaPanda, Robot::Ur5eRobotiq, Robot::KinovaJaco, Robot::Fr5Single];
         let records = robots.iter().flat_map(|&r| (0..2).map(move |seed| synthetic_reach(r, seed, 5, 8))).collect();
-        let ds = Dataset::from_records(records)?;
+        let ds = Dataset::from_records(records, StatsScope::Embodiment)?;
         let labels: Vec<String> = ds.task_counts().into_iter().map(|(t, n)| format!("{t} {n}")).collect();
         assert_eq!(labels.len(), 4, "{labels:?}");
         assert!(labels.contains(&"kinova_jaco/reach 2".to_string()), "{labels:?}");
@@ -697,7 +718,7 @@ pub(crate) mod tests {
         assert!(ds.batch(&mixed, 2, 4, &prompts, &Device::Cpu).is_err());
         let mut stranger = synthetic_reach(Robot::FrankaPanda, 0, 3, 8);
         stranger.meta.embodiment = "baxter".into();
-        let err = format!("{:#}", Dataset::from_records(vec![stranger]).err().unwrap());
+        let err = format!("{:#}", Dataset::from_records(vec![stranger], StatsScope::Embodiment).err().unwrap());
         assert!(err.contains("baxter"), "{err}");
         Ok(())
     }
@@ -705,17 +726,17 @@ pub(crate) mod tests {
     #[test]
     fn task_weights_set_each_tasks_share_of_the_draws() -> Result<()> {
         let records = || vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)];
-        let ds = Dataset::from_records(records())?.with_task_weights(&BTreeMap::from([(TaskName::PickCup, 3.0)]))?;
+        let ds = Dataset::from_records(records(), StatsScope::Embodiment)?.with_task_weights(&BTreeMap::from([(TaskName::PickCup, 3.0)]))?;
         let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000, 0.0);
         let pick_cup = samples.iter().filter(|s| s.window < 4).count();
         assert!((2850..3150).contains(&pick_cup), "{pick_cup} of 4000 draws from pick_cup, weight 3 of 4");
         // No weights: the draws are those of an unweighted dataset, sample for sample.
-        let plain = Dataset::from_records(records())?;
+        let plain = Dataset::from_records(records(), StatsScope::Embodiment)?;
         let unweighted = plain.with_task_weights(&BTreeMap::new())?;
         let draw = |d: &Dataset| d.sample(&mut rand::rngs::SmallRng::seed_from_u64(9), 50, 0.3);
-        assert_eq!(draw(&unweighted), draw(&Dataset::from_records(records())?));
+        assert_eq!(draw(&unweighted), draw(&Dataset::from_records(records(), StatsScope::Embodiment)?));
         // A weight for a task without episodes is refused.
-        let err = Dataset::from_records(records())?.with_task_weights(&BTreeMap::from([(TaskName::Stirring, 2.0)])).err().unwrap();
+        let err = Dataset::from_records(records(), StatsScope::Embodiment)?.with_task_weights(&BTreeMap::from([(TaskName::Stirring, 2.0)])).err().unwrap();
         assert!(err.to_string().contains("stirring"), "{err}");
         Ok(())
     }
@@ -726,7 +747,7 @@ pub(crate) mod tests {
         // Pixel (y, x) of frame k holds 100 k + 10 y + x, so a shift is readable from the values.
         let v: Vec<f32> = (0..b * t * 3 * h * w).map(|i| ((i / (3 * h * w)) % t * 100 + (i % (h * w)) / w * 10 + i % w) as f32).collect();
         let px = Tensor::from_vec(v, (b, t, 3, h, w), &Device::Cpu)?;
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(4);
         let mut batch = ds.batch(&ds.sample(&mut rng, b, 0.0), t, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
         batch.obs.cameras = vec![Camera::Pixels(px)];
@@ -752,7 +773,7 @@ pub(crate) mod tests {
 
     #[test]
     fn hidden_proprio_zeroes_whole_rows_of_the_mask_at_the_given_rate() -> Result<()> {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16)])?;
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16)], StatsScope::Embodiment)?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
         let samples = ds.sample(&mut rng, 400, 0.0);
         let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
@@ -773,9 +794,11 @@ pub(crate) mod tests {
         // min-max scaling multiplies by 2 / 10.05; pick_cup's three first states have a standard
         // deviation of 1 (raw), pour's single one adds an offset but no spread.
         let records = (0..3).map(|s| synthetic(TaskName::PickCup, s, 6, 8)).chain([synthetic(TaskName::Pour, 10, 6, 8)]).collect();
-        let ds = Dataset::from_records(records)?;
-        let used = &ds.stats(0).state.slots;
-        let spread = ds.initial_state_spread();
+        let ds = Dataset::from_records(records, StatsScope::Embodiment)?;
+        let used = &ds.stats(&ds.episodes[0]).state.slots;
+        let spreads = ds.initial_state_spread();
+        assert_eq!(spreads.keys().collect::<Vec<_>>(), [EMBODIMENT]);
+        let spread = &spreads[EMBODIMENT];
         assert_eq!(spread.len(), NUM_SLOTS);
         for (k, got) in spread.iter().enumerate() {
             let want = if used.contains(&k) { 2.0 / 10.05 } else { 0.0 };
@@ -788,8 +811,8 @@ pub(crate) mod tests {
     fn restandardized_episodes_read_as_under_the_given_statistics() -> Result<()> {
         // Episode 0 alone has its own min-max; given the statistics of episodes 0 and 1 its
         // batches must equal those the two-episode dataset makes of it.
-        let both = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::PickCup, 1, 6, 8)])?;
-        let mut alone = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
+        let both = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::PickCup, 1, 6, 8)], StatsScope::Embodiment)?;
+        let mut alone = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
         let prompts = PromptEncoder::words_of_tasks();
         let window = [Sample { window: 3, prompt: 0 }];
         let before = alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?;
@@ -802,14 +825,35 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn per_task_statistics_scale_each_task_over_its_own_range() -> Result<()> {
+        let records = vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::Pour, 1, 40, 8)];
+        let ds = Dataset::from_records(records, StatsScope::Task)?;
+        let keys = |m: &BTreeMap<String, Vec<f32>>| m.keys().cloned().collect::<Vec<_>>();
+        assert_eq!(keys(&ds.initial_state_spread()), [format!("{EMBODIMENT}/pick_cup"), format!("{EMBODIMENT}/pour")]);
+        for ep in &ds.episodes {
+            // Each task is one episode here, so each of its action slots spans exactly [-1, 1].
+            for &k in &ds.stats(ep).action.slots {
+                let column = ep.action.iter().map(|row| row[k]);
+                let (lo, hi) = column.fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+                assert!((lo + 1.0).abs() < 1e-5 && (hi - 1.0).abs() < 1e-5, "{} slot {k}: [{lo}, {hi}]", ep.id);
+            }
+        }
+        // Under one scale for both tasks, the short pick_cup episode does not reach both ends.
+        let shared = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::Pour, 1, 40, 8)], StatsScope::Embodiment)?;
+        let pick = &shared.episodes[0];
+        assert!(shared.stats(pick).action.slots.iter().any(|&k| pick.action.iter().all(|row| row[k] < 0.9)));
+        Ok(())
+    }
+
+    #[test]
     fn jittered_proprio_moves_each_window_by_one_offset_of_the_given_scale() -> Result<()> {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)])?;
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
         let samples = ds.sample(&mut rng, 400, 0.0);
         let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
         let before = batch.obs.proprio.clone();
-        let mut scale = vec![0f32; NUM_SLOTS];
-        scale[3] = 0.5;
+        let mut scale = vec![0f32; 400 * NUM_SLOTS];
+        (0..400).for_each(|w| scale[w * NUM_SLOTS + 3] = 0.5);
         jitter_proprio(&mut batch, &scale, &mut rng)?;
         let moved = (&batch.obs.proprio - &before)?.to_vec3::<f32>()?;
         let offsets: Vec<f32> = moved.iter().map(|w| w[0][3]).collect();
@@ -819,13 +863,13 @@ pub(crate) mod tests {
         }
         let std = (offsets.iter().map(|v| v * v).sum::<f32>() / offsets.len() as f32).sqrt();
         assert!((0.45..0.55).contains(&std), "offset deviation {std} for scale 0.5");
-        assert!(jitter_proprio(&mut batch, &scale[..10], &mut rng).is_err());
+        assert!(jitter_proprio(&mut batch, &scale[..NUM_SLOTS], &mut rng).is_err());
         Ok(())
     }
 
     #[test]
     fn batches_carry_the_window_frames_and_masks() -> Result<()> {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)])?;
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)], StatsScope::Embodiment)?;
         assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 11));
         // Window 5 is frame 5 of episode 0 (its last), window 6 frame 0 of episode 1.
         let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
@@ -853,7 +897,7 @@ pub(crate) mod tests {
 
     #[test]
     fn attached_tokens_replace_the_pixels_frame_for_frame() -> Result<()> {
-        let mut ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)])?;
+        let mut ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)], StatsScope::Embodiment)?;
         let root = std::env::temp_dir().join(format!("tenma-dataset-tokens-{}", std::process::id()));
         let encoder = crate::train::features::tests::PoolEncoder::new(1.0);
         ds.attach_tokens(&FeatureCache::new(&root, &encoder))?;
@@ -873,7 +917,7 @@ pub(crate) mod tests {
     #[test]
     fn standardizer_round_trips_the_dataset() -> Result<()> {
         let records = vec![synthetic(TaskName::PickCup, 0, 7, 16), synthetic(TaskName::Stirring, 3, 9, 16)];
-        let ds = Dataset::from_records(records.clone())?;
+        let ds = Dataset::from_records(records.clone(), StatsScope::Embodiment)?;
         let stats = ds.standardizer().get(EMBODIMENT)?;
         let json = Standardizer::from_json(&ds.standardizer().to_json()?)?;
         assert_eq!(&json, ds.standardizer());
@@ -898,7 +942,7 @@ pub(crate) mod tests {
             synthetic(TaskName::PickCup, 0, 20, 8),
             synthetic(TaskName::PickCup, 1, 20, 8),
             synthetic(TaskName::Pour, 2, 40, 8),
-        ])?;
+        ], StatsScope::Embodiment)?;
         let starts = [0, 20, 40];
         let n = 8000;
         let at_start = |f| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(3), n, f).iter().filter(|s| starts.contains(&s.window)).count();
@@ -923,7 +967,7 @@ pub(crate) mod tests {
 
     #[test]
     fn sampling_is_seeded() {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 30, 16)]).unwrap();
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 30, 16)], StatsScope::Embodiment).unwrap();
         let draw = |seed| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(seed), 8, 0.0);
         assert_eq!(draw(1), draw(1));
         assert_ne!(draw(1), draw(2));
@@ -940,9 +984,9 @@ pub(crate) mod tests {
         for (k, e) in episodes.iter().chain([&shifted]).enumerate() {
             crate::dataset::write_episode(&dir.join(format!("{k}.mcap")), e)?;
         }
-        let ds = Dataset::load(&dir, &[TaskName::PickCup], 0..2)?;
+        let ds = Dataset::load(&dir, &[TaskName::PickCup], 0..2, StatsScope::Embodiment)?;
         assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 9));
-        let err = Dataset::load(&dir, &[TaskName::PickCup, TaskName::Pour], 0..2).err().unwrap();
+        let err = Dataset::load(&dir, &[TaskName::PickCup, TaskName::Pour], 0..2, StatsScope::Embodiment).err().unwrap();
         assert!(format!("{err:#}").contains("no in_distribution episodes of task pour"), "{err:#}");
         std::fs::remove_dir_all(&dir)?;
         Ok(())
@@ -952,7 +996,7 @@ pub(crate) mod tests {
     fn episodes_in_another_layout_are_refused() {
         let mut r = synthetic(TaskName::PickCup, 0, 4, 16);
         r.meta.action_mode = "joint".into();
-        let err = Dataset::from_records(vec![r]).err().unwrap();
+        let err = Dataset::from_records(vec![r], StatsScope::Embodiment).err().unwrap();
         assert!(format!("{err:#}").contains("pick_cup seed 0: action_mode 'joint'"), "{err:#}");
     }
 }

@@ -158,7 +158,7 @@ mod tests {
                 states.push(p);
                 actions.push(act);
             }
-            standardizer.fit(pretraining(&spec), states.iter().map(Vec::as_slice), actions.iter().map(Vec::as_slice))?;
+            standardizer.fit(spec.robot.id(), pretraining(&spec), states.iter().map(Vec::as_slice), actions.iter().map(Vec::as_slice))?;
             recorded.push((spec, states, actions));
         }
         let standardizer = Standardizer::from_json(&standardizer.to_json()?)?;

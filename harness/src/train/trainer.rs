@@ -5,6 +5,7 @@
 //! Each step's batch, prompts and diffusion noise follow from (seed, step) alone, and checkpoints
 //! keep the optimizer's moments, so a resumed run takes the same steps as an uninterrupted one.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -217,7 +218,7 @@ pub fn train_with(
             Dataset::load_corpus(demos, 0..p.episodes)?
         }
         Stage::Scratch | Stage::FineTune { .. } => {
-            Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task)?.with_task_weights(&c.train.task_weights)?
+            Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task, c.train.stats_scope)?.with_task_weights(&c.train.task_weights)?
         }
     };
     let (w, h) = data.image_size();
@@ -306,10 +307,13 @@ pub fn train_with(
     bar.set_prefix(policy.to_string());
     bar.set_position(start as u64);
     let (oh, an, b) = (model_cfg.obs_horizon(), model_cfg.action_horizon(), c.train.batch_size);
-    let noise_scale: Vec<f32> = data.initial_state_spread().iter().map(|s| s * c.train.proprio_noise as f32).collect();
+    let noise_scales: BTreeMap<String, Vec<f32>> =
+        data.initial_state_spread().into_iter().map(|(key, spread)| (key, spread.iter().map(|s| s * c.train.proprio_noise as f32).collect())).collect();
     if c.train.proprio_noise > 0.0 {
-        let fmt: Vec<String> = noise_scale.iter().map(|s| format!("{s:.3}")).collect();
-        tracing::info!("proprio noise per canonical slot (standardized units): [{}]", fmt.join(", "));
+        for (key, scale) in &noise_scales {
+            let fmt: Vec<String> = scale.iter().map(|s| format!("{s:.3}")).collect();
+            tracing::info!("proprio noise per canonical slot of {key} (standardized units): [{}]", fmt.join(", "));
+        }
     }
     let mut smoothed: Option<f32> = None;
     let loop_start = Instant::now();
@@ -329,7 +333,8 @@ pub fn train_with(
                     dataset::hide_proprio(&mut batch, c.train.proprio_dropout, &mut rng)?;
                 }
                 if c.train.proprio_noise > 0.0 {
-                    dataset::jitter_proprio(&mut batch, &noise_scale, &mut rng)?;
+                    let scale: Vec<f32> = part.iter().flat_map(|&s| noise_scales[&data.stats_key_of(s)].iter().copied()).collect();
+                    dataset::jitter_proprio(&mut batch, &scale, &mut rng)?;
                 }
                 if c.train.image_shift > 0 {
                     dataset::shift_images(&mut batch, c.train.image_shift, &mut rng)?;
