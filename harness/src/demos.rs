@@ -14,7 +14,9 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use tasks::embodiment::Robot;
 use tasks::layout;
+use tasks::pretraining::PretrainingTask;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{EnvConfig, EpisodeMeta, EpisodeRecord, Frame};
 
@@ -86,11 +88,34 @@ impl Recorder {
 /// What one demo worker process records: `tenma record-demos --spec JSON`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct WorkerSpec {
-    pub task: String,
-    pub variant: String,
+    pub episodes: Episodes,
     pub seeds: Vec<u64>,
-    pub env: EnvConfig,
     pub out: PathBuf,
+}
+
+/// Which episodes a demo worker records.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Episodes {
+    /// A main task on the bimanual robot.
+    Main { task: String, variant: String, env: EnvConfig },
+    /// A pretraining task on another embodiment, cameras of `image_size` px (`crate::pretraining`).
+    Corpus { robot: String, task: String, image_size: usize },
+}
+
+impl Episodes {
+    fn describe(&self) -> String {
+        match self {
+            Episodes::Main { task, variant, .. } => format!("{task} / {variant}"),
+            Episodes::Corpus { robot, task, .. } => format!("{task} on {robot}"),
+        }
+    }
+}
+
+/// Deals `seeds` out to `workers` in turn, leaving out workers with none.
+pub fn share_seeds(seeds: &[u64], workers: usize) -> Vec<Vec<u64>> {
+    let shares = (0..workers).map(|w| seeds.iter().copied().skip(w).step_by(workers).collect::<Vec<_>>());
+    shares.filter(|s| !s.is_empty()).collect()
 }
 
 /// The outcome of one seed: written, or the expert failed and nothing was kept.
@@ -133,14 +158,8 @@ pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg
                 .collect::<Result<()>>()?;
         }
         Recorder::Processes { exe, workers } => {
-            let shares: Vec<Vec<u64>> = (0..*workers).map(|w| seeds.iter().copied().skip(w).step_by(*workers).collect()).collect();
-            let specs = shares.into_iter().filter(|s| !s.is_empty()).map(|seeds| WorkerSpec {
-                task: task.name().into(),
-                variant: variant.name().into(),
-                seeds,
-                env: cfg.clone(),
-                out: out.to_path_buf(),
-            });
+            let what = Episodes::Main { task: task.name().into(), variant: variant.name().into(), env: cfg.clone() };
+            let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec { episodes: what.clone(), seeds, out: out.to_path_buf() });
             run_workers(exe, specs.collect(), &tally)?;
         }
     }
@@ -160,7 +179,7 @@ pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg
 
 /// Runs one `record-demos` child per spec; each prints `kept SEED` or `failed SEED` per episode,
 /// which `tally` counts. The first child to fail stops the others (finished files stay).
-fn run_workers(exe: &Path, specs: Vec<WorkerSpec>, tally: &(dyn Fn(bool) + Sync)) -> Result<()> {
+pub fn run_workers(exe: &Path, specs: Vec<WorkerSpec>, tally: &(dyn Fn(bool) + Sync)) -> Result<()> {
     let mut children = Vec::new();
     for spec in &specs {
         let child = Command::new(exe)
@@ -196,7 +215,7 @@ fn run_workers(exe: &Path, specs: Vec<WorkerSpec>, tally: &(dyn Fn(bool) + Sync)
                         for (other, _) in &mut still {
                             let _ = other.kill();
                         }
-                        bail!("the demo worker for {} seeds from {} ({} / {}) exited with {status}; its error is above", spec.seeds.len(), spec.seeds[0], spec.task, spec.variant);
+                        bail!("the demo worker for {} seeds from {} ({}) exited with {status}; its error is above", spec.seeds.len(), spec.seeds[0], spec.episodes.describe());
                     }
                 }
             }
@@ -214,12 +233,22 @@ fn run_workers(exe: &Path, specs: Vec<WorkerSpec>, tally: &(dyn Fn(bool) + Sync)
 
 /// The body of a demo worker process: records its seeds one after another.
 pub fn work(spec: &WorkerSpec) -> Result<()> {
-    let task = TaskName::parse(&spec.task).with_context(|| format!("unknown task '{}'", spec.task))?;
-    let variant = Variant::parse(&spec.variant).with_context(|| format!("unknown variant '{}'", spec.variant))?;
-    let mut env = TaskEnv::new(task, variant, spec.env.clone(), Catalog::builtin()).with_context(|| format!("building {}", task.name()))?;
+    let mut record: Box<dyn FnMut(u64) -> Result<bool>> = match &spec.episodes {
+        Episodes::Main { task, variant, env } => {
+            let task = TaskName::parse(task).with_context(|| format!("unknown task '{task}'"))?;
+            let variant = Variant::parse(variant).with_context(|| format!("unknown variant '{variant}'"))?;
+            let mut env = TaskEnv::new(task, variant, env.clone(), Catalog::builtin()).with_context(|| format!("building {}", task.name()))?;
+            Box::new(move |seed| record_seed(&mut env, seed, &spec.out))
+        }
+        Episodes::Corpus { robot, task, image_size } => {
+            let robot = Robot::parse(robot).with_context(|| format!("unknown embodiment '{robot}'"))?;
+            let task = PretrainingTask::parse(task).with_context(|| format!("unknown pretraining task '{task}'"))?;
+            Box::new(crate::pretraining::recorder_of(robot, task, *image_size, &spec.out)?)
+        }
+    };
     let mut stdout = std::io::stdout().lock();
     for &seed in &spec.seeds {
-        let kept = record_seed(&mut env, seed, &spec.out)?;
+        let kept = record(seed)?;
         writeln!(stdout, "{} {seed}", if kept { "kept" } else { "failed" })?;
         stdout.flush()?;
     }
@@ -301,7 +330,8 @@ mod tests {
             std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
             path
         };
-        let spec = |seeds: Vec<u64>| WorkerSpec { task: "pick_cup".into(), variant: "in_distribution".into(), seeds, env: EnvConfig::default(), out: dir.clone() };
+        let main = Episodes::Main { task: "pick_cup".into(), variant: "in_distribution".into(), env: EnvConfig::default() };
+        let spec = |seeds: Vec<u64>| WorkerSpec { episodes: main.clone(), seeds, out: dir.clone() };
         let counts = std::sync::Mutex::new((0, 0));
         let tally = |kept: bool| {
             let mut c = counts.lock().unwrap();

@@ -321,7 +321,7 @@ fn main() -> ExitCode {
         }
         Command::RecordDemos { spec } => demos::work(&spec),
         Command::PretrainingDemos { episodes, seed_start, image_size, out } => {
-            pretraining::run(episodes, seed_start, image_size, &out).map(|_| ())
+            demos::Recorder::processes().and_then(|r| pretraining::run(episodes, seed_start, image_size, &out, &r)).map(|_| ())
         }
         Command::ExpertCheck { pretraining: true, episodes, seed_start, .. } => expert_check::run_pretraining(episodes, seed_start),
         Command::ExpertCheck { task, variant, episodes, seed_start, csv, pretraining: false } => {

@@ -72,7 +72,7 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
             crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, &c.demos.env(), &layout.demos(), &recorder)?;
         }
         if let Some(p) = &c.pretraining {
-            crate::pretraining::run(p.episodes, 0, c.demos.image_size, &layout.corpus())?;
+            crate::pretraining::run(p.episodes, 0, c.demos.image_size, &layout.corpus(), &recorder)?;
         }
         Ok(())
     })?;

@@ -2,11 +2,13 @@
 //! every pretraining task (`tasks::pretraining`) on every embodiment, one MCAP file per episode
 //! (`<task>_<embodiment>_<seed>.mcap`) in the main demonstrations' format.
 //!
-//! As with `tenma demos`, only successful episodes are kept and a re-run skips the files that
-//! exist. Each embodiment's recorded vectors must add up to its standardizer layout
-//! (`train::embodiment::pretraining`), checked before anything is written.
+//! As with `tenma demos`, only successful episodes are kept, a re-run skips the files that
+//! exist, and the seeds of each (embodiment, task) are shared out to one worker process per core
+//! (`demos::Recorder`). Each embodiment's recorded vectors must add up to its standardizer
+//! layout (`train::embodiment::pretraining`), checked before anything is written.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -16,6 +18,7 @@ use tasks::pretraining::PretrainingTask;
 use tasks::EpisodeMeta;
 
 use crate::dataset;
+use crate::demos::{Episodes, Recorder, WorkerSpec, run_workers, share_seeds};
 use crate::train::embodiment::pretraining;
 
 pub fn episode_path(dir: &Path, task: PretrainingTask, robot: Robot, seed: u64) -> PathBuf {
@@ -31,38 +34,57 @@ pub struct CorpusSummary {
 }
 
 /// Records `episodes` episodes from `seed_start` of every pretraining task on every embodiment,
-/// cameras of `size` px, into `out`; one summary per (embodiment, task).
-pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path) -> Result<Vec<(Robot, PretrainingTask, CorpusSummary)>> {
+/// cameras of `size` px, into `out`, where `recorder` says; one summary per (embodiment, task).
+pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path, recorder: &Recorder) -> Result<Vec<(Robot, PretrainingTask, CorpusSummary)>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
     let mut summaries = Vec::new();
     for (robot, task) in tasks::pretraining::corpus() {
         let name = task.name();
-        let mut episode = task.create(robot).with_context(|| format!("building {name} for {} (run `just setup`)", robot.id()))?;
-        let mut rig = episode.sim().camera_rig(size, size)?;
-        let mut summary = CorpusSummary::default();
+        let seeds: Vec<u64> = (seed_start..seed_start + episodes).filter(|&s| !episode_path(out, task, robot, s).exists()).collect();
         let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/{name}", robot.id()));
-        for seed in seed_start..seed_start + episodes {
+        bar.set_position(episodes - seeds.len() as u64);
+        let (written, failed) = (AtomicUsize::new(0), AtomicUsize::new(0));
+        let tally = |kept: bool| {
+            if kept { &written } else { &failed }.fetch_add(1, Ordering::Relaxed);
             bar.inc(1);
-            let path = episode_path(out, task, robot, seed);
-            if path.exists() {
-                summary.skipped_existing += 1;
-                continue;
+        };
+        match recorder {
+            Recorder::InProcess => {
+                let mut record = recorder_of(robot, task, size, out)?;
+                for &seed in &seeds {
+                    tally(record(seed)?);
+                }
             }
-            let record = episode.record(seed, &mut rig).with_context(|| format!("{} / {name} seed {seed}", robot.id()))?;
-            check_layout(robot, &record.meta, record.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())))?;
-            if record.meta.success {
-                dataset::write_episode(&path, &record)?;
-                summary.written += 1;
-            } else {
-                summary.failed += 1;
+            Recorder::Processes { exe, workers } => {
+                let what = Episodes::Corpus { robot: robot.id().into(), task: name.into(), image_size: size };
+                let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec { episodes: what.clone(), seeds, out: out.to_path_buf() });
+                run_workers(exe, specs.collect(), &tally)?;
             }
         }
         bar.finish();
+        let summary = CorpusSummary { written: written.into_inner(), failed: failed.into_inner(), skipped_existing: episodes as usize - seeds.len() };
         println!("{}: {name} {} written, {} failed (not kept), {} already there", robot.id(), summary.written, summary.failed, summary.skipped_existing);
         summaries.push((robot, task, summary));
     }
     Ok(summaries)
+}
+
+/// Records one seed of `task` on `robot` into `out` per call, saying whether the expert
+/// succeeded (only then is the episode kept): the body of a corpus worker (`demos::work`).
+pub fn recorder_of(robot: Robot, task: PretrainingTask, size: usize, out: &Path) -> Result<impl FnMut(u64) -> Result<bool>> {
+    let name = task.name();
+    let mut episode = task.create(robot).with_context(|| format!("building {name} for {} (run `just setup`)", robot.id()))?;
+    let mut rig = episode.sim().camera_rig(size, size)?;
+    let out = out.to_path_buf();
+    Ok(move |seed| {
+        let record = episode.record(seed, &mut rig).with_context(|| format!("{} / {name} seed {seed}", robot.id()))?;
+        check_layout(robot, &record.meta, record.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())))?;
+        if record.meta.success {
+            dataset::write_episode(&episode_path(&out, task, robot, seed), &record)?;
+        }
+        Ok(record.meta.success)
+    })
 }
 
 /// Refuses an episode whose vectors are not the sizes its embodiment's standardizer layout maps.
@@ -91,7 +113,7 @@ mod tests {
     fn the_corpus_is_recorded_read_back_and_resumed() -> Result<()> {
         let dir = std::env::temp_dir().join(format!("tenma-corpus-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let summaries = run(1, 0, 24, &dir)?;
+        let summaries = run(1, 0, 24, &dir, &Recorder::InProcess)?;
         assert_eq!(summaries.len(), tasks::pretraining::corpus().count());
         for (robot, task, summary) in &summaries {
             assert_eq!(summary, &CorpusSummary { written: 1, failed: 0, skipped_existing: 0 }, "{} {}", robot.id(), task.name());
@@ -121,7 +143,7 @@ mod tests {
                 }
             }
         }
-        let again = run(1, 0, 24, &dir)?;
+        let again = run(1, 0, 24, &dir, &Recorder::InProcess)?;
         assert!(again.iter().all(|(_, _, s)| s == &CorpusSummary { written: 0, failed: 0, skipped_existing: 1 }));
         std::fs::remove_dir_all(&dir)?;
         Ok(())

@@ -618,7 +618,7 @@ mod tests {
         let root = std::env::temp_dir().join(format!("tenma-curriculum-{}", std::process::id()));
         let (demos, mut exp) = pick_cup_smoke(&root)?;
         let corpus = root.join("corpus");
-        let recorded = crate::pretraining::run(1, 0, 32, &corpus)?;
+        let recorded = crate::pretraining::run(1, 0, 32, &corpus, &crate::demos::Recorder::InProcess)?;
         // At full rate from the first step, so that pretraining moves the weights well away from
         // their initialisation (which a run from scratch shares).
         exp.config.train.warmup_steps = 0;
