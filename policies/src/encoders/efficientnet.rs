@@ -12,7 +12,7 @@
 
 use std::path::Path;
 
-use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 /// BatchNorm's epsilon in the reference implementation.
@@ -60,9 +60,20 @@ impl SameConv {
         Ok(Self { conv: Conv2d::new(w, Some(bias), cfg), kernel: k, stride, depthwise: groups > 1 && groups == out && groups == inp })
     }
 
-    /// The depthwise convolution of the padded `x` [B, C, H + pad, W + pad]: the stride-1
-    /// result, subsampled for stride 2 (its odd side padded by one so it splits into pairs).
+    /// The depthwise convolution of the padded `x` [B, C, H + pad, W + pad]: the direct CPU
+    /// kernel ([`DepthwiseConv`]) where it applies, else [`Self::depthwise_composite`].
     fn depthwise(&self, x: &Tensor) -> Result<Tensor> {
+        let (w, bias) = (self.conv.weight(), self.conv.bias().expect("folded BatchNorm gives a bias"));
+        if crate::nn::ops::fused_cpu(&[x, w, bias]) {
+            x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, bias, &DepthwiseConv { kernel: self.kernel, stride: self.stride })
+        } else {
+            self.depthwise_composite(x)
+        }
+    }
+
+    /// The depthwise convolution as k x k broadcast multiply-adds: the stride-1 result,
+    /// subsampled for stride 2 (its odd side padded by one so it splits into pairs).
+    fn depthwise_composite(&self, x: &Tensor) -> Result<Tensor> {
         let (b, c, hp, wp) = x.dims4()?;
         let k = self.kernel;
         let (h1, w1) = (hp + 1 - k, wp + 1 - k);
@@ -106,6 +117,50 @@ impl SameConv {
         } else {
             self.conv.forward(&x)
         }
+    }
+}
+
+/// Depthwise convolution on the CPU, forward only (the encoder is frozen): `x` [B, C, Hp, Wp]
+/// (padded already), weight [C, 1, k, k], bias [C] -> [B, C, (Hp - k) / s + 1, (Wp - k) / s + 1].
+/// One pass per tap over each output plane, adding in the composite form's order, so the two
+/// agree to the bit; the composite's k x k full-size temporaries (and, at stride 2, the 3 of 4
+/// outputs it computes and drops) made it most of the feature cache's fill time.
+struct DepthwiseConv {
+    kernel: usize,
+    stride: usize,
+}
+
+impl CustomOp3 for DepthwiseConv {
+    fn name(&self) -> &'static str {
+        "depthwise-conv"
+    }
+
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (x, w, bias) = (crate::nn::ops::f32_data(xs, xl, op)?, crate::nn::ops::f32_data(ws, wl, op)?, crate::nn::ops::f32_data(bs, bl, op)?);
+        let (b, c, hp, wp) = xl.shape().dims4()?;
+        let (k, s) = (self.kernel, self.stride);
+        if hp < k || wp < k || w.len() != c * k * k || bias.len() != c {
+            candle_core::bail!("{op}: input {:?}, weight {:?}, bias {:?} for kernel {k}", xl.shape(), wl.shape(), bl.shape());
+        }
+        let (ho, wo) = ((hp - k) / s + 1, (wp - k) / s + 1);
+        let mut out = vec![0f32; b * c * ho * wo];
+        for (plane, dst) in out.chunks_exact_mut(ho * wo).enumerate() {
+            let (src, ch) = (&x[plane * hp * wp..(plane + 1) * hp * wp], plane % c);
+            dst.fill(bias[ch]);
+            for (tap, &t) in w[ch * k * k..(ch + 1) * k * k].iter().enumerate() {
+                let (i, j) = (tap / k, tap % k);
+                for (oy, row) in dst.chunks_exact_mut(wo).enumerate() {
+                    let line = &src[(oy * s + i) * wp + j..];
+                    if s == 1 {
+                        row.iter_mut().zip(&line[..wo]).for_each(|(o, &v)| *o += v * t);
+                    } else {
+                        row.iter_mut().zip(line.iter().step_by(s)).for_each(|(o, &v)| *o += v * t);
+                    }
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
     }
 }
 
@@ -183,5 +238,30 @@ impl EfficientNetLite0 {
     /// Tokens [B, (H/16)(W/16), 112], row-major over the map.
     pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
         self.feature_map(pixels)?.flatten_from(2)?.transpose(1, 2)?.contiguous()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The direct kernel against the composite form, at both strides and odd and even sizes,
+    /// exactly: both add the same products in the same order.
+    #[test]
+    fn depthwise_kernel_matches_the_composite_form() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(3);
+        for (k, stride, (h, w)) in [(3, 1, (9, 8)), (3, 2, (9, 9)), (5, 2, (12, 11)), (5, 1, (7, 10))] {
+            let c = 6;
+            let weight = crate::rng::randn(&mut rng, (c, 1, k, k), &dev)?;
+            let bias = crate::rng::randn(&mut rng, c, &dev)?;
+            let conv = SameConv { conv: Conv2d::new(weight, Some(bias), Conv2dConfig { stride, groups: c, ..Default::default() }), kernel: k, stride, depthwise: true };
+            let x = crate::rng::randn(&mut rng, (2, c, h, w), &dev)?;
+            let (fused, composite) = (conv.depthwise(&x)?, conv.depthwise_composite(&x)?);
+            assert_eq!(fused.dims(), composite.dims(), "k {k} stride {stride} {h}x{w}");
+            let diff = (fused - composite)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert_eq!(diff, 0.0, "k {k} stride {stride} {h}x{w}");
+        }
+        Ok(())
     }
 }
