@@ -528,7 +528,7 @@ mod tests {
         assert!(format!("{err:#}").contains("encoded differently"), "{err:#}");
 
         let model = cfg.load(&run.join("final"), &Device::Cpu)?;
-        let stats = checkpoint::read(&run.join("final"))?.standardizer.get(crate::train::embodiment::EMBODIMENT)?.clone();
+        let stats = checkpoint::read(&run.join("final"))?.standardizer.for_task(crate::train::embodiment::EMBODIMENT, TaskName::PickCup.name())?.clone();
         let prompts = PromptEncoder::for_model(language_of(&cfg), &Device::Cpu)?;
         let execute = exp.config.eval.execute_steps;
         let mut ctl = PolicyController::new(model.as_ref(), &stats, &prompts, Some(&encoder), cfg.obs_horizon(), execute);
