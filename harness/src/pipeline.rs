@@ -69,7 +69,7 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
     timed("demos", &mut || {
         let recorder = crate::demos::Recorder::processes()?;
         for &task in &c.tasks {
-            crate::demos::run(task, Variant::InDistribution, c.demos.per_task, c.demos.seed_start, &c.demos.env(), &layout.demos(), &recorder)?;
+            crate::demos::run(task, Variant::InDistribution, c.demos.episodes(task), c.demos.seed_start, &c.demos.env(), &layout.demos(), &recorder)?;
         }
         if let Some(p) = &c.pretraining {
             crate::pretraining::run(p.episodes, 0, c.demos.image_size, &layout.corpus(), &recorder)?;

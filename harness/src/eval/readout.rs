@@ -28,7 +28,7 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
     let ckpt = Checkpoint::open("tenma", checkpoint)?;
     let model = Tenma::load(checkpoint, &Device::Cpu).with_context(|| format!("loading {}", checkpoint.display()))?;
     let c = &exp.config.demos;
-    let mut data = Dataset::load(demos, &[task], c.seed_start..c.seed_start + c.per_task, exp.config.train.stats_scope)?;
+    let mut data = Dataset::load(demos, &c.seeds_of(&[task]), exp.config.train.stats_scope)?;
     data.restandardize(crate::train::checkpoint::read(checkpoint)?.standardizer)?;
     let samples = data.first_frame_samples();
     if samples.is_empty() {

@@ -5,6 +5,7 @@
 //! only what differs; unknown keys are rejected, and every error names the file.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -89,6 +90,11 @@ pub fn base_policy(row: &str) -> &str {
 pub struct DemosConfig {
     /// Episodes per task; training uses at most this many per task from the demos folder.
     pub per_task: u64,
+    /// Episodes of the tasks named here instead of `per_task`: a task whose scenes the policy
+    /// generalises over least gets more of them (its share of the training draws stays set by
+    /// `[train] task_weights`, not by its episode count).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub task_episodes: BTreeMap<TaskName, u64>,
     pub seed_start: u64,
     /// Width and height of every camera image.
     pub image_size: usize,
@@ -196,6 +202,7 @@ impl Default for DemosConfig {
     fn default() -> Self {
         Self {
             per_task: 50,
+            task_episodes: BTreeMap::new(),
             seed_start: 0,
             image_size: 96,
             reset_joint_noise: EnvConfig::default().initial_joint_noise,
@@ -205,6 +212,21 @@ impl Default for DemosConfig {
 }
 
 impl DemosConfig {
+    /// How many demonstrations of `task` the experiment records and trains on.
+    pub fn episodes(&self, task: TaskName) -> u64 {
+        self.task_episodes.get(&task).copied().unwrap_or(self.per_task)
+    }
+
+    /// The seeds of `task`'s demonstrations.
+    pub fn seeds(&self, task: TaskName) -> Range<u64> {
+        self.seed_start..self.seed_start + self.episodes(task)
+    }
+
+    /// Every task's demonstration seeds, as `Dataset::load` takes them.
+    pub fn seeds_of(&self, tasks: &[TaskName]) -> BTreeMap<TaskName, Range<u64>> {
+        tasks.iter().map(|&t| (t, self.seeds(t))).collect()
+    }
+
     /// The environment every demonstration and eval episode of the experiment runs in.
     pub fn env(&self) -> EnvConfig {
         let mut env = EnvConfig { initial_joint_noise: self.reset_joint_noise, ..EnvConfig::with_image_size(self.image_size) };
@@ -355,6 +377,14 @@ impl Experiment {
         if !(0.0..1.0).contains(&c.train.first_frames) {
             bail!("{file}: train.first_frames must be in [0, 1), got {}", c.train.first_frames);
         }
+        for (task, n) in &c.demos.task_episodes {
+            if !c.tasks.contains(task) {
+                bail!("{file}: demos.task_episodes names {task:?}, which is not one of the experiment's tasks {:?}", c.tasks);
+            }
+            if *n == 0 {
+                bail!("{file}: demos.task_episodes.{task:?} must be at least 1");
+            }
+        }
         for (task, w) in &c.train.task_weights {
             if !c.tasks.contains(task) {
                 bail!("{file}: train.task_weights names {task:?}, which is not one of the experiment's tasks {:?}", c.tasks);
@@ -467,6 +497,8 @@ mod tests {
             ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
             ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
             ("[train]\ntask_weights = { pick_cup = 0.0 }\n", "train.task_weights"),
+            ("[demos]\ntask_episodes = { pick_cup = 0 }\n", "demos.task_episodes"),
+            ("tasks = [\"pour\"]\n[demos]\ntask_episodes = { pick_cup = 5 }\n", "demos.task_episodes"),
             ("tasks = [\"pour\"]\n[train]\ntask_weights = { pick_cup = 2.0 }\n", "train.task_weights"),
             ("[train]\ntask_weights = { juggle = 2.0 }\n", "juggle"),
             ("[pretraining]\npolicies = [\"octo\"]\n", "pretraining.policies"),

@@ -159,22 +159,22 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Reads every `*.mcap` in `dir`, keeping in-distribution episodes of `tasks` whose seeds are
-    /// in `seeds` (the range `tenma demos --seed-start --episodes` recorded; failed expert
-    /// episodes were not kept, so a task may have fewer).
+    /// Reads every `*.mcap` in `dir`, keeping the in-distribution episodes of each task in
+    /// `seeds` whose seed is in that task's range (`DemosConfig::seeds_of`: what `tenma demos
+    /// --seed-start --episodes` recorded; failed expert episodes were not kept, so a task may
+    /// have fewer).
     /// `scope`: whose statistics scale the episodes (`[train] stats_scope`).
-    pub fn load(dir: &Path, tasks: &[TaskName], seeds: Range<u64>, scope: StatsScope) -> Result<Self> {
+    pub fn load(dir: &Path, seeds: &BTreeMap<TaskName, Range<u64>>, scope: StatsScope) -> Result<Self> {
         let mut records = read_dir_episodes(dir)?;
         records.retain(|(_, r)| {
             r.meta.variant == Variant::InDistribution.name()
-                && seeds.contains(&r.meta.seed)
-                && TaskName::parse(&r.meta.task).is_some_and(|t| tasks.contains(&t))
+                && TaskName::parse(&r.meta.task).and_then(|t| seeds.get(&t)).is_some_and(|s| s.contains(&r.meta.seed))
         });
         records.sort_by(|(_, a), (_, b)| (&a.meta.task, a.meta.seed).cmp(&(&b.meta.task, b.meta.seed)));
         let mut kept: BTreeMap<TaskName, u64> = BTreeMap::new();
         records.iter().for_each(|(_, r)| *kept.entry(TaskName::parse(&r.meta.task).expect("filtered")).or_default() += 1);
-        let wanted = seeds.end - seeds.start;
-        for &task in tasks {
+        for (&task, seeds) in seeds {
+            let wanted = seeds.end - seeds.start;
             match kept.get(&task).copied().unwrap_or(0) {
                 0 => bail!("{}: no in_distribution episodes of task {} with seeds {seeds:?}", dir.display(), task.name()),
                 k if k < wanted => {
@@ -984,9 +984,11 @@ pub(crate) mod tests {
         for (k, e) in episodes.iter().chain([&shifted]).enumerate() {
             crate::dataset::write_episode(&dir.join(format!("{k}.mcap")), e)?;
         }
-        let ds = Dataset::load(&dir, &[TaskName::PickCup], 0..2, StatsScope::Embodiment)?;
+        let ds = Dataset::load(&dir, &BTreeMap::from([(TaskName::PickCup, 0..2)]), StatsScope::Embodiment)?;
         assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 9));
-        let err = Dataset::load(&dir, &[TaskName::PickCup, TaskName::Pour], 0..2, StatsScope::Embodiment).err().unwrap();
+        let three = Dataset::load(&dir, &BTreeMap::from([(TaskName::PickCup, 1..3)]), StatsScope::Embodiment)?;
+        assert_eq!((three.num_episodes(), three.num_windows()), (2, 11));
+        let err = Dataset::load(&dir, &BTreeMap::from([(TaskName::PickCup, 0..2), (TaskName::Pour, 0..2)]), StatsScope::Embodiment).err().unwrap();
         assert!(format!("{err:#}").contains("no in_distribution episodes of task pour"), "{err:#}");
         std::fs::remove_dir_all(&dir)?;
         Ok(())

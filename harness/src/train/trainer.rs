@@ -218,7 +218,7 @@ pub fn train_with(
             Dataset::load_corpus(demos, 0..p.episodes)?
         }
         Stage::Scratch | Stage::FineTune { .. } => {
-            Dataset::load(demos, &c.tasks, c.demos.seed_start..c.demos.seed_start + c.demos.per_task, c.train.stats_scope)?.with_task_weights(&c.train.task_weights)?
+            Dataset::load(demos, &c.demos.seeds_of(&c.tasks), c.train.stats_scope)?.with_task_weights(&c.train.task_weights)?
         }
     };
     let (w, h) = data.image_size();
