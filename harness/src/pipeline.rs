@@ -152,12 +152,16 @@ fn model_sizes(checkpoints: &[Checkpoint], rows: &[EpisodeRow]) -> Result<String
 
 /// Writes the configuration snapshot into a new run folder, or checks an existing one's.
 fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
-    let text = std::fs::read_to_string(&exp.path).with_context(|| format!("reading {}", exp.path.display()))?;
+    let read = |path: &Path| std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()));
     let policies_dir = profiles::configs_dir().join("policies");
-    let mut files = vec![("experiment.toml".to_string(), text)];
+    let mut files = vec![("experiment.toml".to_string(), read(&exp.path)?)];
+    // The files it extends (`extends`), each as base-<name>.
+    for base in exp.sources.iter().filter(|p| **p != exp.path) {
+        files.push((format!("base-{}", base.file_name().unwrap_or_default().to_string_lossy()), read(base)?));
+    }
     for p in &exp.config.policies {
         let path = policies_dir.join(format!("{p}.toml"));
-        files.push((format!("{p}.toml"), std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?));
+        files.push((format!("{p}.toml"), read(&path)?));
     }
     let dir = root.join("config");
     for (name, text) in &files {

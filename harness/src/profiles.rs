@@ -16,9 +16,18 @@ pub fn configs_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs")
 }
 
-/// Recursively applies `over` onto `base`, refusing keys `base` does not have. Tagged enums
-/// (tables with a "kind") are replaced whole, since their fields depend on the kind.
-fn merge(base: &mut Value, over: &Value, path: &str) -> Result<()> {
+/// Whether `merge` takes keys the base does not have.
+#[derive(Clone, Copy, PartialEq)]
+pub enum NewKeys {
+    /// A full configuration: a key it lacks is misspelt.
+    Refuse,
+    /// A file another extends: it lists only what it sets.
+    Add,
+}
+
+/// Recursively applies `over` onto `base`. Tagged enums (tables with a "kind") are replaced
+/// whole, since their fields depend on the kind.
+pub fn merge(base: &mut Value, over: &Value, path: &str, new_keys: NewKeys) -> Result<()> {
     let (Value::Object(b), Value::Object(o)) = (&mut *base, over) else {
         *base = over.clone();
         return Ok(());
@@ -30,7 +39,10 @@ fn merge(base: &mut Value, over: &Value, path: &str) -> Result<()> {
     for (key, value) in o {
         let here = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
         match b.get_mut(key) {
-            Some(slot) => merge(slot, value, &here)?,
+            Some(slot) => merge(slot, value, &here, new_keys)?,
+            None if new_keys == NewKeys::Add => {
+                b.insert(key.clone(), value.clone());
+            }
             None => bail!("unknown key '{here}' (known: {})", b.keys().cloned().collect::<Vec<_>>().join(", ")),
         }
     }
@@ -50,7 +62,7 @@ pub fn policy_config(policy: &str, profile: &str) -> Result<PolicyConfig> {
 /// "trailing"}}`) applied key by key, refusing keys the configuration does not have.
 pub fn overlay(cfg: &PolicyConfig, over: &Value) -> Result<PolicyConfig> {
     let mut json = cfg.config_json();
-    merge(&mut json, over, "")?;
+    merge(&mut json, over, "", NewKeys::Refuse)?;
     PolicyConfig::from_json(cfg.name(), json).context("invalid value")
 }
 
@@ -61,7 +73,7 @@ fn config_from(paper: PolicyConfig, text: &str, path: &Path, profile: &str) -> R
     };
     let mut cfg = paper.config_json();
     let over = serde_json::to_value(table)?;
-    merge(&mut cfg, &over, "").with_context(|| format!("{} [{profile}]", path.display()))?;
+    merge(&mut cfg, &over, "", NewKeys::Refuse).with_context(|| format!("{} [{profile}]", path.display()))?;
     PolicyConfig::from_json(paper.name(), cfg).with_context(|| format!("{} [{profile}]: invalid value", path.display()))
 }
 

@@ -22,6 +22,11 @@ use crate::profiles;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExperimentConfig {
+    /// The experiment file this one starts from, relative to this file's folder: its values
+    /// stand unless this file sets them, table by table and key by key
+    /// (`Experiment::from_file` resolves it, so an ablation states only what it changes).
+    #[serde(skip_serializing)]
+    pub extends: Option<PathBuf>,
     /// Tasks of the one multi-task model (and of the eval table).
     pub tasks: Vec<TaskName>,
     /// Policies to train and evaluate (names of `configs/policies/<policy>.toml`).
@@ -186,6 +191,7 @@ impl Default for ExperimentConfig {
         Self {
             tasks: TaskName::ALL.to_vec(),
             policies: vec!["tenma".into()],
+            extends: None,
             model_profile: None,
             model: BTreeMap::new(),
             seed: 0,
@@ -273,6 +279,8 @@ impl Default for EvalConfig {
 pub struct Experiment {
     pub profile: String,
     pub path: PathBuf,
+    /// The files the configuration was read from: the ones `path` extends, then `path`.
+    pub sources: Vec<PathBuf>,
     pub config: ExperimentConfig,
 }
 
@@ -308,17 +316,23 @@ impl Experiment {
         }
     }
 
-    /// Any experiment file; its stem is the profile name.
+    /// Any experiment file; its stem is the profile name. With `extends`, the files it
+    /// extends are read first and this one's values merged over theirs.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading experiment config {}", path.display()))?;
         let profile = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-        Self::parse(&text, path, &profile)
+        let (merged, sources) = read_extended(path)?;
+        let mut config: ExperimentConfig =
+            serde_json::from_value(merged).with_context(|| format!("{}: invalid experiment config", path.display()))?;
+        config.extends = None;
+        let exp = Self { profile, path: path.to_path_buf(), sources, config };
+        exp.validate()?;
+        Ok(exp)
     }
 
+    #[cfg(test)]
     fn parse(text: &str, path: &Path, profile: &str) -> Result<Self> {
-        // toml's message names the key and shows the offending line.
-        let config: ExperimentConfig = toml::from_str(text).with_context(|| format!("{}: invalid experiment config", path.display()))?;
-        let exp = Self { profile: profile.to_string(), path: path.to_path_buf(), config };
+        let config = parse_file(text, path)?;
+        let exp = Self { profile: profile.to_string(), path: path.to_path_buf(), sources: vec![path.to_path_buf()], config };
         exp.validate()?;
         Ok(exp)
     }
@@ -432,6 +446,42 @@ impl Experiment {
     }
 }
 
+/// One experiment file on its own; every key has a default, so this checks each file of a
+/// chain alone (toml's message names the key and shows the offending line).
+fn parse_file(text: &str, path: &Path) -> Result<ExperimentConfig> {
+    toml::from_str(text).with_context(|| format!("{}: invalid experiment config", path.display()))
+}
+
+/// `path`'s values over those of the files it extends, as JSON, and the files read, the
+/// deepest base first.
+fn read_extended(path: &Path) -> Result<(serde_json::Value, Vec<PathBuf>)> {
+    let mut chain: Vec<(PathBuf, toml::Table)> = Vec::new();
+    let mut next = Some(path.to_path_buf());
+    while let Some(file) = next {
+        let by = chain.last().map_or(String::new(), |(p, _)| format!(", which {} extends", p.display()));
+        let text = std::fs::read_to_string(&file).with_context(|| format!("reading experiment config {}{by}", file.display()))?;
+        let config = parse_file(&text, &file)?;
+        let mut own: toml::Table = toml::from_str(&text).with_context(|| format!("{}: invalid experiment config", file.display()))?;
+        own.remove("extends");
+        next = config.extends.map(|base| file.parent().unwrap_or(Path::new(".")).join(base));
+        chain.push((file, own));
+        if let Some(base) = &next
+            && chain.iter().any(|(p, _)| same_file(p, base))
+        {
+            bail!("{}: extends {}, which is already in its chain", chain[chain.len() - 1].0.display(), base.display());
+        }
+    }
+    let mut merged = serde_json::json!({});
+    for (file, own) in chain.iter().rev() {
+        profiles::merge(&mut merged, &serde_json::to_value(own)?, "", profiles::NewKeys::Add).with_context(|| file.display().to_string())?;
+    }
+    Ok((merged, chain.into_iter().rev().map(|(p, _)| p).collect()))
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    matches!((std::fs::canonicalize(a), std::fs::canonicalize(b)), (Ok(a), Ok(b)) if a == b)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -448,6 +498,53 @@ mod tests {
             let path = entry.unwrap().path();
             let exp = Experiment::from_file(&path).unwrap();
             assert!(profiles::PROFILES.contains(&exp.model_profile()), "{}", path.display());
+        }
+        // The pretraining comparison's scratch row is the quick profile's run.
+        let mut pretraining = Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config;
+        assert!(pretraining.pretraining.take().is_some());
+        assert_eq!(pretraining.model_profile.take().as_deref(), Some("quick"));
+        assert_eq!(pretraining, Experiment::load("quick").unwrap().config);
+    }
+
+    /// A temporary folder holding the given experiment files.
+    fn experiment_files(name: &str, files: &[(&str, &str)]) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("tenma-extends-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(dir.join("sub")).unwrap();
+        for (file, text) in files {
+            std::fs::write(dir.join(file), text).unwrap();
+        }
+        dir
+    }
+
+    #[test]
+    fn an_extending_file_changes_only_what_it_sets() {
+        let base = "tasks = [\"pick_cup\", \"pour\"]\nseed = 3\n[demos]\nper_task = 7\ntask_episodes = { pick_cup = 9 }\n[train]\nsteps = 500\nlr = 0.01\n[model.tenma]\nnoise_samples = 2\n";
+        let child = "extends = \"../base.toml\"\nmodel_profile = \"quick\"\n[train]\nsteps = 800\n[pretraining]\npolicies = [\"tenma\"]\n";
+        let dir = experiment_files("merge", &[("base.toml", base), ("sub/child.toml", child)]);
+        let exp = Experiment::from_file(&dir.join("sub/child.toml")).unwrap();
+        assert_eq!(exp.sources, vec![dir.join("sub/../base.toml"), dir.join("sub/child.toml")]);
+        let c = &exp.config;
+        assert_eq!((c.seed, c.demos.per_task, c.demos.episodes(TaskName::PickCup), c.demos.episodes(TaskName::Pour)), (3, 7, 9, 7));
+        assert_eq!((c.train.steps, c.train.lr), (800, 0.01));
+        assert_eq!(c.model["tenma"]["noise_samples"].as_integer(), Some(2));
+        assert_eq!(c.pretraining.as_ref().map(|p| p.policies.clone()), Some(vec!["tenma".to_string()]));
+        assert_eq!(exp.profile, "child");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_bad_chain_names_the_file_at_fault() {
+        let cases: [(&[(&str, &str)], &str); 3] = [
+            (&[("a.toml", "extends = \"b.toml\"\n"), ("b.toml", "[train]\nstepz = 1\n")], "b.toml"),
+            (&[("a.toml", "extends = \"missing.toml\"\n")], "missing.toml, which"),
+            (&[("a.toml", "extends = \"b.toml\"\n"), ("b.toml", "extends = \"a.toml\"\n")], "already in its chain"),
+        ];
+        for (k, (files, want)) in cases.into_iter().enumerate() {
+            let dir = experiment_files(&format!("bad{k}"), files);
+            let err = Experiment::from_file(&dir.join("a.toml")).unwrap_err();
+            assert!(format!("{err:#}").contains(want), "{err:#}");
+            std::fs::remove_dir_all(&dir).unwrap();
         }
     }
 
