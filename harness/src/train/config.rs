@@ -321,9 +321,8 @@ impl Experiment {
     pub fn from_file(path: &Path) -> Result<Self> {
         let profile = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let (merged, sources) = read_extended(path)?;
-        let mut config: ExperimentConfig =
+        let config: ExperimentConfig =
             serde_json::from_value(merged).with_context(|| format!("{}: invalid experiment config", path.display()))?;
-        config.extends = None;
         let exp = Self { profile, path: path.to_path_buf(), sources, config };
         exp.validate()?;
         Ok(exp)
