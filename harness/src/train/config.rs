@@ -503,6 +503,11 @@ mod tests {
         assert!(pretraining.pretraining.take().is_some());
         assert_eq!(pretraining.model_profile.take().as_deref(), Some("quick"));
         assert_eq!(pretraining, Experiment::load("quick").unwrap().config);
+        // The second training seed changes the seed and nothing else.
+        let mut seed1 = Experiment::from_file(&ablations.join("quick_seed1.toml")).unwrap().config;
+        assert_eq!((seed1.seed, seed1.model_profile.take().as_deref()), (1, Some("quick")));
+        seed1.seed = 0;
+        assert_eq!(seed1, Experiment::load("quick").unwrap().config);
     }
 
     /// A temporary folder holding the given experiment files.
