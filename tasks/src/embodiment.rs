@@ -139,6 +139,16 @@ impl Robot {
         Self::ALL.into_iter().find(|r| r.id() == id)
     }
 
+    /// How far below the cube's centre pick and place put the tool point (metres): the Jaco's
+    /// pinch site is where its fingertips meet fully closed, and its curled fingers meet a 5 cm
+    /// cube above that point (pick 37/40 at the centre, 40/40 1 cm lower).
+    pub fn grasp_depth(self) -> f64 {
+        match self {
+            Robot::KinovaJaco => 0.01,
+            _ => 0.0,
+        }
+    }
+
     pub fn spec(self) -> RobotSpec {
         let names = |prefix: &str, joints: &[&str]| joints.iter().map(|j| format!("{prefix}{j}")).collect::<Vec<_>>();
         let grip = |joint: String, open: f64, closed: f64| GripperJoint { joint, open, closed };
@@ -201,9 +211,12 @@ impl Robot {
                     joints: names("arm/", &["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6"]),
                     gripper: ["finger_1", "finger_2", "finger_3"].iter().map(|f| grip(format!("gripper/{f}"), 0.15, 1.35)).collect(),
                     tcp_site: Some("gripper/pinchsite".into()),
-                    // dm_control's XML has none (and joint 2's limits exclude zero): the shoulder
-                    // leaning forward, the elbow bent down, the hand above the table.
-                    home: vec![0.0, 0.8 * PI, 1.6 * PI, PI, PI / 2.0, 0.0],
+                    // dm_control's XML has none (and joint 2's limits exclude zero): the hand
+                    // 0.17 m above the table pointing straight down (`tool_down(5 pi / 16)` by IK),
+                    // so pick's three fingers close around the cube from above; tilted 45 degrees,
+                    // as an earlier home held it, they squeezed the cube out sideways (0/100), and
+                    // the cube's faces take this turn of the hand best (37/40 against 15-31/40).
+                    home: vec![0.29782, 2.80296, 5.24536, 2.92948, 0.81326, -0.50327],
                 }],
                 action_mode: ActionMode::Joint,
                 cameras: strings(&["front"]),
@@ -275,7 +288,9 @@ impl Robot {
                 world
             }
             Robot::KinovaJaco => {
-                let options = r#"<option><flag nativeccd="disable"/></option>"#;
+                // The UR5e's contact settings: a three-finger grasp slips under MuJoCo's default
+                // pyramidal friction cone (pick 4/20 with this home).
+                let options = r#"<option integrator="implicitfast" cone="elliptic" impratio="10"><flag nativeccd="disable"/></option>"#;
                 let mut world = on_table(options, &[("front", FRONT)], load("jaco/jaco_arm.xml")?)?;
                 let mut hand = load("jaco/jaco_hand.xml")?;
                 let wrist = world.site_mut("arm/wristsite").ok_or_else(|| missing("site", "arm/wristsite"))?;

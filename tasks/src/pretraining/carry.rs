@@ -77,7 +77,8 @@ impl Carry {
     /// steps, gripper opening).
     fn segments(&self, cube: [f64; 3], goal: [f64; 3]) -> Vec<([f64; 3], usize, f64)> {
         let up = |p: [f64; 3], h: f64| [p[0], p[1], p[2] + h];
-        let mut s = vec![(up(cube, ABOVE), 30, 1.0), (cube, 20, 1.0), (cube, 15, 0.0), (up(cube, LIFT), 25, 0.0)];
+        let grasp = up(cube, -self.sim.spec().robot.grasp_depth());
+        let mut s = vec![(up(cube, ABOVE), 30, 1.0), (grasp, 20, 1.0), (grasp, 15, 0.0), (up(cube, LIFT), 25, 0.0)];
         if self.task == PretrainingTask::Place {
             s.extend([(up(goal, LIFT), 30, 0.0), (goal, 20, 0.0), (goal, 10, 1.0), (up(goal, ABOVE), 15, 1.0)]);
         }

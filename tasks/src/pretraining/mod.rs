@@ -70,16 +70,11 @@ impl PretrainingTask {
 
     /// Whether `robot`'s scripted expert does this task well enough (at least 90% of seeds) for
     /// the corpus (`tenma expert-check --pretraining` prints every pair; the numbers are over
-    /// 100 seeds, results/pretraining/README.md). Left out: the Jaco's push (73%: its long
-    /// fingers meet the cube high and tip it off the line), pick and place (0%: its three
-    /// fingers close without lifting the cube), and ALOHA's pick (16 of the first 20 seeds, 93 of
-    /// 100: the cube slides down in its grip while held up; its place, which sets the cube down
-    /// sooner, is in).
+    /// 100 seeds, results/pretraining/README.md). Left out: ALOHA's pick (16 of the first 20
+    /// seeds, 93 of 100: the cube slides down in its grip while held up; its place, which sets
+    /// the cube down sooner, is in).
     pub fn supports(self, robot: Robot) -> bool {
-        !matches!(
-            (self, robot),
-            (PretrainingTask::Push | PretrainingTask::Pick | PretrainingTask::Place, Robot::KinovaJaco) | (PretrainingTask::Pick, Robot::AlohaViperX)
-        )
+        !matches!((self, robot), (PretrainingTask::Pick, Robot::AlohaViperX))
     }
 
     /// The task on `robot`; fails for an embodiment whose arm 0 has no tool site or whose model
