@@ -508,6 +508,14 @@ mod tests {
         assert_eq!((seed1.seed, seed1.model_profile.take().as_deref()), (1, Some("quick")));
         seed1.seed = 0;
         assert_eq!(seed1, Experiment::load("quick").unwrap().config);
+        // The projector variant's comparison: the pretraining one with a projector set per
+        // embodiment the harness numbers.
+        let projectors = Experiment::from_file(&ablations.join("quick_projectors.toml")).unwrap();
+        let PolicyConfig::Tenma(tenma) = projectors.policy_config("tenma").unwrap() else { panic!("tenma's config is Tenma's") };
+        assert_eq!(tenma.embodiment_projectors, crate::train::embodiment::ids().len());
+        let mut without = projectors.config.clone();
+        without.model.get_mut("tenma").unwrap().remove("embodiment_projectors");
+        assert_eq!(without, Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config);
     }
 
     /// A temporary folder holding the given experiment files.
