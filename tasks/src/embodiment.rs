@@ -212,7 +212,7 @@ impl Robot {
                     gripper: ["finger_1", "finger_2", "finger_3"].iter().map(|f| grip(format!("gripper/{f}"), 0.15, 1.35)).collect(),
                     tcp_site: Some("gripper/pinchsite".into()),
                     // dm_control's XML has none (and joint 2's limits exclude zero): the hand
-                    // 0.17 m above the table pointing straight down (`tool_down(5 pi / 16)` by IK),
+                    // 0.19 m above the table pointing straight down (`tool_down(5 pi / 16)` by IK),
                     // so pick's three fingers close around the cube from above; tilted 45 degrees,
                     // as an earlier home held it, they squeezed the cube out sideways (0/100), and
                     // the cube's faces take this turn of the hand best (37/40 against 15-31/40).
@@ -289,7 +289,7 @@ impl Robot {
             }
             Robot::KinovaJaco => {
                 // The UR5e's contact settings: a three-finger grasp slips under MuJoCo's default
-                // pyramidal friction cone (pick 4/20 with this home).
+                // pyramidal friction cone (pick 6/20 with this home).
                 let options = r#"<option integrator="implicitfast" cone="elliptic" impratio="10"><flag nativeccd="disable"/></option>"#;
                 let mut world = on_table(options, &[("front", FRONT)], load("jaco/jaco_arm.xml")?)?;
                 let mut hand = load("jaco/jaco_hand.xml")?;
