@@ -140,8 +140,8 @@ impl Robot {
     }
 
     /// How far below the cube's centre pick and place put the tool point (metres): the Jaco's
-    /// pinch site is where its fingertips meet fully closed, and its curled fingers meet a 5 cm
-    /// cube above that point (pick 37/40 at the centre, 40/40 1 cm lower).
+    /// curled fingers hold the 5 cm cube better with its pinch site 1 cm low (pick 40/40 there,
+    /// 37/40 at the centre).
     pub fn grasp_depth(self) -> f64 {
         match self {
             Robot::KinovaJaco => 0.01,
@@ -280,18 +280,18 @@ impl Robot {
                 world
             }
             Robot::Ur5eRobotiq => {
-                let options = r#"<option integrator="implicitfast" cone="elliptic" impratio="10"/>"#;
-                let mut world = on_table(options, &[("front", FRONT), ("side", [0.45, -1.0, 0.55])], load("ur5e/ur5e.xml")?)?;
+                let options = format!("<option {GRASP_CONTACTS}/>");
+                let mut world = on_table(&options, &[("front", FRONT), ("side", [0.45, -1.0, 0.55])], load("ur5e/ur5e.xml")?)?;
                 let mut hand = load("robotiq_2f85/2f85.xml")?;
                 let wrist = world.site_mut("arm/attachment_site").ok_or_else(|| missing("site", "arm/attachment_site"))?;
                 wrist.attach_by_deep_copy(&mut hand, "gripper/", "").map_err(|e| attach_error("the 2F-85", e))?;
                 world
             }
             Robot::KinovaJaco => {
-                // The UR5e's contact settings: a three-finger grasp slips under MuJoCo's default
-                // pyramidal friction cone (pick 6/20 with this home).
-                let options = r#"<option integrator="implicitfast" cone="elliptic" impratio="10"><flag nativeccd="disable"/></option>"#;
-                let mut world = on_table(options, &[("front", FRONT)], load("jaco/jaco_arm.xml")?)?;
+                // A three-finger grasp slips under MuJoCo's default pyramidal friction cone
+                // (pick 6/20 with this home).
+                let options = format!(r#"<option {GRASP_CONTACTS}><flag nativeccd="disable"/></option>"#);
+                let mut world = on_table(&options, &[("front", FRONT)], load("jaco/jaco_arm.xml")?)?;
                 let mut hand = load("jaco/jaco_hand.xml")?;
                 let wrist = world.site_mut("arm/wristsite").ok_or_else(|| missing("site", "arm/wristsite"))?;
                 wrist.attach_by_deep_copy(&mut hand, "gripper/", "").map_err(|e| attach_error("the Jaco hand", e))?;
@@ -360,6 +360,10 @@ fn attach_error(what: &str, e: MjEditError) -> SimError {
 /// edge, looking back over the workspace at the hand's height (the arms' home poses hold their
 /// tools 0.2-0.35 m above the table).
 const FRONT: [f64; 3] = [1.2, 0.0, 0.75];
+
+/// The physics options of the worlds whose grippers hold a cube by friction (the UR5e's, the
+/// Jaco's): an elliptic friction cone, impratio 10.
+const GRASP_CONTACTS: &str = r#"integrator="implicitfast" cone="elliptic" impratio="10""#;
 
 /// Where the single-arm robots' cameras look, relative to the mount: the middle of the reach.
 const WORKSPACE: [f64; 3] = [0.45, 0.0, 0.1];
