@@ -12,7 +12,10 @@ say() { printf '[setup] %s\n' "$*"; }
 
 # 1. Software EGL rendering (Mesa llvmpipe) and pkg-config, from Debian.
 # libgl1 and libopengl0 are the GLVND GL entry points, in case a loader asks for them by name.
-apt_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0 pkg-config unzip)
+# OpenBLAS (its pthread build; the `policies` crate links libopenblas) for the models' matrix
+# products: policies/src/nn/matmul.rs says why.
+apt_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0 pkg-config unzip
+  libopenblas0-pthread libopenblas-pthread-dev)
 missing=()
 for p in "${apt_packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -289,7 +289,8 @@ class Tenma(nn.Module):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", required=True)
-    ap.add_argument("--batch", type=int, required=True)
+    ap.add_argument("--batch", type=int, help="training batch size (else --act-only)")
+    ap.add_argument("--act-only", action="store_true")
     ap.add_argument("--reps", type=int, required=True)
     ap.add_argument("--cameras", type=int, required=True)
     ap.add_argument("--tokens", type=int, required=True, help="image tokens per camera (Tokens input)")
@@ -339,6 +340,10 @@ def main():
         act_times.append(time.perf_counter() - t0)
 
     params = list(model.parameters())
+    med = lambda v: sorted(v)[len(v) // 2]
+    if args.act_only:
+        print(json.dumps({"act_s": med(act_times), "threads": torch.get_num_threads(), "params": sum(q.numel() for q in params)}))
+        return
     opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0)
     ema = [q.detach().clone() for q in params]
     cams, proprio, prompt, pmask = inputs(args.batch)
@@ -369,7 +374,6 @@ def main():
         t0 = time.perf_counter()
         train_step()
         train_times.append(time.perf_counter() - t0)
-    med = lambda v: sorted(v)[len(v) // 2]
     print(json.dumps({
         "act_s": med(act_times),
         "train_step_s": med(train_times),

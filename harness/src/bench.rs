@@ -31,6 +31,9 @@ pub enum Bench {
         /// A python with torch for the PyTorch reference (else $TENMA_BENCH_PYTHON; else none).
         #[arg(long)]
         torch: Option<std::path::PathBuf>,
+        /// Only `act` (no training step): minutes less at paper size.
+        #[arg(long, conflicts_with = "batches")]
+        act_only: bool,
     },
     /// Every policy's act latency at one profile's sizes, side by side in one run.
     Policies {
@@ -44,7 +47,9 @@ pub enum Bench {
 pub fn run(what: Bench) -> Result<()> {
     match what {
         Bench::Env { steps, size } => env(steps, size),
-        Bench::Policy { profiles, batches, reps, torch } => crate::policy_bench::bench(&profiles, &batches, reps, torch),
+        Bench::Policy { profiles, batches, reps, torch, act_only } => {
+            crate::policy_bench::bench(&profiles, if act_only { &[] } else { &batches }, reps, torch)
+        }
         Bench::Policies { profile, reps } => crate::policy_bench::compare(&profile, reps),
     }
 }

@@ -150,6 +150,23 @@ fn time_median(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(median(times))
 }
 
+/// One observation's tokens through the profile's widest linear layer ([rows, d] x [d, out]):
+/// candle's own matmul (the `gemm` crate) against the models' (`policies::nn::matmul`, OpenBLAS).
+fn matmul_line(rows: usize, d: usize, out: usize, reps: usize, dev: &Device) -> Result<String> {
+    let x = Tensor::randn(0f32, 1.0, (rows, d), dev)?;
+    let w = Tensor::randn(0f32, 1.0, (out, d), dev)?.t()?;
+    let reps = reps.max(5);
+    let candle_s = time_median(reps, || x.matmul(&w).map(|_| ()).map_err(Into::into))?;
+    let blas_s = time_median(reps, || policies::nn::matmul(&x, &w).map(|_| ()).map_err(Into::into))?;
+    let gflops = |s: f64| 2.0 * (rows * d * out) as f64 / s / 1e9;
+    Ok(format!(
+        "matmul [{rows}, {d}] x [{d}, {out}], median of {reps}: candle's (gemm crate) {:.1} GFLOP/s, OpenBLAS {:.1} GFLOP/s: {:.2}x faster",
+        gflops(candle_s),
+        gflops(blas_s),
+        candle_s / blas_s
+    ))
+}
+
 /// Seconds of one `act` (batch 1) and of one training step (loss, backward, AdamW, EMA) per
 /// batch, the step as one pass and, for candle, as `shards` parallel passes over parts of it.
 struct Measured {
@@ -193,17 +210,23 @@ fn measure(cfg: TenmaConfig, image: usize, batches: &[usize], shards: usize, rep
     Ok(Measured { params: model.num_params(), act_s, train_step_s, sharded_step_s })
 }
 
-/// The same shapes in PyTorch eager (harness/bench/tenma_torch.py), one process per batch size.
+/// The same shapes in PyTorch eager (harness/bench/tenma_torch.py), one process per batch size
+/// (no batches: one process that times `act` only).
 fn measure_torch(python: &Path, cfg: &TenmaConfig, image: usize, batches: &[usize], reps: usize, threads: usize) -> Result<Measured> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/tenma_torch.py");
     let mut act_s = Vec::new();
     let mut train_step_s = Vec::new();
     let mut params = 0;
-    for &batch in batches {
+    let runs: Vec<Option<usize>> = if batches.is_empty() { vec![None] } else { batches.iter().copied().map(Some).collect() };
+    for batch in runs {
         let out = Command::new(python)
             .arg(&script)
             .args(["--config", &serde_json::to_string(cfg)?])
-            .args(["--batch", &batch.to_string(), "--reps", &reps.to_string()])
+            .args(match batch {
+                Some(b) => vec!["--batch".to_string(), b.to_string()],
+                None => vec!["--act-only".to_string()],
+            })
+            .args(["--reps", &reps.to_string()])
             .args(["--cameras", &CAMERAS.to_string(), "--tokens", &DINO_TOKENS.to_string()])
             .args(["--image", &image.to_string(), "--prompt-tokens", &PROMPT_TOKENS.to_string()])
             .args(["--threads", &threads.to_string()])
@@ -215,7 +238,9 @@ fn measure_torch(python: &Path, cfg: &TenmaConfig, image: usize, batches: &[usiz
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("tenma_torch.py output")?;
         let field = |k: &str| v[k].as_f64().with_context(|| format!("tenma_torch.py printed no {k}"));
         act_s.push(field("act_s")?);
-        train_step_s.push(field("train_step_s")?);
+        if batch.is_some() {
+            train_step_s.push(field("train_step_s")?);
+        }
         params = field("params")? as usize;
     }
     Ok(Measured { params, act_s: median(act_s), train_step_s, sharded_step_s: vec![] })
@@ -259,6 +284,8 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
             "{profile}: d = {}, {} heads, {} + {} blocks, {image} px cameras, {tokens} tokens per camera, n = {}, {} DDIM steps",
             base.dim, base.num_heads, base.encoder_layers, base.decoder_layers, base.action_horizon, base.sampler.num_inference_steps
         );
+        let obs_tokens = CAMERAS * tokens * base.obs_horizon;
+        println!("{profile}: {}", matmul_line(obs_tokens, base.dim, base.mlp_ratio * base.dim, reps, &dev)?);
         let mut per_encoder = Vec::new();
         for (name, attention) in [("factorized", EncoderAttention::Factorized), ("full attention", EncoderAttention::Full)] {
             let cfg = TenmaConfig { encoder_attention: attention, ..base };
@@ -288,16 +315,15 @@ pub fn bench(profiles: &[String], batches: &[usize], reps: usize, torch: Option<
         let ratios = |of: &dyn Fn(usize) -> f64| {
             batches.iter().enumerate().map(|(i, b)| format!("b={b} {:.2}x", of(i))).collect::<Vec<_>>().join(", ")
         };
-        println!(
-            "{profile}, full / factorized: act latency {:.2}x, train step {}",
-            full.act_s / f.act_s,
-            ratios(&|i| full.train_step_s[i] / f.train_step_s[i])
-        );
-        println!(
-            "{profile}, {shards} shards / 1 pass, train step: factorized {}; full attention {}",
-            ratios(&|i| f.sharded_step_s[i] / f.train_step_s[i]),
-            ratios(&|i| full.sharded_step_s[i] / full.train_step_s[i])
-        );
+        println!("{profile}, full / factorized: act latency {:.2}x", full.act_s / f.act_s);
+        if !batches.is_empty() {
+            println!("{profile}, full / factorized: train step {}", ratios(&|i| full.train_step_s[i] / f.train_step_s[i]));
+            println!(
+                "{profile}, {shards} shards / 1 pass, train step: factorized {}; full attention {}",
+                ratios(&|i| f.sharded_step_s[i] / f.train_step_s[i]),
+                ratios(&|i| full.sharded_step_s[i] / full.train_step_s[i])
+            );
+        }
     }
     println!();
     println!("{header}");

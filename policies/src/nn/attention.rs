@@ -5,7 +5,7 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{Linear, RmsNorm, linear, scaled_masked_softmax};
+use super::{Linear, RmsNorm, linear, matmul, scaled_masked_softmax};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AttentionConfig {
@@ -89,8 +89,8 @@ impl Attention {
         }
         let q = q.transpose(1, 2)?.contiguous()?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let p = scaled_masked_softmax(&q.matmul(&kv.k.t()?)?, scale, mask)?;
-        let out = p.matmul(&kv.v)?;
+        let p = scaled_masked_softmax(&matmul(&q, &kv.k.t()?)?, scale, mask)?;
+        let out = matmul(&p, &kv.v)?;
         self.o.forward(&out.transpose(1, 2)?.reshape((b, nq, d))?)
     }
 

@@ -42,7 +42,7 @@ impl Module for Linear {
         let (lead, last) = dims.split_at(dims.len().saturating_sub(1));
         let in_dim = last.first().copied().unwrap_or(1);
         let rows = lead.iter().product::<usize>();
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = super::matmul(&x.reshape((rows, in_dim))?, &self.weight.t()?)?;
         let y = match &self.bias {
             Some(b) => super::ops::bias_add(&y, b)?,
             None => y,
