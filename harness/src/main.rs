@@ -267,10 +267,13 @@ fn main() -> ExitCode {
         // SAFETY: no other thread exists yet.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", threads) };
     }
-    if matches!(cli.command, Command::Train { .. } | Command::EvalAll { .. }) && std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+    if matches!(cli.command, Command::Train { .. } | Command::EvalAll { .. } | Command::Bench { .. })
+        && std::env::var_os("CANDLE_NUM_THREADS").is_none()
+    {
         // candle's element-wise ops run on a pool of spinning worker threads; with eval's own
         // workers (or anything else on a 2-core machine) they wait for cores more than they
-        // work, so these stages run them inline (matmuls still use every core).
+        // work, so these stages run them inline (matmuls still use every core). The benchmarks
+        // too, so that they time what training runs.
         // SAFETY: no other thread exists yet.
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
