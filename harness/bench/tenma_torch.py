@@ -298,6 +298,8 @@ def main():
     ap.add_argument("--prompt-tokens", type=int, required=True)
     ap.add_argument("--threads", type=int, required=True)
     args = ap.parse_args()
+    if (args.batch is None) != args.act_only:
+        ap.error("give one of --batch and --act-only")
     torch.set_num_threads(args.threads)
     cfg = json.loads(args.config)
     torch.manual_seed(0)
