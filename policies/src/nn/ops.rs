@@ -4,6 +4,7 @@
 //! devices and dtypes fall back to the composite forms.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 use super::fastmath::{self, vectorized};
 
@@ -26,6 +27,24 @@ pub(crate) fn fused_cpu(ts: &[&Tensor]) -> bool {
 
 fn last_dim(l: &Layout) -> usize {
     l.shape().dims().last().copied().unwrap_or(1).max(1)
+}
+
+/// Below this many elements a kernel runs on the calling thread: splitting costs more.
+const PAR_MIN_LEN: usize = 1 << 15;
+
+/// Runs `f(start, part)` over `dst` in parts of whole rows of `row` elements, `start` being the
+/// part's offset in `dst`; on rayon's threads when `dst` is large. candle's element-wise thread
+/// pool is off in training and eval (harness/src/main.rs), so without this one core would idle
+/// through them in `act`. Each output element depends only on its own row, so the result does
+/// not depend on the split.
+fn for_row_parts(dst: &mut [f32], row: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    let threads = rayon::current_num_threads();
+    if dst.len() < PAR_MIN_LEN || threads == 1 {
+        return f(0, dst);
+    }
+    // A few parts per thread, so a thread slowed by other work does not hold up the rest.
+    let part = (dst.len() / row).div_ceil(4 * threads).max(1) * row;
+    dst.par_chunks_mut(part).enumerate().for_each(|(i, p)| f(i * part, p));
 }
 
 /// Turns a row of logits with maximum `max` into probabilities: e^(y - max) / sum.
@@ -56,14 +75,16 @@ impl CustomOp1 for SoftmaxLastDim {
         let src = f32_data(storage, layout, self.name())?;
         let dim = last_dim(layout);
         let mut dst = vec![0f32; src.len()];
-        for (s, d) in src.chunks_exact(dim).zip(dst.chunks_exact_mut(dim)) {
-            let mut max = f32::NEG_INFINITY;
-            for (x, y) in s.iter().zip(d.iter_mut()) {
-                *y = self.scale * x;
-                max = max.max(*y);
+        for_row_parts(&mut dst, dim, |start, part| {
+            for (s, d) in src[start..].chunks_exact(dim).zip(part.chunks_exact_mut(dim)) {
+                let mut max = f32::NEG_INFINITY;
+                for (x, y) in s.iter().zip(d.iter_mut()) {
+                    *y = self.scale * x;
+                    max = max.max(*y);
+                }
+                normalize_exp(d, max);
             }
-            normalize_exp(d, max);
-        }
+        });
         Ok((CpuStorage::F32(dst), layout.shape().clone()))
     }
 
@@ -95,16 +116,18 @@ impl CustomOp2 for SoftmaxBwd {
         let (y, g) = (f32_data(ys, yl, self.name())?, f32_data(gs, gl, self.name())?);
         let dim = last_dim(yl);
         let mut dx = vec![0f32; y.len()];
-        for ((y, g), dx) in y
-            .chunks_exact(dim)
-            .zip(g.chunks_exact(dim))
-            .zip(dx.chunks_exact_mut(dim))
-        {
-            let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
-            for ((dx, y), g) in dx.iter_mut().zip(y).zip(g) {
-                *dx = self.scale * y * (g - dot);
+        for_row_parts(&mut dx, dim, |start, part| {
+            for ((y, g), dx) in y[start..]
+                .chunks_exact(dim)
+                .zip(g[start..].chunks_exact(dim))
+                .zip(part.chunks_exact_mut(dim))
+            {
+                let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
+                for ((dx, y), g) in dx.iter_mut().zip(y).zip(g) {
+                    *dx = self.scale * y * (g - dot);
+                }
             }
-        }
+        });
         Ok((CpuStorage::F32(dx), yl.shape().clone()))
     }
 }
@@ -161,19 +184,22 @@ impl CustomOp2 for ScaledMaskedSoftmax {
         }
         let dim = last_dim(sl);
         let mstride = ml.stride().last().copied().unwrap_or(1);
+        let mask_rows = row_offsets(ml);
         let mut dst = vec![0f32; src.len()];
-        for ((s, d), mo) in src
-            .chunks_exact(dim)
-            .zip(dst.chunks_exact_mut(dim))
-            .zip(row_offsets(ml))
-        {
-            let mut max = f32::NEG_INFINITY;
-            for (j, (x, y)) in s.iter().zip(d.iter_mut()).enumerate() {
-                *y = self.scale * x + mask[mo + j * mstride];
-                max = max.max(*y);
+        for_row_parts(&mut dst, dim, |start, part| {
+            for ((s, d), mo) in src[start..]
+                .chunks_exact(dim)
+                .zip(part.chunks_exact_mut(dim))
+                .zip(&mask_rows[start / dim..])
+            {
+                let mut max = f32::NEG_INFINITY;
+                for (j, (x, y)) in s.iter().zip(d.iter_mut()).enumerate() {
+                    *y = self.scale * x + mask[mo + j * mstride];
+                    max = max.max(*y);
+                }
+                normalize_exp(d, max);
             }
-            normalize_exp(d, max);
-        }
+        });
         Ok((CpuStorage::F32(dst), sl.shape().clone()))
     }
 
@@ -223,10 +249,12 @@ impl CustomOp1 for GeluErf {
         // Loops rather than `collect`: the iterator adaptors' fold is not inlined into the AVX2
         // copy and would run scalar.
         let mut y = vec![0f32; x.len()];
-        vectorized(|| {
-            for (y, &x) in y.iter_mut().zip(x) {
-                *y = x * normal_cdf(x);
-            }
+        for_row_parts(&mut y, 1, |start, part| {
+            vectorized(|| {
+                for (y, &x) in part.iter_mut().zip(&x[start..]) {
+                    *y = x * normal_cdf(x);
+                }
+            })
         });
         Ok((CpuStorage::F32(y), layout.shape().clone()))
     }
@@ -256,10 +284,12 @@ impl CustomOp2 for GeluErfBwd {
         let (x, g) = (f32_data(xs, xl, self.name())?, f32_data(gs, gl, self.name())?);
         let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
         let mut dx = vec![0f32; x.len()];
-        vectorized(|| {
-            for ((dx, &x), &g) in dx.iter_mut().zip(x).zip(g) {
-                *dx = g * (normal_cdf(x) + x * inv_sqrt_2pi * fastmath::exp(-0.5 * x * x));
-            }
+        for_row_parts(&mut dx, 1, |start, part| {
+            vectorized(|| {
+                for ((dx, &x), &g) in part.iter_mut().zip(&x[start..]).zip(&g[start..]) {
+                    *dx = g * (normal_cdf(x) + x * inv_sqrt_2pi * fastmath::exp(-0.5 * x * x));
+                }
+            })
         });
         Ok((CpuStorage::F32(dx), xl.shape().clone()))
     }
@@ -445,6 +475,22 @@ pub(crate) mod tests {
         }
         assert!(bias_add(&y, &b.narrow(0, 0, 5)?).is_err());
         Ok(())
+    }
+
+    #[test]
+    fn inputs_split_across_threads_match_composite_in_values_and_gradients() -> Result<()> {
+        // 40960 elements: above PAR_MIN_LEN, so the kernels run in parts on rayon's threads.
+        let shape = [64, 40, 16];
+        assert!(shape.iter().product::<usize>() >= PAR_MIN_LEN);
+        check_unary(&shape, gelu_erf, |x| x.gelu_erf())?;
+        check_unary(&shape, softmax_last_dim, |x| candle_nn::ops::softmax(x, D::Minus1))?;
+        let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(4);
+        let mask = crate::rng::randn(&mut rng, (64, 1, 16), &Device::Cpu)?;
+        check_unary(
+            &shape,
+            |x| scaled_masked_softmax(x, 0.5, Some(&mask)),
+            |x| candle_nn::ops::softmax(&(x * 0.5)?.broadcast_add(&mask)?, D::Minus1),
+        )
     }
 
     #[test]
