@@ -3,8 +3,8 @@
 //!
 //! Why not candle's CPU matmul: the `gemm` crate behind it ran Tenma's paper-size linear layers
 //! ([2048, 384] x [384, 1536]) at ~35 GFLOP/s on the project's 2-core VM with one thread or two,
-//! where OpenBLAS ran ~80 with one and ~130 with two (`tenma bench policy` prints both, side by
-//! side). At paper size the GEMMs are most of `act` and of a training step.
+//! where OpenBLAS ran ~80 with one and 90-140 with two (`tenma bench policy` prints both, side by
+//! side). At paper size the GEMMs were 72% of `act`.
 //!
 //! Threads: every sgemm call is single-threaded (OpenBLAS's own pool is set to one thread) and
 //! the op splits a product into independent tasks (batch entries, or row blocks of one big
@@ -20,7 +20,6 @@ use rayon::prelude::*;
 
 #[link(name = "openblas")]
 unsafe extern "C" {
-    #[allow(clippy::too_many_arguments)]
     fn cblas_sgemm(
         layout: c_int,
         trans_a: c_int,
@@ -123,7 +122,8 @@ fn f32_storage<'a>(s: &'a CpuStorage) -> Result<&'a [f32]> {
     }
 }
 
-/// One sgemm: rows `r0..r0 + rows` of one batch entry's output.
+/// One sgemm: `rows` rows of one batch entry's output, with the offsets of its first row of A,
+/// its B and its first output row.
 struct Task {
     a: usize,
     b: usize,
