@@ -95,8 +95,7 @@ pub fn run(tasks: &[TaskName], variants: &[Variant], episodes: u64, seed_start: 
 }
 
 /// `--pretraining`: every pretraining task's expert on every embodiment, one progress bar each;
-/// prints successes and the final distance success is judged on (`tasks::pretraining::Outcome`),
-/// marking the pairs the corpus leaves out.
+/// prints successes and the final distance success is judged on (`tasks::pretraining::Outcome`).
 pub fn run_pretraining(episodes: u64, seed_start: u64) -> Result<()> {
     use tasks::embodiment::Robot;
     use tasks::pretraining::PretrainingTask;
@@ -121,9 +120,8 @@ pub fn run_pretraining(episodes: u64, seed_start: u64) -> Result<()> {
             outcomes.sort_by(|a, b| a.distance.total_cmp(&b.distance));
             let n = outcomes.len();
             let ok = outcomes.iter().filter(|o| o.success).count();
-            let corpus = if task.supports(robot) { "" } else { " (not in the corpus)" };
             println!(
-                "| {} | {name}{corpus} | {ok}/{n} | {:.1}% | {:.1} / {:.1} |",
+                "| {} | {name} | {ok}/{n} | {:.1}% | {:.1} / {:.1} |",
                 robot.id(),
                 100.0 * ok as f64 / n.max(1) as f64,
                 1e3 * outcomes[n / 2].distance,

@@ -189,9 +189,9 @@ fn ik_reaches_reachable_targets_on_every_embodiment() {
     }
 }
 
-/// Every pretraining task's expert succeeds on at least 90% of seeds on every embodiment whose
-/// corpus holds it, judged from the simulator (the tool's or the cube's distance to the marker);
-/// holding home with the gripper open instead does not.
+/// Every pretraining task's expert succeeds on at least 90% of seeds on every embodiment,
+/// judged from the simulator (the tool's or the cube's distance to the marker); holding home
+/// with the gripper open instead does not.
 #[test]
 fn every_pretraining_expert_succeeds_on_every_embodiment() {
     const SEEDS: u64 = 20;

@@ -18,6 +18,8 @@ use std::sync::Once;
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::ops::leading_offsets;
+
 #[link(name = "openblas")]
 unsafe extern "C" {
     fn cblas_sgemm(
@@ -103,18 +105,6 @@ impl Operand {
     }
 }
 
-/// Offsets of every leading index's matrix, in row-major order of the leading dimensions.
-fn batch_offsets(l: &Layout) -> Vec<usize> {
-    let dims = l.dims();
-    let lead = &dims[..dims.len() - 2];
-    let strides = &l.stride()[..dims.len() - 2];
-    let mut offsets = vec![l.start_offset()];
-    for (&d, &s) in lead.iter().zip(strides) {
-        offsets = offsets.iter().flat_map(|&o| (0..d).map(move |i| o + i * s)).collect();
-    }
-    offsets
-}
-
 fn f32_storage<'a>(s: &'a CpuStorage) -> Result<&'a [f32]> {
     match s {
         CpuStorage::F32(v) => Ok(v),
@@ -170,9 +160,9 @@ impl CustomOp2 for MatMul {
         let threads = rayon::current_num_threads();
         let split = if batches < threads && m * n * k >= SPLIT_MIN_MACS { threads.min(m) } else { 1 };
         let block = m.div_ceil(split);
-        let tasks: Vec<Task> = batch_offsets(l1)
+        let tasks: Vec<Task> = leading_offsets(l1, 2)
             .into_iter()
-            .zip(batch_offsets(l2))
+            .zip(leading_offsets(l2, 2))
             .enumerate()
             .flat_map(|(i, (oa, ob))| {
                 (0..m).step_by(block).map(move |r0| Task {
@@ -217,10 +207,10 @@ impl CustomOp2 for MatMul {
     }
 
     fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (r, grad) = (a.rank(), grad.contiguous()?);
+        let r = a.rank();
         // d(AB)/dA = G B^T, d(AB)/dB = A^T G: transposed views, which sgemm reads in place.
-        let ga = matmul(&grad, &b.transpose(r - 2, r - 1)?)?;
-        let gb = matmul(&a.transpose(r - 2, r - 1)?, &grad)?;
+        let ga = matmul(grad, &b.transpose(r - 2, r - 1)?)?;
+        let gb = matmul(&a.transpose(r - 2, r - 1)?, grad)?;
         Ok((Some(ga), Some(gb)))
     }
 }

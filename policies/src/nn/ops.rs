@@ -148,10 +148,11 @@ struct ScaledMaskedSoftmax {
     scale: f32,
 }
 
-/// Offsets of the rows (all dimensions but the last) of a strided layout, in row-major order.
-fn row_offsets(l: &Layout) -> Vec<usize> {
+/// Offsets of every index of a strided layout's dimensions but its `inner` last ones, in
+/// row-major order: the rows (`inner` = 1) or the matrices (`inner` = 2) of a tensor.
+pub(crate) fn leading_offsets(l: &Layout, inner: usize) -> Vec<usize> {
     let dims = l.shape().dims();
-    let lead = dims.len().saturating_sub(1);
+    let lead = dims.len().saturating_sub(inner);
     let mut offsets = vec![l.start_offset()];
     // Outermost dimension first: every offset so far fans out over the next dimension's indices.
     for (&n, &stride) in dims[..lead].iter().zip(&l.stride()[..lead]) {
@@ -184,7 +185,7 @@ impl CustomOp2 for ScaledMaskedSoftmax {
         }
         let dim = last_dim(sl);
         let mstride = ml.stride().last().copied().unwrap_or(1);
-        let mask_rows = row_offsets(ml);
+        let mask_rows = leading_offsets(ml, 1);
         let mut dst = vec![0f32; src.len()];
         for_row_parts(&mut dst, dim, |start, part| {
             for ((s, d), mo) in src[start..]

@@ -101,10 +101,11 @@ impl TabletopTask for Carry {
 
     /// The cube at rest where `seed` draws it in front of the arm (for place, the marker beside
     /// it on the table; for pick, where the lift ends), and the expert's path planned with the
-    /// tool kept as it is at home where IK can, else by position only (a draw neither can follow
-    /// is drawn again).
+    /// tool kept as it is at home, tipped down by the embodiment's `grasp_tip`, where IK can,
+    /// else by position only (a draw neither can follow is drawn again).
     fn reset(&mut self, seed: u64) -> Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let tip = self.sim.spec().robot.grasp_tip();
         for _ in 0..50 {
             let cube = reset_with_cube(&mut self.sim, &mut rng)?;
             let goal = match self.task {
@@ -117,7 +118,7 @@ impl TabletopTask for Carry {
             self.sim.set_target(goal);
             let segments = self.segments(cube, goal);
             let lines: Vec<_> = segments.iter().map(|&(to, n, _)| (to, n)).collect();
-            if let Some((plan, _)) = plan_segments(&mut self.sim, &lines) {
+            if let Some((plan, _)) = plan_segments(&mut self.sim, &lines, tip) {
                 let openings = segments.iter().flat_map(|&(_, n, open)| std::iter::repeat_n(open, n));
                 (self.start, self.goal, self.plan) = (cube, goal, plan.into_iter().zip(openings).collect());
                 return Ok(());

@@ -16,7 +16,7 @@ use crate::embodiment::{CONTROL_HZ, Robot, RobotSim, robots_dir};
 use crate::error::{Result, SimError};
 use crate::ik::{Goal, IkParams};
 use crate::record::{EpisodeMeta, EpisodeRecord, Frame};
-use crate::rotation::Mat3;
+use crate::rotation::{self, Mat3};
 use crate::sim::Pose;
 
 pub use carry::{Carry, PICK_HEIGHT, PICK_PROMPTS, PICK_STEPS, PLACE_PROMPTS, PLACE_STEPS, PLACE_TOLERANCE};
@@ -68,15 +68,6 @@ impl PretrainingTask {
         }
     }
 
-    /// Whether `robot`'s scripted expert does this task well enough (at least 90% of seeds) for
-    /// the corpus (`tenma expert-check --pretraining` prints every pair; the numbers are over
-    /// 100 seeds, results/pretraining/README.md). Left out: ALOHA's pick (16 of the first 20
-    /// seeds, 93 of 100: the cube slides down in its grip while held up; its place, which sets
-    /// the cube down sooner, is in).
-    pub fn supports(self, robot: Robot) -> bool {
-        !matches!((self, robot), (PretrainingTask::Pick, Robot::AlohaViperX))
-    }
-
     /// The task on `robot`; fails for an embodiment whose arm 0 has no tool site or whose model
     /// cannot be built.
     pub fn create(self, robot: Robot) -> Result<Box<dyn TabletopTask>> {
@@ -91,9 +82,10 @@ impl PretrainingTask {
     }
 }
 
-/// Every (embodiment, task) of the corpus, embodiment by embodiment.
+/// Every (embodiment, task) of the corpus, embodiment by embodiment: each expert succeeds on at
+/// least 90% of seeds (`tenma expert-check --pretraining`, results/pretraining/README.md).
 pub fn corpus() -> impl Iterator<Item = (Robot, PretrainingTask)> {
-    Robot::ALL.into_iter().flat_map(|robot| PretrainingTask::ALL.into_iter().filter(move |t| t.supports(robot)).map(move |t| (robot, t)))
+    Robot::ALL.into_iter().flat_map(|robot| PretrainingTask::ALL.into_iter().map(move |t| (robot, t)))
 }
 
 /// Where the cube starts, relative to the embodiment's `task_origin` (x forward, y left).
@@ -209,17 +201,18 @@ pub(crate) fn draw_near_origin<const N: usize>(sim: &RobotSim, rng: &mut ChaCha8
     p
 }
 
-
-/// Arm 0's joint targets that move the tool along the straight line from `from` to `to` in `n`
-/// steps (minimum-jerk in time), each solved by IK of `goal` from the last for the tool at
-/// orientation `rot` (`Goal::Position` ignores it); `None` if one does not converge. `q` ends at
-/// the last solution.
-pub(crate) fn line(sim: &mut RobotSim, goal: Goal, rot: &Mat3, from: [f64; 3], to: [f64; 3], n: usize, q: &mut Vec<f64>) -> Option<Vec<Vec<f64>>> {
+/// Arm 0's joint targets that move the tool along the straight line `(from, to)` in `n` steps
+/// (minimum-jerk in time), each solved by IK of `goal` from the last for the tool at orientation
+/// `rot` tipped down by an angle going from `tips.0` to `tips.1` on the same schedule
+/// (`Goal::Position` ignores the orientation); `None` if one does not converge. `q` ends at the
+/// last solution.
+pub(crate) fn line(sim: &mut RobotSim, goal: Goal, rot: &Mat3, tips: (f64, f64), (from, to): ([f64; 3], [f64; 3]), n: usize, q: &mut Vec<f64>) -> Option<Vec<Vec<f64>>> {
     (1..=n)
         .map(|t| {
             let s = min_jerk(t, n);
             let pos = [0, 1, 2].map(|k| from[k] + s * (to[k] - from[k]));
-            let solution = sim.solve_ik(0, goal, &Pose { pos, rot: *rot }, q, &IkParams::default())?;
+            let rot = rotation::mul(&rotation::axis_angle([0.0, 1.0, 0.0], tips.0 + s * (tips.1 - tips.0)), rot);
+            let solution = sim.solve_ik(0, goal, &Pose { pos, rot }, q, &IkParams::default())?;
             solution.converged.then(|| {
                 *q = solution.q;
                 q.clone()
@@ -229,14 +222,17 @@ pub(crate) fn line(sim: &mut RobotSim, goal: Goal, rot: &Mat3, from: [f64; 3], t
 }
 
 /// Arm 0's joint targets through the straight segments `(to, steps)` from the tool's current
-/// position, with the tool kept at its current orientation where IK can, else by position only;
-/// and the orientation the tool ends in. `None` if neither converges along the way.
-pub(crate) fn plan_segments(sim: &mut RobotSim, segments: &[([f64; 3], usize)]) -> Option<(Vec<Vec<f64>>, Mat3)> {
+/// position, with the tool at its current orientation tipped down by `tip` (radians about the
+/// world's y axis, reached along the first segment: every embodiment faces +x, so this turns
+/// the tool's forward direction towards the table) where IK can, else by position only; and
+/// the orientation the tool ends in. `None` if neither converges along the way.
+pub(crate) fn plan_segments(sim: &mut RobotSim, segments: &[([f64; 3], usize)], tip: f64) -> Option<(Vec<Vec<f64>>, Mat3)> {
     let start = sim.tool_pose(0)?;
     [Goal::Pose, Goal::Position].into_iter().find_map(|goal| {
         let (mut q, mut from, mut plan) = (sim.arm_q(0), start.pos, Vec::new());
-        for &(to, n) in segments {
-            plan.extend(line(sim, goal, &start.rot, from, to, n, &mut q)?);
+        for (k, &(to, n)) in segments.iter().enumerate() {
+            let tips = if k == 0 { (0.0, tip) } else { (tip, tip) };
+            plan.extend(line(sim, goal, &start.rot, tips, (from, to), n, &mut q)?);
             from = to;
         }
         Some((plan, sim.tool_pose_at(0, &q)?.rot))

@@ -104,7 +104,7 @@ impl TabletopTask for Push {
             let start = [cube[0] - STANDOFF, cube[1], cube[2] + PUSH_LIFT];
             let above = [start[0], start[1], start[2] + 0.1];
             let [approach, lower] = PUSH_SEGMENTS;
-            if let Some((plan, rot)) = plan_segments(&mut self.sim, &[(above, approach), (start, lower)]) {
+            if let Some((plan, rot)) = plan_segments(&mut self.sim, &[(above, approach), (start, lower)], 0.0) {
                 self.q = plan.last().expect("segments of at least one step").clone();
                 (self.plan, self.rot, self.aim, self.arrived) = (plan, rot, start, false);
                 return Ok(());
