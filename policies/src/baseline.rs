@@ -2,13 +2,14 @@
 //! dropout, the masked diffusion loss, and PyTorch's initialisers where their authors rely on them.
 
 use candle_core::{D, DType, Module, Tensor};
-use candle_nn::{Embedding, Init, Linear, VarBuilder, embedding, linear};
+use candle_nn::{Embedding, Init, VarBuilder, embedding};
 use rand::Rng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::diffusion::{NoiseSchedule, denoising_loss};
 use crate::error::{Result, invalid};
+use crate::nn::{Linear, linear};
 use crate::policy::{Batch, Camera, ObsWindow, Prompt};
 use crate::tenma::{LanguageInput, per_sample};
 

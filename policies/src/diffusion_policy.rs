@@ -26,7 +26,7 @@
 use std::sync::Mutex;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Init, Linear, VarBuilder, VarMap};
+use candle_nn::{Init, VarBuilder, VarMap};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -42,7 +42,7 @@ use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
 use crate::encoders::spatial_softmax::SpatialSoftmax;
 use crate::error::{Result, invalid};
-use crate::nn::{Attention, AttentionConfig, LayerNorm, additive_mask, seeded_var_builder};
+use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
 use crate::tenma::LanguageInput;
@@ -300,11 +300,11 @@ impl DiffusionPolicy {
                             vb.pp("pool"),
                         )?;
                         let proj =
-                            candle_nn::linear(pool.out_dim(), cfg.image_feature_dim, vb.pp("proj"))?;
+                            linear(pool.out_dim(), cfg.image_feature_dim, vb.pp("proj"))?;
                         CameraEncoder::ResNet { trunk, pool, proj }
                     }
                     BaselineVision::Tokens { dim, per_camera } => CameraEncoder::Tokens {
-                        proj: candle_nn::linear(per_camera * dim, cfg.image_feature_dim, vb.pp("proj"))?,
+                        proj: linear(per_camera * dim, cfg.image_feature_dim, vb.pp("proj"))?,
                         per_camera,
                     },
                 })

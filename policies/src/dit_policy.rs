@@ -16,7 +16,7 @@
 use std::sync::Mutex;
 
 use candle_core::{D, DType, Device, Module, Tensor};
-use candle_nn::{Linear, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
@@ -30,8 +30,8 @@ use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
 use crate::nn::{
-    Attention, AttentionConfig, LayerNorm, TimestepEmbedder, seeded_var_builder, sinusoidal_range,
-    softmax_last_dim,
+    Attention, AttentionConfig, LayerNorm, Linear, TimestepEmbedder, linear, matmul,
+    seeded_var_builder, sinusoidal_range, softmax_last_dim,
 };
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
@@ -140,8 +140,8 @@ impl PosAttention {
         let q = split(self.q.forward(&qk_in)?)?;
         let k = split(self.k.forward(&qk_in)?)?;
         let v = split(self.v.forward(x)?)?;
-        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        let out = softmax_last_dim(&scores)?.matmul(&v)?;
+        let scores = (matmul(&q, &k.t()?)? / (hd as f64).sqrt())?;
+        let out = matmul(&softmax_last_dim(&scores)?, &v)?;
         Ok(self.o.forward(&out.transpose(1, 2)?.reshape((b, n, d))?)?)
     }
 }
@@ -325,13 +325,13 @@ impl DitPolicy {
                     .collect::<candle_core::Result<_>>()?;
                 let feat = cfg.resnet.out_channels();
                 let proj = (feat != d)
-                    .then(|| candle_nn::linear(feat, d, vb.pp("vision_proj")))
+                    .then(|| linear(feat, d, vb.pp("vision_proj")))
                     .transpose()?;
                 CameraEncoders::ResNets { nets, proj }
             }
             BaselineVision::Tokens { dim, per_camera } => CameraEncoders::Tokens {
                 proj: (0..cfg.num_cameras)
-                    .map(|i| candle_nn::linear(dim, d, vb.pp(format!("cameras.{i}.proj"))))
+                    .map(|i| linear(dim, d, vb.pp(format!("cameras.{i}.proj"))))
                     .collect::<candle_core::Result<_>>()?,
                 per_camera,
             },
@@ -349,7 +349,7 @@ impl DitPolicy {
         let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
         Ok(Self {
             cameras,
-            proprio: candle_nn::linear(cfg.proprio_dim, d, vb.pp("proprio"))?,
+            proprio: linear(cfg.proprio_dim, d, vb.pp("proprio"))?,
             prompt: PooledPrompt::new(cfg.language, d, vb.pp("prompt"))?,
             encoder: (0..cfg.encoder_layers).map(layer).collect::<Result<_>>()?,
             action_proj: FeedForward::new(

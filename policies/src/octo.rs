@@ -16,7 +16,7 @@
 use std::sync::Mutex;
 
 use candle_core::{D, DType, Device, Module, Tensor};
-use candle_nn::{Embedding, GroupNorm, Linear, VarBuilder, VarMap, embedding, group_norm, linear};
+use candle_nn::{Embedding, GroupNorm, VarBuilder, VarMap, embedding, group_norm};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
@@ -27,7 +27,7 @@ use crate::baseline::{
 };
 use crate::diffusion::{Ddpm, DdpmConfig, DdpmVariance, NoiseSchedule, timestep_tensor};
 use crate::error::{Result, invalid};
-use crate::nn::{Attention, AttentionConfig, LayerNorm, additive_mask, seeded_var_builder};
+use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
 use crate::tenma::LanguageInput;

@@ -10,12 +10,12 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use super::unigram::Unigram;
 use crate::error::{Error, Result, invalid};
-use crate::nn::{Attention, AttentionConfig, RmsNorm, additive_mask};
+use crate::nn::{Attention, AttentionConfig, Linear, RmsNorm, additive_mask};
 
 fn default_max_distance() -> usize {
     128
