@@ -113,18 +113,21 @@ pub fn compare(profile: &str, reps: usize) -> Result<()> {
     let image = image_size(profile)?;
     println!(
         "act latency per policy, profile {profile}: batch 1, 4 cameras (Tenma paper: DINOv2-S tokens, its frozen encoder not run; \
-         otherwise {image}x{image} pixels through each policy's own encoder), {} threads, median of {reps}",
+         otherwise pixels through each policy's own encoder, at the profile's {image} px unless the model is built for another size), \
+         {} threads, median of {reps}",
         candle_core::utils::get_num_threads()
     );
-    println!("| policy | trainable params | act (s) | act Hz | actions/s at n = chunk |");
-    println!("|---|---|---|---|---|");
+    println!("| policy | trainable params | images (px) | act (s) | act Hz | actions/s at n = chunk |");
+    println!("|---|---|---|---|---|---|");
     for policy in policies::zoo::POLICIES {
         let cfg = profiles::policy_config(policy, profile)?;
         let model = cfg.build(&dev)?;
+        let image = cfg.image_size().unwrap_or(image);
         let (obs, prompt) = policy_inputs(&cfg, image, &dev)?;
         let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
+        let pixels = if cfg.token_dim().is_some() { "tokens".to_string() } else { image.to_string() };
         println!(
-            "| {policy} | {:.2}M | {act_s:.3} | {:.2} | {:.1} |",
+            "| {policy} | {:.2}M | {pixels} | {act_s:.3} | {:.2} | {:.1} |",
             model.num_params() as f64 / 1e6,
             1.0 / act_s,
             cfg.action_horizon() as f64 / act_s

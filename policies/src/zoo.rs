@@ -142,6 +142,16 @@ impl PolicyConfig {
         }
     }
 
+    /// The side of the square images the policy is built for, where it fixes one: Octo's own
+    /// stem, whose patch tokens have one learned position each. `None` where any size works
+    /// (the ResNets pool, Tenma's patch positions are sinusoidal) or it takes tokens.
+    pub fn image_size(&self) -> Option<usize> {
+        match self {
+            PolicyConfig::Octo(c) if c.vision == BaselineVision::Own => Some(c.image_size),
+            _ => None,
+        }
+    }
+
     /// The frozen image encoder whose tokens the policy takes, if it takes tokens (the
     /// baselines' controlled comparison always uses DINOv2-S's).
     pub fn frozen_encoder(&self) -> Option<FrozenEncoder> {

@@ -426,6 +426,20 @@ impl Experiment {
             }
             self.policy_config(policy).with_context(|| format!("{file}: [model.{policy}]"))?;
         }
+        // A model built for other images would fail at its first training step, after the demos.
+        for policy in &c.policies {
+            let cfg = self.policy_config(policy).with_context(|| format!("{file}: policy {policy}"))?;
+            if let Some(size) = cfg.image_size()
+                && size != c.demos.image_size
+            {
+                bail!(
+                    "{file}: {policy} is built for {size}x{size} images (configs/policies/{policy}.toml [{}] image_size, \
+                     or [model.{policy}]), demos.image_size is {}",
+                    self.model_profile(),
+                    c.demos.image_size
+                );
+            }
+        }
         Ok(())
     }
 
@@ -562,21 +576,21 @@ mod tests {
 
     #[test]
     fn defaults_fill_missing_keys() {
-        let exp = Experiment::parse("[train]\nsteps = 7\n", Path::new("e.toml"), "e").unwrap();
+        let exp = Experiment::parse("[train]\nsteps = 7\n", Path::new("smoke.toml"), "smoke").unwrap();
         assert_eq!(exp.config.train.steps, 7);
         assert_eq!(exp.config.train.lr, 1e-4);
         assert_eq!(exp.config.tasks, TaskName::ALL.to_vec());
-        assert_eq!(exp.model_profile(), "e");
+        assert_eq!(exp.model_profile(), "smoke");
         assert_eq!(exp.config.controlled, None);
         assert_eq!(exp.config.demos.env().initial_joint_noise, EnvConfig::default().initial_joint_noise);
-        let jittered = Experiment::parse("[demos]\nimage_size = 32\nreset_joint_noise = 0.03\n", Path::new("e.toml"), "e").unwrap();
+        let jittered = Experiment::parse("[demos]\nimage_size = 32\nreset_joint_noise = 0.03\n", Path::new("smoke.toml"), "smoke").unwrap();
         let env = jittered.config.demos.env();
         assert_eq!((env.image_width, env.image_height, env.initial_joint_noise), (32, 32, 0.03));
         assert_eq!(env.scene.high_camera, tasks::SceneParams::default().high_camera);
         let zoomed = "[demos.high_camera]\npos = [-0.3, 0.0, 1.9]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n";
-        let zoomed = Experiment::parse(zoomed, Path::new("e.toml"), "e").unwrap();
+        let zoomed = Experiment::parse(zoomed, Path::new("smoke.toml"), "smoke").unwrap();
         assert_eq!(zoomed.config.demos.env().scene.high_camera, CameraPose { pos: [-0.3, 0.0, 1.9], target: [0.0, 0.0, 0.75], fovy: 30.0 });
-        let controlled = Experiment::parse("[controlled]\ntokens_per_camera = 4\n", Path::new("e.toml"), "e").unwrap();
+        let controlled = Experiment::parse("[controlled]\ntokens_per_camera = 4\n", Path::new("smoke.toml"), "smoke").unwrap();
         assert_eq!(controlled.config.controlled.map(|c| c.tokens_per_camera), Some(4));
     }
 
@@ -592,6 +606,16 @@ mod tests {
         assert_ne!(want.noise_samples, 1, "the profile must differ for this test to mean anything");
         want.noise_samples = 1;
         assert_eq!(got, want);
+    }
+
+    #[test]
+    fn a_policy_built_for_other_images_is_refused_at_load() {
+        // Octo's smoke stem is built for 32x32 images.
+        let octo = |size: usize| format!("model_profile = \"smoke\"\npolicies = [\"octo\"]\n[demos]\nimage_size = {size}\n");
+        assert!(Experiment::parse(&octo(32), Path::new("e.toml"), "e").is_ok());
+        let err = Experiment::parse(&octo(48), Path::new("e.toml"), "e").unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(msg.contains("e.toml: octo is built for 32x32 images") && msg.contains("demos.image_size is 48"), "{msg}");
     }
 
     #[test]
