@@ -174,8 +174,7 @@ impl SmallStem {
             x = norm.forward(&conv.forward(&x)?)?.relu()?;
         }
         let x = self.out.forward(&x)?;
-        // contiguous: candle 0.11's Linear on this transposed view mixes batch elements.
-        Ok(x.flatten_from(2)?.transpose(1, 2)?.contiguous()?)
+        Ok(x.flatten_from(2)?.transpose(1, 2)?)
     }
 }
 
