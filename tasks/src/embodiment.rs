@@ -150,9 +150,10 @@ impl Robot {
     }
 
     /// How far pick and place tip the tool down from its home orientation (radians about the
-    /// world's y axis): ALOHA's gripper points forward at home, and kept level it reached cubes
-    /// near its base only with the waist swung 1.4 rad and the forearm rolled to match, a path
-    /// its fingers came down on top of the cube along (pick 16/20 seeds, 20/20 tipped 0.6-1.0).
+    /// world's y axis). ALOHA's gripper points forward at home; held so, it reached cubes near
+    /// its base only with the waist swung ~1.4 rad and the forearm rolled to match, and along
+    /// that path its fingers landed on top of the cube (pick 16/20 seeds; tipped 0.6-1.0 rad,
+    /// 20/20).
     pub fn grasp_tip(self) -> f64 {
         match self {
             Robot::AlohaViperX => std::f64::consts::FRAC_PI_4,
