@@ -161,7 +161,7 @@ enum Command {
         /// An experiment file to use instead of configs/experiment/<profile>.toml.
         #[arg(long)]
         config: Option<PathBuf>,
-        #[arg(long, default_value = "tenma", value_parser = ["tenma"])]
+        #[arg(long, default_value = "tenma", value_parser = policies::zoo::POLICIES)]
         policy: String,
         /// Folder of MCAP episodes.
         #[arg(long)]
@@ -339,5 +339,19 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn train_takes_every_policy_of_the_zoo() {
+        for policy in policies::zoo::POLICIES {
+            let cli = Cli::try_parse_from(["tenma", "train", "--policy", policy, "--demos", "d", "--out", "o"]).unwrap();
+            assert!(matches!(cli.command, Command::Train { policy: p, .. } if p == *policy));
+        }
+        assert!(Cli::try_parse_from(["tenma", "train", "--policy", "act", "--demos", "d", "--out", "o"]).is_err());
     }
 }
