@@ -11,7 +11,7 @@ use crate::diffusion::{NoiseSchedule, denoising_loss};
 use crate::error::{Result, invalid};
 use crate::nn::{Linear, linear};
 use crate::policy::{Batch, Camera, ObsWindow, Prompt};
-use crate::tenma::{LanguageInput, per_sample};
+use crate::tenma::{FrozenEncoder, LanguageInput, per_sample};
 
 /// How a baseline sees its cameras.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -20,9 +20,15 @@ pub enum BaselineVision {
     /// Its authors' trainable image encoder.
     #[default]
     Own,
-    /// The controlled comparison: the frozen-encoder tokens every policy gets (`dim` wide),
-    /// pooled to `per_camera` tokens per frame ([`Camera::pooled_tokens`]).
-    Tokens { dim: usize, per_camera: usize },
+    /// The controlled comparison: the frozen-encoder tokens every policy gets (`dim` wide, from
+    /// `encoder`), pooled to `per_camera` tokens per frame ([`Camera::pooled_tokens`]).
+    Tokens {
+        dim: usize,
+        per_camera: usize,
+        // Left out for DINOv2-S, so configurations from before the choice read the same.
+        #[serde(default, skip_serializing_if = "FrozenEncoder::is_dinov2")]
+        encoder: FrozenEncoder,
+    },
 }
 
 /// The RGB frames [B, h, 3, H, W] of a camera; the baselines train their own image encoders.

@@ -303,7 +303,7 @@ impl DiffusionPolicy {
                             linear(pool.out_dim(), cfg.image_feature_dim, vb.pp("proj"))?;
                         CameraEncoder::ResNet { trunk, pool, proj }
                     }
-                    BaselineVision::Tokens { dim, per_camera } => CameraEncoder::Tokens {
+                    BaselineVision::Tokens { dim, per_camera, .. } => CameraEncoder::Tokens {
                         proj: linear(per_camera * dim, cfg.image_feature_dim, vb.pp("proj"))?,
                         per_camera,
                     },

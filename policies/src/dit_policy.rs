@@ -329,7 +329,7 @@ impl DitPolicy {
                     .transpose()?;
                 CameraEncoders::ResNets { nets, proj }
             }
-            BaselineVision::Tokens { dim, per_camera } => CameraEncoders::Tokens {
+            BaselineVision::Tokens { dim, per_camera, .. } => CameraEncoders::Tokens {
                 proj: (0..cfg.num_cameras)
                     .map(|i| linear(dim, d, vb.pp(format!("cameras.{i}.proj"))))
                     .collect::<candle_core::Result<_>>()?,

@@ -82,8 +82,16 @@ pub enum FrozenEncoder {
 }
 
 impl FrozenEncoder {
-    fn is_dinov2(&self) -> bool {
+    pub(crate) fn is_dinov2(&self) -> bool {
         *self == FrozenEncoder::Dinov2Small
+    }
+
+    /// The width of its tokens.
+    pub fn token_dim(self) -> usize {
+        match self {
+            FrozenEncoder::Dinov2Small => 384,
+            FrozenEncoder::EfficientnetLite0 => crate::encoders::efficientnet::TOKEN_DIM,
+        }
     }
 }
 

@@ -110,13 +110,13 @@ impl PolicyConfig {
         }
     }
 
-    /// The controlled comparison's variant: every policy sees the same frozen-encoder tokens,
+    /// The controlled comparison's variant: every policy sees the same tokens of `encoder`,
     /// `dim` wide, pooled to `per_camera` per frame, in place of its own image encoder.
-    pub fn with_controlled_vision(self, dim: usize, per_camera: usize) -> Self {
-        let own = BaselineVision::Tokens { dim, per_camera };
+    pub fn with_controlled_vision(self, encoder: FrozenEncoder, dim: usize, per_camera: usize) -> Self {
+        let own = BaselineVision::Tokens { dim, per_camera, encoder };
         match self {
             PolicyConfig::Tenma(c) => PolicyConfig::Tenma(TenmaConfig {
-                vision: VisionInput::Tokens { dim, per_camera: Some(per_camera), encoder: FrozenEncoder::Dinov2Small },
+                vision: VisionInput::Tokens { dim, per_camera: Some(per_camera), encoder },
                 ..c
             }),
             PolicyConfig::DitPolicy(c) => PolicyConfig::DitPolicy(DitPolicyConfig { vision: own, ..c }),
@@ -152,12 +152,20 @@ impl PolicyConfig {
         }
     }
 
-    /// The frozen image encoder whose tokens the policy takes, if it takes tokens (the
-    /// baselines' controlled comparison always uses DINOv2-S's).
+    /// The frozen image encoder whose tokens the policy takes, if it takes tokens.
     pub fn frozen_encoder(&self) -> Option<FrozenEncoder> {
+        let baseline = |v: BaselineVision| match v {
+            BaselineVision::Tokens { encoder, .. } => Some(encoder),
+            BaselineVision::Own => None,
+        };
         match self {
-            PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { encoder, .. }, .. }) => Some(*encoder),
-            _ => self.token_dim().map(|_| FrozenEncoder::Dinov2Small),
+            PolicyConfig::Tenma(c) => match c.vision {
+                VisionInput::Tokens { encoder, .. } => Some(encoder),
+                VisionInput::Patch { .. } | VisionInput::Stem { .. } => None,
+            },
+            PolicyConfig::DitPolicy(c) => baseline(c.vision),
+            PolicyConfig::DiffusionPolicy(c) => baseline(c.vision),
+            PolicyConfig::Octo(c) => baseline(c.vision),
         }
     }
 
@@ -226,9 +234,14 @@ mod tests {
         let mut bad = paper.config_json();
         bad["vision"] = serde_json::json!({ "kind": "tokens", "dim": 112, "encoder": "dinov3" });
         assert!(PolicyConfig::from_json("tenma", bad).is_err(), "an unknown encoder is refused");
-        // The baselines' controlled comparison keeps DINOv2-S's tokens.
-        let dit = PolicyConfig::paper("dit_policy")?.with_controlled_vision(384, 4);
+        // A baseline in the controlled comparison names its encoder the same way: DINOv2-S's
+        // implicitly, any other in its configuration, which round-trips.
+        let dit = PolicyConfig::paper("dit_policy")?.with_controlled_vision(FrozenEncoder::Dinov2Small, 384, 4);
         assert_eq!(dit.frozen_encoder(), Some(FrozenEncoder::Dinov2Small));
+        assert!(dit.config_json()["vision"].get("encoder").is_none(), "{}", dit.config_json()["vision"]);
+        let dit = PolicyConfig::paper("dit_policy")?.with_controlled_vision(FrozenEncoder::EfficientnetLite0, 112, 4);
+        assert_eq!((dit.frozen_encoder(), dit.token_dim()), (Some(FrozenEncoder::EfficientnetLite0), Some(112)));
+        assert_eq!(PolicyConfig::from_json("dit_policy", dit.config_json())?, dit);
         assert_eq!(PolicyConfig::paper("dit_policy")?.frozen_encoder(), None);
         Ok(())
     }

@@ -15,6 +15,7 @@ use tasks::scene::CameraPose;
 use tasks::task::{TaskName, Variant};
 
 use policies::standardizer::StatsScope;
+use policies::tenma::FrozenEncoder;
 use policies::zoo::PolicyConfig;
 
 use crate::profiles;
@@ -59,6 +60,10 @@ pub struct ExperimentConfig {
 pub struct ControlledConfig {
     /// Tokens per camera and frame, each the mean of an equal share of the encoder's tokens.
     pub tokens_per_camera: usize,
+    /// Whose tokens: the paper's DINOv2-S (the default), or `efficientnet_lite0`, whose weights
+    /// `just setup` fetches where DINOv2's cannot be had.
+    #[serde(default)]
+    pub encoder: FrozenEncoder,
 }
 
 /// The pretraining corpus and schedule (`ExperimentConfig::pretraining`).
@@ -627,6 +632,7 @@ mod tests {
             ("tasks = [\"pick_cups\"]\n", "pick_cups"),
             ("[controlled]\ntokens = 4\n", "tokens"),
             ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
+            ("[controlled]\ntokens_per_camera = 4\nencoder = \"dinov3\"\n", "dinov3"),
             ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
             ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
             ("[train]\ntask_weights = { pick_cup = 0.0 }\n", "train.task_weights"),

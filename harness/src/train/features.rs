@@ -29,8 +29,6 @@ pub const DINOV2_ENV: &str = "TENMA_DINOV2";
 pub const EFFICIENTNET_ENV: &str = "TENMA_EFFICIENTNET";
 /// Written next to the weights of every checkpoint trained on cached tokens: which encoder.
 pub const FILE: &str = "vision.json";
-/// Width of DINOv2-S's tokens.
-pub const DINOV2_SMALL_DIM: usize = 384;
 /// The cache's folder inside a demos folder.
 pub const DIR: &str = "features";
 /// Images per encoder call while filling the cache.

@@ -46,7 +46,7 @@ pub struct Outcome {
 pub fn model_config(exp: &Experiment, policy: &str) -> Result<PolicyConfig> {
     let cfg = exp.policy_config(policy)?.with_seed(exp.config.seed);
     Ok(match exp.config.controlled {
-        Some(c) => cfg.with_controlled_vision(features::DINOV2_SMALL_DIM, c.tokens_per_camera),
+        Some(c) => cfg.with_controlled_vision(c.encoder, c.encoder.token_dim(), c.tokens_per_camera),
         None => cfg,
     })
 }
@@ -448,16 +448,20 @@ mod tests {
         use candle_core::Tensor;
         use policies::policy::{Batch, Camera, ObsWindow};
         use policies::standardizer::NUM_SLOTS;
+        use crate::train::config::ControlledConfig;
         let mut exp = Experiment::load("smoke")?;
-        exp.config.controlled = Some(crate::train::config::ControlledConfig { tokens_per_camera: 2 });
         let dev = Device::Cpu;
         for name in policies::zoo::POLICIES {
             let own = crate::profiles::policy_config(name, "smoke")?;
-            let cfg = model_config(&exp, name)?;
-            assert_eq!(cfg.token_dim(), Some(features::DINOV2_SMALL_DIM), "{name}");
-            assert_eq!(own.token_dim(), None, "{name}");
+            assert_eq!((own.token_dim(), own.frozen_encoder()), (None, None), "{name}");
+            // Every policy gets the encoder the experiment names, DINOv2-S unless it names one.
+            for (encoder, dim) in [(FrozenEncoder::Dinov2Small, 384), (FrozenEncoder::EfficientnetLite0, 112)] {
+                exp.config.controlled = Some(ControlledConfig { tokens_per_camera: 2, encoder });
+                let cfg = model_config(&exp, name)?;
+                assert_eq!((cfg.token_dim(), cfg.frozen_encoder()), (Some(dim), Some(encoder)), "{name}");
+            }
             // Shared tokens 6 wide, 4 per frame pooled to 2, for the four cameras.
-            let cfg = own.with_controlled_vision(6, 2).with_seed(1);
+            let cfg = own.with_controlled_vision(FrozenEncoder::Dinov2Small, 6, 2).with_seed(1);
             let model = cfg.build(&dev)?;
             let names: Vec<String> = model.varmap().data().lock().unwrap().keys().cloned().collect();
             assert!(
