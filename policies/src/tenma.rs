@@ -89,7 +89,7 @@ impl FrozenEncoder {
     /// The width of its tokens.
     pub fn token_dim(self) -> usize {
         match self {
-            FrozenEncoder::Dinov2Small => 384,
+            FrozenEncoder::Dinov2Small => crate::encoders::dinov2::Dinov2Config::small().hidden_size,
             FrozenEncoder::EfficientnetLite0 => crate::encoders::efficientnet::TOKEN_DIM,
         }
     }

@@ -425,15 +425,14 @@ impl Experiment {
         {
             bail!("{file}: model_profile '{p}' is not one of {:?}", profiles::PROFILES);
         }
-        for policy in c.model.keys() {
-            if !c.policies.contains(policy) {
-                bail!("{file}: [model.{policy}] is not one of the experiment's policies {:?}", c.policies);
-            }
-            self.policy_config(policy).with_context(|| format!("{file}: [model.{policy}]"))?;
+        if let Some(policy) = c.model.keys().find(|p| !c.policies.contains(p)) {
+            bail!("{file}: [model.{policy}] is not one of the experiment's policies {:?}", c.policies);
         }
-        // A model built for other images would fail at its first training step, after the demos.
+        // Every policy's configuration is read here, once: a model built for other images would
+        // fail at its first training step, after the demos.
         for policy in &c.policies {
-            let cfg = self.policy_config(policy).with_context(|| format!("{file}: policy {policy}"))?;
+            let table = if c.model.contains_key(policy) { format!("[model.{policy}]") } else { format!("policy {policy}") };
+            let cfg = self.policy_config(policy).with_context(|| format!("{file}: {table}"))?;
             if let Some(size) = cfg.image_size()
                 && size != c.demos.image_size
             {
