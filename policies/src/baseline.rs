@@ -7,7 +7,7 @@ use rand::Rng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
-use crate::diffusion::{NoiseSchedule, denoising_loss};
+use crate::diffusion::{Ddim, Ddpm, DiffusionRecipe, NoiseSchedule, Prediction, denoising_loss};
 use crate::error::{Result, invalid};
 use crate::nn::{Linear, linear};
 use crate::policy::{Batch, Camera, ObsWindow, Prompt};
@@ -186,34 +186,116 @@ impl FeedForward {
     }
 }
 
-/// Epsilon-prediction loss of `predict(x_t, t)` over real steps and active action slots, with
-/// timesteps uniform in [0, N) and Gaussian noise from `rng`.
-pub(crate) fn diffusion_loss(
+/// What a baseline's loss draws and regresses on: its authors' settings (uniform timesteps, the
+/// noise as target, one noisy copy per window) or the controlled comparison's shared recipe.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct LossDraws {
+    pub timestep_power: f64,
+    pub prediction: Prediction,
+    pub copies: usize,
+}
+
+impl LossDraws {
+    pub fn of(recipe: Option<DiffusionRecipe>) -> Self {
+        match recipe {
+            None => Self { timestep_power: 1.0, prediction: Prediction::Epsilon, copies: 1 },
+            Some(r) => Self {
+                timestep_power: r.timestep_power,
+                prediction: r.sampler.prediction,
+                copies: r.noise_samples,
+            },
+        }
+    }
+}
+
+/// Each sample `copies` times in a row, [B, ...] -> [B * copies, ...]: the conditioning of a
+/// window's noisy copies, repeated after the observation encoder so that it runs once per window
+/// (the copies' gradients sum back into it).
+pub(crate) fn repeat_samples(x: &Tensor, copies: usize) -> Result<Tensor> {
+    if copies == 1 {
+        return Ok(x.clone());
+    }
+    let dims = x.dims();
+    let expanded = [&[dims[0], copies][..], &dims[1..]].concat();
+    let mut repeated = dims.to_vec();
+    repeated[0] *= copies;
+    Ok(x.unsqueeze(1)?.broadcast_as(expanded)?.reshape(repeated)?)
+}
+
+/// The batch's chunk [B, n, A] and its loss weight [B, n, A]: 1 on real steps of active slots.
+pub(crate) fn chunk_and_weight(
     batch: &Batch,
-    schedule: &NoiseSchedule,
     horizon: usize,
     action_dim: usize,
-    rng: &mut SmallRng,
-    predict: impl FnOnce(&Tensor, &Tensor, &mut SmallRng) -> Result<Tensor>,
-) -> Result<Tensor> {
+) -> Result<(Tensor, Tensor)> {
     let (b, n, a) = batch.action.dims3()?;
     if n != horizon || a != action_dim {
         return Err(invalid(
             "action",
-            format!("[{b}, {n}, {a}], expected [B, {horizon}, {action_dim}]"),
+            format!("must be [B, {horizon}, {action_dim}], got [{b}, {n}, {a}]"),
         ));
     }
-    let dev = batch.action.device();
-    let ts = schedule.sample_timesteps(rng, b, 1.0);
-    let noise = crate::rng::randn(rng, (b, n, a), dev)?;
-    let x_t = schedule.add_noise(&batch.action, &noise, &ts)?;
-    let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), b, dev)?;
-    let pred = predict(&x_t, &t, rng)?;
     let mut weight = batch.action_pad.to_dtype(DType::F32)?.reshape((b, n, 1))?;
     if let Some(m) = &batch.action_mask {
         weight = weight.broadcast_mul(&per_sample(m, b, a, "action mask")?.unsqueeze(1)?)?;
     }
-    Ok(denoising_loss(&pred, &noise, Some(&weight))?)
+    Ok((batch.action.clone(), weight.broadcast_as((b, n, a))?.contiguous()?))
+}
+
+/// The denoising loss of `predict(x_t, t, rng)` on `chunks` [B, G, n, A] (G chunks per window:
+/// 1, or Octo's one per observation step), averaged over the entries where `weight` (same
+/// shape) is non-zero. Each chunk is noised `draws.copies` times; `predict` gets the rows
+/// [B * copies * G, n, A] in that order (window, copy, chunk), so its conditioning must be
+/// repeated by [`repeat_samples`] the same way. Timesteps and noise come from `rng`.
+pub(crate) fn diffusion_loss(
+    chunks: &Tensor,
+    weight: &Tensor,
+    schedule: &NoiseSchedule,
+    draws: LossDraws,
+    rng: &mut SmallRng,
+    predict: impl FnOnce(&Tensor, &Tensor, &mut SmallRng) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let (b, g, n, a) = chunks.dims4()?;
+    let rows = b * draws.copies * g;
+    let x0 = repeat_samples(chunks, draws.copies)?.reshape((rows, n, a))?;
+    let weight = repeat_samples(weight, draws.copies)?.reshape((rows, n, a))?;
+    let dev = chunks.device();
+    let ts = schedule.sample_timesteps(rng, rows, draws.timestep_power);
+    let noise = crate::rng::randn(rng, (rows, n, a), dev)?;
+    let x_t = schedule.add_noise(&x0, &noise, &ts)?;
+    let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), rows, dev)?;
+    let pred = predict(&x_t, &t, rng)?;
+    Ok(denoising_loss(&pred, draws.prediction.target(&x0, &noise), Some(&weight))?)
+}
+
+/// A baseline's inference chain: its authors' sampler, or the shared recipe's DDIM.
+#[derive(Debug, Clone)]
+pub(crate) enum Chain {
+    Ddpm(Ddpm),
+    Ddim(Ddim),
+}
+
+impl Chain {
+    /// Runs the chain from `x` (pure noise); DDPM's fresh noise comes from `rng`.
+    pub fn sample(
+        &self,
+        x: Tensor,
+        rng: &mut SmallRng,
+        predict: impl FnMut(&Tensor, usize) -> Result<Tensor>,
+    ) -> Result<Tensor> {
+        match self {
+            Chain::Ddpm(s) => s.sample(x, rng, predict),
+            Chain::Ddim(s) => s.sample(x, predict),
+        }
+    }
+
+    #[cfg(test)]
+    pub fn timesteps(&self) -> &[usize] {
+        match self {
+            Chain::Ddpm(s) => s.timesteps(),
+            Chain::Ddim(s) => s.timesteps(),
+        }
+    }
 }
 
 /// Checks every baseline runs through: random inputs, gradient coverage, overfitting, checkpoints.
@@ -223,6 +305,8 @@ pub(crate) mod testing {
     use rand::SeedableRng;
     use rand::rngs::SmallRng;
 
+    use super::repeat_samples;
+    use crate::diffusion::{DdimConfig, DiffusionRecipe, Prediction, Spacing};
     use crate::error::Result;
     use crate::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
     use crate::rng::randn;
@@ -295,6 +379,97 @@ pub(crate) mod testing {
             action_pad: Tensor::ones((b, n), DType::F32, &dev)?,
             action_mask: None,
         })
+    }
+
+    /// The shared recipe the baselines' recipe tests train with: x0 target, timesteps favouring
+    /// the noisy end, `copies` noisy copies per window.
+    pub fn recipe(copies: usize) -> DiffusionRecipe {
+        DiffusionRecipe {
+            train_timesteps: 100,
+            timestep_power: 1.5,
+            noise_samples: copies,
+            sampler: DdimConfig {
+                num_inference_steps: 8,
+                prediction: Prediction::Sample,
+                spacing: Spacing::Leading,
+                steps_offset: 0,
+                clip_sample: true,
+                clip_sample_range: 1.0,
+                set_alpha_to_one: true,
+            },
+        }
+    }
+
+    /// `b` with every camera's frames replaced by random frozen-encoder tokens [B, h, n, d].
+    pub fn with_tokens(b: &Batch, n: usize, d: usize, seed: u64) -> Result<Batch> {
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let (batch, h, _) = b.obs.proprio.dims3()?;
+        let mut out = b.clone();
+        for cam in &mut out.obs.cameras {
+            *cam = Camera::Tokens(randn(&mut rng, (batch, h, n, d), &Device::Cpu)?);
+        }
+        Ok(out)
+    }
+
+    /// `b` with every window `copies` times in a row.
+    pub fn repeat_windows(b: &Batch, copies: usize) -> Result<Batch> {
+        let r = |t: &Tensor| repeat_samples(t, copies);
+        let prompt = match &b.prompt {
+            Prompt::Tokens { ids, mask } => Prompt::Tokens { ids: r(ids)?, mask: r(mask)? },
+            Prompt::Embeddings { embeddings, mask } => {
+                Prompt::Embeddings { embeddings: r(embeddings)?, mask: r(mask)? }
+            }
+        };
+        let cameras = b.obs.cameras.iter().map(|c| {
+            Ok(match c {
+                Camera::Pixels(p) => Camera::Pixels(r(p)?),
+                Camera::Tokens(t) => Camera::Tokens(r(t)?),
+            })
+        });
+        Ok(Batch {
+            obs: ObsWindow {
+                cameras: cameras.collect::<Result<_>>()?,
+                proprio: r(&b.obs.proprio)?,
+                proprio_mask: b.obs.proprio_mask.clone(),
+                embodiment: b.obs.embodiment,
+            },
+            prompt,
+            action: r(&b.action)?,
+            action_pad: r(&b.action_pad)?,
+            action_mask: b.action_mask.clone(),
+        })
+    }
+
+    /// `with_copies` (recipe with k noisy copies per window) and `plain` (the same weights, one
+    /// copy) give the same loss and gradients, `with_copies` on `b` and `plain` on `b` with every
+    /// window repeated k times, both from one generator seed: the copies repeat the conditioning
+    /// and draw their timesteps and noise as the repeated windows would.
+    pub fn noise_copies_equal_repeated_windows(
+        with_copies: &impl Policy,
+        plain: &impl Policy,
+        b: &Batch,
+        copies: usize,
+    ) -> Result<()> {
+        let repeated = repeat_windows(b, copies)?;
+        let rng = || SmallRng::seed_from_u64(5);
+        let (lk, l1) = (with_copies.loss(b, &mut rng())?, plain.loss(&repeated, &mut rng())?);
+        let (vk, v1) = (lk.to_scalar::<f32>()?, l1.to_scalar::<f32>()?);
+        assert!((vk - v1).abs() <= 1e-5 * v1.abs(), "{}: {vk} vs {v1}", plain.kind());
+        let (gk, g1) = (lk.backward()?, l1.backward()?);
+        let other = plain.varmap().data().lock().unwrap();
+        for (name, var) in with_copies.varmap().data().lock().unwrap().iter() {
+            let (a, b) = (gk.get(var.as_tensor()), g1.get(other[name].as_tensor()));
+            let (Some(a), Some(b)) = (a, b) else {
+                assert!(a.is_none() && b.is_none(), "{name}: a gradient on one side only");
+                continue;
+            };
+            // The floor: gradients that vanish in exact arithmetic (a key bias under softmax)
+            // are rounding noise on both sides.
+            let scale = b.abs()?.max_all()?.to_scalar::<f32>()?;
+            let diff = max_diff(a, b);
+            assert!(diff <= 1e-4 * scale + 1e-6, "{}: {name}: gradients differ by {diff}", plain.kind());
+        }
+        Ok(())
     }
 
     fn opt(lr: f64, steps: usize) -> OptimConfig {

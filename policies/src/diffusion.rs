@@ -153,6 +153,49 @@ pub struct DdimConfig {
     pub set_alpha_to_one: bool,
 }
 
+/// The diffusion settings every policy of the controlled comparison trains and samples with, in
+/// place of its authors' own, so that the comparison varies the networks and not the recipe.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiffusionRecipe {
+    /// Steps of the squaredcos_cap_v2 training schedule ([`NoiseSchedule::squaredcos_cap_v2`]).
+    pub train_timesteps: usize,
+    /// Training timesteps are drawn by [`NoiseSchedule::sample_timesteps`] with this power:
+    /// 1 is uniform, above 1 favours the noisiest steps.
+    pub timestep_power: f64,
+    /// Noisy copies of each window's chunk per training step, each with its own timestep and
+    /// noise; the observation is encoded once and only the conditioning it yields is repeated.
+    pub noise_samples: usize,
+    /// The DDIM sampler at act. Its `prediction` (eps, or x0 "sample") is also the training
+    /// target.
+    pub sampler: DdimConfig,
+}
+
+impl DiffusionRecipe {
+    /// Refuses settings no policy can train with.
+    pub fn validate(&self) -> crate::error::Result<()> {
+        use crate::error::invalid;
+        if self.train_timesteps == 0 {
+            return Err(invalid("recipe.train_timesteps", "must be at least 1, got 0"));
+        }
+        if !(self.timestep_power.is_finite() && self.timestep_power > 0.0) {
+            let got = self.timestep_power;
+            return Err(invalid("recipe.timestep_power", format!("must be positive, got {got}")));
+        }
+        if self.noise_samples == 0 {
+            return Err(invalid("recipe.noise_samples", "must be at least 1, got 0"));
+        }
+        let (s, n) = (self.sampler.num_inference_steps, self.train_timesteps);
+        if s == 0 || s > n {
+            return Err(invalid(
+                "recipe.sampler.num_inference_steps",
+                format!("must be in 1..={n} (recipe.train_timesteps), got {s}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Deterministic DDIM (eta = 0).
 #[derive(Debug, Clone)]
 pub struct Ddim {

@@ -32,11 +32,12 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
-    FeedForward, Gelu, PooledPrompt, check_obs, diffusion_loss, dropout, linear_init,
-    masked_proprio, pixels,
+    Chain, FeedForward, Gelu, LossDraws, PooledPrompt, check_obs, chunk_and_weight, diffusion_loss,
+    dropout, linear_init, masked_proprio, pixels, repeat_samples,
 };
 use crate::diffusion::{
-    Ddim, DdimConfig, Ddpm, DdpmConfig, NoiseSchedule, Prediction, Spacing, timestep_tensor,
+    Ddim, DdimConfig, Ddpm, DdpmConfig, DiffusionRecipe, NoiseSchedule, Prediction, Spacing,
+    timestep_tensor,
 };
 use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
@@ -84,6 +85,10 @@ pub struct DiffusionPolicyConfig {
     pub emb_dropout: f64,
     pub train_timesteps: usize,
     pub sampler: Sampler,
+    /// None: the authors' diffusion (`train_timesteps`, uniform timesteps, the noise as target,
+    /// `sampler`). Some: the controlled comparison's shared recipe replaces all of it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recipe: Option<DiffusionRecipe>,
     pub seed: u64,
 }
 
@@ -120,6 +125,7 @@ impl DiffusionPolicyConfig {
                 clip_sample_range: 1.0,
                 set_alpha_to_one: true,
             }),
+            recipe: None,
             seed: 0,
         }
     }
@@ -241,11 +247,6 @@ enum CameraEncoder {
     Tokens { proj: Linear, per_camera: usize },
 }
 
-enum Chain {
-    Ddpm(Ddpm),
-    Ddim(Ddim),
-}
-
 /// Encoded observations, reused by every denoising step.
 pub struct DpContext {
     /// [B, 1 + To, n_emb]: the prompt token and the observation tokens, without positions.
@@ -274,10 +275,18 @@ pub struct DiffusionPolicy {
 
 impl DiffusionPolicy {
     fn build(cfg: DiffusionPolicyConfig, dev: &Device) -> Result<Self> {
-        if let Sampler::Ddim(c) = cfg.sampler
-            && c.prediction != Prediction::Epsilon
-        {
-            return Err(invalid("Diffusion Policy sampler.prediction", "the baselines are trained on the noise (epsilon) only"));
+        match (cfg.recipe, cfg.sampler) {
+            (Some(r), _) => r.validate()?,
+            (None, Sampler::Ddim(c)) if c.prediction != Prediction::Epsilon => {
+                return Err(invalid(
+                    "Diffusion Policy sampler.prediction",
+                    format!(
+                        "must be epsilon, the authors' target (a recipe sets another), got {:?}",
+                        c.prediction
+                    ),
+                ));
+            }
+            (None, _) => {}
         }
         if !cfg.n_emb.is_multiple_of(cfg.num_heads) || !(0.0..=1.0).contains(&cfg.crop_ratio) {
             return Err(invalid(
@@ -314,10 +323,20 @@ impl DiffusionPolicy {
         let nn = vb.pp("noise_net");
         let lin = |i: usize, o: usize, name: &str| linear_init(i, o, NOISE_NET_INIT, nn.pp(name));
         let n = cfg.action_horizon;
-        let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
-        let sampler = match cfg.sampler {
-            Sampler::Ddpm(c) => Chain::Ddpm(Ddpm::new(&schedule, c)?),
-            Sampler::Ddim(c) => Chain::Ddim(Ddim::new(&schedule, c)?),
+        let (schedule, sampler) = match cfg.recipe {
+            Some(r) => {
+                let schedule = NoiseSchedule::squaredcos_cap_v2(r.train_timesteps);
+                let sampler = Chain::Ddim(Ddim::new(&schedule, r.sampler)?);
+                (schedule, sampler)
+            }
+            None => {
+                let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
+                let sampler = match cfg.sampler {
+                    Sampler::Ddpm(c) => Chain::Ddpm(Ddpm::new(&schedule, c)?),
+                    Sampler::Ddim(c) => Chain::Ddim(Ddim::new(&schedule, c)?),
+                };
+                (schedule, sampler)
+            }
         };
         let model = Self {
             cameras,
@@ -481,9 +500,13 @@ impl Policy for DiffusionPolicy {
     }
 
     fn loss(&self, batch: &Batch, rng: &mut SmallRng) -> Result<Tensor> {
+        let draws = LossDraws::of(self.cfg.recipe);
+        let (chunk, weight) =
+            chunk_and_weight(batch, self.cfg.action_horizon, self.cfg.action_dim)?;
         let ctx = self.encode(&batch.obs, &batch.prompt, Some(&mut *rng))?;
-        let (n, a) = (self.cfg.action_horizon, self.cfg.action_dim);
-        diffusion_loss(batch, &self.schedule, n, a, rng, |x_t, t, rng| {
+        let ctx = DpContext { cond: repeat_samples(&ctx.cond, draws.copies)? };
+        let (chunk, weight) = (chunk.unsqueeze(1)?, weight.unsqueeze(1)?);
+        diffusion_loss(&chunk, &weight, &self.schedule, draws, rng, |x_t, t, rng| {
             self.predict_noise(&ctx, x_t, t, Some(rng))
         })
     }
@@ -498,15 +521,11 @@ impl Policy for DiffusionPolicy {
             (b, self.cfg.action_horizon, self.cfg.action_dim),
             dev,
         )?;
-        let eps = |x: &Tensor, t: usize| -> Result<Tensor> {
+        self.sampler.sample(x, &mut rng, |x, t| {
             Ok(self
                 .predict_noise(&ctx, x, &timestep_tensor(t, b, dev)?, None)?
                 .detach())
-        };
-        match &self.sampler {
-            Chain::Ddim(s) => s.sample(x, eps),
-            Chain::Ddpm(s) => s.sample(x, &mut *rng, eps),
-        }
+        })
     }
 }
 
@@ -705,6 +724,19 @@ mod tests {
             ..SIZES
         };
         testing::overfits(&model, &sizes, 400, 5e-3, 4.0, true)
+    }
+
+    #[test]
+    fn diffusion_policy_noise_copies_equal_repeated_windows() -> Result<()> {
+        // Frozen-encoder tokens: the random crops of the pixel path draw from the loss's
+        // generator once per frame, so a repeated batch would draw more of them.
+        let dev = Device::Cpu;
+        let vision = BaselineVision::Tokens { dim: 6, per_camera: 4, encoder: Default::default() };
+        let cfg = |k| DiffusionPolicyConfig { vision, recipe: Some(testing::recipe(k)), ..tiny() };
+        let b = testing::with_tokens(&testing::batch(&SIZES, 2, 1, 3)?, 4, 6, 4)?;
+        let (copies, plain) =
+            (DiffusionPolicy::new(cfg(3), &dev)?, DiffusionPolicy::new(cfg(1), &dev)?);
+        testing::noise_copies_equal_repeated_windows(&copies, &plain, &b, 3)
     }
 
     #[test]

@@ -22,10 +22,12 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
-    FeedForward, Gelu, PooledPrompt, check_obs, diffusion_loss, dropout, linear_init,
-    masked_proprio, pixels, xavier,
+    FeedForward, Gelu, LossDraws, PooledPrompt, check_obs, chunk_and_weight, diffusion_loss,
+    dropout, linear_init, masked_proprio, pixels, repeat_samples, xavier,
 };
-use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, timestep_tensor};
+use crate::diffusion::{
+    Ddim, DdimConfig, DiffusionRecipe, NoiseSchedule, Prediction, Spacing, timestep_tensor,
+};
 use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
@@ -63,6 +65,10 @@ pub struct DitPolicyConfig {
     pub proprio_dropout: f64,
     pub train_timesteps: usize,
     pub sampler: DdimConfig,
+    /// None: the authors' diffusion (`train_timesteps`, uniform timesteps, the noise as target,
+    /// `sampler`). Some: the controlled comparison's shared recipe replaces all of it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recipe: Option<DiffusionRecipe>,
     pub timestep_freq_dim: usize,
     pub seed: u64,
 }
@@ -99,6 +105,7 @@ impl DitPolicyConfig {
                 clip_sample_range: 1.0,
                 set_alpha_to_one: true,
             },
+            recipe: None,
             timestep_freq_dim: 256,
             seed: 0,
         }
@@ -300,8 +307,18 @@ pub struct DitPolicy {
 
 impl DitPolicy {
     fn build(cfg: DitPolicyConfig, dev: &Device) -> Result<Self> {
-        if cfg.sampler.prediction != Prediction::Epsilon {
-            return Err(invalid("DiT-Policy sampler.prediction", "the baselines are trained on the noise (epsilon) only"));
+        match cfg.recipe {
+            Some(r) => r.validate()?,
+            None if cfg.sampler.prediction != Prediction::Epsilon => {
+                return Err(invalid(
+                    "DiT-Policy sampler.prediction",
+                    format!(
+                        "must be epsilon, the authors' target (a recipe sets another), got {:?}",
+                        cfg.sampler.prediction
+                    ),
+                ));
+            }
+            None => {}
         }
         if cfg.encoder_layers != cfg.decoder_layers || cfg.encoder_layers == 0 {
             return Err(invalid(
@@ -346,7 +363,11 @@ impl DitPolicy {
             })
         };
         let n = cfg.action_horizon;
-        let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
+        let (train_timesteps, sampler) = match cfg.recipe {
+            Some(r) => (r.train_timesteps, r.sampler),
+            None => (cfg.train_timesteps, cfg.sampler),
+        };
+        let schedule = NoiseSchedule::squaredcos_cap_v2(train_timesteps);
         Ok(Self {
             cameras,
             proprio: linear(cfg.proprio_dim, d, vb.pp("proprio"))?,
@@ -368,7 +389,7 @@ impl DitPolicy {
                 .collect::<Result<_>>()?,
             final_mod: ShiftScale::new(d, vb.pp("final_mod"))?,
             head: linear_init(d, cfg.action_dim, candle_nn::init::ZERO, vb.pp("head"))?,
-            sampler: Ddim::new(&schedule, cfg.sampler)?,
+            sampler: Ddim::new(&schedule, sampler)?,
             schedule,
             rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
             device: dev.clone(),
@@ -474,9 +495,19 @@ impl Policy for DitPolicy {
     }
 
     fn loss(&self, batch: &Batch, rng: &mut SmallRng) -> Result<Tensor> {
+        let draws = LossDraws::of(self.cfg.recipe);
+        let (chunk, weight) =
+            chunk_and_weight(batch, self.cfg.action_horizon, self.cfg.action_dim)?;
         let ctx = self.encode(&batch.obs, &batch.prompt, Some(&mut *rng))?;
-        let (n, a) = (self.cfg.action_horizon, self.cfg.action_dim);
-        diffusion_loss(batch, &self.schedule, n, a, rng, |x_t, t, rng| {
+        let ctx = DitContext {
+            means: ctx
+                .means
+                .iter()
+                .map(|m| repeat_samples(m, draws.copies))
+                .collect::<Result<_>>()?,
+        };
+        let (chunk, weight) = (chunk.unsqueeze(1)?, weight.unsqueeze(1)?);
+        diffusion_loss(&chunk, &weight, &self.schedule, draws, rng, |x_t, t, rng| {
             self.predict_noise(&ctx, x_t, t, Some(rng))
         })
     }
@@ -610,6 +641,33 @@ mod tests {
             ..SIZES
         };
         testing::overfits(&model, &sizes, 250, 5e-3, 5.0, true)
+    }
+
+    #[test]
+    fn dit_policy_trains_with_a_shared_recipe() -> Result<()> {
+        // x0 target, timesteps favouring the noisy end, two noisy copies per window.
+        let cfg = DitPolicyConfig {
+            num_cameras: 1,
+            dim: 32,
+            recipe: Some(testing::recipe(2)),
+            ..tiny()
+        };
+        let model = DitPolicy::new(cfg, &Device::Cpu)?;
+        assert_eq!(model.sampler.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
+        let sizes = Sizes {
+            cameras: 1,
+            ..SIZES
+        };
+        testing::overfits(&model, &sizes, 250, 5e-3, 4.0, true)
+    }
+
+    #[test]
+    fn dit_policy_noise_copies_equal_repeated_windows() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = |k| DitPolicyConfig { recipe: Some(testing::recipe(k)), ..tiny() };
+        let b = testing::batch(&SIZES, 2, 1, 3)?;
+        let (copies, plain) = (DitPolicy::new(cfg(3), &dev)?, DitPolicy::new(cfg(1), &dev)?);
+        testing::noise_copies_equal_repeated_windows(&copies, &plain, &b, 3)
     }
 
     #[test]

@@ -22,10 +22,12 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
-    BaselineVision,
-    FeedForward, Gelu, check_obs, diffusion_loss, dropout, masked_proprio, pixels, xavier,
+    BaselineVision, Chain, FeedForward, Gelu, LossDraws, check_obs, chunk_and_weight,
+    diffusion_loss, dropout, masked_proprio, pixels, repeat_samples, xavier,
 };
-use crate::diffusion::{Ddpm, DdpmConfig, DdpmVariance, NoiseSchedule, timestep_tensor};
+use crate::diffusion::{
+    Ddim, Ddpm, DdpmConfig, DdpmVariance, DiffusionRecipe, NoiseSchedule, timestep_tensor,
+};
 use crate::error::{Result, invalid};
 use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
@@ -61,6 +63,11 @@ pub struct OctoConfig {
     pub head_blocks: usize,
     pub time_dim: usize,
     pub diffusion_steps: usize,
+    /// None: the authors' diffusion (`diffusion_steps` of the cosine schedule, uniform
+    /// timesteps, the noise as target, DDPM with x clipped to +-5). Some: the controlled
+    /// comparison's shared recipe replaces all of it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recipe: Option<DiffusionRecipe>,
     pub seed: u64,
 }
 
@@ -90,6 +97,7 @@ impl OctoConfig {
             head_blocks: 3,
             time_dim: 32,
             diffusion_steps: 20,
+            recipe: None,
             seed: 0,
         }
     }
@@ -253,7 +261,7 @@ pub struct Octo {
     head_blocks: Vec<(LayerNorm, Linear, Linear)>,
     head_out: Linear,
     schedule: NoiseSchedule,
-    sampler: Ddpm,
+    sampler: Chain,
     rng: Mutex<SmallRng>,
 }
 
@@ -269,6 +277,9 @@ impl Octo {
                 "Octo config",
                 "dim must divide into the heads; images need >= 16 px",
             ));
+        }
+        if let Some(r) = cfg.recipe {
+            r.validate()?;
         }
         let varmap = VarMap::new();
         let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, dev);
@@ -316,17 +327,25 @@ impl Octo {
         let hd = cfg.head_dim;
         let flat = cfg.action_horizon * cfg.action_dim;
         let head = vb.pp("head");
-        let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.diffusion_steps);
-        let sampler = Ddpm::new(
-            &schedule,
-            DdpmConfig {
-                num_inference_steps: cfg.diffusion_steps,
-                variance: DdpmVariance::FixedLarge,
-                clip_sample: false,
-                clip_sample_range: 1.0,
-                clip_x: Some(5.0),
-            },
-        )?;
+        let (schedule, sampler) = match cfg.recipe {
+            Some(r) => {
+                let schedule = NoiseSchedule::squaredcos_cap_v2(r.train_timesteps);
+                let sampler = Chain::Ddim(Ddim::new(&schedule, r.sampler)?);
+                (schedule, sampler)
+            }
+            None => {
+                let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.diffusion_steps);
+                let ddpm = DdpmConfig {
+                    num_inference_steps: cfg.diffusion_steps,
+                    variance: DdpmVariance::FixedLarge,
+                    clip_sample: false,
+                    clip_sample_range: 1.0,
+                    clip_x: Some(5.0),
+                };
+                let sampler = Chain::Ddpm(Ddpm::new(&schedule, ddpm)?);
+                (schedule, sampler)
+            }
+        };
         Ok(Self {
             stems,
             image_proj,
@@ -530,9 +549,13 @@ impl Policy for Octo {
     }
 
     fn loss(&self, batch: &Batch, rng: &mut SmallRng) -> Result<Tensor> {
+        let draws = LossDraws::of(self.cfg.recipe);
+        let (chunk, weight) =
+            chunk_and_weight(batch, self.cfg.action_horizon, self.cfg.action_dim)?;
         let emb = self.readout_embedding(&batch.obs, &batch.prompt, Some(&mut *rng))?;
-        let (n, a) = (self.cfg.action_horizon, self.cfg.action_dim);
-        diffusion_loss(batch, &self.schedule, n, a, rng, |x_t, t, rng| {
+        let emb = repeat_samples(&emb, draws.copies)?;
+        let (chunk, weight) = (chunk.unsqueeze(1)?, weight.unsqueeze(1)?);
+        diffusion_loss(&chunk, &weight, &self.schedule, draws, rng, |x_t, t, rng| {
             self.predict_noise(&emb, x_t, t, Some(rng))
         })
     }
@@ -547,12 +570,11 @@ impl Policy for Octo {
             (b, self.cfg.action_horizon, self.cfg.action_dim),
             dev,
         )?;
-        self.sampler
-            .sample(x, &mut *rng, |x: &Tensor, t| -> Result<Tensor> {
-                Ok(self
-                    .predict_noise(&emb, x, &timestep_tensor(t, b, dev)?, None)?
-                    .detach())
-            })
+        self.sampler.sample(x, &mut rng, |x, t| {
+            Ok(self
+                .predict_noise(&emb, x, &timestep_tensor(t, b, dev)?, None)?
+                .detach())
+        })
     }
 }
 
@@ -716,6 +738,16 @@ mod tests {
             );
         }
         Ok(())
+    }
+
+    #[test]
+    fn octo_noise_copies_equal_repeated_windows() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = |k| OctoConfig { recipe: Some(testing::recipe(k)), ..tiny() };
+        let b = testing::batch(&SIZES, 2, 1, 3)?;
+        let (copies, plain) = (Octo::new(cfg(3), &dev)?, Octo::new(cfg(1), &dev)?);
+        assert_eq!(copies.sampler.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
+        testing::noise_copies_equal_repeated_windows(&copies, &plain, &b, 3)
     }
 
     #[test]

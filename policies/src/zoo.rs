@@ -7,6 +7,7 @@ use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::BaselineVision;
+use crate::diffusion::DiffusionRecipe;
 use crate::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig};
 use crate::dit_policy::{DitPolicy, DitPolicyConfig};
 use crate::error::{Error, Result, invalid};
@@ -122,6 +123,45 @@ impl PolicyConfig {
             PolicyConfig::DitPolicy(c) => PolicyConfig::DitPolicy(DitPolicyConfig { vision: own, ..c }),
             PolicyConfig::DiffusionPolicy(c) => PolicyConfig::DiffusionPolicy(DiffusionPolicyConfig { vision: own, ..c }),
             PolicyConfig::Octo(c) => PolicyConfig::Octo(OctoConfig { vision: own, ..c }),
+        }
+    }
+
+    /// The controlled comparison's variant: the policy trains and samples with the shared
+    /// diffusion recipe `r` in place of its own settings. Tenma's own fields are the recipe's;
+    /// a baseline keeps its authors' settings beside `recipe: Some(r)`, which overrides them.
+    pub fn with_recipe(self, r: DiffusionRecipe) -> Self {
+        match self {
+            PolicyConfig::Tenma(c) => PolicyConfig::Tenma(TenmaConfig {
+                train_timesteps: r.train_timesteps,
+                timestep_power: r.timestep_power,
+                noise_samples: r.noise_samples,
+                sampler: r.sampler,
+                ..c
+            }),
+            PolicyConfig::DitPolicy(c) => {
+                PolicyConfig::DitPolicy(DitPolicyConfig { recipe: Some(r), ..c })
+            }
+            PolicyConfig::DiffusionPolicy(c) => {
+                PolicyConfig::DiffusionPolicy(DiffusionPolicyConfig { recipe: Some(r), ..c })
+            }
+            PolicyConfig::Octo(c) => PolicyConfig::Octo(OctoConfig { recipe: Some(r), ..c }),
+        }
+    }
+
+    /// The diffusion recipe the policy trains and samples with, where it is one a comparison
+    /// can share: always Tenma's (its own fields), a baseline's only once set by
+    /// [`Self::with_recipe`] (its authors' settings are not in that form).
+    pub fn recipe(&self) -> Option<DiffusionRecipe> {
+        match self {
+            PolicyConfig::Tenma(c) => Some(DiffusionRecipe {
+                train_timesteps: c.train_timesteps,
+                timestep_power: c.timestep_power,
+                noise_samples: c.noise_samples,
+                sampler: c.sampler,
+            }),
+            PolicyConfig::DitPolicy(c) => c.recipe,
+            PolicyConfig::DiffusionPolicy(c) => c.recipe,
+            PolicyConfig::Octo(c) => c.recipe,
         }
     }
 
@@ -243,6 +283,49 @@ mod tests {
         assert_eq!((dit.frozen_encoder(), dit.token_dim()), (Some(FrozenEncoder::EfficientnetLite0), Some(112)));
         assert_eq!(PolicyConfig::from_json("dit_policy", dit.config_json())?, dit);
         assert_eq!(PolicyConfig::paper("dit_policy")?.frozen_encoder(), None);
+        Ok(())
+    }
+
+    fn recipe() -> DiffusionRecipe {
+        DiffusionRecipe {
+            train_timesteps: 50,
+            timestep_power: 1.5,
+            noise_samples: 2,
+            sampler: crate::diffusion::DdimConfig {
+                num_inference_steps: 5,
+                prediction: crate::diffusion::Prediction::Sample,
+                ..TenmaConfig::paper().sampler
+            },
+        }
+    }
+
+    #[test]
+    fn with_recipe_round_trips_and_none_keeps_the_authors_json() -> Result<()> {
+        let r = recipe();
+        for name in POLICIES {
+            let paper = PolicyConfig::paper(name)?;
+            // The authors' settings: no `recipe` key, so existing configs and run hashes stay.
+            assert!(paper.config_json().get("recipe").is_none(), "{name}");
+            let shared = paper.with_recipe(r);
+            assert_eq!(shared.recipe(), Some(r), "{name}");
+            assert_eq!(PolicyConfig::from_json(name, shared.config_json())?, shared, "{name}");
+            if name == Tenma::KIND {
+                assert_eq!(paper.recipe().map(|p| p.train_timesteps), Some(1000));
+                assert!(shared.config_json().get("recipe").is_none(), "Tenma's own fields");
+            } else {
+                assert_eq!(paper.recipe(), None, "{name}");
+                assert_eq!(shared.config_json()["recipe"]["noise_samples"], 2, "{name}");
+                let mut unknown = shared.config_json();
+                unknown["recipe"]["noise_copies"] = 2.into();
+                let err = PolicyConfig::from_json(name, unknown).unwrap_err().to_string();
+                assert!(err.contains("noise_copies"), "{name}: {err}");
+            }
+        }
+        let mut bad = r;
+        bad.noise_samples = 0;
+        let dit = PolicyConfig::paper("dit_policy")?.with_recipe(bad);
+        let err = dit.build(&Device::Cpu).err().unwrap().to_string();
+        assert!(err.contains("recipe.noise_samples") && err.contains("got 0"), "{err}");
         Ok(())
     }
 
