@@ -10,15 +10,18 @@
 //! Noise network: the noisy action chunk, one token per step (Linear + learned positions), is
 //! the target of a pre-LN transformer decoder; its memory is [time token (sinusoidal, no MLP),
 //! prompt token, one token per observation step] + learned positions through a per-token MLP
-//! (the n_cond_layers = 0 encoder). Causal self-attention among action tokens; action token t
-//! sees the time and prompt tokens and observation steps s <= t. Weights N(0, 0.02), biases 0.
+//! (the n_cond_layers = 0 encoder). Causal self-attention among action tokens; the memory mask
+//! is the authors' under our window's alignment (below). Weights N(0, 0.02), biases 0.
 //!
 //! Language: the authors' model has none; our multi-task harness adds the pooled prompt as one
 //! memory token beside the time token, visible to every action token.
 //!
-//! Alignment: the authors' chunk starts at the first observation step, so action t and
-//! observation t are the same instant; ours starts at the latest observation (the harness's
-//! window). The memory mask is kept by index, as theirs.
+//! Alignment: the authors' chunk starts at the first observation step (chunk index 0 is
+//! observation step 0) and its executed actions at index To - 1; their memory mask
+//! (`transformer_for_diffusion.py`, `t >= s - 1` over [time, obs...]) lets chunk index c see
+//! observation steps <= c. Our chunk starts at the latest observation (the harness's window), so
+//! our action i is their chunk index i + To - 1 and sees observation steps <= i + To - 1: every
+//! step of the window, as every executed action of theirs does.
 //!
 //! Not reproduced: dropout on the attention probabilities (nn::Attention has none); dropout is
 //! applied to each sub-layer's output and inside the FFN, as PyTorch's decoder layer also does.
@@ -216,7 +219,8 @@ const PREFIX: usize = 2;
 pub struct Masks {
     /// [n, n]: action t sees actions <= t.
     pub target: Tensor,
-    /// [n, 2 + To]: action t sees the time and prompt tokens and observation steps s <= t.
+    /// [n, 2 + To]: action i sees the time and prompt tokens and observation steps
+    /// k <= i + To - 1 (the authors' rule at their chunk index i + To - 1): all of them.
     pub memory: Tensor,
 }
 
@@ -224,10 +228,11 @@ impl Masks {
     pub fn new(n: usize, obs_steps: usize, dev: &Device) -> Result<Self> {
         let s = PREFIX + obs_steps;
         let target: Vec<f32> = (0..n * n).map(|k| (k % n <= k / n) as u8 as f32).collect();
+        // Our action i is the authors' chunk index i + To - 1: it sees steps <= i + To - 1.
         let memory: Vec<f32> = (0..n * s)
             .map(|k| {
-                let (t, j) = (k / s, k % s);
-                (j < PREFIX || j - PREFIX <= t) as u8 as f32
+                let (i, j) = (k / s, k % s);
+                (j < PREFIX || j - PREFIX < i + obs_steps) as u8 as f32
             })
             .collect();
         Ok(Self {
@@ -634,18 +639,14 @@ mod tests {
                 vec![1, 1, 1, 1]
             ]
         );
-        // Memory: [time, prompt, obs 0, obs 1].
-        assert_eq!(
-            allowed(&m.memory),
-            vec![
-                vec![1, 1, 1, 0],
-                vec![1, 1, 1, 1],
-                vec![1, 1, 1, 1],
-                vec![1, 1, 1, 1]
-            ]
-        );
-        // And the model obeys them: a later action never moves an earlier output; observation
-        // step 1 does not reach action 0; the prompt reaches every action.
+        // Memory: [time, prompt, obs 0, obs 1]. The authors' mask over [time, obs 0, obs 1] for
+        // their chunk indices 0..5 (`t >= s - 1`) is [1 1 0], [1 1 1], ...; our actions are their
+        // indices 1..5, so each sees both observation steps.
+        assert_eq!(allowed(&m.memory), vec![vec![1, 1, 1, 1]; 4]);
+        // One observation step: the same, for any chunk length.
+        assert_eq!(allowed(&Masks::new(3, 1, &Device::Cpu)?.memory), vec![vec![1, 1, 1]; 3]);
+        // And the model obeys them: a later action never moves an earlier output; the current
+        // (last) observation step and the prompt reach every action.
         let cfg = DiffusionPolicyConfig {
             n_layer: 3,
             ..tiny()
@@ -682,12 +683,38 @@ mod tests {
             })
         };
         let d = per_action(&model.predict_noise(&replace(2)?, &b.action, &t, None)?);
-        assert!(
-            d[0] == 0.0 && d[1..].iter().all(|&v| v > 1e-5),
-            "obs step 1: {d:?}"
-        );
+        assert!(d.iter().all(|&v| v > 1e-5), "obs step 1: {d:?}");
         let d = per_action(&model.predict_noise(&replace(0)?, &b.action, &t, None)?);
         assert!(d.iter().all(|&v| v > 1e-5), "prompt: {d:?}");
+        Ok(())
+    }
+
+    #[test]
+    fn diffusion_policy_first_action_sees_the_current_frame() -> Result<()> {
+        // The first executed action must depend on the latest frame's pixels, not only on the
+        // frame before it.
+        let model = DiffusionPolicy::new(tiny(), &Device::Cpu)?;
+        let b = testing::batch(&SIZES, 2, 1, 3)?;
+        let t = Tensor::new(&[40f32, 7.0], &Device::Cpu)?;
+        let first_action = |obs: &ObsWindow| -> Result<Tensor> {
+            let ctx = model.encode(obs, &b.prompt, None)?;
+            Ok(model.predict_noise(&ctx, &b.action, &t, None)?.narrow(1, 0, 1)?)
+        };
+        let other = testing::batch(&SIZES, 2, 1, 4)?;
+        let mut obs = b.obs.clone();
+        let last = SIZES.obs_horizon - 1;
+        for (cam, new) in obs.cameras.iter_mut().zip(&other.obs.cameras) {
+            let (crate::policy::Camera::Pixels(px), crate::policy::Camera::Pixels(new)) = (&*cam, new)
+            else {
+                unreachable!("pixels")
+            };
+            let frames = Tensor::cat(&[px.narrow(1, 0, last)?, new.narrow(1, last, 1)?], 1)?;
+            *cam = crate::policy::Camera::Pixels(frames);
+        }
+        // A masked memory token contributes exactly nothing (its weight underflows to 0), so any
+        // change at all shows the frame is seen; at initialisation the change is small.
+        let d = max_diff(&first_action(&b.obs)?, &first_action(&obs)?);
+        assert!(d > 1e-7, "action 0 ignores the current frame: {d}");
         Ok(())
     }
 
