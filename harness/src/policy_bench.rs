@@ -187,6 +187,7 @@ fn random_batch(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Resu
         action: Tensor::rand(-1f32, 1.0, (b, cfg.action_horizon, cfg.action_dim), dev)?,
         action_pad: Tensor::ones((b, cfg.action_horizon), DType::F32, dev)?,
         action_mask: None,
+        action_history: None,
     })
 }
 

@@ -308,7 +308,7 @@ pub(crate) mod testing {
     use super::repeat_samples;
     use crate::diffusion::{DdimConfig, DiffusionRecipe, Prediction, Spacing};
     use crate::error::Result;
-    use crate::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
+    use crate::policy::{ActionHistory, Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
     use crate::rng::randn;
     use crate::train::{LrDecay, OptimConfig, Trainer};
 
@@ -336,7 +336,8 @@ pub(crate) mod testing {
     }
 
     /// `samples` distinct random (observation, prompt, action) triples, each repeated `copies`
-    /// times; the last proprio slot is inactive, sample 0's prompt is padded.
+    /// times, with an action history when h > 1; the last proprio slot is inactive, sample 0's
+    /// prompt is padded.
     pub fn batch(s: &Sizes, samples: usize, copies: usize, seed: u64) -> Result<Batch> {
         let dev = Device::Cpu;
         let mut rng = SmallRng::seed_from_u64(seed);
@@ -356,6 +357,13 @@ pub(crate) mod testing {
             .collect::<Result<_>>()?;
         let proprio = one(&[h, s.proprio_dim], 0.5)?;
         let action = one(&[n, s.action_dim], 0.4)?.clamp(-0.9f32, 0.9f32)?;
+        let action_history = if h > 1 {
+            let action = one(&[h - 1, s.action_dim], 0.4)?.clamp(-0.9f32, 0.9f32)?;
+            let pad = Tensor::ones((samples * copies, h - 1), DType::F32, &dev)?;
+            Some(ActionHistory { action, pad })
+        } else {
+            None
+        };
         let b = samples * copies;
         let ids: Vec<u32> = (0..b * 3)
             .map(|k| ((k / 3 % samples * 3 + k % 3 + seed as usize) % s.vocab) as u32)
@@ -378,6 +386,7 @@ pub(crate) mod testing {
             action,
             action_pad: Tensor::ones((b, n), DType::F32, &dev)?,
             action_mask: None,
+            action_history,
         })
     }
 
@@ -437,6 +446,10 @@ pub(crate) mod testing {
             action: r(&b.action)?,
             action_pad: r(&b.action_pad)?,
             action_mask: b.action_mask.clone(),
+            action_history: match &b.action_history {
+                Some(h) => Some(ActionHistory { action: r(&h.action)?, pad: r(&h.pad)? }),
+                None => None,
+            },
         })
     }
 

@@ -39,6 +39,7 @@
 //!     action: Tensor::zeros((b, 4, 6), DType::F32, &dev)?, // standardized, [B, n, A]
 //!     action_pad: Tensor::ones((b, 4), DType::F32, &dev)?,
 //!     action_mask: None,
+//!     action_history: None,
 //! };
 //! let mut trainer = Trainer::new(policy.varmap(), OptimConfig::paper())?;
 //! let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(0); // the loss's noise

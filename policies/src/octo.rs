@@ -5,9 +5,11 @@
 //! Sequence: [prompt tokens; for each observation step t: every camera's tokens, one
 //! proprioception token, the readout token]. Prompt tokens see (valid) prompt tokens; observation
 //! tokens see the prompt and observations of steps <= t; readout t sees the prompt, observations
-//! of steps <= t and itself; nothing else attends to a readout. The head denoises the whole
-//! flattened chunk from the last step's readout: 20 steps of the cosine schedule, DDPM ancestral
-//! sampling with x clipped to +-5 after every step.
+//! of steps <= t and itself; nothing else attends to a readout. The head denoises a whole
+//! flattened chunk from one step's readout: in training every step's, each against the chunk
+//! starting at its own observation frame (`action_heads.py`, `DiffusionActionHead.loss`), when
+//! acting the last step's. 20 steps of the cosine schedule, DDPM ancestral sampling with x
+//! clipped to +-5 after every step.
 //!
 //! Proprioception: Octo's released models take none; the harness gives every policy the same
 //! observations, so it enters as one Dense token per step (Octo's fine-tuning recipe adds a
@@ -30,9 +32,9 @@ use crate::diffusion::{
 };
 use crate::error::{Result, invalid};
 use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
-use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
+use crate::policy::{ActionHistory, Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
-use crate::tenma::LanguageInput;
+use crate::tenma::{LanguageInput, per_sample};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct OctoConfig {
@@ -488,16 +490,65 @@ impl Octo {
         Ok(self.final_norm.forward(&x)?)
     }
 
-    /// The last step's readout embedding [B, d].
-    pub fn readout_embedding(
+    /// Every step's readout embedding [B, h, d] (the last token of each step's block).
+    pub fn readout_embeddings(
         &self,
         obs: &ObsWindow,
         prompt: &Prompt,
         rng: Option<&mut SmallRng>,
     ) -> Result<Tensor> {
         let x = self.transformer(obs, prompt, rng)?;
-        let n = x.dim(1)?;
-        Ok(x.narrow(1, n - 1, 1)?.squeeze(1)?)
+        let (b, n, d) = x.dims3()?;
+        let (l, h) = (prompt.mask().dim(1)?, self.cfg.obs_horizon);
+        let s = (n - l) / h;
+        Ok(x.narrow(1, l, h * s)?.reshape((b, h, s, d))?.narrow(2, s - 1, 1)?.squeeze(2)?)
+    }
+
+    /// The last step's readout embedding [B, d], which the actions are sampled from.
+    pub fn readout_embedding(
+        &self,
+        obs: &ObsWindow,
+        prompt: &Prompt,
+        rng: Option<&mut SmallRng>,
+    ) -> Result<Tensor> {
+        let emb = self.readout_embeddings(obs, prompt, rng)?;
+        Ok(emb.narrow(1, self.cfg.obs_horizon - 1, 1)?.squeeze(1)?)
+    }
+
+    /// Each window step's chunk and loss weight, [B, h, n, A]: step i's chunk starts at its own
+    /// observation frame, so it is the history from frame i on, then the batch's chunk up to n
+    /// actions. Its weight is 1 on real actions of active slots, and 0 for the whole chunk where
+    /// step i's observation is before the episode start (Octo's `timestep_pad_mask`).
+    fn step_chunks(&self, batch: &Batch, history: &ActionHistory) -> Result<(Tensor, Tensor)> {
+        let (b, n, a) = batch.action.dims3()?;
+        let h = self.cfg.obs_horizon;
+        let (hist, pad) = (&history.action, &history.pad);
+        if hist.dims() != [b, h - 1, a] || pad.dims() != [b, h - 1] {
+            return Err(invalid(
+                "action_history",
+                format!(
+                    "must be actions [{b}, {}, {a}] with pad [{b}, {}], got {:?} and {:?}",
+                    h - 1,
+                    h - 1,
+                    hist.dims(),
+                    pad.dims()
+                ),
+            ));
+        }
+        let dev = &self.device;
+        let slots = match &batch.action_mask {
+            Some(m) => per_sample(m, b, a, "action mask")?.unsqueeze(1)?,
+            None => Tensor::ones((b, 1, a), DType::F32, dev)?,
+        };
+        let actions = Tensor::cat(&[hist, &batch.action], 1)?;
+        let pad = pad.to_dtype(DType::F32)?;
+        let real = Tensor::cat(&[&pad, &batch.action_pad.to_dtype(DType::F32)?], 1)?;
+        let weight = real.unsqueeze(2)?.broadcast_mul(&slots)?;
+        let observed = Tensor::cat(&[pad, Tensor::ones((b, 1), DType::F32, dev)?], 1)?;
+        let chunks = (0..h).map(|i| actions.narrow(1, i, n)).collect::<candle_core::Result<Vec<_>>>()?;
+        let weights = (0..h).map(|i| weight.narrow(1, i, n)).collect::<candle_core::Result<Vec<_>>>()?;
+        let weights = Tensor::stack(&weights, 1)?.broadcast_mul(&observed.reshape((b, h, 1, 1))?)?;
+        Ok((Tensor::stack(&chunks, 1)?, weights))
     }
 
     /// eps(x_t, t | readout): `x_t` [B, n, A], `t` [B] -> [B, n, A].
@@ -548,14 +599,24 @@ impl Policy for Octo {
         *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
     }
 
+    /// The diffusion loss at every window step against its own chunk, averaged over the real
+    /// actions of steps whose observation is in the episode; without a history (one step, or a
+    /// caller that has none) at the last step alone.
     fn loss(&self, batch: &Batch, rng: &mut SmallRng) -> Result<Tensor> {
-        let draws = LossDraws::of(self.cfg.recipe);
+        let (h, draws) = (self.cfg.obs_horizon, LossDraws::of(self.cfg.recipe));
         let (chunk, weight) =
             chunk_and_weight(batch, self.cfg.action_horizon, self.cfg.action_dim)?;
-        let emb = self.readout_embedding(&batch.obs, &batch.prompt, Some(&mut *rng))?;
-        let emb = repeat_samples(&emb, draws.copies)?;
-        let (chunk, weight) = (chunk.unsqueeze(1)?, weight.unsqueeze(1)?);
-        diffusion_loss(&chunk, &weight, &self.schedule, draws, rng, |x_t, t, rng| {
+        let emb = self.readout_embeddings(&batch.obs, &batch.prompt, Some(&mut *rng))?;
+        let (chunks, weights, emb) = match &batch.action_history {
+            Some(history) if h > 1 => {
+                let (chunks, weights) = self.step_chunks(batch, history)?;
+                (chunks, weights, emb)
+            }
+            _ => (chunk.unsqueeze(1)?, weight.unsqueeze(1)?, emb.narrow(1, h - 1, 1)?),
+        };
+        let (b, g, d) = emb.dims3()?;
+        let emb = repeat_samples(&emb, draws.copies)?.reshape((b * draws.copies * g, d))?;
+        diffusion_loss(&chunks, &weights, &self.schedule, draws, rng, |x_t, t, rng| {
             self.predict_noise(&emb, x_t, t, Some(rng))
         })
     }
@@ -748,6 +809,36 @@ mod tests {
         let (copies, plain) = (Octo::new(cfg(3), &dev)?, Octo::new(cfg(1), &dev)?);
         assert_eq!(copies.sampler.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
         testing::noise_copies_equal_repeated_windows(&copies, &plain, &b, 3)
+    }
+
+    #[test]
+    fn octo_trains_every_window_step_on_its_own_chunk() -> Result<()> {
+        // h = 2: step 0's chunk is [history action, chunk[..n-1]], step 1's the batch's chunk.
+        // Changing the history moves the loss (so step 0's readout is trained); where step 0's
+        // observation is before the episode start its chunk is masked out.
+        let model = Octo::new(tiny(), &Device::Cpu)?;
+        let b = testing::batch(&SIZES, 2, 1, 3)?;
+        let loss = |b: &Batch| -> Result<f32> {
+            Ok(model.loss(b, &mut SmallRng::seed_from_u64(1))?.to_scalar::<f32>()?)
+        };
+        let with_history = |action: &Tensor, pad: &Tensor| Batch {
+            action_history: Some(ActionHistory { action: action.clone(), pad: pad.clone() }),
+            ..b.clone()
+        };
+        let hist = b.action_history.as_ref().expect("h = 2 has a history");
+        let moved = (&hist.action + 0.5)?;
+        let (base, changed) = (loss(&b)?, loss(&with_history(&moved, &hist.pad))?);
+        assert!((base - changed).abs() > 1e-6, "step 0's chunk does not reach the loss");
+        let padded = Tensor::zeros((2, 1), DType::F32, &Device::Cpu)?;
+        let (a, c) = (loss(&with_history(&hist.action, &padded))?, loss(&with_history(&moved, &padded))?);
+        assert_eq!(a, c, "a padded step's chunk still counts");
+        assert!((a - base).abs() > 1e-6, "padding step 0 changes nothing");
+        // A wrongly shaped history is refused, naming the field.
+        let short = hist.action.narrow(2, 0, 2)?;
+        let err = model.loss(&with_history(&short, &hist.pad), &mut SmallRng::seed_from_u64(1));
+        let msg = err.err().unwrap().to_string();
+        assert!(msg.contains("action_history") && msg.contains("got"), "{msg}");
+        Ok(())
     }
 
     #[test]

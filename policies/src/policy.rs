@@ -80,6 +80,21 @@ pub struct Batch {
     pub action_pad: Tensor,
     /// Active action slots, [A] or [B, A]; `None` trains on every dimension.
     pub action_mask: Option<Tensor>,
+    /// The actions of the window's earlier observation frames, for a policy that trains every
+    /// observation step on the chunk starting there (Octo; the others ignore it). `None` where
+    /// the window has one step or the caller has no history: such a policy then trains the
+    /// last step alone.
+    pub action_history: Option<ActionHistory>,
+}
+
+/// The standardized actions at frames t-h+1..t-1 of a window whose chunk starts at t.
+#[derive(Debug, Clone)]
+pub struct ActionHistory {
+    /// [B, h-1, A], oldest first; a frame before the episode start repeats frame 0's action.
+    pub action: Tensor,
+    /// [B, h-1]: 1 for frames in the episode, 0 before its start (where the observation at
+    /// that step is padding too).
+    pub pad: Tensor,
 }
 
 /// Every policy: a diffusion loss for training and an action chunk for acting.

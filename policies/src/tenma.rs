@@ -1045,6 +1045,7 @@ mod tests {
             action,
             action_pad,
             action_mask: None,
+            action_history: None,
         })
     }
 
@@ -1108,6 +1109,7 @@ mod tests {
                 action: r(&b.action)?,
                 action_pad: r(&b.action_pad)?,
                 action_mask: None,
+                action_history: None,
             };
             let noise = || SmallRng::seed_from_u64(5);
             let (lk, l1) = (copies.loss(&b, &mut noise())?, plain.loss(&repeated, &mut noise())?);
@@ -1239,6 +1241,7 @@ mod tests {
             action,
             action_pad: full_action_pad(2, 4, &dev)?,
             action_mask,
+            action_history: None,
         };
         assert!(model.loss(&batch, &mut SmallRng::seed_from_u64(0))?.to_scalar::<f32>()?.is_finite());
         // Inputs that do not match the configuration are refused with a reason.

@@ -84,6 +84,7 @@ fn dataset(cfg: &TenmaConfig, copies: usize) -> Result<Batch> {
         action,
         action_pad: Tensor::ones((b, n), DType::F32, &dev)?,
         action_mask: None,
+        action_history: None,
     })
 }
 

@@ -141,6 +141,7 @@ impl Toy {
             action: Tensor::from_vec(action, (b, n, a), &dev)?,
             action_pad: Tensor::ones((b, n), DType::F32, &dev)?,
             action_mask: None,
+            action_history: None,
         })
     }
 

@@ -1,6 +1,7 @@
 //! Training windows over recorded episodes: h observations ending at step t (clamped at the
-//! episode start) and the n actions from t (padded past the end, with a mask), standardized with
-//! statistics computed over the whole dataset.
+//! episode start), the n actions from t (padded past the end, with a mask) and the h - 1 actions
+//! before t (clamped at the start, with a mask), standardized with statistics computed over the
+//! whole dataset.
 //!
 //! Images stay as recorded (RGB8) and are converted to [3, H, W] f32 in [0, 1] per batch, so a
 //! dataset costs its raw size in memory; the small proprio and action vectors are standardized
@@ -12,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
-use policies::policy::{Batch, Camera, ObsWindow};
+use policies::policy::{ActionHistory, Batch, Camera, ObsWindow};
 use policies::standardizer::{EmbodimentStats, NUM_SLOTS, Standardizer, StatsScope};
 use rand::Rng;
 use rayon::prelude::*;
@@ -34,14 +35,19 @@ pub struct Window {
     pub actions: Vec<usize>,
     /// 1 for real action steps, 0 for padding.
     pub pad: Vec<f32>,
+    /// The action frames of the h - 1 earlier observations, t-h+1..t-1 (the frames of `obs`
+    /// but the last); before the episode start frame 0 repeats, and `history_pad` is 0 there.
+    pub history: Vec<usize>,
+    pub history_pad: Vec<f32>,
 }
 
 /// The window ending at observation `t` of an episode of `len` frames.
 pub fn window(len: usize, t: usize, h: usize, n: usize) -> Window {
     assert!(t < len, "window at {t} of a {len}-frame episode");
-    let obs = (0..h).map(|i| (t + i + 1).saturating_sub(h)).collect();
+    let obs: Vec<usize> = (0..h).map(|i| (t + i + 1).saturating_sub(h)).collect();
     let (actions, pad) = (t..t + n).map(|k| if k < len { (k, 1.0) } else { (len - 1, 0.0) }).unzip();
-    Window { obs, actions, pad }
+    let (history, history_pad) = (0..h - 1).map(|i| (obs[i], if t + i + 1 >= h { 1.0 } else { 0.0 })).unzip();
+    Window { obs, actions, pad, history, history_pad }
 }
 
 /// Every `*.mcap` episode in `dir`, read in parallel, in file-name order.
@@ -498,13 +504,25 @@ impl Dataset {
         }
         let mut proprio = Vec::with_capacity(b * h * NUM_SLOTS);
         let (mut action, mut pad) = (Vec::with_capacity(b * n * NUM_SLOTS), Vec::with_capacity(b * n));
+        let (mut history, mut history_pad) = (Vec::with_capacity(b * (h - 1) * NUM_SLOTS), Vec::with_capacity(b * (h - 1)));
         for &s in samples {
             let ep = &self.episodes[self.windows[s.window].0];
             let win = self.window_of(s, h, n);
             win.obs.iter().for_each(|&f| proprio.extend_from_slice(&ep.proprio[f]));
             win.actions.iter().for_each(|&f| action.extend_from_slice(&ep.action[f]));
             pad.extend_from_slice(&win.pad);
+            win.history.iter().for_each(|&f| history.extend_from_slice(&ep.action[f]));
+            history_pad.extend_from_slice(&win.history_pad);
         }
+        // A one-step window has no earlier frames.
+        let action_history = if h > 1 {
+            Some(ActionHistory {
+                action: Tensor::from_vec(history, (b, h - 1, NUM_SLOTS), dev)?,
+                pad: Tensor::from_vec(history_pad, (b, h - 1), dev)?,
+            })
+        } else {
+            None
+        };
         let cameras = if self.episodes.first().is_some_and(|e| e.tokens.is_some()) {
             self.token_cameras(samples, h, dev)?
         } else {
@@ -524,6 +542,7 @@ impl Dataset {
             action: Tensor::from_vec(action, (b, n, NUM_SLOTS), dev)?,
             action_pad: Tensor::from_vec(pad, (b, n), dev)?,
             action_mask: Some(stats.action.mask_tensor(dev)?),
+            action_history,
         })
     }
 }
@@ -631,8 +650,14 @@ pub(crate) mod tests {
         assert_eq!(w.obs, vec![0, 0]);
         assert_eq!(w.actions, vec![0, 1, 2, 3]);
         assert_eq!(w.pad, vec![1.0; 4]);
+        assert_eq!((w.history, w.history_pad), (vec![0], vec![0.0]));
         let w = window(10, 5, 3, 4);
         assert_eq!(w.obs, vec![3, 4, 5]);
+        assert_eq!((w.history, w.history_pad), (vec![3, 4], vec![1.0, 1.0]));
+        // Frame -1 is before the start, frame 0 is the episode's first.
+        let w = window(10, 1, 3, 4);
+        assert_eq!((w.obs, w.history, w.history_pad), (vec![0, 0, 1], vec![0, 0], vec![0.0, 1.0]));
+        assert!(window(10, 4, 1, 4).history.is_empty());
         let w = window(10, 8, 2, 4);
         assert_eq!(w.obs, vec![7, 8]);
         assert_eq!(w.actions, vec![8, 9, 9, 9]);
@@ -892,6 +917,27 @@ pub(crate) mod tests {
         let mask = batch.action_mask.unwrap().to_vec1::<f32>()?;
         assert_eq!(mask.iter().sum::<f32>(), 20.0);
         assert_eq!(batch.obs.proprio_mask.to_vec1::<f32>()?.iter().sum::<f32>(), 44.0);
+        Ok(())
+    }
+
+    #[test]
+    fn batches_carry_the_actions_before_the_chunk() -> Result<()> {
+        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
+        let prompts = PromptEncoder::words_of_tasks();
+        // Windows at frames 4, 0 and 1 of the episode, h = 3.
+        let samples = [4, 0, 1].map(|window| Sample { window, prompt: 0 });
+        let batch = ds.batch(&samples, 3, 2, &prompts, &Device::Cpu)?;
+        let history = batch.action_history.as_ref().expect("h = 3 has a history");
+        assert_eq!(history.action.dims(), &[3, 2, NUM_SLOTS]);
+        assert_eq!(history.pad.to_vec2::<f32>()?, vec![vec![1.0, 1.0], vec![0.0, 0.0], vec![0.0, 1.0]]);
+        let rows = history.action.to_vec3::<f32>()?;
+        let action = &ds.episodes[0].action;
+        assert_eq!(rows[0], vec![action[2].clone(), action[3].clone()], "frames 2 and 3 before t = 4");
+        assert_eq!(rows[1], vec![action[0].clone(), action[0].clone()], "before the start frame 0 repeats");
+        assert_eq!(rows[2], vec![action[0].clone(), action[0].clone()], "frame -1 clamped, then frame 0");
+        // The history continues into the chunk: the action at t follows.
+        assert_eq!(batch.action.to_vec3::<f32>()?[0][0], action[4]);
+        assert!(ds.batch(&samples, 1, 2, &prompts, &Device::Cpu)?.action_history.is_none());
         Ok(())
     }
 

@@ -63,6 +63,7 @@ mod tests {
             action: z(&[1, 2, 2])?,
             action_pad: Tensor::new(&[[1f32, 0.0]], &dev)?,
             action_mask: Some(Tensor::new(&[1f32, 0.0], &dev)?),
+            action_history: None,
         };
         // Only entry [0, 0, 0] counts: step 1 is padding, slot 1 inactive.
         let pred = Tensor::new(&[[[2f32, 9.0], [9.0, 9.0]]], &dev)?;

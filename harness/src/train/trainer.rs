@@ -483,6 +483,7 @@ mod tests {
                 action: Tensor::randn(0f32, 1.0, (b, n, NUM_SLOTS), &dev)?,
                 action_pad: Tensor::ones((b, n), candle_core::DType::F32, &dev)?,
                 action_mask: None,
+                action_history: None,
             };
             let loss = model.loss(&batch, &mut SmallRng::seed_from_u64(3))?;
             let grads = loss.backward()?;
