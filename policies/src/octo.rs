@@ -3,9 +3,11 @@
 //! observation step, and an MLP-ResNet diffusion head on the readout embedding.
 //!
 //! Sequence: [prompt tokens; for each observation step t: every camera's tokens, one
-//! proprioception token, the readout token]. Prompt tokens see (valid) prompt tokens; observation
-//! tokens see the prompt and observations of steps <= t; readout t sees the prompt, observations
-//! of steps <= t and itself; nothing else attends to a readout. The head denoises a whole
+//! proprioception token, a copy of the prompt tokens (`repeat_task_tokens`), the readout token].
+//! Prompt tokens see (valid) prompt tokens; observation tokens, the copies among them, see the
+//! prompt and observation tokens of steps <= t; readout t sees the prompt, observation tokens of
+//! steps <= t and the readouts of steps <= t; nothing else attends to a readout (`octo_module.py`
+//! and `block_transformer.py`; [`block_causal`]). The head denoises a whole
 //! flattened chunk from one step's readout: in training every step's, each against the chunk
 //! starting at its own observation frame (`action_heads.py`, `DiffusionActionHead.loss`), when
 //! acting the last step's. 20 steps of the cosine schedule, DDPM ancestral sampling with x
@@ -59,6 +61,11 @@ pub struct OctoConfig {
     pub language: LanguageInput,
     /// Prompt tokens the learned position table covers (Octo: 16).
     pub max_prompt_tokens: usize,
+    /// A copy of the prompt tokens among every step's observation tokens, which that step's
+    /// observations and readout attend to (Octo's `repeat_task_tokens`, set by its pretraining
+    /// config). On in [`OctoConfig::paper`]; configs written before it existed read as off.
+    #[serde(default)]
+    pub repeat_task_tokens: bool,
     pub dropout: f64,
     /// The diffusion head: MLP-ResNet width, blocks, and the time features' width.
     pub head_dim: usize,
@@ -76,7 +83,8 @@ pub struct OctoConfig {
 impl OctoConfig {
     /// Octo-Base: d = 768, 12 layers, 12 heads, MLP 3072; SmallStem16 per camera on 128 px
     /// images would give 64 tokens, on our 96 px ones 36; frozen T5-base prompt embeddings (768
-    /// wide, 16 tokens); head 256 wide, 3 blocks, 32 time features; 20 diffusion steps.
+    /// wide, 16 tokens), repeated at every step as Octo's pretraining config does; head 256
+    /// wide, 3 blocks, 32 time features; 20 diffusion steps.
     pub fn paper() -> Self {
         Self {
             dim: 768,
@@ -94,6 +102,7 @@ impl OctoConfig {
             vision: BaselineVision::Own,
             language: LanguageInput::Embeddings { dim: 768 },
             max_prompt_tokens: 16,
+            repeat_task_tokens: true,
             dropout: 0.0,
             head_dim: 256,
             head_blocks: 3,
@@ -111,9 +120,11 @@ impl OctoConfig {
         }
     }
 
-    /// Tokens per observation step: every camera's, proprio, readout.
-    pub fn tokens_per_step(&self) -> usize {
-        self.num_cameras * self.image_tokens() + 2
+    /// Tokens per observation step for a prompt of `prompt_len` tokens: every camera's,
+    /// proprio, the prompt's copy if repeated, readout.
+    pub fn tokens_per_step(&self, prompt_len: usize) -> usize {
+        let copy = if self.repeat_task_tokens { prompt_len } else { 0 };
+        self.num_cameras * self.image_tokens() + 2 + copy
     }
 }
 
@@ -216,7 +227,12 @@ impl Block {
     }
 }
 
-/// The structural block-causal mask, [N, N] of 0/1 with N = L + h S: who may attend to whom.
+/// The structural block-causal mask, [N, N] with N = L + h S (S tokens per step, the readout
+/// last): who may attend to whom, by Octo's rules (`octo_module.py`, `AttentionRule.CAUSAL`
+/// being "other.timestep <= self.timestep"). Task (prompt) tokens see task tokens. Observation
+/// tokens, the per-step task copies among them, see task tokens and observation tokens of steps
+/// <= t. Readout t sees task tokens, observation tokens of steps <= t, and its own group's
+/// readouts of steps <= t. Nothing but a readout attends to a readout.
 pub fn block_causal(prompt_len: usize, steps: usize, per_step: usize) -> Vec<Vec<bool>> {
     let n = prompt_len + steps * per_step;
     // (step, is_readout) of token i; None for prompt tokens.
@@ -234,8 +250,8 @@ pub fn block_causal(prompt_len: usize, steps: usize, per_step: usize) -> Vec<Vec
                 .map(|j| match (group(i), group(j)) {
                     (_, None) => true,
                     (None, Some(_)) => false,
-                    (Some(_), Some((_, true))) => i == j,
-                    (Some((ti, _)), Some((tj, false))) => tj <= ti,
+                    (Some((_, false)), Some((_, true))) => false,
+                    (Some((ti, _)), Some((tj, _))) => tj <= ti,
                 })
                 .collect()
         })
@@ -399,7 +415,33 @@ impl Octo {
         let cfg = &self.cfg;
         let (b, h) = check_obs(obs, cfg.num_cameras, cfg.obs_horizon, cfg.proprio_dim)?;
         let d = cfg.dim;
+        let feats = match (prompt, &self.language_embedding) {
+            (Prompt::Tokens { ids, .. }, Some(e)) => e.forward(ids)?,
+            (Prompt::Embeddings { embeddings, .. }, None) => embeddings.clone(),
+            _ => {
+                return Err(invalid(
+                    "prompt",
+                    format!("does not match the configured {:?}", cfg.language),
+                ));
+            }
+        };
+        let l = feats.dim(1)?;
+        if l > cfg.max_prompt_tokens {
+            return Err(invalid(
+                "prompt",
+                format!("must have at most {} tokens, got {l}", cfg.max_prompt_tokens),
+            ));
+        }
+        let lang = self
+            .prompt_proj
+            .forward(&feats)?
+            .broadcast_add(&self.prompt_pos.narrow(0, 0, l)?)?;
+        let prompt_mask = prompt.mask().to_dtype(DType::F32)?;
+        let dev = &self.device;
+
         let mut per_step = Vec::new();
+        // Which of each step's tokens are real (1) or padding, as `per_step` is built.
+        let mut step_keys = Vec::new();
         for (i, cam) in obs.cameras.iter().enumerate() {
             let features = match cfg.vision {
                 BaselineVision::Own => {
@@ -419,6 +461,7 @@ impl Octo {
                 BaselineVision::Tokens { per_camera, .. } => cam.pooled_tokens(per_camera)?,
             };
             let tok = self.image_proj[i].forward(&features)?.reshape((b, h, (), d))?;
+            step_keys.push(Tensor::ones((b, tok.dim(2)?), DType::F32, dev)?);
             per_step.push(tok.broadcast_add(&self.image_pos[i].unsqueeze(0)?)?);
         }
         let prop = self.proprio.forward(&masked_proprio(obs)?)?.unsqueeze(2)?;
@@ -428,34 +471,18 @@ impl Octo {
             .broadcast_as((b, h, 1, d))?;
         let tail = Tensor::cat(&[prop, readout.contiguous()?], 2)?
             .broadcast_add(&self.step_pos.unsqueeze(0)?)?;
-        per_step.push(tail);
+        per_step.push(tail.narrow(2, 0, 1)?);
+        step_keys.push(Tensor::ones((b, 1), DType::F32, dev)?);
+        if cfg.repeat_task_tokens {
+            // Octo's repeated task tokens: the projected prompt tokens as they enter the prefix,
+            // one copy per step among that step's observation tokens, padded like the prompt.
+            per_step.push(lang.unsqueeze(1)?.broadcast_as((b, h, l, d))?.contiguous()?);
+            step_keys.push(prompt_mask.clone());
+        }
+        per_step.push(tail.narrow(2, 1, 1)?);
+        step_keys.push(Tensor::ones((b, 1), DType::F32, dev)?);
         let obs_tokens = Tensor::cat(&per_step, 2)?;
         let s = obs_tokens.dim(2)?;
-
-        let feats = match (prompt, &self.language_embedding) {
-            (Prompt::Tokens { ids, .. }, Some(e)) => e.forward(ids)?,
-            (Prompt::Embeddings { embeddings, .. }, None) => embeddings.clone(),
-            _ => {
-                return Err(invalid(
-                    "prompt",
-                    format!("does not match the configured {:?}", cfg.language),
-                ));
-            }
-        };
-        let l = feats.dim(1)?;
-        if l > cfg.max_prompt_tokens {
-            return Err(invalid(
-                "prompt",
-                format!(
-                    "{l} tokens, the model takes at most {}",
-                    cfg.max_prompt_tokens
-                ),
-            ));
-        }
-        let lang = self
-            .prompt_proj
-            .forward(&feats)?
-            .broadcast_add(&self.prompt_pos.narrow(0, 0, l)?)?;
         let x = Tensor::cat(&[lang, obs_tokens.reshape((b, h * s, d))?], 1)?;
 
         let n = l + h * s;
@@ -464,14 +491,9 @@ impl Octo {
             .flatten()
             .map(|a| a as u8 as f32)
             .collect();
-        let structural = Tensor::from_vec(structural, (1, 1, n, n), &self.device)?;
-        let keys = Tensor::cat(
-            &[
-                prompt.mask().to_dtype(DType::F32)?,
-                Tensor::ones((b, h * s), DType::F32, &self.device)?,
-            ],
-            1,
-        )?;
+        let structural = Tensor::from_vec(structural, (1, 1, n, n), dev)?;
+        let step_keys = Tensor::cat(&step_keys, 1)?;
+        let keys = Tensor::cat(&[prompt_mask, Tensor::cat(&vec![step_keys; h], 1)?], 1)?;
         let mask = additive_mask(&structural.broadcast_mul(&keys.reshape((b, 1, 1, n))?)?)?;
         Ok((x, mask))
     }
@@ -724,7 +746,7 @@ mod tests {
                 "11......", "1111....", // obs step 0: prompt, obs of step 0
                 "1111....", "11111...", // readout 0: prompt, obs step 0, itself
                 "1111.11.", // obs step 1: prompt, obs of steps 0 and 1
-                "1111.11.", "1111.111", // readout 1
+                "1111.11.", "11111111", // readout 1: ... and the readouts of steps 0 and 1
             ]
         );
         // And the model obeys it: changing step 1's images leaves every step-0 output alone.
@@ -745,13 +767,62 @@ mod tests {
             model.transformer(&b.obs, &b.prompt, None)?,
             model.transformer(&obs, &b.prompt, None)?,
         );
-        let s = tiny().tokens_per_step();
+        let s = tiny().tokens_per_step(3);
         let l = 3;
         assert_eq!(
             max_diff(&x0.narrow(1, 0, l + s)?, &x1.narrow(1, 0, l + s)?),
             0.0
         );
         assert!(max_diff(&x0.narrow(1, l + s, s)?, &x1.narrow(1, l + s, s)?) > 1e-4);
+        Ok(())
+    }
+
+    #[test]
+    fn octo_mask_groups_with_and_without_repeated_task_tokens() -> Result<()> {
+        // One camera of one token, a two-token prompt whose second token is padding, h = 2.
+        let dev = Device::Cpu;
+        let vision = BaselineVision::Tokens { dim: 4, per_camera: 1, encoder: Default::default() };
+        let obs = ObsWindow {
+            cameras: vec![crate::policy::Camera::Tokens(Tensor::ones((1, 2, 1, 4), DType::F32, &dev)?)],
+            proprio: Tensor::zeros((1, 2, 5), DType::F32, &dev)?,
+            proprio_mask: Tensor::ones(5, DType::F32, &dev)?,
+            embodiment: None,
+        };
+        let prompt = Prompt::Tokens {
+            ids: Tensor::new(&[[1u32, 2]], &dev)?,
+            mask: Tensor::new(&[[1f32, 0.0]], &dev)?,
+        };
+        let groups = |repeat_task_tokens: bool| -> Result<Vec<String>> {
+            let cfg = OctoConfig { num_cameras: 1, vision, repeat_task_tokens, ..tiny() };
+            let (_, mask) = Octo::new(cfg, &dev)?.sequence(&obs, &prompt)?;
+            Ok(mask.squeeze(0)?.squeeze(0)?.to_vec2::<f32>()?.iter()
+                .map(|r| r.iter().map(|&v| if v == 0.0 { '1' } else { '.' }).collect())
+                .collect())
+        };
+        // Columns: prompt T0 T1(pad); step 0: image, proprio, readout; step 1: the same.
+        assert_eq!(
+            groups(false)?,
+            [
+                "1.......", "1.......", // the prompt sees its real token
+                "1.11....", "1.11....", // step 0's observations
+                "1.111...", // readout 0
+                "1.11.11.", "1.11.11.", // step 1's observations
+                "1.111111", // readout 1: every observation and both readouts
+            ]
+        );
+        // Octo's pretraining layout: each step's observations are followed by a copy of the
+        // prompt, [image, proprio, T0', T1'(pad)], then the readout; the copies are observation
+        // tokens of their step.
+        assert_eq!(
+            groups(true)?,
+            [
+                "1...........", "1...........",
+                "1.111.......", "1.111.......", "1.111.......", "1.111.......",
+                "1.111.1.....",
+                "1.111..111..", "1.111..111..", "1.111..111..", "1.111..111..",
+                "1.111.1111.1",
+            ]
+        );
         Ok(())
     }
 
