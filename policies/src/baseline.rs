@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::diffusion::{Ddim, Ddpm, DiffusionRecipe, NoiseSchedule, Prediction, denoising_loss};
 use crate::error::{Result, invalid};
-use crate::nn::{Linear, linear};
+use crate::nn::{Linear, linear, matmul, scaled_masked_softmax};
 use crate::policy::{Batch, Camera, ObsWindow, Prompt};
 use crate::tenma::{FrozenEncoder, LanguageInput, per_sample};
 
@@ -131,6 +131,16 @@ pub(crate) fn dropout(x: &Tensor, p: f64, rng: Option<&mut SmallRng>) -> Result<
     Ok((x * Tensor::from_vec(m, x.shape(), x.device())?)?)
 }
 
+/// PyTorch's default `nn.Linear`: weight and bias U(-1/sqrt(fan_in), 1/sqrt(fan_in)), for
+/// layers the authors leave at it.
+pub(crate) fn torch_linear(i: usize, o: usize, vb: VarBuilder) -> Result<Linear> {
+    let a = 1.0 / (i as f64).sqrt();
+    let init = Init::Uniform { lo: -a, up: a };
+    let w = vb.get_with_hints((o, i), "weight", init)?;
+    let b = vb.get_with_hints(o, "bias", init)?;
+    Ok(Linear::new(w, Some(b)))
+}
+
 /// PyTorch's `xavier_uniform_` for a [fan_out, fan_in] weight.
 pub(crate) fn xavier(fan_in: usize, fan_out: usize) -> Init {
     let a = (6.0 / (fan_in + fan_out) as f64).sqrt();
@@ -142,6 +152,69 @@ pub(crate) fn linear_init(i: usize, o: usize, init: Init, vb: VarBuilder) -> Res
     let w = vb.get_with_hints((o, i), "weight", init)?;
     let b = vb.get_with_hints(o, "bias", candle_nn::init::ZERO)?;
     Ok(Linear::new(w, Some(b)))
+}
+
+/// Multi-head attention as PyTorch's `nn.MultiheadAttention` runs in the baselines: dropout on
+/// the attention probabilities in training, an optional additive mask, and an optional position
+/// term added to queries and keys but not values (DiT-Policy's encoder). Weights drawn by
+/// `in_init` (queries, keys, values) and `out_init`, biases zero (as MHA's `_reset_parameters`).
+#[derive(Debug, Clone)]
+pub(crate) struct MhAttention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    heads: usize,
+}
+
+impl MhAttention {
+    pub fn new(d: usize, heads: usize, in_init: Init, out_init: Init, vb: VarBuilder) -> Result<Self> {
+        if heads == 0 || !d.is_multiple_of(heads) {
+            return Err(invalid(
+                "attention heads",
+                format!("must divide the width {d}, got {heads}"),
+            ));
+        }
+        let lin = |name: &str, init| linear_init(d, d, init, vb.pp(name));
+        Ok(Self {
+            q: lin("q", in_init)?,
+            k: lin("k", in_init)?,
+            v: lin("v", in_init)?,
+            o: lin("o", out_init)?,
+            heads,
+        })
+    }
+
+    /// `x` [B, Nq, d] attends to `context` [B, Nk, d] (None: itself); `pos` broadcasts to both
+    /// and is added to queries and keys only; `mask` is additive, broadcast to [B, heads, Nq, Nk];
+    /// `p` is the probability dropout, applied when `rng` is given (training).
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        context: Option<&Tensor>,
+        pos: Option<&Tensor>,
+        mask: Option<&Tensor>,
+        p: f64,
+        rng: Option<&mut SmallRng>,
+    ) -> Result<Tensor> {
+        let ctx = context.unwrap_or(x);
+        let (b, nq, d) = x.dims3()?;
+        let nk = ctx.dim(1)?;
+        let hd = d / self.heads;
+        let split = |t: Tensor, n: usize| -> Result<Tensor> {
+            Ok(t.reshape((b, n, self.heads, hd))?.transpose(1, 2)?.contiguous()?)
+        };
+        let (q_in, k_in) = match pos {
+            Some(pos) => (x.broadcast_add(pos)?, ctx.broadcast_add(pos)?),
+            None => (x.clone(), ctx.clone()),
+        };
+        let q = split(self.q.forward(&q_in)?, nq)?;
+        let k = split(self.k.forward(&k_in)?, nk)?;
+        let v = split(self.v.forward(ctx)?, nk)?;
+        let probs = scaled_masked_softmax(&matmul(&q, &k.t()?)?, 1.0 / (hd as f64).sqrt(), mask)?;
+        let out = matmul(&dropout(&probs, p, rng)?, &v)?;
+        Ok(self.o.forward(&out.transpose(1, 2)?.reshape((b, nq, d))?)?)
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -172,6 +245,15 @@ impl FeedForward {
         Ok(Self {
             fc1: linear_init(i, hidden, init(i, hidden), vb.pp("fc1"))?,
             fc2: linear_init(hidden, o, init(hidden, o), vb.pp("fc2"))?,
+            gelu,
+        })
+    }
+
+    /// Both layers at PyTorch's default initialisation ([`torch_linear`]).
+    pub fn torch_default(i: usize, hidden: usize, o: usize, gelu: Gelu, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: torch_linear(i, hidden, vb.pp("fc1"))?,
+            fc2: torch_linear(hidden, o, vb.pp("fc2"))?,
             gelu,
         })
     }
@@ -295,6 +377,44 @@ impl Chain {
             Chain::Ddpm(s) => s.timesteps(),
             Chain::Ddim(s) => s.timesteps(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::Device;
+    use candle_nn::VarMap;
+    use rand::SeedableRng;
+
+    use super::*;
+    use crate::baseline::testing::max_diff;
+
+    #[test]
+    fn repeated_samples_follow_each_other() -> Result<()> {
+        let x = Tensor::new(&[[1f32, 2.0], [3.0, 4.0]], &Device::Cpu)?;
+        let r = repeat_samples(&x, 3)?.to_vec2::<f32>()?;
+        assert_eq!(r, vec![vec![1.0, 2.0], vec![1.0, 2.0], vec![1.0, 2.0], vec![3.0, 4.0], vec![3.0, 4.0], vec![3.0, 4.0]]);
+        Ok(())
+    }
+
+    #[test]
+    fn attention_drops_probabilities_only_in_training() -> Result<()> {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = crate::nn::seeded_var_builder(&varmap, 0, DType::F32, &dev);
+        let attn = MhAttention::new(8, 2, xavier(8, 24), xavier(8, 8), vb)?;
+        let x = crate::rng::randn(&mut SmallRng::seed_from_u64(1), (2, 5, 8), &dev)?;
+        let plain = attn.forward(&x, None, None, None, 0.0, None)?;
+        assert_eq!(max_diff(&plain, &attn.forward(&x, None, None, None, 0.5, None)?), 0.0);
+        let mut rng = SmallRng::seed_from_u64(2);
+        let dropped = attn.forward(&x, None, None, None, 0.5, Some(&mut rng))?;
+        assert!(max_diff(&plain, &dropped) > 1e-3, "dropout changed nothing");
+        // A mask that hides every key but the first makes each query read that key's value.
+        let allowed = Tensor::new(&[[1f32, 0.0, 0.0, 0.0, 0.0]], &dev)?;
+        let masked = attn.forward(&x, None, None, Some(&crate::nn::additive_mask(&allowed)?), 0.0, None)?;
+        let first = masked.narrow(1, 0, 1)?.broadcast_as(masked.shape())?;
+        assert!(max_diff(&masked, &first) < 1e-5);
+        Ok(())
     }
 }
 

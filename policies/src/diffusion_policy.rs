@@ -23,8 +23,8 @@
 //! our action i is their chunk index i + To - 1 and sees observation steps <= i + To - 1: every
 //! step of the window, as every executed action of theirs does.
 //!
-//! Not reproduced: dropout on the attention probabilities (nn::Attention has none); dropout is
-//! applied to each sub-layer's output and inside the FFN, as PyTorch's decoder layer also does.
+//! Dropout (`attn_dropout`, the authors' p_drop_attn) is applied, as PyTorch's decoder layer
+//! does, to the attention probabilities, each sub-layer's output and inside the FFN.
 
 use std::sync::Mutex;
 
@@ -35,8 +35,8 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
-    Chain, FeedForward, Gelu, LossDraws, PooledPrompt, check_obs, chunk_and_weight, diffusion_loss,
-    dropout, linear_init, masked_proprio, pixels, repeat_samples,
+    Chain, FeedForward, Gelu, LossDraws, MhAttention, PooledPrompt, check_obs, chunk_and_weight,
+    diffusion_loss, dropout, linear_init, masked_proprio, pixels, repeat_samples,
 };
 use crate::diffusion::{
     Ddim, DdimConfig, Ddpm, DdpmConfig, DiffusionRecipe, NoiseSchedule, Prediction, Spacing,
@@ -46,7 +46,7 @@ use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
 use crate::encoders::spatial_softmax::SpatialSoftmax;
 use crate::error::{Result, invalid};
-use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
+use crate::nn::{LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
 use crate::tenma::LanguageInput;
@@ -157,9 +157,9 @@ fn mish(x: &Tensor) -> Result<Tensor> {
 #[derive(Debug, Clone)]
 struct DecoderLayer {
     norm1: LayerNorm,
-    self_attn: Attention,
+    self_attn: MhAttention,
     norm2: LayerNorm,
-    cross_attn: Attention,
+    cross_attn: MhAttention,
     norm3: LayerNorm,
     ffn: FeedForward,
 }
@@ -167,18 +167,16 @@ struct DecoderLayer {
 impl DecoderLayer {
     fn new(cfg: &DiffusionPolicyConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.n_emb;
-        let attn = AttentionConfig {
-            dim: d,
-            num_heads: cfg.num_heads,
-            qk_norm: false,
-            norm_eps: 1e-5,
-        };
         let init = |_: usize, _: usize| NOISE_NET_INIT;
+        // The authors' `_init_weights`: N(0, 0.02) projections, zero biases.
+        let attn = |name: &str| {
+            MhAttention::new(d, cfg.num_heads, NOISE_NET_INIT, NOISE_NET_INIT, vb.pp(name))
+        };
         Ok(Self {
             norm1: LayerNorm::new(d, 1e-5, vb.pp("norm1"))?,
-            self_attn: Attention::new(&attn, vb.pp("self_attn"))?,
+            self_attn: attn("self_attn")?,
             norm2: LayerNorm::new(d, 1e-5, vb.pp("norm2"))?,
-            cross_attn: Attention::new(&attn, vb.pp("cross_attn"))?,
+            cross_attn: attn("cross_attn")?,
             norm3: LayerNorm::new(d, 1e-5, vb.pp("norm3"))?,
             ffn: FeedForward::new(d, 4 * d, d, Gelu::Erf, init, vb.pp("ffn"))?,
         })
@@ -192,13 +190,12 @@ impl DecoderLayer {
         p: f64,
         mut rng: Option<&mut SmallRng>,
     ) -> Result<Tensor> {
-        let h = self
-            .self_attn
-            .forward(&self.norm1.forward(x)?, None, Some(&masks.target))?;
+        let h = self.norm1.forward(x)?;
+        let h = self.self_attn.forward(&h, None, None, Some(&masks.target), p, rng.as_deref_mut())?;
         let x = (x + dropout(&h, p, rng.as_deref_mut())?)?;
-        let h =
-            self.cross_attn
-                .forward(&self.norm2.forward(&x)?, Some(memory), Some(&masks.memory))?;
+        let h = self.norm2.forward(&x)?;
+        let mem = Some(&masks.memory);
+        let h = self.cross_attn.forward(&h, Some(memory), None, mem, p, rng.as_deref_mut())?;
         let x = (&x + dropout(&h, p, rng.as_deref_mut())?)?;
         let h = self
             .ffn
@@ -343,7 +340,7 @@ impl DiffusionPolicy {
                 (schedule, sampler)
             }
         };
-        let model = Self {
+        Ok(Self {
             cameras,
             prompt: PooledPrompt::new(cfg.language, d, nn.pp("prompt"))?,
             cond_obs_emb: lin(cond_dim, d, "cond_obs_emb")?,
@@ -367,31 +364,7 @@ impl DiffusionPolicy {
             device: dev.clone(),
             varmap,
             cfg,
-        };
-        model.init_attention(cfg.seed.wrapping_add(2))?;
-        Ok(model)
-    }
-
-    /// The authors' `_init_weights` for the attention projections, which nn::Attention creates
-    /// with candle's default: weights N(0, 0.02), biases 0 (sorted names: deterministic).
-    fn init_attention(&self, seed: u64) -> Result<()> {
-        let mut rng = SmallRng::seed_from_u64(seed);
-        let vars = self.varmap.data().lock().expect("varmap poisoned");
-        let mut names: Vec<&String> = vars
-            .keys()
-            .filter(|k| k.starts_with("noise_net.decoder.") && k.contains("_attn."))
-            .collect();
-        names.sort();
-        for name in names {
-            let var = &vars[name];
-            let t = if name.ends_with(".weight") {
-                (crate::rng::randn(&mut rng, var.shape(), &self.device)? * 0.02)?
-            } else {
-                var.zeros_like()?
-            };
-            var.set(&t)?;
-        }
-        Ok(())
+        })
     }
 
     /// Crops every frame [N, 3, H, W] to the configured ratio: at a random offset per frame when
@@ -428,7 +401,9 @@ impl DiffusionPolicy {
                 CameraEncoder::ResNet { trunk, pool, proj } => {
                     let px = pixels(cam)?;
                     let (_, _, c, h, w) = px.dims5()?;
-                    let frames = self.crop(&px.reshape((b * t, c, h, w))?, rng.as_deref_mut())?;
+                    // The authors' image normaliser maps [0, 1] to [-1, 1].
+                    let frames = px.reshape((b * t, c, h, w))?.affine(2.0, -1.0)?;
+                    let frames = self.crop(&frames, rng.as_deref_mut())?;
                     proj.forward(&pool.forward(&trunk.forward(&frames)?)?)?
                 }
                 CameraEncoder::Tokens { proj, per_camera } => {
@@ -750,7 +725,7 @@ mod tests {
             obs_horizon: 1,
             ..SIZES
         };
-        testing::overfits(&model, &sizes, 400, 5e-3, 4.0, true)
+        testing::overfits(&model, &sizes, 600, 5e-3, 4.0, true)
     }
 
     #[test]

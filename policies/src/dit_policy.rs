@@ -22,8 +22,9 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
-    FeedForward, Gelu, LossDraws, PooledPrompt, check_obs, chunk_and_weight, diffusion_loss,
-    dropout, linear_init, masked_proprio, pixels, repeat_samples, xavier,
+    FeedForward, Gelu, LossDraws, MhAttention, PooledPrompt, check_obs, chunk_and_weight,
+    diffusion_loss, dropout, linear_init, masked_proprio, pixels, repeat_samples, torch_linear,
+    xavier,
 };
 use crate::diffusion::{
     Ddim, DdimConfig, DiffusionRecipe, NoiseSchedule, Prediction, Spacing, timestep_tensor,
@@ -31,10 +32,7 @@ use crate::diffusion::{
 use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
-use crate::nn::{
-    Attention, AttentionConfig, LayerNorm, Linear, TimestepEmbedder, linear, matmul,
-    seeded_var_builder, sinusoidal_range, softmax_last_dim,
-};
+use crate::nn::{LayerNorm, Linear, linear, seeded_var_builder, sinusoidal_range};
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
 use crate::tenma::LanguageInput;
@@ -112,51 +110,53 @@ impl DitPolicyConfig {
     }
 }
 
-/// Self-attention whose queries and keys see `x + pos` and values `x` (nn::Attention takes keys
-/// and values from one input, so it cannot express this).
+/// The authors' `_TimeNetwork`: [cos | sin] of t w_i with w_i = 10000^(-i / (half - 1)), then
+/// Linear -> SiLU -> Linear at PyTorch's default initialisation.
 #[derive(Debug, Clone)]
-struct PosAttention {
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
-    heads: usize,
+struct TimeNet {
+    freqs: Tensor,
+    fc1: Linear,
+    fc2: Linear,
 }
 
-impl PosAttention {
-    fn new(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
-        let lin = |name: &str| linear_init(d, d, xavier(d, d), vb.pp(name));
+impl TimeNet {
+    fn new(time_dim: usize, d: usize, dev: &Device, vb: VarBuilder) -> Result<Self> {
+        if time_dim < 4 || !time_dim.is_multiple_of(2) {
+            return Err(invalid(
+                "DiT-Policy timestep_freq_dim",
+                format!("must be even and at least 4, got {time_dim}"),
+            ));
+        }
         Ok(Self {
-            q: lin("q")?,
-            k: lin("k")?,
-            v: lin("v")?,
-            o: lin("o")?,
-            heads,
+            freqs: Tensor::from_vec(time_frequencies(time_dim), (1, time_dim / 2), dev)?,
+            fc1: torch_linear(time_dim, d, vb.pp("fc1"))?,
+            fc2: torch_linear(d, d, vb.pp("fc2"))?,
         })
     }
 
-    fn forward(&self, x: &Tensor, pos: &Tensor) -> Result<Tensor> {
-        let (b, n, d) = x.dims3()?;
-        let hd = d / self.heads;
-        let split = |t: Tensor| -> Result<Tensor> {
-            Ok(t.reshape((b, n, self.heads, hd))?
-                .transpose(1, 2)?
-                .contiguous()?)
-        };
-        let qk_in = x.broadcast_add(pos)?;
-        let q = split(self.q.forward(&qk_in)?)?;
-        let k = split(self.k.forward(&qk_in)?)?;
-        let v = split(self.v.forward(x)?)?;
-        let scores = (matmul(&q, &k.t()?)? / (hd as f64).sqrt())?;
-        let out = matmul(&softmax_last_dim(&scores)?, &v)?;
-        Ok(self.o.forward(&out.transpose(1, 2)?.reshape((b, n, d))?)?)
+    /// `t` [B] -> [B, time_dim]: the features the MLP reads.
+    fn features(&self, t: &Tensor) -> Result<Tensor> {
+        let args = t.to_dtype(DType::F32)?.unsqueeze(1)?.broadcast_mul(&self.freqs)?;
+        Ok(Tensor::cat(&[args.cos()?, args.sin()?], 1)?)
     }
+
+    /// `t` [B] -> [B, d].
+    fn forward(&self, t: &Tensor) -> Result<Tensor> {
+        Ok(self.fc2.forward(&self.fc1.forward(&self.features(t)?)?.silu()?)?)
+    }
+}
+
+/// The time network's frequencies exp(-ln(10000) i / (half - 1)), i < half.
+fn time_frequencies(time_dim: usize) -> Vec<f32> {
+    let half = time_dim / 2;
+    let step = 10_000f64.ln() / (half - 1) as f64;
+    (0..half).map(|i| (-step * i as f64).exp() as f32).collect()
 }
 
 /// Post-LN encoder layer: x = LN(x + attn(x)); x = LN(x + FFN(x)).
 #[derive(Debug, Clone)]
 struct EncoderLayer {
-    attn: PosAttention,
+    attn: MhAttention,
     norm1: LayerNorm,
     ffn: FeedForward,
     norm2: LayerNorm,
@@ -170,7 +170,8 @@ impl EncoderLayer {
         p: f64,
         mut rng: Option<&mut SmallRng>,
     ) -> Result<Tensor> {
-        let a = dropout(&self.attn.forward(x, pos)?, p, rng.as_deref_mut())?;
+        let a = self.attn.forward(x, None, Some(pos), None, p, rng.as_deref_mut())?;
+        let a = dropout(&a, p, rng.as_deref_mut())?;
         let x = self.norm1.forward(&(x + a)?)?;
         let f = self.ffn.forward(&x, p, rng.as_deref_mut())?;
         let f = dropout(&f, p, rng)?;
@@ -220,11 +221,17 @@ impl ZeroGate {
     }
 }
 
+/// The authors' `nn.MultiheadAttention` after their `reset_parameters`: Xavier over the packed
+/// [3d, d] input projection and over the output projection, biases zero.
+fn attention(d: usize, heads: usize, vb: VarBuilder) -> Result<MhAttention> {
+    MhAttention::new(d, heads, xavier(d, 3 * d), xavier(d, d), vb)
+}
+
 #[derive(Debug, Clone)]
 struct DecoderBlock {
     norm1: LayerNorm,
     mod1: ShiftScale,
-    attn: Attention,
+    attn: MhAttention,
     gate1: ZeroGate,
     norm2: LayerNorm,
     mod2: ShiftScale,
@@ -235,16 +242,10 @@ struct DecoderBlock {
 impl DecoderBlock {
     fn new(cfg: &DitPolicyConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.dim;
-        let attn = AttentionConfig {
-            dim: d,
-            num_heads: cfg.num_heads,
-            qk_norm: false,
-            norm_eps: 1e-5,
-        };
         Ok(Self {
             norm1: LayerNorm::new(d, 1e-5, vb.pp("norm1"))?,
             mod1: ShiftScale::new(d, vb.pp("mod1"))?,
-            attn: Attention::new(&attn, vb.pp("attn"))?,
+            attn: attention(d, cfg.num_heads, vb.pp("attn"))?,
             gate1: ZeroGate::new(d, vb.pp("gate1"))?,
             norm2: LayerNorm::new(d, 1e-5, vb.pp("norm2"))?,
             mod2: ShiftScale::new(d, vb.pp("mod2"))?,
@@ -261,7 +262,8 @@ impl DecoderBlock {
         mut rng: Option<&mut SmallRng>,
     ) -> Result<Tensor> {
         let h = self.mod1.forward(&self.norm1.forward(x)?, c)?;
-        let a = dropout(&self.attn.forward(&h, None, None)?, p, rng.as_deref_mut())?;
+        let a = self.attn.forward(&h, None, None, None, p, rng.as_deref_mut())?;
+        let a = dropout(&a, p, rng.as_deref_mut())?;
         let x = (x + self.gate1.forward(&a, c)?)?;
         let h = self.mod2.forward(&self.norm2.forward(&x)?, c)?;
         let f = self.ffn.forward(&h, p, rng.as_deref_mut())?;
@@ -296,7 +298,7 @@ pub struct DitPolicy {
     encoder: Vec<EncoderLayer>,
     action_proj: FeedForward,
     action_pos: Tensor,
-    time: TimestepEmbedder,
+    time: TimeNet,
     decoder: Vec<DecoderBlock>,
     final_mod: ShiftScale,
     head: Linear,
@@ -356,7 +358,7 @@ impl DitPolicy {
         let layer = |i: usize| -> Result<EncoderLayer> {
             let vb = vb.pp(format!("encoder.{i}"));
             Ok(EncoderLayer {
-                attn: PosAttention::new(d, cfg.num_heads, vb.pp("attn"))?,
+                attn: attention(d, cfg.num_heads, vb.pp("attn"))?,
                 norm1: LayerNorm::new(d, 1e-5, vb.pp("norm1"))?,
                 ffn: FeedForward::new(d, cfg.ffn_dim, d, Gelu::Tanh, xavier, vb.pp("ffn"))?,
                 norm2: LayerNorm::new(d, 1e-5, vb.pp("norm2"))?,
@@ -373,17 +375,17 @@ impl DitPolicy {
             proprio: linear(cfg.proprio_dim, d, vb.pp("proprio"))?,
             prompt: PooledPrompt::new(cfg.language, d, vb.pp("prompt"))?,
             encoder: (0..cfg.encoder_layers).map(layer).collect::<Result<_>>()?,
-            action_proj: FeedForward::new(
+            // Linear(A, A) -> GELU -> Linear(A, d), left at PyTorch's default initialisation.
+            action_proj: FeedForward::torch_default(
+                cfg.action_dim,
                 cfg.action_dim,
                 d,
-                d,
                 Gelu::Tanh,
-                xavier,
                 vb.pp("action_proj"),
             )?,
             // xavier_uniform_ of the authors' [n, 1, d] table: fan_in d, fan_out n d.
             action_pos: vb.get_with_hints((n, d), "action_pos", xavier(d, n * d))?,
-            time: TimestepEmbedder::new(cfg.timestep_freq_dim, d, vb.pp("time"))?,
+            time: TimeNet::new(cfg.timestep_freq_dim, d, dev, vb.pp("time"))?,
             decoder: (0..cfg.decoder_layers)
                 .map(|i| DecoderBlock::new(&cfg, vb.pp(format!("decoder.{i}"))))
                 .collect::<Result<_>>()?,
@@ -611,6 +613,24 @@ mod tests {
             total - resnet
         );
         assert_eq!(model.sampler.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
+        Ok(())
+    }
+
+    #[test]
+    fn dit_policy_time_features_and_action_projection_follow_the_authors() -> Result<()> {
+        // `_TimeNetwork`: w_i = exp(-ln(10000) i / (half - 1)); with half = 4, 10000^(-i/3).
+        let want = [1.0, 10_000f64.powf(-1.0 / 3.0), 10_000f64.powf(-2.0 / 3.0), 1e-4];
+        for (got, want) in time_frequencies(8).iter().zip(want) {
+            assert!((*got as f64 - want).abs() <= 1e-6 * want, "{got} vs {want}");
+        }
+        // `ac_proj`: Linear(A, A) -> GELU -> Linear(A, d).
+        let model = DitPolicy::new(tiny(), &Device::Cpu)?;
+        let vars = model.varmap().data().lock().unwrap();
+        assert_eq!(vars["action_proj.fc1.weight"].dims(), &[3, 3]);
+        assert_eq!(vars["action_proj.fc2.weight"].dims(), &[16, 3]);
+        let err = DitPolicy::new(DitPolicyConfig { timestep_freq_dim: 2, ..tiny() }, &Device::Cpu);
+        let msg = err.err().unwrap().to_string();
+        assert!(msg.contains("timestep_freq_dim") && msg.contains("got 2"), "{msg}");
         Ok(())
     }
 

@@ -22,19 +22,48 @@ pub enum Camera {
 }
 
 impl Camera {
-    /// Frozen-encoder tokens pooled to `k` per frame, [B, h, k, D]: the means of k contiguous
-    /// runs of the N tokens (horizontal bands of a row-major patch grid), so that every policy
-    /// of a controlled comparison gets the same token budget.
+    /// Frozen-encoder tokens pooled to `k` per frame, [B, h, k, D], so that every policy of a
+    /// controlled comparison gets the same token budget: the N tokens as they are when k = N,
+    /// else the means over the k square tiles of their square patch grid (row-major, as the
+    /// tokens), which needs N and k perfect squares with sqrt(k) dividing sqrt(N): 16 tokens
+    /// pool into 4 tiles of 2x2 or 1 of 4x4.
     pub fn pooled_tokens(&self, k: usize) -> Result<Tensor> {
         let Camera::Tokens(t) = self else {
-            return Err(crate::error::invalid("camera", "got pixels, the model is configured for frozen-encoder tokens"));
+            return Err(crate::error::invalid(
+                "camera",
+                "must be frozen-encoder tokens for this model, got pixels",
+            ));
         };
         let (b, h, n, d) = t.dims4()?;
-        if k == 0 || !n.is_multiple_of(k) {
-            return Err(crate::error::invalid("camera", format!("{n} tokens per frame do not pool into {k} equal groups")));
+        if k == n {
+            return Ok(t.clone());
         }
-        Ok(t.reshape((b, h, k, n / k, d))?.mean(3)?)
+        let (side, tiles) = (exact_sqrt(n), exact_sqrt(k));
+        let (Some(side), Some(tiles)) = (side, tiles.filter(|&s| s > 0)) else {
+            return Err(crate::error::invalid(
+                "tokens per camera",
+                format!(
+                    "must be N = {n} or, with N a square grid, a square number of tiles, got {k}"
+                ),
+            ));
+        };
+        if !side.is_multiple_of(tiles) {
+            return Err(crate::error::invalid(
+                "tokens per camera",
+                format!("must tile the {side}x{side} token grid into equal squares, got {k}"),
+            ));
+        }
+        let tile = side / tiles;
+        // [B, h, tile rows, rows in a tile, tile columns, columns in a tile, D]
+        let grid = t.reshape(vec![b, h, tiles, tile, tiles, tile, d])?;
+        Ok(grid.mean(5)?.mean(3)?.reshape((b, h, k, d))?)
     }
+}
+
+/// The integer square root of `n`, if `n` is a perfect square.
+fn exact_sqrt(n: usize) -> Option<usize> {
+    let r = (n as f64).sqrt().round() as usize;
+    (r * r == n).then_some(r)
 }
 
 /// The h-step observation window o_t.
@@ -260,4 +289,38 @@ pub fn load_weights(file: &Path, varmap: &VarMap) -> Result<()> {
 /// An all-ones action padding mask [B, n].
 pub fn full_action_pad(batch: usize, horizon: usize, dev: &Device) -> Result<Tensor> {
     Ok(Tensor::ones((batch, horizon), DType::F32, dev)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pooled_tokens_average_square_tiles_of_the_grid() -> Result<()> {
+        let dev = Device::Cpu;
+        // A 4x4 grid whose token at (row, col) holds 10 row + col in channel 0 and 1 in channel 1.
+        let values: Vec<f32> =
+            (0..16).flat_map(|i| [(10 * (i / 4) + i % 4) as f32, 1.0]).collect();
+        let cam = Camera::Tokens(Tensor::from_vec(values, (1, 1, 16, 2), &dev)?);
+        let pooled = cam.pooled_tokens(4)?.squeeze(0)?.squeeze(0)?.to_vec2::<f32>()?;
+        // Tiles in row-major order: rows 0-1 x cols 0-1 has mean 5.5, cols 2-3 7.5, then 25.5, 27.5.
+        assert_eq!(pooled, vec![vec![5.5, 1.0], vec![7.5, 1.0], vec![25.5, 1.0], vec![27.5, 1.0]]);
+        let all = cam.pooled_tokens(1)?.flatten_all()?.to_vec1::<f32>()?;
+        assert_eq!(all, vec![16.5, 1.0]);
+        let Camera::Tokens(t) = &cam else { unreachable!() };
+        let same = cam.pooled_tokens(16)?;
+        assert_eq!(same.dims(), t.dims());
+        assert_eq!(same.flatten_all()?.to_vec1::<f32>()?, t.flatten_all()?.to_vec1::<f32>()?);
+        for (k, what) in [(2, "square number of tiles"), (9, "equal squares"), (0, "square number")] {
+            let msg = cam.pooled_tokens(k).unwrap_err().to_string();
+            assert!(msg.contains(what) && msg.contains(&format!("got {k}")), "{k}: {msg}");
+        }
+        // 6 tokens are no square grid: only k = 6 is accepted.
+        let six = Camera::Tokens(Tensor::zeros((1, 1, 6, 2), DType::F32, &dev)?);
+        assert_eq!(six.pooled_tokens(6)?.dims(), &[1, 1, 6, 2]);
+        assert!(six.pooled_tokens(1).is_err());
+        let px = Camera::Pixels(Tensor::zeros((1, 1, 3, 2, 2), DType::F32, &dev)?);
+        assert!(px.pooled_tokens(1).unwrap_err().to_string().contains("got pixels"));
+        Ok(())
+    }
 }
