@@ -665,6 +665,49 @@ mod tests {
     }
 
     #[test]
+    fn diffusion_policy_masks_and_time_embedding_match_the_authors_code() -> Result<()> {
+        // Values from the authors' TransformerForDiffusion and SinusoidalPosEmb
+        // (policies/tests/fixtures/README.md). Their horizon is To - 1 + n with our action i at
+        // their index i + To - 1; their memory is [time, obs...], ours [time, prompt, obs...].
+        let fixtures: serde_json::Value =
+            serde_json::from_str(include_str!("../tests/fixtures/reference_fixtures.json")).unwrap();
+        let floats = |r: &serde_json::Value| -> Vec<f32> {
+            r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+        };
+        let rows = |v: &serde_json::Value| -> Vec<Vec<f32>> {
+            v.as_array().unwrap().iter().map(floats).collect()
+        };
+        let allowed = |t: &Tensor| -> Vec<Vec<f32>> {
+            let rows = t.to_vec2::<f32>().unwrap();
+            rows.iter().map(|r| r.iter().map(|&v| (v == 0.0) as u8 as f32).collect()).collect()
+        };
+        let cases = fixtures["diffusion_policy_masks"].as_array().unwrap();
+        assert_eq!(cases.len(), 3);
+        for case in cases {
+            let to = case["n_obs_steps"].as_u64().unwrap() as usize;
+            let n = case["horizon"].as_u64().unwrap() as usize + 1 - to;
+            let (target, memory) = (rows(&case["target_allowed"]), rows(&case["memory_allowed"]));
+            let ours = Masks::new(n, to, &Device::Cpu)?;
+            let (our_target, our_memory) = (allowed(&ours.target), allowed(&ours.memory));
+            for i in 0..n {
+                let theirs = &memory[i + to - 1];
+                let want: Vec<f32> = [&[theirs[0], 1.0][..], &theirs[1..]].concat();
+                assert_eq!(our_memory[i], want, "To {to}, action {i}");
+                assert_eq!(our_target[i], target[i + to - 1][to - 1..], "To {to}, action {i}");
+            }
+        }
+        let reference = &fixtures["diffusion_policy_sinusoidal_pos_emb"];
+        let t = Tensor::new(floats(&reference["t"]), &Device::Cpu)?;
+        let got = time_embedding(&t, 8)?.to_vec2::<f32>()?;
+        for (row, want) in got.iter().zip(rows(&reference["emb"])) {
+            for (g, w) in row.iter().zip(want) {
+                assert!((g - w).abs() < 1e-5, "{g} vs the authors' {w}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
     fn diffusion_policy_first_action_sees_the_current_frame() -> Result<()> {
         // The first executed action must depend on the latest frame's pixels, not only on the
         // frame before it.

@@ -623,6 +623,21 @@ mod tests {
         for (got, want) in time_frequencies(8).iter().zip(want) {
             assert!((*got as f64 - want).abs() <= 1e-6 * want, "{got} vs {want}");
         }
+        // And the authors' own module's output (policies/tests/fixtures/README.md).
+        let fixtures: serde_json::Value =
+            serde_json::from_str(include_str!("../tests/fixtures/reference_fixtures.json")).unwrap();
+        let reference = &fixtures["dit_policy_time_features"];
+        let floats = |v: &serde_json::Value| -> Vec<f32> {
+            v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+        };
+        let net = TimeNet::new(8, 4, &Device::Cpu, VarBuilder::zeros(DType::F32, &Device::Cpu))?;
+        let t = Tensor::new(floats(&reference["t"]), &Device::Cpu)?;
+        let got = net.features(&t)?.to_vec2::<f32>()?;
+        for (row, want) in got.iter().zip(reference["features"].as_array().unwrap()) {
+            for (g, w) in row.iter().zip(floats(want)) {
+                assert!((g - w).abs() < 1e-5, "{g} vs the authors' {w}");
+            }
+        }
         // `ac_proj`: Linear(A, A) -> GELU -> Linear(A, d).
         let model = DitPolicy::new(tiny(), &Device::Cpu)?;
         let vars = model.varmap().data().lock().unwrap();
