@@ -261,8 +261,8 @@ impl FeedForward {
     pub fn forward(&self, x: &Tensor, p: f64, rng: Option<&mut SmallRng>) -> Result<Tensor> {
         let h = self.fc1.forward(x)?;
         let h = match self.gelu {
-            Gelu::Tanh => h.gelu()?,
-            Gelu::Erf => h.gelu_erf()?,
+            Gelu::Tanh => crate::nn::gelu_tanh(&h)?,
+            Gelu::Erf => crate::nn::gelu_erf(&h)?,
         };
         Ok(self.fc2.forward(&dropout(&h, p, rng)?)?)
     }

@@ -32,7 +32,7 @@ use crate::diffusion::{
 use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
-use crate::nn::{LayerNorm, Linear, linear, seeded_var_builder, sinusoidal_range};
+use crate::nn::{LayerNorm, Linear, linear, seeded_var_builder, silu, sinusoidal_range};
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
 use crate::tenma::LanguageInput;
@@ -142,7 +142,7 @@ impl TimeNet {
 
     /// `t` [B] -> [B, d].
     fn forward(&self, t: &Tensor) -> Result<Tensor> {
-        Ok(self.fc2.forward(&self.fc1.forward(&self.features(t)?)?.silu()?)?)
+        Ok(self.fc2.forward(&silu(&self.fc1.forward(&self.features(t)?)?)?)?)
     }
 }
 
@@ -195,7 +195,7 @@ impl ShiftScale {
     }
 
     fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
-        let c = c.silu()?;
+        let c = silu(&c)?;
         let s = self.scale.forward(&c)?.unsqueeze(1)?;
         let b = self.shift.forward(&c)?.unsqueeze(1)?;
         Ok(x.broadcast_mul(&s)?.broadcast_add(&b)?)
@@ -217,7 +217,7 @@ impl ZeroGate {
     }
 
     fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
-        Ok(x.broadcast_mul(&self.0.forward(&c.silu()?)?.unsqueeze(1)?)?)
+        Ok(x.broadcast_mul(&self.0.forward(&silu(&c)?)?.unsqueeze(1)?)?)
     }
 }
 

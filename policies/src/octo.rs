@@ -33,7 +33,7 @@ use crate::diffusion::{
     Ddim, Ddpm, DdpmConfig, DdpmVariance, DiffusionRecipe, NoiseSchedule, timestep_tensor,
 };
 use crate::error::{Result, invalid};
-use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
+use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder, silu};
 use crate::policy::{ActionHistory, Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
 use crate::tenma::{LanguageInput, per_sample};
@@ -591,16 +591,16 @@ impl Octo {
         let time = self
             .time_mlp
             .1
-            .forward(&self.time_mlp.0.forward(&time)?.silu()?)?;
+            .forward(&silu(&self.time_mlp.0.forward(&time)?)?)?;
         let mut x = self.head_in.forward(&Tensor::cat(
             &[time, emb.clone(), x_t.reshape((b, n * a))?],
             1,
         )?)?;
         for (norm, fc1, fc2) in &self.head_blocks {
             let h = dropout(&x, self.cfg.dropout, rng.as_deref_mut())?;
-            x = (&x + fc2.forward(&fc1.forward(&norm.forward(&h)?)?.silu()?)?)?;
+            x = (&x + fc2.forward(&silu(&fc1.forward(&norm.forward(&h)?)?)?)?)?;
         }
-        Ok(self.head_out.forward(&x.silu()?)?.reshape((b, n, a))?)
+        Ok(self.head_out.forward(&silu(&x)?)?.reshape((b, n, a))?)
     }
 }
 

@@ -23,4 +23,4 @@ pub use linear::{Linear, linear};
 pub use matmul::matmul;
 pub use mlp::{Mlp, Tokenizer};
 pub use norm::{LayerNorm, RmsNorm, layer_norm, rms_norm};
-pub use ops::{bias_add, gelu_erf, scaled_masked_softmax, softmax_last_dim};
+pub use ops::{bias_add, gelu_erf, gelu_tanh, scaled_masked_softmax, silu, softmax_last_dim};

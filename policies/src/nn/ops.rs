@@ -305,6 +305,125 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// An element-wise function with its derivative, run as one fused kernel each way: candle's
+/// `gelu` (tanh form) and `silu` call libm's tanh, pow and exp per element, which keep the loop
+/// scalar (~20% of the baselines' training step in `perf`).
+trait Pointwise: Send + Sync + Copy + 'static {
+    const NAME: &'static str;
+    const BWD_NAME: &'static str;
+    fn value(x: f32) -> f32;
+    fn derivative(x: f32) -> f32;
+}
+
+/// tanh u = 1 - 2 / (e^{2u} + 1), through the vectorising exp; exact at the saturated ends.
+#[inline(always)]
+fn tanh(u: f32) -> f32 {
+    1.0 - 2.0 / (fastmath::exp(2.0 * u) + 1.0)
+}
+
+/// The sigmoid 1 / (1 + e^-x).
+#[inline(always)]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + fastmath::exp(-x))
+}
+
+/// sqrt(2 / pi), GELU's tanh-form constant.
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+const GELU_CUBIC: f32 = 0.044_715;
+
+/// GELU's tanh form, PyTorch's `approximate="tanh"`: x (1 + tanh(k (x + 0.044715 x^3))) / 2.
+#[derive(Clone, Copy)]
+struct GeluTanh;
+
+impl Pointwise for GeluTanh {
+    const NAME: &'static str = "policies-gelu-tanh";
+    const BWD_NAME: &'static str = "policies-gelu-tanh-bwd";
+    #[inline(always)]
+    fn value(x: f32) -> f32 {
+        0.5 * x * (1.0 + tanh(SQRT_2_OVER_PI * (x + GELU_CUBIC * x * x * x)))
+    }
+    #[inline(always)]
+    fn derivative(x: f32) -> f32 {
+        let t = tanh(SQRT_2_OVER_PI * (x + GELU_CUBIC * x * x * x));
+        0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_CUBIC * x * x)
+    }
+}
+
+/// SiLU, x sigmoid(x).
+#[derive(Clone, Copy)]
+struct Silu;
+
+impl Pointwise for Silu {
+    const NAME: &'static str = "policies-silu";
+    const BWD_NAME: &'static str = "policies-silu-bwd";
+    #[inline(always)]
+    fn value(x: f32) -> f32 {
+        x * sigmoid(x)
+    }
+    #[inline(always)]
+    fn derivative(x: f32) -> f32 {
+        let s = sigmoid(x);
+        s * (1.0 + x * (1.0 - s))
+    }
+}
+
+/// The forward kernel of a [`Pointwise`] function.
+struct Fwd<F>(F);
+/// Its backward: upstream gradient times the derivative at the input.
+struct Bwd<F>(F);
+
+impl<F: Pointwise> CustomOp1 for Fwd<F> {
+    fn name(&self) -> &'static str {
+        F::NAME
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(storage, layout, self.name())?;
+        let mut y = vec![0f32; x.len()];
+        for_row_parts(&mut y, 1, |start, part| {
+            vectorized(|| {
+                for (y, &x) in part.iter_mut().zip(&x[start..]) {
+                    *y = F::value(x);
+                }
+            })
+        });
+        Ok((CpuStorage::F32(y), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op2_no_bwd(&grad_res.contiguous()?, &Bwd(self.0))?))
+    }
+}
+
+impl<F: Pointwise> CustomOp2 for Bwd<F> {
+    fn name(&self) -> &'static str {
+        F::BWD_NAME
+    }
+
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, g) = (f32_data(xs, xl, self.name())?, f32_data(gs, gl, self.name())?);
+        let mut dx = vec![0f32; x.len()];
+        for_row_parts(&mut dx, 1, |start, part| {
+            vectorized(|| {
+                for ((dx, &x), &g) in part.iter_mut().zip(&x[start..]).zip(&g[start..]) {
+                    *dx = g * F::derivative(x);
+                }
+            })
+        });
+        Ok((CpuStorage::F32(dx), xl.shape().clone()))
+    }
+}
+
+/// tanh-GELU (PyTorch's `approximate="tanh"`, candle's `gelu`), differentiable on every device.
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    if fused_cpu(&[x]) { x.contiguous()?.apply_op1(Fwd(GeluTanh)) } else { x.gelu() }
+}
+
+/// SiLU, differentiable on every device.
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    if fused_cpu(&[x]) { x.contiguous()?.apply_op1(Fwd(Silu)) } else { x.silu() }
+}
+
 /// y + b over the last dimension of y, for a bias b of that width. candle's broadcast_add
 /// backward reduces the gradient over the broadcast rows with an index division per element
 /// (~13% of a training step); here the bias gradient is a column sum accumulated row by row.
@@ -456,6 +575,18 @@ pub(crate) mod tests {
     #[test]
     fn gelu_matches_composite_in_values_and_gradients() -> Result<()> {
         check_unary(&[4, 33], gelu_erf, |x| x.gelu_erf())
+    }
+
+    #[test]
+    fn gelu_tanh_and_silu_match_composite_in_values_and_gradients() -> Result<()> {
+        for shape in [&[4, 33][..], &[64, 40, 16]] {
+            check_unary(shape, gelu_tanh, |x| x.gelu())?;
+            check_unary(shape, silu, |x| x.silu())?;
+        }
+        // Saturated inputs: tanh and the sigmoid reach their limits without NaN.
+        let x = Tensor::new(&[-100f32, -20.0, 0.0, 20.0, 100.0], &Device::Cpu)?;
+        assert_close(&gelu_tanh(&x)?, &x.gelu()?, 1e-6)?;
+        assert_close(&silu(&x)?, &x.silu()?, 1e-6)
     }
 
     #[test]
