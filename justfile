@@ -21,7 +21,7 @@ setup:
 test: setup
     cargo test --workspace
     rm -rf {{target}}/eval-all-smoke
-    just _eval-all {{target}}/debug/tenma smoke {{target}}/eval-all-smoke
+    just _eval-all {{target}}/debug/tenma smoke {{target}}/eval-all-smoke --allow-dirty
 
 # Build the release binary.
 build: setup
@@ -65,12 +65,13 @@ train profile demos out: build
     {{target}}/release/tenma train --profile {{profile}} --demos {{demos}} --out {{out}}
 
 # The main job: demos -> train -> eval -> report for a profile, into
-# results/runs/<profile>-<date>-<rev>/ (re-run the same command to resume).
-eval-all profile="quick" out="": build
-    just _eval-all {{target}}/release/tenma {{profile}} "{{out}}"
+# results/runs/<profile>-<date>-<rev>/ (re-run the same command to resume). It refuses a tree
+# with uncommitted changes unless given --allow-dirty: `just eval-all quick "" --allow-dirty`.
+eval-all profile="quick" out="" *flags: build
+    just _eval-all {{target}}/release/tenma {{profile}} "{{out}}" {{flags}}
 
-_eval-all bin profile out:
-    {{bin}} eval-all --profile {{profile}} {{ if out == "" { "" } else { "--out " + out } }}
+_eval-all bin profile out *flags:
+    {{bin}} eval-all --profile {{profile}} {{ if out == "" { "" } else { "--out " + out } }} {{flags}}
 
 # Open a Rerun recording of a failed episode in the viewer; without a display, print what it holds.
 replay file:

@@ -35,12 +35,16 @@ pub enum Bench {
         #[arg(long, conflicts_with = "batches")]
         act_only: bool,
     },
-    /// Every policy's act latency at one profile's sizes, side by side in one run.
+    /// Every policy as the profile's experiment trains it, side by side in one run: act
+    /// latency and training-step time, each against Tenma's.
     Policies {
-        #[arg(long, default_value = "paper", value_parser = crate::profiles::PROFILES)]
+        #[arg(long, default_value = "quick", value_parser = crate::profiles::PROFILES)]
         profile: String,
         #[arg(long, default_value_t = 3)]
         reps: usize,
+        /// Only `act` (no training step): minutes less at paper size.
+        #[arg(long)]
+        act_only: bool,
     },
 }
 
@@ -50,7 +54,7 @@ pub fn run(what: Bench) -> Result<()> {
         Bench::Policy { profiles, batches, reps, torch, act_only } => {
             crate::policy_bench::bench(&profiles, if act_only { &[] } else { &batches }, reps, torch)
         }
-        Bench::Policies { profile, reps } => crate::policy_bench::compare(&profile, reps),
+        Bench::Policies { profile, reps, act_only } => crate::policy_bench::compare(&profile, reps, act_only),
     }
 }
 

@@ -19,6 +19,7 @@ mod pipeline;
 mod policy_bench;
 mod pretraining;
 mod profiles;
+mod provenance;
 mod render;
 mod report;
 mod train;
@@ -191,6 +192,10 @@ enum Command {
         /// Run folder (default: results/runs/<profile>-<date>-<rev>, reused for the same revision).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Run from a source tree with uncommitted changes (refused otherwise); every episode
+        /// row's revision then ends in "-dirty".
+        #[arg(long)]
+        allow_dirty: bool,
     },
     /// Why a trained policy fails: its rollouts against the scripted expert's on the same seeds
     /// (first-chunk error, arm choice, closest approach to the expert's grasp point).
@@ -200,7 +205,7 @@ enum Command {
         /// The experiment file the policy was trained with (default: the profile's).
         #[arg(long)]
         config: Option<PathBuf>,
-        #[arg(long, default_value = "tenma", value_parser = ["tenma", "dit_policy", "diffusion_policy", "octo"])]
+        #[arg(long, default_value = "tenma", value_parser = policies::zoo::POLICIES)]
         policy: String,
         /// A checkpoint folder: a run's `train/<policy>/final` or `checkpoints/step_<k>`.
         #[arg(long)]
@@ -302,9 +307,8 @@ fn main() -> ExitCode {
             };
             train::run(&profile, config.as_deref(), &policy, &demos, &out, steps, stage)
         }
-        Command::EvalAll { profile, config, out } => {
-            train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| pipeline::run(&exp, out.as_deref()).map(|_| ()))
-        }
+        Command::EvalAll { profile, config, out, allow_dirty } => train::config::Experiment::resolve(&profile, config.as_deref())
+            .and_then(|exp| pipeline::run(&exp, out.as_deref(), allow_dirty).map(|_| ())),
         Command::Probe { profile, config, policy, checkpoint, over, task, variant, seed_start, episodes } => {
             train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
                 eval::probe::run(&exp, &policy, &checkpoint, over.as_ref(), task, variant, seed_start..seed_start + episodes)

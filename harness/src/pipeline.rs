@@ -6,7 +6,8 @@
 //! Every stage resumes: demos already recorded, training steps already checkpointed and
 //! episodes already in the eval journal are not redone, so a killed run is re-run with the
 //! same command. The folder keeps a snapshot of the configuration it was started with and
-//! refuses to continue under another one.
+//! refuses to continue under another one. A tree with uncommitted changes is refused unless
+//! the caller allows it (`--allow-dirty`), which every episode row then records.
 
 use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
@@ -17,6 +18,7 @@ use tasks::task::Variant;
 use crate::eval::{self, Checkpoint, journal::EpisodeRow};
 use crate::fsutil::write_atomic;
 use crate::profiles;
+use crate::provenance::Revision;
 use crate::report;
 use crate::train::config::{Experiment, base_policy};
 use crate::train::trainer::{self, Stage};
@@ -49,8 +51,10 @@ impl Layout {
 
 /// Runs the whole experiment into `out` (or the default run folder of this profile and code
 /// revision, reused if it exists) and prints the table.
-pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
-    let rev = revision();
+pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<PathBuf> {
+    let revision = Revision::current();
+    revision.require_clean(allow_dirty)?;
+    let rev = revision.to_string();
     let root = match out {
         Some(p) => p.to_path_buf(),
         None => default_root(&exp.profile, &rev)?,
@@ -98,11 +102,11 @@ pub fn run(exp: &Experiment, out: Option<&Path>) -> Result<PathBuf> {
     let (mut rows, mut checkpoints) = (Vec::new(), Vec::new());
     timed("eval", &mut || {
         checkpoints = c.rows().iter().map(|p| Checkpoint::open(p, &layout.train(p).join("final"))).collect::<Result<_>>()?;
-        rows = eval::run(exp, &checkpoints, &layout.eval())?;
+        rows = eval::run(exp, &checkpoints, &layout.eval(), &rev)?;
         Ok(())
     })?;
     timed("report", &mut || {
-        let paper = profiles::configs_dir().join("../results/paper/sr_table.csv");
+        let paper = profiles::configs_dir().join("../results/paper");
         let table = report::write(&rows, &paper, &layout.report())?;
         write_atomic(&layout.report().join("model_size.csv"), model_sizes(&checkpoints, &rows)?.as_bytes())?;
         println!("{}", table.markdown());
@@ -130,22 +134,25 @@ fn print_outcome(what: &str, outcome: &trainer::Outcome) {
 }
 
 /// The model-size / inference table of this machine beside the paper's (`model_size.csv`:
-/// params, inference Hz, hardware): trainable parameters, and the mean time per predicted chunk
-/// measured during eval (with the eval's workers sharing the cores).
+/// params, inference Hz, hardware): trainable parameters of the evaluated model and of our
+/// paper-size configuration of the same policy, and the mean time per predicted chunk measured
+/// during eval (with the eval's workers sharing the cores).
 fn model_sizes(checkpoints: &[Checkpoint], rows: &[EpisodeRow]) -> Result<String> {
     let paper_file = profiles::configs_dir().join("../results/paper/model_size.csv");
     let paper_text = std::fs::read_to_string(&paper_file).with_context(|| format!("reading {}", paper_file.display()))?;
     let paper_row = |name: &str| paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name);
     let mut csv = String::from(
-        "policy,trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
+        "policy,trainable_params,paper_size_trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
     );
+    let dev = candle_core::Device::Cpu;
     for ckpt in checkpoints {
         let name = report::table::display_name(&ckpt.name);
-        let params = ckpt.config().build(&candle_core::Device::Cpu)?.num_params();
+        let params = ckpt.config().build(&dev)?.num_params();
+        let paper_size = profiles::policy_config(ckpt.config().name(), "paper")?.build(&dev)?.num_params();
         let acts: Vec<f64> = rows.iter().filter(|r| r.policy == ckpt.name).filter_map(|r| r.act_s).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
         let paper = paper_row(&name).map_or(",,".to_string(), |f| f[1..].join(","));
-        csv += &format!("{name},{params},{:.1},{:.2},{},{paper}\n", 1e3 * mean, 1.0 / mean.max(1e-9), acts.len());
+        csv += &format!("{name},{params},{paper_size},{:.1},{:.2},{},{paper}\n", 1e3 * mean, 1.0 / mean.max(1e-9), acts.len());
     }
     Ok(csv)
 }
@@ -186,27 +193,6 @@ fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
         write_atomic(&rev_file, format!("{old}{rev}\n").as_bytes())?;
     }
     Ok(())
-}
-
-/// `git describe`-style revision of the source tree the binary runs from ("-dirty" when it has
-/// uncommitted changes), or "unknown" outside a git checkout.
-fn revision() -> String {
-    let git = |args: &[&str]| {
-        std::process::Command::new("git")
-            .args(args)
-            .current_dir(profiles::configs_dir())
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-    };
-    match git(&["rev-parse", "--short=10", "HEAD"]) {
-        Some(rev) => match git(&["status", "--porcelain", "--untracked-files=no"]) {
-            Some(s) if !s.is_empty() => format!("{rev}-dirty"),
-            _ => rev,
-        },
-        None => "unknown".into(),
-    }
 }
 
 /// `results/runs/<profile>-<date>-<rev>`: the newest existing folder of this profile and

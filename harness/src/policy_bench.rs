@@ -12,7 +12,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
-use policies::tenma::{EncoderAttention, LanguageInput, Tenma, TenmaConfig, VisionInput};
+use policies::tenma::{EncoderAttention, FrozenEncoder, LanguageInput, Tenma, TenmaConfig, VisionInput};
 use policies::train::{OptimConfig, Trainer};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
@@ -27,11 +27,16 @@ pub const CAMERAS: usize = 4;
 const DINO_TOKENS: usize = 256;
 const PROMPT_TOKENS: usize = 16;
 
+/// `tenma info`: the policy as the profile's experiment trains it: its resolved model
+/// configuration, parameter count and training recipe.
 pub fn info(policy: &str, profile: &str) -> Result<()> {
-    let cfg = profiles::policy_config(policy, profile)?;
+    let exp = Experiment::load(profile)?;
+    let cfg = trainer::model_config(&exp, policy)?;
     let model = cfg.build(&Device::Cpu)?;
     println!("{policy}, profile {profile}:");
     println!("{}", serde_json::to_string_pretty(&model.config_json())?);
+    let shared = if exp.config.controlled.is_some() { "the controlled comparison's [train], shared by every policy" } else { "its own" };
+    println!("training recipe ({shared}):\n{}", serde_json::to_string_pretty(&exp.train_config(policy)?)?);
     println!("trainable parameters: {} ({:.2}M)", model.num_params(), model.num_params() as f64 / 1e6);
     if let PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { .. }, .. }) = cfg {
         println!("plus the frozen image encoder (DINOv2-S: 22M) outside this count");
@@ -67,11 +72,12 @@ fn image_size(profile: &str) -> Result<usize> {
     Ok(Experiment::load(profile)?.config.demos.image_size)
 }
 
-fn inputs(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Result<(ObsWindow, Prompt)> {
+/// Tenma's inputs at batch `b`: `tokens` frozen-encoder tokens per camera frame, or pixels.
+fn inputs(cfg: &TenmaConfig, b: usize, image: usize, tokens: usize, dev: &Device) -> Result<(ObsWindow, Prompt)> {
     let h = cfg.obs_horizon;
     let camera = || -> Result<Camera> {
         Ok(match cfg.vision {
-            VisionInput::Tokens { dim, .. } => Camera::Tokens(Tensor::randn(0f32, 1.0, (b, h, DINO_TOKENS, dim), dev)?),
+            VisionInput::Tokens { dim, .. } => Camera::Tokens(Tensor::randn(0f32, 1.0, (b, h, tokens, dim), dev)?),
             VisionInput::Patch { .. } | VisionInput::Stem { .. } => Camera::Pixels(Tensor::rand(0f32, 1.0, (b, h, 3, image, image), dev)?),
         })
     };
@@ -91,47 +97,79 @@ fn inputs(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Result<(Ob
     Ok((obs, prompt))
 }
 
-/// Inputs of the real shapes for any policy: Tenma as above; the baselines' convolutional
-/// encoders take 4 cameras of pixels.
-fn policy_inputs(cfg: &PolicyConfig, image: usize, dev: &Device) -> Result<(ObsWindow, Prompt)> {
-    if let PolicyConfig::Tenma(c) = cfg {
-        return inputs(c, 1, image, dev);
-    }
+/// Inputs of the real shapes for any policy at batch `b`: frozen-encoder tokens as its
+/// encoder makes them from `image` px frames (DINOv2-S: its 224 px count), or pixels; the
+/// prompt as its language input takes it.
+fn policy_inputs(cfg: &PolicyConfig, b: usize, image: usize, dev: &Device) -> Result<(ObsWindow, Prompt)> {
+    let vision = match (cfg, cfg.token_dim(), cfg.frozen_encoder()) {
+        (PolicyConfig::Tenma(c), _, _) => c.vision,
+        (_, Some(dim), Some(encoder)) => VisionInput::Tokens { dim, per_camera: None, encoder },
+        _ => VisionInput::Patch { patch_size: 1 },
+    };
+    let tokens = match cfg.frozen_encoder() {
+        Some(FrozenEncoder::EfficientnetLite0) => (image / 16).pow(2),
+        _ => DINO_TOKENS,
+    };
     let tenma_like = TenmaConfig {
         obs_horizon: cfg.obs_horizon(),
-        vision: VisionInput::Patch { patch_size: 1 },
+        vision,
         language: trainer::language_of(cfg),
         proprio_dim: policies::standardizer::NUM_SLOTS,
         ..TenmaConfig::paper()
     };
-    inputs(&tenma_like, 1, image, dev)
+    inputs(&tenma_like, b, image, tokens, dev)
 }
 
-/// `tenma bench policies`: every policy's `act` (batch 1) at one profile's sizes, side by side.
-pub fn compare(profile: &str, reps: usize) -> Result<()> {
+/// `tenma bench policies`: every policy of the zoo as the profile's experiment trains it (its
+/// resolved configuration: in a controlled comparison the shared tokens and recipe), side by
+/// side in one run: `act` at batch 1 and, unless `act_only`, one training step of the
+/// experiment's batch in its shards (loss, backward, AdamW, EMA), each also as a ratio to Tenma's.
+pub fn compare(profile: &str, reps: usize, act_only: bool) -> Result<()> {
     let dev = Device::Cpu;
-    let image = image_size(profile)?;
+    let exp = Experiment::load(profile)?;
+    let image = exp.config.demos.image_size;
+    let (batch, shards) = (exp.config.train.batch_size, exp.config.train.shards);
+    let controlled = exp.config.controlled.map_or("each policy's own image encoder and recipe".to_string(), |c| {
+        format!("the shared {:?} tokens ({} per camera){}", c.encoder, c.tokens_per_camera, if c.recipe.is_some() { " and recipe" } else { "" })
+    });
     println!(
-        "act latency per policy, profile {profile}: batch 1, 4 cameras (Tenma paper: DINOv2-S tokens, its frozen encoder not run; \
-         otherwise pixels through each policy's own encoder, at the profile's {image} px unless the model is built for another size), \
-         {} threads, median of {reps}",
+        "policies at profile {profile} as its experiment trains them: {controlled}, {CAMERAS} cameras at {image} px (unless a model is \
+         built for another size), act at batch 1, train step at batch {batch} in {shards} shards; {} threads, median of {reps}",
         candle_core::utils::get_num_threads()
     );
-    println!("| policy | trainable params | images (px) | act (s) | act Hz | actions/s at n = chunk |");
-    println!("|---|---|---|---|---|---|");
+    let mut header = "| policy | trainable params | images | act (s) | act / Tenma |".to_string();
+    if !act_only {
+        header += " train step (s) | samples/s | step / Tenma |";
+    }
+    println!("{header}\n|{}", "---|".repeat(header.matches('|').count() - 1));
+    let mut tenma: Option<(f64, f64)> = None;
     for policy in policies::zoo::POLICIES {
-        let cfg = profiles::policy_config(policy, profile)?;
+        let cfg = trainer::model_config(&exp, policy)?;
         let model = cfg.build(&dev)?;
         let image = cfg.image_size().unwrap_or(image);
-        let (obs, prompt) = policy_inputs(&cfg, image, &dev)?;
+        let (obs, prompt) = policy_inputs(&cfg, 1, image, &dev)?;
         let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
-        let pixels = if cfg.token_dim().is_some() { "tokens".to_string() } else { image.to_string() };
-        println!(
-            "| {policy} | {:.2}M | {pixels} | {act_s:.3} | {:.2} | {:.1} |",
-            model.num_params() as f64 / 1e6,
-            1.0 / act_s,
-            cfg.action_horizon() as f64 / act_s
-        );
+        let step_s = if act_only {
+            f64::NAN
+        } else {
+            if !batch.is_multiple_of(shards) {
+                bail!("batch {batch} does not split into {shards} equal shards");
+            }
+            let parts = (0..shards).map(|_| random_batch(&cfg, batch / shards, image, &dev)).collect::<Result<Vec<_>>>()?;
+            let mut trainer = Trainer::new(model.varmap(), OptimConfig::paper())?;
+            time_median(reps, || {
+                let (loss, grads) = trainer.sharded_gradients(shards, |i| model.loss(&parts[i], &mut SmallRng::seed_from_u64(i as u64)))?;
+                trainer.apply(grads, loss)?;
+                Ok(())
+            })?
+        };
+        let (tenma_act, tenma_step) = *tenma.get_or_insert((act_s, step_s));
+        let images = if cfg.token_dim().is_some() { "tokens".to_string() } else { format!("{image} px") };
+        let mut row = format!("| {policy} | {:.3}M | {images} | {act_s:.4} | {:.2}x |", model.num_params() as f64 / 1e6, act_s / tenma_act);
+        if !act_only {
+            row += &format!(" {step_s:.4} | {:.1} | {:.2}x |", batch as f64 / step_s, step_s / tenma_step);
+        }
+        println!("{row}");
     }
     Ok(())
 }
@@ -179,13 +217,15 @@ struct Measured {
     sharded_step_s: Vec<f64>,
 }
 
-fn random_batch(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Result<Batch> {
-    let (obs, prompt) = inputs(cfg, b, image, dev)?;
+/// A random training batch of the real shapes for `cfg`.
+fn random_batch(cfg: &PolicyConfig, b: usize, image: usize, dev: &Device) -> Result<Batch> {
+    let (obs, prompt) = policy_inputs(cfg, b, image, dev)?;
+    let (n, a) = (cfg.action_horizon(), policies::standardizer::NUM_SLOTS);
     Ok(Batch {
         obs,
         prompt,
-        action: Tensor::rand(-1f32, 1.0, (b, cfg.action_horizon, cfg.action_dim), dev)?,
-        action_pad: Tensor::ones((b, cfg.action_horizon), DType::F32, dev)?,
+        action: Tensor::rand(-1f32, 1.0, (b, n, a), dev)?,
+        action_pad: Tensor::ones((b, n), DType::F32, dev)?,
         action_mask: None,
         action_history: None,
     })
@@ -193,7 +233,8 @@ fn random_batch(cfg: &TenmaConfig, b: usize, image: usize, dev: &Device) -> Resu
 
 fn measure(cfg: TenmaConfig, image: usize, batches: &[usize], shards: usize, reps: usize, dev: &Device) -> Result<Measured> {
     let model = Tenma::new(cfg, dev)?;
-    let (obs, prompt) = inputs(&cfg, 1, image, dev)?;
+    let zoo = PolicyConfig::Tenma(cfg);
+    let (obs, prompt) = policy_inputs(&zoo, 1, image, dev)?;
     let act_s = time_median(reps, || model.act(&obs, &prompt).map(|_| ()).map_err(Into::into))?;
     let (mut train_step_s, mut sharded_step_s) = (Vec::new(), Vec::new());
     let rng = &mut SmallRng::seed_from_u64(0);
@@ -201,10 +242,10 @@ fn measure(cfg: TenmaConfig, image: usize, batches: &[usize], shards: usize, rep
         if !batch.is_multiple_of(shards) {
             bail!("batch {batch} does not split into {shards} equal shards (one per thread)");
         }
-        let whole = random_batch(&cfg, batch, image, dev)?;
+        let whole = random_batch(&zoo, batch, image, dev)?;
         let mut trainer = Trainer::new(model.varmap(), OptimConfig::paper())?;
         train_step_s.push(time_median(reps, || trainer.step(&model.loss(&whole, rng)?).map(|_| ()).map_err(Into::into))?);
-        let parts = (0..shards).map(|_| random_batch(&cfg, batch / shards, image, dev)).collect::<Result<Vec<_>>>()?;
+        let parts = (0..shards).map(|_| random_batch(&zoo, batch / shards, image, dev)).collect::<Result<Vec<_>>>()?;
         sharded_step_s.push(time_median(reps, || {
             let (loss, grads) = trainer.sharded_gradients(shards, |i| model.loss(&parts[i], &mut SmallRng::seed_from_u64(i as u64)))?;
             trainer.apply(grads, loss)?;

@@ -53,9 +53,27 @@ pub fn merge(base: &mut Value, over: &Value, path: &str, new_keys: NewKeys) -> R
 /// over the policy's paper configuration.
 pub fn policy_config(policy: &str, profile: &str) -> Result<PolicyConfig> {
     let paper = PolicyConfig::paper(policy)?;
+    let (path, text) = policy_file(policy)?;
+    config_from(paper, &text, &path, profile)
+}
+
+/// The key of a profile's table in `configs/policies/<policy>.toml` that holds the policy's own
+/// training recipe (`[paper.train]`: keys of an experiment's `[train]`), apart from its model keys.
+const TRAIN_KEY: &str = "train";
+
+/// The policy's own training recipe for `profile`, as JSON keys of `[train]`, if its file has one.
+pub fn policy_train(policy: &str, profile: &str) -> Result<Option<(PathBuf, Value)>> {
+    PolicyConfig::paper(policy)?;
+    let (path, text) = policy_file(policy)?;
+    let file: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let Some(train) = file.get(profile).and_then(|t| t.get(TRAIN_KEY)) else { return Ok(None) };
+    Ok(Some((path, serde_json::to_value(train)?)))
+}
+
+fn policy_file(policy: &str) -> Result<(PathBuf, String)> {
     let path = configs_dir().join(format!("policies/{policy}.toml"));
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    config_from(paper, &text, &path, profile)
+    Ok((path, text))
 }
 
 /// `cfg` with `over` (a JSON object of keys to change, such as `{"sampler": {"spacing":
@@ -72,7 +90,10 @@ fn config_from(paper: PolicyConfig, text: &str, path: &Path, profile: &str) -> R
         bail!("{}: no [{profile}] table (profiles: {})", path.display(), file.keys().cloned().collect::<Vec<_>>().join(", "));
     };
     let mut cfg = paper.config_json();
-    let over = serde_json::to_value(table)?;
+    let mut over = serde_json::to_value(table)?;
+    if let Some(o) = over.as_object_mut() {
+        o.remove(TRAIN_KEY);
+    }
     merge(&mut cfg, &over, "", NewKeys::Refuse).with_context(|| format!("{} [{profile}]", path.display()))?;
     PolicyConfig::from_json(paper.name(), cfg).with_context(|| format!("{} [{profile}]: invalid value", path.display()))
 }

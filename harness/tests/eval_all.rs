@@ -39,7 +39,8 @@ fn scratch(name: &str) -> PathBuf {
 
 fn eval_all(config: &Path, out: &Path) -> Command {
     let mut cmd = Command::new(TENMA);
-    cmd.args(["eval-all", "--config"]).arg(config).arg("--out").arg(out);
+    // A working tree under development has uncommitted changes; committed runs are made without.
+    cmd.args(["eval-all", "--allow-dirty", "--config"]).arg(config).arg("--out").arg(out);
     cmd
 }
 
@@ -82,6 +83,20 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
         })
         .collect();
     assert_eq!((lines.len(), keys.len()), (EPISODES, EPISODES), "journal rows and distinct episodes");
+    // Every row names the code that ran it; a policy's rows name the model that produced them.
+    for l in &lines {
+        let v: serde_json::Value = serde_json::from_str(l).unwrap();
+        assert!(!v["revision"].as_str().unwrap().is_empty(), "{l}");
+        let model = &v["model"];
+        if v["policy"] == "tenma" {
+            assert_eq!((model["train_seed"].as_u64(), model["checkpoint_step"].as_u64()), (Some(0), Some(30)), "{l}");
+            assert_eq!(model["config_digest"].as_str().map(str::len), Some(16), "{l}");
+            assert_eq!(model["image_encoder"], "own", "{l}");
+            assert_eq!(model["train_revision"].as_str(), v["revision"].as_str(), "{l}");
+        } else {
+            assert!(model.is_null(), "the bounds have no model: {l}");
+        }
+    }
     let table = std::fs::read_to_string(out.join("report/sr_table.csv")).unwrap();
     let counted: u64 = table
         .lines()

@@ -26,6 +26,11 @@ pub struct OptimConfig {
     pub grad_clip: Option<f64>,
     /// EMA decay (the paper: 0.9999); `None` keeps no EMA.
     pub ema_decay: Option<f64>,
+    /// The EMA's warmup: `None` is diffusers' default, decay_t = min(decay, (1 + t) / (10 + t));
+    /// `Some(p)` its power schedule (`EMAModel(power = p)`, Diffusion Policy's 0.75),
+    /// decay_t = min(decay, 1 - (1 + t)^-p).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ema_power: Option<f64>,
 }
 
 impl OptimConfig {
@@ -41,6 +46,7 @@ impl OptimConfig {
             decay: LrDecay::Constant,
             grad_clip: None,
             ema_decay: Some(0.9999),
+            ema_power: None,
         }
     }
 
@@ -222,7 +228,7 @@ impl Trainer {
             weight_decay: cfg.weight_decay,
         };
         let opt = Adam::new(&vars, params)?;
-        let ema = cfg.ema_decay.map(|d| Ema::new(varmap, d)).transpose()?;
+        let ema = cfg.ema_decay.map(|d| Ema::new(varmap, d, cfg.ema_power)).transpose()?;
         Ok(Self {
             cfg,
             opt,
@@ -398,27 +404,34 @@ impl Weights {
     }
 }
 
-/// Exponential moving average of the weights, with diffusers' default warmup of the decay:
-/// decay_t = min(decay, (1 + t) / (10 + t)), so short runs are not dominated by the init.
+/// Exponential moving average of the weights, with a warmup of the decay so short runs are not
+/// dominated by the init: diffusers' default decay_t = min(decay, (1 + t) / (10 + t)), or with a
+/// `power`, min(decay, 1 - (1 + t)^-power).
 #[derive(Debug, Clone)]
 pub struct Ema {
     decay: f64,
+    power: Option<f64>,
     updates: usize,
     weights: Weights,
 }
 
 impl Ema {
-    pub fn new(varmap: &VarMap, decay: f64) -> Result<Self> {
+    pub fn new(varmap: &VarMap, decay: f64, power: Option<f64>) -> Result<Self> {
         Ok(Self {
             decay,
+            power,
             updates: 0,
             weights: Weights::capture(varmap)?,
         })
     }
 
     pub fn current_decay(&self) -> f64 {
-        self.decay
-            .min((1 + self.updates) as f64 / (10 + self.updates) as f64)
+        let t = self.updates as f64;
+        let warm = match self.power {
+            None => (1.0 + t) / (10.0 + t),
+            Some(p) => 1.0 - (1.0 + t).powf(-p),
+        };
+        self.decay.min(warm)
     }
 
     pub fn update(&mut self, varmap: &VarMap) -> Result<()> {
@@ -593,6 +606,24 @@ mod tests {
             .to_scalar::<f32>()?;
         let moved = (a.as_tensor() - &init)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff < 1e-6 && moved > 0.01, "differs by {diff}, moved {moved}");
+        Ok(())
+    }
+
+    /// The power warmup as diffusers' EMAModel computes it (inv_gamma 1): at step t the decay is
+    /// 1 - (1 + t)^-power, capped at the configured decay; the default warmup otherwise.
+    #[test]
+    fn ema_warmups() -> Result<()> {
+        let vm = VarMap::new();
+        let mut power = Ema::new(&vm, 0.9999, Some(0.75))?;
+        let mut plain = Ema::new(&vm, 0.9999, None)?;
+        for _ in 0..9 {
+            power.update(&vm)?;
+            plain.update(&vm)?;
+        }
+        // 1 - 10^-0.75 = 0.822172; (1 + 9) / (10 + 9) = 0.526316.
+        assert!((power.current_decay() - 0.822_172).abs() < 1e-6, "{}", power.current_decay());
+        assert!((plain.current_decay() - 10.0 / 19.0).abs() < 1e-12);
+        assert_eq!(Ema::new(&vm, 0.5, Some(0.75))?.current_decay(), 0.0, "1 - 1^-p at the first update");
         Ok(())
     }
 }

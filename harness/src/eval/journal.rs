@@ -13,6 +13,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
+use crate::provenance::ModelProvenance;
+
 pub const FILE: &str = "episodes.jsonl";
 
 /// One evaluated episode.
@@ -34,6 +36,13 @@ pub struct EpisodeRow {
     pub act_s: Option<f64>,
     /// The Rerun recording of a failed episode, relative to the eval folder.
     pub rrd: Option<String>,
+    /// The code revision that ran the episode, `<commit>` or `<commit>-dirty` (empty in
+    /// journals written before it was recorded).
+    #[serde(default)]
+    pub revision: String,
+    /// What produced the policy's weights; absent for the expert and no-op bounds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelProvenance>,
 }
 
 /// (policy, task, variant, seed)
@@ -105,6 +114,8 @@ mod tests {
             wall_s: 0.5,
             act_s: Some(0.01),
             rrd: None,
+            revision: "abc".into(),
+            model: None,
         }
     }
 

@@ -27,6 +27,7 @@ use rayon::prelude::*;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::StepType;
 
+use crate::provenance::ModelProvenance;
 use crate::train::checkpoint;
 use crate::train::config::Experiment;
 use crate::train::embodiment::EMBODIMENT;
@@ -80,6 +81,8 @@ pub struct Checkpoint {
     encoder: Option<Arc<dyn FrozenImageEncoder>>,
     /// `config` differs from the checkpoint's own by [`Checkpoint::with_override`].
     overridden: bool,
+    /// What produced the weights, written into every episode row.
+    pub provenance: ModelProvenance,
 }
 
 impl Checkpoint {
@@ -110,7 +113,9 @@ impl Checkpoint {
                 features::FILE
             );
         }
-        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, standardizer, prompts, encoder, overridden: false })
+        let seed = config.config_json()["seed"].as_u64().with_context(|| format!("{}: the config has no seed", dir.display()))?;
+        let provenance = ModelProvenance::of_checkpoint(dir, seed)?;
+        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, standardizer, prompts, encoder, overridden: false, provenance })
     }
 
     /// The statistics the policy reads and writes `task`'s states and actions in.
@@ -142,8 +147,9 @@ impl Checkpoint {
     }
 }
 
-/// Runs every job of the experiment not yet in `out`'s journal; returns all rows of these jobs.
-pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], out: &Path) -> Result<Vec<EpisodeRow>> {
+/// Runs every job of the experiment not yet in `out`'s journal, each row naming `revision` as
+/// the code that ran it; returns all rows of these jobs.
+pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], out: &Path, revision: &str) -> Result<Vec<EpisodeRow>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let all = jobs(exp);
     let (journal, done) = Journal::open(out)?;
@@ -165,7 +171,7 @@ pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], out: &Path) -> Result<V
     let successes: Mutex<BTreeMap<String, (usize, usize)>> = Mutex::new(BTreeMap::new());
     let workers = rayon::current_num_threads().min(todo.len()).max(1);
     (0..workers).into_par_iter().try_for_each(|_| -> Result<()> {
-        let mut worker = Worker::new(exp, checkpoints);
+        let mut worker = Worker::new(exp, checkpoints, revision);
         while !failed.load(Ordering::Relaxed) {
             let Some(job) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
             let row = worker.episode(job, out).with_context(|| format!("{} on {} / {} seed {}", job.policy, job.task.name(), job.variant.name(), job.seed));
@@ -193,6 +199,7 @@ pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], out: &Path) -> Result<V
 /// One rayon thread's environments and policy copies.
 struct Worker<'a> {
     exp: &'a Experiment,
+    revision: &'a str,
     checkpoints: &'a [Checkpoint],
     catalog: Catalog,
     /// Keyed by (task, variant, rendered?).
@@ -201,8 +208,8 @@ struct Worker<'a> {
 }
 
 impl<'a> Worker<'a> {
-    fn new(exp: &'a Experiment, checkpoints: &'a [Checkpoint]) -> Self {
-        Self { exp, checkpoints, catalog: Catalog::builtin(), envs: HashMap::new(), models: HashMap::new() }
+    fn new(exp: &'a Experiment, checkpoints: &'a [Checkpoint], revision: &'a str) -> Self {
+        Self { exp, revision, checkpoints, catalog: Catalog::builtin(), envs: HashMap::new(), models: HashMap::new() }
     }
 
     fn episode(&mut self, job: &Job, out: &Path) -> Result<EpisodeRow> {
@@ -243,6 +250,8 @@ impl<'a> Worker<'a> {
             wall_s,
             act_s: (calls > 0).then(|| act_seconds / calls as f64),
             rrd: None,
+            revision: self.revision.to_string(),
+            model: checkpoint.map(|c| c.provenance.clone()),
         };
         if let Some(failure) = &ended.failure
             && job.policy != NOOP

@@ -1,11 +1,13 @@
 //! The report stage: eval rows -> `episodes.parquet` -> success rates per (policy, task, axis)
 //! with Wilson 95% intervals -> the paper's SR table (CSV and Markdown, the paper's numbers
-//! beside ours), a bar chart of average SR per axis, and the model-size table.
+//! beside ours), Tenma against each policy on shared scenes (`paired`), a bar chart of average
+//! SR per axis, and the model-size table.
 //!
 //! The counts are computed by polars from the parquet file as written, so the table is what
 //! anyone reading `episodes.parquet` would get.
 
 pub mod chart;
+pub mod paired;
 pub mod table;
 
 use std::fs::File;
@@ -18,6 +20,7 @@ use polars_io::prelude::{ParquetReader, ParquetWriter, SerReader};
 
 use crate::eval::journal::EpisodeRow;
 use crate::fsutil::write_atomic;
+use crate::provenance::ModelProvenance;
 
 pub const EPISODES_FILE: &str = "episodes.parquet";
 
@@ -43,9 +46,12 @@ pub fn wilson(k: u32, n: u32, z: f64) -> (f64, f64) {
     ((center - half).max(0.0), (center + half).min(1.0))
 }
 
-/// The rows as a data frame, one row per episode.
+/// The rows as a data frame, one row per episode, with the columns that say which model
+/// produced it (null for the expert and no-op bounds).
 fn frame(rows: &[EpisodeRow]) -> Result<DataFrame> {
     let strs = |f: fn(&EpisodeRow) -> &str| rows.iter().map(f).collect::<Vec<_>>();
+    let model = |f: fn(&ModelProvenance) -> String| rows.iter().map(|r| r.model.as_ref().map(f)).collect::<Vec<_>>();
+    let model_u64 = |f: fn(&ModelProvenance) -> u64| rows.iter().map(|r| r.model.as_ref().map(f)).collect::<Vec<_>>();
     let df = df!(
         "policy" => strs(|r| &r.policy),
         "task" => strs(|r| &r.task),
@@ -57,6 +63,13 @@ fn frame(rows: &[EpisodeRow]) -> Result<DataFrame> {
         "wall_s" => rows.iter().map(|r| r.wall_s).collect::<Vec<_>>(),
         "act_s" => rows.iter().map(|r| r.act_s).collect::<Vec<_>>(),
         "rrd" => rows.iter().map(|r| r.rrd.clone()).collect::<Vec<_>>(),
+        "revision" => strs(|r| &r.revision),
+        "train_seed" => model_u64(|m| m.train_seed),
+        "checkpoint_step" => model_u64(|m| m.checkpoint_step),
+        "config_digest" => model(|m| m.config_digest.clone()),
+        "train_revision" => model(|m| m.train_revision.clone()),
+        "image_encoder" => model(|m| m.image_encoder.clone()),
+        "image_encoder_sha256" => model(|m| m.image_encoder_sha256.clone()),
     )?;
     Ok(df)
 }
@@ -93,16 +106,44 @@ pub fn cells(parquet: &Path) -> Result<Vec<Cell>> {
     Ok(cells)
 }
 
+/// Every episode's (policy, task, variant, seed, success), read from a parquet file.
+pub fn outcomes(parquet: &Path) -> Result<Vec<paired::Outcome>> {
+    let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
+    let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
+    let col = |name: &str| -> Result<polars_core::prelude::Series> {
+        Ok(df.column(name).with_context(|| format!("{}: no column '{name}'", parquet.display()))?.as_materialized_series().clone())
+    };
+    let (policy, task, variant) = (col("policy")?, col("task")?, col("variant")?);
+    let (seed, success) = (col("seed")?, col("success")?);
+    let (policy, task, variant, seed, success) = (policy.str()?, task.str()?, variant.str()?, seed.u64()?, success.bool()?);
+    (0..df.height())
+        .map(|i| {
+            let null = |name: &str| anyhow::anyhow!("{}: row {i}: a null {name}", parquet.display());
+            Ok(paired::Outcome {
+                policy: policy.get(i).ok_or_else(|| null("policy"))?.to_string(),
+                task: task.get(i).ok_or_else(|| null("task"))?.to_string(),
+                variant: variant.get(i).ok_or_else(|| null("variant"))?.to_string(),
+                seed: seed.get(i).ok_or_else(|| null("seed"))?,
+                success: success.get(i).ok_or_else(|| null("success"))?,
+            })
+        })
+        .collect()
+}
+
 /// Writes the whole report for `rows` into `dir`: episodes.parquet, sr_table.{csv,md},
-/// sr_chart.png; `paper` is the paper's SR table (task, axis, policy, sr_percent).
+/// paired.csv, sr_chart.png; `paper` is the folder of the paper's tables (sr_table.csv: task,
+/// axis, policy, sr_percent; sr_average.csv: its Average row as printed).
 pub fn write(rows: &[EpisodeRow], paper: &Path, dir: &Path) -> Result<table::SrTable> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     write_episodes(rows, dir)?;
-    let cells = cells(&dir.join(EPISODES_FILE))?;
-    let paper = table::read_paper(paper)?;
-    let table = table::SrTable::new(&cells, &paper);
+    let parquet = dir.join(EPISODES_FILE);
+    let cells = cells(&parquet)?;
+    let averages = table::read_paper_averages(&paper.join("sr_average.csv"))?;
+    let table = table::SrTable::new(&cells, &table::read_paper(&paper.join("sr_table.csv"))?, &averages);
+    let comparisons = paired::compare(&outcomes(&parquet)?, &table.policies);
     write_atomic(&dir.join("sr_table.csv"), table.csv().as_bytes())?;
-    write_atomic(&dir.join("sr_table.md"), table.markdown().as_bytes())?;
+    write_atomic(&dir.join("paired.csv"), paired::csv(&comparisons).as_bytes())?;
+    write_atomic(&dir.join("sr_table.md"), (table.markdown() + &paired::markdown(&comparisons)).as_bytes())?;
     write_atomic(&dir.join("sr_chart.png"), &chart::average_sr(&table)?)?;
     Ok(table)
 }
@@ -134,6 +175,8 @@ mod tests {
             wall_s: 0.1,
             act_s: None,
             rrd: None,
+            revision: "abc".into(),
+            model: None,
         };
         let rows = vec![row("tenma", "pick_cup", 0, true), row("tenma", "pick_cup", 1, false), row("tenma", "pour", 0, true), row("noop", "pour", 0, false)];
         let dir = std::env::temp_dir().join(format!("tenma-report-{}", std::process::id()));

@@ -1,18 +1,19 @@
-//! The SR table in the paper's layout: rows are the tasks and their average, columns are
-//! (axis, policy); each of our cells reads `SR% [lo, hi] (n)`, the paper's number beside it.
+//! The SR table in the paper's layout (its Table III): rows are the tasks and their average,
+//! columns are (axis, policy) in the paper's policy order, then our expert and no-op bounds;
+//! each of our cells reads `SR% [lo, hi] (n)`, the paper's number beside it as printed.
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use polars_core::prelude::{DataType, Series, StringChunked};
 use polars_io::prelude::{CsvReader, SerReader};
 
 use super::{Cell, wilson};
 
 /// z of a two-sided 95% interval.
-const Z95: f64 = 1.959_964;
+pub const Z95: f64 = 1.959_964;
 
 /// The paper's row order and names.
 pub const TASKS: [(&str, &str); 4] = [("pour", "Pour"), ("pick_cup", "PickCup"), ("place_pan", "PlacePan"), ("stirring", "Stirring")];
@@ -57,6 +58,33 @@ pub fn read_paper(path: &Path) -> Result<PaperTable> {
     Ok(table)
 }
 
+/// The paper's Average row as printed in its table, and the average its text states where
+/// the text gives one: (axis, policy) in the paper's names -> (printed, text).
+pub type PaperAverages = BTreeMap<(String, String), (f64, Option<f64>)>;
+
+/// Reads `sr_average.csv` (axis, policy, printed_percent, text_percent; text may be empty).
+pub fn read_paper_averages(path: &Path) -> Result<PaperAverages> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header = "axis,policy,printed_percent,text_percent";
+    if lines.next() != Some(header) {
+        bail!("{}: the first line must be '{header}'", path.display());
+    }
+    let mut out = PaperAverages::new();
+    for (i, line) in lines.enumerate() {
+        let f: Vec<&str> = line.split(',').collect();
+        let number = |s: &str, name: &str| -> Result<f64> {
+            s.parse().with_context(|| format!("{}: line {}: {name} must be a number, got '{s}'", path.display(), i + 2))
+        };
+        let [axis, policy, printed, stated] = f[..] else {
+            bail!("{}: line {} must have 4 fields, got {}", path.display(), i + 2, f.len());
+        };
+        let stated = if stated.is_empty() { None } else { Some(number(stated, "text_percent")?) };
+        out.insert((axis.to_string(), policy.to_string()), (number(printed, "printed_percent")?, stated));
+    }
+    Ok(out)
+}
+
 /// One table cell: our count and interval, and the paper's value where it has one.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Entry {
@@ -76,30 +104,47 @@ impl Entry {
         let (lo, hi) = self.interval();
         format!("{:.0}% [{:.0}, {:.0}] ({})", 100.0 * self.sr(), 100.0 * lo, 100.0 * hi, self.episodes)
     }
+    /// As the paper prints its numbers: two decimals.
     fn paper_text(&self) -> String {
-        self.paper.map_or("-".into(), |p| format!("{p:.1}%"))
+        self.paper.map_or("-".into(), |p| format!("{p:.2}%"))
     }
 }
 
 pub struct SrTable {
-    /// Policies in column order (ours, then the bounds).
+    /// Policies in column order (the paper's, then any others, then the bounds).
     pub policies: Vec<String>,
     /// (row, axis, policy) -> entry; rows are the task names of [`TASKS`] and "Average".
     pub entries: BTreeMap<(String, String, String), Entry>,
+    /// Where the paper's printed averages disagree with the mean of its own cells or with its
+    /// text, one sentence each.
+    pub paper_notes: Vec<String>,
+}
+
+/// The paper's column order; a pretrained row follows its policy.
+const PAPER_ORDER: [&str; 4] = ["tenma", "dit_policy", "diffusion_policy", "octo"];
+
+fn column_key(policy: &str) -> (usize, bool, String) {
+    let base = crate::train::config::base_policy(policy);
+    let rank = match PAPER_ORDER.iter().position(|p| *p == base) {
+        Some(i) => i,
+        None if base == "expert" => PAPER_ORDER.len() + 1,
+        None if base == "noop" => PAPER_ORDER.len() + 2,
+        None => PAPER_ORDER.len(),
+    };
+    (rank, base != policy, policy.to_string())
 }
 
 pub const AVERAGE: &str = "Average";
 
 impl SrTable {
-    pub fn new(cells: &[Cell], paper: &PaperTable) -> Self {
+    pub fn new(cells: &[Cell], paper: &PaperTable, averages: &PaperAverages) -> Self {
         let mut policies: Vec<String> = Vec::new();
         for c in cells {
             if !policies.contains(&c.policy) {
                 policies.push(c.policy.clone());
             }
         }
-        // Trained policies first, then the bounds.
-        policies.sort_by_key(|p| (p == "expert" || p == "noop", p == "noop", p.clone()));
+        policies.sort_by_key(|p| column_key(p));
         let mut entries = BTreeMap::new();
         for c in cells {
             let Some(&(_, task)) = TASKS.iter().find(|(n, _)| *n == c.task) else { continue };
@@ -110,23 +155,23 @@ impl SrTable {
             );
         }
         // The average pools the tasks' episodes (equal counts per task make it the mean of the
-        // task SRs, as the paper's); the paper's average is recomputed from its task cells.
+        // task SRs, as the paper's); beside it the paper's Average as printed.
         for (axis, _) in AXES {
             for p in &policies {
                 let tasks: Vec<&Entry> = TASKS.iter().filter_map(|(_, t)| entries.get(&(t.to_string(), axis.to_string(), p.clone()))).collect();
                 if tasks.is_empty() {
                     continue;
                 }
-                let papers: Vec<f64> = tasks.iter().filter_map(|e| e.paper).collect();
+                let name = display_name(crate::train::config::base_policy(p));
                 let avg = Entry {
                     successes: tasks.iter().map(|e| e.successes).sum(),
                     episodes: tasks.iter().map(|e| e.episodes).sum(),
-                    paper: (papers.len() == TASKS.len()).then(|| papers.iter().sum::<f64>() / papers.len() as f64),
+                    paper: averages.get(&(axis.to_string(), name)).map(|&(printed, _)| printed),
                 };
                 entries.insert((AVERAGE.to_string(), axis.to_string(), p.clone()), avg);
             }
         }
-        Self { policies, entries }
+        Self { policies, entries, paper_notes: paper_notes(paper, averages) }
     }
 
     fn rows() -> impl Iterator<Item = &'static str> {
@@ -193,8 +238,40 @@ impl SrTable {
                 md += "\n";
             }
         }
+        if !self.paper_notes.is_empty() {
+            md += "\nThe paper's Average rows are shown as printed. Where they disagree:\n\n";
+            for note in &self.paper_notes {
+                md += &format!("- {note}\n");
+            }
+        }
         md
     }
+}
+
+/// Sentences on each printed paper average that differs from the mean of its four task cells
+/// by more than the rounding of two decimals, or from the average the paper's text states.
+fn paper_notes(paper: &PaperTable, averages: &PaperAverages) -> Vec<String> {
+    let mut notes = Vec::new();
+    for (axis, axis_title) in AXES {
+        for (&(ref a, ref policy), &(printed, stated)) in averages {
+            if a != axis {
+                continue;
+            }
+            let cells: Vec<f64> = TASKS.iter().filter_map(|(_, t)| paper.get(&(t.to_string(), axis.to_string(), policy.clone())).copied()).collect();
+            if cells.len() == TASKS.len() {
+                let mean = cells.iter().sum::<f64>() / cells.len() as f64;
+                if (mean - printed).abs() > 0.005 + 1e-9 {
+                    notes.push(format!("{policy}, {axis_title}: printed {printed:.2}, the mean of its task cells is {mean:.3}."));
+                }
+            }
+            if let Some(text) = stated
+                && (text - printed).abs() > 1e-9
+            {
+                notes.push(format!("{policy}, {axis_title}: printed {printed:.2}, the text states {text:.2}."));
+            }
+        }
+    }
+    notes
 }
 
 #[cfg(test)]
@@ -209,14 +286,47 @@ mod tests {
         for (t, v) in [("Pour", 90.0), ("PickCup", 100.0), ("PlacePan", 80.0), ("Stirring", 70.0)] {
             paper.insert((t.into(), "in_distribution".into(), "Tenma".into()), v);
         }
-        let table = SrTable::new(&cells, &paper);
+        // A printed average of 84.99 (the cells' mean is 85) is rounding, 86 is not; the text's
+        // 80 differs too.
+        let averages = |printed: f64| PaperAverages::from([(("in_distribution".into(), "Tenma".into()), (printed, Some(80.0)))]);
+        let table = SrTable::new(&cells, &paper, &averages(84.995));
         let avg = table.get(AVERAGE, "in_distribution", "tenma").unwrap();
         assert_eq!((avg.successes, avg.episodes), (7, 16));
-        assert_eq!(avg.paper, Some(85.0));
+        assert_eq!(avg.paper, Some(84.995));
         assert_eq!(table.get("PickCup", "in_distribution", "tenma").unwrap().paper, Some(100.0));
+        assert_eq!(table.paper_notes, vec!["Tenma, In-distribution: printed 85.00, the text states 80.00."]);
         let md = table.markdown();
-        assert!(md.contains("| PickCup | 100% [51, 100] (4) | 100.0% |"), "{md}");
+        assert!(md.contains("| PickCup | 100% [51, 100] (4) | 100.00% |"), "{md}");
         assert!(table.csv().contains("Average,in_distribution,Tenma,7,16,43.75,"));
+        let off = SrTable::new(&cells, &paper, &averages(86.0));
+        assert_eq!(off.paper_notes[0], "Tenma, In-distribution: printed 86.00, the mean of its task cells is 85.000.");
+    }
+
+    #[test]
+    fn columns_follow_the_paper_then_the_bounds() {
+        let cell = |policy: &str| Cell { policy: policy.into(), task: "pour".into(), axis: "in_distribution".into(), successes: 1, episodes: 2 };
+        let names = ["noop", "octo", "expert", "diffusion_policy", "tenma_pretrained", "dit_policy", "tenma"];
+        let table = SrTable::new(&names.map(cell), &PaperTable::new(), &PaperAverages::new());
+        assert_eq!(table.policies, ["tenma", "tenma_pretrained", "dit_policy", "diffusion_policy", "octo", "expert", "noop"]);
+    }
+
+    /// The shipped averages: Octo's printed in-distribution average is not the mean of its
+    /// cells, and the text's DiT-Policy and Diffusion Policy averages are not the table's.
+    #[test]
+    fn the_shipped_paper_averages_and_their_disagreements() {
+        let dir = crate::profiles::configs_dir().join("../results/paper");
+        let paper = read_paper(&dir.join("sr_table.csv")).unwrap();
+        let averages = read_paper_averages(&dir.join("sr_average.csv")).unwrap();
+        assert_eq!(averages[&("scene_shift".into(), "Tenma".into())].0, 81.13);
+        let notes = paper_notes(&paper, &averages);
+        assert_eq!(
+            notes,
+            [
+                "DiT-Policy, In-distribution: printed 18.12, the text states 16.87.",
+                "Diffusion Policy, In-distribution: printed 16.25, the text states 14.25.",
+                "Octo, In-distribution: printed 11.91, the mean of its task cells is 12.662.",
+            ]
+        );
     }
 
     #[test]

@@ -37,6 +37,10 @@ pub struct TrainState {
     pub profile: String,
     /// Steps at which this run was resumed (each with a fresh optimizer).
     pub resumed_at: Vec<usize>,
+    /// The code revision of the run's latest start (`provenance::Revision`); absent in
+    /// checkpoints written before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub revision: Option<String>,
 }
 
 /// One optimizer step.

@@ -14,6 +14,7 @@ use tasks::EnvConfig;
 use tasks::scene::CameraPose;
 use tasks::task::{TaskName, Variant};
 
+use policies::diffusion::DiffusionRecipe;
 use policies::standardizer::StatsScope;
 use policies::tenma::FrozenEncoder;
 use policies::zoo::PolicyConfig;
@@ -50,20 +51,26 @@ pub struct ExperimentConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub pretraining: Option<PretrainingConfig>,
     /// The controlled comparison: when present, every policy sees the same frozen image
-    /// encoder's tokens (DINOv2-S) with the same budget per camera instead of its own encoder,
-    /// so the table compares architectures alone.
+    /// encoder's tokens with the same budget per camera instead of its own encoder, and trains
+    /// and samples with one diffusion recipe, so the table compares architectures alone.
     pub controlled: Option<ControlledConfig>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControlledConfig {
-    /// Tokens per camera and frame, each the mean of an equal share of the encoder's tokens.
+    /// Tokens per camera and frame, each the mean of an equal tile of the encoder's token grid
+    /// (all of them when it equals the encoder's count).
     pub tokens_per_camera: usize,
     /// Whose tokens: the paper's DINOv2-S (the default), or `efficientnet_lite0`, whose weights
     /// `just setup` fetches where DINOv2's cannot be had.
     #[serde(default)]
     pub encoder: FrozenEncoder,
+    /// The diffusion recipe every policy trains and samples with (schedule, timestep draw,
+    /// target, noise copies per window, DDIM sampler) in place of its own; absent, each keeps
+    /// the one of its `configs/policies/<policy>.toml`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recipe: Option<DiffusionRecipe>,
 }
 
 /// The pretraining corpus and schedule (`ExperimentConfig::pretraining`).
@@ -124,11 +131,20 @@ pub struct TrainConfig {
     pub steps: usize,
     pub batch_size: usize,
     pub lr: f64,
+    /// AdamW's moment decays (the paper: 0.9, 0.999).
+    pub beta1: f64,
+    pub beta2: f64,
     pub warmup_steps: usize,
     pub weight_decay: f64,
     /// Global gradient-norm clip; absent = none (the paper).
     pub grad_clip: Option<f64>,
+    /// Decay of the weights' moving average that is saved and evaluated; 0 evaluates the live
+    /// weights (no averaging).
     pub ema_decay: f64,
+    /// The average's warmup: absent = diffusers' default, min(ema_decay, (1 + t) / (10 + t));
+    /// a power p = diffusers' `EMAModel(power = p)`, min(ema_decay, 1 - (1 + t)^-p).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ema_power: Option<f64>,
     /// After warmup: a constant learning rate (the paper) or a cosine decay reaching zero at
     /// `steps` (`tenma train --steps` runs shorter or longer on the same schedule).
     pub lr_schedule: LrSchedule,
@@ -256,10 +272,13 @@ impl Default for TrainConfig {
             steps: 100_000,
             batch_size: 32,
             lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
             warmup_steps: 500,
             weight_decay: 0.0,
             grad_clip: None,
             ema_decay: 0.9999,
+            ema_power: None,
             lr_schedule: LrSchedule::Constant,
             proprio_dropout: 0.0,
             proprio_noise: 0.0,
@@ -306,6 +325,30 @@ impl Experiment {
         exp.config.train.steps = p.steps;
         exp.config.train.task_weights.clear();
         Some(exp)
+    }
+
+    /// The training settings `policy` trains with: `[train]`, under the policy's own recipe (the
+    /// `train` table of this experiment's model profile in `configs/policies/<policy>.toml`)
+    /// unless this is a controlled comparison, where every policy shares `[train]`.
+    pub fn train_config(&self, policy: &str) -> Result<TrainConfig> {
+        Ok(self.for_policy(policy)?.config.train)
+    }
+
+    /// This experiment as `policy` trains in it: [`Self::train_config`] in place of `[train]`.
+    pub fn for_policy(&self, policy: &str) -> Result<Experiment> {
+        let own = match self.config.controlled {
+            Some(_) => None,
+            None => profiles::policy_train(policy, self.model_profile())?,
+        };
+        let Some((file, over)) = own else { return Ok(self.clone()) };
+        let mut train = serde_json::to_value(&self.config.train)?;
+        let table = format!("{} [{}.train]", file.display(), self.model_profile());
+        // `Add`: keys absent from the JSON (unset options) may be set; TrainConfig refuses unknown ones.
+        profiles::merge(&mut train, &over, "", profiles::NewKeys::Add).with_context(|| table.clone())?;
+        let mut exp = self.clone();
+        exp.config.train = serde_json::from_value(train).with_context(|| format!("{table}: invalid value"))?;
+        exp.validate().with_context(|| format!("{}'s training recipe, {table}", policy))?;
+        Ok(exp)
     }
 
     /// The profile's shipped file, `configs/experiment/<profile>.toml`.
@@ -417,6 +460,14 @@ impl Experiment {
         if c.train.shards == 0 || !c.train.batch_size.is_multiple_of(c.train.shards) {
             bail!("{file}: train.shards must be at least 1 and divide train.batch_size ({}), got {}", c.train.batch_size, c.train.shards);
         }
+        for (key, beta) in [("train.beta1", c.train.beta1), ("train.beta2", c.train.beta2)] {
+            if !(0.0..1.0).contains(&beta) {
+                bail!("{file}: {key} must be in [0, 1), got {beta}");
+            }
+        }
+        if c.train.ema_power.is_some_and(|p| !(p > 0.0 && p.is_finite())) {
+            bail!("{file}: train.ema_power must be a finite number > 0, got {:?}", c.train.ema_power);
+        }
         if !(0.0..1.0).contains(&c.train.ema_decay) {
             bail!("{file}: train.ema_decay must be in [0, 1), got {}", c.train.ema_decay);
         }
@@ -516,16 +567,18 @@ mod tests {
             let exp = Experiment::from_file(&path).unwrap();
             assert!(profiles::PROFILES.contains(&exp.model_profile()), "{}", path.display());
         }
-        // The pretraining comparison's scratch row is the quick profile's run.
+        // The pretraining comparison's scratch row is the quick profile's Tenma.
+        let quick = Experiment::load("quick").unwrap().config;
+        let tenma_alone = ExperimentConfig { policies: vec!["tenma".into()], ..quick.clone() };
         let mut pretraining = Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config;
         assert!(pretraining.pretraining.take().is_some());
         assert_eq!(pretraining.model_profile.take().as_deref(), Some("quick"));
-        assert_eq!(pretraining, Experiment::load("quick").unwrap().config);
+        assert_eq!(pretraining, tenma_alone);
         // The second training seed changes the seed and nothing else.
         let mut seed1 = Experiment::from_file(&ablations.join("quick_seed1.toml")).unwrap().config;
         assert_eq!((seed1.seed, seed1.model_profile.take().as_deref()), (1, Some("quick")));
         seed1.seed = 0;
-        assert_eq!(seed1, Experiment::load("quick").unwrap().config);
+        assert_eq!(seed1, tenma_alone);
         // The projector variant's comparison: the pretraining one with a projector set per
         // embodiment the harness numbers.
         let projectors = Experiment::from_file(&ablations.join("quick_projectors.toml")).unwrap();
@@ -533,7 +586,32 @@ mod tests {
         assert_eq!(tenma.embodiment_projectors, crate::train::embodiment::ids().len());
         let mut without = projectors.config.clone();
         without.model.get_mut("tenma").unwrap().remove("embodiment_projectors");
+        without.model.retain(|_, table| !table.is_empty());
         assert_eq!(without, Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config);
+    }
+
+    /// The paper profile trains each baseline with its authors' recipe (the `[paper.train]`
+    /// table of its policy file), Tenma with the experiment's `[train]`; a controlled comparison
+    /// gives every policy the experiment's `[train]`.
+    #[test]
+    fn the_paper_profile_resolves_each_policys_own_recipe() {
+        let paper = Experiment::load("paper").unwrap();
+        let t = |p: &str| paper.train_config(p).unwrap();
+        assert_eq!(t("tenma"), paper.config.train);
+        let dit = t("dit_policy");
+        assert_eq!((dit.lr, dit.beta1, dit.beta2, dit.weight_decay, dit.warmup_steps, dit.ema_decay), (3e-4, 0.95, 0.999, 1e-6, 2000, 0.0));
+        assert_eq!((dit.lr_schedule, dit.batch_size, dit.steps), (LrSchedule::Cosine, 150, paper.config.train.steps));
+        let dp = t("diffusion_policy");
+        assert_eq!((dp.lr, dp.beta1, dp.beta2, dp.weight_decay, dp.warmup_steps), (1e-4, 0.9, 0.95, 1e-3, 500));
+        assert_eq!((dp.ema_decay, dp.ema_power, dp.batch_size), (0.9999, Some(0.75), 64));
+        let octo = t("octo");
+        assert_eq!((octo.lr, octo.weight_decay, octo.grad_clip, octo.warmup_steps, octo.ema_decay), (3e-4, 0.01, Some(1.0), 2000, 0.0));
+        assert_eq!(octo.batch_size, 256);
+        let quick = Experiment::load("quick").unwrap();
+        assert!(quick.config.controlled.is_some());
+        for p in policies::zoo::POLICIES {
+            assert_eq!(quick.train_config(p).unwrap(), quick.config.train, "{p}");
+        }
     }
 
     /// A temporary folder holding the given experiment files.

@@ -25,6 +25,7 @@ use super::dataset::{self, Dataset};
 use super::features::{self, Dinov2Small, EfficientNetLite0Encoder, EncoderSpec, FeatureCache, FrozenImageEncoder};
 use super::fit::{self, FitError};
 use super::language::{self, PromptEncoder};
+use crate::provenance::Revision;
 use crate::fsutil::write_atomic;
 
 /// What a call to [`train`] did.
@@ -42,11 +43,18 @@ pub struct Outcome {
 }
 
 /// The resolved model configuration of `policy`: the profile's sizes with the experiment's
-/// changes and seed, and the shared frozen-encoder tokens in a controlled comparison.
+/// changes and seed, and in a controlled comparison the shared frozen-encoder tokens and
+/// diffusion recipe.
 pub fn model_config(exp: &Experiment, policy: &str) -> Result<PolicyConfig> {
     let cfg = exp.policy_config(policy)?.with_seed(exp.config.seed);
     Ok(match exp.config.controlled {
-        Some(c) => cfg.with_controlled_vision(c.encoder, c.encoder.token_dim(), c.tokens_per_camera),
+        Some(c) => {
+            let cfg = cfg.with_controlled_vision(c.encoder, c.encoder.token_dim(), c.tokens_per_camera);
+            match c.recipe {
+                Some(recipe) => cfg.with_recipe(recipe),
+                None => cfg,
+            }
+        }
         None => cfg,
     })
 }
@@ -84,6 +92,9 @@ fn optim_config(exp: &Experiment) -> OptimConfig {
     let t = &exp.config.train;
     OptimConfig {
         lr: t.lr,
+        beta1: t.beta1,
+        beta2: t.beta2,
+        ema_power: t.ema_power,
         warmup_steps: t.warmup_steps,
         weight_decay: t.weight_decay,
         grad_clip: t.grad_clip,
@@ -184,9 +195,10 @@ pub enum Stage<'a> {
     FineTune { from: &'a Path },
 }
 
-/// Trains `policy` of the experiment on the episodes in `demos`, into `out`; `steps` overrides
-/// the config's step count.
+/// Trains `policy` of the experiment on the episodes in `demos`, into `out`, with its training
+/// settings ([`Experiment::train_config`]); `steps` overrides the config's step count.
 pub fn train(exp: &Experiment, policy: &str, demos: &Path, out: &Path, steps: Option<usize>, stage: Stage) -> Result<Outcome> {
+    let exp = &exp.for_policy(policy)?;
     let model_cfg = model_config(exp, policy)?;
     let encoder = frozen_encoder_of(&model_cfg)?;
     train_with(exp, policy, &model_cfg, demos, out, steps, encoder.as_deref(), stage)
@@ -285,6 +297,7 @@ pub fn train_with(
             if step < total {
                 tracing::info!("resuming from {} at step {step}", dir.display());
                 state.resumed_at.push(step);
+                state.revision = Some(Revision::current().to_string());
             }
             (state, restored.log, trainer)
         }
@@ -293,8 +306,14 @@ pub fn train_with(
                 checkpoint::load_ema(from, model.as_ref())?;
                 tracing::info!("{policy}: fine-tuning from the pretrained weights of {}", from.display());
             }
-            let state =
-                TrainState { step: 0, config_hash: hash, policy: policy.into(), profile: exp.profile.clone(), resumed_at: vec![] };
+            let state = TrainState {
+                step: 0,
+                config_hash: hash,
+                policy: policy.into(),
+                profile: exp.profile.clone(),
+                resumed_at: vec![],
+                revision: Some(Revision::current().to_string()),
+            };
             (state, vec![], Trainer::new(model.varmap(), optim)?)
         }
     };
@@ -456,12 +475,12 @@ mod tests {
             assert_eq!((own.token_dim(), own.frozen_encoder()), (None, None), "{name}");
             // Every policy gets the encoder the experiment names, DINOv2-S unless it names one.
             for (encoder, dim) in [(FrozenEncoder::Dinov2Small, 384), (FrozenEncoder::EfficientnetLite0, 112)] {
-                exp.config.controlled = Some(ControlledConfig { tokens_per_camera: 2, encoder });
+                exp.config.controlled = Some(ControlledConfig { tokens_per_camera: 2, encoder, recipe: None });
                 let cfg = model_config(&exp, name)?;
                 assert_eq!((cfg.token_dim(), cfg.frozen_encoder()), (Some(dim), Some(encoder)), "{name}");
             }
-            // Shared tokens 6 wide, 4 per frame pooled to 2, for the four cameras.
-            let cfg = own.with_controlled_vision(FrozenEncoder::Dinov2Small, 6, 2).with_seed(1);
+            // Shared tokens 6 wide, 4 per frame (a 2x2 grid) pooled to 1, for the four cameras.
+            let cfg = own.with_controlled_vision(FrozenEncoder::Dinov2Small, 6, 1).with_seed(1);
             let model = cfg.build(&dev)?;
             let names: Vec<String> = model.varmap().data().lock().unwrap().keys().cloned().collect();
             assert!(
@@ -552,12 +571,14 @@ mod tests {
     /// Real expert demonstrations, a few smoke steps, a checkpoint, and resumes that do not redo
     /// finished steps.
     /// Two recorded pick_cup demos at 32 px in `root/demos`, and the smoke experiment narrowed
-    /// to them with batches of 4.
+    /// to them with batches of 4, its policies on their own pixel encoders (the frozen-token
+    /// path has its own test below).
     fn pick_cup_smoke(root: &Path) -> Result<(PathBuf, Experiment)> {
         let _ = std::fs::remove_dir_all(root);
         let demos = root.join("demos");
         crate::demos::run(TaskName::PickCup, Variant::InDistribution, 2, 0, &tasks::EnvConfig::with_image_size(32), &demos, &crate::demos::Recorder::InProcess)?;
         let mut exp = Experiment::load("smoke")?;
+        exp.config.controlled = None;
         exp.config.tasks = vec![TaskName::PickCup];
         exp.config.demos.image_size = 32;
         exp.config.train.batch_size = 4;
