@@ -27,6 +27,7 @@ mod train;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 use tasks::task::{TaskName, Variant};
 
@@ -197,6 +198,50 @@ enum Command {
         #[arg(long)]
         allow_dirty: bool,
     },
+    /// Evaluates given weights (a run's train/<policy>/final or a committed table's weights) on
+    /// any tasks, variants and seeds, with eval-all's eval stage: the same rollouts, journal,
+    /// resume, recordings and parquet rows, into OUT/eval/ and OUT/report/.
+    Eval {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The row name (default: the checkpoint's policy); `<policy>_pretrained` for a
+        /// pretrained row.
+        #[arg(long)]
+        policy: Option<String>,
+        /// The experiment whose environment (image size, reset noise, cameras), replanning and
+        /// default cells and seeds the episodes use.
+        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
+        profile: String,
+        /// An experiment file to use instead of configs/experiment/<profile>.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Tasks, comma-separated (default: the experiment's).
+        #[arg(long, value_parser = parse_task, value_delimiter = ',')]
+        tasks: Vec<TaskName>,
+        /// Variants, comma-separated (default: the experiment's).
+        #[arg(long, value_parser = parse_variant, value_delimiter = ',')]
+        variants: Vec<Variant>,
+        /// First seed (default: the experiment's, 1000000; validation scenes start at 2000000).
+        #[arg(long)]
+        seed_start: Option<u64>,
+        /// Episodes per (task, variant) cell (default: the experiment's).
+        #[arg(long)]
+        episodes: Option<u64>,
+        /// Also run the scripted expert and the no-op bound on the same seeds.
+        #[arg(long)]
+        bounds: bool,
+        #[arg(long)]
+        out: PathBuf,
+        /// Run from a source tree with uncommitted changes (recorded in every row).
+        #[arg(long)]
+        allow_dirty: bool,
+    },
+    /// Rebuilds a run folder's tables (sr_table.{csv,md}, paired.csv, the chart, model_size.csv)
+    /// from its report/episodes.parquet alone.
+    Report {
+        /// The run folder (holding report/episodes.parquet).
+        run: PathBuf,
+    },
     /// Why a trained policy fails: its rollouts against the scripted expert's on the same seeds
     /// (first-chunk error, arm choice, closest approach to the expert's grasp point).
     Probe {
@@ -309,6 +354,29 @@ fn main() -> ExitCode {
         }
         Command::EvalAll { profile, config, out, allow_dirty } => train::config::Experiment::resolve(&profile, config.as_deref())
             .and_then(|exp| pipeline::run(&exp, out.as_deref(), allow_dirty).map(|_| ())),
+        Command::Eval { checkpoint, policy, profile, config, tasks, variants, seed_start, episodes, bounds, out, allow_dirty } => {
+            train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|mut exp| {
+                let e = &mut exp.config;
+                if !tasks.is_empty() {
+                    e.tasks = tasks;
+                }
+                if !variants.is_empty() {
+                    e.eval.variants = variants;
+                }
+                e.eval.seed_start = seed_start.unwrap_or(e.eval.seed_start);
+                e.eval.episodes_per_cell = episodes.unwrap_or(e.eval.episodes_per_cell);
+                let name = match policy {
+                    Some(p) => p,
+                    None => policies::zoo::checkpoint_config(&checkpoint)
+                        .with_context(|| format!("reading the checkpoint {}", checkpoint.display()))?
+                        .name()
+                        .to_string(),
+                };
+                let req = pipeline::EvalRequest { checkpoint: &checkpoint, name: &name, bounds };
+                pipeline::evaluate(&exp, &req, &out, allow_dirty).map(|_| ())
+            })
+        }
+        Command::Report { run } => report::rebuild(&run.join("report"), &profiles::configs_dir().join("../results/paper")).map(|t| println!("{}", t.markdown())),
         Command::Probe { profile, config, policy, checkpoint, over, task, variant, seed_start, episodes } => {
             train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
                 eval::probe::run(&exp, &policy, &checkpoint, over.as_ref(), task, variant, seed_start..seed_start + episodes)

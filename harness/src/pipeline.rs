@@ -15,7 +15,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, bail};
 use tasks::task::Variant;
 
-use crate::eval::{self, Checkpoint, journal::EpisodeRow};
+use crate::eval::{self, Checkpoint};
 use crate::fsutil::write_atomic;
 use crate::profiles;
 use crate::provenance::Revision;
@@ -99,16 +99,15 @@ pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<Pa
         }
         Ok(())
     })?;
-    let (mut rows, mut checkpoints) = (Vec::new(), Vec::new());
+    let mut rows = Vec::new();
     timed("eval", &mut || {
-        checkpoints = c.rows().iter().map(|p| Checkpoint::open(p, &layout.train(p).join("final"))).collect::<Result<_>>()?;
-        rows = eval::run(exp, &checkpoints, &layout.eval(), &rev)?;
+        let checkpoints: Vec<Checkpoint> = c.rows().iter().map(|p| Checkpoint::open(p, &layout.train(p).join("final"))).collect::<Result<_>>()?;
+        rows = eval::run(exp, &checkpoints, true, &layout.eval(), &rev)?;
         Ok(())
     })?;
     timed("report", &mut || {
         let paper = profiles::configs_dir().join("../results/paper");
         let table = report::write(&rows, &paper, &layout.report())?;
-        write_atomic(&layout.report().join("model_size.csv"), model_sizes(&checkpoints, &rows)?.as_bytes())?;
         println!("{}", table.markdown());
         Ok(())
     })?;
@@ -122,6 +121,44 @@ pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<Pa
     Ok(root)
 }
 
+/// What `tenma eval` evaluates: given weights on chosen cells and seeds.
+pub struct EvalRequest<'a> {
+    /// A checkpoint folder (a run's `train/<policy>/final`, or a committed table's weights).
+    pub checkpoint: &'a Path,
+    /// The row name its episodes get (its policy, or `<policy>_pretrained`).
+    pub name: &'a str,
+    /// Also run the scripted expert and the no-op bound on the same seeds.
+    pub bounds: bool,
+}
+
+/// `tenma eval`: eval-all's eval and report stages for given weights, into `out/eval/` and
+/// `out/report/`, under `exp`'s environment, tasks, variants and seeds. The folder remembers what
+/// it was started with (`eval_spec.json`) and refuses to continue with another request.
+pub fn evaluate(exp: &Experiment, req: &EvalRequest, out: &Path, allow_dirty: bool) -> Result<PathBuf> {
+    let revision = Revision::current();
+    revision.require_clean(allow_dirty)?;
+    let checkpoint = std::fs::canonicalize(req.checkpoint).with_context(|| format!("no checkpoint folder {}", req.checkpoint.display()))?;
+    let c = &exp.config;
+    let spec = serde_json::json!({
+        "checkpoint": checkpoint, "name": req.name, "bounds": req.bounds, "tasks": c.tasks, "variants": c.eval.variants,
+        "seed_start": c.eval.seed_start, "episodes_per_cell": c.eval.episodes_per_cell, "execute_steps": c.eval.execute_steps,
+        "env": c.demos,
+    });
+    let spec_file = out.join("eval_spec.json");
+    let text = serde_json::to_string_pretty(&spec)? + "\n";
+    match std::fs::read_to_string(&spec_file) {
+        Ok(old) if old != text => bail!("{} was started with another request than now:\n{old}\nuse another --out", spec_file.display()),
+        Ok(_) => {}
+        Err(_) => write_atomic(&spec_file, text.as_bytes())?,
+    }
+    let layout = Layout { root: out.to_path_buf() };
+    let ckpt = Checkpoint::open(req.name, &checkpoint)?;
+    let rows = eval::run(exp, &[ckpt], req.bounds, &layout.eval(), &revision.to_string())?;
+    let table = report::write(&rows, &profiles::configs_dir().join("../results/paper"), &layout.report())?;
+    println!("{}", table.markdown());
+    Ok(layout.report())
+}
+
 fn print_outcome(what: &str, outcome: &trainer::Outcome) {
     println!(
         "{what}: steps {}..{}, final loss {}, fit MSE {:.4} (zeros: {:.4})",
@@ -131,30 +168,6 @@ fn print_outcome(what: &str, outcome: &trainer::Outcome) {
         outcome.fit.mse,
         outcome.fit.zero_mse
     );
-}
-
-/// The model-size / inference table of this machine beside the paper's (`model_size.csv`:
-/// params, inference Hz, hardware): trainable parameters of the evaluated model and of our
-/// paper-size configuration of the same policy, and the mean time per predicted chunk measured
-/// during eval (with the eval's workers sharing the cores).
-fn model_sizes(checkpoints: &[Checkpoint], rows: &[EpisodeRow]) -> Result<String> {
-    let paper_file = profiles::configs_dir().join("../results/paper/model_size.csv");
-    let paper_text = std::fs::read_to_string(&paper_file).with_context(|| format!("reading {}", paper_file.display()))?;
-    let paper_row = |name: &str| paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name);
-    let mut csv = String::from(
-        "policy,trainable_params,paper_size_trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
-    );
-    let dev = candle_core::Device::Cpu;
-    for ckpt in checkpoints {
-        let name = report::table::display_name(&ckpt.name);
-        let params = ckpt.config().build(&dev)?.num_params();
-        let paper_size = profiles::policy_config(ckpt.config().name(), "paper")?.build(&dev)?.num_params();
-        let acts: Vec<f64> = rows.iter().filter(|r| r.policy == ckpt.name).filter_map(|r| r.act_s).collect();
-        let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
-        let paper = paper_row(&name).map_or(",,".to_string(), |f| f[1..].join(","));
-        csv += &format!("{name},{params},{paper_size},{:.1},{:.2},{},{paper}\n", 1e3 * mean, 1.0 / mean.max(1e-9), acts.len());
-    }
-    Ok(csv)
 }
 
 /// Writes the configuration snapshot into a new run folder, or checks an existing one's.

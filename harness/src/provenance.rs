@@ -79,11 +79,14 @@ pub struct ModelProvenance {
     pub image_encoder: String,
     /// sha256 of the frozen encoder's weights file; empty for `own`.
     pub image_encoder_sha256: String,
+    /// Trainable parameters of the evaluated model.
+    pub trainable_params: u64,
 }
 
 impl ModelProvenance {
-    /// Reads the training state and the encoder record of the checkpoint in `dir`.
-    pub fn of_checkpoint(dir: &Path, train_seed: u64) -> Result<Self> {
+    /// Reads the training state and the encoder record of the checkpoint in `dir`, whose model
+    /// has `trainable_params` parameters.
+    pub fn of_checkpoint(dir: &Path, train_seed: u64, trainable_params: usize) -> Result<Self> {
         let state = checkpoint::read(dir)?.state;
         let encoder = EncoderSpec::read(dir)?;
         Ok(Self {
@@ -93,6 +96,7 @@ impl ModelProvenance {
             train_revision: state.revision.unwrap_or_else(|| "unknown".into()),
             image_encoder: encoder.as_ref().map_or("own".into(), |e| format!("{} r{}", e.name, e.revision)),
             image_encoder_sha256: encoder.map(|e| e.weights_sha256).unwrap_or_default(),
+            trainable_params: trainable_params as u64,
         })
     }
 }

@@ -93,6 +93,7 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
             assert_eq!(model["config_digest"].as_str().map(str::len), Some(16), "{l}");
             assert_eq!(model["image_encoder"], "own", "{l}");
             assert_eq!(model["train_revision"].as_str(), v["revision"].as_str(), "{l}");
+            assert!(model["trainable_params"].as_u64().is_some_and(|n| n > 1000), "{l}");
         } else {
             assert!(model.is_null(), "the bounds have no model: {l}");
         }
@@ -107,6 +108,37 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
     for f in ["report/episodes.parquet", "report/sr_table.md", "report/sr_chart.png", "report/model_size.csv", "config/experiment.toml", "stage_seconds.csv"] {
         assert!(out.join(f).is_file(), "{f}");
     }
+
+    // `tenma report` rebuilds every table from the parquet alone, byte for byte.
+    let tables = ["sr_table.csv", "sr_table.md", "paired.csv", "sr_chart.png", "model_size.csv"];
+    let before: Vec<Vec<u8>> = tables.iter().map(|f| std::fs::read(out.join("report").join(f)).unwrap()).collect();
+    for f in tables {
+        std::fs::remove_file(out.join("report").join(f)).unwrap();
+    }
+    let rebuilt = Command::new(TENMA).arg("report").arg(&out).output().unwrap();
+    assert!(rebuilt.status.success(), "tenma report: {}", String::from_utf8_lossy(&rebuilt.stderr));
+    for (f, old) in tables.iter().zip(&before) {
+        assert!(&std::fs::read(out.join("report").join(f)).unwrap() == old, "{f} differs when rebuilt from the parquet");
+    }
+
+    // `tenma eval` on the trained weights and the same seeds gives the same episodes: it is the
+    // eval stage, not a copy.
+    let again = dir.join("again");
+    let mut eval = Command::new(TENMA);
+    eval.args(["eval", "--allow-dirty", "--config"]).arg(&config).arg("--checkpoint").arg(out.join("train/tenma/final")).arg("--out").arg(&again);
+    let evaluated = eval.output().unwrap();
+    assert!(evaluated.status.success(), "tenma eval: {}", String::from_utf8_lossy(&evaluated.stderr));
+    let outcome = |l: &String| {
+        let v: serde_json::Value = serde_json::from_str(l).unwrap();
+        (v["task"].clone(), v["variant"].clone(), v["seed"].clone(), v["success"].clone(), v["steps"].clone(), v["failed_stage"].clone())
+    };
+    let tenma = |ls: &[String]| -> BTreeSet<String> {
+        ls.iter().filter(|l| l.contains("\"policy\":\"tenma\"")).map(|l| format!("{:?}", outcome(l))).collect()
+    };
+    let replayed: Vec<String> = std::fs::read_to_string(again.join("eval/episodes.jsonl")).unwrap().lines().map(str::to_string).collect();
+    assert_eq!(replayed.len(), 3 * 2, "tenma's episodes only, without --bounds");
+    assert_eq!(tenma(&replayed), tenma(&lines), "tenma eval's rows differ from eval-all's");
+    assert!(again.join("report/sr_table.md").is_file());
 
     // Failed episodes (tenma after 30 steps, at least) have recordings the Rerun CLI reads.
     let failed: Vec<serde_json::Value> =

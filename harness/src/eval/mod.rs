@@ -53,11 +53,12 @@ impl Job {
     }
 }
 
-/// Every episode of the experiment's eval: its policies, then the two bounds.
-pub fn jobs(exp: &Experiment) -> Vec<Job> {
+/// Every episode of the experiment's eval for the given policies, then (with `bounds`) the
+/// scripted expert and no-op bounds.
+pub fn jobs(exp: &Experiment, policies: &[String], bounds: bool) -> Vec<Job> {
     let e = &exp.config.eval;
-    let rows = exp.config.rows();
-    let names = rows.iter().map(String::as_str).chain([EXPERT, NOOP]);
+    let bound_names: &[&str] = if bounds { &[EXPERT, NOOP] } else { &[] };
+    let names = policies.iter().map(String::as_str).chain(bound_names.iter().copied());
     names
         .flat_map(|policy| {
             exp.config.tasks.iter().flat_map(move |&task| {
@@ -95,7 +96,7 @@ impl Checkpoint {
             bail!("{}: holds a {} checkpoint, not {name}", dir.display(), config.name());
         }
         // Fails early, naming the file, if the weights do not fit the configuration.
-        config.load(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))?;
+        let params = config.load(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))?.num_params();
         let standardizer = checkpoint::read(dir)?.standardizer;
         let (language, _) = inputs_of(&config);
         let prompts = PromptEncoder::for_model(language, &Device::Cpu)?;
@@ -114,7 +115,7 @@ impl Checkpoint {
             );
         }
         let seed = config.config_json()["seed"].as_u64().with_context(|| format!("{}: the config has no seed", dir.display()))?;
-        let provenance = ModelProvenance::of_checkpoint(dir, seed)?;
+        let provenance = ModelProvenance::of_checkpoint(dir, seed, params)?;
         Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, standardizer, prompts, encoder, overridden: false, provenance })
     }
 
@@ -133,11 +134,6 @@ impl Checkpoint {
         Ok(self)
     }
 
-    /// The configuration the checkpoint was trained with.
-    pub fn config(&self) -> &PolicyConfig {
-        &self.config
-    }
-
     fn load(&self) -> Result<BoxedPolicy> {
         Ok(if self.overridden {
             self.config.load_weights_of(&self.dir, &Device::Cpu)?
@@ -147,11 +143,13 @@ impl Checkpoint {
     }
 }
 
-/// Runs every job of the experiment not yet in `out`'s journal, each row naming `revision` as
-/// the code that ran it; returns all rows of these jobs.
-pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], out: &Path, revision: &str) -> Result<Vec<EpisodeRow>> {
+/// Runs every episode of the checkpoints' policies (and with `bounds` the expert's and no-op's)
+/// on the experiment's tasks, variants and seeds that is not yet in `out`'s journal, each row
+/// naming `revision` as the code that ran it; returns all rows of these episodes.
+pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], bounds: bool, out: &Path, revision: &str) -> Result<Vec<EpisodeRow>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let all = jobs(exp);
+    let names: Vec<String> = checkpoints.iter().map(|c| c.name.clone()).collect();
+    let all = jobs(exp, &names, bounds);
     let (journal, done) = Journal::open(out)?;
     let done: HashMap<journal::Key, EpisodeRow> = done.into_iter().map(|r| (r.key(), r)).collect();
     let todo: Vec<&Job> = all.iter().filter(|j| !done.contains_key(&j.key())).collect();

@@ -70,6 +70,7 @@ fn frame(rows: &[EpisodeRow]) -> Result<DataFrame> {
         "train_revision" => model(|m| m.train_revision.clone()),
         "image_encoder" => model(|m| m.image_encoder.clone()),
         "image_encoder_sha256" => model(|m| m.image_encoder_sha256.clone()),
+        "trainable_params" => model_u64(|m| m.trainable_params),
     )?;
     Ok(df)
 }
@@ -130,12 +131,19 @@ pub fn outcomes(parquet: &Path) -> Result<Vec<paired::Outcome>> {
         .collect()
 }
 
-/// Writes the whole report for `rows` into `dir`: episodes.parquet, sr_table.{csv,md},
-/// paired.csv, sr_chart.png; `paper` is the folder of the paper's tables (sr_table.csv: task,
-/// axis, policy, sr_percent; sr_average.csv: its Average row as printed).
+/// Writes the whole report for `rows` into `dir`: episodes.parquet, then everything
+/// [`rebuild`] makes from it.
 pub fn write(rows: &[EpisodeRow], paper: &Path, dir: &Path) -> Result<table::SrTable> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     write_episodes(rows, dir)?;
+    rebuild(dir, paper)
+}
+
+/// Rebuilds a report folder's tables from its episodes.parquet alone (`tenma report`):
+/// sr_table.{csv,md}, paired.csv, sr_chart.png and model_size.csv. `paper` is the folder of the
+/// paper's tables (sr_table.csv: task, axis, policy, sr_percent; sr_average.csv: its Average row
+/// as printed; model_size.csv: its parameter counts and inference rates).
+pub fn rebuild(dir: &Path, paper: &Path) -> Result<table::SrTable> {
     let parquet = dir.join(EPISODES_FILE);
     let cells = cells(&parquet)?;
     let averages = table::read_paper_averages(&paper.join("sr_average.csv"))?;
@@ -145,7 +153,45 @@ pub fn write(rows: &[EpisodeRow], paper: &Path, dir: &Path) -> Result<table::SrT
     write_atomic(&dir.join("paired.csv"), paired::csv(&comparisons).as_bytes())?;
     write_atomic(&dir.join("sr_table.md"), (table.markdown() + &paired::markdown(&comparisons)).as_bytes())?;
     write_atomic(&dir.join("sr_chart.png"), &chart::average_sr(&table)?)?;
+    write_atomic(&dir.join("model_size.csv"), model_sizes(&parquet, &table.policies, &paper.join("model_size.csv"))?.as_bytes())?;
     Ok(table)
+}
+
+/// The model-size / inference table beside the paper's (`model_size.csv`): per evaluated policy,
+/// its trainable parameters and those of our paper-size configuration of the same policy, and
+/// the mean time per predicted chunk measured during eval (with the eval's workers sharing the
+/// cores), all read from the episode rows but the paper-size count.
+fn model_sizes(parquet: &Path, order: &[String], paper_file: &Path) -> Result<String> {
+    let paper_text = std::fs::read_to_string(paper_file).with_context(|| format!("reading {}", paper_file.display()))?;
+    let paper_row = |name: &str| paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name);
+    let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
+    let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
+    let col = |name: &str| -> Result<polars_core::prelude::Series> {
+        Ok(df.column(name).with_context(|| format!("{}: no column '{name}'", parquet.display()))?.as_materialized_series().clone())
+    };
+    let (policy, params, act) = (col("policy")?, col("trainable_params")?, col("act_s")?);
+    let (policy, params, act) = (policy.str()?, params.u64()?, act.f64()?);
+    let mut csv = String::from(
+        "policy,trainable_params,paper_size_trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
+    );
+    for name in order {
+        let rows: Vec<usize> = (0..df.height()).filter(|&i| policy.get(i) == Some(name.as_str()) && params.get(i).is_some()).collect();
+        let Some(&first) = rows.first() else { continue };
+        let acts: Vec<f64> = rows.iter().filter_map(|&i| act.get(i)).collect();
+        let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
+        let base = crate::train::config::base_policy(name);
+        let paper_size = crate::profiles::policy_config(base, "paper")?.build(&candle_core::Device::Cpu)?.num_params();
+        let shown = table::display_name(name);
+        let paper = paper_row(&shown).map_or(",,".to_string(), |f| f[1..].join(","));
+        csv += &format!(
+            "{shown},{},{paper_size},{:.1},{:.2},{},{paper}\n",
+            params.get(first).unwrap_or_default(),
+            1e3 * mean,
+            1.0 / mean.max(1e-9),
+            acts.len()
+        );
+    }
+    Ok(csv)
 }
 
 #[cfg(test)]
