@@ -232,6 +232,7 @@ pub fn scaled_masked_softmax(scores: &Tensor, scale: f64, mask: Option<&Tensor>)
 }
 
 /// erf-GELU, x Phi(x).
+#[derive(Clone, Copy)]
 struct GeluErf;
 
 /// Phi(x), the standard normal CDF.
@@ -240,74 +241,35 @@ fn normal_cdf(x: f32) -> f32 {
     0.5 * (1.0 + fastmath::erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
-impl CustomOp1 for GeluErf {
-    fn name(&self) -> &'static str {
-        "policies-gelu-erf"
+/// 1 / sqrt(2 pi): the standard normal density's scale.
+const INV_SQRT_2PI: f32 = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+
+impl Pointwise for GeluErf {
+    const NAME: &'static str = "policies-gelu-erf";
+    const BWD_NAME: &'static str = "policies-gelu-erf-bwd";
+    #[inline(always)]
+    fn value(x: f32) -> f32 {
+        x * normal_cdf(x)
     }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_data(storage, layout, self.name())?;
-        // Loops rather than `collect`: the iterator adaptors' fold is not inlined into the AVX2
-        // copy and would run scalar.
-        let mut y = vec![0f32; x.len()];
-        for_row_parts(&mut y, 1, |start, part| {
-            vectorized(|| {
-                for (y, &x) in part.iter_mut().zip(&x[start..]) {
-                    *y = x * normal_cdf(x);
-                }
-            })
-        });
-        Ok((CpuStorage::F32(y), layout.shape().clone()))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(
-            arg.apply_op2_no_bwd(&grad_res.contiguous()?, &GeluErfBwd)?,
-        ))
-    }
-}
-
-/// d gelu: Phi(x) + x phi(x).
-struct GeluErfBwd;
-
-impl CustomOp2 for GeluErfBwd {
-    fn name(&self) -> &'static str {
-        "policies-gelu-erf-bwd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, g) = (f32_data(xs, xl, self.name())?, f32_data(gs, gl, self.name())?);
-        let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
-        let mut dx = vec![0f32; x.len()];
-        for_row_parts(&mut dx, 1, |start, part| {
-            vectorized(|| {
-                for ((dx, &x), &g) in part.iter_mut().zip(&x[start..]).zip(&g[start..]) {
-                    *dx = g * (normal_cdf(x) + x * inv_sqrt_2pi * fastmath::exp(-0.5 * x * x));
-                }
-            })
-        });
-        Ok((CpuStorage::F32(dx), xl.shape().clone()))
+    /// Phi(x) + x phi(x).
+    #[inline(always)]
+    fn derivative(x: f32) -> f32 {
+        normal_cdf(x) + x * INV_SQRT_2PI * fastmath::exp(-0.5 * x * x)
     }
 }
 
 /// erf-GELU (PyTorch's default), differentiable on every device.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     if fused_cpu(&[x]) {
-        x.contiguous()?.apply_op1(GeluErf)
+        x.contiguous()?.apply_op1(Fwd(GeluErf))
     } else {
         x.gelu_erf()
     }
 }
 
 /// An element-wise function with its derivative, run as one fused kernel each way: candle's
-/// `gelu` (tanh form) and `silu` call libm's tanh, pow and exp per element, which keep the loop
-/// scalar (~20% of the baselines' training step in `perf`).
+/// `gelu_erf`, `gelu` (tanh form) and `silu` call libm's erf, tanh, pow and exp per element,
+/// which keep the loop scalar (~20% of the baselines' training step in `perf`).
 trait Pointwise: Send + Sync + Copy + 'static {
     const NAME: &'static str;
     const BWD_NAME: &'static str;
