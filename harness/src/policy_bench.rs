@@ -107,7 +107,7 @@ fn policy_inputs(cfg: &PolicyConfig, b: usize, image: usize, dev: &Device) -> Re
         _ => VisionInput::Patch { patch_size: 1 },
     };
     let tokens = match cfg.frozen_encoder() {
-        Some(FrozenEncoder::EfficientnetLite0) => (image / 16).pow(2),
+        Some(FrozenEncoder::EfficientnetLite0) => (image / policies::encoders::efficientnet::STRIDE).pow(2),
         _ => DINO_TOKENS,
     };
     let tenma_like = TenmaConfig {
@@ -129,6 +129,9 @@ pub fn compare(profile: &str, reps: usize, act_only: bool) -> Result<()> {
     let exp = Experiment::load(profile)?;
     let image = exp.config.demos.image_size;
     let (batch, shards) = (exp.config.train.batch_size, exp.config.train.shards);
+    if !batch.is_multiple_of(shards) {
+        bail!("batch {batch} does not split into {shards} equal shards");
+    }
     let controlled = exp.config.controlled.map_or("each policy's own image encoder and recipe".to_string(), |c| {
         format!("the shared {:?} tokens ({} per camera){}", c.encoder, c.tokens_per_camera, if c.recipe.is_some() { " and recipe" } else { "" })
     });
@@ -152,9 +155,6 @@ pub fn compare(profile: &str, reps: usize, act_only: bool) -> Result<()> {
         let step_s = if act_only {
             f64::NAN
         } else {
-            if !batch.is_multiple_of(shards) {
-                bail!("batch {batch} does not split into {shards} equal shards");
-            }
             let parts = (0..shards).map(|_| random_batch(&cfg, batch / shards, image, &dev)).collect::<Result<Vec<_>>>()?;
             let mut trainer = Trainer::new(model.varmap(), OptimConfig::paper())?;
             time_median(reps, || {

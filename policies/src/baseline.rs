@@ -358,6 +358,13 @@ pub(crate) enum Chain {
 }
 
 impl Chain {
+    /// The shared recipe's noise schedule and DDIM chain.
+    pub fn of_recipe(r: &DiffusionRecipe) -> Result<(NoiseSchedule, Self)> {
+        let schedule = NoiseSchedule::squaredcos_cap_v2(r.train_timesteps);
+        let chain = Chain::Ddim(Ddim::new(&schedule, r.sampler)?);
+        Ok((schedule, chain))
+    }
+
     /// Runs the chain from `x` (pure noise); DDPM's fresh noise comes from `rng`.
     pub fn sample(
         &self,

@@ -326,11 +326,7 @@ impl DiffusionPolicy {
         let lin = |i: usize, o: usize, name: &str| linear_init(i, o, NOISE_NET_INIT, nn.pp(name));
         let n = cfg.action_horizon;
         let (schedule, sampler) = match cfg.recipe {
-            Some(r) => {
-                let schedule = NoiseSchedule::squaredcos_cap_v2(r.train_timesteps);
-                let sampler = Chain::Ddim(Ddim::new(&schedule, r.sampler)?);
-                (schedule, sampler)
-            }
+            Some(r) => Chain::of_recipe(&r)?,
             None => {
                 let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
                 let sampler = match cfg.sampler {

@@ -195,7 +195,7 @@ impl ShiftScale {
     }
 
     fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
-        let c = silu(&c)?;
+        let c = silu(c)?;
         let s = self.scale.forward(&c)?.unsqueeze(1)?;
         let b = self.shift.forward(&c)?.unsqueeze(1)?;
         Ok(x.broadcast_mul(&s)?.broadcast_add(&b)?)
@@ -217,7 +217,7 @@ impl ZeroGate {
     }
 
     fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
-        Ok(x.broadcast_mul(&self.0.forward(&silu(&c)?)?.unsqueeze(1)?)?)
+        Ok(x.broadcast_mul(&self.0.forward(&silu(c)?)?.unsqueeze(1)?)?)
     }
 }
 

@@ -30,7 +30,7 @@ use crate::baseline::{
     diffusion_loss, dropout, masked_proprio, pixels, repeat_samples, xavier,
 };
 use crate::diffusion::{
-    Ddim, Ddpm, DdpmConfig, DdpmVariance, DiffusionRecipe, NoiseSchedule, timestep_tensor,
+    Ddpm, DdpmConfig, DdpmVariance, DiffusionRecipe, NoiseSchedule, timestep_tensor,
 };
 use crate::error::{Result, invalid};
 use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder, silu};
@@ -346,11 +346,7 @@ impl Octo {
         let flat = cfg.action_horizon * cfg.action_dim;
         let head = vb.pp("head");
         let (schedule, sampler) = match cfg.recipe {
-            Some(r) => {
-                let schedule = NoiseSchedule::squaredcos_cap_v2(r.train_timesteps);
-                let sampler = Chain::Ddim(Ddim::new(&schedule, r.sampler)?);
-                (schedule, sampler)
-            }
+            Some(r) => Chain::of_recipe(&r)?,
             None => {
                 let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.diffusion_steps);
                 let ddpm = DdpmConfig {

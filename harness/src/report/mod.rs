@@ -83,52 +83,63 @@ pub fn write_episodes(rows: &[EpisodeRow], dir: &Path) -> Result<()> {
     write_atomic(&dir.join(EPISODES_FILE), &bytes)
 }
 
-/// Successes and episode counts per (policy, task, variant), read from a parquet file.
-pub fn cells(parquet: &Path) -> Result<Vec<Cell>> {
-    let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
-    let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
-    let keys = ["policy", "task", "variant"];
-    let mut cells = Vec::new();
-    for group in df.partition_by_stable(keys, true)? {
-        let key = |name: &str| -> Result<String> {
-            let col = group.column(name)?.as_materialized_series().clone();
-            col.str()?.get(0).map(str::to_string).with_context(|| format!("{}: a null {name}", parquet.display()))
-        };
-        let success = group.column("success")?.as_materialized_series().cast(&DataType::UInt32)?;
-        cells.push(Cell {
-            policy: key("policy")?,
-            task: key("task")?,
-            axis: key("variant")?,
-            successes: success.u32()?.sum().unwrap_or(0),
-            episodes: group.height() as u32,
-        });
-    }
-    cells.sort_by(|a, b| (&a.policy, &a.task, &a.axis).cmp(&(&b.policy, &b.task, &b.axis)));
-    Ok(cells)
+/// An episodes.parquet file, read once.
+pub struct Episodes {
+    path: std::path::PathBuf,
+    df: DataFrame,
 }
 
-/// Every episode's (policy, task, variant, seed, success), read from a parquet file.
-pub fn outcomes(parquet: &Path) -> Result<Vec<paired::Outcome>> {
-    let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
-    let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
-    let col = |name: &str| -> Result<polars_core::prelude::Series> {
-        Ok(df.column(name).with_context(|| format!("{}: no column '{name}'", parquet.display()))?.as_materialized_series().clone())
-    };
-    let (policy, task, variant) = (col("policy")?, col("task")?, col("variant")?);
-    let (seed, success) = (col("seed")?, col("success")?);
-    let (policy, task, variant, seed, success) = (policy.str()?, task.str()?, variant.str()?, seed.u64()?, success.bool()?);
-    (0..df.height())
-        .map(|i| {
-            let null = |name: &str| anyhow::anyhow!("{}: row {i}: a null {name}", parquet.display());
-            Ok(paired::Outcome {
-                policy: policy.get(i).ok_or_else(|| null("policy"))?.to_string(),
-                task: task.get(i).ok_or_else(|| null("task"))?.to_string(),
-                variant: variant.get(i).ok_or_else(|| null("variant"))?.to_string(),
-                seed: seed.get(i).ok_or_else(|| null("seed"))?,
-                success: success.get(i).ok_or_else(|| null("success"))?,
+impl Episodes {
+    pub fn read(parquet: &Path) -> Result<Self> {
+        let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
+        let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
+        Ok(Self { path: parquet.to_path_buf(), df })
+    }
+
+    fn column(&self, name: &str) -> Result<polars_core::prelude::Series> {
+        Ok(self.df.column(name).with_context(|| format!("{}: no column '{name}'", self.path.display()))?.as_materialized_series().clone())
+    }
+
+    /// Successes and episode counts per (policy, task, variant).
+    pub fn cells(&self) -> Result<Vec<Cell>> {
+        let keys = ["policy", "task", "variant"];
+        let mut cells = Vec::new();
+        for group in self.df.partition_by_stable(keys, true)? {
+            let key = |name: &str| -> Result<String> {
+                let col = group.column(name)?.as_materialized_series().clone();
+                col.str()?.get(0).map(str::to_string).with_context(|| format!("{}: a null {name}", self.path.display()))
+            };
+            let success = group.column("success")?.as_materialized_series().cast(&DataType::UInt32)?;
+            cells.push(Cell {
+                policy: key("policy")?,
+                task: key("task")?,
+                axis: key("variant")?,
+                successes: success.u32()?.sum().unwrap_or(0),
+                episodes: group.height() as u32,
+            });
+        }
+        cells.sort_by(|a, b| (&a.policy, &a.task, &a.axis).cmp(&(&b.policy, &b.task, &b.axis)));
+        Ok(cells)
+    }
+
+    /// Every episode's (policy, task, variant, seed, success).
+    pub fn outcomes(&self) -> Result<Vec<paired::Outcome>> {
+        let (policy, task, variant) = (self.column("policy")?, self.column("task")?, self.column("variant")?);
+        let (seed, success) = (self.column("seed")?, self.column("success")?);
+        let (policy, task, variant, seed, success) = (policy.str()?, task.str()?, variant.str()?, seed.u64()?, success.bool()?);
+        (0..self.df.height())
+            .map(|i| {
+                let null = |name: &str| anyhow::anyhow!("{}: row {i}: a null {name}", self.path.display());
+                Ok(paired::Outcome {
+                    policy: policy.get(i).ok_or_else(|| null("policy"))?.to_string(),
+                    task: task.get(i).ok_or_else(|| null("task"))?.to_string(),
+                    variant: variant.get(i).ok_or_else(|| null("variant"))?.to_string(),
+                    seed: seed.get(i).ok_or_else(|| null("seed"))?,
+                    success: success.get(i).ok_or_else(|| null("success"))?,
+                })
             })
-        })
-        .collect()
+            .collect()
+    }
 }
 
 /// Writes the whole report for `rows` into `dir`: episodes.parquet, then everything
@@ -144,16 +155,16 @@ pub fn write(rows: &[EpisodeRow], paper: &Path, dir: &Path) -> Result<table::SrT
 /// paper's tables (sr_table.csv: task, axis, policy, sr_percent; sr_average.csv: its Average row
 /// as printed; model_size.csv: its parameter counts and inference rates).
 pub fn rebuild(dir: &Path, paper: &Path) -> Result<table::SrTable> {
-    let parquet = dir.join(EPISODES_FILE);
-    let cells = cells(&parquet)?;
+    let episodes = Episodes::read(&dir.join(EPISODES_FILE))?;
+    let cells = episodes.cells()?;
     let averages = table::read_paper_averages(&paper.join("sr_average.csv"))?;
     let table = table::SrTable::new(&cells, &table::read_paper(&paper.join("sr_table.csv"))?, &averages);
-    let comparisons = paired::compare(&outcomes(&parquet)?, &table.policies);
+    let comparisons = paired::compare(&episodes.outcomes()?, &table.policies);
     write_atomic(&dir.join("sr_table.csv"), table.csv().as_bytes())?;
     write_atomic(&dir.join("paired.csv"), paired::csv(&comparisons).as_bytes())?;
     write_atomic(&dir.join("sr_table.md"), (table.markdown() + &paired::markdown(&comparisons)).as_bytes())?;
     write_atomic(&dir.join("sr_chart.png"), &chart::average_sr(&table)?)?;
-    write_atomic(&dir.join("model_size.csv"), model_sizes(&parquet, &table.policies, &paper.join("model_size.csv"))?.as_bytes())?;
+    write_atomic(&dir.join("model_size.csv"), model_sizes(&episodes, &table.policies, &paper.join("model_size.csv"))?.as_bytes())?;
     Ok(table)
 }
 
@@ -161,21 +172,16 @@ pub fn rebuild(dir: &Path, paper: &Path) -> Result<table::SrTable> {
 /// its trainable parameters and those of our paper-size configuration of the same policy, and
 /// the mean time per predicted chunk measured during eval (with the eval's workers sharing the
 /// cores), all read from the episode rows but the paper-size count.
-fn model_sizes(parquet: &Path, order: &[String], paper_file: &Path) -> Result<String> {
+fn model_sizes(episodes: &Episodes, order: &[String], paper_file: &Path) -> Result<String> {
     let paper_text = std::fs::read_to_string(paper_file).with_context(|| format!("reading {}", paper_file.display()))?;
     let paper_row = |name: &str| paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name);
-    let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
-    let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
-    let col = |name: &str| -> Result<polars_core::prelude::Series> {
-        Ok(df.column(name).with_context(|| format!("{}: no column '{name}'", parquet.display()))?.as_materialized_series().clone())
-    };
-    let (policy, params, act) = (col("policy")?, col("trainable_params")?, col("act_s")?);
+    let (policy, params, act) = (episodes.column("policy")?, episodes.column("trainable_params")?, episodes.column("act_s")?);
     let (policy, params, act) = (policy.str()?, params.u64()?, act.f64()?);
     let mut csv = String::from(
         "policy,trainable_params,paper_size_trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
     );
     for name in order {
-        let rows: Vec<usize> = (0..df.height()).filter(|&i| policy.get(i) == Some(name.as_str()) && params.get(i).is_some()).collect();
+        let rows: Vec<usize> = (0..episodes.df.height()).filter(|&i| policy.get(i) == Some(name.as_str()) && params.get(i).is_some()).collect();
         let Some(&first) = rows.first() else { continue };
         let acts: Vec<f64> = rows.iter().filter_map(|&i| act.get(i)).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
@@ -228,7 +234,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("tenma-report-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         write_episodes(&rows, &dir)?;
-        let cells = cells(&dir.join(EPISODES_FILE))?;
+        let cells = Episodes::read(&dir.join(EPISODES_FILE))?.cells()?;
         let c = |p: &str, t: &str, k, n| Cell { policy: p.into(), task: t.into(), axis: "in_distribution".into(), successes: k, episodes: n };
         assert_eq!(cells, vec![c("noop", "pour", 0, 1), c("tenma", "pick_cup", 1, 2), c("tenma", "pour", 1, 1)]);
         std::fs::remove_dir_all(&dir)?;

@@ -253,10 +253,7 @@ impl SrTable {
 fn paper_notes(paper: &PaperTable, averages: &PaperAverages) -> Vec<String> {
     let mut notes = Vec::new();
     for (axis, axis_title) in AXES {
-        for (&(ref a, ref policy), &(printed, stated)) in averages {
-            if a != axis {
-                continue;
-            }
+        for ((_, policy), &(printed, stated)) in averages.iter().filter(|((a, _), _)| a == axis) {
             let cells: Vec<f64> = TASKS.iter().filter_map(|(_, t)| paper.get(&(t.to_string(), axis.to_string(), policy.clone())).copied()).collect();
             if cells.len() == TASKS.len() {
                 let mean = cells.iter().sum::<f64>() / cells.len() as f64;

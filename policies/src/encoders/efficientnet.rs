@@ -29,6 +29,8 @@ const STD: [f32; 3] = [0.229, 0.224, 0.225];
 const STAGES: [(usize, usize, usize, usize, usize); 5] = [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80), (3, 5, 1, 6, 112)];
 /// Width of the tokens.
 pub const TOKEN_DIM: usize = 112;
+/// Pixels per token along each side: one token per 16x16 pixels.
+pub const STRIDE: usize = 16;
 /// Bumped whenever this code gives other tokens for the same weights and images (input
 /// normalisation, stages run, padding): caches of tokens and checkpoints trained on them are
 /// keyed by it, so stale ones are recomputed or refused instead of silently reused.
