@@ -51,10 +51,15 @@ pub enum Bench {
 pub fn run(what: Bench) -> Result<()> {
     match what {
         Bench::Env { steps, size } => env(steps, size),
-        Bench::Policy { profiles, batches, reps, torch, act_only } => {
-            crate::policy_bench::bench(&profiles, if act_only { &[] } else { &batches }, reps, torch)
+        Bench::Policy { profiles, batches, reps, torch, act_only } => crate::policy_bench::bench(
+            &profiles,
+            if act_only { &[] } else { &batches },
+            reps,
+            torch,
+        ),
+        Bench::Policies { profile, reps, act_only } => {
+            crate::policy_bench::compare(&profile, reps, act_only)
         }
-        Bench::Policies { profile, reps, act_only } => crate::policy_bench::compare(&profile, reps, act_only),
     }
 }
 
@@ -120,10 +125,13 @@ fn env(steps: usize, size: usize) -> Result<()> {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let (blind_s, seeing_s, physics_s, render_s) = (median(blind_s), median(seeing_s), median(physics_s), median(render_s));
+    let (blind_s, seeing_s, physics_s, render_s) =
+        (median(blind_s), median(seeing_s), median(physics_s), median(render_s));
     let raw_s = physics_s + render_s;
 
-    println!("env benchmark: {steps} control steps x {REPS} interleaved repetitions (medians), {substeps} physics steps per control step, {cameras} cameras at {size}x{size}");
+    println!(
+        "env benchmark: {steps} control steps x {REPS} interleaved repetitions (medians), {substeps} physics steps per control step, {cameras} cameras at {size}x{size}"
+    );
     println!("| measurement | ms / control step | control steps/s |");
     println!("|---|---|---|");
     let row = |name: &str, s: f64| println!("| {name} | {:.2} | {:.1} |", s * 1e3, 1.0 / s);

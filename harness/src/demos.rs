@@ -80,7 +80,8 @@ impl Recorder {
         if workers == 1 {
             return Ok(Recorder::InProcess);
         }
-        let exe = std::env::current_exe().context("locating the tenma binary to run demo workers")?;
+        let exe =
+            std::env::current_exe().context("locating the tenma binary to run demo workers")?;
         Ok(Recorder::Processes { exe, workers })
     }
 }
@@ -114,14 +115,16 @@ impl Episodes {
 
 /// Deals `seeds` out to `workers` in turn, leaving out workers with none.
 pub fn share_seeds(seeds: &[u64], workers: usize) -> Vec<Vec<u64>> {
-    let shares = (0..workers).map(|w| seeds.iter().copied().skip(w).step_by(workers).collect::<Vec<_>>());
+    let shares =
+        (0..workers).map(|w| seeds.iter().copied().skip(w).step_by(workers).collect::<Vec<_>>());
     shares.filter(|s| !s.is_empty()).collect()
 }
 
 /// The outcome of one seed: written, or the expert failed and nothing was kept.
 fn record_seed(env: &mut TaskEnv, seed: u64, out: &Path) -> Result<bool> {
     let (task, variant) = (env.task().name(), env.variant());
-    let episode = record(env, seed).with_context(|| format!("{} / {} seed {seed}", task.name(), variant.name()))?;
+    let episode = record(env, seed)
+        .with_context(|| format!("{} / {} seed {seed}", task.name(), variant.name()))?;
     if episode.meta.success {
         dataset::write_episode(&episode_path(out, task, variant, seed), &episode)?;
     }
@@ -129,11 +132,22 @@ fn record_seed(env: &mut TaskEnv, seed: u64, out: &Path) -> Result<bool> {
 }
 
 /// Records `episodes` seeds from `seed_start`; seeds whose file exists are skipped.
-pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg: &EnvConfig, out: &Path, recorder: &Recorder) -> Result<DemoSummary> {
+pub fn run(
+    task: TaskName,
+    variant: Variant,
+    episodes: u64,
+    seed_start: u64,
+    cfg: &EnvConfig,
+    out: &Path,
+    recorder: &Recorder,
+) -> Result<DemoSummary> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let seeds: Vec<u64> = (seed_start..seed_start + episodes).filter(|&s| !episode_path(out, task, variant, s).exists()).collect();
+    let seeds: Vec<u64> = (seed_start..seed_start + episodes)
+        .filter(|&s| !episode_path(out, task, variant, s).exists())
+        .collect();
     let bar = ProgressBar::new(episodes).with_style(
-        ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed} eta {eta}").unwrap(),
+        ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed} eta {eta}")
+            .unwrap(),
     );
     bar.set_prefix(format!("demos {}/{}", task.name(), variant.name()));
     bar.set_position(episodes - seeds.len() as u64);
@@ -150,7 +164,9 @@ pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg
                 .map_init(
                     || TaskEnv::new(task, variant, cfg.clone(), catalog.clone()),
                     |env, &seed| -> Result<()> {
-                        let env = env.as_mut().map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
+                        let env = env
+                            .as_mut()
+                            .map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
                         tally(record_seed(env, seed, out)?);
                         Ok(())
                     },
@@ -158,13 +174,25 @@ pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg
                 .collect::<Result<()>>()?;
         }
         Recorder::Processes { exe, workers } => {
-            let what = Episodes::Main { task: task.name().into(), variant: variant.name().into(), env: cfg.clone() };
-            let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec { episodes: what.clone(), seeds, out: out.to_path_buf() });
+            let what = Episodes::Main {
+                task: task.name().into(),
+                variant: variant.name().into(),
+                env: cfg.clone(),
+            };
+            let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec {
+                episodes: what.clone(),
+                seeds,
+                out: out.to_path_buf(),
+            });
             run_workers(exe, specs.collect(), &tally)?;
         }
     }
     bar.finish();
-    let summary = DemoSummary { written: written.into_inner(), skipped_existing: episodes as usize - seeds.len(), failed: failed.into_inner() };
+    let summary = DemoSummary {
+        written: written.into_inner(),
+        skipped_existing: episodes as usize - seeds.len(),
+        failed: failed.into_inner(),
+    };
     println!(
         "demos {}/{}: {} written, {} already present, {} expert failures not kept, in {}",
         task.name(),
@@ -179,7 +207,11 @@ pub fn run(task: TaskName, variant: Variant, episodes: u64, seed_start: u64, cfg
 
 /// Runs one `record-demos` child per spec; each prints `kept SEED` or `failed SEED` per episode,
 /// which `tally` counts. The first child to fail stops the others (finished files stay).
-pub fn run_workers(exe: &Path, specs: Vec<WorkerSpec>, tally: &(dyn Fn(bool) + Sync)) -> Result<()> {
+pub fn run_workers(
+    exe: &Path,
+    specs: Vec<WorkerSpec>,
+    tally: &(dyn Fn(bool) + Sync),
+) -> Result<()> {
     let mut children = Vec::new();
     for spec in &specs {
         let child = Command::new(exe)
@@ -191,7 +223,8 @@ pub fn run_workers(exe: &Path, specs: Vec<WorkerSpec>, tally: &(dyn Fn(bool) + S
             .with_context(|| format!("starting the demo worker {}", exe.display()))?;
         children.push(child);
     }
-    let outputs: Vec<_> = children.iter_mut().map(|c| c.stdout.take().expect("piped above")).collect();
+    let outputs: Vec<_> =
+        children.iter_mut().map(|c| c.stdout.take().expect("piped above")).collect();
     std::thread::scope(|scope| -> Result<()> {
         for stdout in outputs {
             scope.spawn(move || {
@@ -236,13 +269,17 @@ pub fn work(spec: &WorkerSpec) -> Result<()> {
     let mut record: Box<dyn FnMut(u64) -> Result<bool>> = match &spec.episodes {
         Episodes::Main { task, variant, env } => {
             let task = TaskName::parse(task).with_context(|| format!("unknown task '{task}'"))?;
-            let variant = Variant::parse(variant).with_context(|| format!("unknown variant '{variant}'"))?;
-            let mut env = TaskEnv::new(task, variant, env.clone(), Catalog::builtin()).with_context(|| format!("building {}", task.name()))?;
+            let variant =
+                Variant::parse(variant).with_context(|| format!("unknown variant '{variant}'"))?;
+            let mut env = TaskEnv::new(task, variant, env.clone(), Catalog::builtin())
+                .with_context(|| format!("building {}", task.name()))?;
             Box::new(move |seed| record_seed(&mut env, seed, &spec.out))
         }
         Episodes::Corpus { robot, task, image_size } => {
-            let robot = Robot::parse(robot).with_context(|| format!("unknown embodiment '{robot}'"))?;
-            let task = PretrainingTask::parse(task).with_context(|| format!("unknown pretraining task '{task}'"))?;
+            let robot =
+                Robot::parse(robot).with_context(|| format!("unknown embodiment '{robot}'"))?;
+            let task = PretrainingTask::parse(task)
+                .with_context(|| format!("unknown pretraining task '{task}'"))?;
             Box::new(crate::pretraining::recorder_of(robot, task, *image_size, &spec.out)?)
         }
     };
@@ -260,11 +297,26 @@ pub fn inspect(path: &Path) -> Result<()> {
     let episode = dataset::read_episode(path)?;
     let m = &episode.meta;
     println!("{}", path.display());
-    println!("  task {} / {} seed {}, embodiment {}, success {}", m.task, m.variant, m.seed, m.embodiment, m.success);
+    println!(
+        "  task {} / {} seed {}, embodiment {}, success {}",
+        m.task, m.variant, m.seed, m.embodiment, m.success
+    );
     println!("  prompt: \"{}\"", m.prompt);
-    println!("  {} frames at {} Hz, {} action mode ({} values), {} proprio values", episode.frames.len(), m.control_hz, m.action_mode, m.action_names.len(), m.proprio_names.len());
+    println!(
+        "  {} frames at {} Hz, {} action mode ({} values), {} proprio values",
+        episode.frames.len(),
+        m.control_hz,
+        m.action_mode,
+        m.action_names.len(),
+        m.proprio_names.len()
+    );
     if let (Some(first), Some(last)) = (episode.frames.first(), episode.frames.last()) {
-        let sizes: Vec<String> = first.images.iter().zip(&m.cameras).map(|(i, c)| format!("{c} {}x{}", i.width, i.height)).collect();
+        let sizes: Vec<String> = first
+            .images
+            .iter()
+            .zip(&m.cameras)
+            .map(|(i, c)| format!("{c} {}x{}", i.width, i.height))
+            .collect();
         println!("  cameras: {}", sizes.join(", "));
         println!("  time {:.2} s .. {:.2} s", first.time, last.time);
     }
@@ -280,7 +332,9 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("tenma-demos-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let cfg = EnvConfig::with_image_size(32);
-        let summary = run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir, &Recorder::InProcess).unwrap();
+        let summary =
+            run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir, &Recorder::InProcess)
+                .unwrap();
         assert_eq!(summary.written + summary.failed, 2);
         assert_eq!(summary.written, 2, "the pick_cup expert should succeed on seeds 0 and 1");
         let path = episode_path(&dir, TaskName::PickCup, Variant::InDistribution, 0);
@@ -296,7 +350,13 @@ mod tests {
         }
         // The same seed re-recorded gives the same episode: identical arrays, and times equal up
         // to MCAP's nanosecond timestamps.
-        let mut env = TaskEnv::new(TaskName::PickCup, Variant::InDistribution, cfg.clone(), Catalog::builtin()).unwrap();
+        let mut env = TaskEnv::new(
+            TaskName::PickCup,
+            Variant::InDistribution,
+            cfg.clone(),
+            Catalog::builtin(),
+        )
+        .unwrap();
         let again = record(&mut env, 0).unwrap().frames;
         assert_eq!(again.len(), episode.frames.len());
         for (a, b) in again.iter().zip(&episode.frames) {
@@ -304,13 +364,20 @@ mod tests {
             assert!((a.time - b.time).abs() < 1e-9);
         }
         // A second run finds both files and records nothing.
-        let again = run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir, &Recorder::InProcess).unwrap();
+        let again =
+            run(TaskName::PickCup, Variant::InDistribution, 2, 0, &cfg, &dir, &Recorder::InProcess)
+                .unwrap();
         assert_eq!((again.written, again.skipped_existing), (0, 2));
         // An independent reader agrees on the counts.
         let status = std::process::Command::new("python3")
             .args([concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/check_mcap.py")])
             .arg(&path)
-            .args(["--expect-frames", &episode.frames.len().to_string(), "--cameras", &tasks::CAMERAS.join(",")])
+            .args([
+                "--expect-frames",
+                &episode.frames.len().to_string(),
+                "--cameras",
+                &tasks::CAMERAS.join(","),
+            ])
             .status()
             .unwrap();
         assert!(status.success(), "scripts/check_mcap.py rejected {}", path.display());
@@ -330,7 +397,11 @@ mod tests {
             std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
             path
         };
-        let main = Episodes::Main { task: "pick_cup".into(), variant: "in_distribution".into(), env: EnvConfig::default() };
+        let main = Episodes::Main {
+            task: "pick_cup".into(),
+            variant: "in_distribution".into(),
+            env: EnvConfig::default(),
+        };
         let spec = |seeds: Vec<u64>| WorkerSpec { episodes: main.clone(), seeds, out: dir.clone() };
         let counts = std::sync::Mutex::new((0, 0));
         let tally = |kept: bool| {

@@ -36,7 +36,12 @@ impl CellResult {
 }
 
 /// Runs the expert blind (no cameras: success is judged from simulator state alone).
-pub fn run_cell(task: TaskName, variant: Variant, seeds: &[u64], bar: &ProgressBar) -> Result<CellResult> {
+pub fn run_cell(
+    task: TaskName,
+    variant: Variant,
+    seeds: &[u64],
+    bar: &ProgressBar,
+) -> Result<CellResult> {
     let catalog = Catalog::builtin();
     let cfg = EnvConfig { cameras: vec![], ..EnvConfig::default() };
     let outcomes = seeds
@@ -45,7 +50,8 @@ pub fn run_cell(task: TaskName, variant: Variant, seeds: &[u64], bar: &ProgressB
         .map_init(
             || TaskEnv::new(task, variant, cfg.clone(), catalog.clone()),
             |env, &seed| -> Result<(u64, Outcome)> {
-                let env = env.as_mut().map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
+                let env =
+                    env.as_mut().map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
                 let outcome = env
                     .run_expert(seed, |_, _| {})
                     .with_context(|| format!("{} / {} seed {seed}", task.name(), variant.name()))?;
@@ -56,13 +62,24 @@ pub fn run_cell(task: TaskName, variant: Variant, seeds: &[u64], bar: &ProgressB
     Ok(CellResult { task, variant, outcomes })
 }
 
-pub fn run(tasks: &[TaskName], variants: &[Variant], episodes: u64, seed_start: u64, csv: Option<&Path>) -> Result<()> {
+pub fn run(
+    tasks: &[TaskName],
+    variants: &[Variant],
+    episodes: u64,
+    seed_start: u64,
+    csv: Option<&Path>,
+) -> Result<()> {
     let seeds: Vec<u64> = (seed_start..seed_start + episodes).collect();
-    let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
+    let style =
+        ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
     let mut cells = Vec::new();
     for &task in tasks {
         for &variant in variants {
-            let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/{}", task.name(), variant.name()));
+            let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!(
+                "{}/{}",
+                task.name(),
+                variant.name()
+            ));
             cells.push(run_cell(task, variant, &seeds, &bar)?);
             bar.finish();
         }
@@ -72,7 +89,8 @@ pub fn run(tasks: &[TaskName], variants: &[Variant], episodes: u64, seed_start: 
     println!("|---|---|---|---|---|---|");
     for c in &cells {
         let n = c.outcomes.len();
-        let mean_steps = c.outcomes.iter().map(|(_, o)| o.steps).sum::<usize>() as f64 / n.max(1) as f64;
+        let mean_steps =
+            c.outcomes.iter().map(|(_, o)| o.steps).sum::<usize>() as f64 / n.max(1) as f64;
         let failure = c.top_failure().map_or("-".to_string(), |(s, k)| format!("{s} ({k})"));
         println!(
             "| {} | {} | {}/{n} | {:.1}% | {mean_steps:.1} | {failure} |",
@@ -86,7 +104,14 @@ pub fn run(tasks: &[TaskName], variants: &[Variant], episodes: u64, seed_start: 
         let mut text = String::from("task,variant,seed,success,steps,failed_stage\n");
         for c in &cells {
             for (seed, o) in &c.outcomes {
-                text += &format!("{},{},{seed},{},{},{}\n", c.task.name(), c.variant.name(), o.success, o.steps, o.failed_stage.unwrap_or(""));
+                text += &format!(
+                    "{},{},{seed},{},{},{}\n",
+                    c.task.name(),
+                    c.variant.name(),
+                    o.success,
+                    o.steps,
+                    o.failed_stage.unwrap_or("")
+                );
             }
         }
         crate::fsutil::write_atomic(path, text.as_bytes())?;
@@ -100,21 +125,31 @@ pub fn run_pretraining(episodes: u64, seed_start: u64) -> Result<()> {
     use tasks::embodiment::Robot;
     use tasks::pretraining::PretrainingTask;
     let seeds: Vec<u64> = (seed_start..seed_start + episodes).collect();
-    let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
+    let style =
+        ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
     println!("pretraining expert check: seeds {seed_start}..{}", seed_start + episodes);
     println!("| embodiment | task | success | rate | median / worst final distance (mm) |");
     println!("|---|---|---|---|---|");
     for robot in Robot::ALL {
         for task in PretrainingTask::ALL {
             let name = task.name();
-            let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/{name}", robot.id()));
+            let bar = ProgressBar::new(episodes)
+                .with_style(style.clone())
+                .with_prefix(format!("{}/{name}", robot.id()));
             let mut outcomes = seeds
                 .par_iter()
                 .progress_with(bar.clone())
-                .map_init(|| task.create(robot), |episode, &seed| -> Result<_> {
-                    let episode = episode.as_mut().map_err(|e| anyhow::anyhow!("building {name} for {}: {e}", robot.id()))?;
-                    episode.run_expert(seed).with_context(|| format!("{} / {name} seed {seed}", robot.id()))
-                })
+                .map_init(
+                    || task.create(robot),
+                    |episode, &seed| -> Result<_> {
+                        let episode = episode.as_mut().map_err(|e| {
+                            anyhow::anyhow!("building {name} for {}: {e}", robot.id())
+                        })?;
+                        episode
+                            .run_expert(seed)
+                            .with_context(|| format!("{} / {name} seed {seed}", robot.id()))
+                    },
+                )
                 .collect::<Result<Vec<_>>>()?;
             bar.finish();
             outcomes.sort_by(|a, b| a.distance.total_cmp(&b.distance));

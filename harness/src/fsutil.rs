@@ -6,12 +6,20 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_via_tmp(path, |tmp| std::fs::write(tmp, bytes).with_context(|| format!("writing {}", tmp.display())))
+    write_via_tmp(path, |tmp| {
+        std::fs::write(tmp, bytes).with_context(|| format!("writing {}", tmp.display()))
+    })
 }
 
 /// `tensors` as a safetensors file at `path`, written the same way.
-pub fn save_safetensors_atomic(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>) -> Result<()> {
-    write_via_tmp(path, |tmp| candle_core::safetensors::save(tensors, tmp).with_context(|| format!("writing {}", tmp.display())))
+pub fn save_safetensors_atomic(
+    path: &Path,
+    tensors: &std::collections::HashMap<String, candle_core::Tensor>,
+) -> Result<()> {
+    write_via_tmp(path, |tmp| {
+        candle_core::safetensors::save(tensors, tmp)
+            .with_context(|| format!("writing {}", tmp.display()))
+    })
 }
 
 fn write_via_tmp(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
@@ -23,5 +31,6 @@ fn write_via_tmp(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result
         path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default()
     ));
     write(&tmp)?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }

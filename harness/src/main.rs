@@ -58,7 +58,11 @@ fn parse_variant(s: &str) -> Result<Variant, String> {
 }
 
 #[derive(Parser)]
-#[command(name = "tenma", version, about = "Tenma-sim: diffusion-transformer robot policies in MuJoCo")]
+#[command(
+    name = "tenma",
+    version,
+    about = "Tenma-sim: diffusion-transformer robot policies in MuJoCo"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -152,9 +156,7 @@ enum Command {
         profile: String,
     },
     /// Print what a recorded MCAP episode holds (read back with the project's reader).
-    Inspect {
-        file: PathBuf,
-    },
+    Inspect { file: PathBuf },
     /// Train a policy on recorded demonstrations (`tenma demos`) into OUT: checkpoints every K
     /// steps under OUT/checkpoints/, resumed from the latest when re-run; EMA weights in OUT/final/.
     Train {
@@ -317,8 +319,10 @@ fn main() -> ExitCode {
         // SAFETY: no other thread exists yet.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", threads) };
     }
-    if matches!(cli.command, Command::Train { .. } | Command::EvalAll { .. } | Command::Bench { .. })
-        && std::env::var_os("CANDLE_NUM_THREADS").is_none()
+    if matches!(
+        cli.command,
+        Command::Train { .. } | Command::EvalAll { .. } | Command::Bench { .. }
+    ) && std::env::var_os("CANDLE_NUM_THREADS").is_none()
     {
         // candle's element-wise ops run on a pool of spinning worker threads; with eval's own
         // workers (or anything else on a 2-core machine) they wait for cores more than they
@@ -352,53 +356,96 @@ fn main() -> ExitCode {
             };
             train::run(&profile, config.as_deref(), &policy, &demos, &out, steps, stage)
         }
-        Command::EvalAll { profile, config, out, allow_dirty } => train::config::Experiment::resolve(&profile, config.as_deref())
-            .and_then(|exp| pipeline::run(&exp, out.as_deref(), allow_dirty).map(|_| ())),
-        Command::Eval { checkpoint, policy, profile, config, tasks, variants, seed_start, episodes, bounds, out, allow_dirty } => {
-            train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|mut exp| {
-                let e = &mut exp.config;
-                if !tasks.is_empty() {
-                    e.tasks = tasks;
-                }
-                if !variants.is_empty() {
-                    e.eval.variants = variants;
-                }
-                e.eval.seed_start = seed_start.unwrap_or(e.eval.seed_start);
-                e.eval.episodes_per_cell = episodes.unwrap_or(e.eval.episodes_per_cell);
-                let name = match policy {
-                    Some(p) => p,
-                    None => policies::zoo::checkpoint_config(&checkpoint)
-                        .with_context(|| format!("reading the checkpoint {}", checkpoint.display()))?
-                        .name()
-                        .to_string(),
-                };
-                let req = pipeline::EvalRequest { checkpoint: &checkpoint, name: &name, bounds };
-                pipeline::evaluate(&exp, &req, &out, allow_dirty).map(|_| ())
-            })
+        Command::EvalAll { profile, config, out, allow_dirty } => {
+            train::config::Experiment::resolve(&profile, config.as_deref())
+                .and_then(|exp| pipeline::run(&exp, out.as_deref(), allow_dirty).map(|_| ()))
         }
-        Command::Report { run } => report::rebuild(&run.join("report"), &profiles::configs_dir().join("../results/paper")).map(|t| println!("{}", t.markdown())),
-        Command::Probe { profile, config, policy, checkpoint, over, task, variant, seed_start, episodes } => {
+        Command::Eval {
+            checkpoint,
+            policy,
+            profile,
+            config,
+            tasks,
+            variants,
+            seed_start,
+            episodes,
+            bounds,
+            out,
+            allow_dirty,
+        } => train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|mut exp| {
+            let e = &mut exp.config;
+            if !tasks.is_empty() {
+                e.tasks = tasks;
+            }
+            if !variants.is_empty() {
+                e.eval.variants = variants;
+            }
+            e.eval.seed_start = seed_start.unwrap_or(e.eval.seed_start);
+            e.eval.episodes_per_cell = episodes.unwrap_or(e.eval.episodes_per_cell);
+            let name = match policy {
+                Some(p) => p,
+                None => policies::zoo::checkpoint_config(&checkpoint)
+                    .with_context(|| format!("reading the checkpoint {}", checkpoint.display()))?
+                    .name()
+                    .to_string(),
+            };
+            let req = pipeline::EvalRequest { checkpoint: &checkpoint, name: &name, bounds };
+            pipeline::evaluate(&exp, &req, &out, allow_dirty).map(|_| ())
+        }),
+        Command::Report { run } => {
+            report::rebuild(&run.join("report"), &profiles::configs_dir().join("../results/paper"))
+                .map(|t| println!("{}", t.markdown()))
+        }
+        Command::Probe {
+            profile,
+            config,
+            policy,
+            checkpoint,
+            over,
+            task,
+            variant,
+            seed_start,
+            episodes,
+        } => train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
+            eval::probe::run(
+                &exp,
+                &policy,
+                &checkpoint,
+                over.as_ref(),
+                task,
+                variant,
+                seed_start..seed_start + episodes,
+            )
+        }),
+        Command::Readout { profile, config, checkpoint, demos, task, out, same_proprio } => {
             train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
-                eval::probe::run(&exp, &policy, &checkpoint, over.as_ref(), task, variant, seed_start..seed_start + episodes)
+                eval::readout::run(&exp, &checkpoint, &demos, task, &out, same_proprio)
             })
         }
-        Command::Readout { profile, config, checkpoint, demos, task, out, same_proprio } => train::config::Experiment::resolve(&profile, config.as_deref())
-            .and_then(|exp| eval::readout::run(&exp, &checkpoint, &demos, task, &out, same_proprio)),
         Command::Inspect { file } => demos::inspect(&file),
         Command::Info { policy, profile } => policy_bench::info(&policy, &profile),
         Command::Demos { task, variant, episodes, seed_start, image_size, config, out } => {
             let cfg = match config {
-                Some(path) => train::config::Experiment::from_file(&path).map(|exp| exp.config.demos.env()),
+                Some(path) => {
+                    train::config::Experiment::from_file(&path).map(|exp| exp.config.demos.env())
+                }
                 None => Ok(tasks::EnvConfig::with_image_size(image_size)),
             };
-            cfg.and_then(|cfg| demos::Recorder::processes().and_then(|r| demos::run(task, variant, episodes, seed_start, &cfg, &out, &r)))
-                .map(|_| ())
+            cfg.and_then(|cfg| {
+                demos::Recorder::processes()
+                    .and_then(|r| demos::run(task, variant, episodes, seed_start, &cfg, &out, &r))
+            })
+            .map(|_| ())
         }
         Command::RecordDemos { spec } => demos::work(&spec),
         Command::PretrainingDemos { episodes, seed_start, image_size, out } => {
-            demos::Recorder::processes().and_then(|r| pretraining::run(episodes, seed_start, image_size, &out, &r)).map(|_| ())
+            demos::Recorder::processes()
+                .and_then(|r| pretraining::run(episodes, seed_start, image_size, &out, &r))
+                .map(|_| ())
         }
-        Command::ExpertCheck { pretraining: true, episodes, seed_start, .. } => expert_check::run_pretraining(episodes, seed_start),
+        Command::ExpertCheck { pretraining: true, episodes, seed_start, .. } => {
+            expert_check::run_pretraining(episodes, seed_start)
+        }
         Command::ExpertCheck { task, variant, episodes, seed_start, csv, pretraining: false } => {
             let tasks = task.map_or(TaskName::ALL.to_vec(), |t| vec![t]);
             let variants = variant.map_or(Variant::ALL.to_vec(), |v| vec![v]);
@@ -421,9 +468,17 @@ mod tests {
     #[test]
     fn train_takes_every_policy_of_the_zoo() {
         for policy in policies::zoo::POLICIES {
-            let cli = Cli::try_parse_from(["tenma", "train", "--policy", policy, "--demos", "d", "--out", "o"]).unwrap();
+            let cli = Cli::try_parse_from([
+                "tenma", "train", "--policy", policy, "--demos", "d", "--out", "o",
+            ])
+            .unwrap();
             assert!(matches!(cli.command, Command::Train { policy: p, .. } if p == *policy));
         }
-        assert!(Cli::try_parse_from(["tenma", "train", "--policy", "act", "--demos", "d", "--out", "o"]).is_err());
+        assert!(
+            Cli::try_parse_from([
+                "tenma", "train", "--policy", "act", "--demos", "d", "--out", "o"
+            ])
+            .is_err()
+        );
     }
 }

@@ -73,17 +73,40 @@ pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<Pa
     timed("demos", &mut || {
         let recorder = crate::demos::Recorder::processes()?;
         for &task in &c.tasks {
-            crate::demos::run(task, Variant::InDistribution, c.demos.episodes(task), c.demos.seed_start, &c.demos.env(), &layout.demos(), &recorder)?;
+            crate::demos::run(
+                task,
+                Variant::InDistribution,
+                c.demos.episodes(task),
+                c.demos.seed_start,
+                &c.demos.env(),
+                &layout.demos(),
+                &recorder,
+            )?;
         }
         if let Some(p) = &c.pretraining {
-            crate::pretraining::run(p.episodes, 0, c.demos.image_size, &layout.corpus(), &recorder)?;
+            crate::pretraining::run(
+                p.episodes,
+                0,
+                c.demos.image_size,
+                &layout.corpus(),
+                &recorder,
+            )?;
         }
         Ok(())
     })?;
     if let Some(pre) = exp.pretraining_stage() {
         timed("pretrain", &mut || {
-            for policy in &c.pretraining.as_ref().expect("a pretraining stage has its table").policies {
-                let outcome = trainer::train(&pre, policy, &layout.corpus(), &layout.pretrain(policy), None, Stage::Pretrain)?;
+            for policy in
+                &c.pretraining.as_ref().expect("a pretraining stage has its table").policies
+            {
+                let outcome = trainer::train(
+                    &pre,
+                    policy,
+                    &layout.corpus(),
+                    &layout.pretrain(policy),
+                    None,
+                    Stage::Pretrain,
+                )?;
                 print_outcome(&format!("pretrain {policy}"), &outcome);
             }
             Ok(())
@@ -93,15 +116,21 @@ pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<Pa
         for row in c.rows() {
             let policy = base_policy(&row);
             let from = layout.pretrain(policy).join("final");
-            let stage = if row == policy { Stage::Scratch } else { Stage::FineTune { from: &from } };
-            let outcome = trainer::train(exp, policy, &layout.demos(), &layout.train(&row), None, stage)?;
+            let stage =
+                if row == policy { Stage::Scratch } else { Stage::FineTune { from: &from } };
+            let outcome =
+                trainer::train(exp, policy, &layout.demos(), &layout.train(&row), None, stage)?;
             print_outcome(&format!("train {row}"), &outcome);
         }
         Ok(())
     })?;
     let mut rows = Vec::new();
     timed("eval", &mut || {
-        let checkpoints: Vec<Checkpoint> = c.rows().iter().map(|p| Checkpoint::open(p, &layout.train(p).join("final"))).collect::<Result<_>>()?;
+        let checkpoints: Vec<Checkpoint> = c
+            .rows()
+            .iter()
+            .map(|p| Checkpoint::open(p, &layout.train(p).join("final")))
+            .collect::<Result<_>>()?;
         rows = eval::run(exp, &checkpoints, true, &layout.eval(), &rev)?;
         Ok(())
     })?;
@@ -116,8 +145,15 @@ pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<Pa
         csv += &format!("{stage},{s:.1}\n");
     }
     write_atomic(&root.join("stage_seconds.csv"), csv.as_bytes())?;
-    println!("eval-all {}: {}", exp.profile, timings.iter().map(|(s, t)| format!("{s} {t:.0} s")).collect::<Vec<_>>().join(", "));
-    println!("run folder: {} (report/sr_table.md, report/sr_chart.png, eval/rrd/ for failed episodes)", root.display());
+    println!(
+        "eval-all {}: {}",
+        exp.profile,
+        timings.iter().map(|(s, t)| format!("{s} {t:.0} s")).collect::<Vec<_>>().join(", ")
+    );
+    println!(
+        "run folder: {} (report/sr_table.md, report/sr_chart.png, eval/rrd/ for failed episodes)",
+        root.display()
+    );
     Ok(root)
 }
 
@@ -134,10 +170,16 @@ pub struct EvalRequest<'a> {
 /// `tenma eval`: eval-all's eval and report stages for given weights, into `out/eval/` and
 /// `out/report/`, under `exp`'s environment, tasks, variants and seeds. The folder remembers what
 /// it was started with (`eval_spec.json`) and refuses to continue with another request.
-pub fn evaluate(exp: &Experiment, req: &EvalRequest, out: &Path, allow_dirty: bool) -> Result<PathBuf> {
+pub fn evaluate(
+    exp: &Experiment,
+    req: &EvalRequest,
+    out: &Path,
+    allow_dirty: bool,
+) -> Result<PathBuf> {
     let revision = Revision::current();
     revision.require_clean(allow_dirty)?;
-    let checkpoint = std::fs::canonicalize(req.checkpoint).with_context(|| format!("no checkpoint folder {}", req.checkpoint.display()))?;
+    let checkpoint = std::fs::canonicalize(req.checkpoint)
+        .with_context(|| format!("no checkpoint folder {}", req.checkpoint.display()))?;
     let c = &exp.config;
     let spec = serde_json::json!({
         "checkpoint": checkpoint, "name": req.name, "bounds": req.bounds, "tasks": c.tasks, "variants": c.eval.variants,
@@ -147,14 +189,18 @@ pub fn evaluate(exp: &Experiment, req: &EvalRequest, out: &Path, allow_dirty: bo
     let spec_file = out.join("eval_spec.json");
     let text = serde_json::to_string_pretty(&spec)? + "\n";
     match std::fs::read_to_string(&spec_file) {
-        Ok(old) if old != text => bail!("{} was started with another request than now:\n{old}\nuse another --out", spec_file.display()),
+        Ok(old) if old != text => bail!(
+            "{} was started with another request than now:\n{old}\nuse another --out",
+            spec_file.display()
+        ),
         Ok(_) => {}
         Err(_) => write_atomic(&spec_file, text.as_bytes())?,
     }
     let layout = Layout { root: out.to_path_buf() };
     let ckpt = Checkpoint::open(req.name, &checkpoint)?;
     let rows = eval::run(exp, &[ckpt], req.bounds, &layout.eval(), &revision.to_string())?;
-    let table = report::write(&rows, &profiles::configs_dir().join("../results/paper"), &layout.report())?;
+    let table =
+        report::write(&rows, &profiles::configs_dir().join("../results/paper"), &layout.report())?;
     println!("{}", table.markdown());
     Ok(layout.report())
 }
@@ -172,12 +218,17 @@ fn print_outcome(what: &str, outcome: &trainer::Outcome) {
 
 /// Writes the configuration snapshot into a new run folder, or checks an existing one's.
 fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
-    let read = |path: &Path| std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()));
+    let read = |path: &Path| {
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
+    };
     let policies_dir = profiles::configs_dir().join("policies");
     let mut files = vec![("experiment.toml".to_string(), read(&exp.path)?)];
     // The files it extends (`extends`), each as base-<name>.
     for base in exp.sources.iter().filter(|p| **p != exp.path) {
-        files.push((format!("base-{}", base.file_name().unwrap_or_default().to_string_lossy()), read(base)?));
+        files.push((
+            format!("base-{}", base.file_name().unwrap_or_default().to_string_lossy()),
+            read(base)?,
+        ));
     }
     for p in &exp.config.policies {
         let path = policies_dir.join(format!("{p}.toml"));
@@ -201,7 +252,10 @@ fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
     let old = std::fs::read_to_string(&rev_file).unwrap_or_default();
     if old.lines().last() != Some(rev) {
         if let Some(last) = old.lines().last() {
-            tracing::warn!("{} was last started at revision {last}; this start runs {rev}, and the stages done before keep the older code's results", root.display());
+            tracing::warn!(
+                "{} was last started at revision {last}; this start runs {rev}, and the stages done before keep the older code's results",
+                root.display()
+            );
         }
         write_atomic(&rev_file, format!("{old}{rev}\n").as_bytes())?;
     }
@@ -217,7 +271,9 @@ fn default_root(profile: &str, rev: &str) -> Result<PathBuf> {
         .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
         .unwrap_or_default();
     existing.retain(|p| {
-        p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(&format!("{profile}-")) && n.ends_with(&suffix))
+        p.file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with(&format!("{profile}-")) && n.ends_with(&suffix))
     });
     existing.sort();
     if let Some(last) = existing.pop() {
@@ -228,7 +284,8 @@ fn default_root(profile: &str, rev: &str) -> Result<PathBuf> {
 
 /// Today's date (UTC) as YYYY-MM-DD.
 fn today() -> Result<String> {
-    let secs = SystemTime::now().duration_since(UNIX_EPOCH).context("the clock is before 1970")?.as_secs();
+    let secs =
+        SystemTime::now().duration_since(UNIX_EPOCH).context("the clock is before 1970")?.as_secs();
     Ok(civil_date((secs / 86_400) as i64))
 }
 

@@ -13,9 +13,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use policies::standardizer::Field;
+use tasks::EpisodeMeta;
 use tasks::embodiment::Robot;
 use tasks::pretraining::PretrainingTask;
-use tasks::EpisodeMeta;
 
 use crate::dataset;
 use crate::demos::{Episodes, Recorder, WorkerSpec, run_workers, share_seeds};
@@ -35,14 +35,25 @@ pub struct CorpusSummary {
 
 /// Records `episodes` episodes from `seed_start` of every pretraining task on every embodiment,
 /// cameras of `size` px, into `out`, where `recorder` says; one summary per (embodiment, task).
-pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path, recorder: &Recorder) -> Result<Vec<(Robot, PretrainingTask, CorpusSummary)>> {
+pub fn run(
+    episodes: u64,
+    seed_start: u64,
+    size: usize,
+    out: &Path,
+    recorder: &Recorder,
+) -> Result<Vec<(Robot, PretrainingTask, CorpusSummary)>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let style = ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
+    let style =
+        ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos}/{len} {elapsed}").unwrap();
     let mut summaries = Vec::new();
     for (robot, task) in tasks::pretraining::corpus() {
         let name = task.name();
-        let seeds: Vec<u64> = (seed_start..seed_start + episodes).filter(|&s| !episode_path(out, task, robot, s).exists()).collect();
-        let bar = ProgressBar::new(episodes).with_style(style.clone()).with_prefix(format!("{}/{name}", robot.id()));
+        let seeds: Vec<u64> = (seed_start..seed_start + episodes)
+            .filter(|&s| !episode_path(out, task, robot, s).exists())
+            .collect();
+        let bar = ProgressBar::new(episodes)
+            .with_style(style.clone())
+            .with_prefix(format!("{}/{name}", robot.id()));
         bar.set_position(episodes - seeds.len() as u64);
         let (written, failed) = (AtomicUsize::new(0), AtomicUsize::new(0));
         let tally = |kept: bool| {
@@ -57,14 +68,32 @@ pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path, recorder: &R
                 }
             }
             Recorder::Processes { exe, workers } => {
-                let what = Episodes::Corpus { robot: robot.id().into(), task: name.into(), image_size: size };
-                let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec { episodes: what.clone(), seeds, out: out.to_path_buf() });
+                let what = Episodes::Corpus {
+                    robot: robot.id().into(),
+                    task: name.into(),
+                    image_size: size,
+                };
+                let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec {
+                    episodes: what.clone(),
+                    seeds,
+                    out: out.to_path_buf(),
+                });
                 run_workers(exe, specs.collect(), &tally)?;
             }
         }
         bar.finish();
-        let summary = CorpusSummary { written: written.into_inner(), failed: failed.into_inner(), skipped_existing: episodes as usize - seeds.len() };
-        println!("{}: {name} {} written, {} failed (not kept), {} already there", robot.id(), summary.written, summary.failed, summary.skipped_existing);
+        let summary = CorpusSummary {
+            written: written.into_inner(),
+            failed: failed.into_inner(),
+            skipped_existing: episodes as usize - seeds.len(),
+        };
+        println!(
+            "{}: {name} {} written, {} failed (not kept), {} already there",
+            robot.id(),
+            summary.written,
+            summary.failed,
+            summary.skipped_existing
+        );
         summaries.push((robot, task, summary));
     }
     Ok(summaries)
@@ -72,14 +101,27 @@ pub fn run(episodes: u64, seed_start: u64, size: usize, out: &Path, recorder: &R
 
 /// Records one seed of `task` on `robot` into `out` per call, saying whether the expert
 /// succeeded (only then is the episode kept): the body of a corpus worker (`demos::work`).
-pub fn recorder_of(robot: Robot, task: PretrainingTask, size: usize, out: &Path) -> Result<impl FnMut(u64) -> Result<bool>> {
+pub fn recorder_of(
+    robot: Robot,
+    task: PretrainingTask,
+    size: usize,
+    out: &Path,
+) -> Result<impl FnMut(u64) -> Result<bool>> {
     let name = task.name();
-    let mut episode = task.create(robot).with_context(|| format!("building {name} for {} (run `just setup`)", robot.id()))?;
+    let mut episode = task
+        .create(robot)
+        .with_context(|| format!("building {name} for {} (run `just setup`)", robot.id()))?;
     let mut rig = episode.sim().camera_rig(size, size)?;
     let out = out.to_path_buf();
     Ok(move |seed| {
-        let record = episode.record(seed, &mut rig).with_context(|| format!("{} / {name} seed {seed}", robot.id()))?;
-        check_layout(robot, &record.meta, record.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())))?;
+        let record = episode
+            .record(seed, &mut rig)
+            .with_context(|| format!("{} / {name} seed {seed}", robot.id()))?;
+        check_layout(
+            robot,
+            &record.meta,
+            record.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())),
+        )?;
         if record.meta.success {
             dataset::write_episode(&episode_path(&out, task, robot, seed), &record)?;
         }
@@ -96,7 +138,11 @@ fn check_layout(robot: Robot, meta: &EpisodeMeta, (proprio, action): (usize, usi
         ("action", &meta.action_names, action, count(&layout.action)),
     ] {
         if names.len() != values || values != mapped {
-            bail!("{}: {what} has {values} values and {} names, its standardizer layout maps {mapped}", meta.embodiment, names.len());
+            bail!(
+                "{}: {what} has {values} values and {} names, its standardizer layout maps {mapped}",
+                meta.embodiment,
+                names.len()
+            );
         }
     }
     Ok(())
@@ -116,10 +162,19 @@ mod tests {
         let summaries = run(1, 0, 24, &dir, &Recorder::InProcess)?;
         assert_eq!(summaries.len(), tasks::pretraining::corpus().count());
         for (robot, task, summary) in &summaries {
-            assert_eq!(summary, &CorpusSummary { written: 1, failed: 0, skipped_existing: 0 }, "{} {}", robot.id(), task.name());
+            assert_eq!(
+                summary,
+                &CorpusSummary { written: 1, failed: 0, skipped_existing: 0 },
+                "{} {}",
+                robot.id(),
+                task.name()
+            );
             let episode = dataset::read_episode(&episode_path(&dir, *task, *robot, 0))?;
             let spec = robot.spec();
-            assert_eq!((episode.meta.embodiment.as_str(), episode.meta.task.as_str()), (robot.id(), task.name()));
+            assert_eq!(
+                (episode.meta.embodiment.as_str(), episode.meta.task.as_str()),
+                (robot.id(), task.name())
+            );
             assert_eq!(episode.meta.cameras, spec.cameras);
             assert_eq!(episode.frames.len(), task.steps());
             let mut fresh = task.create(*robot)?;
@@ -127,19 +182,36 @@ mod tests {
             let again = fresh.record(0, &mut rig)?;
             assert_eq!(again.meta, episode.meta);
             for (a, b) in again.frames.iter().zip(&episode.frames) {
-                assert!(a.images == b.images && a.proprio == b.proprio && a.action == b.action, "{} {}: frames differ", robot.id(), task.name());
+                assert!(
+                    a.images == b.images && a.proprio == b.proprio && a.action == b.action,
+                    "{} {}: frames differ",
+                    robot.id(),
+                    task.name()
+                );
                 assert_eq!(b.images.len(), spec.cameras.len());
             }
             // The last action commands where the tool ended up: the expert holds still there,
             // with the gripper open where it has let go (reach, place) and closed where it
             // pushes or holds (push, pick).
-            let (last, proprio) = (&episode.frames.last().unwrap().action, &episode.frames.last().unwrap().proprio);
-            let opening = if matches!(task, PretrainingTask::Reach | PretrainingTask::Place) { 1.0 } else { 0.0 };
-            assert_eq!(last[spec.action_names().iter().position(|n| n == "arm0.gripper").unwrap()], opening);
+            let (last, proprio) =
+                (&episode.frames.last().unwrap().action, &episode.frames.last().unwrap().proprio);
+            let opening = if matches!(task, PretrainingTask::Reach | PretrainingTask::Place) {
+                1.0
+            } else {
+                0.0
+            };
+            assert_eq!(
+                last[spec.action_names().iter().position(|n| n == "arm0.gripper").unwrap()],
+                opening
+            );
             if spec.action_mode == tasks::ActionMode::EndEffector {
                 let n = spec.arms[0].joints.len();
                 for k in 0..3 {
-                    assert!((last[k] - proprio[2 * n + 1 + k]).abs() < 5e-3, "{}: commanded and reached tool positions", robot.id());
+                    assert!(
+                        (last[k] - proprio[2 * n + 1 + k]).abs() < 5e-3,
+                        "{}: commanded and reached tool positions",
+                        robot.id()
+                    );
                 }
             }
         }

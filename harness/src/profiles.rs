@@ -43,7 +43,10 @@ pub fn merge(base: &mut Value, over: &Value, path: &str, new_keys: NewKeys) -> R
             None if new_keys == NewKeys::Add => {
                 b.insert(key.clone(), value.clone());
             }
-            None => bail!("unknown key '{here}' (known: {})", b.keys().cloned().collect::<Vec<_>>().join(", ")),
+            None => bail!(
+                "unknown key '{here}' (known: {})",
+                b.keys().cloned().collect::<Vec<_>>().join(", ")
+            ),
         }
     }
     Ok(())
@@ -65,14 +68,16 @@ const TRAIN_KEY: &str = "train";
 pub fn policy_train(policy: &str, profile: &str) -> Result<Option<(PathBuf, Value)>> {
     PolicyConfig::paper(policy)?;
     let (path, text) = policy_file(policy)?;
-    let file: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let file: toml::Table =
+        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     let Some(train) = file.get(profile).and_then(|t| t.get(TRAIN_KEY)) else { return Ok(None) };
     Ok(Some((path, serde_json::to_value(train)?)))
 }
 
 fn policy_file(policy: &str) -> Result<(PathBuf, String)> {
     let path = configs_dir().join(format!("policies/{policy}.toml"));
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     Ok((path, text))
 }
 
@@ -84,18 +89,30 @@ pub fn overlay(cfg: &PolicyConfig, over: &Value) -> Result<PolicyConfig> {
     PolicyConfig::from_json(cfg.name(), json).context("invalid value")
 }
 
-fn config_from(paper: PolicyConfig, text: &str, path: &Path, profile: &str) -> Result<PolicyConfig> {
-    let file: toml::Table = toml::from_str(text).with_context(|| format!("parsing {}", path.display()))?;
+fn config_from(
+    paper: PolicyConfig,
+    text: &str,
+    path: &Path,
+    profile: &str,
+) -> Result<PolicyConfig> {
+    let file: toml::Table =
+        toml::from_str(text).with_context(|| format!("parsing {}", path.display()))?;
     let Some(table) = file.get(profile) else {
-        bail!("{}: no [{profile}] table (profiles: {})", path.display(), file.keys().cloned().collect::<Vec<_>>().join(", "));
+        bail!(
+            "{}: no [{profile}] table (profiles: {})",
+            path.display(),
+            file.keys().cloned().collect::<Vec<_>>().join(", ")
+        );
     };
     let mut cfg = paper.config_json();
     let mut over = serde_json::to_value(table)?;
     if let Some(o) = over.as_object_mut() {
         o.remove(TRAIN_KEY);
     }
-    merge(&mut cfg, &over, "", NewKeys::Refuse).with_context(|| format!("{} [{profile}]", path.display()))?;
-    PolicyConfig::from_json(paper.name(), cfg).with_context(|| format!("{} [{profile}]: invalid value", path.display()))
+    merge(&mut cfg, &over, "", NewKeys::Refuse)
+        .with_context(|| format!("{} [{profile}]", path.display()))?;
+    PolicyConfig::from_json(paper.name(), cfg)
+        .with_context(|| format!("{} [{profile}]: invalid value", path.display()))
 }
 
 #[cfg(test)]
@@ -108,19 +125,26 @@ mod tests {
             for p in PROFILES {
                 policy_config(policy, p).unwrap();
             }
-            assert_eq!(policy_config(policy, "paper").unwrap(), PolicyConfig::paper(policy).unwrap());
+            assert_eq!(
+                policy_config(policy, "paper").unwrap(),
+                PolicyConfig::paper(policy).unwrap()
+            );
         }
-        let PolicyConfig::Tenma(quick) = policy_config("tenma", "quick").unwrap() else { panic!("tenma's config") };
+        let PolicyConfig::Tenma(quick) = policy_config("tenma", "quick").unwrap() else {
+            panic!("tenma's config")
+        };
         assert_eq!(quick.dim, 64);
     }
 
     #[test]
     fn a_misspelt_key_names_the_file_and_key() {
         let paper = PolicyConfig::paper("tenma").unwrap();
-        let err = config_from(paper, "[quick]\ndimm = 3\n", Path::new("x.toml"), "quick").unwrap_err();
+        let err =
+            config_from(paper, "[quick]\ndimm = 3\n", Path::new("x.toml"), "quick").unwrap_err();
         let msg = format!("{err:#}");
         assert!(msg.contains("x.toml") && msg.contains("dimm"), "{msg}");
-        let err = config_from(paper, "[quick]\ndim = \"big\"\n", Path::new("x.toml"), "quick").unwrap_err();
+        let err = config_from(paper, "[quick]\ndim = \"big\"\n", Path::new("x.toml"), "quick")
+            .unwrap_err();
         assert!(format!("{err:#}").contains("x.toml [quick]"), "{err:#}");
         assert!(config_from(paper, "[quick]\n", Path::new("x.toml"), "huge").is_err());
     }
@@ -129,14 +153,19 @@ mod tests {
     fn an_overlay_changes_only_its_keys_and_refuses_unknown_ones() {
         let paper = PolicyConfig::paper("tenma").unwrap();
         let over = serde_json::json!({ "sampler": { "spacing": "trailing" } });
-        let PolicyConfig::Tenma(got) = overlay(&paper, &over).unwrap() else { panic!("tenma's config") };
+        let PolicyConfig::Tenma(got) = overlay(&paper, &over).unwrap() else {
+            panic!("tenma's config")
+        };
         let PolicyConfig::Tenma(want) = paper else { panic!("tenma's config") };
         assert_eq!(got.sampler.spacing, policies::diffusion::Spacing::Trailing);
         let mut back = got;
         back.sampler.spacing = want.sampler.spacing;
         assert_eq!(back, want, "only the spacing changes");
-        let err = overlay(&paper, &serde_json::json!({ "sampler": { "spacin": "trailing" } })).unwrap_err();
+        let err = overlay(&paper, &serde_json::json!({ "sampler": { "spacin": "trailing" } }))
+            .unwrap_err();
         assert!(format!("{err:#}").contains("sampler.spacin"), "{err:#}");
-        assert!(overlay(&paper, &serde_json::json!({ "sampler": { "spacing": "sideways" } })).is_err());
+        assert!(
+            overlay(&paper, &serde_json::json!({ "sampler": { "spacing": "sideways" } })).is_err()
+        );
     }
 }

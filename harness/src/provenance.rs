@@ -34,7 +34,8 @@ impl Revision {
         };
         match git(&["rev-parse", "--short=10", "HEAD"]) {
             Some(commit) => {
-                let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+                let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
+                    .is_some_and(|s| !s.is_empty());
                 Self { commit, dirty }
             }
             None => Self { commit: "unknown".into(), dirty: false },
@@ -94,7 +95,9 @@ impl ModelProvenance {
             checkpoint_step: state.step as u64,
             config_digest: state.config_hash,
             train_revision: state.revision.unwrap_or_else(|| "unknown".into()),
-            image_encoder: encoder.as_ref().map_or("own".into(), |e| format!("{} r{}", e.name, e.revision)),
+            image_encoder: encoder
+                .as_ref()
+                .map_or("own".into(), |e| format!("{} r{}", e.name, e.revision)),
             image_encoder_sha256: encoder.map(|e| e.weights_sha256).unwrap_or_default(),
             trainable_params: trainable_params as u64,
         })
@@ -113,6 +116,9 @@ mod tests {
         assert!(dirty.require_clean(true).is_ok());
         let err = dirty.require_clean(false).unwrap_err().to_string();
         assert!(err.contains("--allow-dirty"), "{err}");
-        assert_eq!((clean.to_string(), dirty.to_string()), ("abc".to_string(), "abc-dirty".to_string()));
+        assert_eq!(
+            (clean.to_string(), dirty.to_string()),
+            ("abc".to_string(), "abc-dirty".to_string())
+        );
     }
 }

@@ -16,7 +16,8 @@ fn save(sheet: &Image, out: &Path) -> Result<()> {
 
 /// The four camera views of the bare bimanual robot, side by side.
 pub fn scene(seed: u64, size: usize, out: &Path) -> Result<()> {
-    let mut env = Env::new(EnvConfig::with_image_size(size)).context("building the bimanual scene")?;
+    let mut env =
+        Env::new(EnvConfig::with_image_size(size)).context("building the bimanual scene")?;
     let ts = env.reset(seed)?;
     save(&Image::grid(&[ts.observation.images]), out)
 }
@@ -29,7 +30,9 @@ pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
     for robot in Robot::ALL {
         let mut row = Vec::new();
         for task in PretrainingTask::ALL {
-            let mut episode = task.create(robot).with_context(|| format!("composing {} (run `just setup`)", robot.id()))?;
+            let mut episode = task
+                .create(robot)
+                .with_context(|| format!("composing {} (run `just setup`)", robot.id()))?;
             let mut rig = episode.sim().camera_rig(size, size)?;
             if task == PretrainingTask::Reach {
                 episode.reset(seed)?;
@@ -38,7 +41,12 @@ pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
             let outcome = episode.run_expert(seed)?;
             row.extend(rig.render(episode.sim_mut().data_mut())?);
             let verdict = if outcome.success { "succeeded" } else { "failed" };
-            tracing::info!("{}: {} seed {seed} {verdict} ({:.1} mm from the marker)", robot.id(), task.name(), outcome.distance * 1e3);
+            tracing::info!(
+                "{}: {} seed {seed} {verdict} ({:.1} mm from the marker)",
+                robot.id(),
+                task.name(),
+                outcome.distance * 1e3
+            );
         }
         rows.push(row);
     }
@@ -48,7 +56,8 @@ pub fn embodiments(seed: u64, size: usize, out: &Path) -> Result<()> {
 /// A contact sheet of a task episode: one row per moment (reset, then three moments of the
 /// expert's episode), one column per camera.
 pub fn task(task: TaskName, variant: Variant, seed: u64, size: usize, out: &Path) -> Result<()> {
-    let mut env = TaskEnv::new(task, variant, EnvConfig::with_image_size(size), Catalog::builtin())?;
+    let mut env =
+        TaskEnv::new(task, variant, EnvConfig::with_image_size(size), Catalog::builtin())?;
     let mut frames: Vec<Vec<Image>> = Vec::new();
     let outcome = env.run_expert(seed, |ts, _| frames.push(ts.observation.images.clone()))?;
     let last = env.env_mut().render()?;

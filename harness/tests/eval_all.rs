@@ -45,7 +45,11 @@ fn eval_all(config: &Path, out: &Path) -> Command {
 }
 
 fn journal_lines(out: &Path) -> Vec<String> {
-    std::fs::read_to_string(out.join("eval/episodes.jsonl")).unwrap_or_default().lines().map(str::to_string).collect()
+    std::fs::read_to_string(out.join("eval/episodes.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(str::to_string)
+        .collect()
 }
 
 #[test]
@@ -59,7 +63,10 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
     let mut child = eval_all(&config, &out).spawn().unwrap();
     let start = Instant::now();
     while journal_lines(&out).len() < 2 {
-        assert!(child.try_wait().unwrap().is_none(), "eval-all ended before it could be interrupted");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "eval-all ended before it could be interrupted"
+        );
         assert!(start.elapsed() < Duration::from_secs(900), "no eval progress in 15 minutes");
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -82,14 +89,22 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
             (s("policy"), s("task"), s("variant"), v["seed"].as_u64().unwrap())
         })
         .collect();
-    assert_eq!((lines.len(), keys.len()), (EPISODES, EPISODES), "journal rows and distinct episodes");
+    assert_eq!(
+        (lines.len(), keys.len()),
+        (EPISODES, EPISODES),
+        "journal rows and distinct episodes"
+    );
     // Every row names the code that ran it; a policy's rows name the model that produced them.
     for l in &lines {
         let v: serde_json::Value = serde_json::from_str(l).unwrap();
         assert!(!v["revision"].as_str().unwrap().is_empty(), "{l}");
         let model = &v["model"];
         if v["policy"] == "tenma" {
-            assert_eq!((model["train_seed"].as_u64(), model["checkpoint_step"].as_u64()), (Some(0), Some(30)), "{l}");
+            assert_eq!(
+                (model["train_seed"].as_u64(), model["checkpoint_step"].as_u64()),
+                (Some(0), Some(30)),
+                "{l}"
+            );
             assert_eq!(model["config_digest"].as_str().map(str::len), Some(16), "{l}");
             assert_eq!(model["image_encoder"], "own", "{l}");
             assert_eq!(model["train_revision"].as_str(), v["revision"].as_str(), "{l}");
@@ -105,51 +120,96 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
         .map(|l| l.split(',').nth(4).unwrap().parse::<u64>().unwrap())
         .sum();
     assert_eq!(counted as usize, EPISODES, "{table}");
-    for f in ["report/episodes.parquet", "report/sr_table.md", "report/sr_chart.png", "report/model_size.csv", "config/experiment.toml", "stage_seconds.csv"] {
+    for f in [
+        "report/episodes.parquet",
+        "report/sr_table.md",
+        "report/sr_chart.png",
+        "report/model_size.csv",
+        "config/experiment.toml",
+        "stage_seconds.csv",
+    ] {
         assert!(out.join(f).is_file(), "{f}");
     }
 
     // `tenma report` rebuilds every table from the parquet alone, byte for byte.
     let tables = ["sr_table.csv", "sr_table.md", "paired.csv", "sr_chart.png", "model_size.csv"];
-    let before: Vec<Vec<u8>> = tables.iter().map(|f| std::fs::read(out.join("report").join(f)).unwrap()).collect();
+    let before: Vec<Vec<u8>> =
+        tables.iter().map(|f| std::fs::read(out.join("report").join(f)).unwrap()).collect();
     for f in tables {
         std::fs::remove_file(out.join("report").join(f)).unwrap();
     }
     let rebuilt = Command::new(TENMA).arg("report").arg(&out).output().unwrap();
     assert!(rebuilt.status.success(), "tenma report: {}", String::from_utf8_lossy(&rebuilt.stderr));
     for (f, old) in tables.iter().zip(&before) {
-        assert!(&std::fs::read(out.join("report").join(f)).unwrap() == old, "{f} differs when rebuilt from the parquet");
+        assert!(
+            &std::fs::read(out.join("report").join(f)).unwrap() == old,
+            "{f} differs when rebuilt from the parquet"
+        );
     }
 
     // `tenma eval` on the trained weights and the same seeds gives the same episodes: it is the
     // eval stage, not a copy.
     let again = dir.join("again");
     let mut eval = Command::new(TENMA);
-    eval.args(["eval", "--allow-dirty", "--config"]).arg(&config).arg("--checkpoint").arg(out.join("train/tenma/final")).arg("--out").arg(&again);
+    eval.args(["eval", "--allow-dirty", "--config"])
+        .arg(&config)
+        .arg("--checkpoint")
+        .arg(out.join("train/tenma/final"))
+        .arg("--out")
+        .arg(&again);
     let evaluated = eval.output().unwrap();
-    assert!(evaluated.status.success(), "tenma eval: {}", String::from_utf8_lossy(&evaluated.stderr));
+    assert!(
+        evaluated.status.success(),
+        "tenma eval: {}",
+        String::from_utf8_lossy(&evaluated.stderr)
+    );
     let outcome = |l: &String| {
         let v: serde_json::Value = serde_json::from_str(l).unwrap();
-        (v["task"].clone(), v["variant"].clone(), v["seed"].clone(), v["success"].clone(), v["steps"].clone(), v["failed_stage"].clone())
+        (
+            v["task"].clone(),
+            v["variant"].clone(),
+            v["seed"].clone(),
+            v["success"].clone(),
+            v["steps"].clone(),
+            v["failed_stage"].clone(),
+        )
     };
     let tenma = |ls: &[String]| -> BTreeSet<String> {
-        ls.iter().filter(|l| l.contains("\"policy\":\"tenma\"")).map(|l| format!("{:?}", outcome(l))).collect()
+        ls.iter()
+            .filter(|l| l.contains("\"policy\":\"tenma\""))
+            .map(|l| format!("{:?}", outcome(l)))
+            .collect()
     };
-    let replayed: Vec<String> = std::fs::read_to_string(again.join("eval/episodes.jsonl")).unwrap().lines().map(str::to_string).collect();
+    let replayed: Vec<String> = std::fs::read_to_string(again.join("eval/episodes.jsonl"))
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect();
     assert_eq!(replayed.len(), 3 * 2, "tenma's episodes only, without --bounds");
     assert_eq!(tenma(&replayed), tenma(&lines), "tenma eval's rows differ from eval-all's");
     assert!(again.join("report/sr_table.md").is_file());
 
     // Failed episodes (tenma after 30 steps, at least) have recordings the Rerun CLI reads.
-    let failed: Vec<serde_json::Value> =
-        lines.iter().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).filter(|v| v["success"] == false).collect();
-    let recorded: Vec<PathBuf> = failed.iter().filter_map(|v| v["rrd"].as_str()).map(|r| out.join("eval").join(r)).collect();
-    assert!(failed.iter().any(|v| v["policy"] == "tenma"), "the 30-step policy should fail somewhere");
-    assert!(failed.iter().all(|v| v["policy"] == "noop" || v["rrd"].is_string()), "every failure but noop's is recorded");
+    let failed: Vec<serde_json::Value> = lines
+        .iter()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["success"] == false)
+        .collect();
+    let recorded: Vec<PathBuf> =
+        failed.iter().filter_map(|v| v["rrd"].as_str()).map(|r| out.join("eval").join(r)).collect();
+    assert!(
+        failed.iter().any(|v| v["policy"] == "tenma"),
+        "the 30-step policy should fail somewhere"
+    );
+    assert!(
+        failed.iter().all(|v| v["policy"] == "noop" || v["rrd"].is_string()),
+        "every failure but noop's is recorded"
+    );
     check_recording(&recorded[0]);
 
     // Another configuration is refused rather than mixed into this run.
-    std::fs::write(&config, EXPERIMENT.replace("episodes_per_cell = 3", "episodes_per_cell = 4")).unwrap();
+    std::fs::write(&config, EXPERIMENT.replace("episodes_per_cell = 3", "episodes_per_cell = 4"))
+        .unwrap();
     let refused = eval_all(&config, &out).output().unwrap();
     assert!(!refused.status.success());
     let err = String::from_utf8_lossy(&refused.stderr);
@@ -169,12 +229,29 @@ fn check_recording(rrd: &Path) {
             .env("HOME", std::env::temp_dir()) // no analytics prompt or config in the user's home
             .output()
             .expect("the `rerun` CLI (rerun-sdk from PyPI, installed by `just setup`)");
-        assert!(out.status.success(), "rerun {args:?} {}: {}", rrd.display(), String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "rerun {args:?} {}: {}",
+            rrd.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
         String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr)
     };
     rerun(&["rrd", "verify"]);
     let printed = rerun(&["rrd", "print", "--verbose"]);
-    for entity in ["/cameras/high", "/cameras/left_wrist", "/proprio/", "/action/", "/world/plan/left", "/failure"] {
-        assert!(printed.contains(entity), "{entity} not in `rerun rrd print` of {}:\n{}", rrd.display(), &printed[..printed.len().min(3000)]);
+    for entity in [
+        "/cameras/high",
+        "/cameras/left_wrist",
+        "/proprio/",
+        "/action/",
+        "/world/plan/left",
+        "/failure",
+    ] {
+        assert!(
+            printed.contains(entity),
+            "{entity} not in `rerun rrd print` of {}:\n{}",
+            rrd.display(),
+            &printed[..printed.len().min(3000)]
+        );
     }
 }

@@ -59,10 +59,7 @@ pub(crate) fn check_obs(
     if obs.cameras.len() != cameras {
         return Err(invalid(
             "cameras",
-            format!(
-                "{} given, the model has one encoder for each of {cameras}",
-                obs.cameras.len()
-            ),
+            format!("{} given, the model has one encoder for each of {cameras}", obs.cameras.len()),
         ));
     }
     Ok((b, t))
@@ -93,11 +90,7 @@ impl PooledPrompt {
             }
             LanguageInput::Embeddings { dim } => (None, dim),
         };
-        Ok(Self {
-            embedding,
-            proj: linear(width, dim, vb.pp("proj"))?,
-            language,
-        })
+        Ok(Self { embedding, proj: linear(width, dim, vb.pp("proj"))?, language })
     }
 
     /// [B, dim].
@@ -125,9 +118,8 @@ pub(crate) fn dropout(x: &Tensor, p: f64, rng: Option<&mut SmallRng>) -> Result<
         return Ok(x.clone());
     };
     let keep = (1.0 / (1.0 - p)) as f32;
-    let m: Vec<f32> = (0..x.elem_count())
-        .map(|_| if rng.random::<f64>() < p { 0.0 } else { keep })
-        .collect();
+    let m: Vec<f32> =
+        (0..x.elem_count()).map(|_| if rng.random::<f64>() < p { 0.0 } else { keep }).collect();
     Ok((x * Tensor::from_vec(m, x.shape(), x.device())?)?)
 }
 
@@ -168,7 +160,13 @@ pub(crate) struct MhAttention {
 }
 
 impl MhAttention {
-    pub fn new(d: usize, heads: usize, in_init: Init, out_init: Init, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        d: usize,
+        heads: usize,
+        in_init: Init,
+        out_init: Init,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         if heads == 0 || !d.is_multiple_of(heads) {
             return Err(invalid(
                 "attention heads",
@@ -250,7 +248,13 @@ impl FeedForward {
     }
 
     /// Both layers at PyTorch's default initialisation ([`torch_linear`]).
-    pub fn torch_default(i: usize, hidden: usize, o: usize, gelu: Gelu, vb: VarBuilder) -> Result<Self> {
+    pub fn torch_default(
+        i: usize,
+        hidden: usize,
+        o: usize,
+        gelu: Gelu,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(Self {
             fc1: torch_linear(i, hidden, vb.pp("fc1"))?,
             fc2: torch_linear(hidden, o, vb.pp("fc2"))?,
@@ -400,7 +404,17 @@ mod tests {
     fn repeated_samples_follow_each_other() -> Result<()> {
         let x = Tensor::new(&[[1f32, 2.0], [3.0, 4.0]], &Device::Cpu)?;
         let r = repeat_samples(&x, 3)?.to_vec2::<f32>()?;
-        assert_eq!(r, vec![vec![1.0, 2.0], vec![1.0, 2.0], vec![1.0, 2.0], vec![3.0, 4.0], vec![3.0, 4.0], vec![3.0, 4.0]]);
+        assert_eq!(
+            r,
+            vec![
+                vec![1.0, 2.0],
+                vec![1.0, 2.0],
+                vec![1.0, 2.0],
+                vec![3.0, 4.0],
+                vec![3.0, 4.0],
+                vec![3.0, 4.0]
+            ]
+        );
         Ok(())
     }
 
@@ -418,7 +432,8 @@ mod tests {
         assert!(max_diff(&plain, &dropped) > 1e-3, "dropout changed nothing");
         // A mask that hides every key but the first makes each query read that key's value.
         let allowed = Tensor::new(&[[1f32, 0.0, 0.0, 0.0, 0.0]], &dev)?;
-        let masked = attn.forward(&x, None, None, Some(&crate::nn::additive_mask(&allowed)?), 0.0, None)?;
+        let masked =
+            attn.forward(&x, None, None, Some(&crate::nn::additive_mask(&allowed)?), 0.0, None)?;
         let first = masked.narrow(1, 0, 1)?.broadcast_as(masked.shape())?;
         assert!(max_diff(&masked, &first) < 1e-5);
         Ok(())
@@ -452,14 +467,7 @@ pub(crate) mod testing {
     }
 
     pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
     }
 
     /// `samples` distinct random (observation, prompt, action) triples, each repeated `copies`
@@ -476,9 +484,7 @@ pub(crate) mod testing {
         let cameras = (0..s.cameras)
             .map(|_| {
                 Ok(Camera::Pixels(
-                    one(&[h, 3, s.image, s.image], 0.25)?
-                        .affine(1.0, 0.5)?
-                        .clamp(0f32, 1f32)?,
+                    one(&[h, 3, s.image, s.image], 0.25)?.affine(1.0, 0.5)?.clamp(0f32, 1f32)?,
                 ))
             })
             .collect::<Result<_>>()?;
@@ -607,7 +613,11 @@ pub(crate) mod testing {
             // are rounding noise on both sides.
             let scale = b.abs()?.max_all()?.to_scalar::<f32>()?;
             let diff = max_diff(a, b);
-            assert!(diff <= 1e-4 * scale + 1e-6, "{}: {name}: gradients differ by {diff}", plain.kind());
+            assert!(
+                diff <= 1e-4 * scale + 1e-6,
+                "{}: {name}: gradients differ by {diff}",
+                plain.kind()
+            );
         }
         Ok(())
     }
@@ -636,13 +646,7 @@ pub(crate) mod testing {
             .iter()
             .filter(|(_, v)| {
                 grads.get(v.as_tensor()).is_none_or(|g| {
-                    g.abs()
-                        .unwrap()
-                        .sum_all()
-                        .unwrap()
-                        .to_scalar::<f32>()
-                        .unwrap()
-                        == 0.0
+                    g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0
                 })
             })
             .map(|(k, _)| k)
@@ -694,7 +698,8 @@ pub(crate) mod testing {
         // The mean of a few samples, so that one unlucky noise draw of a tiny model does not
         // decide; a sample still has to sit near its own chunk rather than between modes.
         let draws = 4;
-        let chunks = (0..draws).map(|_| model.act(&eval.obs, &eval.prompt)).collect::<Result<Vec<_>>>()?;
+        let chunks =
+            (0..draws).map(|_| model.act(&eval.obs, &eval.prompt)).collect::<Result<Vec<_>>>()?;
         let sampled = Tensor::stack(&chunks, 0)?.mean(0)?;
         for i in 0..samples {
             let row: Vec<f32> = (0..samples)
@@ -733,11 +738,10 @@ pub(crate) mod testing {
             m.act(&b.obs, &b.prompt).unwrap()
         };
         assert_eq!(max_diff(&act(model), &act(&loaded)), 0.0);
-        assert!(
-            max_diff(&act(model), &act(fresh)) > 1e-5,
-            "training did not change the weights"
-        );
-        let loss = |m: &P| -> Result<f32> { Ok(m.loss(&b, &mut SmallRng::seed_from_u64(3))?.to_scalar::<f32>()?) };
+        assert!(max_diff(&act(model), &act(fresh)) > 1e-5, "training did not change the weights");
+        let loss = |m: &P| -> Result<f32> {
+            Ok(m.loss(&b, &mut SmallRng::seed_from_u64(3))?.to_scalar::<f32>()?)
+        };
         assert_eq!(loss(model)?, loss(&loaded)?);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())

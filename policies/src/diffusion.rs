@@ -20,11 +20,7 @@ impl NoiseSchedule {
     /// float32 path) gives 2.428735e-9: 1.3e-5 relative at t = 999, at most 1.4e-6 elsewhere.
     pub fn squaredcos_cap_v2(num_train_timesteps: usize) -> Self {
         let n = num_train_timesteps as f64;
-        let abar = |s: f64| {
-            ((s + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2)
-                .cos()
-                .powi(2)
-        };
+        let abar = |s: f64| ((s + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
         let betas64: Vec<f64> = (0..num_train_timesteps)
             .map(|i| (1.0 - abar((i + 1) as f64 / n) / abar(i as f64 / n)).min(0.999))
             .collect();
@@ -37,10 +33,7 @@ impl NoiseSchedule {
                 acc as f32
             })
             .collect();
-        Self {
-            betas,
-            alphas_cumprod,
-        }
+        Self { betas, alphas_cumprod }
     }
 
     pub fn num_train_timesteps(&self) -> usize {
@@ -60,18 +53,12 @@ impl NoiseSchedule {
     pub fn add_noise(&self, x0: &Tensor, noise: &Tensor, timesteps: &[usize]) -> Result<Tensor> {
         let b = x0.dim(0)?;
         if timesteps.len() != b {
-            candle_core::bail!(
-                "add_noise: {} timesteps for a batch of {b}",
-                timesteps.len()
-            );
+            candle_core::bail!("add_noise: {} timesteps for a batch of {b}", timesteps.len());
         }
         let mut shape = vec![1; x0.rank()];
         shape[0] = b;
         let coef = |f: fn(f32) -> f32| -> Result<Tensor> {
-            let v: Vec<f32> = timesteps
-                .iter()
-                .map(|&t| f(self.alphas_cumprod[t]))
-                .collect();
+            let v: Vec<f32> = timesteps.iter().map(|&t| f(self.alphas_cumprod[t])).collect();
             Tensor::from_vec(v, shape.as_slice(), x0.device())?.to_dtype(x0.dtype())
         };
         x0.broadcast_mul(&coef(f32::sqrt)?)? + noise.broadcast_mul(&coef(|a| (1.0 - a).sqrt())?)?
@@ -81,7 +68,12 @@ impl NoiseSchedule {
     /// uniform draw (the same draws as ever); power > 1 favours the noisiest steps, with density
     /// rising as (t/N)^(power - 1), the Beta(power, 1) that pi0 draws its flow-matching times
     /// from. There the noisy chunk tells the network nothing and the observation everything.
-    pub fn sample_timesteps<R: Rng + ?Sized>(&self, rng: &mut R, batch: usize, power: f64) -> Vec<usize> {
+    pub fn sample_timesteps<R: Rng + ?Sized>(
+        &self,
+        rng: &mut R,
+        batch: usize,
+        power: f64,
+    ) -> Vec<usize> {
         let n = self.num_train_timesteps();
         if power == 1.0 {
             return (0..batch).map(|_| rng.random_range(0..n)).collect();
@@ -213,9 +205,7 @@ fn inference_timesteps(n: usize, s: usize, spacing: Spacing, steps_offset: usize
         Spacing::Trailing => {
             let ratio = n as f64 / s as f64;
             // np.round(np.arange(N, 0, -N/S)) - 1
-            (0..s)
-                .map(|j| round_half_even(n as f64 - j as f64 * ratio) as usize - 1)
-                .collect()
+            (0..s).map(|j| round_half_even(n as f64 - j as f64 * ratio) as usize - 1).collect()
         }
         Spacing::Linspace => (0..s)
             .rev()
@@ -227,11 +217,7 @@ fn inference_timesteps(n: usize, s: usize, spacing: Spacing, steps_offset: usize
 /// numpy's round (half to even).
 fn round_half_even(x: f64) -> f64 {
     let r = x.round();
-    if (x - x.trunc()).abs() == 0.5 {
-        2.0 * (x / 2.0).round()
-    } else {
-        r
-    }
+    if (x - x.trunc()).abs() == 0.5 { 2.0 * (x / 2.0).round() } else { r }
 }
 
 impl Ddim {
@@ -278,7 +264,9 @@ impl Ddim {
         let a_t = self.alphas_cumprod[t] as f64;
         let a_prev = self.alpha_cumprod_prev(t) as f64;
         let (mut x0, eps) = match self.cfg.prediction {
-            Prediction::Epsilon => (((x - (out * (1.0 - a_t).sqrt())?)? / a_t.sqrt())?, out.clone()),
+            Prediction::Epsilon => {
+                (((x - (out * (1.0 - a_t).sqrt())?)? / a_t.sqrt())?, out.clone())
+            }
             Prediction::Sample => (out.clone(), ((x - (out * a_t.sqrt())?)? / (1.0 - a_t).sqrt())?),
         };
         if self.cfg.clip_sample {
@@ -357,9 +345,7 @@ impl Ddpm {
     /// One ancestral step; `noise` ~ N(0, I) is used only when t > 0.
     pub fn step(&self, eps: &Tensor, t: usize, x: &Tensor, noise: &Tensor) -> Result<Tensor> {
         let a_t = self.alphas_cumprod[t] as f64;
-        let a_prev = t
-            .checked_sub(self.step_stride)
-            .map_or(1.0, |p| self.alphas_cumprod[p] as f64);
+        let a_prev = t.checked_sub(self.step_stride).map_or(1.0, |p| self.alphas_cumprod[p] as f64);
         let (b_t, b_prev) = (1.0 - a_t, 1.0 - a_prev);
         let cur_alpha = a_t / a_prev;
         let cur_beta = 1.0 - cur_alpha;
@@ -431,12 +417,9 @@ mod tests {
     fn cosine_schedule_matches_reference_values() {
         let s = NoiseSchedule::squaredcos_cap_v2(1000);
         let (b, a) = (s.betas(), s.alphas_cumprod());
-        for (got, want) in [
-            (b[0], 4.128422e-5),
-            (b[999], 0.999),
-            (a[0], 0.99995872),
-            (a[999], 2.428767e-9),
-        ] {
+        for (got, want) in
+            [(b[0], 4.128422e-5), (b[999], 0.999), (a[0], 0.99995872), (a[999], 2.428767e-9)]
+        {
             assert!(rel(got as f64, want) < 1e-6, "{got} vs {want}");
         }
     }
@@ -470,10 +453,7 @@ mod tests {
 
     #[test]
     fn other_spacings_and_offsets() {
-        assert_eq!(
-            ddim(7, Spacing::Trailing).timesteps(),
-            &[999, 856, 713, 570, 428, 285, 142]
-        );
+        assert_eq!(ddim(7, Spacing::Trailing).timesteps(), &[999, 856, 713, 570, 428, 285, 142]);
         // DiT-Policy: 100 train steps, 8 eval steps, leading.
         let cfg = DdimConfig {
             prediction: Prediction::Epsilon,
@@ -488,22 +468,13 @@ mod tests {
         assert_eq!(d.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
         let d = Ddim::new(
             &NoiseSchedule::squaredcos_cap_v2(100),
-            DdimConfig {
-                steps_offset: 1,
-                ..cfg
-            },
+            DdimConfig { steps_offset: 1, ..cfg },
         )
         .unwrap();
         assert_eq!(d.timesteps(), &[85, 73, 61, 49, 37, 25, 13, 1]);
         // np.round(np.linspace(0, 999, 7))[::-1]: 0, 166.5 -> 166, 333, 499.5 -> 500, 666, 832.5 -> 832, 999
-        assert_eq!(
-            ddim(7, Spacing::Linspace).timesteps(),
-            &[999, 832, 666, 500, 333, 166, 0]
-        );
-        let unset = DdimConfig {
-            set_alpha_to_one: false,
-            ..cfg
-        };
+        assert_eq!(ddim(7, Spacing::Linspace).timesteps(), &[999, 832, 666, 500, 333, 166, 0]);
+        let unset = DdimConfig { set_alpha_to_one: false, ..cfg };
         let d = Ddim::new(&NoiseSchedule::squaredcos_cap_v2(100), unset).unwrap();
         assert_eq!(d.alpha_cumprod_prev(0), d.alphas_cumprod[0]);
     }
@@ -567,13 +538,22 @@ mod tests {
         let rng = &mut rand::rngs::SmallRng::seed_from_u64(0);
         let k = 200_000;
         // P(t >= 900) = 1 - 0.9^power; P(t < 100) = 0.1^power.
-        for (power, noisy, clean) in [(1.0, 0.1, 0.1), (1.5, 1.0 - 0.9f64.powf(1.5), 0.1f64.powf(1.5)), (2.0, 0.19, 0.01)] {
+        for (power, noisy, clean) in
+            [(1.0, 0.1, 0.1), (1.5, 1.0 - 0.9f64.powf(1.5), 0.1f64.powf(1.5)), (2.0, 0.19, 0.01)]
+        {
             let ts = s.sample_timesteps(rng, k, power);
             assert!(ts.iter().all(|&t| t < 1000));
-            let share = |f: &dyn Fn(usize) -> bool| ts.iter().filter(|&&t| f(t)).count() as f64 / k as f64;
+            let share =
+                |f: &dyn Fn(usize) -> bool| ts.iter().filter(|&&t| f(t)).count() as f64 / k as f64;
             let (got_noisy, got_clean) = (share(&|t| t >= 900), share(&|t| t < 100));
-            assert!((got_noisy - noisy).abs() < 0.004, "power {power}: {got_noisy} of draws at t >= 900, want {noisy}");
-            assert!((got_clean - clean).abs() < 0.004, "power {power}: {got_clean} of draws at t < 100, want {clean}");
+            assert!(
+                (got_noisy - noisy).abs() < 0.004,
+                "power {power}: {got_noisy} of draws at t >= 900, want {noisy}"
+            );
+            assert!(
+                (got_clean - clean).abs() < 0.004,
+                "power {power}: {got_clean} of draws at t < 100, want {clean}"
+            );
         }
     }
 
@@ -590,15 +570,9 @@ mod tests {
         assert!((xt[0][1] - want0).abs() < 1e-6 && (xt[1][2] - want1).abs() < 1e-6);
         let pred = Tensor::new(&[[1f32, 1.0, 1.0], [3.0, 0.0, 0.0]], &dev)?;
         let target = Tensor::zeros((2, 3), DType::F32, &dev)?;
-        assert_eq!(
-            denoising_loss(&pred, &target, None)?.to_scalar::<f32>()?,
-            12.0 / 6.0
-        );
+        assert_eq!(denoising_loss(&pred, &target, None)?.to_scalar::<f32>()?, 12.0 / 6.0);
         let w = Tensor::new(&[[1f32], [0.0]], &dev)?;
-        assert_eq!(
-            denoising_loss(&pred, &target, Some(&w))?.to_scalar::<f32>()?,
-            1.0
-        );
+        assert_eq!(denoising_loss(&pred, &target, Some(&w))?.to_scalar::<f32>()?, 1.0);
         Ok(())
     }
 
@@ -642,19 +616,10 @@ mod tests {
             clip_x: Some(5.0),
         };
         let ddpm = Ddpm::new(&s, cfg)?;
-        let (x, eps, z) = (
-            [0.3f32, -4.0, 2.0],
-            [0.5f32, -0.7, 1.2],
-            [1.0f32, -0.5, 0.25],
-        );
+        let (x, eps, z) = ([0.3f32, -4.0, 2.0], [0.5f32, -0.7, 1.2], [1.0f32, -0.5, 0.25]);
         let t = 10;
         let out = ddpm
-            .step(
-                &Tensor::new(&eps, &dev)?,
-                t,
-                &Tensor::new(&x, &dev)?,
-                &Tensor::new(&z, &dev)?,
-            )?
+            .step(&Tensor::new(&eps, &dev)?, t, &Tensor::new(&x, &dev)?, &Tensor::new(&z, &dev)?)?
             .to_vec1::<f32>()?;
         let beta = s.betas()[t] as f64;
         let abar = s.alphas_cumprod()[t] as f64;
@@ -662,11 +627,7 @@ mod tests {
             let mean =
                 (x[i] as f64 - beta / (1.0 - abar).sqrt() * eps[i] as f64) / (1.0 - beta).sqrt();
             let want = (mean + beta.sqrt() * z[i] as f64).clamp(-5.0, 5.0);
-            assert!(
-                (out[i] as f64 - want).abs() < 1e-4,
-                "{i}: {} vs {want}",
-                out[i]
-            );
+            assert!((out[i] as f64 - want).abs() < 1e-4, "{i}: {} vs {want}", out[i]);
         }
         Ok(())
     }

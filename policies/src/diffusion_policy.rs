@@ -34,6 +34,7 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+use crate::baseline::BaselineVision;
 use crate::baseline::{
     Chain, FeedForward, Gelu, LossDraws, MhAttention, PooledPrompt, check_obs, chunk_and_weight,
     diffusion_loss, dropout, linear_init, masked_proprio, pixels, repeat_samples,
@@ -42,7 +43,6 @@ use crate::diffusion::{
     Ddim, DdimConfig, Ddpm, DdpmConfig, DiffusionRecipe, NoiseSchedule, Prediction, Spacing,
     timestep_tensor,
 };
-use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
 use crate::encoders::spatial_softmax::SpatialSoftmax;
 use crate::error::{Result, invalid};
@@ -140,10 +140,7 @@ fn time_embedding(t: &Tensor, dim: usize) -> Result<Tensor> {
     let step = (10_000f64).ln() / (half.max(2) - 1) as f64;
     let freqs: Vec<f32> = (0..half).map(|i| (-step * i as f64).exp() as f32).collect();
     let freqs = Tensor::from_vec(freqs, (1, half), t.device())?;
-    let args = t
-        .to_dtype(DType::F32)?
-        .unsqueeze(1)?
-        .broadcast_mul(&freqs)?;
+    let args = t.to_dtype(DType::F32)?.unsqueeze(1)?.broadcast_mul(&freqs)?;
     Ok(Tensor::cat(&[args.sin()?, args.cos()?], 1)?)
 }
 
@@ -191,23 +188,19 @@ impl DecoderLayer {
         mut rng: Option<&mut SmallRng>,
     ) -> Result<Tensor> {
         let h = self.norm1.forward(x)?;
-        let h = self.self_attn.forward(&h, None, None, Some(&masks.target), p, rng.as_deref_mut())?;
+        let h =
+            self.self_attn.forward(&h, None, None, Some(&masks.target), p, rng.as_deref_mut())?;
         let x = (x + dropout(&h, p, rng.as_deref_mut())?)?;
         let h = self.norm2.forward(&x)?;
         let mem = Some(&masks.memory);
         let h = self.cross_attn.forward(&h, Some(memory), None, mem, p, rng.as_deref_mut())?;
         let x = (&x + dropout(&h, p, rng.as_deref_mut())?)?;
-        let h = self
-            .ffn
-            .forward(&self.norm3.forward(&x)?, p, rng.as_deref_mut())?;
+        let h = self.ffn.forward(&self.norm3.forward(&x)?, p, rng.as_deref_mut())?;
         Ok((&x + dropout(&h, p, rng)?)?)
     }
 }
 
-const NOISE_NET_INIT: Init = Init::Randn {
-    mean: 0.0,
-    stdev: 0.02,
-};
+const NOISE_NET_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
 
 /// Number of memory tokens before the observation steps: time and prompt.
 const PREFIX: usize = 2;
@@ -310,8 +303,7 @@ impl DiffusionPolicy {
                             cfg.num_keypoints,
                             vb.pp("pool"),
                         )?;
-                        let proj =
-                            linear(pool.out_dim(), cfg.image_feature_dim, vb.pp("proj"))?;
+                        let proj = linear(pool.out_dim(), cfg.image_feature_dim, vb.pp("proj"))?;
                         CameraEncoder::ResNet { trunk, pool, proj }
                     }
                     BaselineVision::Tokens { dim, per_camera, .. } => CameraEncoder::Tokens {
@@ -372,9 +364,7 @@ impl DiffusionPolicy {
             ((w as f64 * self.cfg.crop_ratio).round() as usize).max(1),
         );
         match rng {
-            None => Ok(frames
-                .narrow(2, (h - ch) / 2, ch)?
-                .narrow(3, (w - cw) / 2, cw)?),
+            None => Ok(frames.narrow(2, (h - ch) / 2, ch)?.narrow(3, (w - cw) / 2, cw)?),
             Some(rng) => {
                 let crops = (0..frames.dim(0)?)
                     .map(|i| {
@@ -420,9 +410,7 @@ impl DiffusionPolicy {
     ) -> Result<DpContext> {
         let obs_tokens = self.cond_obs_emb.forward(&self.obs_features(obs, rng)?)?;
         let prompt = self.prompt.forward(prompt)?.unsqueeze(1)?;
-        Ok(DpContext {
-            cond: Tensor::cat(&[prompt, obs_tokens], 1)?,
-        })
+        Ok(DpContext { cond: Tensor::cat(&[prompt, obs_tokens], 1)? })
     }
 
     /// The decoder's memory [B, 2 + To, n_emb] at diffusion timesteps `t` [B].
@@ -492,15 +480,10 @@ impl Policy for DiffusionPolicy {
         let b = ctx.cond.dim(0)?;
         let dev = &self.device;
         let mut rng = self.rng.lock().expect("rng poisoned");
-        let x = crate::rng::randn(
-            &mut *rng,
-            (b, self.cfg.action_horizon, self.cfg.action_dim),
-            dev,
-        )?;
+        let x =
+            crate::rng::randn(&mut *rng, (b, self.cfg.action_horizon, self.cfg.action_dim), dev)?;
         self.sampler.sample(x, &mut rng, |x, t| {
-            Ok(self
-                .predict_noise(&ctx, x, &timestep_tensor(t, b, dev)?, None)?
-                .detach())
+            Ok(self.predict_noise(&ctx, x, &timestep_tensor(t, b, dev)?, None)?.detach())
         })
     }
 }
@@ -552,10 +535,7 @@ mod tests {
             num_keypoints: 4,
             image_feature_dim: 8,
             crop_ratio: 34.0 / 36.0,
-            language: LanguageInput::Learned {
-                vocab_size: 9,
-                dim: 8,
-            },
+            language: LanguageInput::Learned { vocab_size: 9, dim: 8 },
             attn_dropout: 0.0,
             ..DiffusionPolicyConfig::paper()
         }
@@ -567,10 +547,7 @@ mod tests {
         let total = model.num_params();
         let vars = model.varmap().data().lock().unwrap();
         let count = |prefix: &str| -> usize {
-            vars.iter()
-                .filter(|(k, _)| k.starts_with(prefix))
-                .map(|(_, v)| v.elem_count())
-                .sum()
+            vars.iter().filter(|(k, _)| k.starts_with(prefix)).map(|(_, v)| v.elem_count()).sum()
         };
         let (encoder, noise) = (count("obs_encoder."), count("noise_net."));
         println!(
@@ -581,9 +558,7 @@ mod tests {
         assert_eq!(encoder, 4 * (11_176_512 + 512 * 32 + 32 + 64 * 64 + 64));
         assert_eq!(encoder + noise, total);
         // Attention weights follow the authors' N(0, 0.02), biases zero.
-        let w = vars["noise_net.decoder.3.cross_attn.k.weight"]
-            .as_tensor()
-            .flatten_all()?;
+        let w = vars["noise_net.decoder.3.cross_attn.k.weight"].as_tensor().flatten_all()?;
         let std = w.sqr()?.mean_all()?.to_scalar::<f32>()?.sqrt();
         assert!((std - 0.02).abs() < 1e-3, "{std}");
         let bias = vars["noise_net.decoder.0.self_attn.q.bias"].as_tensor();
@@ -603,12 +578,7 @@ mod tests {
         };
         assert_eq!(
             allowed(&m.target),
-            vec![
-                vec![1, 0, 0, 0],
-                vec![1, 1, 0, 0],
-                vec![1, 1, 1, 0],
-                vec![1, 1, 1, 1]
-            ]
+            vec![vec![1, 0, 0, 0], vec![1, 1, 0, 0], vec![1, 1, 1, 0], vec![1, 1, 1, 1]]
         );
         // Memory: [time, prompt, obs 0, obs 1]. The authors' mask over [time, obs 0, obs 1] for
         // their chunk indices 0..5 (`t >= s - 1`) is [1 1 0], [1 1 1], ...; our actions are their
@@ -618,10 +588,7 @@ mod tests {
         assert_eq!(allowed(&Masks::new(3, 1, &Device::Cpu)?.memory), vec![vec![1, 1, 1]; 3]);
         // And the model obeys them: a later action never moves an earlier output; the current
         // (last) observation step and the prompt reach every action.
-        let cfg = DiffusionPolicyConfig {
-            n_layer: 3,
-            ..tiny()
-        };
+        let cfg = DiffusionPolicyConfig { n_layer: 3, ..tiny() };
         let model = DiffusionPolicy::new(cfg, &Device::Cpu)?;
         let b = testing::batch(&SIZES, 2, 1, 3)?;
         let ctx = model.encode(&b.obs, &b.prompt, None)?;
@@ -629,29 +596,16 @@ mod tests {
         let base = model.predict_noise(&ctx, &b.action, &t, None)?;
         let per_action = |other: &Tensor| -> Vec<f32> {
             (0..4)
-                .map(|j| {
-                    max_diff(
-                        &base.narrow(1, j, 1).unwrap(),
-                        &other.narrow(1, j, 1).unwrap(),
-                    )
-                })
+                .map(|j| max_diff(&base.narrow(1, j, 1).unwrap(), &other.narrow(1, j, 1).unwrap()))
                 .collect()
         };
         let mut x = b.action.clone();
-        x = x.slice_assign(
-            &[0..2, 2..3, 0..3],
-            &Tensor::full(0.7f32, (2, 1, 3), &Device::Cpu)?,
-        )?;
+        x = x.slice_assign(&[0..2, 2..3, 0..3], &Tensor::full(0.7f32, (2, 1, 3), &Device::Cpu)?)?;
         let d = per_action(&model.predict_noise(&ctx, &x, &t, None)?);
-        assert!(
-            d[0] == 0.0 && d[1] == 0.0 && d[2] > 1e-5 && d[3] > 1e-5,
-            "actions: {d:?}"
-        );
+        assert!(d[0] == 0.0 && d[1] == 0.0 && d[2] > 1e-5 && d[3] > 1e-5, "actions: {d:?}");
         let replace = |k: usize| -> Result<DpContext> {
             let noise = Tensor::full(1.5f32, (2, 1, 16), &Device::Cpu)?;
-            Ok(DpContext {
-                cond: ctx.cond.slice_assign(&[0..2, k..k + 1, 0..16], &noise)?,
-            })
+            Ok(DpContext { cond: ctx.cond.slice_assign(&[0..2, k..k + 1, 0..16], &noise)? })
         };
         let d = per_action(&model.predict_noise(&replace(2)?, &b.action, &t, None)?);
         assert!(d.iter().all(|&v| v > 1e-5), "obs step 1: {d:?}");
@@ -666,7 +620,8 @@ mod tests {
         // (policies/tests/fixtures/README.md). Their horizon is To - 1 + n with our action i at
         // their index i + To - 1; their memory is [time, obs...], ours [time, prompt, obs...].
         let fixtures: serde_json::Value =
-            serde_json::from_str(include_str!("../tests/fixtures/reference_fixtures.json")).unwrap();
+            serde_json::from_str(include_str!("../tests/fixtures/reference_fixtures.json"))
+                .unwrap();
         let floats = |r: &serde_json::Value| -> Vec<f32> {
             r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
         };
@@ -718,7 +673,8 @@ mod tests {
         let mut obs = b.obs.clone();
         let last = SIZES.obs_horizon - 1;
         for (cam, new) in obs.cameras.iter_mut().zip(&other.obs.cameras) {
-            let (crate::policy::Camera::Pixels(px), crate::policy::Camera::Pixels(new)) = (&*cam, new)
+            let (crate::policy::Camera::Pixels(px), crate::policy::Camera::Pixels(new)) =
+                (&*cam, new)
             else {
                 unreachable!("pixels")
             };
@@ -735,10 +691,7 @@ mod tests {
     #[test]
     fn diffusion_policy_every_variable_learns() -> Result<()> {
         let model = DiffusionPolicy::new(
-            DiffusionPolicyConfig {
-                attn_dropout: 0.3,
-                ..tiny()
-            },
+            DiffusionPolicyConfig { attn_dropout: 0.3, ..tiny() },
             &Device::Cpu,
         )?;
         testing::every_variable_learns(&model, &testing::batch(&SIZES, 3, 1, 7)?)
@@ -752,18 +705,11 @@ mod tests {
             num_cameras: 1,
             obs_horizon: 1,
             n_emb: 32,
-            resnet: ResNetConfig {
-                base_width: 2,
-                ..tiny().resnet
-            },
+            resnet: ResNetConfig { base_width: 2, ..tiny().resnet },
             ..tiny()
         };
         let model = DiffusionPolicy::new(cfg, &Device::Cpu)?;
-        let sizes = Sizes {
-            cameras: 1,
-            obs_horizon: 1,
-            ..SIZES
-        };
+        let sizes = Sizes { cameras: 1, obs_horizon: 1, ..SIZES };
         testing::overfits(&model, &sizes, 600, 5e-3, 4.0, true)
     }
 
@@ -822,9 +768,7 @@ mod tests {
             .collect();
         assert!(
             offsets.len() > 3
-                && offsets
-                    .iter()
-                    .all(|o| [0, 1, 2, 36, 37, 38, 72, 73, 74].contains(o)),
+                && offsets.iter().all(|o| [0, 1, 2, 36, 37, 38, 72, 73, 74].contains(o)),
             "{offsets:?}"
         );
         Ok(())

@@ -21,6 +21,7 @@ use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
+use crate::baseline::BaselineVision;
 use crate::baseline::{
     FeedForward, Gelu, LossDraws, MhAttention, PooledPrompt, check_obs, chunk_and_weight,
     diffusion_loss, dropout, linear_init, masked_proprio, pixels, repeat_samples, torch_linear,
@@ -29,7 +30,6 @@ use crate::baseline::{
 use crate::diffusion::{
     Ddim, DdimConfig, DiffusionRecipe, NoiseSchedule, Prediction, Spacing, timestep_tensor,
 };
-use crate::baseline::BaselineVision;
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
 use crate::nn::{LayerNorm, Linear, linear, seeded_var_builder, silu, sinusoidal_range};
@@ -208,12 +208,7 @@ struct ZeroGate(Linear);
 
 impl ZeroGate {
     fn new(d: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self(linear_init(
-            d,
-            d,
-            candle_nn::init::ZERO,
-            vb.pp("scale"),
-        )?))
+        Ok(Self(linear_init(d, d, candle_nn::init::ZERO, vb.pp("scale"))?))
     }
 
     fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
@@ -281,7 +276,10 @@ enum CameraEncoders {
         /// Only when the ResNet's width differs from d (smaller profiles); the authors' 512 = 512.
         proj: Option<Linear>,
     },
-    Tokens { proj: Vec<Linear>, per_camera: usize },
+    Tokens {
+        proj: Vec<Linear>,
+        per_camera: usize,
+    },
 }
 
 pub struct DitContext {
@@ -329,10 +327,7 @@ impl DitPolicy {
             ));
         }
         if !cfg.dim.is_multiple_of(cfg.num_heads) {
-            return Err(invalid(
-                "DiT-Policy config",
-                "dim must divide into the heads",
-            ));
+            return Err(invalid("DiT-Policy config", "dim must divide into the heads"));
         }
         let varmap = VarMap::new();
         let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, dev);
@@ -343,9 +338,8 @@ impl DitPolicy {
                     .map(|i| ResNet::new(&cfg.resnet, vb.pp(format!("cameras.{i}"))))
                     .collect::<candle_core::Result<_>>()?;
                 let feat = cfg.resnet.out_channels();
-                let proj = (feat != d)
-                    .then(|| linear(feat, d, vb.pp("vision_proj")))
-                    .transpose()?;
+                let proj =
+                    (feat != d).then(|| linear(feat, d, vb.pp("vision_proj"))).transpose()?;
                 CameraEncoders::ResNets { nets, proj }
             }
             BaselineVision::Tokens { dim, per_camera, .. } => CameraEncoders::Tokens {
@@ -428,11 +422,7 @@ impl DitPolicy {
                 }
             });
         }
-        let prop = dropout(
-            &masked_proprio(obs)?,
-            cfg.proprio_dropout,
-            rng.as_deref_mut(),
-        )?;
+        let prop = dropout(&masked_proprio(obs)?, cfg.proprio_dropout, rng.as_deref_mut())?;
         per_step.push(self.proprio.forward(&prop)?.unsqueeze(2)?);
         let obs_tokens = Tensor::cat(&per_step, 2)?.reshape((b, (), cfg.dim))?;
         let x = Tensor::cat(&[self.prompt.forward(prompt)?.unsqueeze(1)?, obs_tokens], 1)?;
@@ -466,10 +456,7 @@ impl DitPolicy {
         mut rng: Option<&mut SmallRng>,
     ) -> Result<Tensor> {
         let time = self.time.forward(t)?;
-        let mut x = self
-            .action_proj
-            .forward(x_t, 0.0, None)?
-            .broadcast_add(&self.action_pos)?;
+        let mut x = self.action_proj.forward(x_t, 0.0, None)?.broadcast_add(&self.action_pos)?;
         for (blk, mean) in self.decoder.iter().zip(&ctx.means) {
             x = blk.forward(&x, &(mean + &time)?, self.cfg.dropout, rng.as_deref_mut())?;
         }
@@ -518,15 +505,10 @@ impl Policy for DitPolicy {
         let ctx = self.encode(obs, prompt, None)?;
         let b = ctx.means[0].dim(0)?;
         let shape = (b, self.cfg.action_horizon, self.cfg.action_dim);
-        let x = crate::rng::randn(
-            &mut *self.rng.lock().expect("rng poisoned"),
-            shape,
-            &self.device,
-        )?;
+        let x =
+            crate::rng::randn(&mut *self.rng.lock().expect("rng poisoned"), shape, &self.device)?;
         self.sampler.sample(x, |x, t| {
-            Ok(self
-                .predict_noise(&ctx, x, &timestep_tensor(t, b, &self.device)?, None)?
-                .detach())
+            Ok(self.predict_noise(&ctx, x, &timestep_tensor(t, b, &self.device)?, None)?.detach())
         })
     }
 }
@@ -577,10 +559,7 @@ mod tests {
                 base_width: 4,
                 ..ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 2 })
             },
-            language: LanguageInput::Learned {
-                vocab_size: 9,
-                dim: 8,
-            },
+            language: LanguageInput::Learned { vocab_size: 9, dim: 8 },
             dropout: 0.0,
             proprio_dropout: 0.0,
             ..DitPolicyConfig::paper()
@@ -607,11 +586,7 @@ mod tests {
         );
         assert_eq!(resnet, 4 * 11_176_512);
         // baselines.md: the noise net is ~48M.
-        assert!(
-            (45_000_000..52_000_000).contains(&(total - resnet)),
-            "{}",
-            total - resnet
-        );
+        assert!((45_000_000..52_000_000).contains(&(total - resnet)), "{}", total - resnet);
         assert_eq!(model.sampler.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
         Ok(())
     }
@@ -625,7 +600,8 @@ mod tests {
         }
         // And the authors' own module's output (policies/tests/fixtures/README.md).
         let fixtures: serde_json::Value =
-            serde_json::from_str(include_str!("../tests/fixtures/reference_fixtures.json")).unwrap();
+            serde_json::from_str(include_str!("../tests/fixtures/reference_fixtures.json"))
+                .unwrap();
         let reference = &fixtures["dit_policy_time_features"];
         let floats = |v: &serde_json::Value| -> Vec<f32> {
             v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
@@ -652,11 +628,7 @@ mod tests {
     #[test]
     fn dit_policy_every_variable_learns() -> Result<()> {
         let model = DitPolicy::new(
-            DitPolicyConfig {
-                dropout: 0.1,
-                proprio_dropout: 0.2,
-                ..tiny()
-            },
+            DitPolicyConfig { dropout: 0.1, proprio_dropout: 0.2, ..tiny() },
             &Device::Cpu,
         )?;
         testing::every_variable_learns(&model, &testing::batch(&SIZES, 3, 1, 7)?)
@@ -665,34 +637,20 @@ mod tests {
     #[test]
     fn dit_policy_overfits_a_tiny_dataset() -> Result<()> {
         // One camera: the ResNet's convolutions dominate the step on this CPU.
-        let cfg = DitPolicyConfig {
-            num_cameras: 1,
-            dim: 32,
-            ..tiny()
-        };
+        let cfg = DitPolicyConfig { num_cameras: 1, dim: 32, ..tiny() };
         let model = DitPolicy::new(cfg, &Device::Cpu)?;
-        let sizes = Sizes {
-            cameras: 1,
-            ..SIZES
-        };
+        let sizes = Sizes { cameras: 1, ..SIZES };
         testing::overfits(&model, &sizes, 250, 5e-3, 5.0, true)
     }
 
     #[test]
     fn dit_policy_trains_with_a_shared_recipe() -> Result<()> {
         // x0 target, timesteps favouring the noisy end, two noisy copies per window.
-        let cfg = DitPolicyConfig {
-            num_cameras: 1,
-            dim: 32,
-            recipe: Some(testing::recipe(2)),
-            ..tiny()
-        };
+        let cfg =
+            DitPolicyConfig { num_cameras: 1, dim: 32, recipe: Some(testing::recipe(2)), ..tiny() };
         let model = DitPolicy::new(cfg, &Device::Cpu)?;
         assert_eq!(model.sampler.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
-        let sizes = Sizes {
-            cameras: 1,
-            ..SIZES
-        };
+        let sizes = Sizes { cameras: 1, ..SIZES };
         testing::overfits(&model, &sizes, 250, 5e-3, 4.0, true)
     }
 
@@ -723,9 +681,7 @@ mod tests {
         let bump = |col: usize| -> Result<Tensor> {
             let mut m = vec![0f32; 5];
             m[col] = 3.0;
-            Ok(b.obs
-                .proprio
-                .broadcast_add(&Tensor::from_vec(m, 5, &Device::Cpu)?)?)
+            Ok(b.obs.proprio.broadcast_add(&Tensor::from_vec(m, 5, &Device::Cpu)?)?)
         };
         obs.proprio = bump(4)?;
         assert_eq!(max_diff(&base, &model.tokens(&obs, &b.prompt, None)?), 0.0);
@@ -735,19 +691,13 @@ mod tests {
         let other = testing::batch(&SIZES, 2, 1, 6)?;
         let changed = model.tokens(&b.obs, &other.prompt, None)?;
         assert!(max_diff(&base.narrow(1, 0, 1)?, &changed.narrow(1, 0, 1)?) > 1e-4);
-        assert_eq!(
-            max_diff(&base.narrow(1, 1, 3)?, &changed.narrow(1, 1, 3)?),
-            0.0
-        );
+        assert_eq!(max_diff(&base.narrow(1, 1, 3)?, &changed.narrow(1, 1, 3)?), 0.0);
         // Camera 1's image reaches its token only.
         let mut obs = b.obs.clone();
         obs.cameras[1] = other.obs.cameras[1].clone();
         let changed = model.tokens(&obs, &b.prompt, None)?;
         assert!(max_diff(&base.narrow(1, 2, 1)?, &changed.narrow(1, 2, 1)?) > 1e-4);
-        assert_eq!(
-            max_diff(&base.narrow(1, 1, 1)?, &changed.narrow(1, 1, 1)?),
-            0.0
-        );
+        assert_eq!(max_diff(&base.narrow(1, 1, 1)?, &changed.narrow(1, 1, 1)?), 0.0);
         // Wrong camera counts are refused.
         obs.cameras.pop();
         let msg = model.act(&obs, &b.prompt).err().unwrap().to_string();

@@ -34,8 +34,5 @@ pub enum Error {
 pub type Result<T> = std::result::Result<T, Error>;
 
 pub(crate) fn invalid(what: &'static str, message: impl Into<String>) -> Error {
-    Error::Invalid {
-        what,
-        message: message.into(),
-    }
+    Error::Invalid { what, message: message.into() }
 }

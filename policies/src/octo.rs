@@ -33,7 +33,9 @@ use crate::diffusion::{
     Ddpm, DdpmConfig, DdpmVariance, DiffusionRecipe, NoiseSchedule, timestep_tensor,
 };
 use crate::error::{Result, invalid};
-use crate::nn::{Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder, silu};
+use crate::nn::{
+    Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder, silu,
+};
 use crate::policy::{ActionHistory, Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
 use crate::tenma::{LanguageInput, per_sample};
@@ -178,13 +180,8 @@ impl SmallStem {
             ));
             cin = w;
         }
-        let out = candle_nn::conv2d(
-            cin,
-            cfg.stem_features,
-            1,
-            Default::default(),
-            vb.pp("embedding"),
-        )?;
+        let out =
+            candle_nn::conv2d(cin, cfg.stem_features, 1, Default::default(), vb.pp("embedding"))?;
         Ok(Self { convs, out })
     }
 
@@ -216,13 +213,9 @@ impl Block {
         p: f64,
         mut rng: Option<&mut SmallRng>,
     ) -> Result<Tensor> {
-        let h = self
-            .attn
-            .forward(&self.norm1.forward(x)?, None, Some(mask))?;
+        let h = self.attn.forward(&self.norm1.forward(x)?, None, Some(mask))?;
         let x = (x + dropout(&h, p, rng.as_deref_mut())?)?;
-        let h = self
-            .mlp
-            .forward(&self.norm2.forward(&x)?, p, rng.as_deref_mut())?;
+        let h = self.mlp.forward(&self.norm2.forward(&x)?, p, rng.as_deref_mut())?;
         Ok((&x + dropout(&h, p, rng)?)?)
     }
 }
@@ -237,12 +230,8 @@ pub fn block_causal(prompt_len: usize, steps: usize, per_step: usize) -> Vec<Vec
     let n = prompt_len + steps * per_step;
     // (step, is_readout) of token i; None for prompt tokens.
     let group = |i: usize| {
-        (i >= prompt_len).then(|| {
-            (
-                (i - prompt_len) / per_step,
-                (i - prompt_len) % per_step == per_step - 1,
-            )
-        })
+        (i >= prompt_len)
+            .then(|| ((i - prompt_len) / per_step, (i - prompt_len) % per_step == per_step - 1))
     };
     (0..n)
         .map(|i| {
@@ -283,10 +272,7 @@ pub struct Octo {
     rng: Mutex<SmallRng>,
 }
 
-const POS_INIT: candle_nn::Init = candle_nn::Init::Randn {
-    mean: 0.0,
-    stdev: 0.02,
-};
+const POS_INIT: candle_nn::Init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
 
 impl Octo {
     fn build(cfg: OctoConfig, dev: &Device) -> Result<Self> {
@@ -319,10 +305,9 @@ impl Octo {
             image_pos.push(vb.get_with_hints((h, n_img, d), "pos", POS_INIT)?);
         }
         let (language_embedding, width) = match cfg.language {
-            LanguageInput::Learned { vocab_size, dim } => (
-                Some(embedding(vocab_size, dim, vb.pp("language_embedding"))?),
-                dim,
-            ),
+            LanguageInput::Learned { vocab_size, dim } => {
+                (Some(embedding(vocab_size, dim, vb.pp("language_embedding"))?), dim)
+            }
             LanguageInput::Embeddings { dim } => (None, dim),
         };
         let blocks = (0..cfg.layers)
@@ -376,10 +361,7 @@ impl Octo {
             fourier: head.get_with_hints(
                 (cfg.time_dim / 2, 1),
                 "fourier",
-                candle_nn::Init::Randn {
-                    mean: 0.0,
-                    stdev: 0.2,
-                },
+                candle_nn::Init::Randn { mean: 0.0, stdev: 0.2 },
             )?,
             time_mlp: (
                 linear(cfg.time_dim, 2 * cfg.time_dim, head.pp("time.0"))?,
@@ -428,10 +410,8 @@ impl Octo {
                 format!("must have at most {} tokens, got {l}", cfg.max_prompt_tokens),
             ));
         }
-        let lang = self
-            .prompt_proj
-            .forward(&feats)?
-            .broadcast_add(&self.prompt_pos.narrow(0, 0, l)?)?;
+        let lang =
+            self.prompt_proj.forward(&feats)?.broadcast_add(&self.prompt_pos.narrow(0, 0, l)?)?;
         let prompt_mask = prompt.mask().to_dtype(DType::F32)?;
         let dev = &self.device;
 
@@ -461,10 +441,7 @@ impl Octo {
             per_step.push(tok.broadcast_add(&self.image_pos[i].unsqueeze(0)?)?);
         }
         let prop = self.proprio.forward(&masked_proprio(obs)?)?.unsqueeze(2)?;
-        let readout = self
-            .readout
-            .reshape((1, 1, 1, d))?
-            .broadcast_as((b, h, 1, d))?;
+        let readout = self.readout.reshape((1, 1, 1, d))?.broadcast_as((b, h, 1, d))?;
         let tail = Tensor::cat(&[prop, readout.contiguous()?], 2)?
             .broadcast_add(&self.step_pos.unsqueeze(0)?)?;
         per_step.push(tail.narrow(2, 0, 1)?);
@@ -482,11 +459,8 @@ impl Octo {
         let x = Tensor::cat(&[lang, obs_tokens.reshape((b, h * s, d))?], 1)?;
 
         let n = l + h * s;
-        let structural: Vec<f32> = block_causal(l, h, s)
-            .into_iter()
-            .flatten()
-            .map(|a| a as u8 as f32)
-            .collect();
+        let structural: Vec<f32> =
+            block_causal(l, h, s).into_iter().flatten().map(|a| a as u8 as f32).collect();
         let structural = Tensor::from_vec(structural, (1, 1, n, n), dev)?;
         let step_keys = Tensor::cat(&step_keys, 1)?;
         let keys = Tensor::cat(&[prompt_mask, Tensor::cat(&vec![step_keys; h], 1)?], 1)?;
@@ -563,9 +537,12 @@ impl Octo {
         let real = Tensor::cat(&[&pad, &batch.action_pad.to_dtype(DType::F32)?], 1)?;
         let weight = real.unsqueeze(2)?.broadcast_mul(&slots)?;
         let observed = Tensor::cat(&[pad, Tensor::ones((b, 1), DType::F32, dev)?], 1)?;
-        let chunks = (0..h).map(|i| actions.narrow(1, i, n)).collect::<candle_core::Result<Vec<_>>>()?;
-        let weights = (0..h).map(|i| weight.narrow(1, i, n)).collect::<candle_core::Result<Vec<_>>>()?;
-        let weights = Tensor::stack(&weights, 1)?.broadcast_mul(&observed.reshape((b, h, 1, 1))?)?;
+        let chunks =
+            (0..h).map(|i| actions.narrow(1, i, n)).collect::<candle_core::Result<Vec<_>>>()?;
+        let weights =
+            (0..h).map(|i| weight.narrow(1, i, n)).collect::<candle_core::Result<Vec<_>>>()?;
+        let weights =
+            Tensor::stack(&weights, 1)?.broadcast_mul(&observed.reshape((b, h, 1, 1))?)?;
         Ok((Tensor::stack(&chunks, 1)?, weights))
     }
 
@@ -578,20 +555,13 @@ impl Octo {
         mut rng: Option<&mut SmallRng>,
     ) -> Result<Tensor> {
         let (b, n, a) = x_t.dims3()?;
-        let f = (t
-            .to_dtype(DType::F32)?
-            .unsqueeze(1)?
-            .matmul(&self.fourier.t()?)?
+        let f = (t.to_dtype(DType::F32)?.unsqueeze(1)?.matmul(&self.fourier.t()?)?
             * (2.0 * std::f64::consts::PI))?;
         let time = Tensor::cat(&[f.cos()?, f.sin()?], D::Minus1)?;
-        let time = self
-            .time_mlp
-            .1
-            .forward(&silu(&self.time_mlp.0.forward(&time)?)?)?;
-        let mut x = self.head_in.forward(&Tensor::cat(
-            &[time, emb.clone(), x_t.reshape((b, n * a))?],
-            1,
-        )?)?;
+        let time = self.time_mlp.1.forward(&silu(&self.time_mlp.0.forward(&time)?)?)?;
+        let mut x = self
+            .head_in
+            .forward(&Tensor::cat(&[time, emb.clone(), x_t.reshape((b, n * a))?], 1)?)?;
         for (norm, fc1, fc2) in &self.head_blocks {
             let h = dropout(&x, self.cfg.dropout, rng.as_deref_mut())?;
             x = (&x + fc2.forward(&silu(&fc1.forward(&norm.forward(&h)?)?)?)?)?;
@@ -644,15 +614,10 @@ impl Policy for Octo {
         let b = emb.dim(0)?;
         let dev = &self.device;
         let mut rng = self.rng.lock().expect("rng poisoned");
-        let x = crate::rng::randn(
-            &mut *rng,
-            (b, self.cfg.action_horizon, self.cfg.action_dim),
-            dev,
-        )?;
+        let x =
+            crate::rng::randn(&mut *rng, (b, self.cfg.action_horizon, self.cfg.action_dim), dev)?;
         self.sampler.sample(x, &mut rng, |x, t| {
-            Ok(self
-                .predict_noise(&emb, x, &timestep_tensor(t, b, dev)?, None)?
-                .detach())
+            Ok(self.predict_noise(&emb, x, &timestep_tensor(t, b, dev)?, None)?.detach())
         })
     }
 }
@@ -699,10 +664,7 @@ mod tests {
             image_size: 32,
             stem_widths: [4, 4, 8, 8],
             stem_features: 8,
-            language: LanguageInput::Learned {
-                vocab_size: 9,
-                dim: 8,
-            },
+            language: LanguageInput::Learned { vocab_size: 9, dim: 8 },
             head_dim: 16,
             head_blocks: 2,
             time_dim: 8,
@@ -715,15 +677,8 @@ mod tests {
         let model = Octo::new(OctoConfig::paper(), &Device::Cpu)?;
         println!("Octo paper: {} parameters", model.num_params());
         // Octo-Base is 93M; ours adds a proprio token, has 4 camera stems and a wider action chunk.
-        assert!(
-            (85_000_000..100_000_000).contains(&model.num_params()),
-            "{}",
-            model.num_params()
-        );
-        assert_eq!(
-            model.sampler.timesteps(),
-            (0..20).rev().collect::<Vec<_>>().as_slice()
-        );
+        assert!((85_000_000..100_000_000).contains(&model.num_params()), "{}", model.num_params());
+        assert_eq!(model.sampler.timesteps(), (0..20).rev().collect::<Vec<_>>().as_slice());
         Ok(())
     }
 
@@ -731,10 +686,8 @@ mod tests {
     fn octo_block_causal_mask() -> Result<()> {
         // 2 prompt tokens, 2 steps of [obs, obs, readout].
         let m = block_causal(2, 2, 3);
-        let rows: Vec<String> = m
-            .iter()
-            .map(|r| r.iter().map(|&a| if a { '1' } else { '.' }).collect())
-            .collect();
+        let rows: Vec<String> =
+            m.iter().map(|r| r.iter().map(|&a| if a { '1' } else { '.' }).collect()).collect();
         assert_eq!(
             rows,
             [
@@ -765,10 +718,7 @@ mod tests {
         );
         let s = tiny().tokens_per_step(3);
         let l = 3;
-        assert_eq!(
-            max_diff(&x0.narrow(1, 0, l + s)?, &x1.narrow(1, 0, l + s)?),
-            0.0
-        );
+        assert_eq!(max_diff(&x0.narrow(1, 0, l + s)?, &x1.narrow(1, 0, l + s)?), 0.0);
         assert!(max_diff(&x0.narrow(1, l + s, s)?, &x1.narrow(1, l + s, s)?) > 1e-4);
         Ok(())
     }
@@ -779,7 +729,11 @@ mod tests {
         let dev = Device::Cpu;
         let vision = BaselineVision::Tokens { dim: 4, per_camera: 1, encoder: Default::default() };
         let obs = ObsWindow {
-            cameras: vec![crate::policy::Camera::Tokens(Tensor::ones((1, 2, 1, 4), DType::F32, &dev)?)],
+            cameras: vec![crate::policy::Camera::Tokens(Tensor::ones(
+                (1, 2, 1, 4),
+                DType::F32,
+                &dev,
+            )?)],
             proprio: Tensor::zeros((1, 2, 5), DType::F32, &dev)?,
             proprio_mask: Tensor::ones(5, DType::F32, &dev)?,
             embodiment: None,
@@ -791,7 +745,11 @@ mod tests {
         let groups = |repeat_task_tokens: bool| -> Result<Vec<String>> {
             let cfg = OctoConfig { num_cameras: 1, vision, repeat_task_tokens, ..tiny() };
             let (_, mask) = Octo::new(cfg, &dev)?.sequence(&obs, &prompt)?;
-            Ok(mask.squeeze(0)?.squeeze(0)?.to_vec2::<f32>()?.iter()
+            Ok(mask
+                .squeeze(0)?
+                .squeeze(0)?
+                .to_vec2::<f32>()?
+                .iter()
                 .map(|r| r.iter().map(|&v| if v == 0.0 { '1' } else { '.' }).collect())
                 .collect())
         };
@@ -812,10 +770,17 @@ mod tests {
         assert_eq!(
             groups(true)?,
             [
-                "1...........", "1...........",
-                "1.111.......", "1.111.......", "1.111.......", "1.111.......",
+                "1...........",
+                "1...........",
+                "1.111.......",
+                "1.111.......",
+                "1.111.......",
+                "1.111.......",
                 "1.111.1.....",
-                "1.111..111..", "1.111..111..", "1.111..111..", "1.111..111..",
+                "1.111..111..",
+                "1.111..111..",
+                "1.111..111..",
+                "1.111..111..",
                 "1.111.1111.1",
             ]
         );
@@ -830,18 +795,9 @@ mod tests {
 
     #[test]
     fn octo_overfits_a_tiny_dataset() -> Result<()> {
-        let cfg = OctoConfig {
-            num_cameras: 1,
-            dim: 32,
-            head_dim: 64,
-            time_dim: 16,
-            ..tiny()
-        };
+        let cfg = OctoConfig { num_cameras: 1, dim: 32, head_dim: 64, time_dim: 16, ..tiny() };
         let model = Octo::new(cfg, &Device::Cpu)?;
-        let sizes = Sizes {
-            cameras: 1,
-            ..SIZES
-        };
+        let sizes = Sizes { cameras: 1, ..SIZES };
         // Full 20-step chains are not checked: the first step multiplies the eps error by
         // 1 / sqrt(alpha_19) = 31.6 (beta clipped at 0.999), and after 600 steps its RMS is
         // ~0.25, so samples hit the +-5 clip. One-step x0 estimates from t = 10 are checked.
@@ -897,7 +853,8 @@ mod tests {
         let (base, changed) = (loss(&b)?, loss(&with_history(&moved, &hist.pad))?);
         assert!((base - changed).abs() > 1e-6, "step 0's chunk does not reach the loss");
         let padded = Tensor::zeros((2, 1), DType::F32, &Device::Cpu)?;
-        let (a, c) = (loss(&with_history(&hist.action, &padded))?, loss(&with_history(&moved, &padded))?);
+        let (a, c) =
+            (loss(&with_history(&hist.action, &padded))?, loss(&with_history(&moved, &padded))?);
         assert_eq!(a, c, "a padded step's chunk still counts");
         assert!((a - base).abs() > 1e-6, "padding step 0 changes nothing");
         // A wrongly shaped history is refused, naming the field.

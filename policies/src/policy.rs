@@ -145,11 +145,7 @@ pub trait Policy {
     fn reseed(&self, seed: u64);
 
     fn num_params(&self) -> usize {
-        self.varmap()
-            .all_vars()
-            .iter()
-            .map(|v| v.elem_count())
-            .sum()
+        self.varmap().all_vars().iter().map(|v| v.elem_count()).sum()
     }
 
     /// Writes `dir/config.json` and `dir/model.safetensors`.
@@ -202,16 +198,11 @@ fn save_checkpoint(
     config: &serde_json::Value,
     varmap: &VarMap,
 ) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|source| Error::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
+    std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_path_buf(), source })?;
     let doc = serde_json::json!({ "policy": kind, "config": config });
     let path = dir.join(CONFIG_FILE);
-    let text = serde_json::to_string_pretty(&doc).map_err(|source| Error::Json {
-        path: path.clone(),
-        source,
-    })?;
+    let text = serde_json::to_string_pretty(&doc)
+        .map_err(|source| Error::Json { path: path.clone(), source })?;
     std::fs::write(&path, text).map_err(|source| Error::Io { path, source })?;
     varmap.save(dir.join(WEIGHTS_FILE))?;
     Ok(())
@@ -219,28 +210,18 @@ fn save_checkpoint(
 
 fn read_config<C: DeserializeOwned>(dir: &Path, kind: &str) -> Result<C> {
     let path = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|source| Error::Io {
-        path: path.clone(),
-        source,
-    })?;
-    let doc: serde_json::Value = serde_json::from_str(&text).map_err(|source| Error::Json {
-        path: path.clone(),
-        source,
-    })?;
-    let found = doc
-        .get("policy")
-        .and_then(|p| p.as_str())
-        .unwrap_or("<none>");
+    let text = std::fs::read_to_string(&path)
+        .map_err(|source| Error::Io { path: path.clone(), source })?;
+    let doc: serde_json::Value =
+        serde_json::from_str(&text).map_err(|source| Error::Json { path: path.clone(), source })?;
+    let found = doc.get("policy").and_then(|p| p.as_str()).unwrap_or("<none>");
     if found != kind {
         return Err(Error::Checkpoint {
             file: path,
             message: format!("holds policy {found:?}, not {kind:?}"),
         });
     }
-    let cfg = doc
-        .get("config")
-        .cloned()
-        .unwrap_or(serde_json::Value::Null);
+    let cfg = doc.get("config").cloned().unwrap_or(serde_json::Value::Null);
     serde_json::from_value(cfg).map_err(|source| Error::Json { path, source })
 }
 
@@ -254,23 +235,14 @@ pub fn load_weights(file: &Path, varmap: &VarMap) -> Result<()> {
         });
     }
     let vars = varmap.data().lock().expect("varmap poisoned");
-    let dev = vars
-        .values()
-        .next()
-        .map(|v| v.device().clone())
-        .unwrap_or(Device::Cpu);
+    let dev = vars.values().next().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
     let tensors: HashMap<String, Tensor> = candle_core::safetensors::load(file, &dev)?;
-    let err = |message: String| Error::Checkpoint {
-        file: file.to_path_buf(),
-        message,
-    };
+    let err = |message: String| Error::Checkpoint { file: file.to_path_buf(), message };
     let mut names: Vec<&String> = vars.keys().collect();
     names.sort();
     for name in names {
         let var = &vars[name];
-        let t = tensors
-            .get(name)
-            .ok_or_else(|| err(format!("tensor {name:?} is missing")))?;
+        let t = tensors.get(name).ok_or_else(|| err(format!("tensor {name:?} is missing")))?;
         if t.dims() != var.dims() {
             return Err(err(format!(
                 "tensor {name:?} has shape {:?}, the model expects {:?}",
@@ -299,8 +271,7 @@ mod tests {
     fn pooled_tokens_average_square_tiles_of_the_grid() -> Result<()> {
         let dev = Device::Cpu;
         // A 4x4 grid whose token at (row, col) holds 10 row + col in channel 0 and 1 in channel 1.
-        let values: Vec<f32> =
-            (0..16).flat_map(|i| [(10 * (i / 4) + i % 4) as f32, 1.0]).collect();
+        let values: Vec<f32> = (0..16).flat_map(|i| [(10 * (i / 4) + i % 4) as f32, 1.0]).collect();
         let cam = Camera::Tokens(Tensor::from_vec(values, (1, 1, 16, 2), &dev)?);
         let pooled = cam.pooled_tokens(4)?.squeeze(0)?.squeeze(0)?.to_vec2::<f32>()?;
         // Tiles in row-major order: rows 0-1 x cols 0-1 has mean 5.5, cols 2-3 7.5, then 25.5, 27.5.
@@ -311,7 +282,8 @@ mod tests {
         let same = cam.pooled_tokens(16)?;
         assert_eq!(same.dims(), t.dims());
         assert_eq!(same.flatten_all()?.to_vec1::<f32>()?, t.flatten_all()?.to_vec1::<f32>()?);
-        for (k, what) in [(2, "square number of tiles"), (9, "equal squares"), (0, "square number")] {
+        for (k, what) in [(2, "square number of tiles"), (9, "equal squares"), (0, "square number")]
+        {
             let msg = cam.pooled_tokens(k).unwrap_err().to_string();
             assert!(msg.contains(what) && msg.contains(&format!("got {k}")), "{k}: {msg}");
         }

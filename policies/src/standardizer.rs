@@ -28,13 +28,8 @@ pub enum SlotKind {
     EeRot6d,
 }
 
-const KINDS: [SlotKind; 5] = [
-    SlotKind::JointPos,
-    SlotKind::JointVel,
-    SlotKind::Gripper,
-    SlotKind::EePos,
-    SlotKind::EeRot6d,
-];
+const KINDS: [SlotKind; 5] =
+    [SlotKind::JointPos, SlotKind::JointVel, SlotKind::Gripper, SlotKind::EePos, SlotKind::EeRot6d];
 
 impl SlotKind {
     pub fn capacity(self) -> usize {
@@ -47,11 +42,7 @@ impl SlotKind {
     }
 
     fn offset_in_arm(self) -> usize {
-        KINDS
-            .iter()
-            .take_while(|&&k| k != self)
-            .map(|k| k.capacity())
-            .sum()
+        KINDS.iter().take_while(|&&k| k != self).map(|k| k.capacity()).sum()
     }
 }
 
@@ -87,10 +78,7 @@ fn slots_of(fields: &[Field], what: &'static str) -> Result<Vec<usize>> {
         if f.count > f.kind.capacity() || f.arm >= MAX_ARMS {
             return Err(invalid(
                 what,
-                format!(
-                    "{f:?} exceeds the table ({MAX_ARMS} arms, {} slots)",
-                    f.kind.capacity()
-                ),
+                format!("{f:?} exceeds the table ({MAX_ARMS} arms, {} slots)", f.kind.capacity()),
             ));
         }
         for k in 0..f.count {
@@ -131,10 +119,7 @@ impl Scaler {
             check_len(row.len(), dim, what)?;
             for (i, &x) in row.iter().enumerate() {
                 if !x.is_finite() {
-                    return Err(invalid(
-                        what,
-                        format!("non-finite value {x} in dimension {i}"),
-                    ));
+                    return Err(invalid(what, format!("non-finite value {x} in dimension {i}")));
                 }
                 min[i] = min[i].min(x);
                 max[i] = max[i].max(x);
@@ -148,33 +133,15 @@ impl Scaler {
         let scale: Vec<f32> = min
             .iter()
             .zip(&max)
-            .map(|(lo, hi)| {
-                if hi - lo < RANGE_EPS {
-                    1.0
-                } else {
-                    2.0 / (hi - lo)
-                }
-            })
+            .map(|(lo, hi)| if hi - lo < RANGE_EPS { 1.0 } else { 2.0 / (hi - lo) })
             .collect();
         let offset = min
             .iter()
             .zip(&max)
             .zip(&scale)
-            .map(|((lo, hi), s)| {
-                if hi - lo < RANGE_EPS {
-                    -lo
-                } else {
-                    -1.0 - s * lo
-                }
-            })
+            .map(|((lo, hi), s)| if hi - lo < RANGE_EPS { -lo } else { -1.0 - s * lo })
             .collect();
-        Ok(Self {
-            slots,
-            min,
-            max,
-            scale,
-            offset,
-        })
+        Ok(Self { slots, min, max, scale, offset })
     }
 
     /// Own layout -> canonical [NUM_SLOTS], zeros in inactive slots.
@@ -212,9 +179,7 @@ impl Scaler {
 
     /// Tensor form of [`Self::destandardize`]: [..., NUM_SLOTS] -> [..., own].
     pub fn destandardize_tensor(&self, canonical: &Tensor) -> Result<Tensor> {
-        map_rows(canonical, NUM_SLOTS, self.slots.len(), |r| {
-            self.destandardize(r)
-        })
+        map_rows(canonical, NUM_SLOTS, self.slots.len(), |r| self.destandardize(r))
     }
 
     pub fn mask_tensor(&self, dev: &Device) -> Result<Tensor> {
@@ -237,10 +202,7 @@ fn map_rows(
 ) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     check_len(*dims.last().unwrap_or(&0), din, "tensor last dimension")?;
-    let flat = x
-        .to_dtype(candle_core::DType::F32)?
-        .flatten_all()?
-        .to_vec1::<f32>()?;
+    let flat = x.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
     let mut out = Vec::with_capacity(flat.len() / din.max(1) * dout);
     for row in flat.chunks_exact(din) {
         out.extend(f(row)?);
@@ -309,34 +271,18 @@ impl Standardizer {
         states: impl IntoIterator<Item = &'a [f32]>,
         actions: impl IntoIterator<Item = &'b [f32]>,
     ) -> Result<&EmbodimentStats> {
-        let state = Scaler::fit(
-            slots_of(&embodiment.state, "state layout")?,
-            states,
-            "state data",
-        )?;
-        let action = Scaler::fit(
-            slots_of(&embodiment.action, "action layout")?,
-            actions,
-            "action data",
-        )?;
-        self.embodiments.insert(
-            key.to_string(),
-            EmbodimentStats {
-                embodiment,
-                state,
-                action,
-            },
-        );
+        let state =
+            Scaler::fit(slots_of(&embodiment.state, "state layout")?, states, "state data")?;
+        let action =
+            Scaler::fit(slots_of(&embodiment.action, "action layout")?, actions, "action data")?;
+        self.embodiments.insert(key.to_string(), EmbodimentStats { embodiment, state, action });
         Ok(&self.embodiments[key])
     }
 
     pub fn get(&self, id: &str) -> Result<&EmbodimentStats> {
         self.embodiments.get(id).ok_or_else(|| {
             let known: Vec<_> = self.embodiments.keys().collect();
-            invalid(
-                "embodiment",
-                format!("no statistics for {id:?} (known: {known:?})"),
-            )
+            invalid("embodiment", format!("no statistics for {id:?} (known: {known:?})"))
         })
     }
 
@@ -356,41 +302,17 @@ mod tests {
     fn bimanual() -> Embodiment {
         let arm = |arm| {
             vec![
-                Field {
-                    arm,
-                    kind: SlotKind::JointPos,
-                    count: 6,
-                },
-                Field {
-                    arm,
-                    kind: SlotKind::Gripper,
-                    count: 1,
-                },
+                Field { arm, kind: SlotKind::JointPos, count: 6 },
+                Field { arm, kind: SlotKind::Gripper, count: 1 },
             ]
         };
         let state = [arm(0), arm(1)].concat();
         let action = vec![
-            Field {
-                arm: 0,
-                kind: SlotKind::EePos,
-                count: 3,
-            },
-            Field {
-                arm: 0,
-                kind: SlotKind::EeRot6d,
-                count: 6,
-            },
-            Field {
-                arm: 1,
-                kind: SlotKind::Gripper,
-                count: 1,
-            },
+            Field { arm: 0, kind: SlotKind::EePos, count: 3 },
+            Field { arm: 0, kind: SlotKind::EeRot6d, count: 6 },
+            Field { arm: 1, kind: SlotKind::Gripper, count: 1 },
         ];
-        Embodiment {
-            id: "bimanual".into(),
-            state,
-            action,
-        }
+        Embodiment { id: "bimanual".into(), state, action }
     }
 
     fn rows(n: usize, dim: usize, constant_dim: usize) -> Vec<Vec<f32>> {
@@ -481,10 +403,7 @@ mod tests {
         let mut moved = actions[0].clone();
         moved[3] = 0.9;
         let y = stats.action.standardize(&moved)?;
-        assert!(
-            (y[slot] - 0.2).abs() < 1e-6,
-            "unit scale around the constant"
-        );
+        assert!((y[slot] - 0.2).abs() < 1e-6, "unit scale around the constant");
         let back = stats.action.destandardize(&y)?;
         assert!((back[3] - 0.9).abs() < 1e-6);
         Ok(())
@@ -506,37 +425,16 @@ mod tests {
         let t = Tensor::from_vec(flat.clone(), (2, 4, 10), &Device::Cpu)?;
         let y = stats.action.standardize_tensor(&t)?;
         assert_eq!(y.dims(), &[2, 4, NUM_SLOTS]);
-        let back = stats
-            .action
-            .destandardize_tensor(&y)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        assert!(
-            flat.iter()
-                .zip(back)
-                .all(|(a, b)| (a - b).abs() <= 1e-6 * a.abs().max(1.0))
-        );
-        assert!(
-            st.get("other")
-                .unwrap_err()
-                .to_string()
-                .contains("bimanual")
-        );
+        let back = stats.action.destandardize_tensor(&y)?.flatten_all()?.to_vec1::<f32>()?;
+        assert!(flat.iter().zip(back).all(|(a, b)| (a - b).abs() <= 1e-6 * a.abs().max(1.0)));
+        assert!(st.get("other").unwrap_err().to_string().contains("bimanual"));
         assert!(stats.state.standardize(&[0.0; 3]).is_err());
         let bad = Embodiment {
             id: "x".into(),
-            state: vec![Field {
-                arm: 0,
-                kind: SlotKind::JointPos,
-                count: 8,
-            }],
+            state: vec![Field { arm: 0, kind: SlotKind::JointPos, count: 8 }],
             action: vec![],
         };
-        assert!(
-            Standardizer::default()
-                .fit("x", bad, [[0f32; 8].as_slice()], [])
-                .is_err()
-        );
+        assert!(Standardizer::default().fit("x", bad, [[0f32; 8].as_slice()], []).is_err());
         Ok(())
     }
 
@@ -547,7 +445,12 @@ mod tests {
         let states = rows(6, 14, 2);
         let fit = |st: &mut Standardizer, task: &str, actions: &[Vec<f32>]| -> Result<()> {
             let key = st.key("bimanual", task);
-            st.fit(&key, bimanual(), states.iter().map(|r| r.as_slice()), actions.iter().map(|r| r.as_slice()))?;
+            st.fit(
+                &key,
+                bimanual(),
+                states.iter().map(|r| r.as_slice()),
+                actions.iter().map(|r| r.as_slice()),
+            )?;
             Ok(())
         };
         fit(&mut st, "pick_cup", &narrow)?;
@@ -561,7 +464,10 @@ mod tests {
         assert!(err.contains("bimanual/stirring") && err.contains("bimanual/pick_cup"), "{err}");
         // A file from before scopes existed reads as per embodiment.
         let old = Standardizer::from_json(r#"{"embodiments": {}}"#)?;
-        assert_eq!((old.scope, old.key("bimanual", "pour")), (StatsScope::Embodiment, "bimanual".to_string()));
+        assert_eq!(
+            (old.scope, old.key("bimanual", "pour")),
+            (StatsScope::Embodiment, "bimanual".to_string())
+        );
         Ok(())
     }
 }

@@ -23,7 +23,9 @@ use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
-use crate::diffusion::{Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, denoising_loss, timestep_tensor};
+use crate::diffusion::{
+    Ddim, DdimConfig, NoiseSchedule, Prediction, Spacing, denoising_loss, timestep_tensor,
+};
 use crate::encoders::patch_stem::PatchStem;
 use crate::error::{Result, invalid};
 use crate::nn::{
@@ -89,7 +91,9 @@ impl FrozenEncoder {
     /// The width of its tokens.
     pub fn token_dim(self) -> usize {
         match self {
-            FrozenEncoder::Dinov2Small => crate::encoders::dinov2::Dinov2Config::small().hidden_size,
+            FrozenEncoder::Dinov2Small => {
+                crate::encoders::dinov2::Dinov2Config::small().hidden_size
+            }
             FrozenEncoder::EfficientnetLite0 => crate::encoders::efficientnet::TOKEN_DIM,
         }
     }
@@ -107,7 +111,9 @@ impl VisionInput {
     /// The pixel patch each image token covers, for the pixel inputs (images must divide into it).
     pub fn patch_size(&self) -> Option<usize> {
         match *self {
-            VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. } => Some(patch_size),
+            VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. } => {
+                Some(patch_size)
+            }
             VisionInput::Tokens { .. } => None,
         }
     }
@@ -222,7 +228,11 @@ impl TenmaConfig {
             action_horizon: 16,
             proprio_dim: NUM_SLOTS,
             action_dim: NUM_SLOTS,
-            vision: VisionInput::Tokens { dim: 384, per_camera: None, encoder: FrozenEncoder::Dinov2Small },
+            vision: VisionInput::Tokens {
+                dim: 384,
+                per_camera: None,
+                encoder: FrozenEncoder::Dinov2Small,
+            },
             language: LanguageInput::Embeddings { dim: 512 },
             encoder_attention: EncoderAttention::Factorized,
             obs_alignment: ObsAlignment::Chunked,
@@ -250,7 +260,10 @@ impl TenmaConfig {
 /// One layer named plainly (`k` = 0), or one per embodiment named `.0`, `.1`, ... The callers
 /// make each kind where the shared one always was, so a shared model draws its initial weights
 /// as it did before the variant existed.
-fn per_embodiment<T>(k: usize, make: impl Fn(String) -> candle_core::Result<T>) -> candle_core::Result<Vec<T>> {
+fn per_embodiment<T>(
+    k: usize,
+    make: impl Fn(String) -> candle_core::Result<T>,
+) -> candle_core::Result<Vec<T>> {
     match k {
         0 => Ok(vec![make(String::new())?]),
         k => (0..k).map(|e| make(format!(".{e}"))).collect(),
@@ -291,9 +304,7 @@ impl AttnLayer {
     }
 
     fn forward_kv(&self, x: &Tensor, kv: &KeyValue, mask: &Tensor) -> Result<Tensor> {
-        Ok((x + self
-            .attn
-            .forward_kv(&self.norm.forward(x)?, kv, Some(mask))?)?)
+        Ok((x + self.attn.forward_kv(&self.norm.forward(x)?, kv, Some(mask))?)?)
     }
 }
 
@@ -339,20 +350,11 @@ impl FactorizedBlock {
         let xt = x.transpose(1, 2)?.contiguous()?.reshape((b * s, t, d))?;
         let xt = self.temporal.forward(&xt, None, Some(causal))?;
         // State: all tokens of one timestep, bidirectional.
-        let xs = xt
-            .reshape((b, s, t, d))?
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((b * t, s, d))?;
+        let xs = xt.reshape((b, s, t, d))?.transpose(1, 2)?.contiguous()?.reshape((b * t, s, d))?;
         let xs = self.state.forward(&xs, None, None)?;
         // Language: every observation token attends to the prompt.
-        let xf = self
-            .language
-            .forward(&xs.reshape((b, t * s, d))?, Some(lang), Some(lang_mask))?;
-        self.mlp
-            .forward(&xf)?
-            .reshape((b, t, s, d))
-            .map_err(Into::into)
+        let xf = self.language.forward(&xs.reshape((b, t * s, d))?, Some(lang), Some(lang_mask))?;
+        self.mlp.forward(&xf)?.reshape((b, t, s, d)).map_err(Into::into)
     }
 }
 
@@ -385,15 +387,10 @@ fn full_attention_mask(lang_mask: &Tensor, t: usize, s: usize) -> Result<Tensor>
     let dev = lang_mask.device();
     let structural = Tensor::from_vec(structural, (1, 1, n, n), dev)?;
     let keys = Tensor::cat(
-        &[
-            lang_mask.to_dtype(DType::F32)?,
-            Tensor::ones((b, t * s), DType::F32, dev)?,
-        ],
+        &[lang_mask.to_dtype(DType::F32)?, Tensor::ones((b, t * s), DType::F32, dev)?],
         1,
     )?;
-    Ok(additive_mask(
-        &structural.broadcast_mul(&keys.reshape((b, 1, 1, n))?)?,
-    )?)
+    Ok(additive_mask(&structural.broadcast_mul(&keys.reshape((b, 1, 1, n))?)?)?)
 }
 
 /// A slot mask given as [dim] (one embodiment) or [B, dim] (mixed embodiments) -> [B, dim] f32.
@@ -407,10 +404,7 @@ pub(crate) fn per_sample(
     match m.dims() {
         [n] if *n == dim => Ok(m.unsqueeze(0)?.broadcast_as((b, dim))?),
         [bb, n] if *bb == b && *n == dim => Ok(m),
-        other => Err(invalid(
-            what,
-            format!("shape {other:?}, expected [{dim}] or [{b}, {dim}]"),
-        )),
+        other => Err(invalid(what, format!("shape {other:?}, expected [{dim}] or [{b}, {dim}]"))),
     }
 }
 
@@ -475,9 +469,7 @@ impl DecoderBlock {
         )?;
         let x = (x + h.broadcast_mul(&m[2])?)?;
         let x = self.cross.forward_kv(&x, kv, mask)?;
-        let h = self
-            .mlp
-            .forward(&modulate(&self.norm2.forward(&x)?, &m[3], &m[4])?)?;
+        let h = self.mlp.forward(&modulate(&self.norm2.forward(&x)?, &m[3], &m[4])?)?;
         Ok((x + h.broadcast_mul(&m[5])?)?)
     }
 }
@@ -552,10 +544,9 @@ impl Tenma {
             VisionInput::Tokens { dim, .. } => (None, dim),
         };
         let (language_embedding, language_in) = match cfg.language {
-            LanguageInput::Learned { vocab_size, dim } => (
-                Some(embedding(vocab_size, dim, vb.pp("language_embedding"))?),
-                dim,
-            ),
+            LanguageInput::Learned { vocab_size, dim } => {
+                (Some(embedding(vocab_size, dim, vb.pp("language_embedding"))?), dim)
+            }
             LanguageInput::Embeddings { dim } => (None, dim),
         };
         let encoder = match cfg.encoder_attention {
@@ -592,10 +583,7 @@ impl Tenma {
         let modality_token = vb.get_with_hints(
             d,
             "modality_token",
-            candle_nn::Init::Randn {
-                mean: 0.0,
-                stdev: 0.02,
-            },
+            candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 },
         )?;
         let keypoint_tokenizer = match vision_stem.as_ref().map(PatchStem::keypoint_features) {
             Some(k) if k > 0 => Some(Tokenizer::new(k, d, eps, vb.pp("keypoint_tokenizer"))?),
@@ -606,12 +594,21 @@ impl Tenma {
             vision_tokenizer: Tokenizer::new(vision_in, d, eps, vb.pp("vision_tokenizer"))?,
             keypoint_tokenizer,
             modality_token,
-            proprio_tokenizers: per_embodiment(k, |name| Tokenizer::new(2 * cfg.proprio_dim, d, eps, vb.pp(format!("proprio_tokenizer{name}"))))?,
+            proprio_tokenizers: per_embodiment(k, |name| {
+                Tokenizer::new(
+                    2 * cfg.proprio_dim,
+                    d,
+                    eps,
+                    vb.pp(format!("proprio_tokenizer{name}")),
+                )
+            })?,
             language_embedding,
             language_tokenizer: Tokenizer::new(language_in, d, eps, vb.pp("language_tokenizer"))?,
             encoder,
             encoder_norm: RmsNorm::new(d, eps, vb.pp("encoder_norm"))?,
-            action_embedders: per_embodiment(k, |name| Mlp::new(cfg.action_dim, d, d, vb.pp(format!("action_embedder{name}"))))?,
+            action_embedders: per_embodiment(k, |name| {
+                Mlp::new(cfg.action_dim, d, d, vb.pp(format!("action_embedder{name}")))
+            })?,
             timestep_embedder: TimestepEmbedder::new(
                 cfg.timestep_freq_dim,
                 d,
@@ -626,7 +623,9 @@ impl Tenma {
                 .collect::<Result<_>>()?,
             final_ada: AdaLnZero::new(d, d, 2, vb.pp("final_ada"))?,
             final_norm: RmsNorm::new(d, eps, vb.pp("final_norm"))?,
-            heads: per_embodiment(k, |name| Mlp::new(d, d, cfg.action_dim, vb.pp(format!("head{name}"))))?,
+            heads: per_embodiment(k, |name| {
+                Mlp::new(d, d, cfg.action_dim, vb.pp(format!("head{name}")))
+            })?,
             schedule,
             sampler,
             rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
@@ -649,7 +648,10 @@ impl Tenma {
     /// positions; before the spatial and temporal embeddings).
     pub fn camera_tokens(&self, cam: &Camera) -> Result<Tensor> {
         match (cam, self.cfg.vision) {
-            (Camera::Pixels(px), VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. }) => {
+            (
+                Camera::Pixels(px),
+                VisionInput::Patch { patch_size } | VisionInput::Stem { patch_size, .. },
+            ) => {
                 let (b, t, c, h, w) = px.dims5()?;
                 let p = patch_size;
                 if c != 3 || h % p != 0 || w % p != 0 {
@@ -669,16 +671,24 @@ impl Tenma {
                     return Ok(self.vision_tokenizer.forward(&patches)?);
                 };
                 let out = stem.forward(&px.reshape((b * t, c, h, w))?)?;
-                let mut tokens = self
-                    .vision_tokenizer
-                    .forward(&out.tokens.reshape((b, t, n, stem.out_channels()))?)?;
+                let mut tokens = self.vision_tokenizer.forward(&out.tokens.reshape((
+                    b,
+                    t,
+                    n,
+                    stem.out_channels(),
+                ))?)?;
                 if let VisionInput::Stem { grid_positions: true, .. } = self.cfg.vision {
                     let grid = sinusoidal_grid(h / p, w / p, self.cfg.dim, &self.device)?;
                     tokens = tokens.broadcast_add(&grid.reshape((1, 1, n, self.cfg.dim))?)?;
                 }
                 match (out.keypoints, &self.keypoint_tokenizer) {
                     (Some(kp), Some(tokenizer)) => {
-                        let kp = tokenizer.forward(&kp.reshape((b, t, 1, stem.keypoint_features()))?)?;
+                        let kp = tokenizer.forward(&kp.reshape((
+                            b,
+                            t,
+                            1,
+                            stem.keypoint_features(),
+                        ))?)?;
                         Ok(Tensor::cat(&[tokens, kp], 2)?)
                     }
                     _ => Ok(tokens),
@@ -692,15 +702,8 @@ impl Tenma {
                 Ok(self.vision_tokenizer.forward(&tok)?)
             }
             (cam, vision) => {
-                let got = if matches!(cam, Camera::Pixels(_)) {
-                    "pixels"
-                } else {
-                    "tokens"
-                };
-                Err(invalid(
-                    "camera",
-                    format!("got {got}, the model is configured for {vision:?}"),
-                ))
+                let got = if matches!(cam, Camera::Pixels(_)) { "pixels" } else { "tokens" };
+                Err(invalid("camera", format!("got {got}, the model is configured for {vision:?}")))
             }
         }
     }
@@ -734,10 +737,7 @@ impl Tenma {
             ));
         }
         let d = self.cfg.dim;
-        let modality = self
-            .modality_token
-            .reshape((1, 1, 1, d))?
-            .broadcast_as((b, t, 1, d))?;
+        let modality = self.modality_token.reshape((1, 1, 1, d))?.broadcast_as((b, t, 1, d))?;
         let mut parts = Vec::with_capacity(2 * obs.cameras.len() + 1);
         for cam in &obs.cameras {
             parts.push(self.camera_tokens(cam)?);
@@ -771,9 +771,7 @@ impl Tenma {
                 let mask = full_attention_mask(lang_mask, t, s)?;
                 let mut seq = Tensor::cat(&[lang, x.reshape((b, t * s, d))?], 1)?;
                 for blk in blocks {
-                    seq = blk
-                        .mlp
-                        .forward(&blk.attn.forward(&seq, None, Some(&mask))?)?;
+                    seq = blk.mlp.forward(&blk.attn.forward(&seq, None, Some(&mask))?)?;
                 }
                 x = seq.narrow(1, l, t * s)?.reshape((b, t, s, d))?;
             }
@@ -784,8 +782,11 @@ impl Tenma {
     /// Trainable parameters of one set of embodiment-specific layers (all sets are the same size).
     pub fn projectors_params(&self) -> usize {
         let data = self.varmap.data().lock().expect("varmap poisoned");
-        let own = |n: &str| ["proprio_tokenizer.", "action_embedder.", "head."].iter().any(|p| n.starts_with(p));
-        data.iter().filter(|(n, _)| own(n)).map(|(_, v)| v.elem_count()).sum::<usize>() / self.heads.len()
+        let own = |n: &str| {
+            ["proprio_tokenizer.", "action_embedder.", "head."].iter().any(|p| n.starts_with(p))
+        };
+        data.iter().filter(|(n, _)| own(n)).map(|(_, v)| v.elem_count()).sum::<usize>()
+            / self.heads.len()
     }
 
     /// Which of the embodiment-specific layers observations of `embodiment` go through.
@@ -793,7 +794,10 @@ impl Tenma {
         match (self.cfg.embodiment_projectors, embodiment) {
             (0, _) => Ok(0),
             (k, Some(e)) if e < k => Ok(e),
-            (k, e) => Err(invalid("embodiment", format!("{e:?}, this model has a projector for each of embodiments 0..{k}"))),
+            (k, e) => Err(invalid(
+                "embodiment",
+                format!("{e:?}, this model has a projector for each of embodiments 0..{k}"),
+            )),
         }
     }
 
@@ -844,8 +848,11 @@ impl Tenma {
             x = blk.forward(&x, &c, kv, &ctx.mask)?;
         }
         let m = self.final_ada.forward(&c)?;
-        Ok(self.heads[ctx.projectors]
-            .forward(&modulate(&self.final_norm.forward(&x)?, &m[0], &m[1])?)?)
+        Ok(self.heads[ctx.projectors].forward(&modulate(
+            &self.final_norm.forward(&x)?,
+            &m[0],
+            &m[1],
+        )?)?)
     }
 
     fn check_actions(&self, action: &Tensor) -> Result<(usize, usize, usize)> {
@@ -887,18 +894,25 @@ impl Policy for Tenma {
     fn loss(&self, batch: &crate::policy::Batch, rng: &mut SmallRng) -> Result<Tensor> {
         let (b, n, a) = self.check_actions(&batch.action)?;
         let copies = self.cfg.noise_samples;
-        let mut ctx = self.context(&self.encode(&batch.obs, &batch.prompt)?, batch.obs.embodiment)?;
+        let mut ctx =
+            self.context(&self.encode(&batch.obs, &batch.prompt)?, batch.obs.embodiment)?;
         let mut weight = batch.action_pad.to_dtype(DType::F32)?.reshape((b, n, 1))?;
         if let Some(m) = &batch.action_mask {
             weight = weight.broadcast_mul(&per_sample(m, b, a, "action mask")?.unsqueeze(1)?)?;
         }
         let mut action = batch.action.clone();
         if copies > 1 {
-            ctx.kv = ctx.kv.iter().map(|kv| kv.repeat_batch(copies)).collect::<candle_core::Result<_>>()?;
+            ctx.kv = ctx
+                .kv
+                .iter()
+                .map(|kv| kv.repeat_batch(copies))
+                .collect::<candle_core::Result<_>>()?;
             ctx.batch = b * copies;
             ctx.pooled = ctx
                 .pooled
-                .map(|p| p.unsqueeze(1)?.broadcast_as((b, copies, p.dim(1)?))?.reshape((b * copies, ())))
+                .map(|p| {
+                    p.unsqueeze(1)?.broadcast_as((b, copies, p.dim(1)?))?.reshape((b * copies, ()))
+                })
                 .transpose()?;
             let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
                 let (_, n, a) = t.dims3()?;
@@ -913,7 +927,11 @@ impl Policy for Tenma {
         let x_t = self.schedule.add_noise(&action, &noise, &ts)?;
         let t = Tensor::from_vec(ts.iter().map(|&k| k as f32).collect(), bk, &self.device)?;
         let pred = self.denoise(&ctx, &x_t, &t)?;
-        Ok(denoising_loss(&pred, self.cfg.sampler.prediction.target(&action, &noise), Some(&weight))?)
+        Ok(denoising_loss(
+            &pred,
+            self.cfg.sampler.prediction.target(&action, &noise),
+            Some(&weight),
+        )?)
     }
 
     /// Encodes once, then runs the DDIM chain from Gaussian noise.
@@ -929,9 +947,7 @@ impl Policy for Tenma {
             )?
         };
         self.sampler.sample(x, |x, t| {
-            Ok(self
-                .denoise(&ctx, x, &timestep_tensor(t, b, &self.device)?)?
-                .detach())
+            Ok(self.denoise(&ctx, x, &timestep_tensor(t, b, &self.device)?)?.detach())
         })
     }
 }
@@ -968,10 +984,7 @@ mod tests {
             proprio_dim: 6,
             action_dim: 3,
             vision: VisionInput::Patch { patch_size: 4 },
-            language: LanguageInput::Learned {
-                vocab_size: 11,
-                dim: 8,
-            },
+            language: LanguageInput::Learned { vocab_size: 11, dim: 8 },
             encoder_attention: attention,
             obs_alignment: ObsAlignment::Chunked,
             train_timesteps: 1000,
@@ -1000,9 +1013,7 @@ mod tests {
             .iter()
             .map(|&(h, w)| {
                 Ok(Camera::Pixels(
-                    randn(&mut rng, (b, t, 3, h, w), &dev)?
-                        .affine(0.25, 0.5)?
-                        .clamp(0f32, 1f32)?,
+                    randn(&mut rng, (b, t, 3, h, w), &dev)?.affine(0.25, 0.5)?.clamp(0f32, 1f32)?,
                 ))
             })
             .collect::<Result<_>>()?;
@@ -1010,54 +1021,27 @@ mod tests {
         let mut mask = vec![1f32; cfg.proprio_dim];
         mask[cfg.proprio_dim - 1] = 0.0;
         let proprio_mask = Tensor::from_vec(mask, cfg.proprio_dim, &dev)?;
-        let ids: Vec<u32> = (0..b * 3)
-            .map(|i| ((i as u64 * 7 + seed) % 11) as u32)
-            .collect();
+        let ids: Vec<u32> = (0..b * 3).map(|i| ((i as u64 * 7 + seed) % 11) as u32).collect();
         let mut pmask = vec![1f32; b * 3];
         pmask[2] = 0.0; // sample 0 has a padded prompt
         let prompt = Prompt::Tokens {
             ids: Tensor::from_vec(ids, (b, 3), &dev)?,
             mask: Tensor::from_vec(pmask, (b, 3), &dev)?,
         };
-        Ok((
-            ObsWindow {
-                cameras,
-                proprio,
-                proprio_mask,
-                embodiment: None,
-            },
-            prompt,
-        ))
+        Ok((ObsWindow { cameras, proprio, proprio_mask, embodiment: None }, prompt))
     }
 
     fn batch(cfg: &TenmaConfig, b: usize, cams: &[(usize, usize)], seed: u64) -> Result<Batch> {
         let (obs, prompt) = inputs(cfg, b, cams, seed)?;
         let mut rng = SmallRng::seed_from_u64(seed + 100);
-        let action = (randn(
-            &mut rng,
-            (b, cfg.action_horizon, cfg.action_dim),
-            &Device::Cpu,
-        )? * 0.3)?;
+        let action =
+            (randn(&mut rng, (b, cfg.action_horizon, cfg.action_dim), &Device::Cpu)? * 0.3)?;
         let action_pad = full_action_pad(b, cfg.action_horizon, &Device::Cpu)?;
-        Ok(Batch {
-            obs,
-            prompt,
-            action,
-            action_pad,
-            action_mask: None,
-            action_history: None,
-        })
+        Ok(Batch { obs, prompt, action, action_pad, action_mask: None, action_history: None })
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
     }
 
     /// Replaces timestep 1 of every camera and of the proprioception with other values.
@@ -1088,7 +1072,11 @@ mod tests {
         // appears K times in a row (same weights, same noise stream), and give the same gradients;
         // with the pooled conditioning too, which is repeated per copy like the keys and values.
         for pooled_condition in [false, true] {
-            let cfg = TenmaConfig { noise_samples: 3, pooled_condition, ..tiny(EncoderAttention::Factorized) };
+            let cfg = TenmaConfig {
+                noise_samples: 3,
+                pooled_condition,
+                ..tiny(EncoderAttention::Factorized)
+            };
             let copies = Tenma::new(cfg, &Device::Cpu)?;
             let plain = Tenma::new(TenmaConfig { noise_samples: 1, ..cfg }, &Device::Cpu)?;
             let b = batch(&cfg, 2, &[(8, 8), (8, 8)], 3)?;
@@ -1097,10 +1085,15 @@ mod tests {
             let Prompt::Tokens { ids, mask } = &b.prompt else { unreachable!("tokens") };
             let repeated = Batch {
                 obs: ObsWindow {
-                    cameras: b.obs.cameras.iter().map(|c| match c {
-                        Camera::Pixels(p) => Ok(Camera::Pixels(r(p)?)),
-                        _ => unreachable!("pixels"),
-                    }).collect::<Result<_>>()?,
+                    cameras: b
+                        .obs
+                        .cameras
+                        .iter()
+                        .map(|c| match c {
+                            Camera::Pixels(p) => Ok(Camera::Pixels(r(p)?)),
+                            _ => unreachable!("pixels"),
+                        })
+                        .collect::<Result<_>>()?,
                     proprio: r(&b.obs.proprio)?,
                     proprio_mask: b.obs.proprio_mask.clone(),
                     embodiment: b.obs.embodiment,
@@ -1118,9 +1111,15 @@ mod tests {
             let (gk, g1) = (lk.backward()?, l1.backward()?);
             for (name, var) in copies.varmap.data().lock().unwrap().iter() {
                 let other = &plain.varmap.data().lock().unwrap()[name];
-                let (a, b) = (gk.get(var.as_tensor()).expect("grad"), g1.get(other.as_tensor()).expect("grad"));
+                let (a, b) = (
+                    gk.get(var.as_tensor()).expect("grad"),
+                    g1.get(other.as_tensor()).expect("grad"),
+                );
                 let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
-                assert!(max_diff(a, b) <= 1e-4 * scale, "pooled {pooled_condition}: {name}: gradients differ");
+                assert!(
+                    max_diff(a, b) <= 1e-4 * scale,
+                    "pooled {pooled_condition}: {name}: gradients differ"
+                );
             }
         }
         Ok(())
@@ -1128,12 +1127,17 @@ mod tests {
 
     #[test]
     fn a_stem_without_keypoints_serialises_as_before_keypoints_existed() {
-        let plain = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 0, grid_positions: false };
+        let plain =
+            VisionInput::Stem { patch_size: 16, width: 16, keypoints: 0, grid_positions: false };
         let json = serde_json::to_value(plain).unwrap();
         assert_eq!(json, serde_json::json!({ "kind": "stem", "patch_size": 16, "width": 16 }));
         assert_eq!(serde_json::from_value::<VisionInput>(json).unwrap(), plain);
-        let with = VisionInput::Stem { patch_size: 16, width: 16, keypoints: 8, grid_positions: false };
-        assert_eq!(serde_json::from_value::<VisionInput>(serde_json::to_value(with).unwrap()).unwrap(), with);
+        let with =
+            VisionInput::Stem { patch_size: 16, width: 16, keypoints: 8, grid_positions: false };
+        assert_eq!(
+            serde_json::from_value::<VisionInput>(serde_json::to_value(with).unwrap()).unwrap(),
+            with
+        );
     }
 
     /// The per-embodiment variant: each embodiment's windows go through its own proprio
@@ -1143,13 +1147,22 @@ mod tests {
     #[test]
     fn per_embodiment_projectors_route_each_embodiment_through_its_own_layers() -> Result<()> {
         let shared = Tenma::new(tiny(EncoderAttention::Factorized), &Device::Cpu)?;
-        let per = |k| Tenma::new(TenmaConfig { embodiment_projectors: k, ..tiny(EncoderAttention::Factorized) }, &Device::Cpu);
+        let per = |k| {
+            Tenma::new(
+                TenmaConfig { embodiment_projectors: k, ..tiny(EncoderAttention::Factorized) },
+                &Device::Cpu,
+            )
+        };
         let (one, three) = (per(1)?, per(3)?);
         let set = shared.projectors_params();
         assert_eq!(one.num_params(), shared.num_params());
         assert_eq!(three.num_params(), shared.num_params() + 2 * set);
         let names: Vec<String> = three.varmap().data().lock().unwrap().keys().cloned().collect();
-        assert!(names.iter().any(|n| n.starts_with("head.2.")) && !names.iter().any(|n| n.starts_with("head.3")), "{names:?}");
+        assert!(
+            names.iter().any(|n| n.starts_with("head.2."))
+                && !names.iter().any(|n| n.starts_with("head.3")),
+            "{names:?}"
+        );
         let mut b = batch(&tiny(EncoderAttention::Factorized), 2, &[(8, 8)], 1)?;
         let chunk = |m: &Tenma, obs: &ObsWindow| -> Result<Vec<f32>> {
             m.reseed(5);
@@ -1178,13 +1191,16 @@ mod tests {
             vision: VisionInput::Stem { patch_size: 4, width: 4, keypoints, grid_positions: false },
             ..tiny(EncoderAttention::Factorized)
         };
-        for cfg in [tiny(EncoderAttention::Factorized), tiny(EncoderAttention::Full), stem(0), stem(3)] {
+        for cfg in
+            [tiny(EncoderAttention::Factorized), tiny(EncoderAttention::Full), stem(0), stem(3)]
+        {
             let attention = cfg.encoder_attention;
             let model = Tenma::new(cfg, &Device::Cpu)?;
             let extra = cfg.vision.keypoint_tokens();
             for cams in [vec![(8, 8)], vec![(8, 8), (8, 12)], vec![(8, 8); 4]] {
                 let b = batch(&cfg, 2, &cams, 1)?;
-                let tokens: Vec<usize> = cams.iter().map(|(h, w)| (h / 4) * (w / 4) + extra).collect();
+                let tokens: Vec<usize> =
+                    cams.iter().map(|(h, w)| (h / 4) * (w / 4) + extra).collect();
                 let enc = model.encode(&b.obs, &b.prompt)?;
                 assert_eq!(enc.dims(), &[2, 2, Tenma::tokens_per_timestep(&tokens), 16]);
                 let act = model.act(&b.obs, &b.prompt)?;
@@ -1203,7 +1219,11 @@ mod tests {
     #[test]
     fn precomputed_tokens_embeddings_and_per_sample_masks() -> Result<()> {
         let cfg = TenmaConfig {
-            vision: VisionInput::Tokens { dim: 12, per_camera: None, encoder: FrozenEncoder::Dinov2Small },
+            vision: VisionInput::Tokens {
+                dim: 12,
+                per_camera: None,
+                encoder: FrozenEncoder::Dinov2Small,
+            },
             language: LanguageInput::Embeddings { dim: 6 },
             ..tiny(EncoderAttention::Factorized)
         };
@@ -1214,10 +1234,7 @@ mod tests {
             Camera::Tokens(randn(&mut rng, (2, 2, 5, 12), &dev)?),
             Camera::Tokens(randn(&mut rng, (2, 2, 3, 12), &dev)?),
         ];
-        let masks = Tensor::new(
-            &[[1f32, 1., 1., 0., 0., 0.], [1., 1., 1., 1., 1., 1.]],
-            &dev,
-        )?;
+        let masks = Tensor::new(&[[1f32, 1., 1., 0., 0., 0.], [1., 1., 1., 1., 1., 1.]], &dev)?;
         let obs = ObsWindow {
             cameras,
             proprio: randn(&mut rng, (2, 2, 6), &dev)?,
@@ -1243,53 +1260,33 @@ mod tests {
             action_mask,
             action_history: None,
         };
-        assert!(model.loss(&batch, &mut SmallRng::seed_from_u64(0))?.to_scalar::<f32>()?.is_finite());
+        assert!(
+            model.loss(&batch, &mut SmallRng::seed_from_u64(0))?.to_scalar::<f32>()?.is_finite()
+        );
         // Inputs that do not match the configuration are refused with a reason.
         let (pixels, _) = inputs(&tiny(EncoderAttention::Factorized), 2, &[(8, 8)], 0)?;
         let m = model
-            .encode(
-                &ObsWindow {
-                    cameras: pixels.cameras,
-                    ..obs.clone()
-                },
-                &prompt,
-            )
+            .encode(&ObsWindow { cameras: pixels.cameras, ..obs.clone() }, &prompt)
             .err()
             .unwrap()
             .to_string();
         assert!(m.contains("pixels") && m.contains("Tokens"), "{m}");
-        let bad = ObsWindow {
-            proprio_mask: Tensor::ones(5, DType::F32, &dev)?,
-            embodiment: None,
-            ..obs
-        };
-        assert!(
-            model
-                .encode(&bad, &prompt)
-                .err()
-                .unwrap()
-                .to_string()
-                .contains("proprio mask")
-        );
+        let bad =
+            ObsWindow { proprio_mask: Tensor::ones(5, DType::F32, &dev)?, embodiment: None, ..obs };
+        assert!(model.encode(&bad, &prompt).err().unwrap().to_string().contains("proprio mask"));
         Ok(())
     }
 
     #[test]
     fn encoder_is_causal_in_time() -> Result<()> {
         for attention in [EncoderAttention::Factorized, EncoderAttention::Full] {
-            let cfg = TenmaConfig {
-                encoder_layers: 2,
-                ..tiny(attention)
-            };
+            let cfg = TenmaConfig { encoder_layers: 2, ..tiny(attention) };
             let model = Tenma::new(cfg, &Device::Cpu)?;
             let cams = [(8, 8), (4, 8)];
             let (obs, prompt) = inputs(&cfg, 2, &cams, 3)?;
             let (other, _) = inputs(&cfg, 2, &cams, 4)?;
             let changed = change_timestep_1(&obs, &other)?;
-            let (a, b) = (
-                model.encode(&obs, &prompt)?,
-                model.encode(&changed, &prompt)?,
-            );
+            let (a, b) = (model.encode(&obs, &prompt)?, model.encode(&changed, &prompt)?);
             let past = max_diff(&a.narrow(1, 0, 1)?, &b.narrow(1, 0, 1)?);
             let present = max_diff(&a.narrow(1, 1, 1)?, &b.narrow(1, 1, 1)?);
             assert!(
@@ -1307,21 +1304,16 @@ mod tests {
     #[test]
     fn decoder_cross_attention_sees_only_its_timestep() -> Result<()> {
         assert_eq!(
-            (0..16)
-                .map(|j| action_obs_timestep(ObsAlignment::Chunked, j, 16, 2))
-                .sum::<usize>(),
+            (0..16).map(|j| action_obs_timestep(ObsAlignment::Chunked, j, 16, 2)).sum::<usize>(),
             8
         );
         assert_eq!(action_obs_timestep(ObsAlignment::Chunked, 7, 16, 2), 0);
         assert_eq!(action_obs_timestep(ObsAlignment::Chunked, 8, 16, 2), 1);
-        for (alignment, sees) in [
-            (ObsAlignment::Chunked, [0, 0, 1, 1]),
-            (ObsAlignment::Latest, [1, 1, 1, 1]),
-        ] {
-            let cfg = TenmaConfig {
-                obs_alignment: alignment,
-                ..tiny(EncoderAttention::Factorized)
-            };
+        for (alignment, sees) in
+            [(ObsAlignment::Chunked, [0, 0, 1, 1]), (ObsAlignment::Latest, [1, 1, 1, 1])]
+        {
+            let cfg =
+                TenmaConfig { obs_alignment: alignment, ..tiny(EncoderAttention::Factorized) };
             let model = Tenma::new(cfg, &Device::Cpu)?;
             let s = 3;
             let mut rng = SmallRng::seed_from_u64(5);
@@ -1334,21 +1326,14 @@ mod tests {
             for changed_t in 0..2 {
                 let noise = randn(&mut rng, (1, s, 16), &dev)?;
                 let parts = (0..2).map(|t| {
-                    if t == changed_t {
-                        Ok(noise.clone())
-                    } else {
-                        ctx.narrow(1, t * s, s)
-                    }
+                    if t == changed_t { Ok(noise.clone()) } else { ctx.narrow(1, t * s, s) }
                 });
                 let ctx2 = Tensor::cat(&parts.collect::<candle_core::Result<Vec<_>>>()?, 1)?;
                 let out = cross.forward(&x, Some(&ctx2), Some(&mask))?;
                 for (j, &tau) in sees.iter().enumerate() {
                     let d = max_diff(&base.narrow(1, j, 1)?, &out.narrow(1, j, 1)?);
                     if tau == changed_t {
-                        assert!(
-                            d > 1e-4,
-                            "{alignment:?}: action {j} ignores its timestep {tau}"
-                        );
+                        assert!(d > 1e-4, "{alignment:?}: action {j} ignores its timestep {tau}");
                     } else {
                         assert!(
                             d < 1e-6,
@@ -1363,7 +1348,8 @@ mod tests {
 
     #[test]
     fn every_variable_receives_a_gradient() -> Result<()> {
-        let stem = VisionInput::Stem { patch_size: 4, width: 4, keypoints: 3, grid_positions: false };
+        let stem =
+            VisionInput::Stem { patch_size: 4, width: 4, keypoints: 3, grid_positions: false };
         for (attention, vision, pooled_condition) in [
             (EncoderAttention::Factorized, tiny(EncoderAttention::Factorized).vision, false),
             (EncoderAttention::Full, tiny(EncoderAttention::Full).vision, false),
@@ -1380,12 +1366,8 @@ mod tests {
             let b = batch(&cfg, 3, &[(8, 8), (4, 4)], 7)?;
             // AdaLN-zero gates are zero at init, which zeroes the gradients of the branches they
             // gate; one update opens them, after which every variable must learn.
-            let opt = OptimConfig {
-                lr: 1e-2,
-                warmup_steps: 0,
-                ema_decay: None,
-                ..OptimConfig::paper()
-            };
+            let opt =
+                OptimConfig { lr: 1e-2, warmup_steps: 0, ema_decay: None, ..OptimConfig::paper() };
             let mut trainer = Trainer::new(model.varmap(), opt)?;
             let rng = &mut SmallRng::seed_from_u64(0);
             trainer.step(&model.loss(&b, rng)?)?;
@@ -1395,13 +1377,7 @@ mod tests {
                 .iter()
                 .filter(|(_, v)| {
                     grads.get(v.as_tensor()).is_none_or(|g| {
-                        g.abs()
-                            .unwrap()
-                            .sum_all()
-                            .unwrap()
-                            .to_scalar::<f32>()
-                            .unwrap()
-                            == 0.0
+                        g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0
                     })
                 })
                 .map(|(k, _)| k)
@@ -1411,10 +1387,19 @@ mod tests {
             let stem_vars = vars.keys().filter(|k| k.starts_with("vision_stem.")).count();
             // Two merge steps (linear weight and bias, norm weight) and the keypoint logits.
             assert_eq!(stem_vars, if vision == stem { 8 } else { 0 }, "{vision:?}: stem variables");
-            let keypoint_vars = vars.keys().filter(|k| k.starts_with("keypoint_tokenizer.")).count();
-            assert_eq!(keypoint_vars > 0, vision == stem, "{vision:?}: keypoint tokenizer variables");
+            let keypoint_vars =
+                vars.keys().filter(|k| k.starts_with("keypoint_tokenizer.")).count();
+            assert_eq!(
+                keypoint_vars > 0,
+                vision == stem,
+                "{vision:?}: keypoint tokenizer variables"
+            );
             let pooled_vars = vars.keys().filter(|k| k.starts_with("pooled_condition.")).count();
-            assert_eq!(pooled_vars, if pooled_condition { 4 } else { 0 }, "pooled condition variables");
+            assert_eq!(
+                pooled_vars,
+                if pooled_condition { 4 } else { 0 },
+                "pooled condition variables"
+            );
             assert!(
                 dead.is_empty(),
                 "{attention:?}: {} of {} variables got no gradient: {dead:?}",
@@ -1430,15 +1415,13 @@ mod tests {
         let cfg = tiny(EncoderAttention::Factorized);
         let model = Tenma::new(cfg, &Device::Cpu)?;
         let b = batch(&cfg, 2, &[(8, 8)], 4)?;
-        let opt = OptimConfig {
-            lr: 1e-2,
-            warmup_steps: 0,
-            ema_decay: None,
-            ..OptimConfig::paper()
-        };
-        Trainer::new(model.varmap(), opt)?.step(&model.loss(&b, &mut SmallRng::seed_from_u64(0))?)?; // open the AdaLN-zero gates
+        let opt =
+            OptimConfig { lr: 1e-2, warmup_steps: 0, ema_decay: None, ..OptimConfig::paper() };
+        Trainer::new(model.varmap(), opt)?
+            .step(&model.loss(&b, &mut SmallRng::seed_from_u64(0))?)?; // open the AdaLN-zero gates
         let noise = || SmallRng::seed_from_u64(1); // the same timesteps and noise every time
-        let loss = |m: &Tenma| -> Result<f64> { Ok(m.loss(&b, &mut noise())?.to_scalar::<f32>()? as f64) };
+        let loss =
+            |m: &Tenma| -> Result<f64> { Ok(m.loss(&b, &mut noise())?.to_scalar::<f32>()? as f64) };
         let grads = model.loss(&b, &mut noise())?.backward()?;
         let vars = model.varmap().data().lock().unwrap().clone();
         for name in [
@@ -1454,14 +1437,8 @@ mod tests {
             "head.fc2.bias",
         ] {
             let var = &vars[name];
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap()
-                .flatten_all()?
-                .to_vec1::<f32>()?;
-            let i = (0..g.len())
-                .max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs()))
-                .unwrap();
+            let g = grads.get(var.as_tensor()).unwrap().flatten_all()?.to_vec1::<f32>()?;
+            let i = (0..g.len()).max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs())).unwrap();
             let orig = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
             let h = 1e-2f32;
             let at = |delta: f32| -> Result<f64> {
@@ -1496,11 +1473,7 @@ mod tests {
         let b = batch(&cfg, 2, &[(8, 8)], 2)?;
         let mut trainer = Trainer::new(
             model.varmap(),
-            OptimConfig {
-                lr: 1e-2,
-                warmup_steps: 0,
-                ..OptimConfig::paper()
-            },
+            OptimConfig { lr: 1e-2, warmup_steps: 0, ..OptimConfig::paper() },
         )?;
         let rng = &mut SmallRng::seed_from_u64(0);
         for _ in 0..3 {
@@ -1527,19 +1500,10 @@ mod tests {
             .unwrap()
         };
         assert_eq!(max_diff(&out(&model), &out(&loaded)), 0.0);
-        assert!(
-            max_diff(&out(&model), &out(&fresh)) > 1e-4,
-            "training did not change the weights"
-        );
+        assert!(max_diff(&out(&model), &out(&fresh)) > 1e-4, "training did not change the weights");
         model.reseed(9);
         loaded.reseed(9);
-        assert_eq!(
-            max_diff(
-                &model.act(&b.obs, &b.prompt)?,
-                &loaded.act(&b.obs, &b.prompt)?
-            ),
-            0.0
-        );
+        assert_eq!(max_diff(&model.act(&b.obs, &b.prompt)?, &loaded.act(&b.obs, &b.prompt)?), 0.0);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }
@@ -1556,18 +1520,11 @@ mod tests {
         };
         let msg = |r: Result<Tenma>| r.err().expect("load must fail").to_string();
 
-        let other = TenmaConfig {
-            decoder_layers: 2,
-            ..cfg
-        };
+        let other = TenmaConfig { decoder_layers: 2, ..cfg };
         let m = msg(Tenma::load_expecting(&dir, &dev, &other));
         assert!(m.contains("config.json") && m.contains("differs"), "{m}");
 
-        write_cfg(&TenmaConfig {
-            dim: 32,
-            num_heads: 2,
-            ..cfg
-        });
+        write_cfg(&TenmaConfig { dim: 32, num_heads: 2, ..cfg });
         let m = msg(Tenma::load(&dir, &dev));
         assert!(
             m.contains("model.safetensors") && m.contains("shape") && m.contains("expects [32"),
@@ -1581,30 +1538,17 @@ mod tests {
             "{m}"
         );
 
-        write_cfg(&TenmaConfig {
-            decoder_layers: 0,
-            ..cfg
-        });
+        write_cfg(&TenmaConfig { decoder_layers: 0, ..cfg });
         let m = msg(Tenma::load(&dir, &dev));
-        assert!(
-            m.contains("decoder.0.") && m.contains("not part of the model"),
-            "{m}"
-        );
+        assert!(m.contains("decoder.0.") && m.contains("not part of the model"), "{m}");
 
-        std::fs::write(
-            dir.join("config.json"),
-            r#"{"policy": "dit", "config": {}}"#,
-        )
-        .unwrap();
+        std::fs::write(dir.join("config.json"), r#"{"policy": "dit", "config": {}}"#).unwrap();
         assert!(msg(Tenma::load(&dir, &dev)).contains("\"dit\""));
 
         write_cfg(&cfg);
         std::fs::remove_file(dir.join("model.safetensors")).unwrap();
         let m = msg(Tenma::load(&dir, &dev));
-        assert!(
-            m.contains("model.safetensors") && m.contains("not found"),
-            "{m}"
-        );
+        assert!(m.contains("model.safetensors") && m.contains("not found"), "{m}");
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -99,19 +99,12 @@ enum Adam {
 
 impl Adam {
     fn new(vars: &[Var], params: ParamsAdamW) -> Result<Self> {
-        if vars
-            .iter()
-            .all(|v| v.device().is_cpu() && v.dtype() == DType::F32)
-        {
+        if vars.iter().all(|v| v.device().is_cpu() && v.dtype() == DType::F32) {
             let moments = vars
                 .iter()
                 .map(|v| (vec![0f32; v.elem_count()], vec![0f32; v.elem_count()]))
                 .collect();
-            Ok(Self::Fused {
-                params,
-                moments,
-                steps: 0,
-            })
+            Ok(Self::Fused { params, moments, steps: 0 })
         } else {
             Ok(Self::Candle(AdamW::new(vars.to_vec(), params)?))
         }
@@ -123,11 +116,7 @@ impl Adam {
                 opt.set_learning_rate(lr);
                 opt.step(grads)?;
             }
-            Self::Fused {
-                params,
-                moments,
-                steps,
-            } => {
+            Self::Fused { params, moments, steps } => {
                 *steps += 1;
                 let p = &*params;
                 for (var, (m, v)) in vars.iter().zip(moments.iter_mut()) {
@@ -216,7 +205,8 @@ impl Trainer {
         // By name, so that the optimizer state can be saved and restored variable by variable.
         let (names, vars): (Vec<String>, Vec<Var>) = {
             let data = varmap.data().lock().expect("varmap poisoned");
-            let mut named: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            let mut named: Vec<(String, Var)> =
+                data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
             named.sort_by(|a, b| a.0.cmp(&b.0));
             named.into_iter().unzip()
         };
@@ -229,15 +219,7 @@ impl Trainer {
         };
         let opt = Adam::new(&vars, params)?;
         let ema = cfg.ema_decay.map(|d| Ema::new(varmap, d, cfg.ema_power)).transpose()?;
-        Ok(Self {
-            cfg,
-            opt,
-            names,
-            vars,
-            varmap: varmap.clone(),
-            ema,
-            step: 0,
-        })
+        Ok(Self { cfg, opt, names, vars, varmap: varmap.clone(), ema, step: 0 })
     }
 
     /// Backpropagates `loss`, updates the weights and the EMA.
@@ -333,23 +315,36 @@ impl Trainer {
 
     /// Continues from a state [`Self::optimizer_state`] returned: every variable's moments must
     /// be there with its shape, and the schedule resumes at `step`.
-    pub fn restore_optimizer(&mut self, step: usize, state: &HashMap<String, Tensor>) -> Result<()> {
+    pub fn restore_optimizer(
+        &mut self,
+        step: usize,
+        state: &HashMap<String, Tensor>,
+    ) -> Result<()> {
         let Adam::Fused { moments, steps, .. } = &mut self.opt else {
             return Err(invalid("optimizer state", "only the CPU f32 AdamW can be restored"));
         };
         if state.len() != 2 * self.vars.len() {
-            return Err(invalid("optimizer state", format!("{} tensors for {} variables", state.len(), self.vars.len())));
+            return Err(invalid(
+                "optimizer state",
+                format!("{} tensors for {} variables", state.len(), self.vars.len()),
+            ));
         }
         for ((name, var), (m, v)) in self.names.iter().zip(&self.vars).zip(moments.iter_mut()) {
             for (key, dst) in [(format!("m.{name}"), m), (format!("v.{name}"), v)] {
-                let t = state.get(&key).ok_or_else(|| invalid("optimizer state", format!("no {key}")))?;
+                let t = state
+                    .get(&key)
+                    .ok_or_else(|| invalid("optimizer state", format!("no {key}")))?;
                 if t.shape() != var.shape() {
-                    return Err(invalid("optimizer state", format!("{key} is {:?}, the variable {:?}", t.shape(), var.shape())));
+                    return Err(invalid(
+                        "optimizer state",
+                        format!("{key} is {:?}, the variable {:?}", t.shape(), var.shape()),
+                    ));
                 }
                 *dst = t.flatten_all()?.to_vec1::<f32>()?;
             }
         }
-        *steps = i32::try_from(step).map_err(|_| invalid("optimizer state", format!("step {step} out of range")))?;
+        *steps = i32::try_from(step)
+            .map_err(|_| invalid("optimizer state", format!("step {step} out of range")))?;
         self.step = step;
         Ok(())
     }
@@ -364,11 +359,7 @@ pub fn grad_norm(grads: &GradStore, vars: &[Var]) -> Result<f32> {
     let mut sum = 0f64;
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            sum += g
-                .sqr()?
-                .sum_all()?
-                .to_dtype(candle_core::DType::F64)?
-                .to_scalar::<f64>()?;
+            sum += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         }
     }
     Ok(sum.sqrt() as f32)
@@ -417,12 +408,7 @@ pub struct Ema {
 
 impl Ema {
     pub fn new(varmap: &VarMap, decay: f64, power: Option<f64>) -> Result<Self> {
-        Ok(Self {
-            decay,
-            power,
-            updates: 0,
-            weights: Weights::capture(varmap)?,
-        })
+        Ok(Self { decay, power, updates: 0, weights: Weights::capture(varmap)? })
     }
 
     pub fn current_decay(&self) -> f64 {
@@ -495,10 +481,7 @@ mod tests {
         };
         assert_eq!(cfg.lr_at(0), 0.025);
         assert_eq!(cfg.lr_at(10), 0.1);
-        let cosine = OptimConfig {
-            decay: LrDecay::Cosine { total_steps: 14 },
-            ..cfg
-        };
+        let cosine = OptimConfig { decay: LrDecay::Cosine { total_steps: 14 }, ..cfg };
         assert_eq!(cosine.lr_at(4), 0.1);
         assert!((cosine.lr_at(9) - 0.05).abs() < 1e-12);
         assert!(cosine.lr_at(14).abs() < 1e-12 && cosine.lr_at(20).abs() < 1e-12);
@@ -511,22 +494,10 @@ mod tests {
         let now = w.to_vec1::<f32>()?;
         assert!((now[0] - 0.975).abs() < 1e-5, "{now:?}");
         // EMA after one update with decay min(0.5, 1/10) = 0.1: 0.1 * 1 + 0.9 * 0.975.
-        let e = tr
-            .ema()
-            .unwrap()
-            .weights()
-            .get("w")
-            .unwrap()
-            .to_vec1::<f32>()?;
+        let e = tr.ema().unwrap().weights().get("w").unwrap().to_vec1::<f32>()?;
         assert!((e[0] - (0.1 + 0.9 * 0.975)).abs() < 1e-5, "{e:?}");
         // Clipping bounds the step's gradient.
-        let mut clipped = Trainer::new(
-            &vm,
-            OptimConfig {
-                grad_clip: Some(1.0),
-                ..cfg
-            },
-        )?;
+        let mut clipped = Trainer::new(&vm, OptimConfig { grad_clip: Some(1.0), ..cfg })?;
         let s = clipped.step(&(&w * 3.0)?.sum_all()?)?;
         assert!(s.grad_norm > 4.0, "reported norm is before clipping");
         Ok(())
@@ -536,7 +507,9 @@ mod tests {
     fn a_restored_optimizer_continues_exactly() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(7);
-        let targets: Vec<Tensor> = (0..5).map(|_| crate::rng::randn(&mut rng, (2, 3), &dev)).collect::<candle_core::Result<_>>()?;
+        let targets: Vec<Tensor> = (0..5)
+            .map(|_| crate::rng::randn(&mut rng, (2, 3), &dev))
+            .collect::<candle_core::Result<_>>()?;
         let cfg = OptimConfig { lr: 0.05, warmup_steps: 3, ..OptimConfig::paper() };
         let model = |init: &Tensor| -> Result<(VarMap, Tensor)> {
             let vm = VarMap::new();
@@ -545,7 +518,11 @@ mod tests {
             vm.data().lock().unwrap()["w"].set(init)?;
             Ok((vm, b))
         };
-        let run = |tr: &mut Trainer, vm: &VarMap, b: &Tensor, steps: std::ops::Range<usize>| -> Result<()> {
+        let run = |tr: &mut Trainer,
+                   vm: &VarMap,
+                   b: &Tensor,
+                   steps: std::ops::Range<usize>|
+         -> Result<()> {
             let w = vm.data().lock().unwrap()["w"].as_tensor().clone();
             for k in steps {
                 tr.step(&(w.broadcast_add(b)? - &targets[k])?.sqr()?.sum_all()?)?;
@@ -566,8 +543,15 @@ mod tests {
         resumed.restore_optimizer(step, &state)?;
         run(&mut resumed, &vm2, &b2, 3..5)?;
         for name in ["w", "b"] {
-            let (x, y) = (vm.data().lock().unwrap()[name].as_tensor().clone(), vm2.data().lock().unwrap()[name].as_tensor().clone());
-            assert_eq!(x.flatten_all()?.to_vec1::<f32>()?, y.flatten_all()?.to_vec1::<f32>()?, "{name}");
+            let (x, y) = (
+                vm.data().lock().unwrap()[name].as_tensor().clone(),
+                vm2.data().lock().unwrap()[name].as_tensor().clone(),
+            );
+            assert_eq!(
+                x.flatten_all()?.to_vec1::<f32>()?,
+                y.flatten_all()?.to_vec1::<f32>()?,
+                "{name}"
+            );
         }
         assert_eq!(resumed.steps_done(), 5);
         // A state missing a variable is refused.
@@ -583,11 +567,7 @@ mod tests {
         let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(4);
         let init = crate::rng::randn(&mut rng, (3, 5), &dev)?;
         let (a, b) = (Var::from_tensor(&init)?, Var::from_tensor(&init.copy()?)?);
-        let params = ParamsAdamW {
-            lr: 0.05,
-            weight_decay: 0.1,
-            ..ParamsAdamW::default()
-        };
+        let params = ParamsAdamW { lr: 0.05, weight_decay: 0.1, ..ParamsAdamW::default() };
         let mut fused = Adam::new(std::slice::from_ref(&a), params.clone())?;
         assert!(matches!(fused, Adam::Fused { .. }));
         let mut reference = AdamW::new(vec![b.clone()], params)?;
@@ -600,10 +580,7 @@ mod tests {
             reference.set_learning_rate(lr);
             reference.step(&loss(&b)?.backward()?)?;
         }
-        let diff = (a.as_tensor() - b.as_tensor())?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
+        let diff = (a.as_tensor() - b.as_tensor())?.abs()?.max_all()?.to_scalar::<f32>()?;
         let moved = (a.as_tensor() - &init)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff < 1e-6 && moved > 0.01, "differs by {diff}, moved {moved}");
         Ok(())
@@ -623,7 +600,11 @@ mod tests {
         // 1 - 10^-0.75 = 0.822172; (1 + 9) / (10 + 9) = 0.526316.
         assert!((power.current_decay() - 0.822_172).abs() < 1e-6, "{}", power.current_decay());
         assert!((plain.current_decay() - 10.0 / 19.0).abs() < 1e-12);
-        assert_eq!(Ema::new(&vm, 0.5, Some(0.75))?.current_decay(), 0.0, "1 - 1^-p at the first update");
+        assert_eq!(
+            Ema::new(&vm, 0.5, Some(0.75))?.current_decay(),
+            0.0,
+            "1 - 1^-p at the first update"
+        );
         Ok(())
     }
 }

@@ -18,12 +18,7 @@ use crate::tenma::{FrozenEncoder, Tenma, TenmaConfig, VisionInput};
 pub type BoxedPolicy = Box<dyn Policy + Send + Sync>;
 
 /// Names as written into checkpoints and used in configs/policies/<name>.toml.
-pub const POLICIES: [&str; 4] = [
-    Tenma::KIND,
-    DitPolicy::KIND,
-    DiffusionPolicy::KIND,
-    Octo::KIND,
-];
+pub const POLICIES: [&str; 4] = [Tenma::KIND, DitPolicy::KIND, DiffusionPolicy::KIND, Octo::KIND];
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "policy", content = "config", rename_all = "snake_case")]
@@ -113,15 +108,24 @@ impl PolicyConfig {
 
     /// The controlled comparison's variant: every policy sees the same tokens of `encoder`,
     /// `dim` wide, pooled to `per_camera` per frame, in place of its own image encoder.
-    pub fn with_controlled_vision(self, encoder: FrozenEncoder, dim: usize, per_camera: usize) -> Self {
+    pub fn with_controlled_vision(
+        self,
+        encoder: FrozenEncoder,
+        dim: usize,
+        per_camera: usize,
+    ) -> Self {
         let own = BaselineVision::Tokens { dim, per_camera, encoder };
         match self {
             PolicyConfig::Tenma(c) => PolicyConfig::Tenma(TenmaConfig {
                 vision: VisionInput::Tokens { dim, per_camera: Some(per_camera), encoder },
                 ..c
             }),
-            PolicyConfig::DitPolicy(c) => PolicyConfig::DitPolicy(DitPolicyConfig { vision: own, ..c }),
-            PolicyConfig::DiffusionPolicy(c) => PolicyConfig::DiffusionPolicy(DiffusionPolicyConfig { vision: own, ..c }),
+            PolicyConfig::DitPolicy(c) => {
+                PolicyConfig::DitPolicy(DitPolicyConfig { vision: own, ..c })
+            }
+            PolicyConfig::DiffusionPolicy(c) => {
+                PolicyConfig::DiffusionPolicy(DiffusionPolicyConfig { vision: own, ..c })
+            }
             PolicyConfig::Octo(c) => PolicyConfig::Octo(OctoConfig { vision: own, ..c }),
         }
     }
@@ -242,10 +246,8 @@ impl PolicyConfig {
 /// The policy name and configuration a checkpoint directory holds.
 pub fn checkpoint_config(dir: &Path) -> Result<PolicyConfig> {
     let path = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|source| Error::Io {
-        path: path.clone(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(&path)
+        .map_err(|source| Error::Io { path: path.clone(), source })?;
     serde_json::from_str(&text).map_err(|source| Error::Json { path, source })
 }
 
@@ -264,9 +266,14 @@ mod tests {
         let paper = PolicyConfig::paper("tenma")?;
         assert_eq!(paper.frozen_encoder(), Some(FrozenEncoder::Dinov2Small));
         // Configurations (and run hashes) from before the choice existed stay the same.
-        assert!(paper.config_json()["vision"].get("encoder").is_none(), "{}", paper.config_json()["vision"]);
+        assert!(
+            paper.config_json()["vision"].get("encoder").is_none(),
+            "{}",
+            paper.config_json()["vision"]
+        );
         let mut json = paper.config_json();
-        json["vision"] = serde_json::json!({ "kind": "tokens", "dim": 112, "encoder": "efficientnet_lite0" });
+        json["vision"] =
+            serde_json::json!({ "kind": "tokens", "dim": 112, "encoder": "efficientnet_lite0" });
         let effnet = PolicyConfig::from_json("tenma", json)?;
         assert_eq!(effnet.frozen_encoder(), Some(FrozenEncoder::EfficientnetLite0));
         assert_eq!(effnet.token_dim(), Some(112));
@@ -276,11 +283,26 @@ mod tests {
         assert!(PolicyConfig::from_json("tenma", bad).is_err(), "an unknown encoder is refused");
         // A baseline in the controlled comparison names its encoder the same way: DINOv2-S's
         // implicitly, any other in its configuration, which round-trips.
-        let dit = PolicyConfig::paper("dit_policy")?.with_controlled_vision(FrozenEncoder::Dinov2Small, 384, 4);
+        let dit = PolicyConfig::paper("dit_policy")?.with_controlled_vision(
+            FrozenEncoder::Dinov2Small,
+            384,
+            4,
+        );
         assert_eq!(dit.frozen_encoder(), Some(FrozenEncoder::Dinov2Small));
-        assert!(dit.config_json()["vision"].get("encoder").is_none(), "{}", dit.config_json()["vision"]);
-        let dit = PolicyConfig::paper("dit_policy")?.with_controlled_vision(FrozenEncoder::EfficientnetLite0, 112, 4);
-        assert_eq!((dit.frozen_encoder(), dit.token_dim()), (Some(FrozenEncoder::EfficientnetLite0), Some(112)));
+        assert!(
+            dit.config_json()["vision"].get("encoder").is_none(),
+            "{}",
+            dit.config_json()["vision"]
+        );
+        let dit = PolicyConfig::paper("dit_policy")?.with_controlled_vision(
+            FrozenEncoder::EfficientnetLite0,
+            112,
+            4,
+        );
+        assert_eq!(
+            (dit.frozen_encoder(), dit.token_dim()),
+            (Some(FrozenEncoder::EfficientnetLite0), Some(112))
+        );
         assert_eq!(PolicyConfig::from_json("dit_policy", dit.config_json())?, dit);
         assert_eq!(PolicyConfig::paper("dit_policy")?.frozen_encoder(), None);
         Ok(())
@@ -376,11 +398,7 @@ mod tests {
             }
         });
         assert!(other.load(&dir, &dev).is_err());
-        let msg = PolicyConfig::paper("tenma")?
-            .load(&dir, &dev)
-            .err()
-            .unwrap()
-            .to_string();
+        let msg = PolicyConfig::paper("tenma")?.load(&dir, &dev).err().unwrap().to_string();
         assert!(msg.contains("dit_policy"), "{msg}");
         // Its weights under another seed (a setting that leaves the shapes alone) are the same
         // weights; under another width they are refused.

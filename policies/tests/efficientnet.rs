@@ -13,7 +13,8 @@ fn root() -> PathBuf {
 }
 
 #[test]
-fn tokens_match_the_numpy_reference_on_the_real_weights() -> Result<(), Box<dyn std::error::Error>> {
+fn tokens_match_the_numpy_reference_on_the_real_weights() -> Result<(), Box<dyn std::error::Error>>
+{
     let weights = root().join("third_party/efficientnet/efficientnet_lite0.safetensors");
     assert!(weights.is_file(), "{} is missing: run `just setup`", weights.display());
     let model = EfficientNetLite0::load(&weights, &Device::Cpu)?;

@@ -3,9 +3,9 @@
 
 use candle_core::{DType, Device, Tensor};
 use policies::Result;
+use policies::diffusion::Prediction;
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use policies::rng::randn;
-use policies::diffusion::Prediction;
 use policies::tenma::{
     EncoderAttention, LanguageInput, ObsAlignment, Tenma, TenmaConfig, VisionInput,
 };
@@ -28,10 +28,7 @@ fn config() -> TenmaConfig {
         proprio_dim: 4,
         action_dim: 3,
         vision: VisionInput::Patch { patch_size: 4 },
-        language: LanguageInput::Learned {
-            vocab_size: 8,
-            dim: 8,
-        },
+        language: LanguageInput::Learned { vocab_size: 8, dim: 8 },
         encoder_attention: EncoderAttention::Factorized,
         obs_alignment: ObsAlignment::Chunked,
         train_timesteps: 1000,
@@ -50,26 +47,17 @@ fn config() -> TenmaConfig {
 /// `copies` times.
 fn dataset(cfg: &TenmaConfig, copies: usize) -> Result<Batch> {
     let dev = Device::Cpu;
-    let (t, n, a, p) = (
-        cfg.obs_horizon,
-        cfg.action_horizon,
-        cfg.action_dim,
-        cfg.proprio_dim,
-    );
+    let (t, n, a, p) = (cfg.obs_horizon, cfg.action_horizon, cfg.action_dim, cfg.proprio_dim);
     let mut rng = SmallRng::seed_from_u64(42);
     let one = |rng: &mut SmallRng, shape: &[usize], scale: f64| -> Result<Tensor> {
         let x = randn(rng, [&[SAMPLES][..], shape].concat(), &dev)?;
         Ok(Tensor::cat(&vec![(x * scale)?; copies], 0)?)
     };
-    let pixels = one(&mut rng, &[t, 3, 8, 8], 0.25)?
-        .affine(1.0, 0.5)?
-        .clamp(0f32, 1f32)?;
+    let pixels = one(&mut rng, &[t, 3, 8, 8], 0.25)?.affine(1.0, 0.5)?.clamp(0f32, 1f32)?;
     let proprio = one(&mut rng, &[t, p], 0.5)?;
     let action = one(&mut rng, &[n, a], 0.4)?.clamp(-0.9f32, 0.9f32)?;
     let b = SAMPLES * copies;
-    let ids: Vec<u32> = (0..b * 2)
-        .map(|k| ((k / 2) % SAMPLES * 2 + k % 2) as u32)
-        .collect();
+    let ids: Vec<u32> = (0..b * 2).map(|k| ((k / 2) % SAMPLES * 2 + k % 2) as u32).collect();
     Ok(Batch {
         obs: ObsWindow {
             cameras: vec![Camera::Pixels(pixels)],
@@ -132,10 +120,7 @@ fn overfits(prediction: Prediction) -> Result<()> {
     // Each sample must be nearest to its own observation's chunk, not to another mode.
     for i in 0..SAMPLES {
         let dist = |j: usize| -> Result<f32> {
-            Ok((sampled.get(i)? - eval.action.get(j)?)?
-                .abs()?
-                .mean_all()?
-                .to_scalar::<f32>()?)
+            Ok((sampled.get(i)? - eval.action.get(j)?)?.abs()?.mean_all()?.to_scalar::<f32>()?)
         };
         let row: Vec<f32> = (0..SAMPLES).map(dist).collect::<Result<_>>()?;
         println!("sample {i}: mean |err| to each training chunk {row:?}");
@@ -145,14 +130,9 @@ fn overfits(prediction: Prediction) -> Result<()> {
         );
     }
     let err = (sampled - &eval.action)?.abs()?;
-    let (mean_err, max_err) = (
-        err.mean_all()?.to_scalar::<f32>()?,
-        err.max_all()?.to_scalar::<f32>()?,
-    );
+    let (mean_err, max_err) =
+        (err.mean_all()?.to_scalar::<f32>()?, err.max_all()?.to_scalar::<f32>()?);
     println!("DDIM (7 steps) vs training actions: mean |err| {mean_err:.4}, max {max_err:.4}");
-    assert!(
-        mean_err < 0.1 && max_err < 0.35,
-        "samples are far from the training actions"
-    );
+    assert!(mean_err < 0.1 && max_err < 0.35, "samples are far from the training actions");
     Ok(())
 }

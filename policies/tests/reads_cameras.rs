@@ -43,7 +43,18 @@ struct Toy {
 
 impl Default for Toy {
     fn default() -> Self {
-        Self { cameras: 1, static_distractors: true, image: 32, grid: 4, keypoints: 0, pooled: false, dim: 32, layers: 2, lr: 2e-3, steps: 400 }
+        Self {
+            cameras: 1,
+            static_distractors: true,
+            image: 32,
+            grid: 4,
+            keypoints: 0,
+            pooled: false,
+            dim: 32,
+            layers: 2,
+            lr: 2e-3,
+            steps: 400,
+        }
     }
 }
 
@@ -53,7 +64,10 @@ impl Toy {
     /// `TOY_STEPS` applied.
     fn from_env() -> Self {
         fn var<T: std::str::FromStr>(name: &str, default: T) -> T {
-            std::env::var(name).ok().map(|v| v.parse().unwrap_or_else(|_| panic!("{name}={v} does not parse"))).unwrap_or(default)
+            std::env::var(name)
+                .ok()
+                .map(|v| v.parse().unwrap_or_else(|_| panic!("{name}={v} does not parse")))
+                .unwrap_or(default)
         }
         let d = Self::default();
         Self {
@@ -85,7 +99,12 @@ impl Toy {
             action_horizon: 4,
             proprio_dim: 4,
             action_dim: 2,
-            vision: VisionInput::Stem { patch_size: self.image / self.grid, width: 8, keypoints: self.keypoints, grid_positions: true },
+            vision: VisionInput::Stem {
+                patch_size: self.image / self.grid,
+                width: 8,
+                keypoints: self.keypoints,
+                grid_positions: true,
+            },
             language: LanguageInput::Learned { vocab_size: 4, dim: 8 },
             encoder_attention: EncoderAttention::Factorized,
             noise_samples: 2,
@@ -114,13 +133,16 @@ impl Toy {
                 }
             }
         }
-        let mut cameras = vec![Camera::Pixels(Tensor::from_vec(pixels, (b, h, 3, size, size), &dev)?)];
+        let mut cameras =
+            vec![Camera::Pixels(Tensor::from_vec(pixels, (b, h, 3, size, size), &dev)?)];
         for c in 1..self.cameras {
             let shape = (b, h, 3, size, size);
             cameras.push(Camera::Pixels(if self.static_distractors {
                 let mut rng = SmallRng::seed_from_u64(c as u64);
                 let one: Vec<f32> = (0..3 * plane).map(|_| rng.random::<f32>()).collect();
-                Tensor::from_vec(one, (1, 1, 3, size, size), &dev)?.broadcast_as(shape)?.contiguous()?
+                Tensor::from_vec(one, (1, 1, 3, size, size), &dev)?
+                    .broadcast_as(shape)?
+                    .contiguous()?
             } else {
                 Tensor::rand(0f32, 1.0, shape, &dev)?
             }));
@@ -176,7 +198,8 @@ impl Toy {
             model.reseed(1);
             let got = model.act(&eval.obs, &eval.prompt)?.mean((1, 2))?.to_vec1::<f32>()?;
             let want = eval.action.mean((1, 2))?.to_vec1::<f32>()?;
-            let err = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).sum::<f32>() / want.len() as f32;
+            let err =
+                got.iter().zip(&want).map(|(g, w)| (g - w).abs()).sum::<f32>() / want.len() as f32;
             Ok((got, want, err))
         };
         let (got, want, mean_err) = score(&held_out)?;
@@ -198,7 +221,10 @@ fn tenma_locates_an_object_it_was_not_shown_at() -> Result<()> {
     let (err, blind) = Toy::default().train_and_score()?;
     // Measured (this seed): 0.10 with the grid positions; 0.33 without them at 400 steps
     // (0.08 at 800): the quick profile's stem turns them on for that reason.
-    assert!(err < 0.5 * blind, "the sampled chunks do not follow the square: mean |err| {err} vs {blind} for a blind guess");
+    assert!(
+        err < 0.5 * blind,
+        "the sampled chunks do not follow the square: mean |err| {err} vs {blind} for a blind guess"
+    );
     Ok(())
 }
 

@@ -38,7 +38,8 @@ impl Side {
     }
 }
 
-pub const JOINTS: [&str; 6] = ["shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3"];
+pub const JOINTS: [&str; 6] =
+    ["shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3"];
 pub const DOF: usize = JOINTS.len();
 
 /// Each finger slides this far from the centre line: the jaw opens to twice this.
@@ -60,14 +61,8 @@ pub const TCP_OFFSET: f64 = PALM + FINGER - TCP_TO_PAD_TIP;
 pub const TCP_TO_PAD_TIP: f64 = 0.015;
 
 /// Joint limits in radians, per joint (UR-style +-2 pi would only invite wrap-around solutions).
-pub const JOINT_RANGE: [[f64; 2]; DOF] = [
-    [-3.0, 3.0],
-    [-2.0, 2.0],
-    [-2.8, 2.8],
-    [-3.0, 3.0],
-    [-3.0, 3.0],
-    [-3.0, 3.0],
-];
+pub const JOINT_RANGE: [[f64; 2]; DOF] =
+    [[-3.0, 3.0], [-2.0, 2.0], [-2.8, 2.8], [-3.0, 3.0], [-3.0, 3.0], [-3.0, 3.0]];
 
 /// The home configuration: wrist link level, tool pointing straight down about 0.29 m above the
 /// table and 0.44 m in front of the base (lift + elbow + wrist 1 = pi/2 keeps the tool vertical).
@@ -92,7 +87,13 @@ pub fn wrist_camera(side: Side) -> String {
 /// MJCF of one arm mounted at `base_pos` with yaw `base_yaw` in radians (its +x faces the
 /// workspace). Angles in the scene are radians throughout: joint ranges and ctrlranges too.
 /// Arm links collide with the world (contype 2, conaffinity 1) but not with each other.
-pub fn mjcf(side: Side, base_pos: [f64; 3], base_yaw: f64, link_rgba: &str, joint_rgba: &str) -> String {
+pub fn mjcf(
+    side: Side,
+    base_pos: [f64; 3],
+    base_yaw: f64,
+    link_rgba: &str,
+    joint_rgba: &str,
+) -> String {
     let s = side.name();
     let j = |name: &str| joint_name(side, name);
     let [bx, by, bz] = base_pos;
@@ -161,7 +162,11 @@ pub fn mjcf(side: Side, base_pos: [f64; 3], base_yaw: f64, link_rgba: &str, join
 const WRIST_CAMERA_OFFSET: f64 = 0.07;
 
 fn wrist_camera_xyaxes() -> String {
-    let xy = crate::rotation::look_at_xyaxes([WRIST_CAMERA_OFFSET, 0.0, 0.0], [0.0, 0.0, 0.2], [1.0, 0.0, 0.0]);
+    let xy = crate::rotation::look_at_xyaxes(
+        [WRIST_CAMERA_OFFSET, 0.0, 0.0],
+        [0.0, 0.0, 0.2],
+        [1.0, 0.0, 0.0],
+    );
     xy.map(|v| format!("{v:.6}")).join(" ")
 }
 

@@ -50,9 +50,9 @@ impl CameraRig {
         let cameras = names
             .iter()
             .map(|&n| {
-                let id = model
-                    .name_to_id(MjtObjBase::mjOBJ_CAMERA, n)
-                    .ok_or_else(|| SimError::MissingElement { kind: "camera", name: n.to_string() })?;
+                let id = model.name_to_id(MjtObjBase::mjOBJ_CAMERA, n).ok_or_else(|| {
+                    SimError::MissingElement { kind: "camera", name: n.to_string() }
+                })?;
                 Ok((n.to_string(), id))
             })
             .collect::<Result<Vec<_>>>()?;
@@ -85,7 +85,10 @@ impl CameraRig {
             self.renderer.set_camera(MjvCamera::new_fixed(id));
             self.renderer.sync_data(data).map_err(|e| SimError::Renderer(format!("{e:?}")))?;
             self.renderer.render().map_err(|e| SimError::Renderer(format!("{e:?}")))?;
-            let rgb = self.renderer.rgb_flat().ok_or_else(|| SimError::Renderer("RGB output disabled".into()))?;
+            let rgb = self
+                .renderer
+                .rgb_flat()
+                .ok_or_else(|| SimError::Renderer("RGB output disabled".into()))?;
             images.push(Image { width: self.width, height: self.height, rgb: rgb.to_vec() });
         }
         Ok(images)

@@ -102,7 +102,8 @@ impl RobotSpec {
         let mut names = Vec::new();
         for (a, arm) in self.arms.iter().enumerate() {
             match self.action_mode {
-                ActionMode::Joint => names.extend(arm.joints.iter().map(|j| format!("arm{a}.joint_pos.{}", short(j)))),
+                ActionMode::Joint => names
+                    .extend(arm.joints.iter().map(|j| format!("arm{a}.joint_pos.{}", short(j)))),
                 ActionMode::EndEffector => names.extend(tool_pose_names(a)),
             }
             names.push(format!("arm{a}.gripper"));
@@ -122,7 +123,13 @@ fn tool_pose_names(arm: usize) -> impl Iterator<Item = String> {
 }
 
 impl Robot {
-    pub const ALL: [Robot; 5] = [Robot::AlohaViperX, Robot::FrankaPanda, Robot::Ur5eRobotiq, Robot::KinovaJaco, Robot::Fr5Single];
+    pub const ALL: [Robot; 5] = [
+        Robot::AlohaViperX,
+        Robot::FrankaPanda,
+        Robot::Ur5eRobotiq,
+        Robot::KinovaJaco,
+        Robot::Fr5Single,
+    ];
 
     /// The embodiment id the standardizer keys its statistics by.
     pub fn id(self) -> &'static str {
@@ -162,7 +169,9 @@ impl Robot {
     }
 
     pub fn spec(self) -> RobotSpec {
-        let names = |prefix: &str, joints: &[&str]| joints.iter().map(|j| format!("{prefix}{j}")).collect::<Vec<_>>();
+        let names = |prefix: &str, joints: &[&str]| {
+            joints.iter().map(|j| format!("{prefix}{j}")).collect::<Vec<_>>()
+        };
         let grip = |joint: String, open: f64, closed: f64| GripperJoint { joint, open, closed };
         let strings = |v: &[&str]| v.iter().map(|s| s.to_string()).collect();
         match self {
@@ -170,9 +179,22 @@ impl Robot {
                 let viperx = |side: &str| {
                     let p = format!("vx300s_{side}/");
                     ArmSpec {
-                        joints: names(&p, &["waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate"]),
+                        joints: names(
+                            &p,
+                            &[
+                                "waist",
+                                "shoulder",
+                                "elbow",
+                                "forearm_roll",
+                                "wrist_angle",
+                                "wrist_rotate",
+                            ],
+                        ),
                         // The two fingers slide apart: one towards +y, one towards -y.
-                        gripper: vec![grip(format!("{p}left_finger"), 0.057, 0.021), grip(format!("{p}right_finger"), -0.057, -0.021)],
+                        gripper: vec![
+                            grip(format!("{p}left_finger"), 0.057, 0.021),
+                            grip(format!("{p}right_finger"), -0.057, -0.021),
+                        ],
                         // The calibration point ACT's scene marks between the fingertips, 15 cm
                         // along the gripper link.
                         tcp_site: Some(format!("cali_{side}_site1")),
@@ -192,8 +214,14 @@ impl Robot {
             Robot::FrankaPanda => RobotSpec {
                 robot: self,
                 arms: vec![ArmSpec {
-                    joints: names("arm/", &["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7"]),
-                    gripper: vec![grip("gripper/finger_joint1".into(), 0.04, 0.0), grip("gripper/finger_joint2".into(), -0.04, 0.0)],
+                    joints: names(
+                        "arm/",
+                        &["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7"],
+                    ),
+                    gripper: vec![
+                        grip("gripper/finger_joint1".into(), 0.04, 0.0),
+                        grip("gripper/finger_joint2".into(), -0.04, 0.0),
+                    ],
                     tcp_site: Some("gripper/grip_site".into()),
                     // robosuite's `Panda.init_qpos`.
                     home: vec![0.0, PI / 16.0, 0.0, -PI / 2.0 - PI / 3.0, 0.0, PI - 0.2, PI / 4.0],
@@ -205,9 +233,22 @@ impl Robot {
             Robot::Ur5eRobotiq => RobotSpec {
                 robot: self,
                 arms: vec![ArmSpec {
-                    joints: names("arm/", &["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]),
+                    joints: names(
+                        "arm/",
+                        &[
+                            "shoulder_pan_joint",
+                            "shoulder_lift_joint",
+                            "elbow_joint",
+                            "wrist_1_joint",
+                            "wrist_2_joint",
+                            "wrist_3_joint",
+                        ],
+                    ),
                     // The linkage is driven through both driver joints (0 open, 0.8 closed).
-                    gripper: vec![grip("gripper/right_driver_joint".into(), 0.0, 0.8), grip("gripper/left_driver_joint".into(), 0.0, 0.8)],
+                    gripper: vec![
+                        grip("gripper/right_driver_joint".into(), 0.0, 0.8),
+                        grip("gripper/left_driver_joint".into(), 0.0, 0.8),
+                    ],
                     tcp_site: Some("gripper/pinch".into()),
                     // Menagerie's `home` keyframe turned to face the table (the base is mounted
                     // rotated by pi): the tool 0.33 m above the table, pointing down.
@@ -220,8 +261,14 @@ impl Robot {
             Robot::KinovaJaco => RobotSpec {
                 robot: self,
                 arms: vec![ArmSpec {
-                    joints: names("arm/", &["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6"]),
-                    gripper: ["finger_1", "finger_2", "finger_3"].iter().map(|f| grip(format!("gripper/{f}"), 0.15, 1.35)).collect(),
+                    joints: names(
+                        "arm/",
+                        &["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6"],
+                    ),
+                    gripper: ["finger_1", "finger_2", "finger_3"]
+                        .iter()
+                        .map(|f| grip(format!("gripper/{f}"), 0.15, 1.35))
+                        .collect(),
                     tcp_site: Some("gripper/pinchsite".into()),
                     // dm_control's XML has none (and joint 2's limits exclude zero): the hand
                     // 0.19 m above the table pointing straight down (`tool_down(5 pi / 16)` by IK),
@@ -237,8 +284,19 @@ impl Robot {
             Robot::Fr5Single => RobotSpec {
                 robot: self,
                 arms: vec![ArmSpec {
-                    joints: arm::JOINTS.iter().map(|j| format!("arm/{}", arm::joint_name(Side::Right, j))).collect(),
-                    gripper: (0..2).map(|f| grip(format!("arm/{}", arm::finger_joint(Side::Right, f)), arm::FINGER_TRAVEL, 0.0)).collect(),
+                    joints: arm::JOINTS
+                        .iter()
+                        .map(|j| format!("arm/{}", arm::joint_name(Side::Right, j)))
+                        .collect(),
+                    gripper: (0..2)
+                        .map(|f| {
+                            grip(
+                                format!("arm/{}", arm::finger_joint(Side::Right, f)),
+                                arm::FINGER_TRAVEL,
+                                0.0,
+                            )
+                        })
+                        .collect(),
                     tcp_site: Some(format!("arm/{}", arm::tcp_site(Side::Right))),
                     home: arm::HOME.to_vec(),
                 }],
@@ -258,9 +316,13 @@ impl Robot {
         let load = |file: &str| {
             let path = dir.join(file);
             if !path.is_file() {
-                return Err(SimError::Compile(format!("no robot model at {} (run `just setup`, or set TENMA_ROBOTS)", path.display())));
+                return Err(SimError::Compile(format!(
+                    "no robot model at {} (run `just setup`, or set TENMA_ROBOTS)",
+                    path.display()
+                )));
             }
-            MjSpec::from_xml(&path).map_err(|e| SimError::Compile(format!("{}: {e}", path.display())))
+            MjSpec::from_xml(&path)
+                .map_err(|e| SimError::Compile(format!("{}: {e}", path.display())))
         };
         let mut spec = match self {
             Robot::AlohaViperX => {
@@ -268,7 +330,8 @@ impl Robot {
                 let mut spec = load("aloha/bimanual_viperx_transfer_cube.xml")?;
                 let cube = spec.body_mut("box").ok_or_else(|| missing("body", "box"))?;
                 // SAFETY: the cube is deleted once and no handle into the spec is kept.
-                unsafe { cube.delete() }.map_err(|e| SimError::Compile(format!("deleting ALOHA's cube: {e}")))?;
+                unsafe { cube.delete() }
+                    .map_err(|e| SimError::Compile(format!("deleting ALOHA's cube: {e}")))?;
                 add_marker(&mut spec);
                 // The tabletop mesh's contacts spun a light cube around on their own; an unseen
                 // box of the mesh's extent (x +-0.61, y +-0.381 about 0.6, z -0.03..0) collides
@@ -287,26 +350,44 @@ impl Robot {
             Robot::FrankaPanda => {
                 let mut world = on_table("", &[("front", FRONT)], load("panda/robot.xml")?)?;
                 let mut hand = load("panda/panda_gripper.xml")?;
-                let wrist = world.body_mut("arm/right_hand").ok_or_else(|| missing("body", "arm/right_hand"))?;
-                wrist.attach_by_deep_copy(&mut hand, "gripper/", "").map_err(|e| attach_error("the Panda hand", e))?;
+                let wrist = world
+                    .body_mut("arm/right_hand")
+                    .ok_or_else(|| missing("body", "arm/right_hand"))?;
+                wrist
+                    .attach_by_deep_copy(&mut hand, "gripper/", "")
+                    .map_err(|e| attach_error("the Panda hand", e))?;
                 world
             }
             Robot::Ur5eRobotiq => {
                 let options = format!("<option {GRASP_CONTACTS}/>");
-                let mut world = on_table(&options, &[("front", FRONT), ("side", [0.45, -1.0, 0.55])], load("ur5e/ur5e.xml")?)?;
+                let mut world = on_table(
+                    &options,
+                    &[("front", FRONT), ("side", [0.45, -1.0, 0.55])],
+                    load("ur5e/ur5e.xml")?,
+                )?;
                 let mut hand = load("robotiq_2f85/2f85.xml")?;
-                let wrist = world.site_mut("arm/attachment_site").ok_or_else(|| missing("site", "arm/attachment_site"))?;
-                wrist.attach_by_deep_copy(&mut hand, "gripper/", "").map_err(|e| attach_error("the 2F-85", e))?;
+                let wrist = world
+                    .site_mut("arm/attachment_site")
+                    .ok_or_else(|| missing("site", "arm/attachment_site"))?;
+                wrist
+                    .attach_by_deep_copy(&mut hand, "gripper/", "")
+                    .map_err(|e| attach_error("the 2F-85", e))?;
                 world
             }
             Robot::KinovaJaco => {
                 // A three-finger grasp slips under MuJoCo's default pyramidal friction cone
                 // (pick 6/20 with this home).
-                let options = format!(r#"<option {GRASP_CONTACTS}><flag nativeccd="disable"/></option>"#);
-                let mut world = on_table(&options, &[("front", FRONT)], load("jaco/jaco_arm.xml")?)?;
+                let options =
+                    format!(r#"<option {GRASP_CONTACTS}><flag nativeccd="disable"/></option>"#);
+                let mut world =
+                    on_table(&options, &[("front", FRONT)], load("jaco/jaco_arm.xml")?)?;
                 let mut hand = load("jaco/jaco_hand.xml")?;
-                let wrist = world.site_mut("arm/wristsite").ok_or_else(|| missing("site", "arm/wristsite"))?;
-                wrist.attach_by_deep_copy(&mut hand, "gripper/", "").map_err(|e| attach_error("the Jaco hand", e))?;
+                let wrist = world
+                    .site_mut("arm/wristsite")
+                    .ok_or_else(|| missing("site", "arm/wristsite"))?;
+                wrist
+                    .attach_by_deep_copy(&mut hand, "gripper/", "")
+                    .map_err(|e| attach_error("the Jaco hand", e))?;
                 world
             }
             Robot::Fr5Single => {
@@ -317,7 +398,8 @@ impl Robot {
                     arm::mjcf(Side::Right, [0.0; 3], 0.0, "0.8 0.8 0.82 1", "0.3 0.3 0.35 1"),
                     arm::actuators_mjcf(Side::Right)
                 );
-                let arm = MjSpec::from_xml_string(&xml).map_err(|e| SimError::Compile(e.to_string()))?;
+                let arm =
+                    MjSpec::from_xml_string(&xml).map_err(|e| SimError::Compile(e.to_string()))?;
                 // The main scene's physics options (scene.rs).
                 let options = r#"<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="5"/>"#;
                 on_table(options, &[("front", FRONT)], arm)?
@@ -328,12 +410,24 @@ impl Robot {
             // 50 g, its inertia given outright: ALOHA's compiler takes inertia from geom groups
             // 4-5 only, which cameras do not draw.
             let (mass, edge) = (0.05, 2.0 * OBJECT_HALF);
-            let cube = spec.world_body_mut().add_body().with_name(OBJECT).with_pos([x + 0.45, y, z + OBJECT_HALF]);
-            cube.with_mass(mass).with_ipos([0.0; 3]).with_inertia([mass * edge * edge / 6.0; 3]).with_explicitinertial(true);
+            let cube = spec.world_body_mut().add_body().with_name(OBJECT).with_pos([
+                x + 0.45,
+                y,
+                z + OBJECT_HALF,
+            ]);
+            cube.with_mass(mass)
+                .with_ipos([0.0; 3])
+                .with_inertia([mass * edge * edge / 6.0; 3])
+                .with_explicitinertial(true);
             cube.add_free_joint().with_name(OBJECT);
-            cube.add_geom().with_name(OBJECT).with_type(MjtGeomBase::mjGEOM_BOX).with_size([OBJECT_HALF; 3]).with_rgba([0.2, 0.4, 0.9, 1.0]);
+            cube.add_geom()
+                .with_name(OBJECT)
+                .with_type(MjtGeomBase::mjGEOM_BOX)
+                .with_size([OBJECT_HALF; 3])
+                .with_rgba([0.2, 0.4, 0.9, 1.0]);
         }
-        let mut model = spec.compile().map_err(|e| SimError::Compile(format!("{}: {e}", self.id())))?;
+        let mut model =
+            spec.compile().map_err(|e| SimError::Compile(format!("{}: {e}", self.id())))?;
         // The robots' own actuators (torque motors, servos of several gains, none at all) are
         // off: `RobotSim::step_toward` drives every joint the same way. No shadows and no
         // multisampling, as in the main scene (`scene.rs`): with them a reach episode's frames
@@ -394,7 +488,12 @@ pub const OBJECT_HALF: f64 = 0.025;
 
 /// Adds the [`TARGET`] marker to a world, parked below the floor.
 fn add_marker(spec: &mut MjSpec) {
-    let marker = spec.world_body_mut().add_body().with_name(TARGET).with_mocap(true).with_pos([0.0, 0.0, -1.0]);
+    let marker = spec
+        .world_body_mut()
+        .add_body()
+        .with_name(TARGET)
+        .with_mocap(true)
+        .with_pos([0.0, 0.0, -1.0]);
     marker
         .add_geom()
         .with_name(TARGET)
@@ -420,8 +519,12 @@ fn on_table(options: &str, cameras: &[(&str, [f64; 3])], mut arm: MjSpec) -> Res
         .iter()
         .map(|(name, [x, y, z])| {
             let pos = [mx + x, my + y, mz + z];
-            let xy = look_at_xyaxes(pos, target, [0.0, 0.0, 1.0]).map(|v| format!("{v:.6}")).join(" ");
-            format!("<camera name=\"{name}\" pos=\"{} {} {}\" xyaxes=\"{xy}\" fovy=\"60\"/>", pos[0], pos[1], pos[2])
+            let xy =
+                look_at_xyaxes(pos, target, [0.0, 0.0, 1.0]).map(|v| format!("{v:.6}")).join(" ");
+            format!(
+                "<camera name=\"{name}\" pos=\"{} {} {}\" xyaxes=\"{xy}\" fovy=\"60\"/>",
+                pos[0], pos[1], pos[2]
+            )
         })
         .collect();
     let [tx, ty] = TABLE_HALF;
@@ -436,7 +539,9 @@ fn on_table(options: &str, cameras: &[(&str, [f64; 3])], mut arm: MjSpec) -> Res
     let mut world = MjSpec::from_xml_string(&xml).map_err(|e| SimError::Compile(e.to_string()))?;
     add_marker(&mut world);
     let mount = world.site_mut("mount").expect("the world above has a mount site");
-    mount.attach_by_deep_copy(&mut arm, "arm/", "").map_err(|e| attach_error("the arm to the table", e))?;
+    mount
+        .attach_by_deep_copy(&mut arm, "arm/", "")
+        .map_err(|e| attach_error("the arm to the table", e))?;
     Ok(world)
 }
 
@@ -496,36 +601,56 @@ impl RobotSim {
 
     fn build(robot: Robot, dir: &Path, object: bool) -> Result<Self> {
         let (spec, model) = (robot.spec(), robot.build(dir, object)?);
-        let find = |kind, kind_name: &'static str, name: &str| model.name_to_id(kind, name).ok_or_else(|| missing(kind_name, name));
+        let find = |kind, kind_name: &'static str, name: &str| {
+            model.name_to_id(kind, name).ok_or_else(|| missing(kind_name, name))
+        };
         let joint = |name: &str| find(MjtObjBase::mjOBJ_JOINT, "joint", name);
-        let arms = spec
-            .arms
-            .iter()
-            .map(|arm| {
-                let ids = arm.joints.iter().map(|j| joint(j)).collect::<Result<Vec<_>>>()?;
-                let gripper = arm
-                    .gripper
-                    .iter()
-                    .map(|g| {
-                        let id = joint(&g.joint)?;
-                        let (qpos, dof) = (model.jnt_qposadr()[id] as usize, model.jnt_dofadr()[id] as usize);
-                        Ok(GripperIndex { qpos, dof, open: g.open, closed: g.closed })
+        let arms =
+            spec.arms
+                .iter()
+                .map(|arm| {
+                    let ids = arm.joints.iter().map(|j| joint(j)).collect::<Result<Vec<_>>>()?;
+                    let gripper = arm
+                        .gripper
+                        .iter()
+                        .map(|g| {
+                            let id = joint(&g.joint)?;
+                            let (qpos, dof) =
+                                (model.jnt_qposadr()[id] as usize, model.jnt_dofadr()[id] as usize);
+                            Ok(GripperIndex { qpos, dof, open: g.open, closed: g.closed })
+                        })
+                        .collect::<Result<Vec<_>>>()?;
+                    Ok(ArmIndex {
+                        qpos: ids.iter().map(|&i| model.jnt_qposadr()[i] as usize).collect(),
+                        dof: ids.iter().map(|&i| model.jnt_dofadr()[i] as usize).collect(),
+                        // A continuous joint (no limits in the model) turns one full turn.
+                        range: ids
+                            .iter()
+                            .map(|&i| {
+                                if model.jnt_limited()[i] {
+                                    model.jnt_range()[i]
+                                } else {
+                                    [-PI, PI]
+                                }
+                            })
+                            .collect(),
+                        gripper,
+                        tcp: arm
+                            .tcp_site
+                            .as_deref()
+                            .map(|s| find(MjtObjBase::mjOBJ_SITE, "site", s))
+                            .transpose()?,
                     })
-                    .collect::<Result<Vec<_>>>()?;
-                Ok(ArmIndex {
-                    qpos: ids.iter().map(|&i| model.jnt_qposadr()[i] as usize).collect(),
-                    dof: ids.iter().map(|&i| model.jnt_dofadr()[i] as usize).collect(),
-                    // A continuous joint (no limits in the model) turns one full turn.
-                    range: ids.iter().map(|&i| if model.jnt_limited()[i] { model.jnt_range()[i] } else { [-PI, PI] }).collect(),
-                    gripper,
-                    tcp: arm.tcp_site.as_deref().map(|s| find(MjtObjBase::mjOBJ_SITE, "site", s)).transpose()?,
                 })
-            })
-            .collect::<Result<_>>()?;
+                .collect::<Result<_>>()?;
         let target = find(MjtObjBase::mjOBJ_BODY, "mocap body", TARGET)?;
-        let target = usize::try_from(model.body_mocapid()[target]).map_err(|_| missing("mocap body", TARGET))?;
+        let target = usize::try_from(model.body_mocapid()[target])
+            .map_err(|_| missing("mocap body", TARGET))?;
         let object = object
-            .then(|| joint(OBJECT).map(|j| (model.jnt_qposadr()[j] as usize, model.jnt_dofadr()[j] as usize)))
+            .then(|| {
+                joint(OBJECT)
+                    .map(|j| (model.jnt_qposadr()[j] as usize, model.jnt_dofadr()[j] as usize))
+            })
             .transpose()?;
         let substeps = ((1.0 / CONTROL_HZ) / model.ffi().opt.timestep).round().max(1.0) as usize;
         let kin = MjData::new(Box::new(model.clone()));
@@ -571,7 +696,13 @@ impl RobotSim {
     /// 1 open) and updates the kinematics.
     pub fn place(&mut self, arm: usize, q: &[f64], opening: f64) {
         let index = &self.arms[arm];
-        assert_eq!(q.len(), index.qpos.len(), "{} arm {arm} has {} joints", self.spec.robot.id(), index.qpos.len());
+        assert_eq!(
+            q.len(),
+            index.qpos.len(),
+            "{} arm {arm} has {} joints",
+            self.spec.robot.id(),
+            index.qpos.len()
+        );
         for (&a, &v) in index.qpos.iter().zip(q) {
             self.data.qpos_mut()[a] = v;
         }
@@ -594,7 +725,14 @@ impl RobotSim {
 
     /// Joint angles of arm `arm` that put its tool site at `target` (its whole pose or only its
     /// position), on scratch data; `None` for an arm without a tool site.
-    pub fn solve_ik(&mut self, arm: usize, goal: Goal, target: &Pose, q_init: &[f64], params: &IkParams) -> Option<IkSolution> {
+    pub fn solve_ik(
+        &mut self,
+        arm: usize,
+        goal: Goal,
+        target: &Pose,
+        q_init: &[f64],
+        params: &IkParams,
+    ) -> Option<IkSolution> {
         let chain = self.arms[arm].chain()?;
         Some(ik::solve(&mut self.kin, chain, goal, target, q_init, params))
     }
@@ -607,7 +745,9 @@ impl RobotSim {
             match self.spec.action_mode {
                 ActionMode::Joint => out.extend(q[a].iter().map(|&v| v as f32)),
                 ActionMode::EndEffector => {
-                    let pose = self.tool_pose_at(a, &q[a]).expect("end-effector embodiments have tool sites");
+                    let pose = self
+                        .tool_pose_at(a, &q[a])
+                        .expect("end-effector embodiments have tool sites");
                     out.extend(pose.pos.iter().map(|&v| v as f32));
                     out.extend(to_rot6d(&pose.rot).iter().map(|&v| v as f32));
                 }
@@ -638,7 +778,8 @@ impl RobotSim {
     /// without it.
     pub fn place_object(&mut self, pos: [f64; 3]) -> Result<()> {
         let (q, v) = self.object.ok_or_else(|| missing("joint", OBJECT))?;
-        self.data.qpos_mut()[q..q + 7].copy_from_slice(&[pos[0], pos[1], pos[2], 1.0, 0.0, 0.0, 0.0]);
+        self.data.qpos_mut()[q..q + 7]
+            .copy_from_slice(&[pos[0], pos[1], pos[2], 1.0, 0.0, 0.0, 0.0]);
         self.data.qvel_mut()[v..v + 6].fill(0.0);
         self.data.forward();
         Ok(())
@@ -667,8 +808,11 @@ impl RobotSim {
             .iter()
             .enumerate()
             .flat_map(|(a, arm)| {
-                let joints = arm.qpos.iter().zip(&arm.dof).zip(&q[a]).map(|((&p, &d), &g)| (p, d, g));
-                joints.chain(arm.gripper.iter().map(move |g| (g.qpos, g.dof, g.position(opening[a])))).collect::<Vec<_>>()
+                let joints =
+                    arm.qpos.iter().zip(&arm.dof).zip(&q[a]).map(|((&p, &d), &g)| (p, d, g));
+                joints
+                    .chain(arm.gripper.iter().map(move |g| (g.qpos, g.dof, g.position(opening[a]))))
+                    .collect::<Vec<_>>()
             })
             .collect();
         let mut forces = vec![0.0; goals.len()];
@@ -677,13 +821,21 @@ impl RobotSim {
             // integration: the forces are those of the state being integrated.
             self.data.step1();
             // SAFETY: the model and data pointers are live and `mass` holds nv x nv values.
-            unsafe { mujoco_rs::mujoco_c::mj_fullM(self.data.model().ffi(), self.data.ffi(), mass.as_mut_ptr()) };
+            unsafe {
+                mujoco_rs::mujoco_c::mj_fullM(
+                    self.data.model().ffi(),
+                    self.data.ffi(),
+                    mass.as_mut_ptr(),
+                )
+            };
             let d = &self.data;
             // Gravity that the model's own `gravcomp` bodies (the FR5 arm's) already cancel
             // passively is not cancelled twice.
             let bias = |v: usize| d.qfrc_bias()[v] - d.qfrc_gravcomp()[v];
             for (force, &(p, v, goal)) in forces.iter_mut().zip(&goals) {
-                *force = bias(v) + mass[v * nv + v] * (OMEGA * OMEGA * (goal - d.qpos()[p]) - 2.0 * OMEGA * d.qvel()[v]);
+                *force = bias(v)
+                    + mass[v * nv + v]
+                        * (OMEGA * OMEGA * (goal - d.qpos()[p]) - 2.0 * OMEGA * d.qvel()[v]);
             }
             let applied = self.data.qfrc_applied_mut();
             for (&force, &(_, v, _)) in forces.iter().zip(&goals) {
@@ -700,7 +852,12 @@ impl RobotSim {
         for arm in &self.arms {
             out.extend(arm.qpos.iter().map(|&a| qpos[a] as f32));
             out.extend(arm.dof.iter().map(|&a| qvel[a] as f32));
-            let opening = arm.gripper.iter().map(|g| (qpos[g.qpos] - g.closed) / (g.open - g.closed)).sum::<f64>() / arm.gripper.len() as f64;
+            let opening = arm
+                .gripper
+                .iter()
+                .map(|g| (qpos[g.qpos] - g.closed) / (g.open - g.closed))
+                .sum::<f64>()
+                / arm.gripper.len() as f64;
             out.push(opening as f32);
             if let Some(site) = arm.tcp {
                 out.extend(self.data.site_xpos()[site].iter().map(|&v| v as f32));

@@ -67,8 +67,15 @@ impl EnvConfig {
 
     fn validate(&self) -> Result<()> {
         let bad = |msg: String| Err(SimError::Config(msg));
-        if self.image_width == 0 || self.image_height == 0 || self.image_width > 4096 || self.image_height > 4096 {
-            return bad(format!("image size {}x{} must be within 1..=4096", self.image_width, self.image_height));
+        if self.image_width == 0
+            || self.image_height == 0
+            || self.image_width > 4096
+            || self.image_height > 4096
+        {
+            return bad(format!(
+                "image size {}x{} must be within 1..=4096",
+                self.image_width, self.image_height
+            ));
         }
         if let Some(c) = self.cameras.iter().find(|c| !CAMERAS.contains(&c.as_str())) {
             return bad(format!("unknown camera '{c}' (cameras are {CAMERAS:?})"));
@@ -149,7 +156,10 @@ pub struct Env {
 
 impl Env {
     pub fn new(cfg: EnvConfig) -> Result<Self> {
-        Self::with_scene(cfg.clone(), SceneXml::new(cfg.scene.clone(), [cfg.image_width, cfg.image_height]))
+        Self::with_scene(
+            cfg.clone(),
+            SceneXml::new(cfg.scene.clone(), [cfg.image_width, cfg.image_height]),
+        )
     }
 
     /// An environment over a scene that a task has added objects to.
@@ -162,7 +172,15 @@ impl Env {
             let names: Vec<&str> = cfg.cameras.iter().map(String::as_str).collect();
             Some(CameraRig::new(sim.model(), &names, cfg.image_width, cfg.image_height)?)
         };
-        Ok(Env { cfg, sim, rig, ik: IkParams::default(), targets: [arm::HOME; 2], step: 0, running: false })
+        Ok(Env {
+            cfg,
+            sim,
+            rig,
+            ik: IkParams::default(),
+            targets: [arm::HOME; 2],
+            step: 0,
+            running: false,
+        })
     }
 
     /// Swaps in a new scene (a task's objects for the next episode), keeping the renderer.
@@ -203,7 +221,8 @@ impl Env {
         self.sim.reset();
         let noise = self.cfg.initial_joint_noise;
         for side in Side::BOTH {
-            let q: [f64; DOF] = std::array::from_fn(|i| arm::HOME[i] + rng.random_range(-noise..=noise));
+            let q: [f64; DOF] =
+                std::array::from_fn(|i| arm::HOME[i] + rng.random_range(-noise..=noise));
             self.sim.set_arm_qpos(side, &q);
             self.sim.place_gripper(side, 1.0);
             self.targets[side.index()] = q;
@@ -218,7 +237,11 @@ impl Env {
     pub fn decode_action(&self, action: &[f32]) -> Result<[ArmCommand; 2]> {
         let mode = self.cfg.action_mode;
         if action.len() != mode.dim() {
-            return Err(SimError::ActionSize { mode: mode.name(), expected: mode.dim(), got: action.len() });
+            return Err(SimError::ActionSize {
+                mode: mode.name(),
+                expected: mode.dim(),
+                got: action.len(),
+            });
         }
         if let Some((index, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             let name = self.action_spec().element_names[index].clone();
@@ -232,12 +255,16 @@ impl Env {
             match mode {
                 ActionMode::EndEffector => ArmCommand::EndEffector {
                     pose: Pose {
-                        pos: std::array::from_fn(|i| a[i].clamp(layout::WORKSPACE_MIN[i], layout::WORKSPACE_MAX[i])),
+                        pos: std::array::from_fn(|i| {
+                            a[i].clamp(layout::WORKSPACE_MIN[i], layout::WORKSPACE_MAX[i])
+                        }),
                         rot: from_rot6d(&[a[3], a[4], a[5], a[6], a[7], a[8]]),
                     },
                     gripper: a[9],
                 },
-                ActionMode::Joint => ArmCommand::Joint { q: std::array::from_fn(|i| a[i]), gripper: a[DOF] },
+                ActionMode::Joint => {
+                    ArmCommand::Joint { q: std::array::from_fn(|i| a[i]), gripper: a[DOF] }
+                }
             }
         }))
     }
@@ -257,7 +284,13 @@ impl Env {
                     let solution = self.sim.solve_ik(side, &pose, &self.targets[i], &self.ik);
                     pos_err[i] = solution.pos_error;
                     rot_err[i] = solution.rot_error;
-                    (solution.q.try_into().expect("a solution has an angle per joint of the arm"), gripper)
+                    (
+                        solution
+                            .q
+                            .try_into()
+                            .expect("a solution has an angle per joint of the arm"),
+                        gripper,
+                    )
                 }
                 ArmCommand::Joint { q, gripper } => {
                     let range = self.sim.arm(side).range;
@@ -284,7 +317,8 @@ impl Env {
         if last {
             self.running = false;
         }
-        let mut ts = self.time_step(if last { StepType::Last } else { StepType::Mid }, pos_err, rot_err)?;
+        let mut ts =
+            self.time_step(if last { StepType::Last } else { StepType::Mid }, pos_err, rot_err)?;
         ts.info.diverged = diverged;
         Ok(ts)
     }
@@ -311,7 +345,12 @@ impl Env {
         }
     }
 
-    fn time_step(&mut self, step_type: StepType, ik_pos_error: [f64; 2], ik_rot_error: [f64; 2]) -> Result<TimeStep> {
+    fn time_step(
+        &mut self,
+        step_type: StepType,
+        ik_pos_error: [f64; 2],
+        ik_rot_error: [f64; 2],
+    ) -> Result<TimeStep> {
         let images = self.render()?;
         Ok(TimeStep {
             step_type,

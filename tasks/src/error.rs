@@ -6,7 +6,9 @@ pub enum SimError {
     Compile(String),
     #[error("the scene has no {kind} named '{name}'")]
     MissingElement { kind: &'static str, name: String },
-    #[error("offscreen rendering failed: {0} (software rendering needs Debian's libegl1, libegl-mesa0 and libgl1-mesa-dri: run `just setup`)")]
+    #[error(
+        "offscreen rendering failed: {0} (software rendering needs Debian's libegl1, libegl-mesa0 and libgl1-mesa-dri: run `just setup`)"
+    )]
     Renderer(String),
     #[error("action has {got} values, the {mode} action space has {expected}")]
     ActionSize { mode: &'static str, expected: usize, got: usize },

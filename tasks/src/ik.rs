@@ -20,7 +20,13 @@ pub struct IkParams {
 
 impl Default for IkParams {
     fn default() -> Self {
-        IkParams { damping: 0.03, max_iterations: 200, pos_tolerance: 5e-4, rot_tolerance: 2e-3, max_step: 0.25 }
+        IkParams {
+            damping: 0.03,
+            max_iterations: 200,
+            pos_tolerance: 5e-4,
+            rot_tolerance: 2e-3,
+            max_step: 0.25,
+        }
     }
 }
 
@@ -67,7 +73,14 @@ pub fn forward(kin: &mut Data, chain: Chain, q: &[f64]) -> Pose {
     Pose { pos: kin.site_xpos()[chain.site], rot: kin.site_xmat()[chain.site] }
 }
 
-pub fn solve(kin: &mut Data, chain: Chain, goal: Goal, target: &Pose, q_init: &[f64], params: &IkParams) -> IkSolution {
+pub fn solve(
+    kin: &mut Data,
+    chain: Chain,
+    goal: Goal,
+    target: &Pose,
+    q_init: &[f64],
+    params: &IkParams,
+) -> IkSolution {
     let mut q = q_init.to_vec();
     let mut iterations = 0;
     loop {
@@ -75,7 +88,8 @@ pub fn solve(kin: &mut Data, chain: Chain, goal: Goal, target: &Pose, q_init: &[
         let ep = sub(target.pos, pose.pos);
         let er = rotation_error(&target.rot, &pose.rot);
         let (pos_error, rot_error) = (norm(ep), norm(er));
-        let converged = pos_error < params.pos_tolerance && (goal == Goal::Position || rot_error < params.rot_tolerance);
+        let converged = pos_error < params.pos_tolerance
+            && (goal == Goal::Position || rot_error < params.rot_tolerance);
         if converged || iterations == params.max_iterations {
             return IkSolution { q, pos_error, rot_error, iterations, converged };
         }

@@ -55,7 +55,8 @@ impl Image {
         let tmp = path.with_extension("png.tmp");
         {
             let file = std::fs::File::create(&tmp)?;
-            let mut encoder = png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
+            let mut encoder =
+                png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
             encoder.set_color(png::ColorType::Rgb);
             encoder.set_depth(png::BitDepth::Eight);
             let mut writer = encoder.write_header().map_err(std::io::Error::other)?;

@@ -100,7 +100,11 @@ pub fn proprio_spec() -> ArraySpec {
     for side in Side::BOTH {
         let s = side.name();
         for (i, j) in arm::JOINTS.iter().enumerate() {
-            b.push(format!("{s}.joint_pos.{j}"), arm::JOINT_RANGE[i][0] as f32, arm::JOINT_RANGE[i][1] as f32);
+            b.push(
+                format!("{s}.joint_pos.{j}"),
+                arm::JOINT_RANGE[i][0] as f32,
+                arm::JOINT_RANGE[i][1] as f32,
+            );
         }
         for j in arm::JOINTS {
             b.push(format!("{s}.joint_vel.{j}"), -MAX_JOINT_SPEED, MAX_JOINT_SPEED);
@@ -123,7 +127,11 @@ pub fn action_spec(mode: ActionMode) -> ArraySpec {
             }
             ActionMode::Joint => {
                 for (i, j) in arm::JOINTS.iter().enumerate() {
-                    b.push(format!("{s}.joint_pos.{j}"), arm::JOINT_RANGE[i][0] as f32, arm::JOINT_RANGE[i][1] as f32);
+                    b.push(
+                        format!("{s}.joint_pos.{j}"),
+                        arm::JOINT_RANGE[i][0] as f32,
+                        arm::JOINT_RANGE[i][1] as f32,
+                    );
                 }
             }
         }

@@ -14,11 +14,11 @@ pub mod ik;
 pub mod image;
 pub mod layout;
 pub mod pretraining;
-pub mod rotation;
 pub mod record;
+pub mod rotation;
 pub mod scene;
-pub mod task;
 pub mod sim;
+pub mod task;
 
 pub use env::{ArmCommand, Env, EnvConfig, Observation, StepInfo, StepType, TimeStep};
 pub use error::SimError;

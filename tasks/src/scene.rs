@@ -60,9 +60,21 @@ impl Default for SceneParams {
             wall_rgba: [0.86, 0.84, 0.78, 1.0],
             arm_rgba: [0.82, 0.83, 0.85, 1.0],
             joint_rgba: [0.25, 0.32, 0.45, 1.0],
-            light: LightParams { dir: [0.3, 0.2, -1.0], diffuse: [0.7, 0.7, 0.7], ambient: [0.35, 0.35, 0.35] },
-            high_camera: CameraPose { pos: [-0.3, 0.0, 1.95], target: [0.1, 0.0, TABLE_HEIGHT], fovy: 58.0 },
-            low_camera: CameraPose { pos: [-0.75, 0.0, 1.2], target: [0.15, 0.0, TABLE_HEIGHT + 0.03], fovy: 58.0 },
+            light: LightParams {
+                dir: [0.3, 0.2, -1.0],
+                diffuse: [0.7, 0.7, 0.7],
+                ambient: [0.35, 0.35, 0.35],
+            },
+            high_camera: CameraPose {
+                pos: [-0.3, 0.0, 1.95],
+                target: [0.1, 0.0, TABLE_HEIGHT],
+                fovy: 58.0,
+            },
+            low_camera: CameraPose {
+                pos: [-0.75, 0.0, 1.2],
+                target: [0.15, 0.0, TABLE_HEIGHT + 0.03],
+                fovy: 58.0,
+            },
         }
     }
 }

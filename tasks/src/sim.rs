@@ -84,7 +84,8 @@ impl ArmIndex {
 
 impl Sim {
     pub fn from_xml(xml: &str) -> Result<Self> {
-        let mut spec = MjSpec::from_xml_string(xml).map_err(|e| SimError::Compile(e.to_string()))?;
+        let mut spec =
+            MjSpec::from_xml_string(xml).map_err(|e| SimError::Compile(e.to_string()))?;
         let model = spec.compile().map_err(|e| SimError::Compile(e.to_string()))?;
         Self::from_parts(spec, model)
     }
@@ -117,8 +118,21 @@ impl Sim {
     }
 
     /// Inverse kinematics for one arm's tool site, on scratch data: the simulation is untouched.
-    pub fn solve_ik(&mut self, side: Side, target: &Pose, q_init: &[f64; DOF], params: &IkParams) -> IkSolution {
-        ik::solve(&mut self.kin, self.arms[side.index()].chain(), Goal::Pose, target, q_init, params)
+    pub fn solve_ik(
+        &mut self,
+        side: Side,
+        target: &Pose,
+        q_init: &[f64; DOF],
+        params: &IkParams,
+    ) -> IkSolution {
+        ik::solve(
+            &mut self.kin,
+            self.arms[side.index()].chain(),
+            Goal::Pose,
+            target,
+            q_init,
+            params,
+        )
     }
 
     /// Forward kinematics of one arm's tool site at joint angles `q`, on scratch data.
@@ -183,7 +197,8 @@ impl Sim {
         self.set_gripper_ctrl(side, open);
         let index = self.arms[side.index()].clone();
         for finger in 0..2 {
-            self.data.qpos_mut()[index.finger_qpos[finger]] = open.clamp(0.0, 1.0) * arm::FINGER_TRAVEL;
+            self.data.qpos_mut()[index.finger_qpos[finger]] =
+                open.clamp(0.0, 1.0) * arm::FINGER_TRAVEL;
             self.data.qvel_mut()[index.finger_dof[finger]] = 0.0;
         }
     }
@@ -238,8 +253,12 @@ impl Sim {
             .ok_or_else(|| SimError::MissingElement { kind: "geom", name: name.to_string() })?;
         *geom.size_mut() = size;
         let model = self.spec.compile().map_err(|e| SimError::Compile(e.to_string()))?;
-        let (qpos, qvel, ctrl, time) =
-            (self.data.qpos().to_vec(), self.data.qvel().to_vec(), self.data.ctrl().to_vec(), self.data.time());
+        let (qpos, qvel, ctrl, time) = (
+            self.data.qpos().to_vec(),
+            self.data.qvel().to_vec(),
+            self.data.ctrl().to_vec(),
+            self.data.time(),
+        );
         let spec = std::mem::replace(&mut self.spec, MjSpec::new());
         *self = Self::from_parts(spec, model)?;
         self.data.qpos_mut().copy_from_slice(&qpos);
@@ -259,7 +278,8 @@ impl Sim {
     pub fn bodies_touch(&self, a: usize, b: usize) -> bool {
         let geom_body = self.model().geom_bodyid();
         self.data.contact().iter().any(|c| {
-            let (b1, b2) = (geom_body[c.geom1 as usize] as usize, geom_body[c.geom2 as usize] as usize);
+            let (b1, b2) =
+                (geom_body[c.geom1 as usize] as usize, geom_body[c.geom2 as usize] as usize);
             (b1 == a && b2 == b) || (b1 == b && b2 == a)
         })
     }
@@ -272,7 +292,8 @@ impl Sim {
     /// Puts a free-jointed body at `pos` with orientation `quat` (w, x, y, z), at rest.
     pub fn place_free_body(&mut self, body: usize, pos: Vec3, quat: [f64; 4]) {
         let joint = self.model().body_jntadr()[body] as usize;
-        let (qadr, dadr) = (self.model().jnt_qposadr()[joint] as usize, self.model().jnt_dofadr()[joint] as usize);
+        let (qadr, dadr) =
+            (self.model().jnt_qposadr()[joint] as usize, self.model().jnt_dofadr()[joint] as usize);
         let qpos = self.data.qpos_mut();
         qpos[qadr..qadr + 3].copy_from_slice(&pos);
         qpos[qadr + 3..qadr + 7].copy_from_slice(&quat);

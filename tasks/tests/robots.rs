@@ -24,11 +24,19 @@ fn every_robot_model_compiles_with_the_reference_sizes() {
     ];
     for (file, nq, nv, nu, ncam, nbody) in expected {
         let path = robots_dir().join(file);
-        let model = MjModel::from_xml(&path).unwrap_or_else(|e| panic!("{}: {e} (run `just setup`)", path.display()));
+        let model = MjModel::from_xml(&path)
+            .unwrap_or_else(|e| panic!("{}: {e} (run `just setup`)", path.display()));
         let m = model.ffi();
-        assert_eq!((m.nq, m.nv, m.nu, m.ncam, m.nbody), (nq, nv, nu, ncam, nbody), "{file}: (nq, nv, nu, ncam, nbody)");
+        assert_eq!(
+            (m.nq, m.nv, m.nu, m.ncam, m.nbody),
+            (nq, nv, nu, ncam, nbody),
+            "{file}: (nq, nv, nu, ncam, nbody)"
+        );
     }
     for licence in ["aloha", "ur5e", "robotiq_2f85", "jaco", "panda"] {
-        assert!(robots_dir().join(licence).join("LICENSE").is_file(), "{licence} has its licence beside it");
+        assert!(
+            robots_dir().join(licence).join("LICENSE").is_file(),
+            "{licence} has its licence beside it"
+        );
     }
 }

@@ -53,7 +53,11 @@ fn ik_reaches_random_reachable_targets_per_arm() {
             );
             worst = (worst.0.max(pos_err), worst.1.max(rot_err));
         }
-        eprintln!("{side:?}: worst IK error {:.3} mm, {:.3} deg", worst.0 * 1e3, worst.1.to_degrees());
+        eprintln!(
+            "{side:?}: worst IK error {:.3} mm, {:.3} deg",
+            worst.0 * 1e3,
+            worst.1.to_degrees()
+        );
     }
 }
 
@@ -73,27 +77,47 @@ fn servos_bring_the_tool_to_an_end_effector_target() {
         let pose = env.sim().tcp_pose(side);
         let pos_err = norm(sub(pose.pos, goal[side.index()].pos));
         let rot_err = angle_between(&pose.rot, &goal[side.index()].rot);
-        assert!(pos_err < 5e-3 && rot_err < 2f64.to_radians(), "{side:?}: {:.2} mm, {:.2} deg", pos_err * 1e3, rot_err.to_degrees());
+        assert!(
+            pos_err < 5e-3 && rot_err < 2f64.to_radians(),
+            "{side:?}: {:.2} mm, {:.2} deg",
+            pos_err * 1e3,
+            rot_err.to_degrees()
+        );
         let opening = env.sim().gripper_opening(side);
         let expected = 2.0 * (0.5 * (arm::FINGER_TRAVEL + arm::SQUEEZE) - arm::SQUEEZE);
-        assert!((opening - expected).abs() < 2e-3, "{side:?}: jaw at {opening} m for a half-open command, expected {expected}");
+        assert!(
+            (opening - expected).abs() < 2e-3,
+            "{side:?}: jaw at {opening} m for a half-open command, expected {expected}"
+        );
     }
 }
 
 #[test]
 fn random_actions_keep_the_state_finite() {
     for mode in [ActionMode::EndEffector, ActionMode::Joint] {
-        let mut env = Env::new(EnvConfig { cameras: vec![], action_mode: mode, max_steps: 1000, ..EnvConfig::default() })
-            .unwrap();
+        let mut env = Env::new(EnvConfig {
+            cameras: vec![],
+            action_mode: mode,
+            max_steps: 1000,
+            ..EnvConfig::default()
+        })
+        .unwrap();
         env.reset(11).unwrap();
         let spec = env.action_spec();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         for step in 0..1000 {
-            let action: Vec<f32> =
-                spec.minimum.iter().zip(&spec.maximum).map(|(&lo, &hi)| rng.random_range(lo..=hi)).collect();
+            let action: Vec<f32> = spec
+                .minimum
+                .iter()
+                .zip(&spec.maximum)
+                .map(|(&lo, &hi)| rng.random_range(lo..=hi))
+                .collect();
             let ts = env.step(&action).unwrap();
             assert!(!ts.info.diverged, "{mode:?}: diverged at step {step}");
-            assert!(ts.observation.proprio.iter().all(|v| v.is_finite()), "{mode:?}: non-finite proprio at {step}");
+            assert!(
+                ts.observation.proprio.iter().all(|v| v.is_finite()),
+                "{mode:?}: non-finite proprio at {step}"
+            );
             assert_eq!(ts.step_type, if step == 999 { StepType::Last } else { StepType::Mid });
         }
         assert!(env.sim().state_is_finite());
@@ -122,13 +146,19 @@ fn one_seed_gives_identical_observation_bytes_and_seeds_differ() {
         let bits = |p: &[f32]| p.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&x.observation.proprio), bits(&y.observation.proprio));
     }
-    assert_ne!(a[0].observation.proprio, c[0].observation.proprio, "different seeds gave the same initial state");
-    assert!(a[0].observation.images.iter().zip(&c[0].observation.images).any(|(x, y)| x.rgb != y.rgb));
+    assert_ne!(
+        a[0].observation.proprio, c[0].observation.proprio,
+        "different seeds gave the same initial state"
+    );
+    assert!(
+        a[0].observation.images.iter().zip(&c[0].observation.images).any(|(x, y)| x.rgb != y.rgb)
+    );
 }
 
 #[test]
 fn every_camera_has_the_configured_size_and_is_not_blank() {
-    let mut env = Env::new(EnvConfig { image_width: 80, image_height: 60, ..EnvConfig::default() }).unwrap();
+    let mut env =
+        Env::new(EnvConfig { image_width: 80, image_height: 60, ..EnvConfig::default() }).unwrap();
     let ts = env.reset(0).unwrap();
     let specs = env.observation_spec();
     assert_eq!(ts.observation.images.len(), 4);
@@ -136,25 +166,41 @@ fn every_camera_has_the_configured_size_and_is_not_blank() {
         assert_eq!((image.width, image.height), (80, 60), "{}", spec.name);
         assert_eq!(image.rgb.len(), 80 * 60 * 3);
         assert_eq!(spec.shape, vec![60, 80, 3]);
-        assert!(image.contrast() > 5.0, "{} looks blank (contrast {:.2})", spec.name, image.contrast());
+        assert!(
+            image.contrast() > 5.0,
+            "{} looks blank (contrast {:.2})",
+            spec.name,
+            image.contrast()
+        );
     }
     assert_eq!(specs.last().unwrap().shape, vec![layout::PROPRIO_DIM]);
     assert_eq!(ts.observation.proprio.len(), layout::PROPRIO_DIM);
 }
 
 fn mean_abs_diff(a: &tasks::Image, b: &tasks::Image) -> f64 {
-    a.rgb.iter().zip(&b.rgb).map(|(&x, &y)| (x as f64 - y as f64).abs()).sum::<f64>() / a.rgb.len() as f64
+    a.rgb.iter().zip(&b.rgb).map(|(&x, &y)| (x as f64 - y as f64).abs()).sum::<f64>()
+        / a.rgb.len() as f64
 }
 
 #[test]
 fn wrist_cameras_move_with_their_arms() {
-    let mut env = Env::new(EnvConfig { image_width: 64, image_height: 64, action_mode: ActionMode::Joint, ..EnvConfig::default() })
-        .unwrap();
+    let mut env = Env::new(EnvConfig {
+        image_width: 64,
+        image_height: 64,
+        action_mode: ActionMode::Joint,
+        ..EnvConfig::default()
+    })
+    .unwrap();
     let before = env.reset(0).unwrap().observation.images;
     let cam_pos = |env: &Env| {
         let model = env.sim().model();
-        let id = |n: &str| model.name_to_id(mujoco_rs::wrappers::mj_model::MjtObjBase::mjOBJ_CAMERA, n).unwrap();
-        [env.sim().data().cam_xpos()[id("left_wrist")], env.sim().data().cam_xpos()[id("right_wrist")]]
+        let id = |n: &str| {
+            model.name_to_id(mujoco_rs::wrappers::mj_model::MjtObjBase::mjOBJ_CAMERA, n).unwrap()
+        };
+        [
+            env.sim().data().cam_xpos()[id("left_wrist")],
+            env.sim().data().cam_xpos()[id("right_wrist")],
+        ]
     };
     let cams_before = cam_pos(&env);
     // Swing only the left arm: pan by 0.4 rad and lift by 0.2 rad.
@@ -178,7 +224,10 @@ fn wrist_cameras_move_with_their_arms() {
     assert!(moved(1) < 0.01, "right wrist camera moved {:.3} m with its arm still", moved(1));
     // Cameras in order high, low, left_wrist, right_wrist.
     let diff: Vec<f64> = before.iter().zip(&after).map(|(a, b)| mean_abs_diff(a, b)).collect();
-    assert!(diff[2] > 3.0 && diff[3] < 0.5, "left wrist view should change, right should not: {diff:?}");
+    assert!(
+        diff[2] > 3.0 && diff[3] < 0.5,
+        "left wrist view should change, right should not: {diff:?}"
+    );
 }
 
 #[test]
@@ -187,23 +236,38 @@ fn scene_edits_take_effect() {
     let before = env.reset(0).unwrap().observation.images;
     env.sim_mut().set_material_rgba("table", [0.1, 0.6, 0.2, 1.0]).unwrap();
     let recoloured = env.render().unwrap();
-    assert!(mean_abs_diff(&before[0], &recoloured[0]) > 10.0, "table colour change not visible from 'high'");
+    assert!(
+        mean_abs_diff(&before[0], &recoloured[0]) > 10.0,
+        "table colour change not visible from 'high'"
+    );
 
     let rot = tasks::rotation::axis_angle([0.0, 1.0, 0.0], 1.3);
     env.sim_mut().set_camera_pose("low", [-0.6, 0.3, 1.4], &rot).unwrap();
     let moved = env.render().unwrap();
-    assert!(mean_abs_diff(&recoloured[1], &moved[1]) > 5.0, "moving the 'low' camera did not change its view");
+    assert!(
+        mean_abs_diff(&recoloured[1], &moved[1]) > 5.0,
+        "moving the 'low' camera did not change its view"
+    );
 
     let proprio = env.proprio();
     env.sim_mut().set_geom_size("table_top", [0.3, 0.5, 0.02]).unwrap();
     let model = env.sim().model();
-    let id = model.name_to_id(mujoco_rs::wrappers::mj_model::MjtObjBase::mjOBJ_GEOM, "table_top").unwrap();
+    let id = model
+        .name_to_id(mujoco_rs::wrappers::mj_model::MjtObjBase::mjOBJ_GEOM, "table_top")
+        .unwrap();
     assert_eq!(model.geom_size()[id], [0.3, 0.5, 0.02]);
-    assert!(model.geom_rbound()[id] < 0.6, "collision bound not updated: {}", model.geom_rbound()[id]);
+    assert!(
+        model.geom_rbound()[id] < 0.6,
+        "collision bound not updated: {}",
+        model.geom_rbound()[id]
+    );
     assert_eq!(env.proprio(), proprio, "recompiling lost the state");
     assert!(env.render().is_ok(), "renderer failed after recompiling the model");
 
-    assert!(matches!(env.sim_mut().set_geom_rgba("no_such_geom", [0.0; 4]), Err(SimError::MissingElement { .. })));
+    assert!(matches!(
+        env.sim_mut().set_geom_rgba("no_such_geom", [0.0; 4]),
+        Err(SimError::MissingElement { .. })
+    ));
 }
 
 #[test]

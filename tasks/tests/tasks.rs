@@ -2,15 +2,21 @@
 //! determinism and the scripted experts.
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
+use tasks::EnvConfig;
 use tasks::arm::Side;
 use tasks::task::expert::{ArmTarget, encode};
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
-use tasks::EnvConfig;
 
 const UPRIGHT: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
 
 fn blind(task: TaskName, variant: Variant) -> TaskEnv {
-    TaskEnv::new(task, variant, EnvConfig { cameras: vec![], ..EnvConfig::default() }, Catalog::builtin()).unwrap()
+    TaskEnv::new(
+        task,
+        variant,
+        EnvConfig { cameras: vec![], ..EnvConfig::default() },
+        Catalog::builtin(),
+    )
+    .unwrap()
 }
 
 /// Holds both arms where they are with the jaws open.
@@ -96,7 +102,12 @@ fn stirring_expert_stirs_twice_inside_the_bowl() {
 #[test]
 fn variant_object_sets_are_disjoint() {
     let c = Catalog::builtin();
-    fn check<T: PartialEq + std::fmt::Debug>(family: &str, ind: &[T], shift: &[T], name: impl Fn(&T) -> &str) {
+    fn check<T: PartialEq + std::fmt::Debug>(
+        family: &str,
+        ind: &[T],
+        shift: &[T],
+        name: impl Fn(&T) -> &str,
+    ) {
         assert!(ind.len() >= 3 && shift.len() >= 3, "{family}: at least 3 instances per variant");
         for a in ind {
             for b in shift {
@@ -119,7 +130,8 @@ fn one_task_variant_seed_gives_identical_episodes() {
         let run = || {
             let mut env = blind(task, Variant::SceneShift);
             let mut trace = Vec::new();
-            env.run_expert(5, |ts, a| trace.push((ts.observation.proprio.clone(), a.to_vec()))).unwrap();
+            env.run_expert(5, |ts, a| trace.push((ts.observation.proprio.clone(), a.to_vec())))
+                .unwrap();
             trace
         };
         let (a, b) = (run(), run());
@@ -132,13 +144,23 @@ fn one_task_variant_seed_gives_identical_episodes() {
 fn scene_shift_changes_what_the_cameras_see() {
     let cfg = EnvConfig::with_image_size(48);
     let first_images = |variant| {
-        let mut env = TaskEnv::new(TaskName::PickCup, variant, cfg.clone(), Catalog::builtin()).unwrap();
+        let mut env =
+            TaskEnv::new(TaskName::PickCup, variant, cfg.clone(), Catalog::builtin()).unwrap();
         env.reset(3).unwrap().0.observation.images
     };
-    let (plain, shifted) = (first_images(Variant::InDistribution), first_images(Variant::SceneShift));
-    let diff: f64 = plain[0].rgb.iter().zip(&shifted[0].rgb).map(|(&a, &b)| (a as f64 - b as f64).abs()).sum::<f64>()
+    let (plain, shifted) =
+        (first_images(Variant::InDistribution), first_images(Variant::SceneShift));
+    let diff: f64 = plain[0]
+        .rgb
+        .iter()
+        .zip(&shifted[0].rgb)
+        .map(|(&a, &b)| (a as f64 - b as f64).abs())
+        .sum::<f64>()
         / plain[0].rgb.len() as f64;
-    assert!(diff > 10.0, "scene_shift looks like in_distribution from 'high' (mean difference {diff:.1})");
+    assert!(
+        diff > 10.0,
+        "scene_shift looks like in_distribution from 'high' (mean difference {diff:.1})"
+    );
 }
 
 /// An experiment that places the overhead camera (`EnvConfig::scene`) sees through it in every
@@ -146,7 +168,9 @@ fn scene_shift_changes_what_the_cameras_see() {
 #[test]
 fn an_episode_sees_through_the_configured_cameras() {
     let first_images = |cfg: EnvConfig| {
-        let mut env = TaskEnv::new(TaskName::PickCup, Variant::InDistribution, cfg, Catalog::builtin()).unwrap();
+        let mut env =
+            TaskEnv::new(TaskName::PickCup, Variant::InDistribution, cfg, Catalog::builtin())
+                .unwrap();
         env.reset(3).unwrap().0.observation.images
     };
     let plain = EnvConfig::with_image_size(48);
@@ -164,7 +188,13 @@ fn experts_succeed_on_the_first_seeds_of_every_cell() {
             let mut env = blind(task, variant);
             for seed in 0..3 {
                 let outcome = env.run_expert(seed, |_, _| {}).unwrap();
-                assert!(outcome.success, "{} / {} seed {seed}: expert failed at {:?}", task.name(), variant.name(), outcome.failed_stage);
+                assert!(
+                    outcome.success,
+                    "{} / {} seed {seed}: expert failed at {:?}",
+                    task.name(),
+                    variant.name(),
+                    outcome.failed_stage
+                );
                 assert!(outcome.steps <= env.task().max_steps());
             }
         }

@@ -68,10 +68,14 @@ const JOINT_STATE_DEF: &str = with_header_defs!(
 /// Writes `episode` to `path` via a temporary file in the same directory, so a failed or
 /// interrupted write never leaves a partial file under the final name.
 pub fn write_episode(path: &Path, episode: &EpisodeRecord) -> Result<()> {
-    let name = path.file_name().ok_or_else(|| anyhow!("episode path {} has no file name", path.display()))?;
-    let tmp = path.with_file_name(format!(".{}.{}.tmp", name.to_string_lossy(), std::process::id()));
+    let name = path
+        .file_name()
+        .ok_or_else(|| anyhow!("episode path {} has no file name", path.display()))?;
+    let tmp =
+        path.with_file_name(format!(".{}.{}.tmp", name.to_string_lossy(), std::process::id()));
     let written = write_to(&tmp, episode).and_then(|()| {
-        fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+        fs::rename(&tmp, path)
+            .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
     });
     if written.is_err() {
         // The temporary file is garbage whatever went wrong; the first error is the one to report.
@@ -86,12 +90,20 @@ fn write_to(tmp: &Path, episode: &EpisodeRecord) -> Result<()> {
     let mut w = WriteOptions::new().profile("ros2").create(BufWriter::new(file))?;
 
     let image_schema = w.add_schema(IMAGE_SCHEMA, SCHEMA_ENCODING, IMAGE_DEF.as_bytes())?;
-    let joint_schema = w.add_schema(JOINT_STATE_SCHEMA, SCHEMA_ENCODING, JOINT_STATE_DEF.as_bytes())?;
+    let joint_schema =
+        w.add_schema(JOINT_STATE_SCHEMA, SCHEMA_ENCODING, JOINT_STATE_DEF.as_bytes())?;
     let no_metadata = BTreeMap::new();
     let cameras = meta
         .cameras
         .iter()
-        .map(|c| w.add_channel(image_schema, &format!("{CAMERA_PREFIX}{c}"), MESSAGE_ENCODING, &no_metadata))
+        .map(|c| {
+            w.add_channel(
+                image_schema,
+                &format!("{CAMERA_PREFIX}{c}"),
+                MESSAGE_ENCODING,
+                &no_metadata,
+            )
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let proprio = w.add_channel(joint_schema, PROPRIO_TOPIC, MESSAGE_ENCODING, &no_metadata)?;
     let action = w.add_channel(joint_schema, ACTION_TOPIC, MESSAGE_ENCODING, &no_metadata)?;
@@ -101,7 +113,12 @@ fn write_to(tmp: &Path, episode: &EpisodeRecord) -> Result<()> {
     for (i, frame) in episode.frames.iter().enumerate() {
         let stamp = Stamp::from_seconds(frame.time).with_context(|| format!("frame {i}: time"))?;
         let sequence = u32::try_from(i).context("more than 2^32 frames")?;
-        let header = |channel_id| MessageHeader { channel_id, sequence, log_time: stamp.ns, publish_time: stamp.ns };
+        let header = |channel_id| MessageHeader {
+            channel_id,
+            sequence,
+            log_time: stamp.ns,
+            publish_time: stamp.ns,
+        };
         ensure!(
             frame.images.len() == meta.cameras.len(),
             "frame {i}: {} images for {} cameras {:?}",
@@ -110,7 +127,8 @@ fn write_to(tmp: &Path, episode: &EpisodeRecord) -> Result<()> {
             meta.cameras
         );
         for ((camera, &channel), image) in meta.cameras.iter().zip(&cameras).zip(&frame.images) {
-            let data = encode_image(stamp, camera, image).with_context(|| format!("frame {i}: camera {camera:?}"))?;
+            let data = encode_image(stamp, camera, image)
+                .with_context(|| format!("frame {i}: camera {camera:?}"))?;
             w.write_to_known_channel(&header(channel), &data)?;
         }
         let joints = [
@@ -193,45 +211,64 @@ fn read_from(path: &Path) -> Result<EpisodeRecord> {
                 Record::Channel(ch) => {
                     if let Some((topic, _)) = channels.get(&ch.id) {
                         // The summary section repeats every channel; a different topic is corruption.
-                        ensure!(*topic == ch.topic, "channel id {} is both {topic:?} and {:?}", ch.id, ch.topic);
+                        ensure!(
+                            *topic == ch.topic,
+                            "channel id {} is both {topic:?} and {:?}",
+                            ch.id,
+                            ch.topic
+                        );
                         continue;
                     }
                     let topic = classify(&ch, &schemas)?;
                     match &topic {
                         Topic::Camera(camera) => {
-                            ensure!(out.cameras.insert(camera.clone(), vec![]).is_none(), "two channels {}", ch.topic)
+                            ensure!(
+                                out.cameras.insert(camera.clone(), vec![]).is_none(),
+                                "two channels {}",
+                                ch.topic
+                            )
                         }
                         Topic::Proprio => {
-                            ensure!(out.proprio.replace(vec![]).is_none(), "two channels {PROPRIO_TOPIC}")
+                            ensure!(
+                                out.proprio.replace(vec![]).is_none(),
+                                "two channels {PROPRIO_TOPIC}"
+                            )
                         }
-                        Topic::Action => ensure!(out.action.replace(vec![]).is_none(), "two channels {ACTION_TOPIC}"),
+                        Topic::Action => ensure!(
+                            out.action.replace(vec![]).is_none(),
+                            "two channels {ACTION_TOPIC}"
+                        ),
                         Topic::Other => {}
                     }
                     channels.insert(ch.id, (ch.topic, topic));
                 }
                 Record::Message { header, data } => {
-                    let (name, topic) = channels
-                        .get(&header.channel_id)
-                        .ok_or_else(|| anyhow!("message on unknown channel id {}", header.channel_id))?;
+                    let (name, topic) = channels.get(&header.channel_id).ok_or_else(|| {
+                        anyhow!("message on unknown channel id {}", header.channel_id)
+                    })?;
                     let at = || format!("message {} on {name}", header.sequence);
                     match topic {
                         Topic::Camera(camera) => {
                             let image = decode_image(&data).with_context(at)?;
                             out.cameras.entry(camera.clone()).or_default().push(image);
                         }
-                        Topic::Proprio => {
-                            out.proprio.get_or_insert_default().push(decode_joint_state(&data).with_context(at)?)
-                        }
-                        Topic::Action => {
-                            out.action.get_or_insert_default().push(decode_joint_state(&data).with_context(at)?)
-                        }
+                        Topic::Proprio => out
+                            .proprio
+                            .get_or_insert_default()
+                            .push(decode_joint_state(&data).with_context(at)?),
+                        Topic::Action => out
+                            .action
+                            .get_or_insert_default()
+                            .push(decode_joint_state(&data).with_context(at)?),
                         Topic::Other => {}
                     }
                 }
                 Record::Metadata(m) if m.name == METADATA_NAME => {
                     ensure!(out.meta.is_none(), "two {METADATA_NAME:?} metadata records");
-                    out.meta =
-                        Some(meta_from_strings(&m.metadata).with_context(|| format!("metadata {METADATA_NAME:?}"))?);
+                    out.meta = Some(
+                        meta_from_strings(&m.metadata)
+                            .with_context(|| format!("metadata {METADATA_NAME:?}"))?,
+                    );
                 }
                 _ => {}
             },
@@ -241,7 +278,10 @@ fn read_from(path: &Path) -> Result<EpisodeRecord> {
 }
 
 /// Checks a channel's encodings and schema against its topic.
-fn classify(ch: &::mcap::records::Channel, schemas: &HashMap<u16, (String, String)>) -> Result<Topic> {
+fn classify(
+    ch: &::mcap::records::Channel,
+    schemas: &HashMap<u16, (String, String)>,
+) -> Result<Topic> {
     let (topic, expected) = if let Some(camera) = ch.topic.strip_prefix(CAMERA_PREFIX) {
         (Topic::Camera(camera.to_string()), IMAGE_SCHEMA)
     } else if ch.topic == PROPRIO_TOPIC {
@@ -272,18 +312,32 @@ fn classify(ch: &::mcap::records::Channel, schemas: &HashMap<u16, (String, Strin
 fn assemble(mut d: Decoded) -> Result<EpisodeRecord> {
     let meta = d.meta.ok_or_else(|| anyhow!("no {METADATA_NAME:?} metadata record"))?;
     if let Some(extra) = d.cameras.keys().find(|c| !meta.cameras.contains(c)) {
-        bail!("channel {CAMERA_PREFIX}{extra} is not among the metadata's cameras {:?}", meta.cameras);
+        bail!(
+            "channel {CAMERA_PREFIX}{extra} is not among the metadata's cameras {:?}",
+            meta.cameras
+        );
     }
     let proprio = d.proprio.ok_or_else(|| anyhow!("missing channel {PROPRIO_TOPIC}"))?;
     let action = d.action.ok_or_else(|| anyhow!("missing channel {ACTION_TOPIC}"))?;
     let n = proprio.len();
     let mut cameras = Vec::with_capacity(meta.cameras.len());
     for camera in &meta.cameras {
-        let images = d.cameras.remove(camera).ok_or_else(|| anyhow!("missing channel {CAMERA_PREFIX}{camera}"))?;
-        ensure!(images.len() == n, "{CAMERA_PREFIX}{camera} has {} messages but {PROPRIO_TOPIC} has {n}", images.len());
+        let images = d
+            .cameras
+            .remove(camera)
+            .ok_or_else(|| anyhow!("missing channel {CAMERA_PREFIX}{camera}"))?;
+        ensure!(
+            images.len() == n,
+            "{CAMERA_PREFIX}{camera} has {} messages but {PROPRIO_TOPIC} has {n}",
+            images.len()
+        );
         cameras.push(images.into_iter());
     }
-    ensure!(action.len() == n, "{ACTION_TOPIC} has {} messages but {PROPRIO_TOPIC} has {n}", action.len());
+    ensure!(
+        action.len() == n,
+        "{ACTION_TOPIC} has {} messages but {PROPRIO_TOPIC} has {n}",
+        action.len()
+    );
 
     let mut frames = Vec::with_capacity(n);
     for (i, (proprio, action)) in proprio.into_iter().zip(action).enumerate() {
@@ -305,16 +359,20 @@ fn assemble(mut d: Decoded) -> Result<EpisodeRecord> {
             action.stamp.ns,
             stamp.ns
         );
-        let proprio =
-            proprio.positions_for(&meta.proprio_names).with_context(|| format!("frame {i}: {PROPRIO_TOPIC}"))?;
-        let action = action.positions_for(&meta.action_names).with_context(|| format!("frame {i}: {ACTION_TOPIC}"))?;
+        let proprio = proprio
+            .positions_for(&meta.proprio_names)
+            .with_context(|| format!("frame {i}: {PROPRIO_TOPIC}"))?;
+        let action = action
+            .positions_for(&meta.action_names)
+            .with_context(|| format!("frame {i}: {ACTION_TOPIC}"))?;
         frames.push(Frame { time: stamp.seconds(), images, proprio, action });
     }
     Ok(EpisodeRecord { meta, frames })
 }
 
 fn meta_to_strings(m: &EpisodeMeta) -> BTreeMap<String, String> {
-    let list = |v: &[String]| serde_json::to_string(v).expect("a list of strings always serializes");
+    let list =
+        |v: &[String]| serde_json::to_string(v).expect("a list of strings always serializes");
     [
         ("task", m.task.clone()),
         ("variant", m.variant.clone()),
@@ -337,7 +395,8 @@ fn meta_to_strings(m: &EpisodeMeta) -> BTreeMap<String, String> {
 fn meta_from_strings(m: &BTreeMap<String, String>) -> Result<EpisodeMeta> {
     let text = |k: &str| field(m, k).cloned();
     let list = |k: &str| -> Result<Vec<String>> {
-        serde_json::from_str(field(m, k)?).with_context(|| format!("field {k:?} is not a JSON list of strings"))
+        serde_json::from_str(field(m, k)?)
+            .with_context(|| format!("field {k:?} is not a JSON list of strings"))
     };
     Ok(EpisodeMeta {
         task: text("task")?,
@@ -376,7 +435,10 @@ impl Stamp {
     fn from_seconds(t: f64) -> Result<Stamp> {
         let ns = (t * 1e9).round();
         // `sec` is an int32 on the wire.
-        ensure!(t.is_finite() && ns >= 0.0 && ns < (i32::MAX as f64 + 1.0) * 1e9, "{t} s is not a time in [0, 2^31) s");
+        ensure!(
+            t.is_finite() && ns >= 0.0 && ns < (i32::MAX as f64 + 1.0) * 1e9,
+            "{t} s is not a time in [0, 2^31) s"
+        );
         Ok(Stamp { ns: ns as u64 })
     }
 
@@ -392,14 +454,22 @@ impl Stamp {
     fn read(r: &mut CdrReader) -> Result<Stamp> {
         let sec = r.i32().context("header.stamp.sec")?;
         let nanosec = r.u32().context("header.stamp.nanosec")?;
-        ensure!(sec >= 0 && nanosec < 1_000_000_000, "header.stamp {sec} s {nanosec} ns is not a valid time");
+        ensure!(
+            sec >= 0 && nanosec < 1_000_000_000,
+            "header.stamp {sec} s {nanosec} ns is not a valid time"
+        );
         Ok(Stamp { ns: sec as u64 * 1_000_000_000 + u64::from(nanosec) })
     }
 }
 
 fn encode_image(stamp: Stamp, frame_id: &str, image: &Image) -> Result<Vec<u8>> {
     let (w, h) = (image.width, image.height);
-    ensure!(image.rgb.len() == 3 * w * h, "{w}x{h} RGB image has {} bytes, expected {}", image.rgb.len(), 3 * w * h);
+    ensure!(
+        image.rgb.len() == 3 * w * h,
+        "{w}x{h} RGB image has {} bytes, expected {}",
+        image.rgb.len(),
+        3 * w * h
+    );
     let step = u32::try_from(3 * w).context("image too wide")?;
     let mut c = CdrWriter::with_capacity(64 + frame_id.len() + image.rgb.len());
     stamp.write(&mut c);
@@ -423,14 +493,24 @@ fn decode_image(data: &[u8]) -> Result<(Stamp, Image)> {
     ensure!(encoding == RGB8, "encoding {encoding:?}, expected {RGB8:?}");
     r.u8().context("is_bigendian")?;
     let step = r.u32().context("step")? as usize;
-    ensure!(step == 3 * width, "step {step} for an rgb8 image {width} wide, expected {}", 3 * width);
+    ensure!(
+        step == 3 * width,
+        "step {step} for an rgb8 image {width} wide, expected {}",
+        3 * width
+    );
     let rgb = r.bytes().context("data")?;
-    ensure!(rgb.len() == step * height, "data has {} bytes, expected {height} rows of {step}", rgb.len());
+    ensure!(
+        rgb.len() == step * height,
+        "data has {} bytes, expected {height} rows of {step}",
+        rgb.len()
+    );
     Ok((stamp, Image { width, height, rgb: rgb.to_vec() }))
 }
 
 fn encode_joint_state(stamp: Stamp, names: &[String], values: &[f32]) -> Vec<u8> {
-    let mut c = CdrWriter::with_capacity(64 + names.iter().map(|n| n.len() + 8).sum::<usize>() + 8 * values.len());
+    let mut c = CdrWriter::with_capacity(
+        64 + names.iter().map(|n| n.len() + 8).sum::<usize>() + 8 * values.len(),
+    );
     stamp.write(&mut c);
     c.string("");
     c.seq_len(names.len());
@@ -473,7 +553,8 @@ fn decode_joint_state(data: &[u8]) -> Result<JointState> {
     let stamp = Stamp::read(&mut r)?;
     r.string().context("header.frame_id")?;
     let n = r.seq_len(4).context("name")?;
-    let names = (0..n).map(|i| r.string().with_context(|| format!("name[{i}]"))).collect::<Result<_>>()?;
+    let names =
+        (0..n).map(|i| r.string().with_context(|| format!("name[{i}]"))).collect::<Result<_>>()?;
     let positions = r.f64_seq().context("position")?;
     r.f64_seq().context("velocity")?;
     r.f64_seq().context("effort")?;
@@ -544,7 +625,11 @@ impl<'a> CdrReader<'a> {
     fn new(data: &'a [u8]) -> Result<Self> {
         ensure!(data.len() >= 4, "{} bytes, too short for a CDR header", data.len());
         // Byte 1 is the representation: 0 big-endian CDR, 1 little-endian CDR.
-        ensure!(data[0] == 0 && data[1] == 1, "CDR header {:02x?}, expected little-endian CDR (00 01)", &data[..4]);
+        ensure!(
+            data[0] == 0 && data[1] == 1,
+            "CDR header {:02x?}, expected little-endian CDR (00 01)",
+            &data[..4]
+        );
         Ok(CdrReader { data, pos: 4 })
     }
 
@@ -586,7 +671,10 @@ impl<'a> CdrReader<'a> {
     fn seq_len(&mut self, min_elem_size: usize) -> Result<usize> {
         let n = self.u32()? as usize;
         let left = self.data.len() - self.pos;
-        ensure!(n.saturating_mul(min_elem_size) <= left, "sequence of {n} elements, only {left} bytes left");
+        ensure!(
+            n.saturating_mul(min_elem_size) <= left,
+            "sequence of {n} elements, only {left} bytes left"
+        );
         Ok(n)
     }
 
@@ -622,7 +710,9 @@ mod tests {
         Image {
             width,
             height,
-            rgb: (0..3 * width * height).map(|i| (i as u8).wrapping_mul(7).wrapping_add(seed)).collect(),
+            rgb: (0..3 * width * height)
+                .map(|i| (i as u8).wrapping_mul(7).wrapping_add(seed))
+                .collect(),
         }
     }
 
@@ -644,7 +734,9 @@ mod tests {
             .map(|k| Frame {
                 // What a fixed-rate recorder produces; times are stored to the nanosecond.
                 time: k as f64 / meta.control_hz,
-                images: (0..cameras.len()).map(|c| image(width, height, (10 * c + k) as u8)).collect(),
+                images: (0..cameras.len())
+                    .map(|c| image(width, height, (10 * c + k) as u8))
+                    .collect(),
                 proprio: vec![k as f32 * 0.1, -1.5e-7, f32::MAX],
                 action: vec![0.25, -(k as f32) / 3.0],
             })
@@ -682,8 +774,11 @@ mod tests {
         let bytes = fs::read(&path).unwrap();
         let summary = ::mcap::Summary::read(&bytes).unwrap().expect("a summary section");
         let stats = summary.stats.as_ref().expect("statistics");
-        let mut counts: Vec<(String, u64)> =
-            stats.channel_message_counts.iter().map(|(id, n)| (summary.channels[id].topic.clone(), *n)).collect();
+        let mut counts: Vec<(String, u64)> = stats
+            .channel_message_counts
+            .iter()
+            .map(|(id, n)| (summary.channels[id].topic.clone(), *n))
+            .collect();
         counts.sort();
         let expected = [("/action", 5), ("/camera/a", 5), ("/camera/b", 5), ("/proprio", 5)];
         assert_eq!(counts, expected.map(|(t, n)| (t.to_string(), n)));
@@ -713,16 +808,22 @@ mod tests {
     /// An MCAP with our cameras and metadata, and `/action` only if `action_schema` is given.
     fn write_partial(path: &Path, action_schema: Option<&str>) {
         let ep = episode(&["a"], 8, 6, 0);
-        let mut w = WriteOptions::new().create(BufWriter::new(File::create(path).unwrap())).unwrap();
+        let mut w =
+            WriteOptions::new().create(BufWriter::new(File::create(path).unwrap())).unwrap();
         let image = w.add_schema(IMAGE_SCHEMA, SCHEMA_ENCODING, IMAGE_DEF.as_bytes()).unwrap();
-        let joints = w.add_schema(JOINT_STATE_SCHEMA, SCHEMA_ENCODING, JOINT_STATE_DEF.as_bytes()).unwrap();
+        let joints =
+            w.add_schema(JOINT_STATE_SCHEMA, SCHEMA_ENCODING, JOINT_STATE_DEF.as_bytes()).unwrap();
         w.add_channel(image, "/camera/a", MESSAGE_ENCODING, &BTreeMap::new()).unwrap();
         w.add_channel(joints, PROPRIO_TOPIC, MESSAGE_ENCODING, &BTreeMap::new()).unwrap();
         if let Some(name) = action_schema {
             let schema = w.add_schema(name, SCHEMA_ENCODING, b"float64 x\n").unwrap();
             w.add_channel(schema, ACTION_TOPIC, MESSAGE_ENCODING, &BTreeMap::new()).unwrap();
         }
-        w.write_metadata(&Metadata { name: METADATA_NAME.into(), metadata: meta_to_strings(&ep.meta) }).unwrap();
+        w.write_metadata(&Metadata {
+            name: METADATA_NAME.into(),
+            metadata: meta_to_strings(&ep.meta),
+        })
+        .unwrap();
         w.finish().unwrap();
     }
 
@@ -732,7 +833,10 @@ mod tests {
         let path = dir.join("ep.mcap");
         write_partial(&path, None);
         let err = format!("{:#}", read_episode(&path).unwrap_err());
-        assert!(err.contains(&path.display().to_string()) && err.contains("missing channel /action"), "{err}");
+        assert!(
+            err.contains(&path.display().to_string()) && err.contains("missing channel /action"),
+            "{err}"
+        );
         write_partial(&path, Some("std_msgs/msg/Float64"));
         let err = format!("{:#}", read_episode(&path).unwrap_err());
         assert!(err.contains("/action has schema \"std_msgs/msg/Float64\""), "{err}");
@@ -756,7 +860,8 @@ mod tests {
         let stamp = Stamp { ns: 1_500_000_000 };
         let data = encode_joint_state(stamp, &["joint".into()], &[2.0]);
         // header | sec 1 | nanosec | frame_id "" + pad | 1 name: "joint\0" + pad | 1 position: pad, 2.0 | 0 | 0
-        let mut expected = vec![0, 1, 0, 0, 1, 0, 0, 0, 0x00, 0x65, 0xcd, 0x1d, 1, 0, 0, 0, 0, 0, 0, 0];
+        let mut expected =
+            vec![0, 1, 0, 0, 1, 0, 0, 0, 0x00, 0x65, 0xcd, 0x1d, 1, 0, 0, 0, 0, 0, 0, 0];
         expected.extend([1, 0, 0, 0, 6, 0, 0, 0, b'j', b'o', b'i', b'n', b't', 0, 0, 0]);
         expected.extend([1, 0, 0, 0, 0, 0, 0, 0]);
         expected.extend(2.0f64.to_le_bytes());
@@ -791,8 +896,10 @@ mod tests {
     /// Reads our files with the reference Python reader, which decodes CDR from the schema text.
     #[test]
     fn mcap_roundtrip_python_reader_agrees() {
-        let importable =
-            Command::new("python3").args(["-c", "import mcap, mcap_ros2"]).status().is_ok_and(|s| s.success());
+        let importable = Command::new("python3")
+            .args(["-c", "import mcap, mcap_ros2"])
+            .status()
+            .is_ok_and(|s| s.success());
         assert!(importable, "python3 cannot import mcap and mcap_ros2: run `just setup`");
         let dir = temp_dir("python");
         let path = dir.join("ep.mcap");

@@ -104,7 +104,12 @@ impl<'a> PolicyController<'a> {
             ),
             Some(_) => None,
             None => Some(
-                images.iter().map(|img| Ok(Tensor::from_vec(chw(img), (3, img.height, img.width), &self.device)?)).collect::<Result<_>>()?,
+                images
+                    .iter()
+                    .map(|img| {
+                        Ok(Tensor::from_vec(chw(img), (3, img.height, img.width), &self.device)?)
+                    })
+                    .collect::<Result<_>>()?,
             ),
         };
         let proprio = self.stats.state.standardize(&ts.observation.proprio)?;
@@ -122,12 +127,20 @@ impl<'a> PolicyController<'a> {
 
     fn window(&self) -> Result<ObsWindow> {
         let (h, dev) = (self.obs_horizon, &self.device);
-        let frames = self.history.iter().map(|(cams, _)| cams.as_ref().context("a frame of the window was not encoded")).collect::<Result<Vec<_>>>()?;
+        let frames = self
+            .history
+            .iter()
+            .map(|(cams, _)| cams.as_ref().context("a frame of the window was not encoded"))
+            .collect::<Result<Vec<_>>>()?;
         let cameras = (0..frames[0].len())
             .map(|c| {
                 let steps: Vec<&Tensor> = frames.iter().map(|cams| &cams[c]).collect();
                 let window = Tensor::stack(&steps, 0)?.unsqueeze(0)?;
-                Ok(if self.encoder.is_some() { Camera::Tokens(window) } else { Camera::Pixels(window) })
+                Ok(if self.encoder.is_some() {
+                    Camera::Tokens(window)
+                } else {
+                    Camera::Pixels(window)
+                })
             })
             .collect::<Result<_>>()?;
         let proprio: Vec<f32> = self.history.iter().flat_map(|(_, p)| p.iter().copied()).collect();
@@ -150,8 +163,13 @@ impl<'a> PolicyController<'a> {
         self.seconds += start.elapsed().as_secs_f64();
         self.calls += 1;
         let rows = chunk.squeeze(0)?.to_vec2::<f32>()?;
-        let actions = rows.iter().map(|r| Ok(self.stats.action.destandardize(r)?)).collect::<Result<Vec<_>>>()?;
-        if let Some((index, value)) = actions.iter().flatten().enumerate().find(|(_, v)| !v.is_finite()) {
+        let actions = rows
+            .iter()
+            .map(|r| Ok(self.stats.action.destandardize(r)?))
+            .collect::<Result<Vec<_>>>()?;
+        if let Some((index, value)) =
+            actions.iter().flatten().enumerate().find(|(_, v)| !v.is_finite())
+        {
             bail!("the policy predicted a non-finite action ({value} at flat index {index})");
         }
         self.queue = actions.iter().take(self.execute).cloned().collect();
@@ -271,7 +289,8 @@ mod tests {
         assert_eq!(ended.failure.as_deref(), Some(env.task().stages()[0]));
         for arm in 0..2 {
             let tcp = |p: &[f32]| p[arm * PROPRIO_PER_ARM + 13..][..3].to_vec();
-            let moved: f32 = tcp(&start).iter().zip(tcp(&end)).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+            let moved: f32 =
+                tcp(&start).iter().zip(tcp(&end)).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
             assert!(moved < 0.01, "arm {arm} drifted {moved} m under noop");
         }
         Ok(())
@@ -283,7 +302,12 @@ mod tests {
     fn the_expert_does_the_same_with_and_without_cameras() -> Result<()> {
         // pour: twelve beans tumbling out of a tipped container, the most contact-rich task.
         let mut blind = blind_env(TaskName::Pour);
-        let mut seen = TaskEnv::new(TaskName::Pour, Variant::InDistribution, EnvConfig::with_image_size(32), Catalog::builtin())?;
+        let mut seen = TaskEnv::new(
+            TaskName::Pour,
+            Variant::InDistribution,
+            EnvConfig::with_image_size(32),
+            Catalog::builtin(),
+        )?;
         let a = rollout(&mut blind, &mut ExpertController::default(), 5, None)?;
         let b = rollout(&mut seen, &mut ExpertController::default(), 5, None)?;
         assert_eq!((a.success, a.steps), (b.success, b.steps));

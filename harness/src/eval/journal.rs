@@ -64,7 +64,11 @@ impl Journal {
     pub fn open(dir: &Path) -> Result<(Self, Vec<EpisodeRow>)> {
         let path = dir.join(FILE);
         let (rows, good_len) = if path.exists() { read_rows(&path)? } else { (vec![], 0) };
-        let file = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
         // Cut a torn last line off, so the next row starts on a line of its own.
         file.set_len(good_len).with_context(|| format!("truncating {}", path.display()))?;
         Ok((Self { path, file }, rows))
@@ -74,13 +78,17 @@ impl Journal {
     pub fn append(&mut self, row: &EpisodeRow) -> Result<()> {
         let mut line = serde_json::to_string(row)?;
         line.push('\n');
-        self.file.write_all(line.as_bytes()).and_then(|_| self.file.sync_data()).with_context(|| format!("appending to {}", self.path.display()))
+        self.file
+            .write_all(line.as_bytes())
+            .and_then(|_| self.file.sync_data())
+            .with_context(|| format!("appending to {}", self.path.display()))
     }
 }
 
 /// The rows of a journal (first of each key) and the byte length of its whole lines.
 pub fn read_rows(path: &Path) -> Result<(Vec<EpisodeRow>, u64)> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let (mut rows, mut seen, mut good) = (Vec::new(), BTreeSet::new(), 0u64);
     let mut lines = text.split_inclusive('\n').enumerate().peekable();
     while let Some((i, line)) = lines.next() {
@@ -89,7 +97,8 @@ pub fn read_rows(path: &Path) -> Result<(Vec<EpisodeRow>, u64)> {
             tracing::warn!("{}: dropping a torn last line (an interrupted write)", path.display());
             break;
         }
-        let row: EpisodeRow = serde_json::from_str(line.trim_end()).with_context(|| format!("{}: line {} is not an episode row", path.display(), i + 1))?;
+        let row: EpisodeRow = serde_json::from_str(line.trim_end())
+            .with_context(|| format!("{}: line {} is not an episode row", path.display(), i + 1))?;
         good += line.len() as u64;
         if seen.insert(row.key()) {
             rows.push(row);

@@ -14,8 +14,8 @@ pub mod recording;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -24,15 +24,15 @@ use indicatif::{ProgressBar, ProgressStyle};
 use policies::standardizer::{EmbodimentStats, Standardizer};
 use policies::zoo::{BoxedPolicy, PolicyConfig, checkpoint_config};
 use rayon::prelude::*;
-use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::StepType;
+use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 
 use crate::provenance::ModelProvenance;
 use crate::train::checkpoint;
 use crate::train::config::Experiment;
 use crate::train::embodiment::EMBODIMENT;
-use crate::train::language::{self, PromptEncoder};
 use crate::train::features::{self, EncoderSpec, FrozenImageEncoder};
+use crate::train::language::{self, PromptEncoder};
 use crate::train::trainer::{frozen_encoder_of, inputs_of};
 use controller::{Controller, EXPERT, ExpertController, NOOP, NoopController, PolicyController};
 use journal::{EpisodeRow, Journal};
@@ -63,7 +63,12 @@ pub fn jobs(exp: &Experiment, policies: &[String], bounds: bool) -> Vec<Job> {
         .flat_map(|policy| {
             exp.config.tasks.iter().flat_map(move |&task| {
                 e.variants.iter().flat_map(move |&variant| {
-                    (e.seed_start..e.seed_start + e.episodes_per_cell).map(move |seed| Job { policy: policy.to_string(), task, variant, seed })
+                    (e.seed_start..e.seed_start + e.episodes_per_cell).map(move |seed| Job {
+                        policy: policy.to_string(),
+                        task,
+                        variant,
+                        seed,
+                    })
                 })
             })
         })
@@ -91,19 +96,27 @@ impl Checkpoint {
     /// trained with (its config.json), not configs/policies/ as it reads now: a policy file
     /// edited while a run trains does not change what that run evaluates.
     pub fn open(name: &str, dir: &Path) -> Result<Self> {
-        let config = checkpoint_config(dir).with_context(|| format!("opening the checkpoint {}", dir.display()))?;
+        let config = checkpoint_config(dir)
+            .with_context(|| format!("opening the checkpoint {}", dir.display()))?;
         if config.name() != crate::train::config::base_policy(name) {
             bail!("{}: holds a {} checkpoint, not {name}", dir.display(), config.name());
         }
         // Fails early, naming the file, if the weights do not fit the configuration.
-        let params = config.load(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))?.num_params();
+        let params = config
+            .load(dir, &Device::Cpu)
+            .with_context(|| format!("loading {}", dir.display()))?
+            .num_params();
         let standardizer = checkpoint::read(dir)?.standardizer;
         let (language, _) = inputs_of(&config);
         let prompts = PromptEncoder::for_model(language, &Device::Cpu)?;
         if !language::read_spec(dir)?.same_encoding(prompts.spec()) {
-            bail!("{}: the prompts were encoded differently in training (language.json)", dir.display());
+            bail!(
+                "{}: the prompts were encoded differently in training (language.json)",
+                dir.display()
+            );
         }
-        let encoder: Option<Arc<dyn FrozenImageEncoder>> = frozen_encoder_of(&config)?.map(Arc::from);
+        let encoder: Option<Arc<dyn FrozenImageEncoder>> =
+            frozen_encoder_of(&config)?.map(Arc::from);
         let trained = EncoderSpec::read(dir)?;
         if trained.as_ref() != encoder.as_ref().map(|e| e.spec()) {
             bail!(
@@ -114,21 +127,36 @@ impl Checkpoint {
                 features::FILE
             );
         }
-        let seed = config.config_json()["seed"].as_u64().with_context(|| format!("{}: the config has no seed", dir.display()))?;
+        let seed = config.config_json()["seed"]
+            .as_u64()
+            .with_context(|| format!("{}: the config has no seed", dir.display()))?;
         let provenance = ModelProvenance::of_checkpoint(dir, seed, params)?;
-        Ok(Self { name: name.into(), dir: dir.to_path_buf(), config, standardizer, prompts, encoder, overridden: false, provenance })
+        Ok(Self {
+            name: name.into(),
+            dir: dir.to_path_buf(),
+            config,
+            standardizer,
+            prompts,
+            encoder,
+            overridden: false,
+            provenance,
+        })
     }
 
     /// The statistics the policy reads and writes `task`'s states and actions in.
     pub fn stats(&self, task: TaskName) -> Result<&EmbodimentStats> {
-        self.standardizer.for_task(EMBODIMENT, task.name()).with_context(|| format!("{}: statistics for {}", self.dir.display(), task.name()))
+        self.standardizer
+            .for_task(EMBODIMENT, task.name())
+            .with_context(|| format!("{}: statistics for {}", self.dir.display(), task.name()))
     }
 
     /// The same weights under a configuration with `over`'s keys changed, for settings that
     /// only matter at inference (the sampler's spacing or step count); a change the weights do
     /// not fit fails here, naming the checkpoint.
     pub fn with_override(mut self, over: &serde_json::Value) -> Result<Self> {
-        self.config = crate::profiles::overlay(&self.config, over).with_context(|| format!("{}: overriding its config with {over}", self.dir.display()))?;
+        self.config = crate::profiles::overlay(&self.config, over).with_context(|| {
+            format!("{}: overriding its config with {over}", self.dir.display())
+        })?;
         self.overridden = true;
         self.load().with_context(|| format!("loading {} with {over}", self.dir.display()))?;
         Ok(self)
@@ -146,7 +174,13 @@ impl Checkpoint {
 /// Runs every episode of the checkpoints' policies (and with `bounds` the expert's and no-op's)
 /// on the experiment's tasks, variants and seeds that is not yet in `out`'s journal, each row
 /// naming `revision` as the code that ran it; returns all rows of these episodes.
-pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], bounds: bool, out: &Path, revision: &str) -> Result<Vec<EpisodeRow>> {
+pub fn run(
+    exp: &Experiment,
+    checkpoints: &[Checkpoint],
+    bounds: bool,
+    out: &Path,
+    revision: &str,
+) -> Result<Vec<EpisodeRow>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let names: Vec<String> = checkpoints.iter().map(|c| c.name.clone()).collect();
     let all = jobs(exp, &names, bounds);
@@ -154,14 +188,23 @@ pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], bounds: bool, out: &Pat
     let done: HashMap<journal::Key, EpisodeRow> = done.into_iter().map(|r| (r.key(), r)).collect();
     let todo: Vec<&Job> = all.iter().filter(|j| !done.contains_key(&j.key())).collect();
     for job in &todo {
-        if job.policy != EXPERT && job.policy != NOOP && !checkpoints.iter().any(|c| c.name == job.policy) {
+        if job.policy != EXPERT
+            && job.policy != NOOP
+            && !checkpoints.iter().any(|c| c.name == job.policy)
+        {
             bail!("no checkpoint given for policy '{}'", job.policy);
         }
     }
-    tracing::info!("eval: {} episodes, {} already in {}", all.len(), all.len() - todo.len(), out.join(journal::FILE).display());
+    tracing::info!(
+        "eval: {} episodes, {} already in {}",
+        all.len(),
+        all.len() - todo.len(),
+        out.join(journal::FILE).display()
+    );
 
     let bar = ProgressBar::new(all.len() as u64).with_style(
-        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} {elapsed} eta {eta} {msg}").expect("valid template"),
+        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} {elapsed} eta {eta} {msg}")
+            .expect("valid template"),
     );
     bar.set_position((all.len() - todo.len()) as u64);
     let journal = Mutex::new(journal);
@@ -172,18 +215,34 @@ pub fn run(exp: &Experiment, checkpoints: &[Checkpoint], bounds: bool, out: &Pat
         let mut worker = Worker::new(exp, checkpoints, revision);
         while !failed.load(Ordering::Relaxed) {
             let Some(job) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
-            let row = worker.episode(job, out).with_context(|| format!("{} on {} / {} seed {}", job.policy, job.task.name(), job.variant.name(), job.seed));
+            let row = worker.episode(job, out).with_context(|| {
+                format!(
+                    "{} on {} / {} seed {}",
+                    job.policy,
+                    job.task.name(),
+                    job.variant.name(),
+                    job.seed
+                )
+            });
             let row = row.inspect_err(|_| failed.store(true, Ordering::Relaxed))?;
             journal.lock().expect("journal lock").append(&row)?;
             let mut s = successes.lock().expect("tally lock");
             let t = s.entry(row.policy.clone()).or_default();
             *t = (t.0 + row.success as usize, t.1 + 1);
-            bar.set_message(s.iter().map(|(p, (k, n))| format!("{p} {k}/{n}")).collect::<Vec<_>>().join(" "));
+            bar.set_message(
+                s.iter().map(|(p, (k, n))| format!("{p} {k}/{n}")).collect::<Vec<_>>().join(" "),
+            );
             bar.inc(1);
             // Without a terminal the bar is hidden: say where the eval is every tenth.
             let tenth = (all.len() as u64 / 10).max(1);
             if bar.is_hidden() && bar.position() % tenth == 0 {
-                tracing::info!("eval {}/{} episodes ({:.0?}); successes this run: {}", bar.position(), all.len(), bar.elapsed(), bar.message());
+                tracing::info!(
+                    "eval {}/{} episodes ({:.0?}); successes this run: {}",
+                    bar.position(),
+                    all.len(),
+                    bar.elapsed(),
+                    bar.message()
+                );
             }
         }
         Ok(())
@@ -207,7 +266,14 @@ struct Worker<'a> {
 
 impl<'a> Worker<'a> {
     fn new(exp: &'a Experiment, checkpoints: &'a [Checkpoint], revision: &'a str) -> Self {
-        Self { exp, revision, checkpoints, catalog: Catalog::builtin(), envs: HashMap::new(), models: HashMap::new() }
+        Self {
+            exp,
+            revision,
+            checkpoints,
+            catalog: Catalog::builtin(),
+            envs: HashMap::new(),
+            models: HashMap::new(),
+        }
     }
 
     fn episode(&mut self, job: &Job, out: &Path) -> Result<EpisodeRow> {
@@ -222,7 +288,14 @@ impl<'a> Worker<'a> {
             (Some(c), _) => {
                 let model = self.models[&c.name].as_ref();
                 let encoder = c.encoder.as_deref();
-                Box::new(PolicyController::new(model, c.stats(job.task)?, &c.prompts, encoder, c.config.obs_horizon(), exp.config.eval.execute_steps))
+                Box::new(PolicyController::new(
+                    model,
+                    c.stats(job.task)?,
+                    &c.prompts,
+                    encoder,
+                    c.config.obs_horizon(),
+                    exp.config.eval.execute_steps,
+                ))
             }
             (None, EXPERT) => Box::new(ExpertController::default()),
             (None, _) => Box::new(NoopController::default()),
@@ -261,16 +334,39 @@ impl<'a> Worker<'a> {
                     let mut trace = Trace::default();
                     let again = rollout(env, ctl.as_mut(), job.seed, Some(&mut trace))?;
                     if (again.steps, &again.failure) != (ended.steps, &ended.failure) {
-                        bail!("replaying with cameras ended after {} steps at {:?}, not {} at {failure:?}", again.steps, again.failure, ended.steps);
+                        bail!(
+                            "replaying with cameras ended after {} steps at {:?}, not {} at {failure:?}",
+                            again.steps,
+                            again.failure,
+                            ended.steps
+                        );
                     }
                     trace
                 }
             };
-            let rel = format!("rrd/{}/{}_{}_{:06}.rrd", job.policy, job.task.name(), job.variant.name(), job.seed);
-            let title = format!("{} on {} / {} seed {} ({})", job.policy, job.task.name(), job.variant.name(), job.seed, ended.prompt);
+            let rel = format!(
+                "rrd/{}/{}_{}_{:06}.rrd",
+                job.policy,
+                job.task.name(),
+                job.variant.name(),
+                job.seed
+            );
+            let title = format!(
+                "{} on {} / {} seed {} ({})",
+                job.policy,
+                job.task.name(),
+                job.variant.name(),
+                job.seed,
+                ended.prompt
+            );
             let cameras = env.env().config().cameras.clone();
-            let reason = format!("failed after {} steps: stage '{failure}' not reached", ended.steps);
-            recording::write(&out.join(&rel), &trace, &Summary { title, cameras: &cameras, failure: reason })?;
+            let reason =
+                format!("failed after {} steps: stage '{failure}' not reached", ended.steps);
+            recording::write(
+                &out.join(&rel),
+                &trace,
+                &Summary { title, cameras: &cameras, failure: reason },
+            )?;
             row.rrd = Some(rel);
         }
         Ok(row)
@@ -306,7 +402,12 @@ pub struct Ended {
 }
 
 /// Runs one episode of `seed` under `ctl` until success or the task's step limit.
-pub fn rollout(env: &mut TaskEnv, ctl: &mut dyn Controller, seed: u64, mut trace: Option<&mut Trace>) -> Result<Ended> {
+pub fn rollout(
+    env: &mut TaskEnv,
+    ctl: &mut dyn Controller,
+    seed: u64,
+    mut trace: Option<&mut Trace>,
+) -> Result<Ended> {
     let (mut ts, prompt) = env.reset(seed)?;
     ctl.reset(env, prompt, seed)?;
     let names = env.task().stages();

@@ -76,28 +76,57 @@ fn travel(points: &[[f64; 3]]) -> f64 {
 }
 
 fn busier_arm(proprio: &[Vec<f32>]) -> Side {
-    if travel(&tcp(proprio, Side::Left)) >= travel(&tcp(proprio, Side::Right)) { Side::Left } else { Side::Right }
+    if travel(&tcp(proprio, Side::Left)) >= travel(&tcp(proprio, Side::Right)) {
+        Side::Left
+    } else {
+        Side::Right
+    }
 }
 
 /// Compares `checkpoint`'s rollouts with the expert's on `seeds` of (task, variant).
-pub fn probe(exp: &Experiment, checkpoint: &Checkpoint, task: TaskName, variant: Variant, seeds: std::ops::Range<u64>) -> Result<Vec<SeedProbe>> {
+pub fn probe(
+    exp: &Experiment,
+    checkpoint: &Checkpoint,
+    task: TaskName,
+    variant: Variant,
+    seeds: std::ops::Range<u64>,
+) -> Result<Vec<SeedProbe>> {
     let mut env = TaskEnv::new(task, variant, exp.config.demos.env(), Catalog::builtin())?;
     let model = checkpoint.load()?;
     let (h, execute) = (checkpoint.config.obs_horizon(), exp.config.eval.execute_steps);
     let mut out = Vec::new();
     for seed in seeds {
         let mut expert = Trace::default();
-        rollout(&mut env, &mut ExpertController::default(), seed, Some(&mut expert)).with_context(|| format!("expert on seed {seed}"))?;
+        rollout(&mut env, &mut ExpertController::default(), seed, Some(&mut expert))
+            .with_context(|| format!("expert on seed {seed}"))?;
         let mut policy = Trace::default();
-        let mut ctl = PolicyController::new(model.as_ref(), checkpoint.stats(task)?, &checkpoint.prompts, checkpoint.encoder.as_deref(), h, execute);
-        let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy)).with_context(|| format!("policy on seed {seed}"))?;
-        let (expert_actions, expert_proprio, policy_proprio) = (expert.actions(), expert.proprio(), policy.proprio());
+        let mut ctl = PolicyController::new(
+            model.as_ref(),
+            checkpoint.stats(task)?,
+            &checkpoint.prompts,
+            checkpoint.encoder.as_deref(),
+            h,
+            execute,
+        );
+        let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy))
+            .with_context(|| format!("policy on seed {seed}"))?;
+        let (expert_actions, expert_proprio, policy_proprio) =
+            (expert.actions(), expert.proprio(), policy.proprio());
         let arm = busier_arm(&expert_proprio);
-        let chunk = policy.plans().first().map(|(_, c)| target(c, arm)).context("the policy planned no chunk")?;
+        let chunk = policy
+            .plans()
+            .first()
+            .map(|(_, c)| target(c, arm))
+            .context("the policy planned no chunk")?;
         let expected = target(&expert_actions, arm);
         let errors: Vec<f64> = chunk.iter().zip(&expected).map(|(a, b)| dist(*a, *b)).collect();
-        let grasp = gripper(&expert_actions, arm).iter().position(|&g| g < 0.5).map(|k| tcp(&expert_proprio, arm)[k]);
-        let closest = grasp.map(|g| tcp(&policy_proprio, arm).iter().map(|p| dist(*p, g)).fold(f64::INFINITY, f64::min));
+        let grasp = gripper(&expert_actions, arm)
+            .iter()
+            .position(|&g| g < 0.5)
+            .map(|k| tcp(&expert_proprio, arm)[k]);
+        let closest = grasp.map(|g| {
+            tcp(&policy_proprio, arm).iter().map(|p| dist(*p, g)).fold(f64::INFINITY, f64::min)
+        });
         out.push(SeedProbe {
             seed,
             success: ended.success,
@@ -119,8 +148,12 @@ fn scene_blind_errors(rows: &[SeedProbe]) -> Vec<Option<f64>> {
     rows.iter()
         .enumerate()
         .map(|(i, r)| {
-            let others: Vec<&SeedProbe> =
-                rows.iter().enumerate().filter(|&(j, o)| j != i && o.expert_arm == r.expert_arm).map(|(_, o)| o).collect();
+            let others: Vec<&SeedProbe> = rows
+                .iter()
+                .enumerate()
+                .filter(|&(j, o)| j != i && o.expert_arm == r.expert_arm)
+                .map(|(_, o)| o)
+                .collect();
             if others.is_empty() {
                 return None;
             }
@@ -129,8 +162,10 @@ fn scene_blind_errors(rows: &[SeedProbe]) -> Vec<Option<f64>> {
                 .iter()
                 .enumerate()
                 .map(|(k, p)| {
-                    let at_k: Vec<[f64; 3]> = others.iter().filter_map(|o| o.expert_chunk.get(k).copied()).collect();
-                    let mean = |d: usize| at_k.iter().map(|q| q[d]).sum::<f64>() / at_k.len() as f64;
+                    let at_k: Vec<[f64; 3]> =
+                        others.iter().filter_map(|o| o.expert_chunk.get(k).copied()).collect();
+                    let mean =
+                        |d: usize| at_k.iter().map(|q| q[d]).sum::<f64>() / at_k.len() as f64;
                     dist(*p, [mean(0), mean(1), mean(2)])
                 })
                 .collect();
@@ -156,8 +191,15 @@ pub fn run(
     let rows = probe(exp, &ckpt, task, variant, seeds)?;
     let cm = |m: f64| format!("{:.1}", 100.0 * m);
     let with = over.map_or(String::new(), |o| format!(" with {o}"));
-    println!("{policy} vs expert on {} / {} ({}{with}); distances in cm", task.name(), variant.name(), checkpoint.display());
-    println!("| seed | success | failed stage | expert arm | policy arm | first chunk | scene-blind chunk | first chunk end | closest to grasp |");
+    println!(
+        "{policy} vs expert on {} / {} ({}{with}); distances in cm",
+        task.name(),
+        variant.name(),
+        checkpoint.display()
+    );
+    println!(
+        "| seed | success | failed stage | expert arm | policy arm | first chunk | scene-blind chunk | first chunk end | closest to grasp |"
+    );
     println!("|---|---|---|---|---|---|---|---|---|");
     let blind = scene_blind_errors(&rows);
     for (r, b) in rows.iter().zip(&blind) {
@@ -186,9 +228,17 @@ pub fn run(
         rows.iter().filter(|r| r.expert_arm == r.policy_arm).count(),
         rows.len(),
         cm(mean(&|r| r.first_chunk)),
-        if blind.is_empty() { "-".into() } else { format!("{} cm", cm(blind.iter().sum::<f64>() / blind.len() as f64)) },
+        if blind.is_empty() {
+            "-".into()
+        } else {
+            format!("{} cm", cm(blind.iter().sum::<f64>() / blind.len() as f64))
+        },
         cm(mean(&|r| r.first_chunk_end)),
-        if grasps.is_empty() { "-".into() } else { format!("{} cm", cm(grasps.iter().sum::<f64>() / grasps.len() as f64)) }
+        if grasps.is_empty() {
+            "-".into()
+        } else {
+            format!("{} cm", cm(grasps.iter().sum::<f64>() / grasps.len() as f64))
+        }
     );
     Ok(())
 }

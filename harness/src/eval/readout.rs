@@ -24,9 +24,17 @@ use crate::train::dataset::Dataset;
 const CHUNK: usize = 16;
 
 /// `same_proprio`: every window gets the first episode's proprioception.
-pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, out: &Path, same_proprio: bool) -> Result<()> {
+pub fn run(
+    exp: &Experiment,
+    checkpoint: &Path,
+    demos: &Path,
+    task: TaskName,
+    out: &Path,
+    same_proprio: bool,
+) -> Result<()> {
     let ckpt = Checkpoint::open("tenma", checkpoint)?;
-    let model = Tenma::load(checkpoint, &Device::Cpu).with_context(|| format!("loading {}", checkpoint.display()))?;
+    let model = Tenma::load(checkpoint, &Device::Cpu)
+        .with_context(|| format!("loading {}", checkpoint.display()))?;
     let c = &exp.config.demos;
     let mut data = Dataset::load(demos, &c.seeds_of(&[task]), exp.config.train.stats_scope)?;
     data.restandardize(crate::train::checkpoint::read(checkpoint)?.standardizer)?;
@@ -70,18 +78,31 @@ pub fn run(exp: &Experiment, checkpoint: &Path, demos: &Path, task: TaskName, ou
     let mut tensors = Vec::new();
     tensors.push(("encoder.proprio".into(), Tensor::cat(&proprio_token, 0)?));
     for cam in 0..stem[0].len() {
-        let cat = |rows: &[Vec<Tensor>]| Tensor::cat(&rows.iter().map(|r| r[cam].clone()).collect::<Vec<_>>(), 0);
+        let cat = |rows: &[Vec<Tensor>]| {
+            Tensor::cat(&rows.iter().map(|r| r[cam].clone()).collect::<Vec<_>>(), 0)
+        };
         tensors.push((format!("stem.{cam}"), cat(&stem)?));
         tensors.push((format!("encoder.{cam}"), cat(&encoded)?));
     }
     let seeds: Vec<u32> = samples
         .iter()
-        .map(|(id, _)| id.rsplit('_').next().and_then(|s| s.parse().ok()).with_context(|| format!("episode id '{id}' does not end in its seed")))
+        .map(|(id, _)| {
+            id.rsplit('_')
+                .next()
+                .and_then(|s| s.parse().ok())
+                .with_context(|| format!("episode id '{id}' does not end in its seed"))
+        })
         .collect::<Result<_>>()?;
     tensors.push(("chunk".into(), Tensor::cat(&sampled, 0)?));
     tensors.push(("demo_chunk".into(), Tensor::cat(&demo, 0)?));
     tensors.push(("seed".into(), Tensor::new(seeds.as_slice(), &dev)?));
     crate::fsutil::save_safetensors_atomic(out, &tensors.into_iter().collect())?;
-    println!("{} first frames of {}: per camera {} stem and encoder features -> {}", seeds.len(), task.name(), stem[0][0].dim(1)?, out.display());
+    println!(
+        "{} first frames of {}: per camera {} stem and encoder features -> {}",
+        seeds.len(),
+        task.name(),
+        stem[0][0].dim(1)?,
+        out.display()
+    );
     Ok(())
 }

@@ -34,7 +34,11 @@ struct TracedStep {
 impl Trace {
     /// Records the observation of `ts` and the action taken from it.
     pub fn step(&mut self, ts: &TimeStep, action: &[f32]) {
-        self.steps.push(TracedStep { images: ts.observation.images.clone(), proprio: ts.observation.proprio.clone(), action: action.to_vec() });
+        self.steps.push(TracedStep {
+            images: ts.observation.images.clone(),
+            proprio: ts.observation.proprio.clone(),
+            action: action.to_vec(),
+        });
     }
 
     pub fn plan(&mut self, chunk: Vec<Vec<f32>>) {
@@ -74,14 +78,17 @@ pub fn write(path: &Path, trace: &Trace, summary: &Summary) -> Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let rec = RecordingStreamBuilder::new("tenma-eval").recording_name(summary.title.clone()).save(&tmp)
+    let rec = RecordingStreamBuilder::new("tenma-eval")
+        .recording_name(summary.title.clone())
+        .save(&tmp)
         .with_context(|| format!("creating {}", tmp.display()))?;
     let logged = log(&rec, trace, summary);
     // Flush even when logging failed, so whatever was written has a footer.
     rec.flush_blocking().with_context(|| format!("flushing {}", tmp.display()))?;
     drop(rec);
     logged.with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
 fn log(rec: &RecordingStream, trace: &Trace, summary: &Summary) -> Result<()> {
@@ -91,7 +98,10 @@ fn log(rec: &RecordingStream, trace: &Trace, summary: &Summary) -> Result<()> {
     for (step, s) in trace.steps.iter().enumerate() {
         rec.set_time_sequence("step", step as i64);
         for (name, img) in summary.cameras.iter().zip(&s.images) {
-            rec.log(format!("cameras/{name}"), &EncodedImage::from_file_contents(jpeg(img)?).with_media_type(MediaType::jpeg()))?;
+            rec.log(
+                format!("cameras/{name}"),
+                &EncodedImage::from_file_contents(jpeg(img)?).with_media_type(MediaType::jpeg()),
+            )?;
         }
         for (name, &v) in proprio_names.iter().zip(&s.proprio) {
             rec.log(format!("proprio/{name}"), &Scalars::single(v as f64))?;
@@ -104,7 +114,10 @@ fn log(rec: &RecordingStream, trace: &Trace, summary: &Summary) -> Result<()> {
     for (step, chunk) in &trace.plans {
         rec.set_time_sequence("step", *step as i64);
         for (arm, side) in ["left", "right"].iter().enumerate() {
-            let path: Vec<[f32; 3]> = chunk.iter().map(|a| [a[arm * per_arm], a[arm * per_arm + 1], a[arm * per_arm + 2]]).collect();
+            let path: Vec<[f32; 3]> = chunk
+                .iter()
+                .map(|a| [a[arm * per_arm], a[arm * per_arm + 1], a[arm * per_arm + 2]])
+                .collect();
             rec.log(format!("world/plan/{side}"), &LineStrips3D::new([path]))?;
         }
     }
@@ -119,6 +132,11 @@ fn log(rec: &RecordingStream, trace: &Trace, summary: &Summary) -> Result<()> {
 
 fn jpeg(img: &Image) -> Result<Vec<u8>> {
     let mut out = Vec::new();
-    jpeg_encoder::Encoder::new(&mut out, 85).encode(&img.rgb, img.width as u16, img.height as u16, jpeg_encoder::ColorType::Rgb)?;
+    jpeg_encoder::Encoder::new(&mut out, 85).encode(
+        &img.rgb,
+        img.width as u16,
+        img.height as u16,
+        jpeg_encoder::ColorType::Rgb,
+    )?;
     Ok(out)
 }

@@ -10,8 +10,14 @@ use plotters::style::FontStyle;
 use super::table::{AVERAGE, AXES, SrTable, display_name};
 
 const SIZE: (u32, u32) = (960, 520);
-const COLORS: [RGBColor; 6] =
-    [RGBColor(31, 119, 180), RGBColor(255, 127, 14), RGBColor(44, 160, 44), RGBColor(214, 39, 40), RGBColor(127, 127, 127), RGBColor(188, 189, 34)];
+const COLORS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+];
 
 fn register_font() {
     static FONT: Once = Once::new();
@@ -40,7 +46,10 @@ fn draw<'a>(table: &SrTable, rgb: &'a mut [u8]) -> Result<(), Box<dyn std::error
     let root = BitMapBackend::with_buffer(rgb, SIZE).into_drawing_area();
     root.fill(&WHITE)?;
     let mut chart = ChartBuilder::on(&root)
-        .caption("Average success rate over the four tasks (Wilson 95% intervals; black ticks: paper)", ("sans-serif", 18))
+        .caption(
+            "Average success rate over the four tasks (Wilson 95% intervals; black ticks: paper)",
+            ("sans-serif", 18),
+        )
         .margin(16)
         .x_label_area_size(36)
         .y_label_area_size(56)
@@ -62,32 +71,49 @@ fn draw<'a>(table: &SrTable, rgb: &'a mut [u8]) -> Result<(), Box<dyn std::error
         let bars: Vec<(f64, &super::table::Entry)> = AXES
             .iter()
             .enumerate()
-            .filter_map(|(ai, (axis, _))| table.get(AVERAGE, axis, policy).map(|e| (ai as f64 + 0.1 + pi as f64 * width, e)))
+            .filter_map(|(ai, (axis, _))| {
+                table.get(AVERAGE, axis, policy).map(|e| (ai as f64 + 0.1 + pi as f64 * width, e))
+            })
             .collect();
         chart
-            .draw_series(bars.iter().map(|&(x, e)| Rectangle::new([(x, 0.0), (x + width * 0.9, 100.0 * e.sr())], color.filled())))?
+            .draw_series(bars.iter().map(|&(x, e)| {
+                Rectangle::new([(x, 0.0), (x + width * 0.9, 100.0 * e.sr())], color.filled())
+            }))?
             .label(display_name(policy))
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], color.filled()));
         chart.draw_series(bars.iter().map(|&(x, e)| {
             let (lo, hi) = e.interval();
             let mid = x + width * 0.45;
-            PathElement::new(vec![(mid, 100.0 * lo), (mid, 100.0 * hi)], RGBColor(60, 60, 60).stroke_width(1))
+            PathElement::new(
+                vec![(mid, 100.0 * lo), (mid, 100.0 * hi)],
+                RGBColor(60, 60, 60).stroke_width(1),
+            )
         }))?;
         let paper = chart.draw_series(bars.iter().filter_map(|&(x, e)| {
-            e.paper.map(|p| PathElement::new(vec![(x, p), (x + width * 0.9, p)], BLACK.stroke_width(3)))
+            e.paper.map(|p| {
+                PathElement::new(vec![(x, p), (x + width * 0.9, p)], BLACK.stroke_width(3))
+            })
         }))?;
         if pi == 0 {
-            paper.label("paper").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 12, y)], BLACK.stroke_width(3)));
+            paper.label("paper").legend(|(x, y)| {
+                PathElement::new(vec![(x, y), (x + 12, y)], BLACK.stroke_width(3))
+            });
         }
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 14)).draw()?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()?;
     // Axis names under each group of bars.
     for (ai, (_, title)) in AXES.iter().enumerate() {
         let (px, py) = chart.backend_coord(&(ai as f64 + 0.5, 0.0));
-        let style = TextStyle::from(("sans-serif", 16)).pos(plotters::style::text_anchor::Pos::new(
-            plotters::style::text_anchor::HPos::Center,
-            plotters::style::text_anchor::VPos::Top,
-        ));
+        let style =
+            TextStyle::from(("sans-serif", 16)).pos(plotters::style::text_anchor::Pos::new(
+                plotters::style::text_anchor::HPos::Center,
+                plotters::style::text_anchor::VPos::Top,
+            ));
         root.draw(&Text::new(*title, (px, py + 8), style))?;
     }
     root.present()?;

@@ -50,8 +50,12 @@ pub fn wilson(k: u32, n: u32, z: f64) -> (f64, f64) {
 /// produced it (null for the expert and no-op bounds).
 fn frame(rows: &[EpisodeRow]) -> Result<DataFrame> {
     let strs = |f: fn(&EpisodeRow) -> &str| rows.iter().map(f).collect::<Vec<_>>();
-    let model = |f: fn(&ModelProvenance) -> String| rows.iter().map(|r| r.model.as_ref().map(f)).collect::<Vec<_>>();
-    let model_u64 = |f: fn(&ModelProvenance) -> u64| rows.iter().map(|r| r.model.as_ref().map(f)).collect::<Vec<_>>();
+    let model = |f: fn(&ModelProvenance) -> String| {
+        rows.iter().map(|r| r.model.as_ref().map(f)).collect::<Vec<_>>()
+    };
+    let model_u64 = |f: fn(&ModelProvenance) -> u64| {
+        rows.iter().map(|r| r.model.as_ref().map(f)).collect::<Vec<_>>()
+    };
     let df = df!(
         "policy" => strs(|r| &r.policy),
         "task" => strs(|r| &r.task),
@@ -92,12 +96,20 @@ pub struct Episodes {
 impl Episodes {
     pub fn read(parquet: &Path) -> Result<Self> {
         let file = File::open(parquet).with_context(|| format!("opening {}", parquet.display()))?;
-        let df = ParquetReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", parquet.display()))?;
+        let df = ParquetReader::new(file)
+            .finish()
+            .map_err(anyhow::Error::from)
+            .with_context(|| format!("reading {}", parquet.display()))?;
         Ok(Self { path: parquet.to_path_buf(), df })
     }
 
     fn column(&self, name: &str) -> Result<polars_core::prelude::Series> {
-        Ok(self.df.column(name).with_context(|| format!("{}: no column '{name}'", self.path.display()))?.as_materialized_series().clone())
+        Ok(self
+            .df
+            .column(name)
+            .with_context(|| format!("{}: no column '{name}'", self.path.display()))?
+            .as_materialized_series()
+            .clone())
     }
 
     /// Successes and episode counts per (policy, task, variant).
@@ -107,9 +119,13 @@ impl Episodes {
         for group in self.df.partition_by_stable(keys, true)? {
             let key = |name: &str| -> Result<String> {
                 let col = group.column(name)?.as_materialized_series().clone();
-                col.str()?.get(0).map(str::to_string).with_context(|| format!("{}: a null {name}", self.path.display()))
+                col.str()?
+                    .get(0)
+                    .map(str::to_string)
+                    .with_context(|| format!("{}: a null {name}", self.path.display()))
             };
-            let success = group.column("success")?.as_materialized_series().cast(&DataType::UInt32)?;
+            let success =
+                group.column("success")?.as_materialized_series().cast(&DataType::UInt32)?;
             cells.push(Cell {
                 policy: key("policy")?,
                 task: key("task")?,
@@ -124,12 +140,15 @@ impl Episodes {
 
     /// Every episode's (policy, task, variant, seed, success).
     pub fn outcomes(&self) -> Result<Vec<paired::Outcome>> {
-        let (policy, task, variant) = (self.column("policy")?, self.column("task")?, self.column("variant")?);
+        let (policy, task, variant) =
+            (self.column("policy")?, self.column("task")?, self.column("variant")?);
         let (seed, success) = (self.column("seed")?, self.column("success")?);
-        let (policy, task, variant, seed, success) = (policy.str()?, task.str()?, variant.str()?, seed.u64()?, success.bool()?);
+        let (policy, task, variant, seed, success) =
+            (policy.str()?, task.str()?, variant.str()?, seed.u64()?, success.bool()?);
         (0..self.df.height())
             .map(|i| {
-                let null = |name: &str| anyhow::anyhow!("{}: row {i}: a null {name}", self.path.display());
+                let null =
+                    |name: &str| anyhow::anyhow!("{}: row {i}: a null {name}", self.path.display());
                 Ok(paired::Outcome {
                     policy: policy.get(i).ok_or_else(|| null("policy"))?.to_string(),
                     task: task.get(i).ok_or_else(|| null("task"))?.to_string(),
@@ -158,13 +177,20 @@ pub fn rebuild(dir: &Path, paper: &Path) -> Result<table::SrTable> {
     let episodes = Episodes::read(&dir.join(EPISODES_FILE))?;
     let cells = episodes.cells()?;
     let averages = table::read_paper_averages(&paper.join("sr_average.csv"))?;
-    let table = table::SrTable::new(&cells, &table::read_paper(&paper.join("sr_table.csv"))?, &averages);
+    let table =
+        table::SrTable::new(&cells, &table::read_paper(&paper.join("sr_table.csv"))?, &averages);
     let comparisons = paired::compare(&episodes.outcomes()?, &table.policies);
     write_atomic(&dir.join("sr_table.csv"), table.csv().as_bytes())?;
     write_atomic(&dir.join("paired.csv"), paired::csv(&comparisons).as_bytes())?;
-    write_atomic(&dir.join("sr_table.md"), (table.markdown() + &paired::markdown(&comparisons)).as_bytes())?;
+    write_atomic(
+        &dir.join("sr_table.md"),
+        (table.markdown() + &paired::markdown(&comparisons)).as_bytes(),
+    )?;
     write_atomic(&dir.join("sr_chart.png"), &chart::average_sr(&table)?)?;
-    write_atomic(&dir.join("model_size.csv"), model_sizes(&episodes, &table.policies, &paper.join("model_size.csv"))?.as_bytes())?;
+    write_atomic(
+        &dir.join("model_size.csv"),
+        model_sizes(&episodes, &table.policies, &paper.join("model_size.csv"))?.as_bytes(),
+    )?;
     Ok(table)
 }
 
@@ -173,20 +199,31 @@ pub fn rebuild(dir: &Path, paper: &Path) -> Result<table::SrTable> {
 /// the mean time per predicted chunk measured during eval (with the eval's workers sharing the
 /// cores), all read from the episode rows but the paper-size count.
 fn model_sizes(episodes: &Episodes, order: &[String], paper_file: &Path) -> Result<String> {
-    let paper_text = std::fs::read_to_string(paper_file).with_context(|| format!("reading {}", paper_file.display()))?;
-    let paper_row = |name: &str| paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name);
-    let (policy, params, act) = (episodes.column("policy")?, episodes.column("trainable_params")?, episodes.column("act_s")?);
+    let paper_text = std::fs::read_to_string(paper_file)
+        .with_context(|| format!("reading {}", paper_file.display()))?;
+    let paper_row = |name: &str| {
+        paper_text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).find(|f| f[0] == name)
+    };
+    let (policy, params, act) = (
+        episodes.column("policy")?,
+        episodes.column("trainable_params")?,
+        episodes.column("act_s")?,
+    );
     let (policy, params, act) = (policy.str()?, params.u64()?, act.f64()?);
     let mut csv = String::from(
         "policy,trainable_params,paper_size_trainable_params,act_ms_mean,chunks_per_s,episodes,paper_params_millions,paper_inference_hz,paper_hardware\n",
     );
     for name in order {
-        let rows: Vec<usize> = (0..episodes.df.height()).filter(|&i| policy.get(i) == Some(name.as_str()) && params.get(i).is_some()).collect();
+        let rows: Vec<usize> = (0..episodes.df.height())
+            .filter(|&i| policy.get(i) == Some(name.as_str()) && params.get(i).is_some())
+            .collect();
         let Some(&first) = rows.first() else { continue };
         let acts: Vec<f64> = rows.iter().filter_map(|&i| act.get(i)).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
         let base = crate::train::config::base_policy(name);
-        let paper_size = crate::profiles::policy_config(base, "paper")?.build(&candle_core::Device::Cpu)?.num_params();
+        let paper_size = crate::profiles::policy_config(base, "paper")?
+            .build(&candle_core::Device::Cpu)?
+            .num_params();
         let shown = table::display_name(name);
         let paper = paper_row(&shown).map_or(",,".to_string(), |f| f[1..].join(","));
         csv += &format!(
@@ -208,7 +245,12 @@ mod tests {
     fn wilson_matches_reference_values() {
         // Reference values: Wilson score interval, z = 1.96 (e.g. statsmodels proportion_confint
         // method="wilson").
-        for (k, n, lo, hi) in [(0, 10, 0.0, 0.2775), (5, 10, 0.2366, 0.7634), (10, 10, 0.7225, 1.0), (1, 20, 0.0089, 0.2361)] {
+        for (k, n, lo, hi) in [
+            (0, 10, 0.0, 0.2775),
+            (5, 10, 0.2366, 0.7634),
+            (10, 10, 0.7225, 1.0),
+            (1, 20, 0.0089, 0.2361),
+        ] {
             let (l, h) = wilson(k, n, 1.96);
             assert!((l - lo).abs() < 5e-4 && (h - hi).abs() < 5e-4, "{k}/{n}: [{l:.4}, {h:.4}]");
         }
@@ -230,13 +272,27 @@ mod tests {
             revision: "abc".into(),
             model: None,
         };
-        let rows = vec![row("tenma", "pick_cup", 0, true), row("tenma", "pick_cup", 1, false), row("tenma", "pour", 0, true), row("noop", "pour", 0, false)];
+        let rows = vec![
+            row("tenma", "pick_cup", 0, true),
+            row("tenma", "pick_cup", 1, false),
+            row("tenma", "pour", 0, true),
+            row("noop", "pour", 0, false),
+        ];
         let dir = std::env::temp_dir().join(format!("tenma-report-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         write_episodes(&rows, &dir)?;
         let cells = Episodes::read(&dir.join(EPISODES_FILE))?.cells()?;
-        let c = |p: &str, t: &str, k, n| Cell { policy: p.into(), task: t.into(), axis: "in_distribution".into(), successes: k, episodes: n };
-        assert_eq!(cells, vec![c("noop", "pour", 0, 1), c("tenma", "pick_cup", 1, 2), c("tenma", "pour", 1, 1)]);
+        let c = |p: &str, t: &str, k, n| Cell {
+            policy: p.into(),
+            task: t.into(),
+            axis: "in_distribution".into(),
+            successes: k,
+            episodes: n,
+        };
+        assert_eq!(
+            cells,
+            vec![c("noop", "pour", 0, 1), c("tenma", "pick_cup", 1, 2), c("tenma", "pour", 1, 1)]
+        );
         std::fs::remove_dir_all(&dir)?;
         Ok(())
     }

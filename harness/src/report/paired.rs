@@ -52,7 +52,8 @@ impl Pairs {
         if n == 0 {
             return (-1.0, 1.0);
         }
-        let (a, b, c, d) = (self.both as f64, self.first as f64, self.second as f64, self.neither as f64);
+        let (a, b, c, d) =
+            (self.both as f64, self.first as f64, self.second as f64, self.neither as f64);
         let nf = n as f64;
         let (s1, s2) = (self.both + self.first, self.both + self.second);
         let (p1, p2) = (s1 as f64 / nf, s2 as f64 / nf);
@@ -72,8 +73,10 @@ impl Pairs {
             corrected / margins.sqrt()
         };
         let diff = p1 - p2;
-        let lower = ((p1 - l1).powi(2) + (u2 - p2).powi(2) - 2.0 * phi * (p1 - l1) * (u2 - p2)).sqrt();
-        let upper = ((p2 - l2).powi(2) + (u1 - p1).powi(2) - 2.0 * phi * (p2 - l2) * (u1 - p1)).sqrt();
+        let lower =
+            ((p1 - l1).powi(2) + (u2 - p2).powi(2) - 2.0 * phi * (p1 - l1) * (u2 - p2)).sqrt();
+        let upper =
+            ((p2 - l2).powi(2) + (u1 - p1).powi(2) - 2.0 * phi * (p2 - l2) * (u1 - p1)).sqrt();
         ((diff - lower).max(-1.0), (diff + upper).min(1.0))
     }
 }
@@ -101,7 +104,10 @@ pub fn compare(outcomes: &[Outcome], order: &[String]) -> Vec<Comparison> {
     type Key<'a> = (&'a str, &'a str, u64);
     let mut by_policy: BTreeMap<&str, BTreeMap<Key, bool>> = BTreeMap::new();
     for o in outcomes {
-        by_policy.entry(o.policy.as_str()).or_default().insert((o.task.as_str(), o.variant.as_str(), o.seed), o.success);
+        by_policy
+            .entry(o.policy.as_str())
+            .or_default()
+            .insert((o.task.as_str(), o.variant.as_str(), o.seed), o.success);
     }
     let Some(reference) = by_policy.get(REFERENCE) else { return vec![] };
     let mut out = Vec::new();
@@ -199,12 +205,28 @@ mod tests {
 
     #[test]
     fn only_shared_episodes_are_paired() {
-        let o = |policy: &str, seed, success| Outcome { policy: policy.into(), task: "pour".into(), variant: "in_distribution".into(), seed, success };
-        let outcomes = [o("tenma", 0, true), o("tenma", 1, true), o("tenma", 2, false), o("octo", 0, false), o("octo", 1, true), o("noop", 0, false)];
+        let o = |policy: &str, seed, success| Outcome {
+            policy: policy.into(),
+            task: "pour".into(),
+            variant: "in_distribution".into(),
+            seed,
+            success,
+        };
+        let outcomes = [
+            o("tenma", 0, true),
+            o("tenma", 1, true),
+            o("tenma", 2, false),
+            o("octo", 0, false),
+            o("octo", 1, true),
+            o("noop", 0, false),
+        ];
         let order: Vec<String> = ["tenma", "octo", "noop"].map(String::from).to_vec();
         let c = compare(&outcomes, &order);
         assert_eq!(c.len(), 1);
-        assert_eq!((c[0].other.as_str(), c[0].pairs), ("octo", Pairs { both: 1, first: 1, second: 0, neither: 0 }));
+        assert_eq!(
+            (c[0].other.as_str(), c[0].pairs),
+            ("octo", Pairs { both: 1, first: 1, second: 0, neither: 0 })
+        );
         assert!(!c[0].holds());
         assert!(csv(&c).contains("in_distribution,Tenma,Octo,2,1,1,0,0,50.00,"));
     }

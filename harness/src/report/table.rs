@@ -16,9 +16,17 @@ use super::{Cell, wilson};
 pub const Z95: f64 = 1.959_964;
 
 /// The paper's row order and names.
-pub const TASKS: [(&str, &str); 4] = [("pour", "Pour"), ("pick_cup", "PickCup"), ("place_pan", "PlacePan"), ("stirring", "Stirring")];
-pub const AXES: [(&str, &str); 3] =
-    [("in_distribution", "In-distribution"), ("object_shift", "Object shift"), ("scene_shift", "Scene shift")];
+pub const TASKS: [(&str, &str); 4] = [
+    ("pour", "Pour"),
+    ("pick_cup", "PickCup"),
+    ("place_pan", "PlacePan"),
+    ("stirring", "Stirring"),
+];
+pub const AXES: [(&str, &str); 3] = [
+    ("in_distribution", "In-distribution"),
+    ("object_shift", "Object shift"),
+    ("scene_shift", "Scene shift"),
+];
 
 /// Our policy names and the paper's; `expert` and `noop` are our bounds (not in the paper).
 /// A pretrained row (`tenma_pretrained`) is its policy's name with " (pretrained)".
@@ -42,17 +50,30 @@ pub type PaperTable = BTreeMap<(String, String, String), f64>;
 /// Reads `sr_table.csv` (task, axis, policy, sr_percent) with polars.
 pub fn read_paper(path: &Path) -> Result<PaperTable> {
     let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let df = CsvReader::new(file).finish().map_err(anyhow::Error::from).with_context(|| format!("reading {}", path.display()))?;
+    let df = CsvReader::new(file)
+        .finish()
+        .map_err(anyhow::Error::from)
+        .with_context(|| format!("reading {}", path.display()))?;
     let col = |name: &str| -> Result<Series> {
-        Ok(df.column(name).with_context(|| format!("{}: no column '{name}'", path.display()))?.as_materialized_series().clone())
+        Ok(df
+            .column(name)
+            .with_context(|| format!("{}: no column '{name}'", path.display()))?
+            .as_materialized_series()
+            .clone())
     };
     let (task, axis, policy) = (col("task")?, col("axis")?, col("policy")?);
     let sr = col("sr_percent")?.cast(&DataType::Float64)?;
     let (task, axis, policy, sr) = (task.str()?, axis.str()?, policy.str()?, sr.f64()?);
     let mut table = PaperTable::new();
     for i in 0..df.height() {
-        let text = |s: &StringChunked| s.get(i).map(str::to_string).with_context(|| format!("{}: empty field on row {}", path.display(), i + 1));
-        let value = sr.get(i).with_context(|| format!("{}: row {}: sr_percent is not a number", path.display(), i + 1))?;
+        let text = |s: &StringChunked| {
+            s.get(i)
+                .map(str::to_string)
+                .with_context(|| format!("{}: empty field on row {}", path.display(), i + 1))
+        };
+        let value = sr.get(i).with_context(|| {
+            format!("{}: row {}: sr_percent is not a number", path.display(), i + 1)
+        })?;
         table.insert((text(task)?, text(axis)?, text(policy)?), value);
     }
     Ok(table)
@@ -64,7 +85,8 @@ pub type PaperAverages = BTreeMap<(String, String), (f64, Option<f64>)>;
 
 /// Reads `sr_average.csv` (axis, policy, printed_percent, text_percent; text may be empty).
 pub fn read_paper_averages(path: &Path) -> Result<PaperAverages> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
     let header = "axis,policy,printed_percent,text_percent";
     if lines.next() != Some(header) {
@@ -74,13 +96,18 @@ pub fn read_paper_averages(path: &Path) -> Result<PaperAverages> {
     for (i, line) in lines.enumerate() {
         let f: Vec<&str> = line.split(',').collect();
         let number = |s: &str, name: &str| -> Result<f64> {
-            s.parse().with_context(|| format!("{}: line {}: {name} must be a number, got '{s}'", path.display(), i + 2))
+            s.parse().with_context(|| {
+                format!("{}: line {}: {name} must be a number, got '{s}'", path.display(), i + 2)
+            })
         };
         let [axis, policy, printed, stated] = f[..] else {
             bail!("{}: line {} must have 4 fields, got {}", path.display(), i + 2, f.len());
         };
         let stated = if stated.is_empty() { None } else { Some(number(stated, "text_percent")?) };
-        out.insert((axis.to_string(), policy.to_string()), (number(printed, "printed_percent")?, stated));
+        out.insert(
+            (axis.to_string(), policy.to_string()),
+            (number(printed, "printed_percent")?, stated),
+        );
     }
     Ok(out)
 }
@@ -102,7 +129,13 @@ impl Entry {
     }
     fn ours(&self) -> String {
         let (lo, hi) = self.interval();
-        format!("{:.0}% [{:.0}, {:.0}] ({})", 100.0 * self.sr(), 100.0 * lo, 100.0 * hi, self.episodes)
+        format!(
+            "{:.0}% [{:.0}, {:.0}] ({})",
+            100.0 * self.sr(),
+            100.0 * lo,
+            100.0 * hi,
+            self.episodes
+        )
     }
     /// As the paper prints its numbers: two decimals.
     fn paper_text(&self) -> String {
@@ -148,7 +181,13 @@ impl SrTable {
         let mut entries = BTreeMap::new();
         for c in cells {
             let Some(&(_, task)) = TASKS.iter().find(|(n, _)| *n == c.task) else { continue };
-            let paper = paper.get(&(task.to_string(), c.axis.clone(), display_name(crate::train::config::base_policy(&c.policy)))).copied();
+            let paper = paper
+                .get(&(
+                    task.to_string(),
+                    c.axis.clone(),
+                    display_name(crate::train::config::base_policy(&c.policy)),
+                ))
+                .copied();
             entries.insert(
                 (task.to_string(), c.axis.clone(), c.policy.clone()),
                 Entry { successes: c.successes, episodes: c.episodes, paper },
@@ -158,7 +197,10 @@ impl SrTable {
         // task SRs, as the paper's); beside it the paper's Average as printed.
         for (axis, _) in AXES {
             for p in &policies {
-                let tasks: Vec<&Entry> = TASKS.iter().filter_map(|(_, t)| entries.get(&(t.to_string(), axis.to_string(), p.clone()))).collect();
+                let tasks: Vec<&Entry> = TASKS
+                    .iter()
+                    .filter_map(|(_, t)| entries.get(&(t.to_string(), axis.to_string(), p.clone())))
+                    .collect();
                 if tasks.is_empty() {
                     continue;
                 }
@@ -215,7 +257,9 @@ impl SrTable {
         );
         for (axis, title) in AXES {
             // Only the tasks and axes the experiment evaluated.
-            let rows: Vec<&str> = Self::rows().filter(|row| self.policies.iter().any(|p| self.get(row, axis, p).is_some())).collect();
+            let rows: Vec<&str> = Self::rows()
+                .filter(|row| self.policies.iter().any(|p| self.get(row, axis, p).is_some()))
+                .collect();
             if rows.is_empty() {
                 continue;
             }
@@ -254,7 +298,12 @@ fn paper_notes(paper: &PaperTable, averages: &PaperAverages) -> Vec<String> {
     let mut notes = Vec::new();
     for (axis, axis_title) in AXES {
         for ((_, policy), &(printed, stated)) in averages.iter().filter(|((a, _), _)| a == axis) {
-            let cells: Vec<f64> = TASKS.iter().filter_map(|(_, t)| paper.get(&(t.to_string(), axis.to_string(), policy.clone())).copied()).collect();
+            let cells: Vec<f64> = TASKS
+                .iter()
+                .filter_map(|(_, t)| {
+                    paper.get(&(t.to_string(), axis.to_string(), policy.clone())).copied()
+                })
+                .collect();
             if cells.len() == TASKS.len() {
                 let mean = cells.iter().sum::<f64>() / cells.len() as f64;
                 if (mean - printed).abs() > 0.005 + 1e-9 {
@@ -264,7 +313,9 @@ fn paper_notes(paper: &PaperTable, averages: &PaperAverages) -> Vec<String> {
             if let Some(text) = stated
                 && (text - printed).abs() > 1e-9
             {
-                notes.push(format!("{policy}, {axis_title}: printed {printed:.2}, the text states {text:.2}."));
+                notes.push(format!(
+                    "{policy}, {axis_title}: printed {printed:.2}, the text states {text:.2}."
+                ));
             }
         }
     }
@@ -277,34 +328,81 @@ mod tests {
 
     #[test]
     fn averages_pool_the_tasks_and_paper_numbers_line_up() {
-        let cell = |task: &str, k, n| Cell { policy: "tenma".into(), task: task.into(), axis: "in_distribution".into(), successes: k, episodes: n };
-        let cells = vec![cell("pour", 2, 4), cell("pick_cup", 4, 4), cell("place_pan", 0, 4), cell("stirring", 1, 4)];
+        let cell = |task: &str, k, n| Cell {
+            policy: "tenma".into(),
+            task: task.into(),
+            axis: "in_distribution".into(),
+            successes: k,
+            episodes: n,
+        };
+        let cells = vec![
+            cell("pour", 2, 4),
+            cell("pick_cup", 4, 4),
+            cell("place_pan", 0, 4),
+            cell("stirring", 1, 4),
+        ];
         let mut paper = PaperTable::new();
         for (t, v) in [("Pour", 90.0), ("PickCup", 100.0), ("PlacePan", 80.0), ("Stirring", 70.0)] {
             paper.insert((t.into(), "in_distribution".into(), "Tenma".into()), v);
         }
         // A printed average of 84.99 (the cells' mean is 85) is rounding, 86 is not; the text's
         // 80 differs too.
-        let averages = |printed: f64| PaperAverages::from([(("in_distribution".into(), "Tenma".into()), (printed, Some(80.0)))]);
+        let averages = |printed: f64| {
+            PaperAverages::from([(
+                ("in_distribution".into(), "Tenma".into()),
+                (printed, Some(80.0)),
+            )])
+        };
         let table = SrTable::new(&cells, &paper, &averages(84.995));
         let avg = table.get(AVERAGE, "in_distribution", "tenma").unwrap();
         assert_eq!((avg.successes, avg.episodes), (7, 16));
         assert_eq!(avg.paper, Some(84.995));
         assert_eq!(table.get("PickCup", "in_distribution", "tenma").unwrap().paper, Some(100.0));
-        assert_eq!(table.paper_notes, vec!["Tenma, In-distribution: printed 85.00, the text states 80.00."]);
+        assert_eq!(
+            table.paper_notes,
+            vec!["Tenma, In-distribution: printed 85.00, the text states 80.00."]
+        );
         let md = table.markdown();
         assert!(md.contains("| PickCup | 100% [51, 100] (4) | 100.00% |"), "{md}");
         assert!(table.csv().contains("Average,in_distribution,Tenma,7,16,43.75,"));
         let off = SrTable::new(&cells, &paper, &averages(86.0));
-        assert_eq!(off.paper_notes[0], "Tenma, In-distribution: printed 86.00, the mean of its task cells is 85.000.");
+        assert_eq!(
+            off.paper_notes[0],
+            "Tenma, In-distribution: printed 86.00, the mean of its task cells is 85.000."
+        );
     }
 
     #[test]
     fn columns_follow_the_paper_then_the_bounds() {
-        let cell = |policy: &str| Cell { policy: policy.into(), task: "pour".into(), axis: "in_distribution".into(), successes: 1, episodes: 2 };
-        let names = ["noop", "octo", "expert", "diffusion_policy", "tenma_pretrained", "dit_policy", "tenma"];
+        let cell = |policy: &str| Cell {
+            policy: policy.into(),
+            task: "pour".into(),
+            axis: "in_distribution".into(),
+            successes: 1,
+            episodes: 2,
+        };
+        let names = [
+            "noop",
+            "octo",
+            "expert",
+            "diffusion_policy",
+            "tenma_pretrained",
+            "dit_policy",
+            "tenma",
+        ];
         let table = SrTable::new(&names.map(cell), &PaperTable::new(), &PaperAverages::new());
-        assert_eq!(table.policies, ["tenma", "tenma_pretrained", "dit_policy", "diffusion_policy", "octo", "expert", "noop"]);
+        assert_eq!(
+            table.policies,
+            [
+                "tenma",
+                "tenma_pretrained",
+                "dit_policy",
+                "diffusion_policy",
+                "octo",
+                "expert",
+                "noop"
+            ]
+        );
     }
 
     /// The shipped averages: Octo's printed in-distribution average is not the mean of its
@@ -328,7 +426,9 @@ mod tests {
 
     #[test]
     fn the_shipped_paper_table_reads() {
-        let paper = read_paper(&crate::profiles::configs_dir().join("../results/paper/sr_table.csv")).unwrap();
+        let paper =
+            read_paper(&crate::profiles::configs_dir().join("../results/paper/sr_table.csv"))
+                .unwrap();
         assert_eq!(paper.len(), 4 * 3 * 4);
         assert_eq!(paper[&("PickCup".into(), "in_distribution".into(), "Tenma".into())], 100.0);
     }

@@ -62,7 +62,8 @@ pub fn log_csv(rows: &[LogRow]) -> String {
 }
 
 pub fn read_log(path: &Path) -> Result<Vec<LogRow>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
     if lines.next() != Some(LOG_HEADER) {
         bail!("{}: header is not '{LOG_HEADER}'", path.display());
@@ -81,7 +82,9 @@ pub fn read_log(path: &Path) -> Result<Vec<LogRow>> {
                     samples_per_s: sps.parse().ok()?,
                 })
             })();
-            parsed.with_context(|| format!("{} line {}: malformed row '{line}'", path.display(), i + 2))
+            parsed.with_context(|| {
+                format!("{} line {}: malformed row '{line}'", path.display(), i + 2)
+            })
         })
         .collect()
 }
@@ -103,7 +106,8 @@ pub fn latest(out: &Path) -> Result<Option<(usize, PathBuf)>> {
     let mut best = None;
     for entry in std::fs::read_dir(&dir).with_context(|| format!("listing {}", dir.display()))? {
         let path = entry.with_context(|| format!("listing {}", dir.display()))?.path();
-        let step = path.file_name().and_then(|n| n.to_str()?.strip_prefix("step_")?.parse::<usize>().ok());
+        let step =
+            path.file_name().and_then(|n| n.to_str()?.strip_prefix("step_")?.parse::<usize>().ok());
         if let Some(step) = step
             && path.join(STATE_FILE).is_file()
             && best.as_ref().is_none_or(|(s, _)| step > *s)
@@ -133,11 +137,14 @@ pub fn write(dir: &Path, snap: &Snapshot) -> Result<()> {
     let name = dir.file_name().context("checkpoint path has no name")?.to_string_lossy();
     let tmp = dir.with_file_name(format!(".{name}.tmp"));
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing stale {}", tmp.display()))?;
+        std::fs::remove_dir_all(&tmp)
+            .with_context(|| format!("removing stale {}", tmp.display()))?;
     }
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let varmap = snap.policy.varmap();
-    varmap.save(tmp.join(LIVE_WEIGHTS)).with_context(|| format!("writing {}", tmp.join(LIVE_WEIGHTS).display()))?;
+    varmap
+        .save(tmp.join(LIVE_WEIGHTS))
+        .with_context(|| format!("writing {}", tmp.join(LIVE_WEIGHTS).display()))?;
     // The evaluated weights are the EMA's: swap them in to save, then put the live ones back.
     let live = Weights::capture(varmap)?;
     snap.ema.apply(varmap)?;
@@ -157,7 +164,8 @@ pub fn write(dir: &Path, snap: &Snapshot) -> Result<()> {
     if dir.exists() {
         std::fs::remove_dir_all(dir).with_context(|| format!("replacing {}", dir.display()))?;
     }
-    std::fs::rename(&tmp, dir).with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))
+    std::fs::rename(&tmp, dir)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))
 }
 
 /// A checkpoint read back for resuming.
@@ -168,11 +176,14 @@ pub struct Restored {
 }
 
 pub fn read(dir: &Path) -> Result<Restored> {
-    let read = |f: &str| std::fs::read_to_string(dir.join(f)).with_context(|| format!("reading {}", dir.join(f).display()));
-    let state: TrainState =
-        serde_json::from_str(&read(STATE_FILE)?).with_context(|| format!("parsing {}", dir.join(STATE_FILE).display()))?;
-    let standardizer =
-        Standardizer::from_json(&read(STATS_FILE)?).with_context(|| format!("parsing {}", dir.join(STATS_FILE).display()))?;
+    let read = |f: &str| {
+        std::fs::read_to_string(dir.join(f))
+            .with_context(|| format!("reading {}", dir.join(f).display()))
+    };
+    let state: TrainState = serde_json::from_str(&read(STATE_FILE)?)
+        .with_context(|| format!("parsing {}", dir.join(STATE_FILE).display()))?;
+    let standardizer = Standardizer::from_json(&read(STATS_FILE)?)
+        .with_context(|| format!("parsing {}", dir.join(STATS_FILE).display()))?;
     let log = read_log(&dir.join(LOG_FILE))?;
     Ok(Restored { state, standardizer, log })
 }
@@ -183,17 +194,22 @@ pub fn read_optimizer(dir: &Path) -> Result<Option<HashMap<String, Tensor>>> {
     if !path.exists() {
         return Ok(None);
     }
-    Ok(Some(candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| format!("reading {}", path.display()))?))
+    Ok(Some(
+        candle_core::safetensors::load(&path, &Device::Cpu)
+            .with_context(|| format!("reading {}", path.display()))?,
+    ))
 }
 
 /// Loads a checkpoint's EMA weights into the policy's variables.
 pub fn load_ema(dir: &Path, policy: &dyn Policy) -> Result<()> {
-    load_weights(&dir.join(WEIGHTS_FILE), policy.varmap()).with_context(|| format!("loading {}", dir.display()))
+    load_weights(&dir.join(WEIGHTS_FILE), policy.varmap())
+        .with_context(|| format!("loading {}", dir.display()))
 }
 
 /// Loads a checkpoint's live (training) weights into the policy's variables.
 pub fn load_live(dir: &Path, policy: &dyn Policy) -> Result<()> {
-    load_weights(&dir.join(LIVE_WEIGHTS), policy.varmap()).with_context(|| format!("loading {}", dir.display()))
+    load_weights(&dir.join(LIVE_WEIGHTS), policy.varmap())
+        .with_context(|| format!("loading {}", dir.display()))
 }
 
 #[cfg(test)]

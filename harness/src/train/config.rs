@@ -256,7 +256,10 @@ impl DemosConfig {
 
     /// The environment every demonstration and eval episode of the experiment runs in.
     pub fn env(&self) -> EnvConfig {
-        let mut env = EnvConfig { initial_joint_noise: self.reset_joint_noise, ..EnvConfig::with_image_size(self.image_size) };
+        let mut env = EnvConfig {
+            initial_joint_noise: self.reset_joint_noise,
+            ..EnvConfig::with_image_size(self.image_size)
+        };
         if let Some(pose) = &self.high_camera {
             env.scene.high_camera = pose.clone();
         }
@@ -294,7 +297,12 @@ impl Default for TrainConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self { variants: Variant::ALL.to_vec(), episodes_per_cell: 50, seed_start: 1_000_000, execute_steps: 8 }
+        Self {
+            variants: Variant::ALL.to_vec(),
+            episodes_per_cell: 50,
+            seed_start: 1_000_000,
+            execute_steps: 8,
+        }
     }
 }
 
@@ -311,7 +319,10 @@ pub struct Experiment {
 impl ExperimentConfig {
     /// The table's policy rows: every policy, then each pretrained one.
     pub fn rows(&self) -> Vec<String> {
-        let pretrained = self.pretraining.iter().flat_map(|p| p.policies.iter().map(|n| format!("{n}{PRETRAINED}")));
+        let pretrained = self
+            .pretraining
+            .iter()
+            .flat_map(|p| p.policies.iter().map(|n| format!("{n}{PRETRAINED}")));
         self.policies.iter().cloned().chain(pretrained).collect()
     }
 }
@@ -344,9 +355,11 @@ impl Experiment {
         let mut train = serde_json::to_value(&self.config.train)?;
         let table = format!("{} [{}.train]", file.display(), self.model_profile());
         // `Add`: keys absent from the JSON (unset options) may be set; TrainConfig refuses unknown ones.
-        profiles::merge(&mut train, &over, "", profiles::NewKeys::Add).with_context(|| table.clone())?;
+        profiles::merge(&mut train, &over, "", profiles::NewKeys::Add)
+            .with_context(|| table.clone())?;
         let mut exp = self.clone();
-        exp.config.train = serde_json::from_value(train).with_context(|| format!("{table}: invalid value"))?;
+        exp.config.train =
+            serde_json::from_value(train).with_context(|| format!("{table}: invalid value"))?;
         exp.validate().with_context(|| format!("{}'s training recipe, {table}", policy))?;
         Ok(exp)
     }
@@ -367,10 +380,11 @@ impl Experiment {
     /// Any experiment file; its stem is the profile name. With `extends`, the files it
     /// extends are read first and this one's values merged over theirs.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let profile = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let profile =
+            path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let (merged, sources) = read_extended(path)?;
-        let config: ExperimentConfig =
-            serde_json::from_value(merged).with_context(|| format!("{}: invalid experiment config", path.display()))?;
+        let config: ExperimentConfig = serde_json::from_value(merged)
+            .with_context(|| format!("{}: invalid experiment config", path.display()))?;
         let exp = Self { profile, path: path.to_path_buf(), sources, config };
         exp.validate()?;
         Ok(exp)
@@ -379,7 +393,12 @@ impl Experiment {
     #[cfg(test)]
     fn parse(text: &str, path: &Path, profile: &str) -> Result<Self> {
         let config = parse_file(text, path)?;
-        let exp = Self { profile: profile.to_string(), path: path.to_path_buf(), sources: vec![path.to_path_buf()], config };
+        let exp = Self {
+            profile: profile.to_string(),
+            path: path.to_path_buf(),
+            sources: vec![path.to_path_buf()],
+            config,
+        };
         exp.validate()?;
         Ok(exp)
     }
@@ -404,7 +423,10 @@ impl Experiment {
         }
         if let Some(p) = &c.pretraining {
             if let Some(policy) = p.policies.iter().find(|n| !c.policies.contains(n)) {
-                bail!("{file}: pretraining.policies names '{policy}', which is not one of the experiment's policies {:?}", c.policies);
+                bail!(
+                    "{file}: pretraining.policies names '{policy}', which is not one of the experiment's policies {:?}",
+                    c.policies
+                );
             }
             if p.episodes == 0 || p.steps == 0 {
                 bail!("{file}: pretraining.episodes and pretraining.steps must be at least 1");
@@ -417,18 +439,28 @@ impl Experiment {
             bail!("{file}: train.lr must be positive, got {}", c.train.lr);
         }
         if !(0.0..1.0).contains(&c.train.proprio_dropout) {
-            bail!("{file}: train.proprio_dropout must be in [0, 1), got {}", c.train.proprio_dropout);
+            bail!(
+                "{file}: train.proprio_dropout must be in [0, 1), got {}",
+                c.train.proprio_dropout
+            );
         }
         if !(c.train.proprio_noise >= 0.0 && c.train.proprio_noise.is_finite()) {
-            bail!("{file}: train.proprio_noise must be a finite number >= 0, got {}", c.train.proprio_noise);
+            bail!(
+                "{file}: train.proprio_noise must be a finite number >= 0, got {}",
+                c.train.proprio_noise
+            );
         }
         if !(c.demos.reset_joint_noise >= 0.0 && c.demos.reset_joint_noise.is_finite()) {
-            bail!("{file}: demos.reset_joint_noise must be a finite number >= 0, got {}", c.demos.reset_joint_noise);
+            bail!(
+                "{file}: demos.reset_joint_noise must be a finite number >= 0, got {}",
+                c.demos.reset_joint_noise
+            );
         }
         if let Some(cam) = &c.demos.high_camera {
             let finite = cam.pos.iter().chain(&cam.target).all(|v| v.is_finite());
             // look_at_xyaxes takes the world's z as up: a camera looking straight down has none.
-            let sideways = (cam.target[0] - cam.pos[0]).abs() + (cam.target[1] - cam.pos[1]).abs() > 1e-6;
+            let sideways =
+                (cam.target[0] - cam.pos[0]).abs() + (cam.target[1] - cam.pos[1]).abs() > 1e-6;
             if !(finite && sideways && cam.fovy > 0.0 && cam.fovy < 180.0) {
                 bail!(
                     "{file}: demos.high_camera needs finite pos and target that differ in x or y and a fovy in (0, 180) degrees, got {cam:?}"
@@ -440,7 +472,10 @@ impl Experiment {
         }
         for (task, n) in &c.demos.task_episodes {
             if !c.tasks.contains(task) {
-                bail!("{file}: demos.task_episodes names {task:?}, which is not one of the experiment's tasks {:?}", c.tasks);
+                bail!(
+                    "{file}: demos.task_episodes names {task:?}, which is not one of the experiment's tasks {:?}",
+                    c.tasks
+                );
             }
             if *n == 0 {
                 bail!("{file}: demos.task_episodes.{task:?} must be at least 1");
@@ -448,17 +483,28 @@ impl Experiment {
         }
         for (task, w) in &c.train.task_weights {
             if !c.tasks.contains(task) {
-                bail!("{file}: train.task_weights names {task:?}, which is not one of the experiment's tasks {:?}", c.tasks);
+                bail!(
+                    "{file}: train.task_weights names {task:?}, which is not one of the experiment's tasks {:?}",
+                    c.tasks
+                );
             }
             if !(*w > 0.0 && w.is_finite()) {
                 bail!("{file}: train.task_weights.{task:?} must be a finite number > 0, got {w}");
             }
         }
         if 2 * c.train.image_shift >= c.demos.image_size {
-            bail!("{file}: train.image_shift must be below half of demos.image_size ({}), got {}", c.demos.image_size, c.train.image_shift);
+            bail!(
+                "{file}: train.image_shift must be below half of demos.image_size ({}), got {}",
+                c.demos.image_size,
+                c.train.image_shift
+            );
         }
         if c.train.shards == 0 || !c.train.batch_size.is_multiple_of(c.train.shards) {
-            bail!("{file}: train.shards must be at least 1 and divide train.batch_size ({}), got {}", c.train.batch_size, c.train.shards);
+            bail!(
+                "{file}: train.shards must be at least 1 and divide train.batch_size ({}), got {}",
+                c.train.batch_size,
+                c.train.shards
+            );
         }
         for (key, beta) in [("train.beta1", c.train.beta1), ("train.beta2", c.train.beta2)] {
             if !(0.0..1.0).contains(&beta) {
@@ -466,7 +512,10 @@ impl Experiment {
             }
         }
         if c.train.ema_power.is_some_and(|p| !(p > 0.0 && p.is_finite())) {
-            bail!("{file}: train.ema_power must be a finite number > 0, got {:?}", c.train.ema_power);
+            bail!(
+                "{file}: train.ema_power must be a finite number > 0, got {:?}",
+                c.train.ema_power
+            );
         }
         if !(0.0..1.0).contains(&c.train.ema_decay) {
             bail!("{file}: train.ema_decay must be in [0, 1), got {}", c.train.ema_decay);
@@ -477,12 +526,19 @@ impl Experiment {
             bail!("{file}: model_profile '{p}' is not one of {:?}", profiles::PROFILES);
         }
         if let Some(policy) = c.model.keys().find(|p| !c.policies.contains(p)) {
-            bail!("{file}: [model.{policy}] is not one of the experiment's policies {:?}", c.policies);
+            bail!(
+                "{file}: [model.{policy}] is not one of the experiment's policies {:?}",
+                c.policies
+            );
         }
         // Every policy's configuration is read here, once: a model built for other images would
         // fail at its first training step, after the demos.
         for policy in &c.policies {
-            let table = if c.model.contains_key(policy) { format!("[model.{policy}]") } else { format!("policy {policy}") };
+            let table = if c.model.contains_key(policy) {
+                format!("[model.{policy}]")
+            } else {
+                format!("policy {policy}")
+            };
             let cfg = self.policy_config(policy).with_context(|| format!("{file}: {table}"))?;
             if let Some(size) = cfg.image_size()
                 && size != c.demos.image_size
@@ -526,22 +582,30 @@ fn read_extended(path: &Path) -> Result<(serde_json::Value, Vec<PathBuf>)> {
     let mut chain: Vec<(PathBuf, toml::Table)> = Vec::new();
     let mut next = Some(path.to_path_buf());
     while let Some(file) = next {
-        let by = chain.last().map_or(String::new(), |(p, _)| format!(", which {} extends", p.display()));
-        let text = std::fs::read_to_string(&file).with_context(|| format!("reading experiment config {}{by}", file.display()))?;
+        let by =
+            chain.last().map_or(String::new(), |(p, _)| format!(", which {} extends", p.display()));
+        let text = std::fs::read_to_string(&file)
+            .with_context(|| format!("reading experiment config {}{by}", file.display()))?;
         let config = parse_file(&text, &file)?;
-        let mut own: toml::Table = toml::from_str(&text).with_context(|| format!("{}: invalid experiment config", file.display()))?;
+        let mut own: toml::Table = toml::from_str(&text)
+            .with_context(|| format!("{}: invalid experiment config", file.display()))?;
         own.remove("extends");
         next = config.extends.map(|base| file.parent().unwrap_or(Path::new(".")).join(base));
         chain.push((file, own));
         if let Some(base) = &next
             && chain.iter().any(|(p, _)| same_file(p, base))
         {
-            bail!("{}: extends {}, which is already in its chain", chain[chain.len() - 1].0.display(), base.display());
+            bail!(
+                "{}: extends {}, which is already in its chain",
+                chain[chain.len() - 1].0.display(),
+                base.display()
+            );
         }
     }
     let mut merged = serde_json::json!({});
     for (file, own) in chain.iter().rev() {
-        profiles::merge(&mut merged, &serde_json::to_value(own)?, "", profiles::NewKeys::Add).with_context(|| file.display().to_string())?;
+        profiles::merge(&mut merged, &serde_json::to_value(own)?, "", profiles::NewKeys::Add)
+            .with_context(|| file.display().to_string())?;
     }
     Ok((merged, chain.into_iter().rev().map(|(p, _)| p).collect()))
 }
@@ -570,7 +634,8 @@ mod tests {
         // The pretraining comparison's scratch row is the quick profile's Tenma.
         let quick = Experiment::load("quick").unwrap().config;
         let tenma_alone = ExperimentConfig { policies: vec!["tenma".into()], ..quick.clone() };
-        let mut pretraining = Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config;
+        let mut pretraining =
+            Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config;
         assert!(pretraining.pretraining.take().is_some());
         assert_eq!(pretraining.model_profile.take().as_deref(), Some("quick"));
         assert_eq!(pretraining, tenma_alone);
@@ -582,12 +647,17 @@ mod tests {
         // The projector variant's comparison: the pretraining one with a projector set per
         // embodiment the harness numbers.
         let projectors = Experiment::from_file(&ablations.join("quick_projectors.toml")).unwrap();
-        let PolicyConfig::Tenma(tenma) = projectors.policy_config("tenma").unwrap() else { panic!("tenma's config is Tenma's") };
+        let PolicyConfig::Tenma(tenma) = projectors.policy_config("tenma").unwrap() else {
+            panic!("tenma's config is Tenma's")
+        };
         assert_eq!(tenma.embodiment_projectors, crate::train::embodiment::ids().len());
         let mut without = projectors.config.clone();
         without.model.get_mut("tenma").unwrap().remove("embodiment_projectors");
         without.model.retain(|_, table| !table.is_empty());
-        assert_eq!(without, Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config);
+        assert_eq!(
+            without,
+            Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config
+        );
     }
 
     /// The paper profile trains each baseline with its authors' recipe (the `[paper.train]`
@@ -599,13 +669,25 @@ mod tests {
         let t = |p: &str| paper.train_config(p).unwrap();
         assert_eq!(t("tenma"), paper.config.train);
         let dit = t("dit_policy");
-        assert_eq!((dit.lr, dit.beta1, dit.beta2, dit.weight_decay, dit.warmup_steps, dit.ema_decay), (3e-4, 0.95, 0.999, 1e-6, 2000, 0.0));
-        assert_eq!((dit.lr_schedule, dit.batch_size, dit.steps), (LrSchedule::Cosine, 150, paper.config.train.steps));
+        assert_eq!(
+            (dit.lr, dit.beta1, dit.beta2, dit.weight_decay, dit.warmup_steps, dit.ema_decay),
+            (3e-4, 0.95, 0.999, 1e-6, 2000, 0.0)
+        );
+        assert_eq!(
+            (dit.lr_schedule, dit.batch_size, dit.steps),
+            (LrSchedule::Cosine, 150, paper.config.train.steps)
+        );
         let dp = t("diffusion_policy");
-        assert_eq!((dp.lr, dp.beta1, dp.beta2, dp.weight_decay, dp.warmup_steps), (1e-4, 0.9, 0.95, 1e-3, 500));
+        assert_eq!(
+            (dp.lr, dp.beta1, dp.beta2, dp.weight_decay, dp.warmup_steps),
+            (1e-4, 0.9, 0.95, 1e-3, 500)
+        );
         assert_eq!((dp.ema_decay, dp.ema_power, dp.batch_size), (0.9999, Some(0.75), 64));
         let octo = t("octo");
-        assert_eq!((octo.lr, octo.weight_decay, octo.grad_clip, octo.warmup_steps, octo.ema_decay), (3e-4, 0.01, Some(1.0), 2000, 0.0));
+        assert_eq!(
+            (octo.lr, octo.weight_decay, octo.grad_clip, octo.warmup_steps, octo.ema_decay),
+            (3e-4, 0.01, Some(1.0), 2000, 0.0)
+        );
         assert_eq!(octo.batch_size, 256);
         let quick = Experiment::load("quick").unwrap();
         assert!(quick.config.controlled.is_some());
@@ -633,10 +715,21 @@ mod tests {
         let exp = Experiment::from_file(&dir.join("sub/child.toml")).unwrap();
         assert_eq!(exp.sources, vec![dir.join("sub/../base.toml"), dir.join("sub/child.toml")]);
         let c = &exp.config;
-        assert_eq!((c.seed, c.demos.per_task, c.demos.episodes(TaskName::PickCup), c.demos.episodes(TaskName::Pour)), (3, 7, 9, 7));
+        assert_eq!(
+            (
+                c.seed,
+                c.demos.per_task,
+                c.demos.episodes(TaskName::PickCup),
+                c.demos.episodes(TaskName::Pour)
+            ),
+            (3, 7, 9, 7)
+        );
         assert_eq!((c.train.steps, c.train.lr), (800, 0.01));
         assert_eq!(c.model["tenma"]["noise_samples"].as_integer(), Some(2));
-        assert_eq!(c.pretraining.as_ref().map(|p| p.policies.clone()), Some(vec!["tenma".to_string()]));
+        assert_eq!(
+            c.pretraining.as_ref().map(|p| p.policies.clone()),
+            Some(vec!["tenma".to_string()])
+        );
         assert_eq!(exp.profile, "child");
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -646,7 +739,10 @@ mod tests {
         let cases: [(&[(&str, &str)], &str); 3] = [
             (&[("a.toml", "extends = \"b.toml\"\n"), ("b.toml", "[train]\nstepz = 1\n")], "b.toml"),
             (&[("a.toml", "extends = \"missing.toml\"\n")], "missing.toml, which"),
-            (&[("a.toml", "extends = \"b.toml\"\n"), ("b.toml", "extends = \"a.toml\"\n")], "already in its chain"),
+            (
+                &[("a.toml", "extends = \"b.toml\"\n"), ("b.toml", "extends = \"a.toml\"\n")],
+                "already in its chain",
+            ),
         ];
         for (k, (files, want)) in cases.into_iter().enumerate() {
             let dir = experiment_files(&format!("bad{k}"), files);
@@ -658,21 +754,39 @@ mod tests {
 
     #[test]
     fn defaults_fill_missing_keys() {
-        let exp = Experiment::parse("[train]\nsteps = 7\n", Path::new("smoke.toml"), "smoke").unwrap();
+        let exp =
+            Experiment::parse("[train]\nsteps = 7\n", Path::new("smoke.toml"), "smoke").unwrap();
         assert_eq!(exp.config.train.steps, 7);
         assert_eq!(exp.config.train.lr, 1e-4);
         assert_eq!(exp.config.tasks, TaskName::ALL.to_vec());
         assert_eq!(exp.model_profile(), "smoke");
         assert_eq!(exp.config.controlled, None);
-        assert_eq!(exp.config.demos.env().initial_joint_noise, EnvConfig::default().initial_joint_noise);
-        let jittered = Experiment::parse("[demos]\nimage_size = 32\nreset_joint_noise = 0.03\n", Path::new("smoke.toml"), "smoke").unwrap();
+        assert_eq!(
+            exp.config.demos.env().initial_joint_noise,
+            EnvConfig::default().initial_joint_noise
+        );
+        let jittered = Experiment::parse(
+            "[demos]\nimage_size = 32\nreset_joint_noise = 0.03\n",
+            Path::new("smoke.toml"),
+            "smoke",
+        )
+        .unwrap();
         let env = jittered.config.demos.env();
         assert_eq!((env.image_width, env.image_height, env.initial_joint_noise), (32, 32, 0.03));
         assert_eq!(env.scene.high_camera, tasks::SceneParams::default().high_camera);
-        let zoomed = "[demos.high_camera]\npos = [-0.3, 0.0, 1.9]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n";
+        let zoomed =
+            "[demos.high_camera]\npos = [-0.3, 0.0, 1.9]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n";
         let zoomed = Experiment::parse(zoomed, Path::new("smoke.toml"), "smoke").unwrap();
-        assert_eq!(zoomed.config.demos.env().scene.high_camera, CameraPose { pos: [-0.3, 0.0, 1.9], target: [0.0, 0.0, 0.75], fovy: 30.0 });
-        let controlled = Experiment::parse("[controlled]\ntokens_per_camera = 4\n", Path::new("smoke.toml"), "smoke").unwrap();
+        assert_eq!(
+            zoomed.config.demos.env().scene.high_camera,
+            CameraPose { pos: [-0.3, 0.0, 1.9], target: [0.0, 0.0, 0.75], fovy: 30.0 }
+        );
+        let controlled = Experiment::parse(
+            "[controlled]\ntokens_per_camera = 4\n",
+            Path::new("smoke.toml"),
+            "smoke",
+        )
+        .unwrap();
         assert_eq!(controlled.config.controlled.map(|c| c.tokens_per_camera), Some(4));
     }
 
@@ -680,9 +794,10 @@ mod tests {
     fn a_model_table_changes_only_its_keys_of_the_profile() {
         let text = "model_profile = \"quick\"\n[model.tenma]\nnoise_samples = 1\n";
         let exp = Experiment::parse(text, Path::new("e.toml"), "e").unwrap();
-        let (PolicyConfig::Tenma(got), PolicyConfig::Tenma(mut want)) =
-            (exp.policy_config("tenma").unwrap(), profiles::policy_config("tenma", "quick").unwrap())
-        else {
+        let (PolicyConfig::Tenma(got), PolicyConfig::Tenma(mut want)) = (
+            exp.policy_config("tenma").unwrap(),
+            profiles::policy_config("tenma", "quick").unwrap(),
+        ) else {
             panic!("tenma's config")
         };
         assert_ne!(want.noise_samples, 1, "the profile must differ for this test to mean anything");
@@ -693,11 +808,19 @@ mod tests {
     #[test]
     fn a_policy_built_for_other_images_is_refused_at_load() {
         // Octo's smoke stem is built for 32x32 images.
-        let octo = |size: usize| format!("model_profile = \"smoke\"\npolicies = [\"octo\"]\n[demos]\nimage_size = {size}\n");
+        let octo = |size: usize| {
+            format!(
+                "model_profile = \"smoke\"\npolicies = [\"octo\"]\n[demos]\nimage_size = {size}\n"
+            )
+        };
         assert!(Experiment::parse(&octo(32), Path::new("e.toml"), "e").is_ok());
         let err = Experiment::parse(&octo(48), Path::new("e.toml"), "e").unwrap_err();
         let msg = format!("{err:#}");
-        assert!(msg.contains("e.toml: octo is built for 32x32 images") && msg.contains("demos.image_size is 48"), "{msg}");
+        assert!(
+            msg.contains("e.toml: octo is built for 32x32 images")
+                && msg.contains("demos.image_size is 48"),
+            "{msg}"
+        );
     }
 
     #[test]
@@ -714,8 +837,14 @@ mod tests {
             ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
             ("[train]\ntask_weights = { pick_cup = 0.0 }\n", "train.task_weights"),
             ("[demos]\ntask_episodes = { pick_cup = 0 }\n", "demos.task_episodes"),
-            ("tasks = [\"pour\"]\n[demos]\ntask_episodes = { pick_cup = 5 }\n", "demos.task_episodes"),
-            ("tasks = [\"pour\"]\n[train]\ntask_weights = { pick_cup = 2.0 }\n", "train.task_weights"),
+            (
+                "tasks = [\"pour\"]\n[demos]\ntask_episodes = { pick_cup = 5 }\n",
+                "demos.task_episodes",
+            ),
+            (
+                "tasks = [\"pour\"]\n[train]\ntask_weights = { pick_cup = 2.0 }\n",
+                "train.task_weights",
+            ),
             ("[train]\ntask_weights = { juggle = 2.0 }\n", "juggle"),
             ("[pretraining]\npolicies = [\"octo\"]\n", "pretraining.policies"),
             ("[pretraining]\nsteps = 0\n", "pretraining.steps"),
@@ -723,18 +852,29 @@ mod tests {
             ("[train]\nimage_shift = 48\n", "train.image_shift"),
             ("[train]\nproprio_noise = -1.0\n", "train.proprio_noise"),
             ("[demos]\nreset_joint_noise = -0.01\n", "demos.reset_joint_noise"),
-            ("[demos.high_camera]\npos = [0.0, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n", "demos.high_camera"),
-            ("[demos.high_camera]\npos = [-0.3, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfovy = 0.0\n", "demos.high_camera"),
-            ("[demos.high_camera]\npos = [-0.3, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfov = 30.0\n", "fov"),
+            (
+                "[demos.high_camera]\npos = [0.0, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n",
+                "demos.high_camera",
+            ),
+            (
+                "[demos.high_camera]\npos = [-0.3, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfovy = 0.0\n",
+                "demos.high_camera",
+            ),
+            (
+                "[demos.high_camera]\npos = [-0.3, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfov = 30.0\n",
+                "fov",
+            ),
             ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
             ("model_profile = \"quick\"\n[model.tenma]\nnoise_sample = 1\n", "noise_sample"),
             ("model_profile = \"quick\"\n[model.octo]\nnoise_samples = 1\n", "model.octo"),
         ] {
-            let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
+            let err =
+                Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
             let msg = format!("{err:#}");
             assert!(msg.contains("configs/experiment/x.toml") && msg.contains(key), "{msg}");
         }
-        let err = Experiment::parse("[train]\nbatch_size = 0\n", Path::new("x.toml"), "x").unwrap_err();
+        let err =
+            Experiment::parse("[train]\nbatch_size = 0\n", Path::new("x.toml"), "x").unwrap_err();
         assert!(format!("{err:#}").contains("x.toml: train.batch_size"), "{err:#}");
     }
 }

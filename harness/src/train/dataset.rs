@@ -17,8 +17,8 @@ use policies::policy::{ActionHistory, Batch, Camera, ObsWindow};
 use policies::standardizer::{EmbodimentStats, NUM_SLOTS, Standardizer, StatsScope};
 use rand::Rng;
 use rayon::prelude::*;
-use tasks::task::{TaskName, Variant};
 use tasks::pretraining::PretrainingTask;
+use tasks::task::{TaskName, Variant};
 use tasks::{EpisodeRecord, Image};
 
 use super::embodiment::{self, EMBODIMENT};
@@ -45,8 +45,10 @@ pub struct Window {
 pub fn window(len: usize, t: usize, h: usize, n: usize) -> Window {
     assert!(t < len, "window at {t} of a {len}-frame episode");
     let obs: Vec<usize> = (0..h).map(|i| (t + i + 1).saturating_sub(h)).collect();
-    let (actions, pad) = (t..t + n).map(|k| if k < len { (k, 1.0) } else { (len - 1, 0.0) }).unzip();
-    let (history, history_pad) = (0..h - 1).map(|i| (obs[i], if t + i + 1 >= h { 1.0 } else { 0.0 })).unzip();
+    let (actions, pad) =
+        (t..t + n).map(|k| if k < len { (k, 1.0) } else { (len - 1, 0.0) }).unzip();
+    let (history, history_pad) =
+        (0..h - 1).map(|i| (obs[i], if t + i + 1 >= h { 1.0 } else { 0.0 })).unzip();
     Window { obs, actions, pad, history, history_pad }
 }
 
@@ -82,7 +84,9 @@ pub enum TaskId {
 
 impl TaskId {
     pub fn parse(name: &str) -> Option<Self> {
-        TaskName::parse(name).map(TaskId::Main).or_else(|| PretrainingTask::parse(name).map(TaskId::Pretraining))
+        TaskName::parse(name)
+            .map(TaskId::Main)
+            .or_else(|| PretrainingTask::parse(name).map(TaskId::Pretraining))
     }
 
     pub fn name(self) -> &'static str {
@@ -170,40 +174,66 @@ impl Dataset {
     /// --seed-start --episodes` recorded; failed expert episodes were not kept, so a task may
     /// have fewer).
     /// `scope`: whose statistics scale the episodes (`[train] stats_scope`).
-    pub fn load(dir: &Path, seeds: &BTreeMap<TaskName, Range<u64>>, scope: StatsScope) -> Result<Self> {
+    pub fn load(
+        dir: &Path,
+        seeds: &BTreeMap<TaskName, Range<u64>>,
+        scope: StatsScope,
+    ) -> Result<Self> {
         let mut records = read_dir_episodes(dir)?;
         records.retain(|(_, r)| {
             r.meta.variant == Variant::InDistribution.name()
-                && TaskName::parse(&r.meta.task).and_then(|t| seeds.get(&t)).is_some_and(|s| s.contains(&r.meta.seed))
+                && TaskName::parse(&r.meta.task)
+                    .and_then(|t| seeds.get(&t))
+                    .is_some_and(|s| s.contains(&r.meta.seed))
         });
-        records.sort_by(|(_, a), (_, b)| (&a.meta.task, a.meta.seed).cmp(&(&b.meta.task, b.meta.seed)));
+        records.sort_by(|(_, a), (_, b)| {
+            (&a.meta.task, a.meta.seed).cmp(&(&b.meta.task, b.meta.seed))
+        });
         let mut kept: BTreeMap<TaskName, u64> = BTreeMap::new();
-        records.iter().for_each(|(_, r)| *kept.entry(TaskName::parse(&r.meta.task).expect("filtered")).or_default() += 1);
+        records.iter().for_each(|(_, r)| {
+            *kept.entry(TaskName::parse(&r.meta.task).expect("filtered")).or_default() += 1
+        });
         for (&task, seeds) in seeds {
             let wanted = seeds.end - seeds.start;
             match kept.get(&task).copied().unwrap_or(0) {
-                0 => bail!("{}: no in_distribution episodes of task {} with seeds {seeds:?}", dir.display(), task.name()),
+                0 => bail!(
+                    "{}: no in_distribution episodes of task {} with seeds {seeds:?}",
+                    dir.display(),
+                    task.name()
+                ),
                 k if k < wanted => {
-                    tracing::warn!("{}: {k} episodes of {} with seeds {seeds:?} (the config asks for {wanted})", dir.display(), task.name())
+                    tracing::warn!(
+                        "{}: {k} episodes of {} with seeds {seeds:?} (the config asks for {wanted})",
+                        dir.display(),
+                        task.name()
+                    )
                 }
                 _ => {}
             }
         }
         let (paths, records): (Vec<_>, Vec<_>) = records.into_iter().unzip();
-        Self::from_records(records, scope).with_context(|| format!("demos in {} ({} files)", dir.display(), paths.len()))
+        Self::from_records(records, scope)
+            .with_context(|| format!("demos in {} ({} files)", dir.display(), paths.len()))
     }
 
     /// Reads the pretraining corpus in `dir` (`tenma pretraining-demos`): every episode of a
     /// pretraining task whose seed is in `seeds`, on whichever embodiments recorded it.
     pub fn load_corpus(dir: &Path, seeds: Range<u64>) -> Result<Self> {
         let mut records = read_dir_episodes(dir)?;
-        records.retain(|(_, r)| seeds.contains(&r.meta.seed) && PretrainingTask::parse(&r.meta.task).is_some());
+        records.retain(|(_, r)| {
+            seeds.contains(&r.meta.seed) && PretrainingTask::parse(&r.meta.task).is_some()
+        });
         if records.is_empty() {
-            bail!("{}: no pretraining episodes with seeds {seeds:?} (record them with `tenma pretraining-demos`)", dir.display());
+            bail!(
+                "{}: no pretraining episodes with seeds {seeds:?} (record them with `tenma pretraining-demos`)",
+                dir.display()
+            );
         }
         let (paths, records): (Vec<_>, Vec<_>) = records.into_iter().unzip();
         // Per embodiment: the corpus is where one embodiment's several tasks share a scale.
-        Self::from_records(records, StatsScope::Embodiment).with_context(|| format!("pretraining corpus in {} ({} files)", dir.display(), paths.len()))
+        Self::from_records(records, StatsScope::Embodiment).with_context(|| {
+            format!("pretraining corpus in {} ({} files)", dir.display(), paths.len())
+        })
     }
 
     /// Builds the dataset and fits the standardizer's statistics over all its frames, per
@@ -212,7 +242,11 @@ impl Dataset {
         let Some(first) = records.first().and_then(|r| r.frames.first()) else {
             bail!("no frames to train on");
         };
-        let image_size = first.images.first().map(|i| (i.width, i.height)).context("episodes have no camera images")?;
+        let image_size = first
+            .images
+            .first()
+            .map(|i| (i.width, i.height))
+            .context("episodes have no camera images")?;
         let mut by_embodiment: BTreeMap<&str, Vec<&EpisodeRecord>> = BTreeMap::new();
         for r in &records {
             let m = &r.meta;
@@ -221,10 +255,18 @@ impl Dataset {
             if r.frames.is_empty() {
                 bail!("{name}: no frames");
             }
-            let cameras = by_embodiment.get(m.embodiment.as_str()).map_or(r.frames[0].images.len(), |e| e[0].frames[0].images.len());
+            let cameras = by_embodiment
+                .get(m.embodiment.as_str())
+                .map_or(r.frames[0].images.len(), |e| e[0].frames[0].images.len());
             for (k, f) in r.frames.iter().enumerate() {
-                if f.images.len() != cameras || f.images.iter().any(|i| (i.width, i.height) != image_size) {
-                    bail!("{name} frame {k}: expected {cameras} cameras of {}x{} like the first episode", image_size.0, image_size.1);
+                if f.images.len() != cameras
+                    || f.images.iter().any(|i| (i.width, i.height) != image_size)
+                {
+                    bail!(
+                        "{name} frame {k}: expected {cameras} cameras of {}x{} like the first episode",
+                        image_size.0,
+                        image_size.1
+                    );
                 }
             }
             by_embodiment.entry(m.embodiment.as_str()).or_default().push(r);
@@ -232,21 +274,41 @@ impl Dataset {
         let mut standardizer = Standardizer::new(scope);
         let mut embodiments = Vec::new();
         for (id, recs) in &by_embodiment {
-            let layout = embodiment::layout_of(&recs[0].meta).with_context(|| format!("{} seed {}", recs[0].meta.task, recs[0].meta.seed))?;
+            let layout = embodiment::layout_of(&recs[0].meta)
+                .with_context(|| format!("{} seed {}", recs[0].meta.task, recs[0].meta.seed))?;
             for r in recs {
-                if r.meta.proprio_names != recs[0].meta.proprio_names || r.meta.action_names != recs[0].meta.action_names {
-                    bail!("{} seed {} on {id}: its layout differs from that embodiment's other episodes", r.meta.task, r.meta.seed);
+                if r.meta.proprio_names != recs[0].meta.proprio_names
+                    || r.meta.action_names != recs[0].meta.action_names
+                {
+                    bail!(
+                        "{} seed {} on {id}: its layout differs from that embodiment's other episodes",
+                        r.meta.task,
+                        r.meta.seed
+                    );
                 }
             }
             let mut groups: BTreeMap<String, Vec<&EpisodeRecord>> = BTreeMap::new();
-            recs.iter().for_each(|r| groups.entry(standardizer.key(id, &r.meta.task)).or_default().push(r));
+            recs.iter().for_each(|r| {
+                groups.entry(standardizer.key(id, &r.meta.task)).or_default().push(r)
+            });
             for (key, group) in &groups {
                 let frames = || group.iter().flat_map(|r| &r.frames);
-                standardizer.fit(key, layout.clone(), frames().map(|f| f.proprio.as_slice()), frames().map(|f| f.action.as_slice()))?;
+                standardizer.fit(
+                    key,
+                    layout.clone(),
+                    frames().map(|f| f.proprio.as_slice()),
+                    frames().map(|f| f.action.as_slice()),
+                )?;
             }
-            embodiments.push(EmbodimentInfo { id: id.to_string(), number: embodiment::index(id)?, cameras: recs[0].frames[0].images.len() });
+            embodiments.push(EmbodimentInfo {
+                id: id.to_string(),
+                number: embodiment::index(id)?,
+                cameras: recs[0].frames[0].images.len(),
+            });
         }
-        let index_of = |id: &str| embodiments.iter().position(|e| e.id == id).expect("every embodiment listed");
+        let index_of = |id: &str| {
+            embodiments.iter().position(|e| e.id == id).expect("every embodiment listed")
+        };
         let episodes = records
             .into_iter()
             .map(|r| {
@@ -254,8 +316,12 @@ impl Dataset {
                 let e = index_of(&r.meta.embodiment);
                 let stats = standardizer.for_task(&r.meta.embodiment, &r.meta.task)?;
                 let id = match task {
-                    TaskId::Main(_) => format!("{}_{}_{:06}", r.meta.task, r.meta.variant, r.meta.seed),
-                    TaskId::Pretraining(_) => format!("{}_{}_{:06}", r.meta.task, r.meta.embodiment, r.meta.seed),
+                    TaskId::Main(_) => {
+                        format!("{}_{}_{:06}", r.meta.task, r.meta.variant, r.meta.seed)
+                    }
+                    TaskId::Pretraining(_) => {
+                        format!("{}_{}_{:06}", r.meta.task, r.meta.embodiment, r.meta.seed)
+                    }
                 };
                 let (mut images, mut proprio, mut action) = (vec![], vec![], vec![]);
                 for f in r.frames {
@@ -263,22 +329,55 @@ impl Dataset {
                     action.push(stats.action.standardize(&f.action)?);
                     images.push(f.images);
                 }
-                Ok(Episode { id, task, embodiment: e, prompts: task.prompts(), images, proprio, action, tokens: None })
+                Ok(Episode {
+                    id,
+                    task,
+                    embodiment: e,
+                    prompts: task.prompts(),
+                    images,
+                    proprio,
+                    action,
+                    tokens: None,
+                })
             })
             .collect::<Result<Vec<_>>>()?;
-        let windows: Vec<(usize, usize)> = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t))).collect();
+        let windows: Vec<(usize, usize)> = episodes
+            .iter()
+            .enumerate()
+            .flat_map(|(e, ep)| (0..ep.images.len()).map(move |t| (e, t)))
+            .collect();
         let mut lists: BTreeMap<(usize, TaskId), (Vec<usize>, Vec<usize>)> = BTreeMap::new();
         for (w, &(e, t)) in windows.iter().enumerate() {
-            let (all, starts) = lists.entry((episodes[e].embodiment, episodes[e].task)).or_default();
+            let (all, starts) =
+                lists.entry((episodes[e].embodiment, episodes[e].task)).or_default();
             all.push(w);
             if t == 0 {
                 starts.push(w);
             }
         }
-        let groups: Vec<Group> =
-            lists.into_iter().map(|((embodiment, task), (windows, starts))| Group { embodiment, task, windows, starts, weight: 1.0 }).collect();
-        let groups_of = (0..embodiments.len()).map(|e| (0..groups.len()).filter(|&g| groups[g].embodiment == e).collect()).collect();
-        Ok(Self { episodes, windows, embodiments, groups, groups_of, weighted: false, standardizer, image_size })
+        let groups: Vec<Group> = lists
+            .into_iter()
+            .map(|((embodiment, task), (windows, starts))| Group {
+                embodiment,
+                task,
+                windows,
+                starts,
+                weight: 1.0,
+            })
+            .collect();
+        let groups_of = (0..embodiments.len())
+            .map(|e| (0..groups.len()).filter(|&g| groups[g].embodiment == e).collect())
+            .collect();
+        Ok(Self {
+            episodes,
+            windows,
+            embodiments,
+            groups,
+            groups_of,
+            weighted: false,
+            standardizer,
+            image_size,
+        })
     }
 
     /// Draws tasks in proportion to `weights` (`[train] task_weights`; a task not named weighs
@@ -294,7 +393,10 @@ impl Dataset {
             }
             if !found {
                 let here: Vec<&str> = self.groups.iter().map(|g| g.task.name()).collect();
-                bail!("task weight for {}, which has no training episodes (tasks here: {here:?})", task.name());
+                bail!(
+                    "task weight for {}, which has no training episodes (tasks here: {here:?})",
+                    task.name()
+                );
             }
         }
         self.weighted = true;
@@ -305,7 +407,8 @@ impl Dataset {
     fn draw_group(&self, e: usize, rng: &mut impl Rng) -> &Group {
         let ids = &self.groups_of[e];
         let k = if self.weighted {
-            let (u, total) = (rng.random::<f64>(), ids.iter().map(|&g| self.groups[g].weight).sum::<f64>());
+            let (u, total) =
+                (rng.random::<f64>(), ids.iter().map(|&g| self.groups[g].weight).sum::<f64>());
             let mut cumulative = 0.0;
             ids.iter()
                 .position(|&g| {
@@ -322,7 +425,8 @@ impl Dataset {
     /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
     /// when missing); batches then carry `Camera::Tokens`.
     pub fn attach_tokens(&mut self, cache: &FeatureCache) -> Result<()> {
-        let tokens = cache.fill(self.episodes.iter().map(|e| (e.id.as_str(), e.images.as_slice())))?;
+        let tokens =
+            cache.fill(self.episodes.iter().map(|e| (e.id.as_str(), e.images.as_slice())))?;
         self.episodes.iter_mut().zip(tokens).for_each(|(e, t)| e.tokens = Some(t));
         Ok(())
     }
@@ -341,7 +445,10 @@ impl Dataset {
         }
         for ep in &mut self.episodes {
             let task = ep.task.name();
-            let (old, new) = (self.standardizer.for_task(EMBODIMENT, task)?, standardizer.for_task(EMBODIMENT, task)?);
+            let (old, new) = (
+                self.standardizer.for_task(EMBODIMENT, task)?,
+                standardizer.for_task(EMBODIMENT, task)?,
+            );
             for row in &mut ep.proprio {
                 *row = new.state.standardize(&old.state.destandardize(row)?)?;
             }
@@ -359,7 +466,9 @@ impl Dataset {
 
     /// The statistics `ep` is scaled by.
     fn stats(&self, ep: &Episode) -> &EmbodimentStats {
-        self.standardizer.for_task(&self.embodiments[ep.embodiment].id, ep.task.name()).expect("fitted at construction")
+        self.standardizer
+            .for_task(&self.embodiments[ep.embodiment].id, ep.task.name())
+            .expect("fitted at construction")
     }
 
     pub fn num_episodes(&self) -> usize {
@@ -379,7 +488,13 @@ impl Dataset {
     pub fn task_counts(&self) -> Vec<(String, usize)> {
         let mut counts: BTreeMap<(usize, TaskId), usize> = BTreeMap::new();
         self.episodes.iter().for_each(|e| *counts.entry((e.embodiment, e.task)).or_default() += 1);
-        let label = |e: usize, t: TaskId| if self.embodiments.len() > 1 { format!("{}/{}", self.embodiments[e].id, t.name()) } else { t.name().into() };
+        let label = |e: usize, t: TaskId| {
+            if self.embodiments.len() > 1 {
+                format!("{}/{}", self.embodiments[e].id, t.name())
+            } else {
+                t.name().into()
+            }
+        };
         counts.into_iter().map(|((e, t), n)| (label(e, t), n)).collect()
     }
 
@@ -387,7 +502,8 @@ impl Dataset {
     fn pixel_cameras(&self, samples: &[Sample], h: usize, dev: &Device) -> Result<Vec<Camera>> {
         let (b, (w, hh)) = (samples.len(), self.image_size);
         let plane = w * hh;
-        let cameras = samples.first().map_or(0, |&s| self.embodiments[self.embodiment_of(s)].cameras);
+        let cameras =
+            samples.first().map_or(0, |&s| self.embodiments[self.embodiment_of(s)].cameras);
         let mut cams = vec![vec![0f32; b * h * 3 * plane]; cameras];
         for (i, &s) in samples.iter().enumerate() {
             let ep = &self.episodes[self.windows[s.window].0];
@@ -397,7 +513,9 @@ impl Dataset {
                 }
             }
         }
-        cams.into_iter().map(|c| Ok(Camera::Pixels(Tensor::from_vec(c, (b, h, 3, hh, w), dev)?))).collect()
+        cams.into_iter()
+            .map(|c| Ok(Camera::Pixels(Tensor::from_vec(c, (b, h, 3, hh, w), dev)?)))
+            .collect()
     }
 
     /// Per camera, the windows' frames as [B, h, N, D] frozen-encoder tokens.
@@ -406,14 +524,18 @@ impl Dataset {
             .iter()
             .map(|&s| {
                 let ep = &self.episodes[self.windows[s.window].0];
-                let tokens = ep.tokens.as_ref().context("every episode has tokens once attached")?;
-                let frames: Vec<u32> = self.window_of(s, h, 1).obs.iter().map(|&f| f as u32).collect();
+                let tokens =
+                    ep.tokens.as_ref().context("every episode has tokens once attached")?;
+                let frames: Vec<u32> =
+                    self.window_of(s, h, 1).obs.iter().map(|&f| f as u32).collect();
                 Ok(tokens.index_select(&Tensor::new(frames, tokens.device())?, 0)?)
             })
             .collect::<Result<Vec<_>>>()?;
         // [B, h, cameras, N, D]
         let all = Tensor::stack(&windows, 0)?.to_dtype(candle_core::DType::F32)?.to_device(dev)?;
-        (0..all.dim(2)?).map(|c| Ok(Camera::Tokens(all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?))).collect()
+        (0..all.dim(2)?)
+            .map(|c| Ok(Camera::Tokens(all.narrow(2, c, 1)?.squeeze(2)?.contiguous()?)))
+            .collect()
     }
 
     /// `b` windows drawn with replacement, task-balanced: a task uniformly (or by the task
@@ -426,13 +548,24 @@ impl Dataset {
     /// With several embodiments (the pretraining corpus) all `b` come from one, drawn alike:
     /// embodiments differ in camera count, and a batch holds one set of cameras.
     pub fn sample(&self, rng: &mut impl Rng, b: usize, first_frames: f64) -> Vec<Sample> {
-        let e = if self.embodiments.len() > 1 { rng.random_range(0..self.embodiments.len()) } else { 0 };
+        let e = if self.embodiments.len() > 1 {
+            rng.random_range(0..self.embodiments.len())
+        } else {
+            0
+        };
         (0..b)
             .map(|_| {
                 let group = self.draw_group(e, rng);
                 // The coin is tossed only when on: off draws the same sequence as before the option.
-                let from = if first_frames > 0.0 && rng.random_bool(first_frames) { &group.starts } else { &group.windows };
-                Sample { window: from[rng.random_range(0..from.len())], prompt: rng.random_range(0..10) }
+                let from = if first_frames > 0.0 && rng.random_bool(first_frames) {
+                    &group.starts
+                } else {
+                    &group.windows
+                };
+                Sample {
+                    window: from[rng.random_range(0..from.len())],
+                    prompt: rng.random_range(0..10),
+                }
             })
             .collect()
     }
@@ -448,7 +581,9 @@ impl Dataset {
         self.groups
             .iter()
             .flat_map(|g| &g.starts)
-            .map(|&w| (self.episodes[self.windows[w].0].id.as_str(), Sample { window: w, prompt: 0 }))
+            .map(|&w| {
+                (self.episodes[self.windows[w].0].id.as_str(), Sample { window: w, prompt: 0 })
+            })
             .collect()
     }
 
@@ -459,10 +594,13 @@ impl Dataset {
     /// spread.
     pub fn initial_state_spread(&self) -> BTreeMap<String, Vec<f32>> {
         let mut by_task: BTreeMap<(String, TaskId), Vec<&[f32]>> = BTreeMap::new();
-        self.episodes.iter().for_each(|e| by_task.entry((self.stats_key(e), e.task)).or_default().push(&e.proprio[0]));
+        self.episodes.iter().for_each(|e| {
+            by_task.entry((self.stats_key(e), e.task)).or_default().push(&e.proprio[0])
+        });
         let mut pooled: BTreeMap<String, (Vec<f64>, usize)> = BTreeMap::new();
         for ((key, _), firsts) in &by_task {
-            let (sum_sq, dof) = pooled.entry(key.clone()).or_insert_with(|| (vec![0f64; NUM_SLOTS], 0));
+            let (sum_sq, dof) =
+                pooled.entry(key.clone()).or_insert_with(|| (vec![0f64; NUM_SLOTS], 0));
             let n = firsts.len() as f64;
             for (k, acc) in sum_sq.iter_mut().enumerate() {
                 let mean = firsts.iter().map(|p| p[k] as f64).sum::<f64>() / n;
@@ -470,7 +608,12 @@ impl Dataset {
             }
             *dof += firsts.len() - 1;
         }
-        let deviation = |(sum_sq, dof): (Vec<f64>, usize)| sum_sq.iter().map(|s| if dof == 0 { 0.0 } else { (s / dof as f64).sqrt() as f32 }).collect();
+        let deviation = |(sum_sq, dof): (Vec<f64>, usize)| {
+            sum_sq
+                .iter()
+                .map(|s| if dof == 0 { 0.0 } else { (s / dof as f64).sqrt() as f32 })
+                .collect()
+        };
         pooled.into_iter().map(|(key, acc)| (key, deviation(acc))).collect()
     }
 
@@ -496,15 +639,24 @@ impl Dataset {
 
     /// A training batch of h-step observations and n-step standardized action chunks; the
     /// samples must share one embodiment (as [`Dataset::sample`] draws them).
-    pub fn batch(&self, samples: &[Sample], h: usize, n: usize, prompts: &PromptEncoder, dev: &Device) -> Result<Batch> {
+    pub fn batch(
+        &self,
+        samples: &[Sample],
+        h: usize,
+        n: usize,
+        prompts: &PromptEncoder,
+        dev: &Device,
+    ) -> Result<Batch> {
         let b = samples.len();
         let e = samples.first().map_or(0, |&s| self.embodiment_of(s));
         if samples.iter().any(|&s| self.embodiment_of(s) != e) {
             bail!("a batch mixes embodiments; their cameras and slots differ");
         }
         let mut proprio = Vec::with_capacity(b * h * NUM_SLOTS);
-        let (mut action, mut pad) = (Vec::with_capacity(b * n * NUM_SLOTS), Vec::with_capacity(b * n));
-        let (mut history, mut history_pad) = (Vec::with_capacity(b * (h - 1) * NUM_SLOTS), Vec::with_capacity(b * (h - 1)));
+        let (mut action, mut pad) =
+            (Vec::with_capacity(b * n * NUM_SLOTS), Vec::with_capacity(b * n));
+        let (mut history, mut history_pad) =
+            (Vec::with_capacity(b * (h - 1) * NUM_SLOTS), Vec::with_capacity(b * (h - 1)));
         for &s in samples {
             let ep = &self.episodes[self.windows[s.window].0];
             let win = self.window_of(s, h, n);
@@ -529,7 +681,9 @@ impl Dataset {
             self.pixel_cameras(samples, h, dev)?
         };
         // One embodiment, so one mask, whichever task's statistics it is read from.
-        let stats = self.stats(&self.episodes[self.windows[samples.first().context("an empty batch")?.window].0]);
+        let stats = self.stats(
+            &self.episodes[self.windows[samples.first().context("an empty batch")?.window].0],
+        );
         let texts: Vec<&str> = samples.iter().map(|&s| self.prompt(s)).collect();
         Ok(Batch {
             obs: ObsWindow {
@@ -593,7 +747,8 @@ pub fn shift_images(batch: &mut Batch, max: usize, rng: &mut impl Rng) -> Result
         let window = t * c * h * w;
         for (s, d) in src.chunks_exact(window).zip(dst.chunks_exact_mut(window)) {
             let (dx, dy) = (rng.random_range(-m..=m), rng.random_range(-m..=m));
-            let from = |i: usize, n: usize, by: i64| (i as i64 + by).clamp(0, n as i64 - 1) as usize;
+            let from =
+                |i: usize, n: usize, by: i64| (i as i64 + by).clamp(0, n as i64 - 1) as usize;
             for (sp, dp) in s.chunks_exact(h * w).zip(d.chunks_exact_mut(h * w)) {
                 for y in 0..h {
                     let row = &sp[from(y, h, dy) * w..][..w];
@@ -635,10 +790,18 @@ pub(crate) mod tests {
             .map(|k| Frame {
                 time: k as f64 * 0.1,
                 images: (0..tasks::CAMERAS.len())
-                    .map(|c| Image { width: size, height: size, rgb: [k as u8, c as u8, 255].repeat(size * size) })
+                    .map(|c| Image {
+                        width: size,
+                        height: size,
+                        rgb: [k as u8, c as u8, 255].repeat(size * size),
+                    })
                     .collect(),
-                proprio: (0..layout::PROPRIO_DIM).map(|d| k as f32 * 0.01 + d as f32 + seed as f32).collect(),
-                action: (0..20).map(|d| (k as f32 * 0.1 + d as f32).sin() + seed as f32 * 0.1).collect(),
+                proprio: (0..layout::PROPRIO_DIM)
+                    .map(|d| k as f32 * 0.01 + d as f32 + seed as f32)
+                    .collect(),
+                action: (0..20)
+                    .map(|d| (k as f32 * 0.1 + d as f32).sin() + seed as f32 * 0.1)
+                    .collect(),
             })
             .collect();
         EpisodeRecord { meta, frames }
@@ -669,18 +832,27 @@ pub(crate) mod tests {
     #[test]
     fn sampling_balances_tasks_whatever_their_episode_lengths() -> Result<()> {
         // pick_cup has 4 windows, pour 40: uniform windows would give pick_cup 1 in 11.
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)], StatsScope::Embodiment)?;
+        let ds = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)],
+            StatsScope::Embodiment,
+        )?;
         let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000, 0.0);
         let pick_cup = samples.iter().filter(|s| s.window < 4).count();
         assert!((1800..2200).contains(&pick_cup), "{pick_cup} of 4000 draws from pick_cup");
         // Every window of both tasks is drawn.
-        let distinct: std::collections::BTreeSet<usize> = samples.iter().map(|s| s.window).collect();
+        let distinct: std::collections::BTreeSet<usize> =
+            samples.iter().map(|s| s.window).collect();
         assert_eq!(distinct.len(), 44);
         Ok(())
     }
 
     /// A reach episode of `robot` in its recorded layout, values varying with the frame.
-    fn synthetic_reach(robot: tasks::embodiment::Robot, seed: u64, len: usize, size: usize) -> EpisodeRecord {
+    fn synthetic_reach(
+        robot: tasks::embodiment::Robot,
+        seed: u64,
+        len: usize,
+        size: usize,
+    ) -> EpisodeRecord {
         let spec = robot.spec();
         let (p, a) = (spec.proprio_names().len(), spec.action_names().len());
         let meta = EpisodeMeta {
@@ -699,7 +871,13 @@ pub(crate) mod tests {
         let frames = (0..len)
             .map(|k| Frame {
                 time: k as f64 * 0.05,
-                images: (0..spec.cameras.len()).map(|c| Image { width: size, height: size, rgb: [k as u8, c as u8, 9].repeat(size * size) }).collect(),
+                images: (0..spec.cameras.len())
+                    .map(|c| Image {
+                        width: size,
+                        height: size,
+                        rgb: [k as u8, c as u8, 9].repeat(size * size),
+                    })
+                    .collect(),
                 proprio: (0..p).map(|d| (k + d) as f32 * 0.1 + seed as f32).collect(),
                 action: (0..a).map(|d| (k as f32 * 0.2 + d as f32).cos() + seed as f32).collect(),
             })
@@ -713,9 +891,13 @@ pub(crate) mod tests {
     fn corpus_batches_hold_one_embodiment_each() -> Result<()> {
         use tasks::embodiment::Robot;
         let robots = [Robot::FrankaPanda, Robot::Ur5eRobotiq, Robot::KinovaJaco, Robot::Fr5Single];
-        let records = robots.iter().flat_map(|&r| (0..2).map(move |seed| synthetic_reach(r, seed, 5, 8))).collect();
+        let records = robots
+            .iter()
+            .flat_map(|&r| (0..2).map(move |seed| synthetic_reach(r, seed, 5, 8)))
+            .collect();
         let ds = Dataset::from_records(records, StatsScope::Embodiment)?;
-        let labels: Vec<String> = ds.task_counts().into_iter().map(|(t, n)| format!("{t} {n}")).collect();
+        let labels: Vec<String> =
+            ds.task_counts().into_iter().map(|(t, n)| format!("{t} {n}")).collect();
         assert_eq!(labels.len(), 4, "{labels:?}");
         assert!(labels.contains(&"kinova_jaco/reach 2".to_string()), "{labels:?}");
         let prompts = PromptEncoder::words_of_tasks();
@@ -730,38 +912,57 @@ pub(crate) mod tests {
             assert_eq!(batch.obs.cameras.len(), spec.cameras.len(), "{}", spec.robot.id());
             let want = ds.standardizer().get(spec.robot.id())?.state.mask();
             assert_eq!(batch.obs.proprio_mask.to_vec1::<f32>()?, want);
-            assert!(samples.iter().all(|&s| PretrainingTask::Reach.prompts().contains(&ds.prompt(s))));
+            assert!(
+                samples.iter().all(|&s| PretrainingTask::Reach.prompts().contains(&ds.prompt(s)))
+            );
         }
         // Every word of reach's prompts is in the shared vocabulary (id 1 = unknown).
-        let policies::policy::Prompt::Tokens { ids, .. } = prompts.encode(&PretrainingTask::Reach.prompts(), &Device::Cpu)? else {
+        let policies::policy::Prompt::Tokens { ids, .. } =
+            prompts.encode(&PretrainingTask::Reach.prompts(), &Device::Cpu)?
+        else {
             panic!("words encode to token ids")
         };
         assert!(!ids.flatten_all()?.to_vec1::<u32>()?.contains(&1));
         assert_eq!(seen.len(), 4, "every embodiment is drawn");
         // Mixing embodiments in one batch is refused; so is an embodiment nobody knows.
-        let mixed = [Sample { window: 0, prompt: 0 }, Sample { window: ds.num_windows() - 1, prompt: 0 }];
+        let mixed =
+            [Sample { window: 0, prompt: 0 }, Sample { window: ds.num_windows() - 1, prompt: 0 }];
         assert!(ds.batch(&mixed, 2, 4, &prompts, &Device::Cpu).is_err());
         let mut stranger = synthetic_reach(Robot::FrankaPanda, 0, 3, 8);
         stranger.meta.embodiment = "baxter".into();
-        let err = format!("{:#}", Dataset::from_records(vec![stranger], StatsScope::Embodiment).err().unwrap());
+        let err = format!(
+            "{:#}",
+            Dataset::from_records(vec![stranger], StatsScope::Embodiment).err().unwrap()
+        );
         assert!(err.contains("baxter"), "{err}");
         Ok(())
     }
 
     #[test]
     fn task_weights_set_each_tasks_share_of_the_draws() -> Result<()> {
-        let records = || vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)];
-        let ds = Dataset::from_records(records(), StatsScope::Embodiment)?.with_task_weights(&BTreeMap::from([(TaskName::PickCup, 3.0)]))?;
+        let records =
+            || vec![synthetic(TaskName::PickCup, 0, 4, 8), synthetic(TaskName::Pour, 1, 40, 8)];
+        let ds = Dataset::from_records(records(), StatsScope::Embodiment)?
+            .with_task_weights(&BTreeMap::from([(TaskName::PickCup, 3.0)]))?;
         let samples = ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(7), 4000, 0.0);
         let pick_cup = samples.iter().filter(|s| s.window < 4).count();
-        assert!((2850..3150).contains(&pick_cup), "{pick_cup} of 4000 draws from pick_cup, weight 3 of 4");
+        assert!(
+            (2850..3150).contains(&pick_cup),
+            "{pick_cup} of 4000 draws from pick_cup, weight 3 of 4"
+        );
         // No weights: the draws are those of an unweighted dataset, sample for sample.
         let plain = Dataset::from_records(records(), StatsScope::Embodiment)?;
         let unweighted = plain.with_task_weights(&BTreeMap::new())?;
         let draw = |d: &Dataset| d.sample(&mut rand::rngs::SmallRng::seed_from_u64(9), 50, 0.3);
-        assert_eq!(draw(&unweighted), draw(&Dataset::from_records(records(), StatsScope::Embodiment)?));
+        assert_eq!(
+            draw(&unweighted),
+            draw(&Dataset::from_records(records(), StatsScope::Embodiment)?)
+        );
         // A weight for a task without episodes is refused.
-        let err = Dataset::from_records(records(), StatsScope::Embodiment)?.with_task_weights(&BTreeMap::from([(TaskName::Stirring, 2.0)])).err().unwrap();
+        let err = Dataset::from_records(records(), StatsScope::Embodiment)?
+            .with_task_weights(&BTreeMap::from([(TaskName::Stirring, 2.0)]))
+            .err()
+            .unwrap();
         assert!(err.to_string().contains("stirring"), "{err}");
         Ok(())
     }
@@ -770,11 +971,22 @@ pub(crate) mod tests {
     fn shifted_images_move_whole_windows_by_at_most_the_given_pixels() -> Result<()> {
         let (b, t, h, w) = (64, 2, 8, 8);
         // Pixel (y, x) of frame k holds 100 k + 10 y + x, so a shift is readable from the values.
-        let v: Vec<f32> = (0..b * t * 3 * h * w).map(|i| ((i / (3 * h * w)) % t * 100 + (i % (h * w)) / w * 10 + i % w) as f32).collect();
+        let v: Vec<f32> = (0..b * t * 3 * h * w)
+            .map(|i| ((i / (3 * h * w)) % t * 100 + (i % (h * w)) / w * 10 + i % w) as f32)
+            .collect();
         let px = Tensor::from_vec(v, (b, t, 3, h, w), &Device::Cpu)?;
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
+        let ds = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 8)],
+            StatsScope::Embodiment,
+        )?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(4);
-        let mut batch = ds.batch(&ds.sample(&mut rng, b, 0.0), t, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
+        let mut batch = ds.batch(
+            &ds.sample(&mut rng, b, 0.0),
+            t,
+            4,
+            &PromptEncoder::words_of_tasks(),
+            &Device::Cpu,
+        )?;
         batch.obs.cameras = vec![Camera::Pixels(px)];
         shift_images(&mut batch, 2, &mut rng)?;
         let Camera::Pixels(out) = &batch.obs.cameras[0] else { unreachable!() };
@@ -789,7 +1001,11 @@ pub(crate) mod tests {
             for (j, &got) in window.iter().enumerate() {
                 let (k, y, x) = (j / (3 * h * w), (j % (h * w)) / w, j % w);
                 let (sy, sx) = ((y as i64 + dy).clamp(0, 7), (x as i64 + dx).clamp(0, 7));
-                assert_eq!(got, (k as i64 * 100 + sy * 10 + sx) as f32, "window {i}, frame {k}, pixel ({y}, {x})");
+                assert_eq!(
+                    got,
+                    (k as i64 * 100 + sy * 10 + sx) as f32,
+                    "window {i}, frame {k}, pixel ({y}, {x})"
+                );
             }
         }
         assert!(shifts.len() > 10, "only {} distinct shifts over {b} windows", shifts.len());
@@ -798,7 +1014,10 @@ pub(crate) mod tests {
 
     #[test]
     fn hidden_proprio_zeroes_whole_rows_of_the_mask_at_the_given_rate() -> Result<()> {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16)], StatsScope::Embodiment)?;
+        let ds = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 16)],
+            StatsScope::Embodiment,
+        )?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
         let samples = ds.sample(&mut rng, 400, 0.0);
         let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
@@ -806,7 +1025,10 @@ pub(crate) mod tests {
         hide_proprio(&mut batch, 0.3, &mut rng)?;
         let rows = batch.obs.proprio_mask.to_vec2::<f32>()?;
         assert_eq!(rows.len(), 400);
-        assert!(rows.iter().all(|r| r == &full || r.iter().all(|&v| v == 0.0)), "rows are kept or hidden whole");
+        assert!(
+            rows.iter().all(|r| r == &full || r.iter().all(|&v| v == 0.0)),
+            "rows are kept or hidden whole"
+        );
         let hidden = rows.iter().filter(|r| r.iter().all(|&v| v == 0.0)).count();
         assert!((90..150).contains(&hidden), "{hidden} of 400 hidden at p = 0.3");
         Ok(())
@@ -818,7 +1040,10 @@ pub(crate) mod tests {
         // of pick_cup and seed 10 of pour (6 frames each) a slot's raw range is d..d + 10.05, so
         // min-max scaling multiplies by 2 / 10.05; pick_cup's three first states have a standard
         // deviation of 1 (raw), pour's single one adds an offset but no spread.
-        let records = (0..3).map(|s| synthetic(TaskName::PickCup, s, 6, 8)).chain([synthetic(TaskName::Pour, 10, 6, 8)]).collect();
+        let records = (0..3)
+            .map(|s| synthetic(TaskName::PickCup, s, 6, 8))
+            .chain([synthetic(TaskName::Pour, 10, 6, 8)])
+            .collect();
         let ds = Dataset::from_records(records, StatsScope::Embodiment)?;
         let used = &ds.stats(&ds.episodes[0]).state.slots;
         let spreads = ds.initial_state_spread();
@@ -836,43 +1061,82 @@ pub(crate) mod tests {
     fn restandardized_episodes_read_as_under_the_given_statistics() -> Result<()> {
         // Episode 0 alone has its own min-max; given the statistics of episodes 0 and 1 its
         // batches must equal those the two-episode dataset makes of it.
-        let both = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::PickCup, 1, 6, 8)], StatsScope::Embodiment)?;
-        let mut alone = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
+        let both = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::PickCup, 1, 6, 8)],
+            StatsScope::Embodiment,
+        )?;
+        let mut alone = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 8)],
+            StatsScope::Embodiment,
+        )?;
         let prompts = PromptEncoder::words_of_tasks();
         let window = [Sample { window: 3, prompt: 0 }];
         let before = alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?;
         alone.restandardize(both.standardizer().clone())?;
-        let (got, want) = (alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?, both.batch(&window, 2, 4, &prompts, &Device::Cpu)?);
-        let diff = |a: &Tensor, b: &Tensor| -> Result<f32> { Ok((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?) };
-        assert!(diff(&got.obs.proprio, &want.obs.proprio)? < 1e-5 && diff(&got.action, &want.action)? < 1e-5);
-        assert!(diff(&before.obs.proprio, &want.obs.proprio)? > 0.1, "the two statistics differ to begin with");
+        let (got, want) = (
+            alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?,
+            both.batch(&window, 2, 4, &prompts, &Device::Cpu)?,
+        );
+        let diff = |a: &Tensor, b: &Tensor| -> Result<f32> {
+            Ok((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?)
+        };
+        assert!(
+            diff(&got.obs.proprio, &want.obs.proprio)? < 1e-5
+                && diff(&got.action, &want.action)? < 1e-5
+        );
+        assert!(
+            diff(&before.obs.proprio, &want.obs.proprio)? > 0.1,
+            "the two statistics differ to begin with"
+        );
         Ok(())
     }
 
     #[test]
     fn per_task_statistics_scale_each_task_over_its_own_range() -> Result<()> {
-        let records = vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::Pour, 1, 40, 8)];
+        let records =
+            vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::Pour, 1, 40, 8)];
         let ds = Dataset::from_records(records, StatsScope::Task)?;
         let keys = |m: &BTreeMap<String, Vec<f32>>| m.keys().cloned().collect::<Vec<_>>();
-        assert_eq!(keys(&ds.initial_state_spread()), [format!("{EMBODIMENT}/pick_cup"), format!("{EMBODIMENT}/pour")]);
+        assert_eq!(
+            keys(&ds.initial_state_spread()),
+            [format!("{EMBODIMENT}/pick_cup"), format!("{EMBODIMENT}/pour")]
+        );
         for ep in &ds.episodes {
             // Each task is one episode here, so each of its action slots spans exactly [-1, 1].
             for &k in &ds.stats(ep).action.slots {
                 let column = ep.action.iter().map(|row| row[k]);
-                let (lo, hi) = column.fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
-                assert!((lo + 1.0).abs() < 1e-5 && (hi - 1.0).abs() < 1e-5, "{} slot {k}: [{lo}, {hi}]", ep.id);
+                let (lo, hi) = column
+                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+                assert!(
+                    (lo + 1.0).abs() < 1e-5 && (hi - 1.0).abs() < 1e-5,
+                    "{} slot {k}: [{lo}, {hi}]",
+                    ep.id
+                );
             }
         }
         // Under one scale for both tasks, the short pick_cup episode does not reach both ends.
-        let shared = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::Pour, 1, 40, 8)], StatsScope::Embodiment)?;
+        let shared = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 8), synthetic(TaskName::Pour, 1, 40, 8)],
+            StatsScope::Embodiment,
+        )?;
         let pick = &shared.episodes[0];
-        assert!(shared.stats(pick).action.slots.iter().any(|&k| pick.action.iter().all(|row| row[k] < 0.9)));
+        assert!(
+            shared
+                .stats(pick)
+                .action
+                .slots
+                .iter()
+                .any(|&k| pick.action.iter().all(|row| row[k] < 0.9))
+        );
         Ok(())
     }
 
     #[test]
     fn jittered_proprio_moves_each_window_by_one_offset_of_the_given_scale() -> Result<()> {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
+        let ds = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 8)],
+            StatsScope::Embodiment,
+        )?;
         let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
         let samples = ds.sample(&mut rng, 400, 0.0);
         let mut batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
@@ -883,7 +1147,10 @@ pub(crate) mod tests {
         let moved = (&batch.obs.proprio - &before)?.to_vec3::<f32>()?;
         let offsets: Vec<f32> = moved.iter().map(|w| w[0][3]).collect();
         for w in &moved {
-            assert!(w[0].iter().zip(&w[1]).all(|(a, b)| (a - b).abs() < 1e-5), "both frames of a window move alike");
+            assert!(
+                w[0].iter().zip(&w[1]).all(|(a, b)| (a - b).abs() < 1e-5),
+                "both frames of a window move alike"
+            );
             assert!(w[0].iter().enumerate().all(|(k, &v)| k == 3 || v == 0.0), "only slot 3 moves");
         }
         let std = (offsets.iter().map(|v| v * v).sum::<f32>() / offsets.len() as f32).sqrt();
@@ -894,13 +1161,19 @@ pub(crate) mod tests {
 
     #[test]
     fn batches_carry_the_window_frames_and_masks() -> Result<()> {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)], StatsScope::Embodiment)?;
+        let ds = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)],
+            StatsScope::Embodiment,
+        )?;
         assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 11));
         // Window 5 is frame 5 of episode 0 (its last), window 6 frame 0 of episode 1.
         let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
         let prompts = PromptEncoder::words_of_tasks();
         let batch = ds.batch(&samples, 2, 4, &prompts, &Device::Cpu)?;
-        assert_eq!(batch.action_pad.to_vec2::<f32>()?, vec![vec![1.0, 0.0, 0.0, 0.0], vec![1.0; 4]]);
+        assert_eq!(
+            batch.action_pad.to_vec2::<f32>()?,
+            vec![vec![1.0, 0.0, 0.0, 0.0], vec![1.0; 4]]
+        );
         let Camera::Pixels(px) = &batch.obs.cameras[1] else { panic!("pixels") };
         assert_eq!(px.dims(), &[2, 2, 3, 16, 16]);
         // Red holds the frame index, green the camera, blue is 255: [0, 1] after scaling.
@@ -922,19 +1195,37 @@ pub(crate) mod tests {
 
     #[test]
     fn batches_carry_the_actions_before_the_chunk() -> Result<()> {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
+        let ds = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 8)],
+            StatsScope::Embodiment,
+        )?;
         let prompts = PromptEncoder::words_of_tasks();
         // Windows at frames 4, 0 and 1 of the episode, h = 3.
         let samples = [4, 0, 1].map(|window| Sample { window, prompt: 0 });
         let batch = ds.batch(&samples, 3, 2, &prompts, &Device::Cpu)?;
         let history = batch.action_history.as_ref().expect("h = 3 has a history");
         assert_eq!(history.action.dims(), &[3, 2, NUM_SLOTS]);
-        assert_eq!(history.pad.to_vec2::<f32>()?, vec![vec![1.0, 1.0], vec![0.0, 0.0], vec![0.0, 1.0]]);
+        assert_eq!(
+            history.pad.to_vec2::<f32>()?,
+            vec![vec![1.0, 1.0], vec![0.0, 0.0], vec![0.0, 1.0]]
+        );
         let rows = history.action.to_vec3::<f32>()?;
         let action = &ds.episodes[0].action;
-        assert_eq!(rows[0], vec![action[2].clone(), action[3].clone()], "frames 2 and 3 before t = 4");
-        assert_eq!(rows[1], vec![action[0].clone(), action[0].clone()], "before the start frame 0 repeats");
-        assert_eq!(rows[2], vec![action[0].clone(), action[0].clone()], "frame -1 clamped, then frame 0");
+        assert_eq!(
+            rows[0],
+            vec![action[2].clone(), action[3].clone()],
+            "frames 2 and 3 before t = 4"
+        );
+        assert_eq!(
+            rows[1],
+            vec![action[0].clone(), action[0].clone()],
+            "before the start frame 0 repeats"
+        );
+        assert_eq!(
+            rows[2],
+            vec![action[0].clone(), action[0].clone()],
+            "frame -1 clamped, then frame 0"
+        );
         // The history continues into the chunk: the action at t follows.
         assert_eq!(batch.action.to_vec3::<f32>()?[0][0], action[4]);
         assert!(ds.batch(&samples, 1, 2, &prompts, &Device::Cpu)?.action_history.is_none());
@@ -943,8 +1234,12 @@ pub(crate) mod tests {
 
     #[test]
     fn attached_tokens_replace_the_pixels_frame_for_frame() -> Result<()> {
-        let mut ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)], StatsScope::Embodiment)?;
-        let root = std::env::temp_dir().join(format!("tenma-dataset-tokens-{}", std::process::id()));
+        let mut ds = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 6, 16), synthetic(TaskName::Pour, 1, 5, 16)],
+            StatsScope::Embodiment,
+        )?;
+        let root =
+            std::env::temp_dir().join(format!("tenma-dataset-tokens-{}", std::process::id()));
         let encoder = crate::train::features::tests::PoolEncoder::new(1.0);
         ds.attach_tokens(&FeatureCache::new(&root, &encoder))?;
         let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
@@ -962,15 +1257,22 @@ pub(crate) mod tests {
 
     #[test]
     fn standardizer_round_trips_the_dataset() -> Result<()> {
-        let records = vec![synthetic(TaskName::PickCup, 0, 7, 16), synthetic(TaskName::Stirring, 3, 9, 16)];
+        let records =
+            vec![synthetic(TaskName::PickCup, 0, 7, 16), synthetic(TaskName::Stirring, 3, 9, 16)];
         let ds = Dataset::from_records(records.clone(), StatsScope::Embodiment)?;
         let stats = ds.standardizer().get(EMBODIMENT)?;
         let json = Standardizer::from_json(&ds.standardizer().to_json()?)?;
         assert_eq!(&json, ds.standardizer());
         for (r, ep) in records.iter().zip(&ds.episodes) {
             for (f, (p, a)) in r.frames.iter().zip(ep.proprio.iter().zip(&ep.action)) {
-                assert!(p.iter().chain(a).all(|v| (-1.0 - 1e-5..=1.0 + 1e-5).contains(v)), "outside [-1, 1]");
-                for (raw, back) in [(&f.proprio, stats.state.destandardize(p)?), (&f.action, stats.action.destandardize(a)?)] {
+                assert!(
+                    p.iter().chain(a).all(|v| (-1.0 - 1e-5..=1.0 + 1e-5).contains(v)),
+                    "outside [-1, 1]"
+                );
+                for (raw, back) in [
+                    (&f.proprio, stats.state.destandardize(p)?),
+                    (&f.action, stats.action.destandardize(a)?),
+                ] {
                     for (x, y) in raw.iter().zip(back) {
                         assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "{x} vs {y}");
                     }
@@ -984,14 +1286,22 @@ pub(crate) mod tests {
     fn first_frames_draws_that_share_of_windows_at_episode_starts() -> Result<()> {
         // Two pick_cup episodes of 20 frames and one pour episode of 40: uniform windows start an
         // episode 1 time in 20 (pick_cup) or 40 (pour).
-        let ds = Dataset::from_records(vec![
-            synthetic(TaskName::PickCup, 0, 20, 8),
-            synthetic(TaskName::PickCup, 1, 20, 8),
-            synthetic(TaskName::Pour, 2, 40, 8),
-        ], StatsScope::Embodiment)?;
+        let ds = Dataset::from_records(
+            vec![
+                synthetic(TaskName::PickCup, 0, 20, 8),
+                synthetic(TaskName::PickCup, 1, 20, 8),
+                synthetic(TaskName::Pour, 2, 40, 8),
+            ],
+            StatsScope::Embodiment,
+        )?;
         let starts = [0, 20, 40];
         let n = 8000;
-        let at_start = |f| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(3), n, f).iter().filter(|s| starts.contains(&s.window)).count();
+        let at_start = |f| {
+            ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(3), n, f)
+                .iter()
+                .filter(|s| starts.contains(&s.window))
+                .count()
+        };
         let uniform = at_start(0.0) as f64 / n as f64;
         assert!((0.02..0.05).contains(&uniform), "{uniform}");
         // 0.3 of the draws at a start, plus 0.7 of the uniform share.
@@ -1005,15 +1315,28 @@ pub(crate) mod tests {
         // One first frame per episode, with its episode's id, for `tenma readout`.
         let firsts = ds.first_frame_samples();
         assert_eq!(firsts.iter().map(|(_, s)| s.window).collect::<Vec<_>>(), starts);
-        assert!(firsts.iter().all(|(_, s)| ds.window_of(*s, 2, 4).obs == [0, 0]), "every window at its episode's first frame");
+        assert!(
+            firsts.iter().all(|(_, s)| ds.window_of(*s, 2, 4).obs == [0, 0]),
+            "every window at its episode's first frame"
+        );
         let ids: Vec<&str> = firsts.iter().map(|(id, _)| *id).collect();
-        assert!(ids[0].starts_with("pick_cup") && ids[0].ends_with('0') && ids[2].starts_with("pour") && ids[2].ends_with('2'), "{ids:?}");
+        assert!(
+            ids[0].starts_with("pick_cup")
+                && ids[0].ends_with('0')
+                && ids[2].starts_with("pour")
+                && ids[2].ends_with('2'),
+            "{ids:?}"
+        );
         Ok(())
     }
 
     #[test]
     fn sampling_is_seeded() {
-        let ds = Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 30, 16)], StatsScope::Embodiment).unwrap();
+        let ds = Dataset::from_records(
+            vec![synthetic(TaskName::PickCup, 0, 30, 16)],
+            StatsScope::Embodiment,
+        )
+        .unwrap();
         let draw = |seed| ds.sample(&mut rand::rngs::SmallRng::seed_from_u64(seed), 8, 0.0);
         assert_eq!(draw(1), draw(1));
         assert_ne!(draw(1), draw(2));
@@ -1026,15 +1349,33 @@ pub(crate) mod tests {
         std::fs::create_dir_all(&dir)?;
         let mut shifted = synthetic(TaskName::PickCup, 1, 4, 16);
         shifted.meta.variant = Variant::ObjectShift.name().into();
-        let episodes = [synthetic(TaskName::PickCup, 0, 4, 16), synthetic(TaskName::PickCup, 1, 5, 16), synthetic(TaskName::PickCup, 2, 6, 16)];
+        let episodes = [
+            synthetic(TaskName::PickCup, 0, 4, 16),
+            synthetic(TaskName::PickCup, 1, 5, 16),
+            synthetic(TaskName::PickCup, 2, 6, 16),
+        ];
         for (k, e) in episodes.iter().chain([&shifted]).enumerate() {
             crate::dataset::write_episode(&dir.join(format!("{k}.mcap")), e)?;
         }
-        let ds = Dataset::load(&dir, &BTreeMap::from([(TaskName::PickCup, 0..2)]), StatsScope::Embodiment)?;
+        let ds = Dataset::load(
+            &dir,
+            &BTreeMap::from([(TaskName::PickCup, 0..2)]),
+            StatsScope::Embodiment,
+        )?;
         assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 9));
-        let three = Dataset::load(&dir, &BTreeMap::from([(TaskName::PickCup, 1..3)]), StatsScope::Embodiment)?;
+        let three = Dataset::load(
+            &dir,
+            &BTreeMap::from([(TaskName::PickCup, 1..3)]),
+            StatsScope::Embodiment,
+        )?;
         assert_eq!((three.num_episodes(), three.num_windows()), (2, 11));
-        let err = Dataset::load(&dir, &BTreeMap::from([(TaskName::PickCup, 0..2), (TaskName::Pour, 0..2)]), StatsScope::Embodiment).err().unwrap();
+        let err = Dataset::load(
+            &dir,
+            &BTreeMap::from([(TaskName::PickCup, 0..2), (TaskName::Pour, 0..2)]),
+            StatsScope::Embodiment,
+        )
+        .err()
+        .unwrap();
         assert!(format!("{err:#}").contains("no in_distribution episodes of task pour"), "{err:#}");
         std::fs::remove_dir_all(&dir)?;
         Ok(())

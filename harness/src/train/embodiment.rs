@@ -3,9 +3,9 @@
 
 use anyhow::{Context, Result, bail};
 use policies::standardizer::{Embodiment, Field, SlotKind};
+use tasks::EpisodeMeta;
 use tasks::embodiment::{Robot, RobotSpec};
 use tasks::layout::{self, ActionMode};
-use tasks::EpisodeMeta;
 
 pub use crate::demos::EMBODIMENT;
 
@@ -25,7 +25,13 @@ pub fn bimanual_fr5() -> Embodiment {
         })
         .collect();
     let action = (0..2)
-        .flat_map(|arm| [field(arm, SlotKind::EePos, 3), field(arm, SlotKind::EeRot6d, 6), field(arm, SlotKind::Gripper, 1)])
+        .flat_map(|arm| {
+            [
+                field(arm, SlotKind::EePos, 3),
+                field(arm, SlotKind::EeRot6d, 6),
+                field(arm, SlotKind::Gripper, 1),
+            ]
+        })
         .collect();
     Embodiment { id: EMBODIMENT.to_string(), state, action }
 }
@@ -38,13 +44,19 @@ pub fn pretraining(spec: &RobotSpec) -> Embodiment {
     let (mut state, mut action) = (Vec::new(), Vec::new());
     for (a, arm) in spec.arms.iter().enumerate() {
         let n = arm.joints.len();
-        state.extend([field(a, SlotKind::JointPos, n), field(a, SlotKind::JointVel, n), field(a, SlotKind::Gripper, 1)]);
+        state.extend([
+            field(a, SlotKind::JointPos, n),
+            field(a, SlotKind::JointVel, n),
+            field(a, SlotKind::Gripper, 1),
+        ]);
         if arm.tcp_site.is_some() {
             state.extend([field(a, SlotKind::EePos, 3), field(a, SlotKind::EeRot6d, 6)]);
         }
         match spec.action_mode {
             ActionMode::Joint => action.push(field(a, SlotKind::JointPos, n)),
-            ActionMode::EndEffector => action.extend([field(a, SlotKind::EePos, 3), field(a, SlotKind::EeRot6d, 6)]),
+            ActionMode::EndEffector => {
+                action.extend([field(a, SlotKind::EePos, 3), field(a, SlotKind::EeRot6d, 6)])
+            }
         }
         action.push(field(a, SlotKind::Gripper, 1));
     }
@@ -62,7 +74,10 @@ pub const MAIN_NUMBER: usize = 0;
 
 /// The number of embodiment `id` in [`ids`].
 pub fn index(id: &str) -> Result<usize> {
-    ids().iter().position(|&i| i == id).with_context(|| format!("embodiment '{id}' is none of {:?}", ids()))
+    ids()
+        .iter()
+        .position(|&i| i == id)
+        .with_context(|| format!("embodiment '{id}' is none of {:?}", ids()))
 }
 
 /// The standardizer layout of an episode's embodiment, the main robot's or a pretraining
@@ -72,13 +87,22 @@ pub fn layout_of(meta: &EpisodeMeta) -> Result<Embodiment> {
         check_layout(meta)?;
         return Ok(bimanual_fr5());
     }
-    let robot = Robot::parse(&meta.embodiment).with_context(|| format!("embodiment '{}' is none of {:?}", meta.embodiment, ids()))?;
+    let robot = Robot::parse(&meta.embodiment)
+        .with_context(|| format!("embodiment '{}' is none of {:?}", meta.embodiment, ids()))?;
     let spec = robot.spec();
     if meta.action_mode != spec.action_mode.name() {
-        bail!("{}: action_mode '{}', its model acts in '{}'", meta.embodiment, meta.action_mode, spec.action_mode.name());
+        bail!(
+            "{}: action_mode '{}', its model acts in '{}'",
+            meta.embodiment,
+            meta.action_mode,
+            spec.action_mode.name()
+        );
     }
     if meta.proprio_names != spec.proprio_names() || meta.action_names != spec.action_names() {
-        bail!("{}: proprio_names or action_names differ from its model's layout (tasks::embodiment)", meta.embodiment);
+        bail!(
+            "{}: proprio_names or action_names differ from its model's layout (tasks::embodiment)",
+            meta.embodiment
+        );
     }
     Ok(pretraining(&spec))
 }
@@ -90,7 +114,11 @@ pub fn check_layout(meta: &EpisodeMeta) -> Result<()> {
         bail!("embodiment '{}', training knows only '{EMBODIMENT}'", meta.embodiment);
     }
     if meta.action_mode != ActionMode::EndEffector.name() {
-        bail!("action_mode '{}', training expects '{}'", meta.action_mode, ActionMode::EndEffector.name());
+        bail!(
+            "action_mode '{}', training expects '{}'",
+            meta.action_mode,
+            ActionMode::EndEffector.name()
+        );
     }
     if meta.proprio_names != layout::proprio_spec().element_names {
         bail!("proprio_names differ from the {EMBODIMENT} proprio layout");
@@ -138,7 +166,11 @@ mod tests {
             let (mut states, mut actions) = (Vec::new(), Vec::new());
             for _ in 0..64 {
                 for a in 0..spec.arms.len() {
-                    let q: Vec<f64> = sim.joint_ranges(a).iter().map(|[lo, hi]| rng.random_range(*lo..=*hi)).collect();
+                    let q: Vec<f64> = sim
+                        .joint_ranges(a)
+                        .iter()
+                        .map(|[lo, hi]| rng.random_range(*lo..=*hi))
+                        .collect();
                     sim.place(a, &q, rng.random_range(0.0..=1.0));
                 }
                 let p = sim.proprio();
@@ -150,7 +182,9 @@ mod tests {
                     let ee = if arm.tcp_site.is_some() { 9 } else { 0 };
                     match spec.action_mode {
                         ActionMode::Joint => act.extend_from_slice(&p[at..at + n]),
-                        ActionMode::EndEffector => act.extend_from_slice(&p[at + 2 * n + 1..at + 2 * n + 1 + ee]),
+                        ActionMode::EndEffector => {
+                            act.extend_from_slice(&p[at + 2 * n + 1..at + 2 * n + 1 + ee])
+                        }
                     }
                     act.push(p[at + 2 * n]);
                     at += 2 * n + 1 + ee;
@@ -158,7 +192,12 @@ mod tests {
                 states.push(p);
                 actions.push(act);
             }
-            standardizer.fit(spec.robot.id(), pretraining(&spec), states.iter().map(Vec::as_slice), actions.iter().map(Vec::as_slice))?;
+            standardizer.fit(
+                spec.robot.id(),
+                pretraining(&spec),
+                states.iter().map(Vec::as_slice),
+                actions.iter().map(Vec::as_slice),
+            )?;
             recorded.push((spec, states, actions));
         }
         let standardizer = Standardizer::from_json(&standardizer.to_json()?)?;
@@ -169,7 +208,13 @@ mod tests {
             for (a, arm) in spec.arms.iter().enumerate() {
                 let n = arm.joints.len();
                 let kinds: &[(SlotKind, usize)] = if arm.tcp_site.is_some() {
-                    &[(SlotKind::JointPos, n), (SlotKind::JointVel, n), (SlotKind::Gripper, 1), (SlotKind::EePos, 3), (SlotKind::EeRot6d, 6)]
+                    &[
+                        (SlotKind::JointPos, n),
+                        (SlotKind::JointVel, n),
+                        (SlotKind::Gripper, 1),
+                        (SlotKind::EePos, 3),
+                        (SlotKind::EeRot6d, 6),
+                    ]
                 } else {
                     &[(SlotKind::JointPos, n), (SlotKind::JointVel, n), (SlotKind::Gripper, 1)]
                 };
@@ -180,14 +225,24 @@ mod tests {
                 }
             }
             assert_eq!(stats.state.mask(), want, "{id}: state mask");
-            assert_eq!(stats.action.mask().iter().sum::<f32>() as usize, actions[0].len(), "{id}: action mask");
+            assert_eq!(
+                stats.action.mask().iter().sum::<f32>() as usize,
+                actions[0].len(),
+                "{id}: action mask"
+            );
             for (scaler, rows) in [(&stats.state, states), (&stats.action, actions)] {
                 for row in rows {
                     let y = scaler.standardize(row)?;
                     assert_eq!(y.len(), NUM_SLOTS);
-                    assert!(y.iter().all(|v| (-1.0 - 1e-6..=1.0 + 1e-6).contains(v)), "{id}: in [-1, 1]");
+                    assert!(
+                        y.iter().all(|v| (-1.0 - 1e-6..=1.0 + 1e-6).contains(v)),
+                        "{id}: in [-1, 1]"
+                    );
                     for (x, back) in row.iter().zip(scaler.destandardize(&y)?) {
-                        assert!((x - back).abs() <= 1e-6 * x.abs().max(1.0), "{id}: {x} came back as {back}");
+                        assert!(
+                            (x - back).abs() <= 1e-6 * x.abs().max(1.0),
+                            "{id}: {x} came back as {back}"
+                        );
                     }
                 }
             }

@@ -14,9 +14,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
-use rayon::prelude::*;
 use policies::encoders::dinov2::{self, Dinov2, Dinov2Config};
 use policies::encoders::efficientnet::{self, EfficientNetLite0};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tasks::Image;
@@ -59,7 +59,8 @@ impl EncoderSpec {
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
-        std::fs::write(dir.join(FILE), serde_json::to_string_pretty(self)?).with_context(|| format!("writing {}", dir.join(FILE).display()))
+        std::fs::write(dir.join(FILE), serde_json::to_string_pretty(self)?)
+            .with_context(|| format!("writing {}", dir.join(FILE).display()))
     }
 
     /// The spec a checkpoint was trained with, if it was trained on frozen-encoder tokens.
@@ -68,8 +69,11 @@ impl EncoderSpec {
         if !path.is_file() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        Ok(Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?))
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        Ok(Some(
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?,
+        ))
     }
 }
 
@@ -82,9 +86,18 @@ pub struct Dinov2Small {
 impl Dinov2Small {
     pub fn load() -> Result<Self> {
         let given = std::env::var_os(DINOV2_ENV).map(PathBuf::from);
-        let file = dinov2::resolve_weights(given.as_deref()).with_context(|| format!("the frozen image encoder (set {DINOV2_ENV})"))?;
-        let model = Dinov2::load(&file, Dinov2Config::small(), &Device::Cpu).with_context(|| format!("loading {}", file.display()))?;
-        Ok(Self { model, spec: EncoderSpec { name: "dinov2_small".into(), revision: dinov2::OUTPUT_REVISION, weights_sha256: sha256_file(&file)? } })
+        let file = dinov2::resolve_weights(given.as_deref())
+            .with_context(|| format!("the frozen image encoder (set {DINOV2_ENV})"))?;
+        let model = Dinov2::load(&file, Dinov2Config::small(), &Device::Cpu)
+            .with_context(|| format!("loading {}", file.display()))?;
+        Ok(Self {
+            model,
+            spec: EncoderSpec {
+                name: "dinov2_small".into(),
+                revision: dinov2::OUTPUT_REVISION,
+                weights_sha256: sha256_file(&file)?,
+            },
+        })
     }
 }
 
@@ -106,13 +119,27 @@ pub struct EfficientNetLite0Encoder {
 
 impl EfficientNetLite0Encoder {
     pub fn load() -> Result<Self> {
-        let unpacked = || crate::profiles::configs_dir().join("../third_party/efficientnet/efficientnet_lite0.safetensors");
+        let unpacked = || {
+            crate::profiles::configs_dir()
+                .join("../third_party/efficientnet/efficientnet_lite0.safetensors")
+        };
         let file = std::env::var_os(EFFICIENTNET_ENV).map(PathBuf::from).unwrap_or_else(unpacked);
         if !file.is_file() {
-            bail!("the frozen image encoder: no EfficientNet-Lite0 weights at {} (run `just setup`, or set {EFFICIENTNET_ENV})", file.display());
+            bail!(
+                "the frozen image encoder: no EfficientNet-Lite0 weights at {} (run `just setup`, or set {EFFICIENTNET_ENV})",
+                file.display()
+            );
         }
-        let model = EfficientNetLite0::load(&file, &Device::Cpu).with_context(|| format!("loading {}", file.display()))?;
-        Ok(Self { model, spec: EncoderSpec { name: "efficientnet_lite0".into(), revision: efficientnet::OUTPUT_REVISION, weights_sha256: sha256_file(&file)? } })
+        let model = EfficientNetLite0::load(&file, &Device::Cpu)
+            .with_context(|| format!("loading {}", file.display()))?;
+        Ok(Self {
+            model,
+            spec: EncoderSpec {
+                name: "efficientnet_lite0".into(),
+                revision: efficientnet::OUTPUT_REVISION,
+                weights_sha256: sha256_file(&file)?,
+            },
+        })
     }
 }
 
@@ -126,7 +153,8 @@ impl FrozenImageEncoder for EfficientNetLite0Encoder {
 }
 
 pub fn sha256_file(path: &Path) -> Result<String> {
-    let mut file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut file =
+        std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let (mut hasher, mut buf) = (Sha256::new(), vec![0u8; 1 << 20]);
     loop {
         let n = file.read(&mut buf).with_context(|| format!("reading {}", path.display()))?;
@@ -194,15 +222,27 @@ impl<'a> FeatureCache<'a> {
     pub fn tokens(&self, episode: &str, images: &[Vec<Image>]) -> Result<Tensor> {
         let path = self.path(episode, images);
         if path.is_file() {
-            let mut t = candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| format!("reading cached tokens {}", path.display()))?;
-            let tokens = t.remove("tokens").with_context(|| format!("{}: no 'tokens' tensor", path.display()))?;
+            let mut t = candle_core::safetensors::load(&path, &Device::Cpu)
+                .with_context(|| format!("reading cached tokens {}", path.display()))?;
+            let tokens = t
+                .remove("tokens")
+                .with_context(|| format!("{}: no 'tokens' tensor", path.display()))?;
             match tokens.dims() {
-                [f, c, _, _] if *f == images.len() && *c == images.first().map_or(0, Vec::len) => return Ok(tokens),
-                dims => bail!("{}: tokens {dims:?} do not match the episode's {} frames; delete the file to recompute it", path.display(), images.len()),
+                [f, c, _, _] if *f == images.len() && *c == images.first().map_or(0, Vec::len) => {
+                    return Ok(tokens);
+                }
+                dims => bail!(
+                    "{}: tokens {dims:?} do not match the episode's {} frames; delete the file to recompute it",
+                    path.display(),
+                    images.len()
+                ),
             }
         }
         let tokens = encode_frames(self.encoder, images)?.to_dtype(DType::F16)?;
-        crate::fsutil::save_safetensors_atomic(&path, &std::collections::HashMap::from([("tokens".to_string(), tokens.clone())]))?;
+        crate::fsutil::save_safetensors_atomic(
+            &path,
+            &std::collections::HashMap::from([("tokens".to_string(), tokens.clone())]),
+        )?;
         Ok(tokens)
     }
 
@@ -210,9 +250,15 @@ impl<'a> FeatureCache<'a> {
     /// Episodes are encoded in parallel: training sets candle's element-wise ops to run in the
     /// calling thread (`CANDLE_NUM_THREADS=1`, harness/src/main.rs), so one episode at a time
     /// would leave a core idle.
-    pub fn fill<'e>(&self, episodes: impl ExactSizeIterator<Item = (&'e str, &'e [Vec<Image>])>) -> Result<Vec<Tensor>> {
+    pub fn fill<'e>(
+        &self,
+        episodes: impl ExactSizeIterator<Item = (&'e str, &'e [Vec<Image>])>,
+    ) -> Result<Vec<Tensor>> {
         let bar = ProgressBar::new(episodes.len() as u64).with_style(
-            ProgressStyle::with_template("features {prefix} [{bar:30}] {pos}/{len} episodes {elapsed} eta {eta}").expect("valid template"),
+            ProgressStyle::with_template(
+                "features {prefix} [{bar:30}] {pos}/{len} episodes {elapsed} eta {eta}",
+            )
+            .expect("valid template"),
         );
         bar.set_prefix(self.encoder.spec().name.clone());
         let episodes: Vec<_> = episodes.collect();
@@ -243,7 +289,11 @@ pub(crate) mod tests {
 
     impl PoolEncoder {
         pub fn new(scale: f64) -> Self {
-            let spec = EncoderSpec { name: "pool".into(), revision: 1, weights_sha256: hex(&Sha256::digest(scale.to_le_bytes())) };
+            let spec = EncoderSpec {
+                name: "pool".into(),
+                revision: 1,
+                weights_sha256: hex(&Sha256::digest(scale.to_le_bytes())),
+            };
             Self { spec, scale, calls: Default::default() }
         }
     }
@@ -262,7 +312,15 @@ pub(crate) mod tests {
 
     fn frames(len: usize, cams: usize, salt: u8) -> Vec<Vec<Image>> {
         (0..len)
-            .map(|f| (0..cams).map(|c| Image { width: 4, height: 4, rgb: vec![(f * 10 + c) as u8 + salt; 48] }).collect())
+            .map(|f| {
+                (0..cams)
+                    .map(|c| Image {
+                        width: 4,
+                        height: 4,
+                        rgb: vec![(f * 10 + c) as u8 + salt; 48],
+                    })
+                    .collect()
+            })
             .collect()
     }
 
@@ -278,32 +336,50 @@ pub(crate) mod tests {
         // Frame 7, camera 1: every pixel is 71/255, so every token is that value in f16.
         let v = first.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         assert!(v.iter().all(|x| (x - 71.0 / 255.0).abs() < 1e-3), "{v:?}");
-        assert_eq!(enc.calls.load(std::sync::atomic::Ordering::SeqCst), 3, "80 images in chunks of 32");
+        assert_eq!(
+            enc.calls.load(std::sync::atomic::Ordering::SeqCst),
+            3,
+            "80 images in chunks of 32"
+        );
 
         // The same episode again: read back, the encoder not called.
         let again = cache.tokens("pick_cup_in_distribution_000001", &ep)?;
         assert_eq!(enc.calls.load(std::sync::atomic::Ordering::SeqCst), 3);
         assert_eq!(
-            (first.to_dtype(DType::F32)? - again.to_dtype(DType::F32)?)?.abs()?.max_all()?.to_scalar::<f32>()?,
+            (first.to_dtype(DType::F32)? - again.to_dtype(DType::F32)?)?
+                .abs()?
+                .max_all()?
+                .to_scalar::<f32>()?,
             0.0
         );
 
         // Re-recorded images or other weights: new entries, never the stale tokens.
         let changed = cache.tokens("pick_cup_in_distribution_000001", &frames(40, 2, 1))?;
         assert_eq!(enc.calls.load(std::sync::atomic::Ordering::SeqCst), 6);
-        assert!(changed.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?[0] > v[0]);
+        assert!(
+            changed.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?[0]
+                > v[0]
+        );
         let other = PoolEncoder::new(2.0);
-        let doubled = FeatureCache::new(&root, &other).tokens("pick_cup_in_distribution_000001", &ep)?;
+        let doubled =
+            FeatureCache::new(&root, &other).tokens("pick_cup_in_distribution_000001", &ep)?;
         let d = doubled.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         assert!((d[0] - 2.0 * v[0]).abs() < 1e-3);
         // The same weights through changed encoder code: a new entry too.
         let mut revised = PoolEncoder::new(1.0);
         revised.spec.revision = 2;
         FeatureCache::new(&root, &revised).tokens("pick_cup_in_distribution_000001", &ep)?;
-        assert_eq!(revised.calls.load(std::sync::atomic::Ordering::SeqCst), 3, "recomputed, not read from revision 1's file");
+        assert_eq!(
+            revised.calls.load(std::sync::atomic::Ordering::SeqCst),
+            3,
+            "recomputed, not read from revision 1's file"
+        );
         let files: Vec<_> = walk(&root);
         assert_eq!(files.len(), 4, "{files:?}");
-        assert!(files.iter().all(|f| f.extension().is_some_and(|e| e == "safetensors")), "no temporary file left: {files:?}");
+        assert!(
+            files.iter().all(|f| f.extension().is_some_and(|e| e == "safetensors")),
+            "no temporary file left: {files:?}"
+        );
         std::fs::remove_dir_all(&root)?;
         Ok(())
     }

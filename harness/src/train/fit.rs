@@ -38,13 +38,23 @@ fn masked_mse(a: &Tensor, b: &Tensor, batch: &Batch) -> Result<f32> {
 }
 
 /// Samples chunks with `policy`'s current weights on [`WINDOWS`] windows of `data`.
-pub fn fit_error(policy: &dyn Policy, data: &Dataset, prompts: &PromptEncoder, h: usize, n: usize, seed: u64) -> Result<FitError> {
+pub fn fit_error(
+    policy: &dyn Policy,
+    data: &Dataset,
+    prompts: &PromptEncoder,
+    h: usize,
+    n: usize,
+    seed: u64,
+) -> Result<FitError> {
     let dev = Device::Cpu;
     let samples = data.sample(&mut SmallRng::seed_from_u64(seed), WINDOWS, 0.0);
     let batch = data.batch(&samples, h, n, prompts, &dev)?;
     let chunk = policy.act(&batch.obs, &batch.prompt)?;
     let zeros = batch.action.zeros_like()?;
-    Ok(FitError { mse: masked_mse(&chunk, &batch.action, &batch)?, zero_mse: masked_mse(&zeros, &batch.action, &batch)? })
+    Ok(FitError {
+        mse: masked_mse(&chunk, &batch.action, &batch)?,
+        zero_mse: masked_mse(&zeros, &batch.action, &batch)?,
+    })
 }
 
 #[cfg(test)]
@@ -58,8 +68,16 @@ mod tests {
         let dev = Device::Cpu;
         let z = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &dev);
         let batch = Batch {
-            obs: ObsWindow { cameras: vec![Camera::Pixels(z(&[1, 1, 3, 2, 2])?)], proprio: z(&[1, 1, 2])?, proprio_mask: z(&[2])?, embodiment: None },
-            prompt: Prompt::Tokens { ids: Tensor::zeros((1, 1), DType::U32, &dev)?, mask: z(&[1, 1])? },
+            obs: ObsWindow {
+                cameras: vec![Camera::Pixels(z(&[1, 1, 3, 2, 2])?)],
+                proprio: z(&[1, 1, 2])?,
+                proprio_mask: z(&[2])?,
+                embodiment: None,
+            },
+            prompt: Prompt::Tokens {
+                ids: Tensor::zeros((1, 1), DType::U32, &dev)?,
+                mask: z(&[1, 1])?,
+            },
             action: z(&[1, 2, 2])?,
             action_pad: Tensor::new(&[[1f32, 0.0]], &dev)?,
             action_mask: Some(Tensor::new(&[1f32, 0.0], &dev)?),

@@ -61,7 +61,8 @@ impl PromptSpec {
 /// The spec a checkpoint directory was trained with.
 pub fn read_spec(dir: &Path) -> Result<PromptSpec> {
     let path = dir.join(FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
@@ -98,7 +99,10 @@ impl PromptEncoder {
                 let enc = Self::words_of_tasks();
                 let PromptSpec::Words { vocab } = &enc.spec else { unreachable!("built as words") };
                 if vocab.len() + 2 > vocab_size {
-                    bail!("the task prompts have {} words (+ padding and unknown), more than language.vocab_size = {vocab_size}", vocab.len());
+                    bail!(
+                        "the task prompts have {} words (+ padding and unknown), more than language.vocab_size = {vocab_size}",
+                        vocab.len()
+                    );
                 }
                 Ok(enc)
             }
@@ -146,22 +150,37 @@ impl PromptEncoder {
         let b = prompts.len();
         match &self.kind {
             Kind::Words(ids) => {
-                let seqs: Vec<Vec<u32>> =
-                    prompts.iter().map(|p| words(p).map(|w| ids.get(&w).copied().unwrap_or(UNKNOWN)).collect()).collect();
+                let seqs: Vec<Vec<u32>> = prompts
+                    .iter()
+                    .map(|p| words(p).map(|w| ids.get(&w).copied().unwrap_or(UNKNOWN)).collect())
+                    .collect();
                 let l = seqs.iter().map(Vec::len).max().unwrap_or(0).max(1);
                 let (mut flat, mut mask) = (vec![PAD; b * l], vec![0f32; b * l]);
                 for (i, s) in seqs.iter().enumerate() {
                     flat[i * l..][..s.len()].copy_from_slice(s);
                     mask[i * l..][..s.len()].fill(1.0);
                 }
-                Ok(Prompt::Tokens { ids: Tensor::from_vec(flat, (b, l), dev)?, mask: Tensor::from_vec(mask, (b, l), dev)? })
+                Ok(Prompt::Tokens {
+                    ids: Tensor::from_vec(flat, (b, l), dev)?,
+                    mask: Tensor::from_vec(mask, (b, l), dev)?,
+                })
             }
             Kind::Frozen(cache) => {
                 let rows = prompts
                     .iter()
-                    .map(|p| cache.get(p).with_context(|| format!("prompt {p:?} is not one of the tasks' paraphrases")))
+                    .map(|p| {
+                        cache.get(p).with_context(|| {
+                            format!("prompt {p:?} is not one of the tasks' paraphrases")
+                        })
+                    })
                     .collect::<Result<Vec<_>>>()?;
-                let l = rows.iter().map(|r| r.dim(0)).collect::<candle_core::Result<Vec<_>>>()?.into_iter().max().unwrap_or(1);
+                let l = rows
+                    .iter()
+                    .map(|r| r.dim(0))
+                    .collect::<candle_core::Result<Vec<_>>>()?
+                    .into_iter()
+                    .max()
+                    .unwrap_or(1);
                 let d = rows[0].dim(1)?;
                 let (mut padded, mut mask) = (Vec::with_capacity(b), vec![0f32; b * l]);
                 for (i, r) in rows.iter().enumerate() {
@@ -191,7 +210,9 @@ mod tests {
         let enc = PromptEncoder::words_of_tasks();
         let PromptSpec::Words { vocab } = enc.spec() else { panic!("words") };
         assert!(vocab.len() < 126, "{} words fit the smoke profile's vocab_size 128", vocab.len());
-        let Prompt::Tokens { ids, mask } = enc.encode(&["pick up the cup", "Pick up the CUP, please"], &Device::Cpu)? else {
+        let Prompt::Tokens { ids, mask } =
+            enc.encode(&["pick up the cup", "Pick up the CUP, please"], &Device::Cpu)?
+        else {
             panic!("tokens")
         };
         let (ids, mask) = (ids.to_vec2::<u32>()?, mask.to_vec2::<f32>()?);
@@ -199,7 +220,9 @@ mod tests {
         assert_eq!(ids[0][..4], ids[1][..4], "case and punctuation do not matter");
         assert_eq!((ids[0][4], ids[1][4]), (PAD, UNKNOWN));
         for p in all_prompts() {
-            let Prompt::Tokens { ids, .. } = enc.encode(&[p], &Device::Cpu)? else { panic!("tokens") };
+            let Prompt::Tokens { ids, .. } = enc.encode(&[p], &Device::Cpu)? else {
+                panic!("tokens")
+            };
             assert!(!ids.flatten_all()?.to_vec1::<u32>()?.contains(&UNKNOWN), "{p}");
         }
         let dir = std::env::temp_dir().join(format!("tenma-language-{}", std::process::id()));
@@ -208,7 +231,10 @@ mod tests {
         assert!(read_spec(&dir)?.same_encoding(enc.spec()));
         assert!(!read_spec(&dir)?.same_encoding(&PromptSpec::Words { vocab: vec!["cup".into()] }));
         std::fs::remove_dir_all(dir)?;
-        let too_small = PromptEncoder::for_model(LanguageInput::Learned { vocab_size: 8, dim: 4 }, &Device::Cpu);
+        let too_small = PromptEncoder::for_model(
+            LanguageInput::Learned { vocab_size: 8, dim: 4 },
+            &Device::Cpu,
+        );
         assert!(too_small.err().unwrap().to_string().contains("vocab_size = 8"));
         Ok(())
     }

@@ -18,10 +18,20 @@ use config::Experiment;
 
 /// The CLI entry: trains `policy` of the experiment `config` (a file) or else `profile` (a
 /// shipped one) and prints where it went.
-pub fn run(profile: &str, config: Option<&Path>, policy: &str, demos: &Path, out: &Path, steps: Option<usize>, stage: trainer::Stage) -> Result<()> {
+pub fn run(
+    profile: &str,
+    config: Option<&Path>,
+    policy: &str,
+    demos: &Path,
+    out: &Path,
+    steps: Option<usize>,
+    stage: trainer::Stage,
+) -> Result<()> {
     let mut exp = Experiment::resolve(profile, config)?;
     if let trainer::Stage::Pretrain = stage {
-        exp = exp.pretraining_stage().with_context(|| format!("{}: --pretrain needs a [pretraining] table", exp.path.display()))?;
+        exp = exp.pretraining_stage().with_context(|| {
+            format!("{}: --pretrain needs a [pretraining] table", exp.path.display())
+        })?;
     }
     let profile = &exp.profile;
     let outcome = trainer::train(&exp, policy, demos, out, steps, stage)?;

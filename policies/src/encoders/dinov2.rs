@@ -146,9 +146,7 @@ pub fn resolve_weights(path: Option<&Path>) -> Result<PathBuf> {
         Some(p) => vec![p.to_path_buf()],
         None => std::fs::read_dir(default_weights_path())
             .map(|it| {
-                it.filter_map(|e| e.ok())
-                    .map(|e| e.path().join("model.safetensors"))
-                    .collect()
+                it.filter_map(|e| e.ok()).map(|e| e.path().join("model.safetensors")).collect()
             })
             .unwrap_or_default(),
     };
@@ -165,10 +163,7 @@ pub fn resolve_weights(path: Option<&Path>) -> Result<PathBuf> {
 impl Dinov2 {
     /// Loads the frozen encoder from a safetensors file; every tensor must be known and present.
     pub fn load(file: &Path, cfg: Dinov2Config, dev: &Device) -> Result<Self> {
-        let err = |message: String| Error::Checkpoint {
-            file: file.to_path_buf(),
-            message,
-        };
+        let err = |message: String| Error::Checkpoint { file: file.to_path_buf(), message };
         let raw = candle_core::safetensors::load(file, dev)?;
         let d = cfg.hidden_size;
         let mut tensors = HashMap::new();
@@ -188,15 +183,10 @@ impl Dinov2 {
                 }
             }
             let t = t.to_dtype(DType::F32)?;
-            if let Some(prefix) = internal
-                .strip_suffix("qkv.weight")
-                .or_else(|| internal.strip_suffix("qkv.bias"))
+            if let Some(prefix) =
+                internal.strip_suffix("qkv.weight").or_else(|| internal.strip_suffix("qkv.bias"))
             {
-                let kind = if internal.ends_with("weight") {
-                    "weight"
-                } else {
-                    "bias"
-                };
+                let kind = if internal.ends_with("weight") { "weight" } else { "bias" };
                 if t.dim(0)? != 3 * d {
                     return Err(err(format!(
                         "tensor {name:?} has {} rows, expected {}",
@@ -244,9 +234,7 @@ impl Dinov2 {
         Ok(Self {
             cls_token: vb.get((1, 1, d), "cls_token")?,
             pos_embed: vb.get((1, 1 + m * m, d), "pos_embed")?,
-            patch_weight: vb
-                .get((d, 3, p, p), "patch_embed.weight")?
-                .reshape((d, 3 * p * p))?,
+            patch_weight: vb.get((d, 3, p, p), "patch_embed.weight")?.reshape((d, 3 * p * p))?,
             patch_bias: vb.get(d, "patch_embed.bias")?,
             blocks,
             norm: LayerNorm::new(d, cfg.layer_norm_eps, vb.pp("norm"))?,
@@ -313,14 +301,8 @@ impl Dinov2 {
         let tokens = tokens.broadcast_add(&self.patch_positions(hp, wp)?.unsqueeze(0)?)?;
         let mut x = Tensor::cat(&[cls.contiguous()?, tokens], 1)?;
         for b in &self.blocks {
-            x = (&x
-                + b.attn
-                    .forward(&b.norm1.forward(&x)?, None, None)?
-                    .broadcast_mul(&b.ls1)?)?;
-            x = (&x
-                + b.mlp
-                    .forward(&b.norm2.forward(&x)?)?
-                    .broadcast_mul(&b.ls2)?)?;
+            x = (&x + b.attn.forward(&b.norm1.forward(&x)?, None, None)?.broadcast_mul(&b.ls1)?)?;
+            x = (&x + b.mlp.forward(&b.norm2.forward(&x)?)?.broadcast_mul(&b.ls2)?)?;
         }
         Ok(self.norm.forward(&x)?.narrow(1, 1, hp * wp)?.detach())
     }
@@ -350,12 +332,8 @@ mod tests {
     fn hf_weights(cfg: &Dinov2Config) -> Result<HashMap<String, Tensor>> {
         let dev = Device::Cpu;
         let mut rng = SmallRng::seed_from_u64(11);
-        let (d, p, m, h) = (
-            cfg.hidden_size,
-            cfg.patch_size,
-            cfg.grid(),
-            cfg.mlp_ratio * cfg.hidden_size,
-        );
+        let (d, p, m, h) =
+            (cfg.hidden_size, cfg.patch_size, cfg.grid(), cfg.mlp_ratio * cfg.hidden_size);
         let mut w = HashMap::new();
         let mut put = |name: String, shape: &[usize]| -> Result<()> {
             w.insert(name, (randn(&mut rng, shape, &dev)? * 0.3)?);
@@ -364,10 +342,7 @@ mod tests {
         put("embeddings.cls_token".into(), &[1, 1, d])?;
         put("embeddings.mask_token".into(), &[1, d])?;
         put("embeddings.position_embeddings".into(), &[1, 1 + m * m, d])?;
-        put(
-            "embeddings.patch_embeddings.projection.weight".into(),
-            &[d, 3, p, p],
-        )?;
+        put("embeddings.patch_embeddings.projection.weight".into(), &[d, 3, p, p])?;
         put("embeddings.patch_embeddings.projection.bias".into(), &[d])?;
         for i in 0..cfg.num_hidden_layers {
             let l = format!("encoder.layer.{i}");
@@ -443,20 +418,9 @@ mod tests {
         let (m_hf, m_hub) = (Dinov2::load(&a, cfg, &dev)?, Dinov2::load(&b, cfg, &dev)?);
         let px = randn(&mut SmallRng::seed_from_u64(1), (3, 3, 8, 13), &dev)?.affine(0.2, 0.5)?;
         let out = m_hf.forward(&px)?;
-        assert_eq!(
-            out.dims(),
-            &[3, 4 * 6, 8],
-            "full patch sequence, odd pixel column dropped"
-        );
+        assert_eq!(out.dims(), &[3, 4 * 6, 8], "full patch sequence, odd pixel column dropped");
         let diff = |x: &Tensor, y: &Tensor| {
-            (x - y)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
+            (x - y).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
         };
         assert!(diff(&out, &m_hub.forward(&px)?) < 1e-6);
         // Batch elements are independent.
@@ -464,9 +428,7 @@ mod tests {
         assert!(diff(&single, &out.narrow(0, 1, 1)?) < 1e-5);
         // Native resolution uses the stored grid unchanged.
         let native = m_hf.patch_positions(4, 4)?;
-        let stored = hf["embeddings.position_embeddings"]
-            .narrow(1, 1, 16)?
-            .squeeze(0)?;
+        let stored = hf["embeddings.position_embeddings"].narrow(1, 1, 16)?.squeeze(0)?;
         assert_eq!(diff(&native, &stored), 0.0);
         let _ = (std::fs::remove_file(a), std::fs::remove_file(b));
         Ok(())
@@ -477,10 +439,7 @@ mod tests {
         let json = r#"{"architectures": ["Dinov2Model"], "hidden_size": 384, "num_hidden_layers": 12,
             "num_attention_heads": 6, "mlp_ratio": 4, "patch_size": 14, "image_size": 518,
             "layer_norm_eps": 1e-06, "layerscale_value": 1.0, "model_type": "dinov2"}"#;
-        assert_eq!(
-            serde_json::from_str::<Dinov2Config>(json).unwrap(),
-            Dinov2Config::small()
-        );
+        assert_eq!(serde_json::from_str::<Dinov2Config>(json).unwrap(), Dinov2Config::small());
     }
 
     #[test]
@@ -519,28 +478,16 @@ mod tests {
         hf.remove("encoder.layer.1.layer_scale2.lambda1");
         let path = write("missing", &hf);
         let m = msg(Dinov2::load(&path, cfg, &dev));
-        assert!(
-            m.contains("dinov2-missing") && m.contains("blocks.1.ls2"),
-            "{m}"
-        );
+        assert!(m.contains("dinov2-missing") && m.contains("blocks.1.ls2"), "{m}");
         let mut hf = hf_weights(&cfg)?;
-        hf.insert(
-            "encoder.layer.2.norm1.weight".into(),
-            Tensor::zeros(8, DType::F32, &dev)?,
-        );
+        hf.insert("encoder.layer.2.norm1.weight".into(), Tensor::zeros(8, DType::F32, &dev)?);
         hf.insert("head.weight".into(), Tensor::zeros(8, DType::F32, &dev)?);
         let path2 = write("extra", &hf);
         let m = msg(Dinov2::load(&path2, cfg, &dev));
-        assert!(
-            m.contains("head.weight") || m.contains("encoder.layer.2"),
-            "{m}"
-        );
+        assert!(m.contains("head.weight") || m.contains("encoder.layer.2"), "{m}");
         let nowhere = std::env::temp_dir().join("no-such-dinov2.safetensors");
         let m = resolve_weights(Some(&nowhere)).unwrap_err().to_string();
-        assert!(
-            m.contains("no-such-dinov2") && m.contains("put facebook/dinov2-small"),
-            "{m}"
-        );
+        assert!(m.contains("no-such-dinov2") && m.contains("put facebook/dinov2-small"), "{m}");
         let _ = (std::fs::remove_file(path), std::fs::remove_file(path2));
         Ok(())
     }

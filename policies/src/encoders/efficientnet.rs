@@ -26,7 +26,8 @@ const STD: [f32; 3] = [0.229, 0.224, 0.225];
 /// The stages of MBConv blocks up to the tokens (EfficientNet-B0's table, which Lite0 keeps;
 /// its last two stages, 192 and 320 channels at stride 32, are not run): (repeats, kernel,
 /// stride of the first block, expansion, output channels).
-const STAGES: [(usize, usize, usize, usize, usize); 5] = [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80), (3, 5, 1, 6, 112)];
+const STAGES: [(usize, usize, usize, usize, usize); 5] =
+    [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80), (3, 5, 1, 6, 112)];
 /// Width of the tokens.
 pub const TOKEN_DIM: usize = 112;
 /// Pixels per token along each side: one token per 16x16 pixels.
@@ -49,7 +50,14 @@ struct SameConv {
 
 impl SameConv {
     /// `conv` (weight [out, in / groups, k, k], no bias) followed by BatchNorm `bn`.
-    fn load(vb: &VarBuilder, conv: &str, bn: &str, shape: (usize, usize, usize), stride: usize, groups: usize) -> Result<Self> {
+    fn load(
+        vb: &VarBuilder,
+        conv: &str,
+        bn: &str,
+        shape: (usize, usize, usize),
+        stride: usize,
+        groups: usize,
+    ) -> Result<Self> {
         let (out, inp, k) = shape;
         let w = vb.get((out, inp / groups, k, k), &format!("{conv}.weight"))?;
         let bn = vb.pp(bn);
@@ -59,15 +67,25 @@ impl SameConv {
         let bias = (beta - (mean * &scale)?)?;
         let w = w.broadcast_mul(&scale.reshape((out, 1, 1, 1))?)?;
         let cfg = Conv2dConfig { stride, groups, ..Default::default() };
-        Ok(Self { conv: Conv2d::new(w, Some(bias), cfg), kernel: k, stride, depthwise: groups > 1 && groups == out && groups == inp })
+        Ok(Self {
+            conv: Conv2d::new(w, Some(bias), cfg),
+            kernel: k,
+            stride,
+            depthwise: groups > 1 && groups == out && groups == inp,
+        })
     }
 
     /// The depthwise convolution of the padded `x` [B, C, H + pad, W + pad]: the direct CPU
     /// kernel ([`DepthwiseConv`]) where it applies, else [`Self::depthwise_composite`].
     fn depthwise(&self, x: &Tensor) -> Result<Tensor> {
-        let (w, bias) = (self.conv.weight(), self.conv.bias().expect("folded BatchNorm gives a bias"));
+        let (w, bias) =
+            (self.conv.weight(), self.conv.bias().expect("folded BatchNorm gives a bias"));
         if crate::nn::ops::fused_cpu(&[x, w, bias]) {
-            x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, bias, &DepthwiseConv { kernel: self.kernel, stride: self.stride })
+            x.contiguous()?.apply_op3_no_bwd(
+                &w.contiguous()?,
+                bias,
+                &DepthwiseConv { kernel: self.kernel, stride: self.stride },
+            )
         } else {
             self.depthwise_composite(x)
         }
@@ -80,7 +98,13 @@ impl SameConv {
         let k = self.kernel;
         let (h1, w1) = (hp + 1 - k, wp + 1 - k);
         let w = self.conv.weight();
-        let mut out = self.conv.bias().expect("folded BatchNorm gives a bias").reshape((1, c, 1, 1))?.broadcast_as((b, c, h1, w1))?.contiguous()?;
+        let mut out = self
+            .conv
+            .bias()
+            .expect("folded BatchNorm gives a bias")
+            .reshape((1, c, 1, 1))?
+            .broadcast_as((b, c, h1, w1))?
+            .contiguous()?;
         for i in 0..k {
             for j in 0..k {
                 let tap = w.narrow(2, i, 1)?.narrow(3, j, 1)?.reshape((1, c, 1, 1))?;
@@ -92,7 +116,10 @@ impl SameConv {
             2 => {
                 let out = out.pad_with_zeros(2, 0, h1 % 2)?.pad_with_zeros(3, 0, w1 % 2)?;
                 let (ho, wo) = (h1.div_ceil(2), w1.div_ceil(2));
-                out.reshape((b, c, ho, 2, wo, 2))?.narrow(3, 0, 1)?.narrow(5, 0, 1)?.reshape((b, c, ho, wo))
+                out.reshape((b, c, ho, 2, wo, 2))?
+                    .narrow(3, 0, 1)?
+                    .narrow(5, 0, 1)?
+                    .reshape((b, c, ho, wo))
             }
             s => candle_core::bail!("depthwise stride {s}: only 1 and 2 occur in EfficientNet"),
         }
@@ -114,8 +141,14 @@ impl SameConv {
             // CPU convolution.
             let (b, c, h, w) = x.dims4()?;
             let weight = self.conv.weight().reshape((self.conv.weight().dim(0)?, c))?;
-            let bias = self.conv.bias().expect("folded BatchNorm gives a bias").reshape((1, (), 1))?;
-            weight.broadcast_matmul(&x.reshape((b, c, h * w))?)?.broadcast_add(&bias)?.reshape((b, (), h, w))
+            let bias =
+                self.conv.bias().expect("folded BatchNorm gives a bias").reshape((1, (), 1))?;
+            weight.broadcast_matmul(&x.reshape((b, c, h * w))?)?.broadcast_add(&bias)?.reshape((
+                b,
+                (),
+                h,
+                w,
+            ))
         } else {
             self.conv.forward(&x)
         }
@@ -137,13 +170,30 @@ impl CustomOp3 for DepthwiseConv {
         "depthwise-conv"
     }
 
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
-        let (x, w, bias) = (crate::nn::ops::f32_data(xs, xl, op)?, crate::nn::ops::f32_data(ws, wl, op)?, crate::nn::ops::f32_data(bs, bl, op)?);
+        let (x, w, bias) = (
+            crate::nn::ops::f32_data(xs, xl, op)?,
+            crate::nn::ops::f32_data(ws, wl, op)?,
+            crate::nn::ops::f32_data(bs, bl, op)?,
+        );
         let (b, c, hp, wp) = xl.shape().dims4()?;
         let (k, s) = (self.kernel, self.stride);
         if hp < k || wp < k || w.len() != c * k * k || bias.len() != c {
-            candle_core::bail!("{op}: input {:?}, weight {:?}, bias {:?} for kernel {k}", xl.shape(), wl.shape(), bl.shape());
+            candle_core::bail!(
+                "{op}: input {:?}, weight {:?}, bias {:?} for kernel {k}",
+                xl.shape(),
+                wl.shape(),
+                bl.shape()
+            );
         }
         let (ho, wo) = ((hp - k) / s + 1, (wp - k) / s + 1);
         let mut out = vec![0f32; b * c * ho * wo];
@@ -207,10 +257,35 @@ impl EfficientNetLite0 {
             for r in 0..repeats {
                 let p = format!("_blocks.{}", blocks.len());
                 let hidden = cin * expansion;
-                let expand = (expansion != 1).then(|| SameConv::load(&vb, &format!("{p}._expand_conv"), &format!("{p}._bn0"), (hidden, cin, 1), 1, 1)).transpose()?;
+                let expand = (expansion != 1)
+                    .then(|| {
+                        SameConv::load(
+                            &vb,
+                            &format!("{p}._expand_conv"),
+                            &format!("{p}._bn0"),
+                            (hidden, cin, 1),
+                            1,
+                            1,
+                        )
+                    })
+                    .transpose()?;
                 let s = if r == 0 { stride } else { 1 };
-                let depthwise = SameConv::load(&vb, &format!("{p}._depthwise_conv"), &format!("{p}._bn1"), (hidden, hidden, k), s, hidden)?;
-                let project = SameConv::load(&vb, &format!("{p}._project_conv"), &format!("{p}._bn2"), (cout, hidden, 1), 1, 1)?;
+                let depthwise = SameConv::load(
+                    &vb,
+                    &format!("{p}._depthwise_conv"),
+                    &format!("{p}._bn1"),
+                    (hidden, hidden, k),
+                    s,
+                    hidden,
+                )?;
+                let project = SameConv::load(
+                    &vb,
+                    &format!("{p}._project_conv"),
+                    &format!("{p}._bn2"),
+                    (cout, hidden, 1),
+                    1,
+                    1,
+                )?;
                 blocks.push(MbConv { expand, depthwise, project, residual: s == 1 && cin == cout });
                 cin = cout;
             }
@@ -253,11 +328,22 @@ mod tests {
     fn depthwise_kernel_matches_the_composite_form() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(3);
-        for (k, stride, (h, w)) in [(3, 1, (9, 8)), (3, 2, (9, 9)), (5, 2, (12, 11)), (5, 1, (7, 10))] {
+        for (k, stride, (h, w)) in
+            [(3, 1, (9, 8)), (3, 2, (9, 9)), (5, 2, (12, 11)), (5, 1, (7, 10))]
+        {
             let c = 6;
             let weight = crate::rng::randn(&mut rng, (c, 1, k, k), &dev)?;
             let bias = crate::rng::randn(&mut rng, c, &dev)?;
-            let conv = SameConv { conv: Conv2d::new(weight, Some(bias), Conv2dConfig { stride, groups: c, ..Default::default() }), kernel: k, stride, depthwise: true };
+            let conv = SameConv {
+                conv: Conv2d::new(
+                    weight,
+                    Some(bias),
+                    Conv2dConfig { stride, groups: c, ..Default::default() },
+                ),
+                kernel: k,
+                stride,
+                depthwise: true,
+            };
             let x = crate::rng::randn(&mut rng, (2, c, h, w), &dev)?;
             let (fused, composite) = (conv.depthwise(&x)?, conv.depthwise_composite(&x)?);
             assert_eq!(fused.dims(), composite.dims(), "k {k} stride {stride} {h}x{w}");

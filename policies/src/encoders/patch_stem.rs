@@ -52,16 +52,27 @@ pub struct StemOutput {
 impl PatchStem {
     /// log2(`patch_size`) merge steps to `width`, 2 `width`, 4 `width`, ... channels, and
     /// `keypoints` spatial-softmax keypoints (none when 0).
-    pub fn new(patch_size: usize, width: usize, keypoints: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        patch_size: usize,
+        width: usize,
+        keypoints: usize,
+        eps: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         if patch_size < 2 || !patch_size.is_power_of_two() || width == 0 {
-            candle_core::bail!("patch stem: patch_size must be a power of two >= 2 and width >= 1, got {patch_size} and {width}");
+            candle_core::bail!(
+                "patch stem: patch_size must be a power of two >= 2 and width >= 1, got {patch_size} and {width}"
+            );
         }
         let (mut cin, mut steps) = (3, Vec::new());
         let num_steps = patch_size.trailing_zeros() as usize;
         for i in 0..num_steps {
             let cout = width << i;
             let vb = vb.pp(format!("merge.{i}"));
-            steps.push((linear(4 * cin, cout, vb.pp("linear"))?, RmsNorm::new(cout, eps, vb.pp("norm"))?));
+            steps.push((
+                linear(4 * cin, cout, vb.pp("linear"))?,
+                RmsNorm::new(cout, eps, vb.pp("norm"))?,
+            ));
             cin = cout;
         }
         let keypoints = match keypoints {
@@ -69,7 +80,11 @@ impl PatchStem {
             count => {
                 // The 4-pixel map, or the last one when the patches are smaller.
                 let step = (KEYPOINT_CELL.trailing_zeros() as usize).min(num_steps) - 1;
-                Some(Keypoints { logits: linear(width << step, count, vb.pp("keypoints"))?, count, step })
+                Some(Keypoints {
+                    logits: linear(width << step, count, vb.pp("keypoints"))?,
+                    count,
+                    step,
+                })
             }
         };
         Ok(Self { steps, keypoints, out_channels: cin })
@@ -101,7 +116,8 @@ impl PatchStem {
             x = norm.forward(&lin.forward(&merged)?)?.relu()?;
             if let Some(kp) = self.keypoints.as_ref().filter(|kp| kp.step == i) {
                 let (h, w) = (h / 2, w / 2);
-                let logits = kp.logits.forward(&x)?.reshape((n, h * w, kp.count))?.transpose(1, 2)?;
+                let logits =
+                    kp.logits.forward(&x)?.reshape((n, h * w, kp.count))?.transpose(1, 2)?;
                 keypoints = Some(expected_coordinates(&logits, h, w)?);
             }
         }
@@ -120,8 +136,19 @@ mod tests {
         stem_with_keypoints(patch_size, width, 0, vm)
     }
 
-    fn stem_with_keypoints(patch_size: usize, width: usize, keypoints: usize, vm: &VarMap) -> Result<PatchStem> {
-        PatchStem::new(patch_size, width, keypoints, 1e-6, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu))
+    fn stem_with_keypoints(
+        patch_size: usize,
+        width: usize,
+        keypoints: usize,
+        vm: &VarMap,
+    ) -> Result<PatchStem> {
+        PatchStem::new(
+            patch_size,
+            width,
+            keypoints,
+            1e-6,
+            VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu),
+        )
     }
 
     /// Parameters of merge steps (in, out) over 2x2 neighbourhoods: weights, biases, norm weights.
@@ -155,7 +182,11 @@ mod tests {
         // Channel 1, row 5, column 6: patch row 1, column 1 of 2 x 3, token 4.
         bumped[96 + 5 * 12 + 6] += 1.0;
         let bumped = Tensor::from_vec(bumped, x.shape(), &dev)?;
-        let diff = (s.forward(&x)?.tokens - s.forward(&bumped)?.tokens)?.abs()?.sum(2)?.flatten_all()?.to_vec1::<f32>()?;
+        let diff = (s.forward(&x)?.tokens - s.forward(&bumped)?.tokens)?
+            .abs()?
+            .sum(2)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         for (k, d) in diff.iter().enumerate() {
             assert_eq!(*d > 0.0, k == 4, "token {k} changed by {d}");
         }
@@ -173,10 +204,16 @@ mod tests {
         assert_eq!(kp.dims(), &[2, 10]);
         assert!(kp.abs()?.max_all()?.to_scalar::<f32>()? <= 1.0);
         // The keypoint logits read the second step's 16 channels (8 -> 16 over 4-pixel cells).
-        let kp_params = vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>() - merge_params(&STEPS_16_FROM_8);
+        let kp_params = vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>()
+            - merge_params(&STEPS_16_FROM_8);
         assert_eq!(kp_params, 16 * 5 + 5);
         // Without keypoints the stem has none to give.
-        assert!(stem(16, 8, &VarMap::new())?.forward(&Tensor::zeros((1, 3, 16, 16), DType::F32, &Device::Cpu)?)?.keypoints.is_none());
+        assert!(
+            stem(16, 8, &VarMap::new())?
+                .forward(&Tensor::zeros((1, 3, 16, 16), DType::F32, &Device::Cpu)?)?
+                .keypoints
+                .is_none()
+        );
         Ok(())
     }
 

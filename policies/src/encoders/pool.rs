@@ -20,12 +20,7 @@ impl Pool {
         if h + 2 * p < k || w + 2 * p < k || p > k / 2 {
             candle_core::bail!("max_pool2d: kernel {k}, padding {p} do not fit [{h}, {w}]");
         }
-        Ok((
-            n * c,
-            (h + 2 * p - k) / self.stride + 1,
-            (w + 2 * p - k) / self.stride + 1,
-            h * w,
-        ))
+        Ok((n * c, (h + 2 * p - k) / self.stride + 1, (w + 2 * p - k) / self.stride + 1, h * w))
     }
 
     /// Calls `visit(plane, out_index, argmax_index)` for every output of every plane; the argmax
@@ -38,11 +33,7 @@ impl Pool {
     ) -> Result<()> {
         let (planes, oh, ow, hw) = self.out_dims(dims)?;
         let (h, w) = (dims[2] as isize, dims[3] as isize);
-        let (k, s, p) = (
-            self.kernel as isize,
-            self.stride as isize,
-            self.padding as isize,
-        );
+        let (k, s, p) = (self.kernel as isize, self.stride as isize, self.padding as isize);
         for plane in 0..planes {
             let src = &x[plane * hw..(plane + 1) * hw];
             for oy in 0..oh as isize {
@@ -100,10 +91,7 @@ impl CustomOp1 for Pool {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(arg.apply_op2_no_bwd(
-            &grad_res.contiguous()?,
-            &PoolGrad(*self),
-        )?))
+        Ok(Some(arg.apply_op2_no_bwd(&grad_res.contiguous()?, &PoolGrad(*self))?))
     }
 }
 
@@ -149,11 +137,7 @@ impl CustomOp2 for PoolGrad {
 /// Max pooling of [N, C, H, W] with a square `kernel`, `stride` and -inf `padding` (as
 /// `torch.nn.MaxPool2d(kernel, stride, padding)`), differentiable. CPU only.
 pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(Pool {
-        kernel,
-        stride,
-        padding,
-    })
+    x.contiguous()?.apply_op1(Pool { kernel, stride, padding })
 }
 
 #[cfg(test)]
@@ -176,16 +160,8 @@ mod tests {
         let neg = (x.abs()? * -1.0)?.affine(1.0, -1.0)?;
         let y = max_pool2d(&neg, 3, 2, 1)?;
         assert_eq!(y.dims(), &[2, 3, 4, 3]);
-        let corner = neg
-            .narrow(2, 0, 2)?
-            .narrow(3, 0, 2)?
-            .flatten_from(2)?
-            .max(2)?;
-        let got = y
-            .narrow(2, 0, 1)?
-            .narrow(3, 0, 1)?
-            .flatten_from(2)?
-            .squeeze(2)?;
+        let corner = neg.narrow(2, 0, 2)?.narrow(3, 0, 2)?.flatten_from(2)?.max(2)?;
+        let got = y.narrow(2, 0, 1)?.narrow(3, 0, 1)?.flatten_from(2)?.squeeze(2)?;
         assert_eq!((corner - got)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0);
         assert!(y.max_all()?.to_scalar::<f32>()? < -1.0);
         Ok(())
@@ -212,18 +188,11 @@ mod tests {
         let mut nonzero = 0;
         for (i, &gi) in g.iter().enumerate() {
             let fd = (at(i, h)? - at(i, -h)?) / (2.0 * h);
-            assert!(
-                (fd - gi).abs() < 1e-6,
-                "x[{i}]: backward {gi}, finite difference {fd}"
-            );
+            assert!((fd - gi).abs() < 1e-6, "x[{i}]: backward {gi}, finite difference {fd}");
             nonzero += (gi != 0.0) as usize;
         }
         // Overlapping windows: some inputs win several windows, most win none.
-        assert!(
-            nonzero > 5 && nonzero < g.len() / 2,
-            "{nonzero} of {} inputs",
-            g.len()
-        );
+        assert!(nonzero > 5 && nonzero < g.len() / 2, "{nonzero} of {} inputs", g.len());
         Ok(())
     }
 }

@@ -74,19 +74,11 @@ pub struct ResNetConfig {
 
 impl ResNetConfig {
     pub fn resnet18(norm: GroupNormSpec) -> Self {
-        Self {
-            depth: ResNetDepth::R18,
-            base_width: 64,
-            norm,
-        }
+        Self { depth: ResNetDepth::R18, base_width: 64, norm }
     }
 
     pub fn resnet50(norm: GroupNormSpec) -> Self {
-        Self {
-            depth: ResNetDepth::R50,
-            base_width: 64,
-            norm,
-        }
+        Self { depth: ResNetDepth::R50, base_width: 64, norm }
     }
 
     /// Channels of the final feature map (512 for ResNet-18, 2048 for ResNet-50).
@@ -100,11 +92,7 @@ fn norm(spec: GroupNormSpec, c: usize, vb: VarBuilder) -> Result<GroupNorm> {
 }
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
-    let cfg = Conv2dConfig {
-        padding: k / 2,
-        stride,
-        ..Default::default()
-    };
+    let cfg = Conv2dConfig { padding: k / 2, stride, ..Default::default() };
     conv2d_no_bias(cin, cout, k, cfg, vb)
 }
 
@@ -114,7 +102,13 @@ fn conv(cin: usize, cout: usize, k: usize, stride: usize, vb: VarBuilder) -> Res
 struct Shortcut(Option<(Conv2d, GroupNorm)>);
 
 impl Shortcut {
-    fn new(cin: usize, cout: usize, stride: usize, spec: GroupNormSpec, vb: &VarBuilder) -> Result<Self> {
+    fn new(
+        cin: usize,
+        cout: usize,
+        stride: usize,
+        spec: GroupNormSpec,
+        vb: &VarBuilder,
+    ) -> Result<Self> {
         if stride == 1 && cin == cout {
             return Ok(Self(None));
         }
@@ -246,13 +240,19 @@ impl ResNet {
         let (w, depth) = (cfg.base_width, cfg.depth);
         let mut layers = Vec::new();
         let mut cin = w;
-        for (i, (width, blocks)) in [w, 2 * w, 4 * w, 8 * w].into_iter().zip(depth.blocks()).enumerate() {
+        for (i, (width, blocks)) in
+            [w, 2 * w, 4 * w, 8 * w].into_iter().zip(depth.blocks()).enumerate()
+        {
             for j in 0..blocks {
                 let stride = if i > 0 && j == 0 { 2 } else { 1 };
                 let vb = vb.pp(format!("layer{}.{j}", i + 1));
                 layers.push(match depth {
-                    ResNetDepth::R18 => Block::Basic(BasicBlock::new(cin, width, stride, cfg.norm, vb)?),
-                    ResNetDepth::R50 => Block::Bottleneck(Bottleneck::new(cin, width, stride, cfg.norm, vb)?),
+                    ResNetDepth::R18 => {
+                        Block::Basic(BasicBlock::new(cin, width, stride, cfg.norm, vb)?)
+                    }
+                    ResNetDepth::R50 => {
+                        Block::Bottleneck(Bottleneck::new(cin, width, stride, cfg.norm, vb)?)
+                    }
                 });
                 cin = width * depth.expansion();
             }
@@ -295,7 +295,8 @@ pub fn load_torchvision(file: &Path, varmap: &VarMap, prefix: &str) -> crate::er
     let tensors = candle_core::safetensors::load(file, &candle_core::Device::Cpu)
         .map_err(|e| err(format!("not a readable safetensors file: {e}")))?;
     let vars = varmap.data().lock().expect("varmap poisoned");
-    let wanted: Vec<(&String, &candle_core::Var)> = vars.iter().filter(|(k, _)| k.starts_with(&format!("{prefix}."))).collect();
+    let wanted: Vec<(&String, &candle_core::Var)> =
+        vars.iter().filter(|(k, _)| k.starts_with(&format!("{prefix}."))).collect();
     if wanted.is_empty() {
         return Err(err(format!("the model has no variables under '{prefix}.'")));
     }
@@ -303,7 +304,11 @@ pub fn load_torchvision(file: &Path, varmap: &VarMap, prefix: &str) -> crate::er
         let short = &name[prefix.len() + 1..];
         let t = tensors.get(short).ok_or_else(|| err(format!("tensor {short:?} is missing")))?;
         if t.dims() != var.dims() {
-            return Err(err(format!("tensor {short:?} has shape {:?}, the model expects {:?}", t.dims(), var.dims())));
+            return Err(err(format!(
+                "tensor {short:?} has shape {:?}, the model expects {:?}",
+                t.dims(),
+                var.dims()
+            )));
         }
         var.set(&t.to_dtype(var.dtype())?.to_device(var.device())?)?;
     }
@@ -330,7 +335,12 @@ mod tests {
 
     /// Builds `cfg`'s trunk and checks it against torchvision's: parameter count (without `fc`),
     /// some tensors' names and shapes, names that must not exist, and a 64x64 input's output.
-    fn matches_torchvision(cfg: ResNetConfig, params: usize, shapes: &[(&str, &[usize])], absent: &[&str]) -> Result<()> {
+    fn matches_torchvision(
+        cfg: ResNetConfig,
+        params: usize,
+        shapes: &[(&str, &[usize])],
+        absent: &[&str],
+    ) -> Result<()> {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let net = ResNet::new(&cfg, crate::nn::seeded_var_builder(&vm, 0, DType::F32, &dev))?;
@@ -390,14 +400,23 @@ mod tests {
     }
 
     #[test]
-    fn loads_a_torchvision_checkpoint_under_a_prefix() -> std::result::Result<(), Box<dyn std::error::Error>> {
+    fn loads_a_torchvision_checkpoint_under_a_prefix()
+    -> std::result::Result<(), Box<dyn std::error::Error>> {
         let dev = Device::Cpu;
-        let cfg = ResNetConfig { base_width: 8, ..ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 4 }) };
+        let cfg = ResNetConfig {
+            base_width: 8,
+            ..ResNetConfig::resnet18(GroupNormSpec::Groups { groups: 4 })
+        };
         // A "torchvision" file: a trunk's weights under their bare names, plus fc and BN statistics.
         let src = VarMap::new();
         let net = ResNet::new(&cfg, crate::nn::seeded_var_builder(&src, 1, DType::F32, &dev))?;
-        let mut file: std::collections::HashMap<String, Tensor> =
-            src.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        let mut file: std::collections::HashMap<String, Tensor> = src
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
         file.insert("fc.weight".into(), Tensor::zeros((10, 64), DType::F32, &dev)?);
         file.insert("bn1.running_mean".into(), Tensor::zeros(8, DType::F32, &dev)?);
         file.insert("layer1.0.bn1.num_batches_tracked".into(), Tensor::zeros(1, DType::F32, &dev)?);
@@ -407,20 +426,28 @@ mod tests {
         candle_core::safetensors::save(&file, &path)?;
 
         let dst = VarMap::new();
-        let loaded = ResNet::new(&cfg, crate::nn::seeded_var_builder(&dst, 2, DType::F32, &dev).pp("cameras.0.trunk"))?;
+        let loaded = ResNet::new(
+            &cfg,
+            crate::nn::seeded_var_builder(&dst, 2, DType::F32, &dev).pp("cameras.0.trunk"),
+        )?;
         let x = Tensor::ones((1, 3, 32, 32), DType::F32, &dev)?;
-        let before = (loaded.forward(&x)? - net.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let before =
+            (loaded.forward(&x)? - net.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(before > 1e-3, "different seeds differ before loading");
         let n = load_torchvision(&path, &dst, "cameras.0.trunk")?;
         assert_eq!(n, src.data().lock().unwrap().len());
-        let after = (loaded.forward(&x)? - net.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let after =
+            (loaded.forward(&x)? - net.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert_eq!(after, 0.0);
 
         // A file of another architecture is refused, naming the tensor.
         file.insert("layer5.0.conv1.weight".into(), Tensor::zeros(1, DType::F32, &dev)?);
         candle_core::safetensors::save(&file, &path)?;
         let msg = load_torchvision(&path, &dst, "cameras.0.trunk").unwrap_err().to_string();
-        assert!(msg.contains("layer5.0.conv1.weight") && msg.contains("resnet.safetensors"), "{msg}");
+        assert!(
+            msg.contains("layer5.0.conv1.weight") && msg.contains("resnet.safetensors"),
+            "{msg}"
+        );
         file.remove("layer5.0.conv1.weight");
         file.remove("layer2.0.conv1.weight");
         candle_core::safetensors::save(&file, &path)?;
@@ -434,14 +461,8 @@ mod tests {
     fn group_counts() -> Result<()> {
         assert_eq!(GroupNormSpec::Groups { groups: 16 }.groups(64)?, 16);
         assert_eq!(GroupNormSpec::Groups { groups: 16 }.groups(8)?, 8);
-        assert_eq!(
-            GroupNormSpec::ChannelsPerGroup { channels: 16 }.groups(512)?,
-            32
-        );
-        assert_eq!(
-            GroupNormSpec::ChannelsPerGroup { channels: 16 }.groups(8)?,
-            1
-        );
+        assert_eq!(GroupNormSpec::ChannelsPerGroup { channels: 16 }.groups(512)?, 32);
+        assert_eq!(GroupNormSpec::ChannelsPerGroup { channels: 16 }.groups(8)?, 1);
         assert!(GroupNormSpec::Groups { groups: 3 }.groups(8).is_err());
         Ok(())
     }

@@ -44,15 +44,8 @@ pub struct T5Config {
 }
 
 enum FeedForward {
-    Relu {
-        wi: Linear,
-        wo: Linear,
-    },
-    GatedGelu {
-        wi0: Linear,
-        wi1: Linear,
-        wo: Linear,
-    },
+    Relu { wi: Linear, wo: Linear },
+    GatedGelu { wi0: Linear, wi1: Linear, wo: Linear },
 }
 
 impl Module for FeedForward {
@@ -113,9 +106,7 @@ fn internal_name(name: &str) -> std::result::Result<Option<String>, String> {
         }
         _ => {}
     }
-    let rest = name
-        .strip_prefix("encoder.block.")
-        .ok_or_else(|| name.to_string())?;
+    let rest = name.strip_prefix("encoder.block.").ok_or_else(|| name.to_string())?;
     let (layer, tail) = rest.split_once('.').ok_or_else(|| name.to_string())?;
     let tail = match tail {
         "layer.0.SelfAttention.q.weight" => "attn.q.weight",
@@ -148,14 +139,10 @@ impl T5Encoder {
                 ),
             });
         }
-        let text = std::fs::read_to_string(&files[0]).map_err(|source| Error::Io {
-            path: files[0].clone(),
-            source,
-        })?;
-        let cfg: T5Config = serde_json::from_str(&text).map_err(|source| Error::Json {
-            path: files[0].clone(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(&files[0])
+            .map_err(|source| Error::Io { path: files[0].clone(), source })?;
+        let cfg: T5Config = serde_json::from_str(&text)
+            .map_err(|source| Error::Json { path: files[0].clone(), source })?;
         if cfg.num_heads * cfg.d_kv != cfg.d_model {
             return Err(invalid(
                 "T5 config",
@@ -163,10 +150,7 @@ impl T5Encoder {
             ));
         }
         let file = &files[1];
-        let err = |message: String| Error::Checkpoint {
-            file: file.clone(),
-            message,
-        };
+        let err = |message: String| Error::Checkpoint { file: file.clone(), message };
         let mut tensors = HashMap::new();
         for (name, t) in candle_core::safetensors::load(file, dev)? {
             let Some(internal) =
@@ -192,31 +176,19 @@ impl T5Encoder {
             }
         }
         let tokenizer = Unigram::from_file(&files[2])?;
-        Self::new(
-            cfg,
-            tokenizer,
-            max_len,
-            VarBuilder::from_tensors(tensors, DType::F32, dev),
-        )
-        .map_err(|e| match e {
-            Error::Candle(c) => err(c.to_string()),
-            other => other,
-        })
+        Self::new(cfg, tokenizer, max_len, VarBuilder::from_tensors(tensors, DType::F32, dev))
+            .map_err(|e| match e {
+                Error::Candle(c) => err(c.to_string()),
+                other => other,
+            })
     }
 
     fn new(cfg: T5Config, tokenizer: Unigram, max_len: usize, vb: VarBuilder) -> Result<Self> {
         let (d, eps) = (cfg.d_model, cfg.layer_norm_epsilon);
-        let attn = AttentionConfig {
-            dim: d,
-            num_heads: cfg.num_heads,
-            qk_norm: false,
-            norm_eps: eps,
-        };
+        let attn =
+            AttentionConfig { dim: d, num_heads: cfg.num_heads, qk_norm: false, norm_eps: eps };
         let lin = |vb: &VarBuilder, name: &str, out: usize, inp: usize| -> Result<Linear> {
-            Ok(Linear::new(
-                vb.get((out, inp), &format!("{name}.weight"))?,
-                None,
-            ))
+            Ok(Linear::new(vb.get((out, inp), &format!("{name}.weight"))?, None))
         };
         let layers = (0..cfg.num_layers)
             .map(|i| {
@@ -248,10 +220,8 @@ impl T5Encoder {
             .collect::<Result<_>>()?;
         Ok(Self {
             embed: vb.get((cfg.vocab_size, d), "embed")?,
-            relative_bias: vb.get(
-                (cfg.relative_attention_num_buckets, cfg.num_heads),
-                "relative_bias",
-            )?,
+            relative_bias: vb
+                .get((cfg.relative_attention_num_buckets, cfg.num_heads), "relative_bias")?,
             final_norm: RmsNorm::new(d, eps, vb.pp("final_norm"))?,
             layers,
             tokenizer,
@@ -270,28 +240,21 @@ impl T5Encoder {
 
     /// Position bias [1, heads, L, L] shared by all layers.
     fn position_bias(&self, l: usize) -> Result<Tensor> {
-        let (nb, md) = (
-            self.cfg.relative_attention_num_buckets,
-            self.cfg.relative_attention_max_distance,
-        );
+        let (nb, md) =
+            (self.cfg.relative_attention_num_buckets, self.cfg.relative_attention_max_distance);
         let buckets: Vec<u32> = (0..l * l)
             .map(|k| relative_bucket((k % l) as i64 - (k / l) as i64, nb, md) as u32)
             .collect();
         let idx = Tensor::from_vec(buckets, l * l, self.embed.device())?;
-        let bias = self
-            .relative_bias
-            .index_select(&idx, 0)?
-            .reshape((l, l, self.cfg.num_heads))?;
+        let bias = self.relative_bias.index_select(&idx, 0)?.reshape((l, l, self.cfg.num_heads))?;
         Ok(bias.permute((2, 0, 1))?.unsqueeze(0)?)
     }
 
     /// Per-token outputs [B, L, d_model] and the mask [B, L] for prompts padded to the longest.
     pub fn encode(&self, prompts: &[&str]) -> Result<(Tensor, Tensor)> {
         let dev = self.embed.device();
-        let ids: Vec<Vec<u32>> = prompts
-            .iter()
-            .map(|p| self.tokenizer.encode(p, self.max_len))
-            .collect();
+        let ids: Vec<Vec<u32>> =
+            prompts.iter().map(|p| self.tokenizer.encode(p, self.max_len)).collect();
         let (b, l) = (ids.len(), ids.iter().map(Vec::len).max().unwrap_or(0));
         if b == 0 {
             return Err(invalid("prompts", "no prompt to encode"));
@@ -304,18 +267,12 @@ impl T5Encoder {
         }
         let mask = Tensor::from_vec(mask, (b, l), dev)?;
         let d = self.cfg.d_model;
-        let mut x = self
-            .embed
-            .index_select(&Tensor::from_vec(flat, b * l, dev)?, 0)?
-            .reshape((b, l, d))?;
-        let bias = self
-            .position_bias(l)?
-            .broadcast_add(&additive_mask(&mask.reshape((b, 1, 1, l))?)?)?;
+        let mut x =
+            self.embed.index_select(&Tensor::from_vec(flat, b * l, dev)?, 0)?.reshape((b, l, d))?;
+        let bias =
+            self.position_bias(l)?.broadcast_add(&additive_mask(&mask.reshape((b, 1, 1, l))?)?)?;
         for layer in &self.layers {
-            x = (&x
-                + layer
-                    .attn
-                    .forward(&layer.attn_norm.forward(&x)?, None, Some(&bias))?)?;
+            x = (&x + layer.attn.forward(&layer.attn_norm.forward(&x)?, None, Some(&bias))?)?;
             x = (&x + layer.ff.forward(&layer.ff_norm.forward(&x)?)?)?;
         }
         Ok((self.final_norm.forward(&x)?.detach(), mask))
@@ -333,10 +290,8 @@ mod tests {
     #[test]
     fn relative_buckets_match_t5() {
         let b = |r| relative_bucket(r, 32, 128);
-        let got: Vec<usize> = [0, -1, 1, -7, 7, -8, -16, 16, -200, 200]
-            .into_iter()
-            .map(b)
-            .collect();
+        let got: Vec<usize> =
+            [0, -1, 1, -7, 7, -8, -16, 16, -200, 200].into_iter().map(b).collect();
         assert_eq!(got, vec![0, 1, 17, 7, 23, 8, 10, 26, 15, 31]);
     }
 
@@ -351,11 +306,8 @@ mod tests {
             "relative_attention_num_buckets": 8, "relative_attention_max_distance": 16,
             "layer_norm_epsilon": 1e-6, "feed_forward_proj": "relu", "model_type": "t5"}"#;
         std::fs::write(dir.join("config.json"), cfg).unwrap();
-        std::fs::write(
-            dir.join("tokenizer.json"),
-            crate::encoders::unigram::tests::TOKENIZER,
-        )
-        .unwrap();
+        std::fs::write(dir.join("tokenizer.json"), crate::encoders::unigram::tests::TOKENIZER)
+            .unwrap();
         let dev = Device::Cpu;
         let mut rng = SmallRng::seed_from_u64(5);
         let mut w = HashMap::new();
@@ -364,36 +316,18 @@ mod tests {
             Ok(())
         };
         put("shared.weight", &[14, 8])?;
-        put(
-            "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight",
-            &[8, 2],
-        )?;
+        put("encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight", &[8, 2])?;
         put("encoder.final_layer_norm.weight", &[8])?;
         put("decoder.block.0.layer.0.SelfAttention.q.weight", &[8, 8])?;
         put("lm_head.weight", &[14, 8])?;
         for i in 0..2 {
             for p in ["q", "k", "v", "o"] {
-                put(
-                    &format!("encoder.block.{i}.layer.0.SelfAttention.{p}.weight"),
-                    &[8, 8],
-                )?;
+                put(&format!("encoder.block.{i}.layer.0.SelfAttention.{p}.weight"), &[8, 8])?;
             }
-            put(
-                &format!("encoder.block.{i}.layer.0.layer_norm.weight"),
-                &[8],
-            )?;
-            put(
-                &format!("encoder.block.{i}.layer.1.DenseReluDense.wi.weight"),
-                &[12, 8],
-            )?;
-            put(
-                &format!("encoder.block.{i}.layer.1.DenseReluDense.wo.weight"),
-                &[8, 12],
-            )?;
-            put(
-                &format!("encoder.block.{i}.layer.1.layer_norm.weight"),
-                &[8],
-            )?;
+            put(&format!("encoder.block.{i}.layer.0.layer_norm.weight"), &[8])?;
+            put(&format!("encoder.block.{i}.layer.1.DenseReluDense.wi.weight"), &[12, 8])?;
+            put(&format!("encoder.block.{i}.layer.1.DenseReluDense.wo.weight"), &[8, 12])?;
+            put(&format!("encoder.block.{i}.layer.1.layer_norm.weight"), &[8])?;
         }
         if let Some(name) = extra {
             put(name, &[8])?;
@@ -412,20 +346,13 @@ mod tests {
         let ours = t5.layers[0].attn.forward(&x, None, Some(&bias))?;
         let proj = |p: &str| -> Result<Tensor> {
             let wt = &w[&format!("encoder.block.0.layer.0.SelfAttention.{p}.weight")];
-            Ok(x.squeeze(0)?
-                .matmul(&wt.t()?)?
-                .reshape((3, 2, 4))?
-                .transpose(0, 1)?
-                .contiguous()?)
+            Ok(x.squeeze(0)?.matmul(&wt.t()?)?.reshape((3, 2, 4))?.transpose(0, 1)?.contiguous()?)
         };
         let (q, k, v) = (proj("q")?, proj("k")?, proj("v")?);
         let p = softmax_last_dim(&q.matmul(&k.t()?)?.broadcast_add(&bias.squeeze(0)?)?)?;
         let heads = p.matmul(&v)?.transpose(0, 1)?.reshape((3, 8))?;
         let want = heads.matmul(&w["encoder.block.0.layer.0.SelfAttention.o.weight"].t()?)?;
-        let diff = (ours.squeeze(0)? - want)?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
+        let diff = (ours.squeeze(0)? - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff < 1e-5, "T5 attention differs by {diff}");
         // Batched prompts of different lengths: padding does not change the real tokens.
         let (out, mask) = t5.encode(&["pick up the cup", "the"])?;
@@ -444,23 +371,15 @@ mod tests {
     #[test]
     fn bad_files_are_refused() -> Result<()> {
         let (dir, _) = tiny_dir(Some("encoder.block.0.layer.2.weight"))?;
-        let m = T5Encoder::load(&dir, 32, &Device::Cpu)
-            .err()
-            .expect("unknown tensor")
-            .to_string();
+        let m = T5Encoder::load(&dir, 32, &Device::Cpu).err().expect("unknown tensor").to_string();
         assert!(
             m.contains("encoder.block.0.layer.2.weight") && m.contains("model.safetensors"),
             "{m}"
         );
         std::fs::remove_file(dir.join("tokenizer.json")).unwrap();
-        let m = T5Encoder::load(&dir, 32, &Device::Cpu)
-            .err()
-            .expect("missing tokenizer")
-            .to_string();
-        assert!(
-            m.contains("tokenizer.json") && m.contains("t5-small"),
-            "{m}"
-        );
+        let m =
+            T5Encoder::load(&dir, 32, &Device::Cpu).err().expect("missing tokenizer").to_string();
+        assert!(m.contains("tokenizer.json") && m.contains("t5-small"), "{m}");
         std::fs::remove_dir_all(dir).unwrap();
         Ok(())
     }

@@ -60,12 +60,7 @@ impl Unigram {
                 .map(|p| p.0)
                 .ok_or_else(|| invalid("tokenizer.json", format!("no {t} piece")))
         };
-        let min_score = doc
-            .model
-            .vocab
-            .iter()
-            .map(|p| p.1)
-            .fold(f64::INFINITY, f64::min);
+        let min_score = doc.model.vocab.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
         Ok(Self {
             max_piece_chars: pieces.keys().map(|p| p.chars().count()).max().unwrap_or(1),
             unk: doc.model.unk_id.map_or_else(|| id("<unk>"), Ok)?,
@@ -78,10 +73,8 @@ impl Unigram {
     }
 
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
         Self::from_json(&text)
     }
 

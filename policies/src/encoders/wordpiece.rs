@@ -24,11 +24,8 @@ pub struct WordPiece {
 impl WordPiece {
     /// One token per line; the line number is the id.
     pub fn from_vocab_lines(text: &str) -> Result<Self> {
-        let vocab: HashMap<String, u32> = text
-            .lines()
-            .enumerate()
-            .map(|(i, t)| (t.to_string(), i as u32))
-            .collect();
+        let vocab: HashMap<String, u32> =
+            text.lines().enumerate().map(|(i, t)| (t.to_string(), i as u32)).collect();
         let id = |t: &str| {
             vocab
                 .get(t)
@@ -45,10 +42,8 @@ impl WordPiece {
     }
 
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
         Self::from_vocab_lines(&text)
     }
 
@@ -82,11 +77,7 @@ impl WordPiece {
                     break None;
                 }
                 let piece: String = chars[start..end].iter().collect();
-                let piece = if start > 0 {
-                    format!("##{piece}")
-                } else {
-                    piece
-                };
+                let piece = if start > 0 { format!("##{piece}") } else { piece };
                 if let Some(&id) = self.vocab.get(&piece) {
                     break Some(id);
                 }

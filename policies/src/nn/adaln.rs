@@ -19,18 +19,12 @@ impl AdaLnZero {
         let zero = candle_nn::init::ZERO;
         let weight = vb.get_with_hints((chunks * dim, cond_dim), "weight", zero)?;
         let bias = vb.get_with_hints(chunks * dim, "bias", zero)?;
-        Ok(Self {
-            linear: Linear::new(weight, Some(bias)),
-            chunks,
-        })
+        Ok(Self { linear: Linear::new(weight, Some(bias)), chunks })
     }
 
     /// `c`: [B, cond_dim] -> `chunks` tensors of shape [B, 1, dim] (broadcast over tokens).
     pub fn forward(&self, c: &Tensor) -> Result<Vec<Tensor>> {
-        self.linear
-            .forward(&c.silu()?)?
-            .unsqueeze(1)?
-            .chunk(self.chunks, D::Minus1)
+        self.linear.forward(&c.silu()?)?.unsqueeze(1)?.chunk(self.chunks, D::Minus1)
     }
 }
 

@@ -74,10 +74,7 @@ impl Attention {
             k = kn.forward(&k)?;
         }
         let v = self.heads(self.v.forward(context)?, b, nk)?;
-        Ok(KeyValue {
-            k: k.transpose(1, 2)?.contiguous()?,
-            v: v.transpose(1, 2)?.contiguous()?,
-        })
+        Ok(KeyValue { k: k.transpose(1, 2)?.contiguous()?, v: v.transpose(1, 2)?.contiguous()? })
     }
 
     /// Attention of `x` to precomputed keys and values.
@@ -135,12 +132,7 @@ mod tests {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let vb = crate::nn::seeded_var_builder(&vm, 0, DType::F32, &dev);
-        let cfg = AttentionConfig {
-            dim: 8,
-            num_heads: 2,
-            qk_norm: true,
-            norm_eps: 1e-6,
-        };
+        let cfg = AttentionConfig { dim: 8, num_heads: 2, qk_norm: true, norm_eps: 1e-6 };
         let attn = Attention::new(&cfg, vb)?;
         let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(1);
         let x = crate::rng::randn(&mut rng, (1, 3, 8), &dev)?;
@@ -148,19 +140,11 @@ mod tests {
         let allowed = Tensor::new(&[[1f32, 0., 0.], [1., 1., 1.], [1., 1., 1.]], &dev)?;
         let mask = additive_mask(&allowed)?;
         let y1 = attn.forward(&x, None, Some(&mask))?;
-        let x2 = x.slice_assign(
-            &[0..1, 1..3, 0..8],
-            &Tensor::zeros((1, 2, 8), DType::F32, &dev)?,
-        )?;
+        let x2 =
+            x.slice_assign(&[0..1, 1..3, 0..8], &Tensor::zeros((1, 2, 8), DType::F32, &dev)?)?;
         let y2 = attn.forward(&x2, None, Some(&mask))?;
-        let d0 = (y1.i((.., 0))? - y2.i((.., 0))?)?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
-        let d1 = (y1.i((.., 1))? - y2.i((.., 1))?)?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
+        let d0 = (y1.i((.., 0))? - y2.i((.., 0))?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let d1 = (y1.i((.., 1))? - y2.i((.., 1))?)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(d0 < 1e-6, "masked keys changed query 0 by {d0}");
         assert!(d1 > 1e-4, "unmasked query did not react ({d1})");
         Ok(())

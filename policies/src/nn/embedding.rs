@@ -13,14 +13,10 @@ const MAX_PERIOD: f64 = 10_000.0;
 pub fn sinusoidal(positions: &Tensor, dim: usize) -> Result<Tensor> {
     let dev = positions.device();
     let half = dim / 2;
-    let freqs: Vec<f32> = (0..half)
-        .map(|i| (-(MAX_PERIOD.ln()) * i as f64 / half as f64).exp() as f32)
-        .collect();
+    let freqs: Vec<f32> =
+        (0..half).map(|i| (-(MAX_PERIOD.ln()) * i as f64 / half as f64).exp() as f32).collect();
     let freqs = Tensor::from_vec(freqs, (1, half), dev)?;
-    let args = positions
-        .to_dtype(DType::F32)?
-        .unsqueeze(1)?
-        .broadcast_mul(&freqs)?;
+    let args = positions.to_dtype(DType::F32)?.unsqueeze(1)?.broadcast_mul(&freqs)?;
     let mut parts = vec![args.cos()?, args.sin()?];
     if dim % 2 == 1 {
         parts.push(Tensor::zeros((positions.dim(0)?, 1), DType::F32, dev)?);
@@ -39,7 +35,11 @@ pub fn sinusoidal_range(n: usize, dim: usize, dev: &Device) -> Result<Tensor> {
 pub fn sinusoidal_grid(rows: usize, cols: usize, dim: usize, dev: &Device) -> Result<Tensor> {
     let half = dim / 2;
     let r = sinusoidal_range(rows, half, dev)?.unsqueeze(1)?.broadcast_as((rows, cols, half))?;
-    let c = sinusoidal_range(cols, dim - half, dev)?.unsqueeze(0)?.broadcast_as((rows, cols, dim - half))?;
+    let c = sinusoidal_range(cols, dim - half, dev)?.unsqueeze(0)?.broadcast_as((
+        rows,
+        cols,
+        dim - half,
+    ))?;
     Tensor::cat(&[r, c], D::Minus1)?.reshape((rows * cols, dim))
 }
 
@@ -64,8 +64,7 @@ impl TimestepEmbedder {
 impl Module for TimestepEmbedder {
     /// `t`: [B] timesteps -> [B, dim].
     fn forward(&self, t: &Tensor) -> Result<Tensor> {
-        self.fc2
-            .forward(&self.fc1.forward(&sinusoidal(t, self.freq_dim)?)?.silu()?)
+        self.fc2.forward(&self.fc1.forward(&sinusoidal(t, self.freq_dim)?)?.silu()?)
     }
 }
 
@@ -77,7 +76,10 @@ mod tests {
     fn grid_cells_embed_their_row_then_their_column() -> Result<()> {
         let dev = Device::Cpu;
         let grid = sinusoidal_grid(2, 3, 8, &dev)?.to_vec2::<f32>()?;
-        let (rows, cols) = (sinusoidal_range(2, 4, &dev)?.to_vec2::<f32>()?, sinusoidal_range(3, 4, &dev)?.to_vec2::<f32>()?);
+        let (rows, cols) = (
+            sinusoidal_range(2, 4, &dev)?.to_vec2::<f32>()?,
+            sinusoidal_range(3, 4, &dev)?.to_vec2::<f32>()?,
+        );
         for (cell, e) in grid.iter().enumerate() {
             let (r, c) = (cell / 3, cell % 3);
             assert_eq!(e[..4], rows[r][..], "cell {cell}: row part");

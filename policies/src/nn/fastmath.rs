@@ -101,7 +101,10 @@ mod tests {
             let want = candle_core::cpu::erf::erf_f64(x as f64);
             let got = erf(x) as f64;
             assert!((got - want).abs() < 5e-7, "erf({x}) = {got}, want {want}");
-            assert!(x.abs() < 1e-3 || ((got - want) / want).abs() < 5e-7, "erf({x}) = {got}, want {want}");
+            assert!(
+                x.abs() < 1e-3 || ((got - want) / want).abs() < 5e-7,
+                "erf({x}) = {got}, want {want}"
+            );
         }
         assert_eq!(erf(0.0), 0.0);
         assert!((erf(40.0) - 1.0).abs() < 5e-7 && (erf(-40.0) + 1.0).abs() < 5e-7);

@@ -26,19 +26,13 @@ impl SeededVarMap {
             (0..n).map(|_| rng.random_range(lo..up) as f32).collect()
         };
         let normal = |rng: &mut SmallRng, mean: f64, std: f64| -> Vec<f32> {
-            (0..n)
-                .map(|_| (mean + std * normal_f32(rng) as f64) as f32)
-                .collect()
+            (0..n).map(|_| (mean + std * normal_f32(rng) as f64) as f32).collect()
         };
         match init {
             Init::Const(c) => vec![c as f32; n],
             Init::Uniform { lo, up } => uniform(&mut rng, lo, up),
             Init::Randn { mean, stdev } => normal(&mut rng, mean, stdev),
-            Init::Kaiming {
-                dist,
-                fan,
-                non_linearity,
-            } => {
+            Init::Kaiming { dist, fan, non_linearity } => {
                 let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
                 match dist {
                     NormalOrUniform::Uniform => {
@@ -54,13 +48,7 @@ impl SeededVarMap {
 
 impl SimpleBackend for SeededVarMap {
     fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
-        if let Some(var) = self
-            .varmap
-            .data()
-            .lock()
-            .expect("varmap poisoned")
-            .get(name)
-        {
+        if let Some(var) = self.varmap.data().lock().expect("varmap poisoned").get(name) {
             if var.shape() != &s {
                 candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", var.shape());
             }
@@ -69,11 +57,7 @@ impl SimpleBackend for SeededVarMap {
         let values = Tensor::from_vec(self.sample(h, &s), s, dev)?.to_dtype(dtype)?;
         let var = Var::from_tensor(&values)?;
         let tensor = var.as_tensor().clone();
-        self.varmap
-            .data()
-            .lock()
-            .expect("varmap poisoned")
-            .insert(name.to_string(), var);
+        self.varmap.data().lock().expect("varmap poisoned").insert(name.to_string(), var);
         Ok(tensor)
     }
 
@@ -82,11 +66,7 @@ impl SimpleBackend for SeededVarMap {
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.varmap
-            .data()
-            .lock()
-            .expect("varmap poisoned")
-            .contains_key(name)
+        self.varmap.data().lock().expect("varmap poisoned").contains_key(name)
     }
 }
 
@@ -97,9 +77,7 @@ pub fn seeded_var_builder(
     dtype: DType,
     dev: &Device,
 ) -> VarBuilder<'static> {
-    let backend = SeededVarMap {
-        varmap: varmap.clone(),
-        rng: Mutex::new(SmallRng::seed_from_u64(seed)),
-    };
+    let backend =
+        SeededVarMap { varmap: varmap.clone(), rng: Mutex::new(SmallRng::seed_from_u64(seed)) };
     VarBuilder::from_backend(Box::new(backend), dtype, dev.clone())
 }

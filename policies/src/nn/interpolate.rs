@@ -60,14 +60,9 @@ mod tests {
         // t = 0 reproduces the sample; the kernel is a partition of unity.
         assert_eq!(cubic_weights(0.0), [0.0, 1.0, 0.0, 0.0]);
         let w = cubic_weights(0.5);
-        assert!(
-            (w[0] + 0.09375).abs() < 1e-12 && (w[1] - 0.59375).abs() < 1e-12,
-            "{w:?}"
-        );
+        assert!((w[0] + 0.09375).abs() < 1e-12 && (w[1] - 0.59375).abs() < 1e-12, "{w:?}");
         // Same size: identity.
-        let grid = Tensor::arange(0f32, 2.0 * 5.0 * 5.0, &dev)?
-            .reshape((2, 5, 5))?
-            .sin()?;
+        let grid = Tensor::arange(0f32, 2.0 * 5.0 * 5.0, &dev)?.reshape((2, 5, 5))?.sin()?;
         let same = bicubic_resize(&grid, 5, 5, 1.0, 1.0)?;
         assert!((same - &grid)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-6);
         // Upsampling 0..8 by 2: output 4 samples source 1.75, weights at t = 0.75 computed by
@@ -80,11 +75,7 @@ mod tests {
         let up = bicubic_resize(&ramp, 3, 16, 1.0, 0.5)?.to_vec3::<f32>()?;
         assert!((up[0][1][4] - 1.703125).abs() < 1e-6, "{}", up[0][1][4]);
         // Output 0 (source -0.25) clamps indices -2..1 to 0: weights of t = 0.75 on [0, 0, 0, 1].
-        assert!(
-            (up[0][1][0] - 0.87890625 * 0.0 - (-0.10546875)).abs() < 1e-6,
-            "{}",
-            up[0][1][0]
-        );
+        assert!((up[0][1][0] - 0.87890625 * 0.0 - (-0.10546875)).abs() < 1e-6, "{}", up[0][1][0]);
         // Border clamping: downsampling a constant keeps it constant.
         let c = Tensor::full(2.5f32, (1, 37, 37), &dev)?;
         let down = bicubic_resize(&c, 16, 16, 37.0 / 16.0, 37.0 / 16.0)?;

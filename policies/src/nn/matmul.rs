@@ -94,14 +94,14 @@ impl Operand {
     /// Element (i, j) lives at `i * row_stride + j * col_stride`.
     fn of(rows: usize, cols: usize, row_stride: usize, col_stride: usize) -> Option<Operand> {
         // A dimension of size 1 has no meaningful stride: any leading dimension reads it.
-        let row_major = (col_stride == 1 || cols == 1).then(|| if rows == 1 { cols } else { row_stride });
+        let row_major =
+            (col_stride == 1 || cols == 1).then(|| if rows == 1 { cols } else { row_stride });
         if let Some(ld) = row_major.filter(|&ld| ld >= cols.max(1)) {
             return Some(Operand { trans: NO_TRANS, ld });
         }
-        let col_major = (row_stride == 1 || rows == 1).then(|| if cols == 1 { rows } else { col_stride });
-        col_major
-            .filter(|&ld| ld >= rows.max(1))
-            .map(|ld| Operand { trans: TRANS, ld })
+        let col_major =
+            (row_stride == 1 || rows == 1).then(|| if cols == 1 { rows } else { col_stride });
+        col_major.filter(|&ld| ld >= rows.max(1)).map(|ld| Operand { trans: TRANS, ld })
     }
 }
 
@@ -135,7 +135,13 @@ impl CustomOp2 for MatMul {
         "policies-matmul"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (a, b) = (f32_storage(s1)?, f32_storage(s2)?);
         let (da, db) = (l1.dims(), l2.dims());
         let r = da.len();
@@ -151,14 +157,16 @@ impl CustomOp2 for MatMul {
             return Ok((CpuStorage::F32(dst), out_dims.into()));
         }
         let (sa, sb) = (l1.stride(), l2.stride());
-        let not_ready = || candle_core::Error::Msg("matmul: operand is neither row- nor column-major".into());
+        let not_ready =
+            || candle_core::Error::Msg("matmul: operand is neither row- nor column-major".into());
         let opa = Operand::of(m, k, sa[r - 2], sa[r - 1]).ok_or_else(not_ready)?;
         let opb = Operand::of(k, n, sb[r - 2], sb[r - 1]).ok_or_else(not_ready)?;
         // Row i of A starts at i * row_step (its stride as stored, whichever way sgemm reads it).
         let row_step = if opa.trans == NO_TRANS { opa.ld } else { 1 };
 
         let threads = rayon::current_num_threads();
-        let split = if batches < threads && m * n * k >= SPLIT_MIN_MACS { threads.min(m) } else { 1 };
+        let split =
+            if batches < threads && m * n * k >= SPLIT_MIN_MACS { threads.min(m) } else { 1 };
         let block = m.div_ceil(split);
         let tasks: Vec<Task> = leading_offsets(l1, 2)
             .into_iter()
@@ -206,7 +214,13 @@ impl CustomOp2 for MatMul {
         Ok((CpuStorage::F32(dst), out_dims.into()))
     }
 
-    fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let r = a.rank();
         // d(AB)/dA = G B^T, d(AB)/dB = A^T G: transposed views, which sgemm reads in place.
         let ga = matmul(grad, &b.transpose(r - 2, r - 1)?)?;
@@ -242,7 +256,8 @@ mod tests {
             stored.swap(r - 2, r - 1);
         }
         let v = Var::from_tensor(&randn(rng, &stored)?)?;
-        let t = if transposed { v.as_tensor().transpose(r - 2, r - 1)? } else { v.as_tensor().clone() };
+        let t =
+            if transposed { v.as_tensor().transpose(r - 2, r - 1)? } else { v.as_tensor().clone() };
         Ok((v, t))
     }
 

@@ -48,7 +48,6 @@ impl Tokenizer {
 
 impl Module for Tokenizer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2
-            .forward(&gelu_erf(&self.norm.forward(&self.fc1.forward(x)?)?)?)
+        self.fc2.forward(&gelu_erf(&self.norm.forward(&self.fc1.forward(x)?)?)?)
     }
 }

@@ -29,8 +29,7 @@ impl Module for RmsNorm {
 /// x / sqrt(mean(x^2) + eps) * w over the last dimension.
 pub fn rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
     if fused_cpu(&[x, w]) {
-        x.contiguous()?
-            .apply_op2(&w.contiguous()?, RmsNormOp { eps: eps as f32 })
+        x.contiguous()?.apply_op2(&w.contiguous()?, RmsNormOp { eps: eps as f32 })
     } else {
         rms_norm_composite(x, w, eps)
     }
@@ -79,14 +78,16 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor
 fn layer_norm_composite(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
     let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
     let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    centred
-        .broadcast_div(&(var + eps)?.sqrt()?)?
-        .broadcast_mul(w)?
-        .broadcast_add(b)
+    centred.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(w)?.broadcast_add(b)
 }
 
 /// The rows of `x` as [rows, d] with d the length of the (1-D) parameter.
-fn rows<'a>(x: &'a [f32], xl: &Layout, d: usize, op: &str) -> Result<std::slice::ChunksExact<'a, f32>> {
+fn rows<'a>(
+    x: &'a [f32],
+    xl: &Layout,
+    d: usize,
+    op: &str,
+) -> Result<std::slice::ChunksExact<'a, f32>> {
     if xl.shape().dims().last() != Some(&d) {
         candle_core::bail!("{op}: input {:?} does not end in the parameter width {d}", xl.shape());
     }
@@ -183,9 +184,8 @@ impl CustomOp3 for RmsNormBwd {
         let n = x.len();
         let mut out = vec![0f32; n + d];
         let (dx, dw) = out.split_at_mut(n);
-        for ((x, g), dx) in rows(x, xl, d, self.name())?
-            .zip(g.chunks_exact(d))
-            .zip(dx.chunks_exact_mut(d))
+        for ((x, g), dx) in
+            rows(x, xl, d, self.name())?.zip(g.chunks_exact(d)).zip(dx.chunks_exact_mut(d))
         {
             let r = inv_rms(x, self.eps);
             let dot = x.iter().zip(g).zip(w).map(|((x, g), w)| x * g * w).sum::<f32>();
@@ -272,9 +272,8 @@ impl CustomOp3 for LayerNormBwd {
         let mut out = vec![0f32; n + 2 * d];
         let (dx, dwb) = out.split_at_mut(n);
         let (dw, db) = dwb.split_at_mut(d);
-        for ((x, g), dx) in rows(x, xl, d, self.name())?
-            .zip(g.chunks_exact(d))
-            .zip(dx.chunks_exact_mut(d))
+        for ((x, g), dx) in
+            rows(x, xl, d, self.name())?.zip(g.chunks_exact(d)).zip(dx.chunks_exact_mut(d))
         {
             let (mean, r) = moments(x, self.eps);
             let (mut mh, mut mhx) = (0f32, 0f32);
@@ -308,26 +307,12 @@ mod tests {
         let x = Tensor::new(&[[1f32, 2.0, 3.0, 6.0]], &dev)?;
         // Zero-initialised weights give zeros; check the normalisation with unit weights instead.
         let ones = Tensor::ones(4, DType::F32, &dev)?;
-        let rms = RmsNorm {
-            weight: ones.clone(),
-            eps: 0.0,
-        }
-        .forward(&x)?
-        .to_vec2::<f32>()?;
+        let rms = RmsNorm { weight: ones.clone(), eps: 0.0 }.forward(&x)?.to_vec2::<f32>()?;
         let r = (50f32 / 4.0).sqrt();
-        assert!(
-            rms[0]
-                .iter()
-                .zip([1.0, 2.0, 3.0, 6.0])
-                .all(|(a, b)| (a - b / r).abs() < 1e-6)
-        );
-        let ln = LayerNorm {
-            weight: ones,
-            bias: Tensor::full(0.5f32, 4, &dev)?,
-            eps: 0.0,
-        }
-        .forward(&x)?
-        .to_vec2::<f32>()?;
+        assert!(rms[0].iter().zip([1.0, 2.0, 3.0, 6.0]).all(|(a, b)| (a - b / r).abs() < 1e-6));
+        let ln = LayerNorm { weight: ones, bias: Tensor::full(0.5f32, 4, &dev)?, eps: 0.0 }
+            .forward(&x)?
+            .to_vec2::<f32>()?;
         let sd = (((1f32 - 3.0).powi(2) + 1.0 + 0.0 + 9.0) / 4.0).sqrt();
         assert!(
             ln[0]
@@ -360,22 +345,14 @@ mod tests {
         let ga = (a * &probe)?.sum_all()?.backward()?;
         let gb = (b * &probe)?.sum_all()?.backward()?;
         for v in std::iter::once(&x).chain(&ps) {
-            assert_close(
-                ga.get(v.as_tensor()).unwrap(),
-                gb.get(v.as_tensor()).unwrap(),
-                1e-4,
-            )?;
+            assert_close(ga.get(v.as_tensor()).unwrap(), gb.get(v.as_tensor()).unwrap(), 1e-4)?;
         }
         Ok(())
     }
 
     #[test]
     fn fused_rms_norm_matches_composite_in_values_and_gradients() -> Result<()> {
-        check(
-            |x, p| rms_norm(x, &p[0], 1e-6),
-            |x, p| rms_norm_composite(x, &p[0], 1e-6),
-            1,
-        )
+        check(|x, p| rms_norm(x, &p[0], 1e-6), |x, p| rms_norm_composite(x, &p[0], 1e-6), 1)
     }
 
     #[test]

@@ -21,8 +21,7 @@ pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'
 
 /// Whether the fused CPU kernels apply to all of `ts`.
 pub(crate) fn fused_cpu(ts: &[&Tensor]) -> bool {
-    ts.iter()
-        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+    ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
 }
 
 fn last_dim(l: &Layout) -> usize {
@@ -89,10 +88,7 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(res.apply_op2_no_bwd(
-            &grad_res.contiguous()?,
-            &SoftmaxBwd { scale: self.scale },
-        )?))
+        Ok(Some(res.apply_op2_no_bwd(&grad_res.contiguous()?, &SoftmaxBwd { scale: self.scale })?))
     }
 }
 
@@ -156,10 +152,7 @@ pub(crate) fn leading_offsets(l: &Layout, inner: usize) -> Vec<usize> {
     let mut offsets = vec![l.start_offset()];
     // Outermost dimension first: every offset so far fans out over the next dimension's indices.
     for (&n, &stride) in dims[..lead].iter().zip(&l.stride()[..lead]) {
-        offsets = offsets
-            .iter()
-            .flat_map(|&o| (0..n).map(move |i| o + i * stride))
-            .collect();
+        offsets = offsets.iter().flat_map(|&o| (0..n).map(move |i| o + i * stride)).collect();
     }
     offsets
 }
@@ -181,7 +174,12 @@ impl CustomOp2 for ScaledMaskedSoftmax {
             candle_core::bail!("{}: only f32 masks", self.name())
         };
         if ml.shape() != sl.shape() {
-            candle_core::bail!("{}: mask {:?} for scores {:?}", self.name(), ml.shape(), sl.shape());
+            candle_core::bail!(
+                "{}: mask {:?} for scores {:?}",
+                self.name(),
+                ml.shape(),
+                sl.shape()
+            );
         }
         let dim = last_dim(sl);
         let mstride = ml.stride().last().copied().unwrap_or(1);
@@ -220,13 +218,14 @@ impl CustomOp2 for ScaledMaskedSoftmax {
 /// the scores (see [`super::additive_mask`]). Differentiable in the scores on every device.
 pub fn scaled_masked_softmax(scores: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
     match mask {
-        Some(m) if fused_cpu(&[scores, m]) => scores
-            .contiguous()?
-            .apply_op2(&m.broadcast_as(scores.shape())?, ScaledMaskedSoftmax { scale: scale as f32 }),
+        Some(m) if fused_cpu(&[scores, m]) => scores.contiguous()?.apply_op2(
+            &m.broadcast_as(scores.shape())?,
+            ScaledMaskedSoftmax { scale: scale as f32 },
+        ),
         Some(m) => softmax_last_dim(&(scores * scale)?.broadcast_add(m)?),
-        None if fused_cpu(&[scores]) => scores.contiguous()?.apply_op1(SoftmaxLastDim {
-            scale: scale as f32,
-        }),
+        None if fused_cpu(&[scores]) => {
+            scores.contiguous()?.apply_op1(SoftmaxLastDim { scale: scale as f32 })
+        }
         None => softmax_last_dim(&(scores * scale)?),
     }
 }
@@ -260,11 +259,7 @@ impl Pointwise for GeluErf {
 
 /// erf-GELU (PyTorch's default), differentiable on every device.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
-    if fused_cpu(&[x]) {
-        x.contiguous()?.apply_op1(Fwd(GeluErf))
-    } else {
-        x.gelu_erf()
-    }
+    if fused_cpu(&[x]) { x.contiguous()?.apply_op1(Fwd(GeluErf)) } else { x.gelu_erf() }
 }
 
 /// An element-wise function with its derivative, run as one fused kernel each way: candle's
@@ -307,7 +302,8 @@ impl Pointwise for GeluTanh {
     #[inline(always)]
     fn derivative(x: f32) -> f32 {
         let t = tanh(SQRT_2_OVER_PI * (x + GELU_CUBIC * x * x * x));
-        0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_CUBIC * x * x)
+        0.5 * (1.0 + t)
+            + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_CUBIC * x * x)
     }
 }
 
@@ -362,7 +358,13 @@ impl<F: Pointwise> CustomOp2 for Bwd<F> {
         F::BWD_NAME
     }
 
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (x, g) = (f32_data(xs, xl, self.name())?, f32_data(gs, gl, self.name())?);
         let mut dx = vec![0f32; x.len()];
         for_row_parts(&mut dx, 1, |start, part| {
@@ -495,18 +497,12 @@ pub(crate) mod tests {
         assert_close(&a, &b, 1e-5)?;
         let ga = (a * &probe)?.sum_all()?.backward()?;
         let gb = (b * &probe)?.sum_all()?.backward()?;
-        assert_close(
-            ga.get(x.as_tensor()).unwrap(),
-            gb.get(x.as_tensor()).unwrap(),
-            1e-4,
-        )
+        assert_close(ga.get(x.as_tensor()).unwrap(), gb.get(x.as_tensor()).unwrap(), 1e-4)
     }
 
     #[test]
     fn softmax_matches_composite_in_values_and_gradients() -> Result<()> {
-        check_unary(&[3, 5, 7], softmax_last_dim, |x| {
-            candle_nn::ops::softmax(x, D::Minus1)
-        })
+        check_unary(&[3, 5, 7], softmax_last_dim, |x| candle_nn::ops::softmax(x, D::Minus1))
     }
 
     #[test]
@@ -589,9 +585,7 @@ pub(crate) mod tests {
 
     #[test]
     fn fused_ops_accept_strided_inputs() -> Result<()> {
-        let x = Tensor::arange(0f32, 12.0, &Device::Cpu)?
-            .reshape((3, 4))?
-            .affine(0.3, -1.5)?;
+        let x = Tensor::arange(0f32, 12.0, &Device::Cpu)?.reshape((3, 4))?.affine(0.3, -1.5)?;
         assert_close(&gelu_erf(&x.t()?)?, &x.t()?.gelu_erf()?, 1e-6)?;
         assert_close(
             &softmax_last_dim(&x.t()?)?,

@@ -78,9 +78,19 @@ impl Carry {
     fn segments(&self, cube: [f64; 3], goal: [f64; 3]) -> Vec<([f64; 3], usize, f64)> {
         let up = |p: [f64; 3], h: f64| [p[0], p[1], p[2] + h];
         let grasp = up(cube, -self.sim.spec().robot.grasp_depth());
-        let mut s = vec![(up(cube, ABOVE), 30, 1.0), (grasp, 20, 1.0), (grasp, 15, 0.0), (up(cube, LIFT), 25, 0.0)];
+        let mut s = vec![
+            (up(cube, ABOVE), 30, 1.0),
+            (grasp, 20, 1.0),
+            (grasp, 15, 0.0),
+            (up(cube, LIFT), 25, 0.0),
+        ];
         if self.task == PretrainingTask::Place {
-            s.extend([(up(goal, LIFT), 30, 0.0), (goal, 20, 0.0), (goal, 10, 1.0), (up(goal, ABOVE), 15, 1.0)]);
+            s.extend([
+                (up(goal, LIFT), 30, 0.0),
+                (goal, 20, 0.0),
+                (goal, 10, 1.0),
+                (up(goal, ABOVE), 15, 1.0),
+            ]);
         }
         s
     }
@@ -110,8 +120,13 @@ impl TabletopTask for Carry {
             let cube = reset_with_cube(&mut self.sim, &mut rng)?;
             let goal = match self.task {
                 PretrainingTask::Place => {
-                    let side = rng.random_range(PLACE_SIDE[0]..PLACE_SIDE[1]) * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-                    [cube[0] + rng.random_range(PLACE_AHEAD[0]..PLACE_AHEAD[1]), cube[1] + side, cube[2]]
+                    let side = rng.random_range(PLACE_SIDE[0]..PLACE_SIDE[1])
+                        * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                    [
+                        cube[0] + rng.random_range(PLACE_AHEAD[0]..PLACE_AHEAD[1]),
+                        cube[1] + side,
+                        cube[2],
+                    ]
                 }
                 _ => [cube[0], cube[1], cube[2] + LIFT],
             };
@@ -119,12 +134,18 @@ impl TabletopTask for Carry {
             let segments = self.segments(cube, goal);
             let lines: Vec<_> = segments.iter().map(|&(to, n, _)| (to, n)).collect();
             if let Some((plan, _)) = plan_segments(&mut self.sim, &lines, tip) {
-                let openings = segments.iter().flat_map(|&(_, n, open)| std::iter::repeat_n(open, n));
-                (self.start, self.goal, self.plan) = (cube, goal, plan.into_iter().zip(openings).collect());
+                let openings =
+                    segments.iter().flat_map(|&(_, n, open)| std::iter::repeat_n(open, n));
+                (self.start, self.goal, self.plan) =
+                    (cube, goal, plan.into_iter().zip(openings).collect());
                 return Ok(());
             }
         }
-        Err(SimError::Config(format!("{}: no cube to {} in 50 draws of seed {seed}", self.sim.spec().robot.id(), self.task.name())))
+        Err(SimError::Config(format!(
+            "{}: no cube to {} in 50 draws of seed {seed}",
+            self.sim.spec().robot.id(),
+            self.task.name()
+        )))
     }
 
     /// The planned step; after the plan, its last one held.
@@ -135,7 +156,8 @@ impl TabletopTask for Carry {
     fn outcome(&self) -> Outcome {
         let cube = self.sim.object_pos().expect("the cube's world has its cube");
         if self.task == PretrainingTask::Place {
-            let distance = ((cube[0] - self.goal[0]).powi(2) + (cube[1] - self.goal[1]).powi(2)).sqrt();
+            let distance =
+                ((cube[0] - self.goal[0]).powi(2) + (cube[1] - self.goal[1]).powi(2)).sqrt();
             let resting = (cube[2] - self.goal[2]).abs() < 0.01;
             return Outcome { success: distance < PLACE_TOLERANCE && resting, distance };
         }

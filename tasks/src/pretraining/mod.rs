@@ -19,7 +19,9 @@ use crate::record::{EpisodeMeta, EpisodeRecord, Frame};
 use crate::rotation::{self, Mat3};
 use crate::sim::Pose;
 
-pub use carry::{Carry, PICK_HEIGHT, PICK_PROMPTS, PICK_STEPS, PLACE_PROMPTS, PLACE_STEPS, PLACE_TOLERANCE};
+pub use carry::{
+    Carry, PICK_HEIGHT, PICK_PROMPTS, PICK_STEPS, PLACE_PROMPTS, PLACE_STEPS, PLACE_TOLERANCE,
+};
 pub use push::{PUSH_PROMPTS, PUSH_STEPS, PUSH_TOLERANCE, Push};
 pub use reach::{REACH_PROMPTS, REACH_STEPS, REACH_TOLERANCE, Reach};
 
@@ -33,7 +35,12 @@ pub enum PretrainingTask {
 }
 
 impl PretrainingTask {
-    pub const ALL: [PretrainingTask; 4] = [PretrainingTask::Reach, PretrainingTask::Push, PretrainingTask::Pick, PretrainingTask::Place];
+    pub const ALL: [PretrainingTask; 4] = [
+        PretrainingTask::Reach,
+        PretrainingTask::Push,
+        PretrainingTask::Pick,
+        PretrainingTask::Place,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -72,12 +79,19 @@ impl PretrainingTask {
     /// cannot be built.
     pub fn create(self, robot: Robot) -> Result<Box<dyn TabletopTask>> {
         if robot.spec().arms[0].tcp_site.is_none() {
-            return Err(SimError::MissingElement { kind: "tool site", name: format!("{} arm 0", robot.id()) });
+            return Err(SimError::MissingElement {
+                kind: "tool site",
+                name: format!("{} arm 0", robot.id()),
+            });
         }
         Ok(match self {
             PretrainingTask::Reach => Box::new(Reach::new(RobotSim::new(robot, &robots_dir())?)),
-            PretrainingTask::Push => Box::new(Push::new(RobotSim::with_object(robot, &robots_dir())?)),
-            task @ (PretrainingTask::Pick | PretrainingTask::Place) => Box::new(Carry::new(task, RobotSim::with_object(robot, &robots_dir())?)),
+            PretrainingTask::Push => {
+                Box::new(Push::new(RobotSim::with_object(robot, &robots_dir())?))
+            }
+            task @ (PretrainingTask::Pick | PretrainingTask::Place) => {
+                Box::new(Carry::new(task, RobotSim::with_object(robot, &robots_dir())?))
+            }
         })
     }
 }
@@ -85,7 +99,9 @@ impl PretrainingTask {
 /// Every (embodiment, task) of the corpus, embodiment by embodiment: each expert succeeds on at
 /// least 90% of seeds (`tenma expert-check --pretraining`, results/pretraining/README.md).
 pub fn corpus() -> impl Iterator<Item = (Robot, PretrainingTask)> {
-    Robot::ALL.into_iter().flat_map(|robot| PretrainingTask::ALL.into_iter().map(move |t| (robot, t)))
+    Robot::ALL
+        .into_iter()
+        .flat_map(|robot| PretrainingTask::ALL.into_iter().map(move |t| (robot, t)))
 }
 
 /// Where the cube starts, relative to the embodiment's `task_origin` (x forward, y left).
@@ -193,7 +209,11 @@ pub(crate) fn min_jerk(t: usize, n: usize) -> f64 {
 
 /// A draw of `seed`'s generator inside `[lo, hi)` per axis, relative to the embodiment's task
 /// origin (`RobotSpec::task_origin`).
-pub(crate) fn draw_near_origin<const N: usize>(sim: &RobotSim, rng: &mut ChaCha8Rng, bounds: [[f64; 2]; N]) -> [f64; 3] {
+pub(crate) fn draw_near_origin<const N: usize>(
+    sim: &RobotSim,
+    rng: &mut ChaCha8Rng,
+    bounds: [[f64; 2]; N],
+) -> [f64; 3] {
     let mut p = sim.spec().task_origin;
     for (k, [lo, hi]) in bounds.into_iter().enumerate() {
         p[k] += rng.random_range(lo..hi);
@@ -206,12 +226,23 @@ pub(crate) fn draw_near_origin<const N: usize>(sim: &RobotSim, rng: &mut ChaCha8
 /// `rot` tipped down by an angle going from `tips.0` to `tips.1` on the same schedule
 /// (`Goal::Position` ignores the orientation); `None` if one does not converge. `q` ends at the
 /// last solution.
-pub(crate) fn line(sim: &mut RobotSim, goal: Goal, rot: &Mat3, tips: (f64, f64), (from, to): ([f64; 3], [f64; 3]), n: usize, q: &mut Vec<f64>) -> Option<Vec<Vec<f64>>> {
+pub(crate) fn line(
+    sim: &mut RobotSim,
+    goal: Goal,
+    rot: &Mat3,
+    tips: (f64, f64),
+    (from, to): ([f64; 3], [f64; 3]),
+    n: usize,
+    q: &mut Vec<f64>,
+) -> Option<Vec<Vec<f64>>> {
     (1..=n)
         .map(|t| {
             let s = min_jerk(t, n);
             let pos = [0, 1, 2].map(|k| from[k] + s * (to[k] - from[k]));
-            let rot = rotation::mul(&rotation::axis_angle([0.0, 1.0, 0.0], tips.0 + s * (tips.1 - tips.0)), rot);
+            let rot = rotation::mul(
+                &rotation::axis_angle([0.0, 1.0, 0.0], tips.0 + s * (tips.1 - tips.0)),
+                rot,
+            );
             let solution = sim.solve_ik(0, goal, &Pose { pos, rot }, q, &IkParams::default())?;
             solution.converged.then(|| {
                 *q = solution.q;
@@ -226,7 +257,11 @@ pub(crate) fn line(sim: &mut RobotSim, goal: Goal, rot: &Mat3, tips: (f64, f64),
 /// world's y axis, reached along the first segment: every embodiment faces +x, so this turns
 /// the tool's forward direction towards the table) where IK can, else by position only; and
 /// the orientation the tool ends in. `None` if neither converges along the way.
-pub(crate) fn plan_segments(sim: &mut RobotSim, segments: &[([f64; 3], usize)], tip: f64) -> Option<(Vec<Vec<f64>>, Mat3)> {
+pub(crate) fn plan_segments(
+    sim: &mut RobotSim,
+    segments: &[([f64; 3], usize)],
+    tip: f64,
+) -> Option<(Vec<Vec<f64>>, Mat3)> {
     let start = sim.tool_pose(0)?;
     [Goal::Pose, Goal::Position].into_iter().find_map(|goal| {
         let (mut q, mut from, mut plan) = (sim.arm_q(0), start.pos, Vec::new());

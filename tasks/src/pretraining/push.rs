@@ -4,7 +4,9 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{Command, Outcome, PretrainingTask, TabletopTask, plan_segments, reset_with_cube, solve};
+use super::{
+    Command, Outcome, PretrainingTask, TabletopTask, plan_segments, reset_with_cube, solve,
+};
 use crate::embodiment::{OBJECT_HALF, RobotSim};
 use crate::error::{Result, SimError};
 use crate::rotation::Mat3;
@@ -73,7 +75,15 @@ pub struct Push {
 
 impl Push {
     pub fn new(sim: RobotSim) -> Self {
-        Push { sim, goal: [0.0; 3], plan: Vec::new(), aim: [0.0; 3], q: Vec::new(), rot: [0.0; 9], arrived: false }
+        Push {
+            sim,
+            goal: [0.0; 3],
+            plan: Vec::new(),
+            aim: [0.0; 3],
+            q: Vec::new(),
+            rot: [0.0; 9],
+            arrived: false,
+        }
     }
 }
 
@@ -104,13 +114,18 @@ impl TabletopTask for Push {
             let start = [cube[0] - STANDOFF, cube[1], cube[2] + PUSH_LIFT];
             let above = [start[0], start[1], start[2] + 0.1];
             let [approach, lower] = PUSH_SEGMENTS;
-            if let Some((plan, rot)) = plan_segments(&mut self.sim, &[(above, approach), (start, lower)], 0.0) {
+            if let Some((plan, rot)) =
+                plan_segments(&mut self.sim, &[(above, approach), (start, lower)], 0.0)
+            {
                 self.q = plan.last().expect("segments of at least one step").clone();
                 (self.plan, self.rot, self.aim, self.arrived) = (plan, rot, start, false);
                 return Ok(());
             }
         }
-        Err(SimError::Config(format!("{}: no pushable cube in 50 draws of seed {seed}", self.sim.spec().robot.id())))
+        Err(SimError::Config(format!(
+            "{}: no pushable cube in 50 draws of seed {seed}",
+            self.sim.spec().robot.id()
+        )))
     }
 
     /// Over the point behind the cube and down to the push height with the gripper closed
@@ -128,11 +143,14 @@ impl TabletopTask for Push {
                 // Back off from the cube, so the tool does not keep pressing on it.
                 let tool = self.sim.tool_pose(0).expect("checked at creation").pos;
                 let q = self.sim.arm_q(0);
-                self.q = solve(&mut self.sim, [tool[0] - BACK_OFF, tool[1], tool[2]], &self.rot, &q).unwrap_or(q);
+                self.q =
+                    solve(&mut self.sim, [tool[0] - BACK_OFF, tool[1], tool[2]], &self.rot, &q)
+                        .unwrap_or(q);
             }
             return (self.q.clone(), 0.0);
         }
-        self.aim = [self.aim[0] + PUSH_SPEED, cube[1] + STEER * (cube[1] - self.goal[1]), self.aim[2]];
+        self.aim =
+            [self.aim[0] + PUSH_SPEED, cube[1] + STEER * (cube[1] - self.goal[1]), self.aim[2]];
         if let Some(q) = solve(&mut self.sim, self.aim, &self.rot, &self.q) {
             self.q = q;
         }

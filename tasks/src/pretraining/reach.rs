@@ -76,15 +76,22 @@ impl TabletopTask for Reach {
         let home = self.sim.spec().arms[0].home.clone();
         for _ in 0..50 {
             let marker = draw_near_origin(&self.sim, &mut rng, MARKER_BOX);
-            let target = Pose { pos: marker, rot: self.sim.tool_pose(0).expect("checked at creation").rot };
-            let solution = self.sim.solve_ik(0, Goal::Position, &target, &home, &IkParams::default()).expect("checked at creation");
+            let target =
+                Pose { pos: marker, rot: self.sim.tool_pose(0).expect("checked at creation").rot };
+            let solution = self
+                .sim
+                .solve_ik(0, Goal::Position, &target, &home, &IkParams::default())
+                .expect("checked at creation");
             if solution.converged {
                 (self.marker, self.start, self.goal) = (marker, home, solution.q);
                 self.sim.set_target(marker);
                 return Ok(());
             }
         }
-        Err(SimError::Config(format!("{}: no reachable marker in 50 draws of seed {seed} (reach's marker box is out of this arm's reach)", self.sim.spec().robot.id())))
+        Err(SimError::Config(format!(
+            "{}: no reachable marker in 50 draws of seed {seed} (reach's marker box is out of this arm's reach)",
+            self.sim.spec().robot.id()
+        )))
     }
 
     /// The position-only IK solution for the marker (found at reset), reached along a
@@ -95,7 +102,8 @@ impl TabletopTask for Reach {
     }
 
     fn outcome(&self) -> Outcome {
-        let distance = norm(sub(self.sim.tool_pose(0).expect("checked at creation").pos, self.marker));
+        let distance =
+            norm(sub(self.sim.tool_pose(0).expect("checked at creation").pos, self.marker));
         Outcome { success: distance < REACH_TOLERANCE, distance }
     }
 }

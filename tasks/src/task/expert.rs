@@ -45,7 +45,13 @@ impl Plan {
     }
 
     /// Appends a segment that moves `side` to `target` and holds the other arm.
-    pub fn arm(&mut self, side: Side, target: ArmTarget, steps: usize, label: &'static str) -> &mut Self {
+    pub fn arm(
+        &mut self,
+        side: Side,
+        target: ArmTarget,
+        steps: usize,
+        label: &'static str,
+    ) -> &mut Self {
         let mut to = self.last();
         to[side.index()] = target;
         self.segments.push(Segment { to, steps, label });
@@ -59,7 +65,13 @@ impl Plan {
     }
 
     /// Holds everything still, changing only `side`'s gripper.
-    pub fn grip(&mut self, side: Side, gripper: f64, steps: usize, label: &'static str) -> &mut Self {
+    pub fn grip(
+        &mut self,
+        side: Side,
+        gripper: f64,
+        steps: usize,
+        label: &'static str,
+    ) -> &mut Self {
         let mut target = self.last()[side.index()];
         target.gripper = gripper;
         self.arm(side, target, steps, label)
@@ -158,7 +170,9 @@ pub fn jaw_across(angle: f64, symmetry: f64, near: &Mat3) -> Mat3 {
     // tool_down(yaw) has its y axis at yaw - pi/2.
     let base = angle + std::f64::consts::FRAC_PI_2;
     let current = yaw_of(near);
-    let wrap = |a: f64| (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    let wrap = |a: f64| {
+        (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+    };
     let k = (wrap(current - base) / symmetry).round();
     tool_down(base + k * symmetry)
 }
@@ -176,11 +190,20 @@ const STEADY_PRESS: f64 = 0.002;
 /// the palm stays clear of whatever the other arm does inside the bowl.
 pub fn steady_bowl(plan: &mut Plan, holder: Side, bowl_pos: Vec3, bowl: &Vessel) {
     let toward_holder = if holder == Side::Left { 1.0 } else { -1.0 };
-    let rim = [bowl_pos[0], bowl_pos[1] + toward_holder * (bowl.radius - bowl.wall / 2.0), bowl_pos[2] + bowl.height];
+    let rim = [
+        bowl_pos[0],
+        bowl_pos[1] + toward_holder * (bowl.radius - bowl.wall / 2.0),
+        bowl_pos[2] + bowl.height,
+    ];
     let rot = jaw_across(0.0, std::f64::consts::PI, &plan.start[holder.index()].pose.rot);
     let press = offset(rim, [0.0, 0.0, TCP_TO_PAD_TIP - STEADY_PRESS]);
     let at = |pos| ArmTarget { pose: Pose { pos, rot }, gripper: 0.0 };
-    plan.arm(holder, at(offset(press, [0.0, 0.0, 0.06])), 14, "steady").arm(holder, at(press), 8, "steady");
+    plan.arm(holder, at(offset(press, [0.0, 0.0, 0.06])), 14, "steady").arm(
+        holder,
+        at(press),
+        8,
+        "steady",
+    );
 }
 
 #[cfg(test)]
@@ -213,6 +236,9 @@ mod tests {
         let near = tool_down(0.3);
         let rot = jaw_across(1.0, std::f64::consts::PI, &near);
         let jaw = crate::rotation::column(&rot, 1);
-        assert!((jaw[0].abs() - 1f64.cos().abs()).abs() < 1e-9 && (jaw[1].abs() - 1f64.sin().abs()).abs() < 1e-9);
+        assert!(
+            (jaw[0].abs() - 1f64.cos().abs()).abs() < 1e-9
+                && (jaw[1].abs() - 1f64.sin().abs()).abs() < 1e-9
+        );
     }
 }

@@ -33,7 +33,8 @@ pub enum TaskName {
 }
 
 impl TaskName {
-    pub const ALL: [TaskName; 4] = [TaskName::PickCup, TaskName::Pour, TaskName::PlacePan, TaskName::Stirring];
+    pub const ALL: [TaskName; 4] =
+        [TaskName::PickCup, TaskName::Pour, TaskName::PlacePan, TaskName::Stirring];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -94,7 +95,13 @@ pub trait Task {
     /// Names of the stages, in order; the last is the success condition itself.
     fn stages(&self) -> &'static [&'static str];
     /// Samples this episode's objects and layout (from the variant's instances) into the scene.
-    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng);
+    fn build(
+        &mut self,
+        scene: &mut SceneXml,
+        catalog: &Catalog,
+        variant: Variant,
+        rng: &mut ChaCha8Rng,
+    );
     /// Called on the compiled, reset scene: look up ids, clear timers and counters.
     fn bind(&mut self, sim: &Sim) -> Result<()>;
     /// Checks the simulator state after a control step and updates the stage flags.
@@ -178,7 +185,11 @@ impl TaskEnv {
     /// Runs the scripted expert on the episode of `seed` until success or the step limit.
     /// `on_step(observation time step, action)` sees every observation with the action taken
     /// from it, which is what a demonstration records.
-    pub fn run_expert(&mut self, seed: u64, mut on_step: impl FnMut(&TimeStep, &[f32])) -> Result<Outcome> {
+    pub fn run_expert(
+        &mut self,
+        seed: u64,
+        mut on_step: impl FnMut(&TimeStep, &[f32]),
+    ) -> Result<Outcome> {
         let (mut ts, prompt) = self.reset(seed)?;
         let mut expert = self.expert();
         let mut steps = 0;

@@ -68,7 +68,14 @@ impl Cup {
 
 /// Wall geoms of an open vessel around the body origin: a floor and `n` walls in a ring
 /// (round) or four walls (square), all `wall` thick, `height` tall.
-fn vessel_geoms(profile: Profile, radius: f64, height: f64, wall: f64, color: &str, friction: &str) -> String {
+fn vessel_geoms(
+    profile: Profile,
+    radius: f64,
+    height: f64,
+    wall: f64,
+    color: &str,
+    friction: &str,
+) -> String {
     let mut out = String::new();
     let hw = wall / 2.0;
     let hh = height / 2.0;
@@ -135,7 +142,14 @@ impl Vessel {
             pos[0],
             pos[1],
             pos[2],
-            vessel_geoms(self.profile, self.radius, self.height, self.wall, &rgba(self.rgba), "1.2 0.02 0.001")
+            vessel_geoms(
+                self.profile,
+                self.radius,
+                self.height,
+                self.wall,
+                &rgba(self.rgba),
+                "1.2 0.02 0.001"
+            )
         )
     }
 
@@ -179,8 +193,18 @@ impl Pan {
     pub fn mjcf(&self, body: &str, pos: Vec3, yaw: f64) -> String {
         let h = self.handle_centre();
         let hw = self.handle_half_width;
-        let dish = vessel_geoms(Profile::Round, self.radius, self.depth, 0.008, &rgba(self.rgba), "0.8 0.02 0.001");
-        let (i, iz) = (self.mass * self.radius * self.radius / 4.0, self.mass * self.radius * self.radius / 2.0);
+        let dish = vessel_geoms(
+            Profile::Round,
+            self.radius,
+            self.depth,
+            0.008,
+            &rgba(self.rgba),
+            "0.8 0.02 0.001",
+        );
+        let (i, iz) = (
+            self.mass * self.radius * self.radius / 4.0,
+            self.mass * self.radius * self.radius / 2.0,
+        );
         format!(
             r#"
     <body name="{body}" pos="{} {} {}" euler="0 0 {yaw}">

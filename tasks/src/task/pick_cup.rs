@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset, yaw_of};
 use super::objects::{Cup, Profile};
-use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
+use super::{Catalog, Progress, Task, TaskName, Variant, above_table, random_side};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::ik::tool_down;
@@ -81,7 +81,13 @@ impl Task for PickCup {
         STAGES
     }
 
-    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
+    fn build(
+        &mut self,
+        scene: &mut SceneXml,
+        catalog: &Catalog,
+        variant: Variant,
+        rng: &mut ChaCha8Rng,
+    ) {
         let cup = catalog.cup.sample(variant, rng).clone();
         let (side, sign) = random_side(rng);
         let offset = catalog.layout_offset(variant, rng);

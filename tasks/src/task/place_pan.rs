@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::{Pan, Rack};
-use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
+use super::{Catalog, Progress, Task, TaskName, Variant, above_table, random_side};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{column, mul_vec, norm, sub};
@@ -58,7 +58,8 @@ impl PlacePan {
 
     /// Whether the pan's centre is over the rack top and its base at the rack's height.
     pub fn on_rack(&self, sim: &Sim) -> bool {
-        let height = sim.body_pose(self.pan_body).pos[2] - (sim.body_pose(self.rack_body).pos[2] + self.rack().top());
+        let height = sim.body_pose(self.pan_body).pos[2]
+            - (sim.body_pose(self.rack_body).pos[2] + self.rack().top());
         self.over_rack(sim) && height > -0.005 && height < HEIGHT_TOLERANCE
     }
 }
@@ -91,15 +92,29 @@ impl Task for PlacePan {
         STAGES
     }
 
-    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
+    fn build(
+        &mut self,
+        scene: &mut SceneXml,
+        catalog: &Catalog,
+        variant: Variant,
+        rng: &mut ChaCha8Rng,
+    ) {
         let pan = catalog.pan.sample(variant, rng).clone();
         let rack = catalog.rack.sample(variant, rng).clone();
         let (side, sign) = random_side(rng);
         let o = catalog.layout_offset(variant, rng);
         // The handle points toward the operator (-x), turned a little, so it is in easy reach.
         self.yaw = std::f64::consts::PI + rng.random_range(-0.35..0.35);
-        let pan_pos = [rng.random_range(0.02..0.1) + o[0], sign * rng.random_range(0.12..0.17) + o[1], TABLE_HEIGHT];
-        let rack_pos = [rng.random_range(0.05..0.12) + o[0], -sign * rng.random_range(0.1..0.15) + o[1], TABLE_HEIGHT];
+        let pan_pos = [
+            rng.random_range(0.02..0.1) + o[0],
+            sign * rng.random_range(0.12..0.17) + o[1],
+            TABLE_HEIGHT,
+        ];
+        let rack_pos = [
+            rng.random_range(0.05..0.12) + o[0],
+            -sign * rng.random_range(0.1..0.15) + o[1],
+            TABLE_HEIGHT,
+        ];
         scene.add_body(rack.mjcf("rack", rack_pos));
         scene.add_body(pan.mjcf("pan", pan_pos, self.yaw));
         self.pan = Some(pan);
@@ -125,7 +140,8 @@ impl Task for PlacePan {
         let released = Side::BOTH.iter().all(|&s| !sim.pads_touch(s, self.pan_body));
         let still = self.last_pos.is_some_and(|p| norm(sub(pan.pos, p)) < STILL);
         self.last_pos = Some(pan.pos);
-        self.rested_for = if on_rack && upright && released && still { self.rested_for + 1 } else { 0 };
+        self.rested_for =
+            if on_rack && upright && released && still { self.rested_for + 1 } else { 0 };
         let now = [grasped, lifted, lifted && self.over_rack(sim), self.rested_for >= HOLD_STEPS];
         Progress::latch(&mut self.stages, now)
     }
@@ -141,11 +157,16 @@ impl Task for PlacePan {
         let handle = pan.handle_centre();
         let grip_local = [pan.radius + 0.035, 0.0, handle[2]];
         let grip = offset(pan_pose.pos, mul_vec(&pan_pose.rot, grip_local));
-        let rot = jaw_across(self.yaw + std::f64::consts::FRAC_PI_2, std::f64::consts::PI, &home.rot);
+        let rot =
+            jaw_across(self.yaw + std::f64::consts::FRAC_PI_2, std::f64::consts::PI, &home.rot);
         let at = |p, gripper| ArmTarget { pose: Pose { pos: p, rot }, gripper };
         // Carry the pan without turning it: the grip keeps its offset from the pan's centre.
         let grip_offset = sub(grip, pan_pose.pos);
-        let place = [rack_pos[0] + grip_offset[0], rack_pos[1] + grip_offset[1], rack_pos[2] + self.rack().top() + grip_local[2] + 0.004];
+        let place = [
+            rack_pos[0] + grip_offset[0],
+            rack_pos[1] + grip_offset[1],
+            rack_pos[2] + self.rack().top() + grip_local[2] + 0.004,
+        ];
         let lift_z = rack_pos[2] + self.rack().top() + grip_local[2] + 0.09;
         plan.arm(side, at(offset(grip, [0.0, 0.0, 0.08]), 1.0), 14, "approach")
             .arm(side, at(grip, 1.0), 10, "descend")

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::Vessel;
 use super::variant::Beans;
-use super::{Catalog, Progress, Task, TaskName, Variant, random_side, above_table};
+use super::{Catalog, Progress, Task, TaskName, Variant, above_table, random_side};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{axis_angle, column, cross, dot, mul, mul_vec, normalize, sub, transpose};
@@ -76,7 +76,11 @@ impl Pour {
             .map(|k| {
                 let (layer, slot) = (k / 4, k % 4);
                 let (sx, sy) = [(-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)][slot];
-                [base[0] + sx * half, base[1] + sy * half, base[2] + container.wall + beans.radius + 0.001 + layer as f64 * pitch]
+                [
+                    base[0] + sx * half,
+                    base[1] + sy * half,
+                    base[2] + container.wall + beans.radius + 0.001 + layer as f64 * pitch,
+                ]
             })
             .collect()
     }
@@ -118,16 +122,32 @@ impl Task for Pour {
         STAGES
     }
 
-    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
+    fn build(
+        &mut self,
+        scene: &mut SceneXml,
+        catalog: &Catalog,
+        variant: Variant,
+        rng: &mut ChaCha8Rng,
+    ) {
         let container = catalog.container.sample(variant, rng).clone();
         let bowl = catalog.bowl.sample(variant, rng).clone();
         let (side, sign) = random_side(rng);
         let o = catalog.layout_offset(variant, rng);
-        let c_pos = [rng.random_range(-0.14..-0.06) + o[0], sign * rng.random_range(0.1..0.16) + o[1], TABLE_HEIGHT];
-        let b_pos = [rng.random_range(0.06..0.12) + o[0], sign * rng.random_range(-0.04..0.04) + o[1], TABLE_HEIGHT];
+        let c_pos = [
+            rng.random_range(-0.14..-0.06) + o[0],
+            sign * rng.random_range(0.1..0.16) + o[1],
+            TABLE_HEIGHT,
+        ];
+        let b_pos = [
+            rng.random_range(0.06..0.12) + o[0],
+            sign * rng.random_range(-0.04..0.04) + o[1],
+            TABLE_HEIGHT,
+        ];
         scene.add_body(container.mjcf("container", c_pos, true));
         scene.add_body(bowl.mjcf("bowl", b_pos, true));
-        for (k, p) in Self::bean_positions(&container, &catalog.beans, c_pos).into_iter().enumerate() {
+        for (k, p) in
+            Self::bean_positions(&container, &catalog.beans, c_pos).into_iter().enumerate()
+        {
             scene.add_body(bean_mjcf(k, &catalog.beans, p));
         }
         self.beans = catalog.beans.count;
@@ -140,7 +160,8 @@ impl Task for Pour {
         let body = |n: &str| sim.id(MjtObjBase::mjOBJ_BODY, "body", n);
         self.container_body = body("container")?;
         self.bowl_body = body("bowl")?;
-        self.bean_bodies = (0..self.beans).map(|k| body(&format!("bean_{k}"))).collect::<Result<_>>()?;
+        self.bean_bodies =
+            (0..self.beans).map(|k| body(&format!("bean_{k}"))).collect::<Result<_>>()?;
         self.stages = [false; 4];
         self.settled_for = 0;
         Ok(())
@@ -184,7 +205,10 @@ impl Task for Pour {
         // height above the grasp. Place the tool so that, once tipped, that edge is over the
         // bowl's centre.
         let side_sign = dot(swing, toward).signum();
-        let lip = std::array::from_fn(|i| side_sign * container.radius * swing[i] + if i == 2 { 0.4 * container.height } else { 0.0 });
+        let lip = std::array::from_fn(|i| {
+            side_sign * container.radius * swing[i]
+                + if i == 2 { 0.4 * container.height } else { 0.0 }
+        });
         let lip = mul_vec(&axis_angle(axis, tilt), lip);
         let pour = [b_pos[0] - lip[0], b_pos[1] - lip[1], carry_z];
         plan.arm(side, at(offset(grasp, [0.0, 0.0, 0.09]), rot, 1.0), 14, "approach")

@@ -15,7 +15,9 @@ use super::objects::{Spoon, Vessel};
 use super::{Catalog, Progress, Task, TaskName, Variant, random_side};
 use crate::arm::Side;
 use crate::error::Result;
-use crate::rotation::{axis_angle, column, cross, from_columns, mul, mul_vec, normalize, sub, to_quat, transpose};
+use crate::rotation::{
+    axis_angle, column, cross, from_columns, mul, mul_vec, normalize, sub, to_quat, transpose,
+};
 use crate::scene::{SceneXml, TABLE_HEIGHT};
 use crate::sim::{Pose, Sim};
 
@@ -57,7 +59,8 @@ impl RevolutionCounter {
         let angle = point[1].atan2(point[0]);
         if let Some(last) = self.last_angle {
             // The shortest signed difference: steps are far below half a turn.
-            self.swept += (angle - last + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+            self.swept += (angle - last + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
         }
         self.last_angle = Some(angle);
     }
@@ -120,14 +123,24 @@ impl Task for Stirring {
         STAGES
     }
 
-    fn build(&mut self, scene: &mut SceneXml, catalog: &Catalog, variant: Variant, rng: &mut ChaCha8Rng) {
+    fn build(
+        &mut self,
+        scene: &mut SceneXml,
+        catalog: &Catalog,
+        variant: Variant,
+        rng: &mut ChaCha8Rng,
+    ) {
         let spoon = catalog.spoon.sample(variant, rng).clone();
         let bowl = catalog.bowl.sample(variant, rng).clone();
         let (side, sign) = random_side(rng);
         let o = catalog.layout_offset(variant, rng);
         // The spoon lies along x with its tip toward the far side and its head flat on the
         // table; the handle rises by `slope` to rest on the prop at 0.9 of its length.
-        let tip = [rng.random_range(0.02..0.08) + o[0], sign * rng.random_range(0.12..0.17) + o[1], TABLE_HEIGHT + 0.0045];
+        let tip = [
+            rng.random_range(0.02..0.08) + o[0],
+            sign * rng.random_range(0.12..0.17) + o[1],
+            TABLE_HEIGHT + 0.0045,
+        ];
         let slope = (PROP_HEIGHT / (0.9 * spoon.length)).asin();
         let handle = [-slope.cos(), 0.0, slope.sin()];
         let width = [0.0, 1.0, 0.0];
@@ -140,7 +153,11 @@ impl Task for Stirring {
             TABLE_HEIGHT + prop_half,
         ));
         scene.add_body(spoon.mjcf("spoon", tip, quat));
-        let bowl_pos = [rng.random_range(0.1..0.15) + o[0], -sign * rng.random_range(0.0..0.05) + o[1], TABLE_HEIGHT];
+        let bowl_pos = [
+            rng.random_range(0.1..0.15) + o[0],
+            -sign * rng.random_range(0.0..0.05) + o[1],
+            TABLE_HEIGHT,
+        ];
         scene.add_body(bowl.mjcf("bowl", bowl_pos, true));
         self.spoon = Some(spoon);
         self.bowl = Some(bowl);
@@ -178,7 +195,8 @@ impl Task for Stirring {
         let home = plan.start[side.index()].pose;
         let grip = offset(tip, axis.map(|a| a * GRIP_AT * spoon.length));
         let heading = axis[1].atan2(axis[0]);
-        let rot = jaw_across(heading + std::f64::consts::FRAC_PI_2, std::f64::consts::PI, &home.rot);
+        let rot =
+            jaw_across(heading + std::f64::consts::FRAC_PI_2, std::f64::consts::PI, &home.rot);
         let at = |p, rot, gripper| ArmTarget { pose: Pose { pos: p, rot }, gripper };
         let lift = offset(grip, [0.0, 0.0, 0.12]);
         // Turn about the jaw axis until the handle points straight up: the tip then hangs below
@@ -193,7 +211,8 @@ impl Task for Stirring {
         // Stir the tip on a circle inside the bowl, 1.5 cm above its floor.
         let radius = (bowl.inner() - spoon.head_half_size[0] - 0.02).max(0.015);
         let tip_z = bowl_pos[2] + bowl.wall + 0.015;
-        let tool_at = |tip_xy: [f64; 2], z: f64| [tip_xy[0] - hang[0], tip_xy[1] - hang[1], z - hang[2]];
+        let tool_at =
+            |tip_xy: [f64; 2], z: f64| [tip_xy[0] - hang[0], tip_xy[1] - hang[1], z - hang[2]];
         let start_xy = [bowl_pos[0] + radius, bowl_pos[1]];
         steady_bowl(&mut plan, side.other(), bowl_pos, bowl);
         plan.arm(side, at(offset(grip, [0.0, 0.0, 0.08]), rot, 1.0), 14, "approach")

@@ -24,7 +24,8 @@ pub enum Variant {
 }
 
 impl Variant {
-    pub const ALL: [Variant; 3] = [Variant::InDistribution, Variant::ObjectShift, Variant::SceneShift];
+    pub const ALL: [Variant; 3] =
+        [Variant::InDistribution, Variant::ObjectShift, Variant::SceneShift];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -56,7 +57,9 @@ impl<T> Family<T> {
     }
 
     pub fn sample(&self, variant: Variant, rng: &mut ChaCha8Rng) -> &T {
-        self.for_variant(variant).choose(rng).expect("catalog families are checked non-empty at load")
+        self.for_variant(variant)
+            .choose(rng)
+            .expect("catalog families are checked non-empty at load")
     }
 }
 
@@ -101,15 +104,21 @@ pub struct Catalog {
 impl Catalog {
     /// The catalog the repository ships.
     pub fn builtin() -> Catalog {
-        Catalog::from_toml(CATALOG_TOML, "configs/tasks/variants.toml").expect("the shipped catalog parses")
+        Catalog::from_toml(CATALOG_TOML, "configs/tasks/variants.toml")
+            .expect("the shipped catalog parses")
     }
 
     /// Parses a catalog; `origin` names the file in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Catalog> {
-        let catalog: Catalog = toml::from_str(text).map_err(|e| SimError::Config(format!("{origin}: {e}")))?;
+        let catalog: Catalog =
+            toml::from_str(text).map_err(|e| SimError::Config(format!("{origin}: {e}")))?;
         let families: [(&str, usize, usize); 6] = [
             ("cup", catalog.cup.in_distribution.len(), catalog.cup.object_shift.len()),
-            ("container", catalog.container.in_distribution.len(), catalog.container.object_shift.len()),
+            (
+                "container",
+                catalog.container.in_distribution.len(),
+                catalog.container.object_shift.len(),
+            ),
             ("bowl", catalog.bowl.in_distribution.len(), catalog.bowl.object_shift.len()),
             ("pan", catalog.pan.in_distribution.len(), catalog.pan.object_shift.len()),
             ("rack", catalog.rack.in_distribution.len(), catalog.rack.object_shift.len()),
@@ -117,15 +126,22 @@ impl Catalog {
         ];
         for (family, ind, shift) in families {
             if ind == 0 || shift == 0 {
-                return Err(SimError::Config(format!("{origin}: [{family}] needs instances in both in_distribution and object_shift")));
+                return Err(SimError::Config(format!(
+                    "{origin}: [{family}] needs instances in both in_distribution and object_shift"
+                )));
             }
         }
         let s = &catalog.scene_shift;
         if s.table_rgba.is_empty() || s.wall_rgba.is_empty() || s.floor_rgba.is_empty() {
-            return Err(SimError::Config(format!("{origin}: [scene_shift] colour lists must not be empty")));
+            return Err(SimError::Config(format!(
+                "{origin}: [scene_shift] colour lists must not be empty"
+            )));
         }
         if catalog.beans.count < 10 {
-            return Err(SimError::Config(format!("{origin}: beans.count = {} (pour needs at least 10)", catalog.beans.count)));
+            return Err(SimError::Config(format!(
+                "{origin}: beans.count = {} (pour needs at least 10)",
+                catalog.beans.count
+            )));
         }
         Ok(catalog)
     }
@@ -144,7 +160,9 @@ impl Catalog {
         let tilt = axis_angle(random_unit(rng), rng.random_range(0.0..s.light_angle));
         p.light.dir = normalize(mul_vec(&tilt, normalize(p.light.dir)));
         let intensity = rng.random_range(s.light_intensity[0]..=s.light_intensity[1]);
-        p.light.diffuse = std::array::from_fn(|_| (intensity + rng.random_range(-s.light_tint..=s.light_tint)).clamp(0.05, 1.0));
+        p.light.diffuse = std::array::from_fn(|_| {
+            (intensity + rng.random_range(-s.light_tint..=s.light_tint)).clamp(0.05, 1.0)
+        });
         for cam in [&mut p.high_camera, &mut p.low_camera] {
             jitter_camera(cam, s.camera_pos_jitter, s.camera_angle_jitter, rng);
         }
@@ -174,7 +192,11 @@ impl Catalog {
             let y = rng.random_range(-0.3..0.3);
             let size = rng.random_range(0.015..0.03);
             let rgba: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.1..0.95));
-            let shape = if rng.random_bool(0.5) { format!("type=\"box\" size=\"{size} {size} {size}\"") } else { format!("type=\"sphere\" size=\"{size}\"") };
+            let shape = if rng.random_bool(0.5) {
+                format!("type=\"box\" size=\"{size} {size} {size}\"")
+            } else {
+                format!("type=\"sphere\" size=\"{size}\"")
+            };
             out += &format!(
                 "\n    <geom name=\"distractor_{k}\" {shape} pos=\"{x} {y} {}\" rgba=\"{} {} {} 1\" contype=\"0\" conaffinity=\"0\"/>",
                 TABLE_HEIGHT + size,
@@ -188,7 +210,11 @@ impl Catalog {
 }
 
 fn random_unit(rng: &mut ChaCha8Rng) -> Vec3 {
-    normalize([rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0) + 1e-6])
+    normalize([
+        rng.random_range(-1.0..1.0),
+        rng.random_range(-1.0..1.0),
+        rng.random_range(-1.0..1.0) + 1e-6,
+    ])
 }
 
 /// Moves a camera by up to `pos` metres per axis and turns its view by up to `angle` radians.
