@@ -16,12 +16,26 @@ default:
 setup:
     @bash scripts/setup.sh
 
-# Run every test (unit and integration tests against the real MuJoCo, renderer and files),
-# then `eval-all smoke` end to end with the test build's binary.
-test: setup
-    cargo test --workspace
+# Check formatting and lints, run every test (unit and integration tests against the real
+# MuJoCo, renderer and files), then `eval-all smoke` end to end with the test build's binary.
+test: setup lint-format
+    just _with-clippy cargo test --workspace
     rm -rf {{target}}/eval-all-smoke
     just _eval-all {{target}}/debug/tenma smoke {{target}}/eval-all-smoke --allow-dirty
+
+# rustfmt with the workspace's rustfmt.toml (max width 100); `cargo fmt --all` applies it.
+lint-format:
+    cargo fmt --all --check
+
+# Clippy with warnings as errors on the workspace crates, without building the tests.
+lint: lint-format
+    just _with-clippy cargo test --workspace --no-run
+
+# Runs a cargo command with clippy-driver compiling the workspace crates (as `cargo clippy`
+# does, which hands it its flags in CLIPPY_ARGS): the lints come with the test build itself,
+# where `cargo clippy` would first check every dependency a second time.
+_with-clippy *cmd:
+    CLIPPY_ARGS="-Dwarnings__CLIPPY_HACKERY__" RUSTC_WORKSPACE_WRAPPER=clippy-driver {{cmd}}
 
 # Build the release binary.
 build: setup

@@ -99,7 +99,7 @@ pub struct WorkerSpec {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Episodes {
     /// A main task on the bimanual robot.
-    Main { task: String, variant: String, env: EnvConfig },
+    Main { task: String, variant: String, env: Box<EnvConfig> },
     /// A pretraining task on another embodiment, cameras of `image_size` px (`crate::pretraining`).
     Corpus { robot: String, task: String, image_size: usize },
 }
@@ -177,7 +177,7 @@ pub fn run(
             let what = Episodes::Main {
                 task: task.name().into(),
                 variant: variant.name().into(),
-                env: cfg.clone(),
+                env: Box::new(cfg.clone()),
             };
             let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec {
                 episodes: what.clone(),
@@ -271,7 +271,7 @@ pub fn work(spec: &WorkerSpec) -> Result<()> {
             let task = TaskName::parse(task).with_context(|| format!("unknown task '{task}'"))?;
             let variant =
                 Variant::parse(variant).with_context(|| format!("unknown variant '{variant}'"))?;
-            let mut env = TaskEnv::new(task, variant, env.clone(), Catalog::builtin())
+            let mut env = TaskEnv::new(task, variant, (**env).clone(), Catalog::builtin())
                 .with_context(|| format!("building {}", task.name()))?;
             Box::new(move |seed| record_seed(&mut env, seed, &spec.out))
         }
@@ -400,7 +400,7 @@ mod tests {
         let main = Episodes::Main {
             task: "pick_cup".into(),
             variant: "in_distribution".into(),
-            env: EnvConfig::default(),
+            env: Box::default(),
         };
         let spec = |seeds: Vec<u64>| WorkerSpec { episodes: main.clone(), seeds, out: dir.clone() };
         let counts = std::sync::Mutex::new((0, 0));

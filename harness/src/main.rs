@@ -69,6 +69,7 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+#[allow(clippy::large_enum_variant)] // one value per process, parsed once
 enum Command {
     /// Render the four cameras of the bare scene (`--scene bimanual`) side by side, a contact sheet
     /// of the pretraining robots (`--scene embodiments`: one row each, its cameras at reach's

@@ -171,6 +171,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[allow(clippy::needless_range_loop)] // indices read as the matrix algebra they spell
     fn cholesky_solves_a_known_system() {
         let mut a = vec![vec![0.0; 6]; 6];
         for i in 0..6 {

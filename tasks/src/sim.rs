@@ -170,17 +170,17 @@ impl Sim {
     /// Places an arm's joints directly (no dynamics), with zero velocity; call `forward` after.
     pub fn set_arm_qpos(&mut self, side: Side, q: &[f64; DOF]) {
         let index = self.arms[side.index()].clone();
-        for i in 0..DOF {
-            self.data.qpos_mut()[index.qpos[i]] = q[i];
+        for (i, &qi) in q.iter().enumerate() {
+            self.data.qpos_mut()[index.qpos[i]] = qi;
             self.data.qvel_mut()[index.dof[i]] = 0.0;
-            self.data.ctrl_mut()[index.actuators[i]] = q[i];
+            self.data.ctrl_mut()[index.actuators[i]] = qi;
         }
     }
     pub fn set_arm_ctrl(&mut self, side: Side, q: &[f64; DOF]) {
         let index = &self.arms[side.index()];
         let ctrl = self.data.ctrl_mut();
-        for i in 0..DOF {
-            ctrl[index.actuators[i]] = q[i];
+        for (&a, &qi) in index.actuators.iter().zip(q) {
+            ctrl[a] = qi;
         }
     }
     /// `open` in [0, 1]: 0 closes the jaw, 1 opens it fully.

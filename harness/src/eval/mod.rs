@@ -12,6 +12,7 @@ pub mod probe;
 pub mod readout;
 pub mod recording;
 
+use std::collections::hash_map::Entry;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -235,7 +236,7 @@ pub fn run(
             bar.inc(1);
             // Without a terminal the bar is hidden: say where the eval is every tenth.
             let tenth = (all.len() as u64 / 10).max(1);
-            if bar.is_hidden() && bar.position() % tenth == 0 {
+            if bar.is_hidden() && bar.position().is_multiple_of(tenth) {
                 tracing::info!(
                     "eval {}/{} episodes ({:.0?}); successes this run: {}",
                     bar.position(),
@@ -382,14 +383,16 @@ fn task_env<'e>(
     rendered: bool,
 ) -> Result<&'e mut TaskEnv> {
     let key = (job.task, job.variant, rendered);
-    if !envs.contains_key(&key) {
-        let mut cfg = exp.config.demos.env();
-        if !rendered {
-            cfg.cameras.clear();
+    Ok(match envs.entry(key) {
+        Entry::Occupied(e) => e.into_mut(),
+        Entry::Vacant(e) => {
+            let mut cfg = exp.config.demos.env();
+            if !rendered {
+                cfg.cameras.clear();
+            }
+            e.insert(TaskEnv::new(job.task, job.variant, cfg, catalog.clone())?)
         }
-        envs.insert(key, TaskEnv::new(job.task, job.variant, cfg, catalog.clone())?);
-    }
-    Ok(envs.get_mut(&key).expect("inserted above"))
+    })
 }
 
 /// How a rollout ended.

@@ -26,7 +26,7 @@ pub fn exp(x: f32) -> f32 {
     let p = p * r + 8.333_452e-3;
     let p = p * r + 4.166_579_6e-2;
     let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let p = p * r + 5e-1;
     let er = p * r * r + r + 1.0;
     // Wrapping (never actually wrapping) so that overflow checks, on in test builds, do not
     // keep the loop from vectorising.

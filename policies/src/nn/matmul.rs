@@ -95,17 +95,17 @@ impl Operand {
     fn of(rows: usize, cols: usize, row_stride: usize, col_stride: usize) -> Option<Operand> {
         // A dimension of size 1 has no meaningful stride: any leading dimension reads it.
         let row_major =
-            (col_stride == 1 || cols == 1).then(|| if rows == 1 { cols } else { row_stride });
+            (col_stride == 1 || cols == 1).then_some(if rows == 1 { cols } else { row_stride });
         if let Some(ld) = row_major.filter(|&ld| ld >= cols.max(1)) {
             return Some(Operand { trans: NO_TRANS, ld });
         }
         let col_major =
-            (row_stride == 1 || rows == 1).then(|| if cols == 1 { rows } else { col_stride });
+            (row_stride == 1 || rows == 1).then_some(if cols == 1 { rows } else { col_stride });
         col_major.filter(|&ld| ld >= rows.max(1)).map(|ld| Operand { trans: TRANS, ld })
     }
 }
 
-fn f32_storage<'a>(s: &'a CpuStorage) -> Result<&'a [f32]> {
+fn f32_storage(s: &CpuStorage) -> Result<&[f32]> {
     match s {
         CpuStorage::F32(v) => Ok(v),
         _ => candle_core::bail!("matmul: only f32 on the CPU"),
@@ -184,6 +184,9 @@ impl CustomOp2 for MatMul {
         once_single_threaded();
         let out = Out(dst.as_mut_ptr());
         let run = |t: &Task| {
+            // Rebinding makes the closure capture the whole `Out` (Sync) rather than its raw
+            // pointer field alone (not Sync), which edition 2021's field captures would do.
+            #[allow(clippy::redundant_locals)]
             let out = out;
             // SAFETY: the operand descriptions were checked against the layouts above, so sgemm
             // reads inside `a` and `b`; task t writes rows of `dst` no other task writes.
