@@ -62,6 +62,22 @@ expert-check episodes="100": build
 demos task variant episodes out: build
     {{target}}/release/tenma demos --task {{task}} --variant {{variant}} --episodes {{episodes}} --out {{out}}
 
+# LeRobot interop: records smoke demos, exports them with `tenma export lerobot` and opens the
+# export with LeRobot 0.4.4's LeRobotDataset (scripts/lerobot_check.py), checking every value
+# against the MCAP source. LeRobot (with PyPI's torch, several GB) goes into .venv-interop.
+test-interop: build
+    just _interop {{target}}/release/tenma {{target}}/interop
+
+_interop bin dir:
+    if ! .venv-interop/bin/python -c 'import lerobot, mcap_ros2' 2>/dev/null; then \
+        python3 -m venv .venv-interop && nice -n 10 .venv-interop/bin/pip install --progress-bar off \
+            lerobot==0.4.4 mcap==1.6.0 mcap-ros2-support==0.6.0; fi
+    rm -rf {{dir}}
+    {{bin}} demos --task pick_cup --episodes 2 --image-size 32 --out {{dir}}/demos
+    {{bin}} demos --task pour --episodes 1 --image-size 32 --out {{dir}}/demos
+    {{bin}} export lerobot --demos {{dir}}/demos --out {{dir}}/lerobot
+    HF_HUB_OFFLINE=1 .venv-interop/bin/python scripts/lerobot_check.py {{dir}}/lerobot --demos {{dir}}/demos
+
 # Benchmarks: `just bench env`, `just bench policy` (quick and paper sizes; with a PyTorch reference
 # when $TENMA_BENCH_PYTHON names a python with torch). Ratios are measured in one run.
 bench what="env": build

@@ -14,6 +14,7 @@ mod dataset;
 mod demos;
 mod eval;
 mod expert_check;
+mod export;
 mod fsutil;
 mod pipeline;
 mod policy_bench;
@@ -296,6 +297,11 @@ enum Command {
         #[arg(long)]
         same_proprio: bool,
     },
+    /// Recorded demonstrations in another dataset format: `tenma export lerobot`.
+    Export {
+        #[command(subcommand)]
+        what: export::Export,
+    },
     /// Benchmarks, printed as tables with ratios measured side by side in one run.
     Bench {
         #[command(subcommand)]
@@ -349,6 +355,7 @@ fn main() -> ExitCode {
             (None, _) => render::scene(seed, size, &out),
         },
         Command::Bench { what } => bench::run(what),
+        Command::Export { what } => export::run(what),
         Command::Train { profile, config, policy, demos, out, steps, pretrain, from } => {
             let stage = match (&from, pretrain) {
                 (Some(dir), _) => train::trainer::Stage::FineTune { from: dir },

@@ -1,0 +1,113 @@
+#!/usr/bin/env python3
+"""Opens a `tenma export lerobot` folder with LeRobot's own loader and checks it against the MCAP
+episodes it was made from.
+
+The source values come from the MCAP files themselves, decoded with the reference `mcap` and
+`mcap-ros2-support` readers (not from the export, and not through our Rust reader), so the check
+covers the whole path: our MCAP writer, our exporter, LeRobot's reader. Checked: frame and
+episode counts, episode boundaries, task strings, timestamps, and that every state, action and
+camera pixel LeRobot returns equals the recorded one. Exits non-zero on any mismatch.
+
+    scripts/lerobot_check.py DATASET --demos DEMOS
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+
+def read_mcap(path):
+    """(metadata, proprio [T, P], action [T, A], {camera: uint8 [T, H, W, 3]}) of one episode."""
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}["episode"]
+        cameras = json.loads(meta["cameras"])
+        proprio, action, images = [], [], {c: [] for c in cameras}
+        for m in reader.iter_decoded_messages(log_time_order=True):
+            topic, msg = m.channel.topic, m.decoded_message
+            if topic == "/proprio":
+                proprio.append(np.array(msg.position, dtype=np.float32))
+            elif topic == "/action":
+                action.append(np.array(msg.position, dtype=np.float32))
+            elif topic.startswith("/camera/"):
+                rgb = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.width, 3)
+                images[topic.removeprefix("/camera/")].append(rgb)
+    return meta, np.stack(proprio), np.stack(action), {c: np.stack(v) for c, v in images.items()}
+
+
+def check(dataset_dir, demos_dir):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    problems = []
+
+    def expect(ok, what):
+        if not ok:
+            problems.append(what)
+
+    files = sorted(Path(demos_dir).glob("*.mcap"))
+    source = [read_mcap(f) for f in files]
+    ds = LeRobotDataset(repo_id="tenma/smoke", root=dataset_dir)
+    total = sum(len(p) for _, p, _, _ in source)
+    print(f"LeRobotDataset: {ds.num_episodes} episodes, {ds.num_frames} frames, fps {ds.fps}, "
+          f"features {sorted(ds.features)}")
+    expect(ds.num_episodes == len(source), f"{ds.num_episodes} episodes, {len(source)} MCAP files")
+    expect(len(ds) == total, f"{len(ds)} frames, the MCAP files hold {total}")
+
+    start = 0
+    for e, (f, (meta, proprio, action, images)) in enumerate(zip(files, source)):
+        n = len(proprio)
+        ep = ds.meta.episodes[e]
+        bounds = (ep["dataset_from_index"], ep["dataset_to_index"], ep["length"])
+        expect(bounds == (start, start + n, n), f"episode {e} ({f.name}): bounds {bounds}, expected {(start, start + n, n)}")
+        expect(list(ep["tasks"]) == [meta["prompt"]], f"episode {e}: tasks {ep['tasks']}, prompt {meta['prompt']!r}")
+        mismatched = set()
+        for k in range(n):
+            item = ds[start + k]
+            if item["task"] != meta["prompt"]:
+                mismatched.add(f"task {item['task']!r}")
+            if (item["episode_index"].item(), item["frame_index"].item(), item["index"].item()) != (e, k, start + k):
+                mismatched.add("episode_index/frame_index/index")
+            if abs(item["timestamp"].item() - k / ds.fps) > 1e-4:
+                mismatched.add(f"timestamp {item['timestamp'].item()} at frame {k}")
+            if not np.array_equal(item["observation.state"].numpy(), proprio[k]):
+                mismatched.add("observation.state")
+            if not np.array_equal(item["action"].numpy(), action[k]):
+                mismatched.add("action")
+            for camera, frames in images.items():
+                # LeRobot returns images as float CHW in [0, 1] (PIL -> ToTensor: byte / 255).
+                pixels = (item[f"observation.images.{camera}"].numpy() * 255).round().astype(np.uint8)
+                if not np.array_equal(pixels.transpose(1, 2, 0), frames[k]):
+                    mismatched.add(f"observation.images.{camera}")
+        for m in sorted(mismatched):
+            problems.append(f"episode {e} ({f.name}): {m} differs from the MCAP")
+        print(f"episode {e} ({f.name}): frames {start}..{start + n}, task {meta['prompt']!r}, "
+              f"{n} frames x (state {proprio.shape[1]}, action {action.shape[1]}, "
+              f"{len(images)} cameras {next(iter(images.values())).shape[1:3]}): "
+              f"{'equal' if not mismatched else 'DIFFERENT'}")
+        start += n
+
+    stats = ds.meta.stats
+    expect(stats is not None and int(stats["observation.state"]["count"][0]) == total,
+           "stats.json: observation.state count is not the frame count")
+    return problems
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", help="the folder `tenma export lerobot --out` wrote")
+    parser.add_argument("--demos", required=True, help="the MCAP folder it was exported from")
+    args = parser.parse_args()
+    problems = check(args.dataset, args.demos)
+    for p in problems:
+        print("MISMATCH:", p)
+    print("lerobot_check:", "FAILED" if problems else "OK: LeRobot 0.4.4 reads the MCAP values back exactly")
+    sys.exit(1 if problems else 0)
+
+
+if __name__ == "__main__":
+    main()
