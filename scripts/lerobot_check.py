@@ -6,7 +6,9 @@ The source values come from the MCAP files themselves, decoded with the referenc
 `mcap-ros2-support` readers (not from the export, and not through our Rust reader), so the check
 covers the whole path: our MCAP writer, our exporter, LeRobot's reader. Checked: frame and
 episode counts, episode boundaries, task strings, timestamps, and that every state, action and
-camera pixel LeRobot returns equals the recorded one. Exits non-zero on any mismatch.
+camera pixel LeRobot returns equals the recorded one; and that meta/stats.json holds what LeRobot's
+own `compute_stats` (per episode, then `aggregate_stats`) makes of the same source values.
+Exits non-zero on any mismatch.
 
     scripts/lerobot_check.py DATASET --demos DEMOS
 """
@@ -91,9 +93,60 @@ def check(dataset_dir, demos_dir):
               f"{'equal' if not mismatched else 'DIFFERENT'}")
         start += n
 
-    stats = ds.meta.stats
-    expect(stats is not None and int(stats["observation.state"]["count"][0]) == total,
-           "stats.json: observation.state count is not the frame count")
+    problems += check_stats(ds, source)
+    return problems
+
+
+def check_stats(ds, source):
+    """Compares stats.json with LeRobot's statistics of the source arrays, computed as its
+    `save_episode` does: `compute_episode_stats` per episode (images: the sampled frames, / 255),
+    then `aggregate_stats`. The arrays are given to it as float64: on float32 arrays LeRobot
+    accumulates in float32 (std from E[x^2] - E[x]^2 loses digits where |mean| >> std), which
+    would compare float32 rounding rather than the computation."""
+    from lerobot.datasets.compute_stats import aggregate_stats, get_feature_stats, sample_indices
+
+    tasks = []
+    episodes, start = [], 0
+    for e, (meta, proprio, action, images) in enumerate(source):
+        n = len(proprio)
+        if meta["prompt"] not in tasks:
+            tasks.append(meta["prompt"])
+        scalars = {
+            "timestamp": (np.arange(n) / ds.fps).astype(np.float32),
+            "frame_index": np.arange(n),
+            "episode_index": np.full(n, e),
+            "index": np.arange(start, start + n),
+            "task_index": np.full(n, tasks.index(meta["prompt"])),
+        }
+        stats = {k: get_feature_stats(v.astype(np.float64), axis=0, keepdims=True) for k, v in scalars.items()}
+        stats["observation.state"] = get_feature_stats(proprio.astype(np.float64), axis=0, keepdims=False)
+        stats["action"] = get_feature_stats(action.astype(np.float64), axis=0, keepdims=False)
+        for camera, frames in images.items():
+            # float64, not LeRobot's uint8: its running stats square uint8 pixels, which wrap
+            # around at 256 (0.4.4 gives std 0 for pixels of 0 and 200), and we write the true std.
+            sampled = frames[sample_indices(n)].transpose(0, 3, 1, 2).astype(np.float64)
+            s = get_feature_stats(sampled, axis=(0, 2, 3), keepdims=True)
+            stats[f"observation.images.{camera}"] = {
+                k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in s.items()
+            }
+        episodes.append(stats)
+        start += n
+    expected = aggregate_stats(episodes)
+    problems = []
+    for feature in sorted(expected):
+        ours = ds.meta.stats[feature]
+        worst = 0.0
+        for key, want in sorted(expected[feature].items()):
+            got = np.asarray(ours.get(key), dtype=np.float64)
+            want = np.asarray(want, dtype=np.float64)
+            if got.shape != want.shape:
+                problems.append(f"stats.json {feature}/{key}: shape {got.shape}, LeRobot's {want.shape}")
+                continue
+            tol = 1e-9 + 1e-7 * np.abs(want)
+            worst = max(worst, float(np.max(np.abs(got - want))))
+            if np.any(np.abs(got - want) > tol):
+                problems.append(f"stats.json {feature}/{key}: {got.ravel()[:4]}..., LeRobot's {want.ravel()[:4]}...")
+        print(f"stats {feature}: {sorted(ours)} agree with LeRobot's compute_stats (largest difference {worst:.2e})")
     return problems
 
 

@@ -23,7 +23,7 @@ use serde_json::{Value, json};
 use tasks::{EpisodeRecord, Image};
 
 use super::parquet::{Column, TableWriter};
-use super::stats::{ImageMoments, Moments, sample_indices};
+use super::stats::{Moments, sample_indices};
 use crate::dataset::read_episode;
 
 /// The format version LeRobot checks before loading (`CODEBASE_VERSION`).
@@ -58,11 +58,12 @@ pub fn export(demos: &Path, out: &Path, fps: Option<u32>) -> Result<Summary> {
         // Left by an earlier run of a process with our id; nothing else writes there.
         std::fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
     }
-    let written = write_dataset(&files, &tmp, fps).and_then(|summary| {
-        std::fs::rename(&tmp, out)
-            .with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
-        Ok(summary)
-    });
+    let written =
+        write_dataset(&files, &tmp, fps, DATA_FILE_SIZE_IN_MB << 20).and_then(|summary| {
+            std::fs::rename(&tmp, out)
+                .with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
+            Ok(summary)
+        });
     if written.is_err() {
         // The partial folder is garbage whatever failed; the first error is the one to report.
         let _ = std::fs::remove_dir_all(&tmp);
@@ -238,9 +239,11 @@ struct Dataset {
     data: TableWriter,
     chunk: usize,
     file: usize,
+    /// The size at which a data file is closed after its current episode.
+    file_bytes: u64,
     state: Moments,
     action: Moments,
-    images: Vec<ImageMoments>,
+    images: Vec<Moments>,
     /// timestamp, frame_index, episode_index, index, task_index.
     scalars: [Moments; 5],
 }
@@ -261,18 +264,19 @@ fn png(image: &Image) -> Result<Vec<u8>> {
 }
 
 impl Dataset {
-    fn new(root: &Path, first: &EpisodeRecord, fps: Option<u32>) -> Result<Self> {
+    fn new(root: &Path, first: &EpisodeRecord, fps: Option<u32>, file_bytes: u64) -> Result<Self> {
         let layout = Layout::of(first);
         let fps = layout.fps(fps)?;
         Ok(Dataset {
             root: root.to_path_buf(),
             fps,
             data: data_file(root, 0, 0)?,
+            file_bytes,
             chunk: 0,
             file: 0,
             state: Moments::new(layout.proprio_names.len()),
             action: Moments::new(layout.action_names.len()),
-            images: layout.cameras.iter().map(|_| ImageMoments::new()).collect(),
+            images: layout.cameras.iter().map(|_| Moments::new(3)).collect(),
             scalars: std::array::from_fn(|_| Moments::new(1)),
             layout,
             tasks: vec![],
@@ -319,9 +323,16 @@ impl Dataset {
             // The file name `datasets` keeps for an embedded image: LeRobot's frame file name.
             let paths: Vec<String> = (0..n).map(|k| format!("frame-{k:06}.png")).collect();
             columns.push(Column::images(&format!("{IMAGE_PREFIX}{camera}"), &pngs, &paths)?);
-            for &k in &sample_indices(n) {
-                self.images[c].add(&ep.frames[k].images[c]);
+            let sampled = sample_indices(n);
+            let mut channels = vec![vec![]; 3];
+            for &k in &sampled {
+                for px in ep.frames[k].images[c].rgb.chunks_exact(3) {
+                    for (channel, &v) in channels.iter_mut().zip(px) {
+                        channel.push(f64::from(v));
+                    }
+                }
             }
+            self.images[c].add_episode(&channels, sampled.len() as u64);
         }
         let ints = |f: &dyn Fn(usize) -> usize| (0..n).map(|k| f(k) as i64).collect::<Vec<_>>();
         let scalar_columns: [(&str, Vec<f64>); 5] = [
@@ -338,14 +349,17 @@ impl Dataset {
         columns.push(Column::i64("task_index", ints(&|_| task_index)));
         self.data.write(columns)?;
 
-        for f in &ep.frames {
-            self.state.add(f.proprio.iter().map(|&v| f64::from(v)));
-            self.action.add(f.action.iter().map(|&v| f64::from(v)));
-        }
-        for (m, (_, values)) in self.scalars.iter_mut().zip(&scalar_columns) {
-            for &v in values {
-                m.add([v]);
-            }
+        // Per dimension, this episode's values (LeRobot's statistics are per episode, pooled).
+        let dims = |values: &dyn Fn(&tasks::Frame) -> &[f32], width: usize| -> Vec<Vec<f64>> {
+            (0..width)
+                .map(|d| ep.frames.iter().map(|f| f64::from(values(f)[d])).collect())
+                .collect()
+        };
+        let (p, a) = (self.layout.proprio_names.len(), self.layout.action_names.len());
+        self.state.add_episode(&dims(&|f| f.proprio.as_slice(), p), n as u64);
+        self.action.add_episode(&dims(&|f| f.action.as_slice(), a), n as u64);
+        for (m, (_, values)) in self.scalars.iter_mut().zip(scalar_columns) {
+            m.add_episode(&[values], n as u64);
         }
         self.episodes.push(EpisodeRow {
             task: ep.meta.prompt.clone(),
@@ -355,7 +369,7 @@ impl Dataset {
             file: self.file,
         });
         self.frames += n;
-        if self.data.bytes() >= DATA_FILE_SIZE_IN_MB * 1024 * 1024 {
+        if self.data.bytes() >= self.file_bytes {
             self.next_data_file()?;
         }
         Ok(())
@@ -438,7 +452,7 @@ impl Dataset {
         stats.insert(STATE.to_string(), self.state.to_json());
         stats.insert(ACTION.to_string(), self.action.to_json());
         for (camera, m) in self.layout.cameras.iter().zip(&self.images) {
-            stats.insert(format!("{IMAGE_PREFIX}{camera}"), m.to_json());
+            stats.insert(format!("{IMAGE_PREFIX}{camera}"), m.to_image_json());
         }
         for (key, m) in ["timestamp", "frame_index", "episode_index", "index", "task_index"]
             .iter()
@@ -488,8 +502,14 @@ fn write_json(path: &Path, value: &Value) -> Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Reads the episodes one at a time (a dataset can exceed memory) into a dataset at `root`.
-fn write_dataset(files: &[PathBuf], root: &Path, fps: Option<u32>) -> Result<Summary> {
+/// Reads the episodes one at a time (a dataset can exceed memory) into a dataset at `root`,
+/// starting a new data file once one holds `file_bytes`.
+fn write_dataset(
+    files: &[PathBuf],
+    root: &Path,
+    fps: Option<u32>,
+    file_bytes: u64,
+) -> Result<Summary> {
     std::fs::create_dir_all(root).with_context(|| format!("creating {}", root.display()))?;
     let bar = ProgressBar::new(files.len() as u64).with_style(
         ProgressStyle::with_template(
@@ -500,8 +520,8 @@ fn write_dataset(files: &[PathBuf], root: &Path, fps: Option<u32>) -> Result<Sum
     let (first, rest) = files.split_first().expect("episode_files returns at least one");
     let ep = read_episode(first)?;
     // The first episode sets the layout every other one must share.
-    let mut dataset =
-        Dataset::new(root, &ep, fps).with_context(|| format!("episode {}", first.display()))?;
+    let mut dataset = Dataset::new(root, &ep, fps, file_bytes)
+        .with_context(|| format!("episode {}", first.display()))?;
     dataset.add(first, &ep)?;
     bar.inc(1);
     for path in rest {
@@ -800,6 +820,30 @@ mod tests {
         let sampled: usize = source.iter().map(|e| sample_indices(e.frames.len()).len()).sum();
         assert_eq!(image_stats["count"], json!([sampled]));
         assert_eq!(image_stats["mean"].as_array().unwrap().len(), 3);
+        std::fs::remove_dir_all(root)?;
+        Ok(())
+    }
+
+    #[test]
+    fn lerobot_export_rolls_data_files_over_at_the_size_limit() -> Result<()> {
+        let files = episode_files(demos())?;
+        let root = temp("rollover");
+        // A 1-byte limit: every episode closes its file, as 100 MB of episodes would.
+        let summary = write_dataset(&files, &root, None, 1)?;
+        let (eps, _) = read_parquet(&root.join("meta/episodes/chunk-000/file-000.parquet"));
+        let n = files.len() as i64;
+        assert_eq!(i64s(&eps["data/file_index"]), (0..n).collect::<Vec<_>>());
+        assert_eq!(i64s(&eps["data/chunk_index"]), vec![0; files.len()]);
+        let mut from = 0;
+        for (e, len) in i64s(&eps["length"]).into_iter().enumerate() {
+            let (data, _) = read_parquet(&root.join(format!("data/chunk-000/file-{e:03}.parquet")));
+            assert_eq!(i64s(&data["index"]), (from..from + len).collect::<Vec<_>>());
+            from += len;
+        }
+        assert_eq!(from as usize, summary.frames);
+        // The file opened after the last episode stays unwritten.
+        let names = std::fs::read_dir(root.join("data/chunk-000"))?.count();
+        assert_eq!(names, files.len());
         std::fs::remove_dir_all(root)?;
         Ok(())
     }

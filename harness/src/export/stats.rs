@@ -1,107 +1,150 @@
-//! `meta/stats.json`: per-feature min, max, mean, std and count, as LeRobot 0.4.4 computes them
-//! (`lerobot/datasets/compute_stats.py`), so that its normalizers read the same numbers.
+//! `meta/stats.json`: per-feature min, max, mean, std, count and quantiles q01..q99, as LeRobot
+//! 0.4.4 computes them (`lerobot/datasets/compute_stats.py`), so that its normalizers (mean/std,
+//! min/max or quantiles) read the same numbers.
 //!
-//! LeRobot computes each episode's statistics and pools them, count-weighted: the pooled mean
-//! and (population) variance are exactly those of all the values together, so we accumulate
-//! sums over the whole dataset instead. Images: per channel, scaled to [0, 1], over the frames
-//! LeRobot samples from each episode (`sample_indices`), its count the number of sampled frames.
-//! Its histogram quantiles (q01..q99) are not written.
+//! LeRobot computes each episode's statistics and pools them, count-weighted. The pooled mean
+//! and (population) variance are exactly those of all values together, so those are running
+//! sums over the whole dataset; its quantiles are estimated per episode (a 5000-bin histogram
+//! between the episode's min and max) and averaged count-weighted, which is what we do too.
+//! Images: per channel, scaled to [0, 1], over the frames LeRobot samples from each episode
+//! (`sample_indices`), the count being the number of sampled frames.
+//!
+//! Two deliberate differences: we compute in f64 where LeRobot keeps float32 data in float32
+//! (numbers agree to float32 rounding), and image std is the true one, where LeRobot 0.4.4
+//! squares uint8 pixels in uint8 (they wrap around at 256: pixels of 0 and 200 give std 0).
 
 use serde_json::{Value, json};
-use tasks::Image;
 
-/// Running sums of one vector feature.
+/// LeRobot's `DEFAULT_QUANTILES` and their keys.
+const QUANTILES: [(&str, f64); 5] =
+    [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)];
+/// `RunningQuantileStats`' `num_quantile_bins`.
+const BINS: usize = 5000;
+
+/// Statistics of one feature of `dims` dimensions, episode by episode.
 pub struct Moments {
+    /// LeRobot's count: frames (vectors) or sampled frames (images).
     count: u64,
+    /// Values seen per dimension (frames, or pixels of the sampled frames).
+    values: u64,
     sum: Vec<f64>,
     sum_sq: Vec<f64>,
     min: Vec<f64>,
     max: Vec<f64>,
+    /// Per dimension, the episodes' quantiles times their count.
+    weighted_quantiles: Vec<[f64; 5]>,
 }
 
 impl Moments {
-    pub fn new(width: usize) -> Self {
+    pub fn new(dims: usize) -> Self {
         Moments {
             count: 0,
-            sum: vec![0.0; width],
-            sum_sq: vec![0.0; width],
-            min: vec![f64::INFINITY; width],
-            max: vec![f64::NEG_INFINITY; width],
+            values: 0,
+            sum: vec![0.0; dims],
+            sum_sq: vec![0.0; dims],
+            min: vec![f64::INFINITY; dims],
+            max: vec![f64::NEG_INFINITY; dims],
+            weighted_quantiles: vec![[0.0; 5]; dims],
         }
     }
 
-    /// Adds one frame's value (`width` numbers).
-    pub fn add(&mut self, values: impl IntoIterator<Item = f64>) {
-        self.count += 1;
-        for (i, v) in values.into_iter().enumerate() {
-            self.sum[i] += v;
-            self.sum_sq[i] += v * v;
-            self.min[i] = self.min[i].min(v);
-            self.max[i] = self.max[i].max(v);
-        }
-    }
-
-    /// `{min, max, mean, std, count}` with each statistic a list of `width` numbers.
-    pub fn to_json(&self) -> Value {
-        let n = self.count as f64;
-        let mean: Vec<f64> = self.sum.iter().map(|s| s / n).collect();
-        // Population deviation, clamped at 0 against rounding, as LeRobot's running stats do.
-        let std: Vec<f64> =
-            self.sum_sq.iter().zip(&mean).map(|(q, m)| (q / n - m * m).max(0.0).sqrt()).collect();
-        json!({"min": self.min, "max": self.max, "mean": mean, "std": std, "count": [self.count]})
-    }
-}
-
-/// Exact per-channel sums of the sampled frames of one camera (pixels are whole numbers).
-pub struct ImageMoments {
-    images: u64,
-    pixels: u64,
-    sum: [u64; 3],
-    sum_sq: [u64; 3],
-    min: [u8; 3],
-    max: [u8; 3],
-}
-
-impl ImageMoments {
-    pub fn new() -> Self {
-        ImageMoments {
-            images: 0,
-            pixels: 0,
-            sum: [0; 3],
-            sum_sq: [0; 3],
-            min: [u8::MAX; 3],
-            max: [0; 3],
-        }
-    }
-
-    pub fn add(&mut self, image: &Image) {
-        self.images += 1;
-        for px in image.rgb.chunks_exact(3) {
-            self.pixels += 1;
-            for (c, &v) in px.iter().enumerate() {
-                self.sum[c] += u64::from(v);
-                self.sum_sq[c] += u64::from(v) * u64::from(v);
-                self.min[c] = self.min[c].min(v);
-                self.max[c] = self.max[c].max(v);
+    /// Adds one episode: `columns[d]` holds dimension d's values, `count` LeRobot's count.
+    pub fn add_episode(&mut self, columns: &[Vec<f64>], count: u64) {
+        self.count += count;
+        self.values += columns.first().map_or(0, |c| c.len() as u64);
+        for (d, column) in columns.iter().enumerate() {
+            for &v in column {
+                self.sum[d] += v;
+                self.sum_sq[d] += v * v;
+                self.min[d] = self.min[d].min(v);
+                self.max[d] = self.max[d].max(v);
+            }
+            for (w, q) in self.weighted_quantiles[d].iter_mut().zip(episode_quantiles(column)) {
+                *w += q * count as f64;
             }
         }
     }
 
-    /// Statistics of shape (3, 1, 1) in [0, 1], as LeRobot stores image statistics.
+    /// The statistics as LeRobot's `serialize_dict` writes them, each a list over dimensions.
     pub fn to_json(&self) -> Value {
-        let n = self.pixels as f64;
-        let channel = |f: &dyn Fn(usize) -> f64| -> Vec<Vec<Vec<f64>>> {
-            (0..3).map(|c| vec![vec![f(c)]]).collect()
-        };
-        let mean = |c: usize| self.sum[c] as f64 / n;
-        json!({
-            "min": channel(&|c| f64::from(self.min[c]) / 255.0),
-            "max": channel(&|c| f64::from(self.max[c]) / 255.0),
-            "mean": channel(&|c| mean(c) / 255.0),
-            "std": channel(&|c| (self.sum_sq[c] as f64 / n - mean(c) * mean(c)).max(0.0).sqrt() / 255.0),
-            "count": [self.images],
-        })
+        self.json_with(1.0, |v| json!(v))
     }
+
+    /// Image statistics: of shape (3, 1, 1), pixel values scaled to [0, 1].
+    pub fn to_image_json(&self) -> Value {
+        self.json_with(255.0, |v| json!(v.iter().map(|&c| [[c]]).collect::<Vec<_>>()))
+    }
+
+    fn json_with(&self, scale: f64, shape: impl Fn(Vec<f64>) -> Value) -> Value {
+        let n = self.values as f64;
+        let scaled = |v: &[f64]| v.iter().map(|x| x / scale).collect::<Vec<_>>();
+        let mean: Vec<f64> = self.sum.iter().map(|s| s / n).collect();
+        // Population deviation, clamped at 0 against rounding, as LeRobot's running stats do.
+        let std: Vec<f64> =
+            self.sum_sq.iter().zip(&mean).map(|(q, m)| (q / n - m * m).max(0.0).sqrt()).collect();
+        let mut out = serde_json::Map::new();
+        out.insert("min".into(), shape(scaled(&self.min)));
+        out.insert("max".into(), shape(scaled(&self.max)));
+        out.insert("mean".into(), shape(scaled(&mean)));
+        out.insert("std".into(), shape(scaled(&std)));
+        out.insert("count".into(), json!([self.count]));
+        for (i, (key, _)) in QUANTILES.iter().enumerate() {
+            let q: Vec<f64> =
+                self.weighted_quantiles.iter().map(|w| w[i] / self.count as f64).collect();
+            out.insert(key.to_string(), shape(scaled(&q)));
+        }
+        Value::Object(out)
+    }
+}
+
+/// One episode's quantiles of one dimension as `RunningQuantileStats` estimates them: a
+/// histogram of `BINS` bins from min - 1e-10 to max + 1e-10, interpolated within the bin where
+/// the cumulative count reaches q * n. Under two values LeRobot gives the mean instead.
+fn episode_quantiles(values: &[f64]) -> [f64; 5] {
+    let n = values.len();
+    if n < 2 {
+        let mean = values.iter().sum::<f64>() / n.max(1) as f64;
+        return [mean; 5];
+    }
+    let min = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (lo, hi) = (min - 1e-10, max + 1e-10);
+    // np.linspace: start + i * step, the last edge exactly `hi`.
+    let step = (hi - lo) / BINS as f64;
+    let edge = |i: usize| if i == BINS { hi } else { lo + i as f64 * step };
+    let mut cumsum = vec![0u64; BINS];
+    for &v in values {
+        // np.histogram's bins: [edge(b), edge(b + 1)), the last one closed.
+        let mut b = (((v - lo) / step) as usize).min(BINS - 1);
+        if v < edge(b) {
+            b -= 1;
+        } else if b + 1 < BINS && v >= edge(b + 1) {
+            b += 1;
+        }
+        cumsum[b] += 1;
+    }
+    let mut total = 0;
+    for c in &mut cumsum {
+        total += *c;
+        *c = total;
+    }
+    QUANTILES.map(|(_, q)| {
+        let target = q * n as f64;
+        // np.searchsorted (left): the first bin whose cumulative count reaches the target.
+        let idx = cumsum.partition_point(|&c| (c as f64) < target);
+        if idx == 0 {
+            return edge(0);
+        }
+        if idx >= BINS {
+            return edge(BINS);
+        }
+        let before = cumsum[idx - 1] as f64;
+        let in_bin = cumsum[idx] as f64 - before;
+        if in_bin == 0.0 {
+            return edge(idx);
+        }
+        edge(idx) + (target - before) / in_bin * (edge(idx + 1) - edge(idx))
+    })
 }
 
 /// The frames of an episode of `len` LeRobot computes image statistics over:
@@ -137,14 +180,34 @@ mod tests {
     }
 
     #[test]
-    fn lerobot_moments_are_population_statistics() {
+    fn lerobot_moments_pool_episodes_as_lerobot_does() {
         let mut m = Moments::new(2);
-        for v in [[1.0, -2.0], [3.0, -2.0]] {
-            m.add(v);
-        }
-        assert_eq!(
-            m.to_json(),
-            json!({"min": [1.0, -2.0], "max": [3.0, -2.0], "mean": [2.0, -2.0], "std": [1.0, 0.0], "count": [2]})
-        );
+        m.add_episode(&[vec![1.0, 3.0], vec![-2.0, -2.0]], 2);
+        m.add_episode(&[vec![2.0], vec![-2.0]], 1);
+        let s = m.to_json();
+        assert_eq!(s["min"], json!([1.0, -2.0]));
+        assert_eq!(s["max"], json!([3.0, -2.0]));
+        assert_eq!(s["mean"], json!([2.0, -2.0]));
+        assert_eq!(s["count"], json!([3]));
+        let std = s["std"][0].as_f64().unwrap();
+        assert!((std - (2.0f64 / 3.0).sqrt()).abs() < 1e-12, "{std}");
+        // A one-frame episode's quantiles are its mean; the pool weighs episodes by count.
+        let q50 = s["q50"][0].as_f64().unwrap();
+        let first = episode_quantiles(&[1.0, 3.0])[2];
+        assert!((q50 - (2.0 * first + 2.0) / 3.0).abs() < 1e-12, "{q50}");
+    }
+
+    #[test]
+    fn lerobot_quantiles_match_lerobots_running_quantile_stats() {
+        // LeRobot 0.4.4: get_feature_stats(np.arange(100.0).reshape(-1, 1), axis=0, ...) and the
+        // same of [[1.0], [3.0]].
+        let expected =
+            [-1e-10, 9.0089999999182, 49.004999999999, 89.0010000000798, 98.010000000098];
+        let values: Vec<f64> = (0..100).map(f64::from).collect();
+        let q = episode_quantiles(&values);
+        assert!(q.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-9), "{q:?}");
+        let expected = [0.9999999999, 0.9999999999, 0.9999999999, 2.9999200001, 2.99999200001];
+        let q = episode_quantiles(&[1.0, 3.0]);
+        assert!(q.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-9), "{q:?}");
     }
 }
