@@ -93,7 +93,29 @@ def check(dataset_dir, demos_dir):
               f"{'equal' if not mismatched else 'DIFFERENT'}")
         start += n
 
+    problems += check_action_chunks(dataset_dir, ds.fps, source)
     problems += check_stats(ds, source)
+    return problems
+
+
+def check_action_chunks(dataset_dir, fps, source):
+    """What a policy's data loader asks for: 3-step action chunks (`delta_timestamps`), padded
+    past an episode's end. Checked at every episode's last two frames."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id="tenma/smoke", root=dataset_dir,
+                        delta_timestamps={"action": [k / fps for k in range(3)]})
+    problems, start = [], 0
+    for e, (_, proprio, action, _) in enumerate(source):
+        n = len(proprio)
+        for k in (n - 2, n - 1):
+            item = ds[start + k]
+            want = action[[min(k + d, n - 1) for d in range(3)]]
+            pad = [k + d >= n for d in range(3)]
+            if not np.array_equal(item["action"].numpy(), want) or item["action_is_pad"].tolist() != pad:
+                problems.append(f"episode {e} frame {k}: action chunk or padding {item['action_is_pad'].tolist()} differs")
+        start += n
+    print(f"action chunks (delta_timestamps 0, 1/fps, 2/fps): {'as recorded, padded at episode ends' if not problems else 'DIFFERENT'}")
     return problems
 
 

@@ -4,8 +4,8 @@
 //!
 //! Written with polars' arrow and parquet layers rather than a DataFrame: the image struct needs
 //! no polars-core feature that way. No `ARROW:schema` key is written, so readers infer plain
-//! arrow types (binary, string, list) from the parquet schema instead of polars' view types,
-//! which `datasets` 4 does not cast.
+//! arrow types (binary, string, list) from the parquet schema, as in the files pyarrow writes
+//! for LeRobot, rather than polars' own (view) types.
 
 use std::cell::Cell;
 use std::fs::File;
