@@ -11,11 +11,10 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
+use policies::inputs::{FrozenEncoder, LanguageInput};
+use policies::optim::{OptimConfig, Trainer};
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
-use policies::tenma::{
-    EncoderAttention, FrozenEncoder, LanguageInput, Tenma, TenmaConfig, VisionInput,
-};
-use policies::train::{OptimConfig, Trainer};
+use policies::tenma::{EncoderAttention, Tenma, TenmaConfig, VisionInput};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 

@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::diffusion::{Ddim, Ddpm, DiffusionRecipe, NoiseSchedule, Prediction, denoising_loss};
 use crate::error::{Result, invalid};
+use crate::inputs::{FrozenEncoder, LanguageInput, per_sample};
 use crate::nn::{Linear, linear, matmul, scaled_masked_softmax};
 use crate::policy::{Batch, Camera, ObsWindow, Prompt};
-use crate::tenma::{FrozenEncoder, LanguageInput, per_sample};
 
 /// How a baseline sees its cameras.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -356,16 +356,16 @@ pub(crate) fn diffusion_loss(
 
 /// A baseline's inference chain: its authors' sampler, or the shared recipe's DDIM.
 #[derive(Debug, Clone)]
-pub(crate) enum Chain {
+pub(crate) enum SamplerChain {
     Ddpm(Ddpm),
     Ddim(Ddim),
 }
 
-impl Chain {
+impl SamplerChain {
     /// The shared recipe's noise schedule and DDIM chain.
     pub fn of_recipe(r: &DiffusionRecipe) -> Result<(NoiseSchedule, Self)> {
         let schedule = NoiseSchedule::squaredcos_cap_v2(r.train_timesteps);
-        let chain = Chain::Ddim(Ddim::new(&schedule, r.sampler)?);
+        let chain = SamplerChain::Ddim(Ddim::new(&schedule, r.sampler)?);
         Ok((schedule, chain))
     }
 
@@ -377,16 +377,16 @@ impl Chain {
         predict: impl FnMut(&Tensor, usize) -> Result<Tensor>,
     ) -> Result<Tensor> {
         match self {
-            Chain::Ddpm(s) => s.sample(x, rng, predict),
-            Chain::Ddim(s) => s.sample(x, predict),
+            SamplerChain::Ddpm(s) => s.sample(x, rng, predict),
+            SamplerChain::Ddim(s) => s.sample(x, predict),
         }
     }
 
     #[cfg(test)]
     pub fn timesteps(&self) -> &[usize] {
         match self {
-            Chain::Ddpm(s) => s.timesteps(),
-            Chain::Ddim(s) => s.timesteps(),
+            SamplerChain::Ddpm(s) => s.timesteps(),
+            SamplerChain::Ddim(s) => s.timesteps(),
         }
     }
 }
@@ -450,9 +450,9 @@ pub(crate) mod testing {
     use super::repeat_samples;
     use crate::diffusion::{DdimConfig, DiffusionRecipe, Prediction, Spacing};
     use crate::error::Result;
+    use crate::optim::{LrDecay, OptimConfig, Trainer};
     use crate::policy::{ActionHistory, Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
     use crate::rng::randn;
-    use crate::train::{LrDecay, OptimConfig, Trainer};
 
     /// Sizes of the random inputs.
     #[derive(Debug, Clone, Copy)]

@@ -36,8 +36,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::baseline::BaselineVision;
 use crate::baseline::{
-    Chain, FeedForward, Gelu, LossDraws, MhAttention, PooledPrompt, check_obs, chunk_and_weight,
-    diffusion_loss, dropout, linear_init, masked_proprio, pixels, repeat_samples,
+    FeedForward, Gelu, LossDraws, MhAttention, PooledPrompt, SamplerChain, check_obs,
+    chunk_and_weight, diffusion_loss, dropout, linear_init, masked_proprio, pixels, repeat_samples,
 };
 use crate::diffusion::{
     Ddim, DdimConfig, Ddpm, DdpmConfig, DiffusionRecipe, NoiseSchedule, Prediction, Spacing,
@@ -46,10 +46,10 @@ use crate::diffusion::{
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
 use crate::encoders::spatial_softmax::SpatialSoftmax;
 use crate::error::{Result, invalid};
+use crate::inputs::LanguageInput;
 use crate::nn::{LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
-use crate::tenma::LanguageInput;
 
 /// The inference sampler: the authors' simulation configs use DDPM, the real-robot one DDIM.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -264,7 +264,7 @@ pub struct DiffusionPolicy {
     head: Linear,
     masks: Masks,
     schedule: NoiseSchedule,
-    sampler: Chain,
+    sampler: SamplerChain,
     rng: Mutex<SmallRng>,
 }
 
@@ -318,12 +318,12 @@ impl DiffusionPolicy {
         let lin = |i: usize, o: usize, name: &str| linear_init(i, o, NOISE_NET_INIT, nn.pp(name));
         let n = cfg.action_horizon;
         let (schedule, sampler) = match cfg.recipe {
-            Some(r) => Chain::of_recipe(&r)?,
+            Some(r) => SamplerChain::of_recipe(&r)?,
             None => {
                 let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.train_timesteps);
                 let sampler = match cfg.sampler {
-                    Sampler::Ddpm(c) => Chain::Ddpm(Ddpm::new(&schedule, c)?),
-                    Sampler::Ddim(c) => Chain::Ddim(Ddim::new(&schedule, c)?),
+                    Sampler::Ddpm(c) => SamplerChain::Ddpm(Ddpm::new(&schedule, c)?),
+                    Sampler::Ddim(c) => SamplerChain::Ddim(Ddim::new(&schedule, c)?),
                 };
                 (schedule, sampler)
             }

@@ -32,10 +32,10 @@ use crate::diffusion::{
 };
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_normalize};
 use crate::error::{Result, invalid};
+use crate::inputs::LanguageInput;
 use crate::nn::{LayerNorm, Linear, linear, seeded_var_builder, silu, sinusoidal_range};
 use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
-use crate::tenma::LanguageInput;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DitPolicyConfig {

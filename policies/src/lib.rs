@@ -1,15 +1,17 @@
 //! Candle models for Tenma-sim: shared blocks, diffusion, the cross-embodiment standardizer, the
-//! `Policy` trait, the Tenma model, the baselines (`dit_policy`, `diffusion_policy`, `octo`) with
-//! their trainable encoders, frozen encoders, and `zoo` to build or load any policy by name.
+//! `Policy` trait and the `inputs` every policy reads, the optimizer (`optim`), the Tenma model,
+//! the baselines (`dit_policy`, `diffusion_policy`, `octo`) with their trainable encoders, frozen
+//! encoders, and `zoo` to build or load any policy by name.
 //!
 //! Training and acting with Tenma, end to end (tiny sizes; `TenmaConfig::paper()` has the
 //! paper's):
 //!
 //! ```
 //! use candle_core::{DType, Device, Tensor};
+//! use policies::inputs::LanguageInput;
+//! use policies::optim::{OptimConfig, Trainer};
 //! use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
-//! use policies::tenma::{LanguageInput, Tenma, TenmaConfig, VisionInput};
-//! use policies::train::{OptimConfig, Trainer};
+//! use policies::tenma::{Tenma, TenmaConfig, VisionInput};
 //!
 //! # fn main() -> policies::Result<()> {
 //! let dev = Device::Cpu;
@@ -65,13 +67,14 @@ pub mod diffusion_policy;
 pub mod dit_policy;
 pub mod encoders;
 pub mod error;
+pub mod inputs;
 pub mod nn;
 pub mod octo;
+pub mod optim;
 pub mod policy;
 pub mod rng;
 pub mod standardizer;
 pub mod tenma;
-pub mod train;
 pub mod zoo;
 
 pub use error::{Error, Result};

@@ -26,19 +26,19 @@ use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{
-    BaselineVision, Chain, FeedForward, Gelu, LossDraws, check_obs, chunk_and_weight,
+    BaselineVision, FeedForward, Gelu, LossDraws, SamplerChain, check_obs, chunk_and_weight,
     diffusion_loss, dropout, masked_proprio, pixels, repeat_samples, xavier,
 };
 use crate::diffusion::{
     Ddpm, DdpmConfig, DdpmVariance, DiffusionRecipe, NoiseSchedule, timestep_tensor,
 };
 use crate::error::{Result, invalid};
+use crate::inputs::{LanguageInput, per_sample};
 use crate::nn::{
     Attention, AttentionConfig, LayerNorm, Linear, additive_mask, linear, seeded_var_builder, silu,
 };
 use crate::policy::{ActionHistory, Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
 use crate::standardizer::NUM_SLOTS;
-use crate::tenma::{LanguageInput, per_sample};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct OctoConfig {
@@ -268,7 +268,7 @@ pub struct Octo {
     head_blocks: Vec<(LayerNorm, Linear, Linear)>,
     head_out: Linear,
     schedule: NoiseSchedule,
-    sampler: Chain,
+    sampler: SamplerChain,
     rng: Mutex<SmallRng>,
 }
 
@@ -331,7 +331,7 @@ impl Octo {
         let flat = cfg.action_horizon * cfg.action_dim;
         let head = vb.pp("head");
         let (schedule, sampler) = match cfg.recipe {
-            Some(r) => Chain::of_recipe(&r)?,
+            Some(r) => SamplerChain::of_recipe(&r)?,
             None => {
                 let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.diffusion_steps);
                 let ddpm = DdpmConfig {
@@ -341,7 +341,7 @@ impl Octo {
                     clip_sample_range: 1.0,
                     clip_x: Some(5.0),
                 };
-                let sampler = Chain::Ddpm(Ddpm::new(&schedule, ddpm)?);
+                let sampler = SamplerChain::Ddpm(Ddpm::new(&schedule, ddpm)?);
                 (schedule, sampler)
             }
         };

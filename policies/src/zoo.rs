@@ -11,9 +11,10 @@ use crate::diffusion::DiffusionRecipe;
 use crate::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig};
 use crate::dit_policy::{DitPolicy, DitPolicyConfig};
 use crate::error::{Error, Result, invalid};
+use crate::inputs::FrozenEncoder;
 use crate::octo::{Octo, OctoConfig};
 use crate::policy::{CONFIG_FILE, LoadablePolicy, Policy};
-use crate::tenma::{FrozenEncoder, Tenma, TenmaConfig, VisionInput};
+use crate::tenma::{Tenma, TenmaConfig, VisionInput};
 
 pub type BoxedPolicy = Box<dyn Policy + Send + Sync>;
 

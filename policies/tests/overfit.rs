@@ -4,12 +4,11 @@
 use candle_core::{DType, Device, Tensor};
 use policies::Result;
 use policies::diffusion::Prediction;
+use policies::inputs::LanguageInput;
+use policies::optim::{LrDecay, OptimConfig, Trainer};
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use policies::rng::randn;
-use policies::tenma::{
-    EncoderAttention, LanguageInput, ObsAlignment, Tenma, TenmaConfig, VisionInput,
-};
-use policies::train::{LrDecay, OptimConfig, Trainer};
+use policies::tenma::{EncoderAttention, ObsAlignment, Tenma, TenmaConfig, VisionInput};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 

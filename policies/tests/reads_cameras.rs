@@ -15,9 +15,10 @@
 use candle_core::{DType, Device, Tensor};
 use policies::Result;
 use policies::diffusion::Prediction;
+use policies::inputs::LanguageInput;
+use policies::optim::{LrDecay, OptimConfig, Trainer};
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
-use policies::tenma::{EncoderAttention, LanguageInput, Tenma, TenmaConfig, VisionInput};
-use policies::train::{LrDecay, OptimConfig, Trainer};
+use policies::tenma::{EncoderAttention, Tenma, TenmaConfig, VisionInput};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 

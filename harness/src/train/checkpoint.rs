@@ -11,9 +11,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
+use policies::optim::Weights;
 use policies::policy::{Policy, WEIGHTS_FILE, load_weights};
 use policies::standardizer::Standardizer;
-use policies::train::Weights;
 use serde::{Deserialize, Serialize};
 
 use super::features::EncoderSpec;

@@ -15,8 +15,8 @@ use tasks::scene::CameraPose;
 use tasks::task::{TaskName, Variant};
 
 use policies::diffusion::DiffusionRecipe;
+use policies::inputs::FrozenEncoder;
 use policies::standardizer::StatsScope;
-use policies::tenma::FrozenEncoder;
 use policies::zoo::PolicyConfig;
 
 use crate::profiles;
