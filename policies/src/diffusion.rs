@@ -145,6 +145,22 @@ pub struct DdimConfig {
     pub set_alpha_to_one: bool,
 }
 
+impl DdimConfig {
+    /// `num_inference_steps` steps spaced as `spacing` says, with diffusers' DDIMScheduler
+    /// defaults otherwise: no offset, samples clipped to [-1, 1], the final alpha set to one.
+    pub fn diffusers(num_inference_steps: usize, prediction: Prediction, spacing: Spacing) -> Self {
+        Self {
+            num_inference_steps,
+            prediction,
+            spacing,
+            steps_offset: 0,
+            clip_sample: true,
+            clip_sample_range: 1.0,
+            set_alpha_to_one: true,
+        }
+    }
+}
+
 /// The diffusion settings every policy of the controlled comparison trains and samples with, in
 /// place of its authors' own, so that the comparison varies the networks and not the recipe.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -401,15 +417,7 @@ mod tests {
     }
 
     fn ddim(s: usize, spacing: Spacing) -> Ddim {
-        let cfg = DdimConfig {
-            prediction: Prediction::Epsilon,
-            num_inference_steps: s,
-            spacing,
-            steps_offset: 0,
-            clip_sample: true,
-            clip_sample_range: 1.0,
-            set_alpha_to_one: true,
-        };
+        let cfg = DdimConfig::diffusers(s, Prediction::Epsilon, spacing);
         Ddim::new(&NoiseSchedule::squaredcos_cap_v2(1000), cfg).unwrap()
     }
 
@@ -455,15 +463,7 @@ mod tests {
     fn other_spacings_and_offsets() {
         assert_eq!(ddim(7, Spacing::Trailing).timesteps(), &[999, 856, 713, 570, 428, 285, 142]);
         // DiT-Policy: 100 train steps, 8 eval steps, leading.
-        let cfg = DdimConfig {
-            prediction: Prediction::Epsilon,
-            num_inference_steps: 8,
-            spacing: Spacing::Leading,
-            steps_offset: 0,
-            clip_sample: true,
-            clip_sample_range: 1.0,
-            set_alpha_to_one: true,
-        };
+        let cfg = DdimConfig::diffusers(8, Prediction::Epsilon, Spacing::Leading);
         let d = Ddim::new(&NoiseSchedule::squaredcos_cap_v2(100), cfg).unwrap();
         assert_eq!(d.timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
         let d = Ddim::new(

@@ -30,8 +30,8 @@ use std::sync::Mutex;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
+use rand::Rng;
 use rand::rngs::SmallRng;
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::BaselineVision;
@@ -41,14 +41,15 @@ use crate::baseline::{
 };
 use crate::diffusion::{
     Ddim, DdimConfig, Ddpm, DdpmConfig, DiffusionRecipe, NoiseSchedule, Prediction, Spacing,
-    timestep_tensor,
 };
 use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig};
 use crate::encoders::spatial_softmax::SpatialSoftmax;
 use crate::error::{Result, invalid};
 use crate::inputs::LanguageInput;
 use crate::nn::{LayerNorm, Linear, additive_mask, linear, seeded_var_builder};
-use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
+use crate::policy::{
+    Batch, ObsWindow, Policy, Prompt, loadable_policy, policy_plumbing, sampling_rng,
+};
 use crate::standardizer::NUM_SLOTS;
 
 /// The inference sampler: the authors' simulation configs use DDPM, the real-robot one DDIM.
@@ -119,15 +120,7 @@ impl DiffusionPolicyConfig {
             attn_dropout: 0.3,
             emb_dropout: 0.0,
             train_timesteps: 100,
-            sampler: Sampler::Ddim(DdimConfig {
-                prediction: Prediction::Epsilon,
-                num_inference_steps: 8,
-                spacing: Spacing::Leading,
-                steps_offset: 0,
-                clip_sample: true,
-                clip_sample_range: 1.0,
-                set_alpha_to_one: true,
-            }),
+            sampler: Sampler::Ddim(DdimConfig::diffusers(8, Prediction::Epsilon, Spacing::Leading)),
             recipe: None,
             seed: 0,
         }
@@ -348,7 +341,7 @@ impl DiffusionPolicy {
             masks: Masks::new(n, cfg.obs_horizon, dev)?,
             schedule,
             sampler,
-            rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
+            rng: sampling_rng(cfg.seed),
             device: dev.clone(),
             varmap,
             cfg,
@@ -447,21 +440,7 @@ impl DiffusionPolicy {
 }
 
 impl Policy for DiffusionPolicy {
-    fn kind(&self) -> &'static str {
-        Self::KIND
-    }
-
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(self.cfg).expect("DiffusionPolicyConfig serialises")
-    }
-
-    fn varmap(&self) -> &VarMap {
-        &self.varmap
-    }
-
-    fn reseed(&self, seed: u64) {
-        *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
-    }
+    policy_plumbing!();
 
     fn loss(&self, batch: &Batch, rng: &mut SmallRng) -> Result<Tensor> {
         let draws = LossDraws::of(self.cfg.recipe);
@@ -477,34 +456,22 @@ impl Policy for DiffusionPolicy {
 
     fn act(&self, obs: &ObsWindow, prompt: &Prompt) -> Result<Tensor> {
         let ctx = self.encode(obs, prompt, None)?;
-        let b = ctx.cond.dim(0)?;
-        let dev = &self.device;
-        let mut rng = self.rng.lock().expect("rng poisoned");
-        let x =
-            crate::rng::randn(&mut *rng, (b, self.cfg.action_horizon, self.cfg.action_dim), dev)?;
-        self.sampler.sample(x, &mut rng, |x, t| {
-            Ok(self.predict_noise(&ctx, x, &timestep_tensor(t, b, dev)?, None)?.detach())
+        let shape = (ctx.cond.dim(0)?, self.cfg.action_horizon, self.cfg.action_dim);
+        self.sampler.sample_chunk(shape, &self.rng, &self.device, |x, t| {
+            self.predict_noise(&ctx, x, t, None)
         })
     }
 }
 
-impl LoadablePolicy for DiffusionPolicy {
-    type Config = DiffusionPolicyConfig;
-    const KIND: &'static str = "diffusion_policy";
-
-    fn new(cfg: DiffusionPolicyConfig, dev: &Device) -> Result<Self> {
-        Self::build(cfg, dev)
-    }
-
-    fn config(&self) -> &DiffusionPolicyConfig {
-        &self.cfg
-    }
-}
+loadable_policy!(DiffusionPolicy, DiffusionPolicyConfig, "diffusion_policy");
 
 #[cfg(test)]
 mod tests {
+    use rand::SeedableRng;
+
     use super::*;
-    use crate::baseline::testing::{self, Sizes, max_diff};
+    use crate::policy::LoadablePolicy;
+    use crate::testing::{self, Sizes, max_diff};
 
     const SIZES: Sizes = Sizes {
         cameras: 2,

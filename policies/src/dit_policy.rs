@@ -17,7 +17,6 @@ use std::sync::Mutex;
 
 use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::{Deserialize, Serialize};
 
@@ -34,7 +33,9 @@ use crate::encoders::resnet::{GroupNormSpec, ResNet, ResNetConfig, imagenet_norm
 use crate::error::{Result, invalid};
 use crate::inputs::LanguageInput;
 use crate::nn::{LayerNorm, Linear, linear, seeded_var_builder, silu, sinusoidal_range};
-use crate::policy::{Batch, LoadablePolicy, ObsWindow, Policy, Prompt};
+use crate::policy::{
+    Batch, ObsWindow, Policy, Prompt, loadable_policy, policy_plumbing, sampling_rng,
+};
 use crate::standardizer::NUM_SLOTS;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -94,15 +95,7 @@ impl DitPolicyConfig {
             dropout: 0.1,
             proprio_dropout: 0.2,
             train_timesteps: 100,
-            sampler: DdimConfig {
-                prediction: Prediction::Epsilon,
-                num_inference_steps: 8,
-                spacing: Spacing::Leading,
-                steps_offset: 0,
-                clip_sample: true,
-                clip_sample_range: 1.0,
-                set_alpha_to_one: true,
-            },
+            sampler: DdimConfig::diffusers(8, Prediction::Epsilon, Spacing::Leading),
             recipe: None,
             timestep_freq_dim: 256,
             seed: 0,
@@ -387,7 +380,7 @@ impl DitPolicy {
             head: linear_init(d, cfg.action_dim, candle_nn::init::ZERO, vb.pp("head"))?,
             sampler: Ddim::new(&schedule, sampler)?,
             schedule,
-            rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
+            rng: sampling_rng(cfg.seed),
             device: dev.clone(),
             varmap,
             cfg,
@@ -467,21 +460,7 @@ impl DitPolicy {
 }
 
 impl Policy for DitPolicy {
-    fn kind(&self) -> &'static str {
-        Self::KIND
-    }
-
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(self.cfg).expect("DitPolicyConfig serialises")
-    }
-
-    fn varmap(&self) -> &VarMap {
-        &self.varmap
-    }
-
-    fn reseed(&self, seed: u64) {
-        *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
-    }
+    policy_plumbing!();
 
     fn loss(&self, batch: &Batch, rng: &mut SmallRng) -> Result<Tensor> {
         let draws = LossDraws::of(self.cfg.recipe);
@@ -513,23 +492,13 @@ impl Policy for DitPolicy {
     }
 }
 
-impl LoadablePolicy for DitPolicy {
-    type Config = DitPolicyConfig;
-    const KIND: &'static str = "dit_policy";
-
-    fn new(cfg: DitPolicyConfig, dev: &Device) -> Result<Self> {
-        Self::build(cfg, dev)
-    }
-
-    fn config(&self) -> &DitPolicyConfig {
-        &self.cfg
-    }
-}
+loadable_policy!(DitPolicy, DitPolicyConfig, "dit_policy");
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::baseline::testing::{self, Sizes, max_diff};
+    use crate::policy::LoadablePolicy;
+    use crate::testing::{self, Sizes, max_diff};
 
     const SIZES: Sizes = Sizes {
         cameras: 2,

@@ -75,6 +75,8 @@ pub mod policy;
 pub mod rng;
 pub mod standardizer;
 pub mod tenma;
+#[cfg(test)]
+mod testing;
 pub mod zoo;
 
 pub use error::{Error, Result};

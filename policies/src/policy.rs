@@ -3,9 +3,11 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Mutex;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
+use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -187,6 +189,55 @@ pub trait LoadablePolicy: Policy + Sized {
         load_weights(&dir.join(WEIGHTS_FILE), policy.varmap())?;
         Ok(policy)
     }
+}
+
+/// The `Policy` methods every model answers alike from its fields `cfg` (its configuration),
+/// `varmap` and `rng` (the generator of its sampling noise), written inside its `impl Policy`
+/// next to its own `loss` and `act`.
+macro_rules! policy_plumbing {
+    () => {
+        fn kind(&self) -> &'static str {
+            <Self as $crate::policy::LoadablePolicy>::KIND
+        }
+
+        fn config_json(&self) -> serde_json::Value {
+            serde_json::to_value(self.cfg).expect("a policy configuration serialises")
+        }
+
+        fn varmap(&self) -> &candle_nn::VarMap {
+            &self.varmap
+        }
+
+        fn reseed(&self, seed: u64) {
+            *self.rng.lock().expect("rng poisoned") = rand::SeedableRng::seed_from_u64(seed);
+        }
+    };
+}
+
+/// `LoadablePolicy` for a model that its `build(cfg, dev)` makes and that keeps its
+/// configuration in its field `cfg`, written under the name `kind` into checkpoints.
+macro_rules! loadable_policy {
+    ($model:ty, $config:ty, $kind:literal) => {
+        impl $crate::policy::LoadablePolicy for $model {
+            type Config = $config;
+            const KIND: &'static str = $kind;
+
+            fn new(cfg: $config, dev: &candle_core::Device) -> $crate::Result<Self> {
+                Self::build(cfg, dev)
+            }
+
+            fn config(&self) -> &$config {
+                &self.cfg
+            }
+        }
+    };
+}
+
+pub(crate) use {loadable_policy, policy_plumbing};
+
+/// A policy's own generator of sampling noise, seeded apart from its initial weights (`seed`).
+pub(crate) fn sampling_rng(seed: u64) -> Mutex<SmallRng> {
+    Mutex::new(SmallRng::seed_from_u64(seed.wrapping_add(1)))
 }
 
 pub const CONFIG_FILE: &str = "config.json";

@@ -8,7 +8,7 @@ use policies::inputs::LanguageInput;
 use policies::optim::{LrDecay, OptimConfig, Trainer};
 use policies::policy::{Batch, Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
 use policies::rng::randn;
-use policies::tenma::{EncoderAttention, ObsAlignment, Tenma, TenmaConfig, VisionInput};
+use policies::tenma::{Tenma, TenmaConfig, VisionInput};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
@@ -28,17 +28,8 @@ fn config() -> TenmaConfig {
         action_dim: 3,
         vision: VisionInput::Patch { patch_size: 4 },
         language: LanguageInput::Learned { vocab_size: 8, dim: 8 },
-        encoder_attention: EncoderAttention::Factorized,
-        obs_alignment: ObsAlignment::Chunked,
-        train_timesteps: 1000,
-        noise_samples: 1,
-        timestep_power: 1.0,
-        pooled_condition: false,
-        embodiment_projectors: 0,
-        sampler: TenmaConfig::paper().sampler,
         timestep_freq_dim: 32,
-        norm_eps: 1e-6,
-        seed: 0,
+        ..TenmaConfig::paper()
     }
 }
 

@@ -128,21 +128,14 @@ impl T5Encoder {
     /// Loads `dir/{config.json, model.safetensors, tokenizer.json}` (the Hugging Face `t5-small`
     /// files); prompts are truncated to `max_len` tokens.
     pub fn load(dir: &Path, max_len: usize, dev: &Device) -> Result<Self> {
-        let files = ["config.json", "model.safetensors", "tokenizer.json"].map(|f| dir.join(f));
-        if let Some(missing) = files.iter().find(|f| !f.is_file()) {
-            return Err(Error::Checkpoint {
-                file: missing.clone(),
-                message: format!(
-                    "T5 file not found: put config.json, model.safetensors and tokenizer.json of t5-small in {} \
-                     (e.g. a Hugging Face cache snapshot of t5-small)",
-                    dir.display()
-                ),
-            });
-        }
-        let text = std::fs::read_to_string(&files[0])
-            .map_err(|source| Error::Io { path: files[0].clone(), source })?;
-        let cfg: T5Config = serde_json::from_str(&text)
-            .map_err(|source| Error::Json { path: files[0].clone(), source })?;
+        let names = ["config.json", "model.safetensors", "tokenizer.json"];
+        let (files, cfg): (_, T5Config) = super::pretrained_files(dir, names, || {
+            format!(
+                "T5 file not found: put config.json, model.safetensors and tokenizer.json of t5-small in {} \
+                 (e.g. a Hugging Face cache snapshot of t5-small)",
+                dir.display()
+            )
+        })?;
         if cfg.num_heads * cfg.d_kv != cfg.d_model {
             return Err(invalid(
                 "T5 config",

@@ -4,7 +4,7 @@
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
 
-use super::TenmaConfig;
+use super::config::TenmaConfig;
 use super::layers::{AttnLayer, attn_cfg};
 use crate::error::Result;
 use crate::nn::{AdaLnZero, Attention, KeyValue, Mlp, RmsNorm, modulate};

@@ -4,9 +4,9 @@
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
+use super::config::{EncoderAttention, TenmaConfig};
 use super::layers::{AttnLayer, MlpLayer};
 use super::masks::{causal_mask, full_attention_mask};
-use super::{EncoderAttention, TenmaConfig};
 use crate::error::Result;
 use crate::nn::additive_mask;
 

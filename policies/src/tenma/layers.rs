@@ -3,7 +3,7 @@
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
 
-use super::TenmaConfig;
+use super::config::TenmaConfig;
 use crate::error::Result;
 use crate::nn::{Attention, AttentionConfig, KeyValue, Mlp, RmsNorm};
 

@@ -2,7 +2,7 @@
 
 use candle_core::{DType, Device, Tensor};
 
-use super::{ObsAlignment, TenmaConfig};
+use super::config::{ObsAlignment, TenmaConfig};
 use crate::error::Result;
 use crate::nn::additive_mask;
 

@@ -27,7 +27,6 @@ use std::sync::Mutex;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Embedding, VarMap, embedding};
-use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
 pub use self::config::{EncoderAttention, ObsAlignment, TenmaConfig, VisionInput};
@@ -42,7 +41,9 @@ use crate::nn::{
     AdaLnZero, KeyValue, Mlp, RmsNorm, TimestepEmbedder, Tokenizer, modulate, seeded_var_builder,
     sinusoidal_grid, sinusoidal_range,
 };
-use crate::policy::{Camera, LoadablePolicy, ObsWindow, Policy, Prompt};
+use crate::policy::{
+    Camera, ObsWindow, Policy, Prompt, loadable_policy, policy_plumbing, sampling_rng,
+};
 
 /// One layer named plainly (`k` = 0), or one per embodiment named `.0`, `.1`, ... The callers
 /// make each kind where the shared one always was, so a shared model draws its initial weights
@@ -186,7 +187,7 @@ impl Tenma {
             })?,
             schedule,
             sampler,
-            rng: Mutex::new(SmallRng::seed_from_u64(cfg.seed.wrapping_add(1))),
+            rng: sampling_rng(cfg.seed),
             device: dev.clone(),
             varmap,
             cfg,
@@ -410,21 +411,7 @@ impl Tenma {
 }
 
 impl Policy for Tenma {
-    fn kind(&self) -> &'static str {
-        Self::KIND
-    }
-
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(self.cfg).expect("TenmaConfig serialises")
-    }
-
-    fn varmap(&self) -> &VarMap {
-        &self.varmap
-    }
-
-    fn reseed(&self, seed: u64) {
-        *self.rng.lock().expect("rng poisoned") = SmallRng::seed_from_u64(seed);
-    }
+    policy_plumbing!();
 
     /// DDPM loss (eps or x0 target, as `sampler.prediction` says) at timesteps drawn as
     /// `timestep_power` says,
@@ -491,15 +478,4 @@ impl Policy for Tenma {
     }
 }
 
-impl LoadablePolicy for Tenma {
-    type Config = TenmaConfig;
-    const KIND: &'static str = "tenma";
-
-    fn new(cfg: TenmaConfig, dev: &Device) -> Result<Self> {
-        Self::build(cfg, dev)
-    }
-
-    fn config(&self) -> &TenmaConfig {
-        &self.cfg
-    }
-}
+loadable_policy!(Tenma, TenmaConfig, "tenma");

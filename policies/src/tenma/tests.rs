@@ -1,9 +1,12 @@
 use super::masks::action_obs_timestep;
+use rand::SeedableRng;
+
 use super::*;
 use crate::inputs::FrozenEncoder;
 use crate::optim::{OptimConfig, Trainer};
-use crate::policy::{Batch, full_action_pad};
+use crate::policy::{Batch, LoadablePolicy, full_action_pad};
 use crate::rng::randn;
+use crate::testing::{self, max_diff};
 
 fn tiny(attention: EncoderAttention) -> TenmaConfig {
     TenmaConfig {
@@ -12,23 +15,14 @@ fn tiny(attention: EncoderAttention) -> TenmaConfig {
         encoder_layers: 1,
         decoder_layers: 1,
         mlp_ratio: 2,
-        obs_horizon: 2,
         action_horizon: 4,
         proprio_dim: 6,
         action_dim: 3,
         vision: VisionInput::Patch { patch_size: 4 },
         language: LanguageInput::Learned { vocab_size: 11, dim: 8 },
         encoder_attention: attention,
-        obs_alignment: ObsAlignment::Chunked,
-        train_timesteps: 1000,
-        noise_samples: 1,
-        timestep_power: 1.0,
-        pooled_condition: false,
-        embodiment_projectors: 0,
-        sampler: TenmaConfig::paper().sampler,
         timestep_freq_dim: 16,
-        norm_eps: 1e-6,
-        seed: 0,
+        ..TenmaConfig::paper()
     }
 }
 
@@ -72,10 +66,6 @@ fn batch(cfg: &TenmaConfig, b: usize, cams: &[(usize, usize)], seed: u64) -> Res
     Ok(Batch { obs, prompt, action, action_pad, action_mask: None, action_history: None })
 }
 
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
-}
-
 /// Replaces timestep 1 of every camera and of the proprioception with other values.
 fn change_timestep_1(obs: &ObsWindow, other: &ObsWindow) -> Result<ObsWindow> {
     let mix = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
@@ -112,45 +102,7 @@ fn noise_samples_equal_training_on_repeated_windows() -> Result<()> {
         let copies = Tenma::new(cfg, &Device::Cpu)?;
         let plain = Tenma::new(TenmaConfig { noise_samples: 1, ..cfg }, &Device::Cpu)?;
         let b = batch(&cfg, 2, &[(8, 8), (8, 8)], 3)?;
-        let rep = Tensor::new(&[0u32, 0, 0, 1, 1, 1], &Device::Cpu)?;
-        let r = |t: &Tensor| t.index_select(&rep, 0);
-        let Prompt::Tokens { ids, mask } = &b.prompt else { unreachable!("tokens") };
-        let repeated = Batch {
-            obs: ObsWindow {
-                cameras: b
-                    .obs
-                    .cameras
-                    .iter()
-                    .map(|c| match c {
-                        Camera::Pixels(p) => Ok(Camera::Pixels(r(p)?)),
-                        _ => unreachable!("pixels"),
-                    })
-                    .collect::<Result<_>>()?,
-                proprio: r(&b.obs.proprio)?,
-                proprio_mask: b.obs.proprio_mask.clone(),
-                embodiment: b.obs.embodiment,
-            },
-            prompt: Prompt::Tokens { ids: r(ids)?, mask: r(mask)? },
-            action: r(&b.action)?,
-            action_pad: r(&b.action_pad)?,
-            action_mask: None,
-            action_history: None,
-        };
-        let noise = || SmallRng::seed_from_u64(5);
-        let (lk, l1) = (copies.loss(&b, &mut noise())?, plain.loss(&repeated, &mut noise())?);
-        let (vk, v1) = (lk.to_scalar::<f32>()?, l1.to_scalar::<f32>()?);
-        assert!((vk - v1).abs() <= 1e-5 * v1.abs(), "pooled {pooled_condition}: {vk} vs {v1}");
-        let (gk, g1) = (lk.backward()?, l1.backward()?);
-        for (name, var) in copies.varmap.data().lock().unwrap().iter() {
-            let other = &plain.varmap.data().lock().unwrap()[name];
-            let (a, b) =
-                (gk.get(var.as_tensor()).expect("grad"), g1.get(other.as_tensor()).expect("grad"));
-            let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
-            assert!(
-                max_diff(a, b) <= 1e-4 * scale,
-                "pooled {pooled_condition}: {name}: gradients differ"
-            );
-        }
+        testing::noise_copies_equal_repeated_windows(&copies, &plain, &b, 3)?;
     }
     Ok(())
 }
@@ -377,25 +329,8 @@ fn every_variable_receives_a_gradient() -> Result<()> {
         };
         let model = Tenma::new(cfg, &Device::Cpu)?;
         let b = batch(&cfg, 3, &[(8, 8), (4, 4)], 7)?;
-        // AdaLN-zero gates are zero at init, which zeroes the gradients of the branches they
-        // gate; one update opens them, after which every variable must learn.
-        let opt =
-            OptimConfig { lr: 1e-2, warmup_steps: 0, ema_decay: None, ..OptimConfig::paper() };
-        let mut trainer = Trainer::new(model.varmap(), opt)?;
-        let rng = &mut SmallRng::seed_from_u64(0);
-        trainer.step(&model.loss(&b, rng)?)?;
-        let grads = model.loss(&b, rng)?.backward()?;
+        testing::every_variable_learns(&model, &b)?;
         let vars = model.varmap().data().lock().unwrap();
-        let mut dead: Vec<&String> = vars
-            .iter()
-            .filter(|(_, v)| {
-                grads.get(v.as_tensor()).is_none_or(|g| {
-                    g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0
-                })
-            })
-            .map(|(k, _)| k)
-            .collect();
-        dead.sort();
         assert!(vars.len() > 50, "{} variables", vars.len());
         let stem_vars = vars.keys().filter(|k| k.starts_with("vision_stem.")).count();
         // Two merge steps (linear weight and bias, norm weight) and the keypoint logits.
@@ -404,12 +339,6 @@ fn every_variable_receives_a_gradient() -> Result<()> {
         assert_eq!(keypoint_vars > 0, vision == stem, "{vision:?}: keypoint tokenizer variables");
         let pooled_vars = vars.keys().filter(|k| k.starts_with("pooled_condition.")).count();
         assert_eq!(pooled_vars, if pooled_condition { 4 } else { 0 }, "pooled condition variables");
-        assert!(
-            dead.is_empty(),
-            "{attention:?}: {} of {} variables got no gradient: {dead:?}",
-            dead.len(),
-            vars.len()
-        );
     }
     Ok(())
 }
