@@ -4,26 +4,22 @@
 //! counted and reported. Re-running skips episodes whose file already exists, so an interrupted
 //! run resumes where it stopped.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 use tasks::embodiment::Robot;
 use tasks::layout;
 use tasks::pretraining::PretrainingTask;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use tasks::{EnvConfig, EpisodeMeta, EpisodeRecord, Frame};
 
-use crate::dataset;
-
-/// The id under which the standardizer keeps this robot's statistics.
-pub const EMBODIMENT: &str = "bimanual_fr5";
+use crate::episodes;
+use crate::train::embodiment::EMBODIMENT;
+use crate::workers::{self, Episodes, Recorder, WorkerSpec};
 
 pub fn episode_path(dir: &Path, task: TaskName, variant: Variant, seed: u64) -> PathBuf {
     dir.join(format!("{}_{}_{seed:06}.mcap", task.name(), variant.name()))
@@ -64,69 +60,13 @@ pub struct DemoSummary {
     pub failed: usize,
 }
 
-/// Where the episodes are recorded.
-pub enum Recorder {
-    /// On rayon's threads in this process: their renderers draw one at a time (`tasks::camera`).
-    InProcess,
-    /// In one child process of the `tenma` binary `exe` per worker, each with its own GL state,
-    /// so drawing (most of a demo step) runs on every core at once.
-    Processes { exe: PathBuf, workers: usize },
-}
-
-impl Recorder {
-    /// Child processes of this binary, one per rayon thread; with one thread, this process.
-    pub fn processes() -> Result<Self> {
-        let workers = rayon::current_num_threads();
-        if workers == 1 {
-            return Ok(Recorder::InProcess);
-        }
-        let exe =
-            std::env::current_exe().context("locating the tenma binary to run demo workers")?;
-        Ok(Recorder::Processes { exe, workers })
-    }
-}
-
-/// What one demo worker process records: `tenma record-demos --spec JSON`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct WorkerSpec {
-    pub episodes: Episodes,
-    pub seeds: Vec<u64>,
-    pub out: PathBuf,
-}
-
-/// Which episodes a demo worker records.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum Episodes {
-    /// A main task on the bimanual robot.
-    Main { task: String, variant: String, env: Box<EnvConfig> },
-    /// A pretraining task on another embodiment, cameras of `image_size` px (`crate::pretraining`).
-    Corpus { robot: String, task: String, image_size: usize },
-}
-
-impl Episodes {
-    fn describe(&self) -> String {
-        match self {
-            Episodes::Main { task, variant, .. } => format!("{task} / {variant}"),
-            Episodes::Corpus { robot, task, .. } => format!("{task} on {robot}"),
-        }
-    }
-}
-
-/// Deals `seeds` out to `workers` in turn, leaving out workers with none.
-pub fn share_seeds(seeds: &[u64], workers: usize) -> Vec<Vec<u64>> {
-    let shares =
-        (0..workers).map(|w| seeds.iter().copied().skip(w).step_by(workers).collect::<Vec<_>>());
-    shares.filter(|s| !s.is_empty()).collect()
-}
-
 /// The outcome of one seed: written, or the expert failed and nothing was kept.
 fn record_seed(env: &mut TaskEnv, seed: u64, out: &Path) -> Result<bool> {
     let (task, variant) = (env.task().name(), env.variant());
     let episode = record(env, seed)
         .with_context(|| format!("{} / {} seed {seed}", task.name(), variant.name()))?;
     if episode.meta.success {
-        dataset::write_episode(&episode_path(out, task, variant, seed), &episode)?;
+        episodes::write_episode(&episode_path(out, task, variant, seed), &episode)?;
     }
     Ok(episode.meta.success)
 }
@@ -179,12 +119,7 @@ pub fn run(
                 variant: variant.name().into(),
                 env: Box::new(cfg.clone()),
             };
-            let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec {
-                episodes: what.clone(),
-                seeds,
-                out: out.to_path_buf(),
-            });
-            run_workers(exe, specs.collect(), &tally)?;
+            workers::run(exe, WorkerSpec::shared(&what, &seeds, *workers, out), &tally)?;
         }
     }
     bar.finish();
@@ -203,65 +138,6 @@ pub fn run(
         out.display()
     );
     Ok(summary)
-}
-
-/// Runs one `record-demos` child per spec; each prints `kept SEED` or `failed SEED` per episode,
-/// which `tally` counts. The first child to fail stops the others (finished files stay).
-pub fn run_workers(
-    exe: &Path,
-    specs: Vec<WorkerSpec>,
-    tally: &(dyn Fn(bool) + Sync),
-) -> Result<()> {
-    let mut children = Vec::new();
-    for spec in &specs {
-        let child = Command::new(exe)
-            .arg("record-demos")
-            .arg("--spec")
-            .arg(serde_json::to_string(spec)?)
-            .stdout(Stdio::piped())
-            .spawn()
-            .with_context(|| format!("starting the demo worker {}", exe.display()))?;
-        children.push(child);
-    }
-    let outputs: Vec<_> =
-        children.iter_mut().map(|c| c.stdout.take().expect("piped above")).collect();
-    std::thread::scope(|scope| -> Result<()> {
-        for stdout in outputs {
-            scope.spawn(move || {
-                for line in BufReader::new(stdout).lines().map_while(std::io::Result::ok) {
-                    match line.split_once(' ') {
-                        Some(("kept", _)) => tally(true),
-                        Some(("failed", _)) => tally(false),
-                        _ => {}
-                    }
-                }
-            });
-        }
-        let mut running: Vec<_> = children.iter_mut().zip(&specs).collect();
-        while !running.is_empty() {
-            let mut still = Vec::new();
-            for (child, spec) in running {
-                match child.try_wait()? {
-                    None => still.push((child, spec)),
-                    Some(status) if status.success() => {}
-                    Some(status) => {
-                        for (other, _) in &mut still {
-                            let _ = other.kill();
-                        }
-                        bail!("the demo worker for {} seeds from {} ({}) exited with {status}; its error is above", spec.seeds.len(), spec.seeds[0], spec.episodes.describe());
-                    }
-                }
-            }
-            running = still;
-            std::thread::sleep(Duration::from_millis(100));
-        }
-        Ok(())
-    })
-    .inspect_err(|_| {
-        for child in &mut children {
-            let _ = child.kill();
-        }
-    })
 }
 
 /// The body of a demo worker process: records its seeds one after another.
@@ -294,7 +170,7 @@ pub fn work(spec: &WorkerSpec) -> Result<()> {
 
 /// Prints an episode's metadata and a summary of its frames.
 pub fn inspect(path: &Path) -> Result<()> {
-    let episode = dataset::read_episode(path)?;
+    let episode = episodes::read_episode(path)?;
     let m = &episode.meta;
     println!("{}", path.display());
     println!(
@@ -338,7 +214,7 @@ mod tests {
         assert_eq!(summary.written + summary.failed, 2);
         assert_eq!(summary.written, 2, "the pick_cup expert should succeed on seeds 0 and 1");
         let path = episode_path(&dir, TaskName::PickCup, Variant::InDistribution, 0);
-        let episode = dataset::read_episode(&path).unwrap();
+        let episode = episodes::read_episode(&path).unwrap();
         assert!(episode.meta.success);
         assert_eq!(episode.meta.cameras, tasks::CAMERAS.to_vec());
         assert!(episode.frames.len() > 20, "{} frames", episode.frames.len());
@@ -381,41 +257,6 @@ mod tests {
             .status()
             .unwrap();
         assert!(status.success(), "scripts/check_mcap.py rejected {}", path.display());
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    /// The parent's side of the worker protocol, with shell scripts standing in for `tenma
-    /// record-demos` (the real workers run in `tests/eval_all.rs` and `just test`'s smoke run).
-    #[test]
-    fn workers_are_counted_by_their_lines_and_a_failing_one_fails_the_stage() {
-        use std::os::unix::fs::PermissionsExt;
-        let dir = std::env::temp_dir().join(format!("tenma-workers-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let script = |name: &str, body: &str| {
-            let path = dir.join(name);
-            std::fs::write(&path, format!("#!/bin/sh\n{body}\n")).unwrap();
-            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
-            path
-        };
-        let main = Episodes::Main {
-            task: "pick_cup".into(),
-            variant: "in_distribution".into(),
-            env: Box::default(),
-        };
-        let spec = |seeds: Vec<u64>| WorkerSpec { episodes: main.clone(), seeds, out: dir.clone() };
-        let counts = std::sync::Mutex::new((0, 0));
-        let tally = |kept: bool| {
-            let mut c = counts.lock().unwrap();
-            if kept { c.0 += 1 } else { c.1 += 1 }
-        };
-
-        let fine = script("fine.sh", "echo kept 1; echo failed 2; echo kept 3");
-        run_workers(&fine, vec![spec(vec![1, 2, 3]), spec(vec![4])], &tally).unwrap();
-        assert_eq!(*counts.lock().unwrap(), (4, 2), "two workers, each two kept and one failed");
-
-        let broken = script("broken.sh", "echo kept 9; exit 3");
-        let err = run_workers(&broken, vec![spec(vec![9])], &tally).unwrap_err().to_string();
-        assert!(err.contains("exited with") && err.contains("seeds from 9"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

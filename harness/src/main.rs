@@ -10,10 +10,12 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 mod bench;
-mod dataset;
 mod demos;
+mod episodes;
 mod eval;
+mod experiment;
 mod expert_check;
+mod features;
 mod fsutil;
 mod pipeline;
 mod policy_bench;
@@ -23,6 +25,7 @@ mod provenance;
 mod render;
 mod report;
 mod train;
+mod workers;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -46,7 +49,7 @@ fn parse_json(s: &str) -> Result<serde_json::Value, String> {
     }
 }
 
-fn parse_worker_spec(s: &str) -> Result<demos::WorkerSpec, String> {
+fn parse_worker_spec(s: &str) -> Result<workers::WorkerSpec, String> {
     serde_json::from_str(s).map_err(|e| format!("not a demo worker spec: {e}"))
 }
 
@@ -147,7 +150,7 @@ enum Command {
     #[command(hide = true)]
     RecordDemos {
         #[arg(long, value_parser = parse_worker_spec)]
-        spec: demos::WorkerSpec,
+        spec: workers::WorkerSpec,
     },
     /// Print a policy's resolved configuration and parameter count for a profile.
     Info {
@@ -358,7 +361,7 @@ fn main() -> ExitCode {
             train::run(&profile, config.as_deref(), &policy, &demos, &out, steps, stage)
         }
         Command::EvalAll { profile, config, out, allow_dirty } => {
-            train::config::Experiment::resolve(&profile, config.as_deref())
+            experiment::Experiment::resolve(&profile, config.as_deref())
                 .and_then(|exp| pipeline::run(&exp, out.as_deref(), allow_dirty).map(|_| ()))
         }
         Command::Eval {
@@ -373,7 +376,7 @@ fn main() -> ExitCode {
             bounds,
             out,
             allow_dirty,
-        } => train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|mut exp| {
+        } => experiment::Experiment::resolve(&profile, config.as_deref()).and_then(|mut exp| {
             let e = &mut exp.config;
             if !tasks.is_empty() {
                 e.tasks = tasks;
@@ -407,7 +410,7 @@ fn main() -> ExitCode {
             variant,
             seed_start,
             episodes,
-        } => train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
+        } => experiment::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
             eval::probe::run(
                 &exp,
                 &policy,
@@ -419,7 +422,7 @@ fn main() -> ExitCode {
             )
         }),
         Command::Readout { profile, config, checkpoint, demos, task, out, same_proprio } => {
-            train::config::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
+            experiment::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
                 eval::readout::run(&exp, &checkpoint, &demos, task, &out, same_proprio)
             })
         }
@@ -428,19 +431,19 @@ fn main() -> ExitCode {
         Command::Demos { task, variant, episodes, seed_start, image_size, config, out } => {
             let cfg = match config {
                 Some(path) => {
-                    train::config::Experiment::from_file(&path).map(|exp| exp.config.demos.env())
+                    experiment::Experiment::from_file(&path).map(|exp| exp.config.demos.env())
                 }
                 None => Ok(tasks::EnvConfig::with_image_size(image_size)),
             };
             cfg.and_then(|cfg| {
-                demos::Recorder::processes()
+                workers::Recorder::processes()
                     .and_then(|r| demos::run(task, variant, episodes, seed_start, &cfg, &out, &r))
             })
             .map(|_| ())
         }
         Command::RecordDemos { spec } => demos::work(&spec),
         Command::PretrainingDemos { episodes, seed_start, image_size, out } => {
-            demos::Recorder::processes()
+            workers::Recorder::processes()
                 .and_then(|r| pretraining::run(episodes, seed_start, image_size, &out, &r))
                 .map(|_| ())
         }

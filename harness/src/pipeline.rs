@@ -16,11 +16,12 @@ use anyhow::{Context, Result, bail};
 use tasks::task::Variant;
 
 use crate::eval::{self, Checkpoint};
+use crate::experiment::Experiment;
+use crate::experiment::config::base_policy;
 use crate::fsutil::write_atomic;
 use crate::profiles;
 use crate::provenance::Revision;
 use crate::report;
-use crate::train::config::{Experiment, base_policy};
 use crate::train::trainer::{self, Stage};
 
 pub struct Layout {
@@ -71,7 +72,7 @@ pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<Pa
     };
     let c = &exp.config;
     timed("demos", &mut || {
-        let recorder = crate::demos::Recorder::processes()?;
+        let recorder = crate::workers::Recorder::processes()?;
         for &task in &c.tasks {
             crate::demos::run(
                 task,

@@ -19,9 +19,9 @@ use policies::train::{OptimConfig, Trainer};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 
+use crate::experiment::Experiment;
+use crate::experiment::model;
 use crate::profiles;
-use crate::train::config::Experiment;
-use crate::train::trainer;
 use policies::zoo::PolicyConfig;
 
 pub const CAMERAS: usize = 4;
@@ -33,7 +33,7 @@ const PROMPT_TOKENS: usize = 16;
 /// configuration, parameter count and training recipe.
 pub fn info(policy: &str, profile: &str) -> Result<()> {
     let exp = Experiment::load(profile)?;
-    let cfg = trainer::model_config(&exp, policy)?;
+    let cfg = exp.model_config(policy)?;
     let model = cfg.build(&Device::Cpu)?;
     println!("{policy}, profile {profile}:");
     println!("{}", serde_json::to_string_pretty(&model.config_json())?);
@@ -54,7 +54,7 @@ pub fn info(policy: &str, profile: &str) -> Result<()> {
     if let PolicyConfig::Tenma(TenmaConfig { vision: VisionInput::Tokens { .. }, .. }) = cfg {
         println!("plus the frozen image encoder (DINOv2-S: 22M) outside this count");
     }
-    if let LanguageInput::Embeddings { dim } = trainer::language_of(&cfg) {
+    if let LanguageInput::Embeddings { dim } = model::language_of(&cfg) {
         let name = if dim == 512 { "T5-small encoder: 35M" } else { "all-MiniLM-L6-v2: 22M" };
         println!("plus the frozen language encoder ({name}) outside this count");
     }
@@ -154,7 +154,7 @@ fn policy_inputs(
     let tenma_like = TenmaConfig {
         obs_horizon: cfg.obs_horizon(),
         vision,
-        language: trainer::language_of(cfg),
+        language: model::language_of(cfg),
         proprio_dim: policies::standardizer::NUM_SLOTS,
         ..TenmaConfig::paper()
     };
@@ -196,7 +196,7 @@ pub fn compare(profile: &str, reps: usize, act_only: bool) -> Result<()> {
     println!("{header}\n|{}", "---|".repeat(header.matches('|').count() - 1));
     let mut tenma: Option<(f64, f64)> = None;
     for policy in policies::zoo::POLICIES {
-        let cfg = trainer::model_config(&exp, policy)?;
+        let cfg = exp.model_config(policy)?;
         let model = cfg.build(&dev)?;
         let image = cfg.image_size().unwrap_or(image);
         let (obs, prompt) = policy_inputs(&cfg, 1, image, &dev)?;

@@ -4,7 +4,7 @@
 //!
 //! As with `tenma demos`, only successful episodes are kept, a re-run skips the files that
 //! exist, and the seeds of each (embodiment, task) are shared out to one worker process per core
-//! (`demos::Recorder`). Each embodiment's recorded vectors must add up to its standardizer
+//! (`workers::Recorder`). Each embodiment's recorded vectors must add up to its standardizer
 //! layout (`train::embodiment::pretraining`), checked before anything is written.
 
 use std::path::{Path, PathBuf};
@@ -17,9 +17,9 @@ use tasks::EpisodeMeta;
 use tasks::embodiment::Robot;
 use tasks::pretraining::PretrainingTask;
 
-use crate::dataset;
-use crate::demos::{Episodes, Recorder, WorkerSpec, run_workers, share_seeds};
+use crate::episodes;
 use crate::train::embodiment::pretraining;
+use crate::workers::{self, Episodes, Recorder, WorkerSpec};
 
 pub fn episode_path(dir: &Path, task: PretrainingTask, robot: Robot, seed: u64) -> PathBuf {
     dir.join(format!("{}_{}_{seed:06}.mcap", task.name(), robot.id()))
@@ -73,12 +73,7 @@ pub fn run(
                     task: name.into(),
                     image_size: size,
                 };
-                let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec {
-                    episodes: what.clone(),
-                    seeds,
-                    out: out.to_path_buf(),
-                });
-                run_workers(exe, specs.collect(), &tally)?;
+                workers::run(exe, WorkerSpec::shared(&what, &seeds, *workers, out), &tally)?;
             }
         }
         bar.finish();
@@ -123,7 +118,7 @@ pub fn recorder_of(
             record.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())),
         )?;
         if record.meta.success {
-            dataset::write_episode(&episode_path(&out, task, robot, seed), &record)?;
+            episodes::write_episode(&episode_path(&out, task, robot, seed), &record)?;
         }
         Ok(record.meta.success)
     })
@@ -169,7 +164,7 @@ mod tests {
                 robot.id(),
                 task.name()
             );
-            let episode = dataset::read_episode(&episode_path(&dir, *task, *robot, 0))?;
+            let episode = episodes::read_episode(&episode_path(&dir, *task, *robot, 0))?;
             let spec = robot.spec();
             assert_eq!(
                 (episode.meta.embodiment.as_str(), episode.meta.task.as_str()),

@@ -7,9 +7,9 @@ use std::path::Path;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
+use crate::features::EncoderSpec;
 use crate::profiles;
 use crate::train::checkpoint;
-use crate::train::features::EncoderSpec;
 
 /// The source tree's revision: the commit, and whether the tree has uncommitted changes to
 /// tracked files.

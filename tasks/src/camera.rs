@@ -26,7 +26,7 @@ use crate::sim::Data;
 /// 1.6x slower (24 pick_cup demos at 64 px, `tenma demos`, one after another on the 2-core VM:
 /// 18.7-20.6 s without it, 30.7-31.3 s with it; locking only `render`, not the scene update, cost
 /// the same: 31.4 and 34.1 s). So demonstrations are recorded in one process per worker
-/// (`harness::demos::Recorder`), each with its own GL state: 12 pick_cup demos at 64 px took 8.1 s
+/// (`harness::workers::Recorder`), each with its own GL state: 12 pick_cup demos at 64 px took 8.1 s
 /// that way against 15.5 s on two threads of one process, the files byte for byte the same.
 static GL: Mutex<()> = Mutex::new(());
 

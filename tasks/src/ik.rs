@@ -3,8 +3,9 @@
 //! dq = J^T (J J^T + lambda^2 I)^-1 e, with e the stacked position and rotation-vector error,
 //! iterated on a scratch copy of the kinematics so the simulated state is never touched.
 
+use crate::arm::{DOF, Side};
 use crate::rotation::{Mat3, norm, rotation_error, sub};
-use crate::sim::{ArmIndex, Data, Pose};
+use crate::sim::{ArmIndex, Data, Pose, Sim};
 
 #[derive(Clone, Debug)]
 pub struct IkParams {
@@ -53,6 +54,26 @@ pub struct Chain<'a> {
 impl ArmIndex {
     pub fn chain(&self) -> Chain<'_> {
         Chain { qpos: &self.qpos, dof: &self.dof, range: &self.range, site: self.tcp_site }
+    }
+}
+
+impl Sim {
+    /// Inverse kinematics for one arm's tool site, on scratch data: the simulation is untouched.
+    pub fn solve_ik(
+        &mut self,
+        side: Side,
+        target: &Pose,
+        q_init: &[f64; DOF],
+        params: &IkParams,
+    ) -> IkSolution {
+        let (kin, arm) = self.kinematics(side);
+        solve(kin, arm.chain(), Goal::Pose, target, q_init, params)
+    }
+
+    /// Forward kinematics of one arm's tool site at joint angles `q`, on scratch data.
+    pub fn forward_kinematics(&mut self, side: Side, q: &[f64; DOF]) -> Pose {
+        let (kin, arm) = self.kinematics(side);
+        forward(kin, arm.chain(), q)
     }
 }
 

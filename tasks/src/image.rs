@@ -16,6 +16,16 @@ impl Image {
         Image { width, height, rgb: vec![0; width * height * 3] }
     }
 
+    /// The image as the policies take it, CHW f32 in [0, 1], written into `dst`.
+    pub fn write_chw(&self, dst: &mut [f32]) {
+        let plane = self.width * self.height;
+        for (p, px) in self.rgb.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                dst[c * plane + p] = px[c] as f32 / 255.0;
+            }
+        }
+    }
+
     pub fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
         let i = 3 * (y * self.width + x);
         [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]

@@ -8,7 +8,6 @@ use mujoco_rs::wrappers::mj_model::MjtObjBase;
 
 use crate::arm::{self, DOF, Side};
 use crate::error::{Result, SimError};
-use crate::ik::{self, Goal, IkParams, IkSolution};
 use crate::rotation::{Mat3, Vec3, to_quat};
 
 pub type Data = MjData<Box<MjModel>>;
@@ -117,27 +116,9 @@ impl Sim {
         self.model().opt().timestep
     }
 
-    /// Inverse kinematics for one arm's tool site, on scratch data: the simulation is untouched.
-    pub fn solve_ik(
-        &mut self,
-        side: Side,
-        target: &Pose,
-        q_init: &[f64; DOF],
-        params: &IkParams,
-    ) -> IkSolution {
-        ik::solve(
-            &mut self.kin,
-            self.arms[side.index()].chain(),
-            Goal::Pose,
-            target,
-            q_init,
-            params,
-        )
-    }
-
-    /// Forward kinematics of one arm's tool site at joint angles `q`, on scratch data.
-    pub fn forward_kinematics(&mut self, side: Side, q: &[f64; DOF]) -> Pose {
-        ik::forward(&mut self.kin, self.arms[side.index()].chain(), q)
+    /// The scratch data of kinematic queries (`ik`), with one arm's addresses in it.
+    pub(crate) fn kinematics(&mut self, side: Side) -> (&mut Data, &ArmIndex) {
+        (&mut self.kin, &self.arms[side.index()])
     }
 
     pub fn reset(&mut self) {

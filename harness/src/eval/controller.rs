@@ -16,8 +16,7 @@ use tasks::layout::PROPRIO_PER_ARM;
 use tasks::task::{ScriptedExpert, TaskEnv};
 use tasks::{Image, TimeStep};
 
-use crate::train::dataset::to_chw;
-use crate::train::features::{FrozenImageEncoder, encode_frames};
+use crate::features::{FrozenImageEncoder, encode_frames};
 use crate::train::language::PromptEncoder;
 
 /// The names of the two bound rows.
@@ -180,7 +179,7 @@ impl<'a> PolicyController<'a> {
 
 fn chw(img: &Image) -> Vec<f32> {
     let mut v = vec![0f32; 3 * img.width * img.height];
-    to_chw(img, &mut v);
+    img.write_chw(&mut v);
     v
 }
 

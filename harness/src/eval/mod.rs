@@ -28,13 +28,13 @@ use rayon::prelude::*;
 use tasks::StepType;
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 
+use crate::experiment::Experiment;
+use crate::experiment::model::{frozen_encoder_of, inputs_of};
+use crate::features::{self, EncoderSpec, FrozenImageEncoder};
 use crate::provenance::ModelProvenance;
 use crate::train::checkpoint;
-use crate::train::config::Experiment;
 use crate::train::embodiment::EMBODIMENT;
-use crate::train::features::{self, EncoderSpec, FrozenImageEncoder};
 use crate::train::language::{self, PromptEncoder};
-use crate::train::trainer::{frozen_encoder_of, inputs_of};
 use controller::{Controller, EXPERT, ExpertController, NOOP, NoopController, PolicyController};
 use journal::{EpisodeRow, Journal};
 use recording::{Summary, Trace};
@@ -99,7 +99,7 @@ impl Checkpoint {
     pub fn open(name: &str, dir: &Path) -> Result<Self> {
         let config = checkpoint_config(dir)
             .with_context(|| format!("opening the checkpoint {}", dir.display()))?;
-        if config.name() != crate::train::config::base_policy(name) {
+        if config.name() != crate::experiment::config::base_policy(name) {
             bail!("{}: holds a {} checkpoint, not {name}", dir.display(), config.name());
         }
         // Fails early, naming the file, if the weights do not fit the configuration.

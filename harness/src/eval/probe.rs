@@ -22,7 +22,7 @@ use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 use super::controller::{ExpertController, PolicyController};
 use super::recording::Trace;
 use super::{Checkpoint, rollout};
-use crate::train::config::Experiment;
+use crate::experiment::Experiment;
 
 /// One seed's comparison; distances in metres.
 #[derive(Debug, Clone, PartialEq)]

@@ -17,7 +17,7 @@ use policies::tenma::Tenma;
 use tasks::task::TaskName;
 
 use super::Checkpoint;
-use crate::train::config::Experiment;
+use crate::experiment::Experiment;
 use crate::train::dataset::Dataset;
 
 /// Windows per forward pass.

@@ -220,7 +220,7 @@ fn model_sizes(episodes: &Episodes, order: &[String], paper_file: &Path) -> Resu
         let Some(&first) = rows.first() else { continue };
         let acts: Vec<f64> = rows.iter().filter_map(|&i| act.get(i)).collect();
         let mean = acts.iter().sum::<f64>() / acts.len().max(1) as f64;
-        let base = crate::train::config::base_policy(name);
+        let base = crate::experiment::config::base_policy(name);
         let paper_size = crate::profiles::policy_config(base, "paper")?
             .build(&candle_core::Device::Cpu)?
             .num_params();

@@ -31,7 +31,7 @@ pub const AXES: [(&str, &str); 3] = [
 /// Our policy names and the paper's; `expert` and `noop` are our bounds (not in the paper).
 /// A pretrained row (`tenma_pretrained`) is its policy's name with " (pretrained)".
 pub fn display_name(policy: &str) -> String {
-    let base = crate::train::config::base_policy(policy);
+    let base = crate::experiment::config::base_policy(policy);
     let name = match base {
         "tenma" => "Tenma",
         "dit_policy" => "DiT-Policy",
@@ -157,7 +157,7 @@ pub struct SrTable {
 const PAPER_ORDER: [&str; 4] = ["tenma", "dit_policy", "diffusion_policy", "octo"];
 
 fn column_key(policy: &str) -> (usize, bool, String) {
-    let base = crate::train::config::base_policy(policy);
+    let base = crate::experiment::config::base_policy(policy);
     let rank = match PAPER_ORDER.iter().position(|p| *p == base) {
         Some(i) => i,
         None if base == "expert" => PAPER_ORDER.len() + 1,
@@ -185,7 +185,7 @@ impl SrTable {
                 .get(&(
                     task.to_string(),
                     c.axis.clone(),
-                    display_name(crate::train::config::base_policy(&c.policy)),
+                    display_name(crate::experiment::config::base_policy(&c.policy)),
                 ))
                 .copied();
             entries.insert(
@@ -204,7 +204,7 @@ impl SrTable {
                 if tasks.is_empty() {
                     continue;
                 }
-                let name = display_name(crate::train::config::base_policy(p));
+                let name = display_name(crate::experiment::config::base_policy(p));
                 let avg = Entry {
                     successes: tasks.iter().map(|e| e.successes).sum(),
                     episodes: tasks.iter().map(|e| e.episodes).sum(),

@@ -16,8 +16,8 @@ use policies::standardizer::Standardizer;
 use policies::train::Weights;
 use serde::{Deserialize, Serialize};
 
-use super::features::EncoderSpec;
 use super::language::PromptEncoder;
+use crate::features::EncoderSpec;
 
 pub const STATE_FILE: &str = "train_state.json";
 pub const STATS_FILE: &str = "standardizer.json";

@@ -7,7 +7,8 @@ use tasks::EpisodeMeta;
 use tasks::embodiment::{Robot, RobotSpec};
 use tasks::layout::{self, ActionMode};
 
-pub use crate::demos::EMBODIMENT;
+/// The id under which the standardizer keeps the main robot's statistics.
+pub const EMBODIMENT: &str = "bimanual_fr5";
 
 /// The layouts of `tasks::layout`: per arm, proprio `[joint_pos 6, joint_vel 6, gripper,
 /// ee_pos 3, ee_rot6d 6]` and end-effector action `[ee_pos 3, ee_rot6d 6, gripper]`.

@@ -1,11 +1,10 @@
 //! `tenma train`: demonstrations -> windows -> one multi-task policy, checkpointed and
 //! resumable (see `trainer` for the loop, `checkpoint` for what is on disk).
 
+pub mod augment;
 pub mod checkpoint;
-pub mod config;
 pub mod dataset;
 pub mod embodiment;
-pub mod features;
 pub mod fit;
 pub mod language;
 pub mod trainer;
@@ -14,7 +13,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use config::Experiment;
+use crate::experiment::Experiment;
 
 /// The CLI entry: trains `policy` of the experiment `config` (a file) or else `profile` (a
 /// shipped one) and prints where it went.

@@ -21,8 +21,6 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tasks::Image;
 
-use super::dataset::to_chw;
-
 /// Where the DINOv2-S weights are looked up (else the Hugging Face cache).
 pub const DINOV2_ENV: &str = "TENMA_DINOV2";
 /// Where the converted EfficientNet-Lite0 weights are looked up (else `just setup`'s copy).
@@ -193,7 +191,7 @@ pub fn encode_frames(encoder: &dyn FrozenImageEncoder, images: &[Vec<Image>]) ->
             if (img.width, img.height) != (w, h) {
                 bail!("images of different sizes in one episode");
             }
-            to_chw(img, dst);
+            img.write_chw(dst);
         }
         out.push(encoder.encode(&Tensor::from_vec(px, (chunk.len(), 3, h, w), &Device::Cpu)?)?);
     }

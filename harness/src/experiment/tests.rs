@@ -1,0 +1,251 @@
+use tasks::EnvConfig;
+use tasks::scene::CameraPose;
+use tasks::task::TaskName;
+
+use super::config::LrSchedule;
+use super::*;
+
+#[test]
+fn shipped_experiments_load() {
+    for p in profiles::PROFILES {
+        let exp = Experiment::load(p).unwrap();
+        assert_eq!(exp.model_profile(), p);
+        assert!(exp.config.train.warmup_steps < exp.config.train.steps, "{p}");
+    }
+    let ablations = profiles::configs_dir().join("experiment/ablations");
+    for entry in std::fs::read_dir(&ablations).unwrap() {
+        let path = entry.unwrap().path();
+        let exp = Experiment::from_file(&path).unwrap();
+        assert!(profiles::PROFILES.contains(&exp.model_profile()), "{}", path.display());
+    }
+    // The pretraining comparison's scratch row is the quick profile's Tenma.
+    let quick = Experiment::load("quick").unwrap().config;
+    let tenma_alone = ExperimentConfig { policies: vec!["tenma".into()], ..quick.clone() };
+    let mut pretraining =
+        Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config;
+    assert!(pretraining.pretraining.take().is_some());
+    assert_eq!(pretraining.model_profile.take().as_deref(), Some("quick"));
+    assert_eq!(pretraining, tenma_alone);
+    // The second training seed changes the seed and nothing else.
+    let mut seed1 = Experiment::from_file(&ablations.join("quick_seed1.toml")).unwrap().config;
+    assert_eq!((seed1.seed, seed1.model_profile.take().as_deref()), (1, Some("quick")));
+    seed1.seed = 0;
+    assert_eq!(seed1, tenma_alone);
+    // The projector variant's comparison: the pretraining one with a projector set per
+    // embodiment the harness numbers.
+    let projectors = Experiment::from_file(&ablations.join("quick_projectors.toml")).unwrap();
+    let PolicyConfig::Tenma(tenma) = projectors.policy_config("tenma").unwrap() else {
+        panic!("tenma's config is Tenma's")
+    };
+    assert_eq!(tenma.embodiment_projectors, crate::train::embodiment::ids().len());
+    let mut without = projectors.config.clone();
+    without.model.get_mut("tenma").unwrap().remove("embodiment_projectors");
+    without.model.retain(|_, table| !table.is_empty());
+    assert_eq!(
+        without,
+        Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config
+    );
+}
+
+/// The paper profile trains each baseline with its authors' recipe (the `[paper.train]`
+/// table of its policy file), Tenma with the experiment's `[train]`; a controlled comparison
+/// gives every policy the experiment's `[train]`.
+#[test]
+fn the_paper_profile_resolves_each_policys_own_recipe() {
+    let paper = Experiment::load("paper").unwrap();
+    let t = |p: &str| paper.train_config(p).unwrap();
+    assert_eq!(t("tenma"), paper.config.train);
+    let dit = t("dit_policy");
+    assert_eq!(
+        (dit.lr, dit.beta1, dit.beta2, dit.weight_decay, dit.warmup_steps, dit.ema_decay),
+        (3e-4, 0.95, 0.999, 1e-6, 2000, 0.0)
+    );
+    assert_eq!(
+        (dit.lr_schedule, dit.batch_size, dit.steps),
+        (LrSchedule::Cosine, 150, paper.config.train.steps)
+    );
+    let dp = t("diffusion_policy");
+    assert_eq!(
+        (dp.lr, dp.beta1, dp.beta2, dp.weight_decay, dp.warmup_steps),
+        (1e-4, 0.9, 0.95, 1e-3, 500)
+    );
+    assert_eq!((dp.ema_decay, dp.ema_power, dp.batch_size), (0.9999, Some(0.75), 64));
+    let octo = t("octo");
+    assert_eq!(
+        (octo.lr, octo.weight_decay, octo.grad_clip, octo.warmup_steps, octo.ema_decay),
+        (3e-4, 0.01, Some(1.0), 2000, 0.0)
+    );
+    assert_eq!(octo.batch_size, 256);
+    let quick = Experiment::load("quick").unwrap();
+    assert!(quick.config.controlled.is_some());
+    for p in policies::zoo::POLICIES {
+        assert_eq!(quick.train_config(p).unwrap(), quick.config.train, "{p}");
+    }
+}
+
+/// A temporary folder holding the given experiment files.
+fn experiment_files(name: &str, files: &[(&str, &str)]) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tenma-extends-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("sub")).unwrap();
+    for (file, text) in files {
+        std::fs::write(dir.join(file), text).unwrap();
+    }
+    dir
+}
+
+#[test]
+fn an_extending_file_changes_only_what_it_sets() {
+    let base = "tasks = [\"pick_cup\", \"pour\"]\nseed = 3\n[demos]\nper_task = 7\ntask_episodes = { pick_cup = 9 }\n[train]\nsteps = 500\nlr = 0.01\n[model.tenma]\nnoise_samples = 2\n";
+    let child = "extends = \"../base.toml\"\nmodel_profile = \"quick\"\n[train]\nsteps = 800\n[pretraining]\npolicies = [\"tenma\"]\n";
+    let dir = experiment_files("merge", &[("base.toml", base), ("sub/child.toml", child)]);
+    let exp = Experiment::from_file(&dir.join("sub/child.toml")).unwrap();
+    assert_eq!(exp.sources, vec![dir.join("sub/../base.toml"), dir.join("sub/child.toml")]);
+    let c = &exp.config;
+    assert_eq!(
+        (
+            c.seed,
+            c.demos.per_task,
+            c.demos.episodes(TaskName::PickCup),
+            c.demos.episodes(TaskName::Pour)
+        ),
+        (3, 7, 9, 7)
+    );
+    assert_eq!((c.train.steps, c.train.lr), (800, 0.01));
+    assert_eq!(c.model["tenma"]["noise_samples"].as_integer(), Some(2));
+    assert_eq!(c.pretraining.as_ref().map(|p| p.policies.clone()), Some(vec!["tenma".to_string()]));
+    assert_eq!(exp.profile, "child");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_bad_chain_names_the_file_at_fault() {
+    let cases: [(&[(&str, &str)], &str); 3] = [
+        (&[("a.toml", "extends = \"b.toml\"\n"), ("b.toml", "[train]\nstepz = 1\n")], "b.toml"),
+        (&[("a.toml", "extends = \"missing.toml\"\n")], "missing.toml, which"),
+        (
+            &[("a.toml", "extends = \"b.toml\"\n"), ("b.toml", "extends = \"a.toml\"\n")],
+            "already in its chain",
+        ),
+    ];
+    for (k, (files, want)) in cases.into_iter().enumerate() {
+        let dir = experiment_files(&format!("bad{k}"), files);
+        let err = Experiment::from_file(&dir.join("a.toml")).unwrap_err();
+        assert!(format!("{err:#}").contains(want), "{err:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
+fn defaults_fill_missing_keys() {
+    let exp = Experiment::parse("[train]\nsteps = 7\n", Path::new("smoke.toml"), "smoke").unwrap();
+    assert_eq!(exp.config.train.steps, 7);
+    assert_eq!(exp.config.train.lr, 1e-4);
+    assert_eq!(exp.config.tasks, TaskName::ALL.to_vec());
+    assert_eq!(exp.model_profile(), "smoke");
+    assert_eq!(exp.config.controlled, None);
+    assert_eq!(
+        exp.config.demos.env().initial_joint_noise,
+        EnvConfig::default().initial_joint_noise
+    );
+    let jittered = Experiment::parse(
+        "[demos]\nimage_size = 32\nreset_joint_noise = 0.03\n",
+        Path::new("smoke.toml"),
+        "smoke",
+    )
+    .unwrap();
+    let env = jittered.config.demos.env();
+    assert_eq!((env.image_width, env.image_height, env.initial_joint_noise), (32, 32, 0.03));
+    assert_eq!(env.scene.high_camera, tasks::SceneParams::default().high_camera);
+    let zoomed =
+        "[demos.high_camera]\npos = [-0.3, 0.0, 1.9]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n";
+    let zoomed = Experiment::parse(zoomed, Path::new("smoke.toml"), "smoke").unwrap();
+    assert_eq!(
+        zoomed.config.demos.env().scene.high_camera,
+        CameraPose { pos: [-0.3, 0.0, 1.9], target: [0.0, 0.0, 0.75], fovy: 30.0 }
+    );
+    let controlled = Experiment::parse(
+        "[controlled]\ntokens_per_camera = 4\n",
+        Path::new("smoke.toml"),
+        "smoke",
+    )
+    .unwrap();
+    assert_eq!(controlled.config.controlled.map(|c| c.tokens_per_camera), Some(4));
+}
+
+#[test]
+fn a_model_table_changes_only_its_keys_of_the_profile() {
+    let text = "model_profile = \"quick\"\n[model.tenma]\nnoise_samples = 1\n";
+    let exp = Experiment::parse(text, Path::new("e.toml"), "e").unwrap();
+    let (PolicyConfig::Tenma(got), PolicyConfig::Tenma(mut want)) =
+        (exp.policy_config("tenma").unwrap(), profiles::policy_config("tenma", "quick").unwrap())
+    else {
+        panic!("tenma's config")
+    };
+    assert_ne!(want.noise_samples, 1, "the profile must differ for this test to mean anything");
+    want.noise_samples = 1;
+    assert_eq!(got, want);
+}
+
+#[test]
+fn a_policy_built_for_other_images_is_refused_at_load() {
+    // Octo's smoke stem is built for 32x32 images.
+    let octo = |size: usize| {
+        format!("model_profile = \"smoke\"\npolicies = [\"octo\"]\n[demos]\nimage_size = {size}\n")
+    };
+    assert!(Experiment::parse(&octo(32), Path::new("e.toml"), "e").is_ok());
+    let err = Experiment::parse(&octo(48), Path::new("e.toml"), "e").unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("e.toml: octo is built for 32x32 images")
+            && msg.contains("demos.image_size is 48"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn a_misspelt_key_names_the_file_and_key() {
+    for (text, key) in [
+        ("[train]\nstepz = 3\n", "stepz"),
+        ("seeed = 1\n", "seeed"),
+        ("[eval]\nepisodes = 3\n", "episodes"),
+        ("tasks = [\"pick_cups\"]\n", "pick_cups"),
+        ("[controlled]\ntokens = 4\n", "tokens"),
+        ("[controlled]\ntokens_per_camera = 0\n", "controlled.tokens_per_camera"),
+        ("[controlled]\ntokens_per_camera = 4\nencoder = \"dinov3\"\n", "dinov3"),
+        ("[train]\nproprio_dropout = 1.0\n", "train.proprio_dropout"),
+        ("[train]\nfirst_frames = -0.1\n", "train.first_frames"),
+        ("[train]\ntask_weights = { pick_cup = 0.0 }\n", "train.task_weights"),
+        ("[demos]\ntask_episodes = { pick_cup = 0 }\n", "demos.task_episodes"),
+        ("tasks = [\"pour\"]\n[demos]\ntask_episodes = { pick_cup = 5 }\n", "demos.task_episodes"),
+        ("tasks = [\"pour\"]\n[train]\ntask_weights = { pick_cup = 2.0 }\n", "train.task_weights"),
+        ("[train]\ntask_weights = { juggle = 2.0 }\n", "juggle"),
+        ("[pretraining]\npolicies = [\"octo\"]\n", "pretraining.policies"),
+        ("[pretraining]\nsteps = 0\n", "pretraining.steps"),
+        ("[pretraining]\nepisode = 3\n", "episode"),
+        ("[train]\nimage_shift = 48\n", "train.image_shift"),
+        ("[train]\nproprio_noise = -1.0\n", "train.proprio_noise"),
+        ("[demos]\nreset_joint_noise = -0.01\n", "demos.reset_joint_noise"),
+        (
+            "[demos.high_camera]\npos = [0.0, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfovy = 30.0\n",
+            "demos.high_camera",
+        ),
+        (
+            "[demos.high_camera]\npos = [-0.3, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfovy = 0.0\n",
+            "demos.high_camera",
+        ),
+        (
+            "[demos.high_camera]\npos = [-0.3, 0.0, 2.0]\ntarget = [0.0, 0.0, 0.75]\nfov = 30.0\n",
+            "fov",
+        ),
+        ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
+        ("model_profile = \"quick\"\n[model.tenma]\nnoise_sample = 1\n", "noise_sample"),
+        ("model_profile = \"quick\"\n[model.octo]\nnoise_samples = 1\n", "model.octo"),
+    ] {
+        let err = Experiment::parse(text, Path::new("configs/experiment/x.toml"), "x").unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(msg.contains("configs/experiment/x.toml") && msg.contains(key), "{msg}");
+    }
+    let err = Experiment::parse("[train]\nbatch_size = 0\n", Path::new("x.toml"), "x").unwrap_err();
+    assert!(format!("{err:#}").contains("x.toml: train.batch_size"), "{err:#}");
+}
