@@ -117,11 +117,11 @@ pub struct EfficientNetLite0Encoder {
 
 impl EfficientNetLite0Encoder {
     pub fn load() -> Result<Self> {
-        let unpacked = || {
-            crate::profiles::configs_dir()
-                .join("../third_party/efficientnet/efficientnet_lite0.safetensors")
+        let file = match std::env::var_os(EFFICIENTNET_ENV) {
+            Some(file) => PathBuf::from(file),
+            None => crate::checkout::root()?
+                .join("third_party/efficientnet/efficientnet_lite0.safetensors"),
         };
-        let file = std::env::var_os(EFFICIENTNET_ENV).map(PathBuf::from).unwrap_or_else(unpacked);
         if !file.is_file() {
             bail!(
                 "the frozen image encoder: no EfficientNet-Lite0 weights at {} (run `just setup`, or set {EFFICIENTNET_ENV})",

@@ -10,6 +10,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 mod bench;
+mod checkout;
 mod demos;
 mod episodes;
 mod eval;
@@ -396,10 +397,9 @@ fn main() -> ExitCode {
             let req = pipeline::EvalRequest { checkpoint: &checkpoint, name: &name, bounds };
             pipeline::evaluate(&exp, &req, &out, allow_dirty).map(|_| ())
         }),
-        Command::Report { run } => {
-            report::rebuild(&run.join("report"), &profiles::configs_dir().join("../results/paper"))
-                .map(|t| println!("{}", t.markdown()))
-        }
+        Command::Report { run } => checkout::root()
+            .and_then(|home| report::rebuild(&run.join("report"), &home.join("results/paper")))
+            .map(|t| println!("{}", t.markdown())),
         Command::Probe {
             profile,
             config,

@@ -15,12 +15,11 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, bail};
 use tasks::task::Variant;
 
+use crate::checkout::{self, Revision};
 use crate::eval::{self, Checkpoint};
 use crate::experiment::Experiment;
 use crate::experiment::config::base_policy;
 use crate::fsutil::write_atomic;
-use crate::profiles;
-use crate::provenance::Revision;
 use crate::report;
 use crate::train::trainer::{self, Stage};
 
@@ -136,7 +135,7 @@ pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<Pa
         Ok(())
     })?;
     timed("report", &mut || {
-        let paper = profiles::configs_dir().join("../results/paper");
+        let paper = checkout::root()?.join("results/paper");
         let table = report::write(&rows, &paper, &layout.report())?;
         println!("{}", table.markdown());
         Ok(())
@@ -200,8 +199,7 @@ pub fn evaluate(
     let layout = Layout { root: out.to_path_buf() };
     let ckpt = Checkpoint::open(req.name, &checkpoint)?;
     let rows = eval::run(exp, &[ckpt], req.bounds, &layout.eval(), &revision.to_string())?;
-    let table =
-        report::write(&rows, &profiles::configs_dir().join("../results/paper"), &layout.report())?;
+    let table = report::write(&rows, &checkout::root()?.join("results/paper"), &layout.report())?;
     println!("{}", table.markdown());
     Ok(layout.report())
 }
@@ -222,7 +220,7 @@ fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
     let read = |path: &Path| {
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
     };
-    let policies_dir = profiles::configs_dir().join("policies");
+    let policies_dir = checkout::configs()?.join("policies");
     let mut files = vec![("experiment.toml".to_string(), read(&exp.path)?)];
     // The files it extends (`extends`), each as base-<name>.
     for base in exp.sources.iter().filter(|p| **p != exp.path) {
@@ -266,7 +264,7 @@ fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
 /// `results/runs/<profile>-<date>-<rev>`: the newest existing folder of this profile and
 /// revision (to resume it), else a new one dated today (UTC).
 fn default_root(profile: &str, rev: &str) -> Result<PathBuf> {
-    let runs = profiles::configs_dir().join("../results/runs");
+    let runs = checkout::root()?.join("results/runs");
     let suffix = format!("-{rev}");
     let mut existing: Vec<PathBuf> = std::fs::read_dir(&runs)
         .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())

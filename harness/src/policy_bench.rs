@@ -341,7 +341,7 @@ fn measure_torch(
     reps: usize,
     threads: usize,
 ) -> Result<Measured> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/tenma_torch.py");
+    let script = crate::checkout::root()?.join("harness/bench/tenma_torch.py");
     let mut act_s = Vec::new();
     let mut train_step_s = Vec::new();
     let mut params = 0;

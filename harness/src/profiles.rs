@@ -9,12 +9,9 @@ use anyhow::{Context, Result, bail};
 use policies::zoo::PolicyConfig;
 use serde_json::Value;
 
-pub const PROFILES: [&str; 3] = ["paper", "quick", "smoke"];
+use crate::checkout;
 
-/// `configs/` of the workspace this binary was built from.
-pub fn configs_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs")
-}
+pub const PROFILES: [&str; 3] = ["paper", "quick", "smoke"];
 
 /// Whether `merge` takes keys the base does not have.
 #[derive(Clone, Copy, PartialEq)]
@@ -75,7 +72,7 @@ pub fn policy_train(policy: &str, profile: &str) -> Result<Option<(PathBuf, Valu
 }
 
 fn policy_file(policy: &str) -> Result<(PathBuf, String)> {
-    let path = configs_dir().join(format!("policies/{policy}.toml"));
+    let path = checkout::configs()?.join(format!("policies/{policy}.toml"));
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     Ok((path, text))

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use policies::zoo::PolicyConfig;
 
-use crate::profiles;
+use crate::{checkout, profiles};
 use config::{ExperimentConfig, TrainConfig};
 
 /// A loaded experiment: its profile name, file and values.
@@ -67,7 +67,7 @@ impl Experiment {
 
     /// The profile's shipped file, `configs/experiment/<profile>.toml`.
     pub fn load(profile: &str) -> Result<Self> {
-        Self::from_file(&profiles::configs_dir().join("experiment").join(format!("{profile}.toml")))
+        Self::from_file(&checkout::configs()?.join("experiment").join(format!("{profile}.toml")))
     }
 
     /// `config` if given, else the profile's shipped file.
@@ -265,9 +265,15 @@ impl Experiment {
         }
     }
 
-    /// The table of `configs/policies/<policy>.toml` this experiment's models use.
+    /// The table of `configs/policies/<policy>.toml` this experiment's models use: the
+    /// `model_profile` a file of the chain sets, else the profile of the file the chain starts
+    /// from, so that a file extending another trains the same models.
     pub fn model_profile(&self) -> &str {
-        self.config.model_profile.as_deref().unwrap_or(&self.profile)
+        let base = match self.sources.as_slice() {
+            [first, _, ..] => first.file_stem().and_then(|s| s.to_str()),
+            _ => None,
+        };
+        self.config.model_profile.as_deref().or(base).unwrap_or(&self.profile)
     }
 }
 

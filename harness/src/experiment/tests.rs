@@ -12,7 +12,7 @@ fn shipped_experiments_load() {
         assert_eq!(exp.model_profile(), p);
         assert!(exp.config.train.warmup_steps < exp.config.train.steps, "{p}");
     }
-    let ablations = profiles::configs_dir().join("experiment/ablations");
+    let ablations = checkout::configs().unwrap().join("experiment/ablations");
     for entry in std::fs::read_dir(&ablations).unwrap() {
         let path = entry.unwrap().path();
         let exp = Experiment::from_file(&path).unwrap();
@@ -115,6 +115,38 @@ fn an_extending_file_changes_only_what_it_sets() {
     assert_eq!(c.model["tenma"]["noise_samples"].as_integer(), Some(2));
     assert_eq!(c.pretraining.as_ref().map(|p| p.policies.clone()), Some(vec!["tenma".to_string()]));
     assert_eq!(exp.profile, "child");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A file that extends another without naming a model profile trains its base's models, down
+/// the chain; one that names a profile trains that profile's.
+#[test]
+fn an_extending_file_takes_its_bases_model_profile() {
+    let smoke = checkout::configs().unwrap().join("experiment/smoke.toml");
+    let extends = format!("extends = {:?}\n[train]\nsteps = 3\n", smoke.display().to_string());
+    let dir = experiment_files(
+        "models",
+        &[
+            ("other.toml", &extends),
+            ("again.toml", "extends = \"other.toml\"\n"),
+            (
+                "named.toml",
+                "extends = \"other.toml\"\nmodel_profile = \"quick\"\n[demos]\nimage_size = 64\n",
+            ),
+        ],
+    );
+    let shipped = Experiment::load("smoke").unwrap();
+    for file in ["other.toml", "again.toml"] {
+        let exp = Experiment::from_file(&dir.join(file)).unwrap();
+        assert_eq!((exp.profile.as_str(), exp.model_profile()), (&file[..file.len() - 5], "smoke"));
+        assert_eq!(exp.config.train.steps, 3);
+        for p in &exp.config.policies {
+            assert_eq!(exp.policy_config(p).unwrap(), shipped.policy_config(p).unwrap(), "{p}");
+        }
+    }
+    let named = Experiment::from_file(&dir.join("named.toml")).unwrap();
+    assert_eq!(named.model_profile(), "quick");
+    assert_eq!(named.policy_config("octo").unwrap().image_size(), Some(64));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

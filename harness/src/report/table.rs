@@ -409,7 +409,7 @@ mod tests {
     /// cells, and the text's DiT-Policy and Diffusion Policy averages are not the table's.
     #[test]
     fn the_shipped_paper_averages_and_their_disagreements() {
-        let dir = crate::profiles::configs_dir().join("../results/paper");
+        let dir = crate::checkout::root().unwrap().join("results/paper");
         let paper = read_paper(&dir.join("sr_table.csv")).unwrap();
         let averages = read_paper_averages(&dir.join("sr_average.csv")).unwrap();
         assert_eq!(averages[&("scene_shift".into(), "Tenma".into())].0, 81.13);
@@ -427,7 +427,7 @@ mod tests {
     #[test]
     fn the_shipped_paper_table_reads() {
         let paper =
-            read_paper(&crate::profiles::configs_dir().join("../results/paper/sr_table.csv"))
+            read_paper(&crate::checkout::root().unwrap().join("results/paper/sr_table.csv"))
                 .unwrap();
         assert_eq!(paper.len(), 4 * 3 * 4);
         assert_eq!(paper[&("PickCup".into(), "in_distribution".into(), "Tenma".into())], 100.0);

@@ -108,10 +108,13 @@ impl PromptEncoder {
             }
             LanguageInput::Embeddings { dim: 384 } => {
                 // `just setup` unpacks the weights into third_party/minilm/model.
-                let unpacked = crate::profiles::configs_dir().join("../third_party/minilm/model");
-                let dir = std::env::var_os(MINILM_ENV)
-                    .map(PathBuf::from)
-                    .or_else(|| unpacked.join("model.safetensors").is_file().then_some(unpacked))
+                let dir = match std::env::var_os(MINILM_ENV) {
+                    Some(dir) => Some(PathBuf::from(dir)),
+                    None => {
+                        let unpacked = crate::checkout::root()?.join("third_party/minilm/model");
+                        unpacked.join("model.safetensors").is_file().then_some(unpacked)
+                    }
+                }
                     .with_context(|| {
                         format!(
                             "this profile encodes prompts with all-MiniLM-L6-v2, found neither in {MINILM_ENV} nor in \

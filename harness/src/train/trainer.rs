@@ -24,12 +24,12 @@ use super::checkpoint::{self, LogRow, Snapshot, TrainState};
 use super::dataset::Dataset;
 use super::fit::{self, FitError};
 use super::language::{self, PromptEncoder};
+use crate::checkout::Revision;
 use crate::experiment::Experiment;
 use crate::experiment::config::LrSchedule;
 use crate::experiment::model::{frozen_encoder_of, inputs_of};
 use crate::features::{self, EncoderSpec, FeatureCache, FrozenImageEncoder};
 use crate::fsutil::write_atomic;
-use crate::provenance::Revision;
 
 /// What a call to [`train`] did.
 #[derive(Debug, Clone)]
