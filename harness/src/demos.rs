@@ -6,7 +6,6 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -91,43 +90,30 @@ pub fn run(
     );
     bar.set_prefix(format!("demos {}/{}", task.name(), variant.name()));
     bar.set_position(episodes - seeds.len() as u64);
-    let (written, failed) = (AtomicUsize::new(0), AtomicUsize::new(0));
-    let tally = |kept: bool| {
-        if kept { &written } else { &failed }.fetch_add(1, Ordering::Relaxed);
-        bar.inc(1);
+    let what = Episodes::Main {
+        task: task.name().into(),
+        variant: variant.name().into(),
+        env: Box::new(cfg.clone()),
     };
-    match recorder {
-        Recorder::InProcess => {
-            let catalog = Catalog::builtin();
-            seeds
-                .par_iter()
-                .map_init(
-                    || TaskEnv::new(task, variant, cfg.clone(), catalog.clone()),
-                    |env, &seed| -> Result<()> {
-                        let env = env
-                            .as_mut()
-                            .map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
-                        tally(record_seed(env, seed, out)?);
-                        Ok(())
-                    },
-                )
-                .collect::<Result<()>>()?;
-        }
-        Recorder::Processes { exe, workers } => {
-            let what = Episodes::Main {
-                task: task.name().into(),
-                variant: variant.name().into(),
-                env: Box::new(cfg.clone()),
-            };
-            workers::run(exe, WorkerSpec::shared(&what, &seeds, *workers, out), &tally)?;
-        }
-    }
+    let (written, failed) = workers::record(recorder, &what, &seeds, out, &bar, |tally| {
+        let catalog = Catalog::builtin();
+        seeds
+            .par_iter()
+            .map_init(
+                || TaskEnv::new(task, variant, cfg.clone(), catalog.clone()),
+                |env, &seed| -> Result<()> {
+                    let env = env
+                        .as_mut()
+                        .map_err(|e| anyhow::anyhow!("building {}: {e}", task.name()))?;
+                    tally(record_seed(env, seed, out)?);
+                    Ok(())
+                },
+            )
+            .collect()
+    })?;
     bar.finish();
-    let summary = DemoSummary {
-        written: written.into_inner(),
-        skipped_existing: episodes as usize - seeds.len(),
-        failed: failed.into_inner(),
-    };
+    let summary =
+        DemoSummary { written, skipped_existing: episodes as usize - seeds.len(), failed };
     println!(
         "demos {}/{}: {} written, {} already present, {} expert failures not kept, in {}",
         task.name(),

@@ -8,7 +8,6 @@
 //! layout (`train::embodiment::pretraining`), checked before anything is written.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -19,7 +18,7 @@ use tasks::pretraining::PretrainingTask;
 
 use crate::episodes;
 use crate::train::embodiment::pretraining;
-use crate::workers::{self, Episodes, Recorder, WorkerSpec};
+use crate::workers::{self, Episodes, Recorder};
 
 pub fn episode_path(dir: &Path, task: PretrainingTask, robot: Robot, seed: u64) -> PathBuf {
     dir.join(format!("{}_{}_{seed:06}.mcap", task.name(), robot.id()))
@@ -55,33 +54,18 @@ pub fn run(
             .with_style(style.clone())
             .with_prefix(format!("{}/{name}", robot.id()));
         bar.set_position(episodes - seeds.len() as u64);
-        let (written, failed) = (AtomicUsize::new(0), AtomicUsize::new(0));
-        let tally = |kept: bool| {
-            if kept { &written } else { &failed }.fetch_add(1, Ordering::Relaxed);
-            bar.inc(1);
-        };
-        match recorder {
-            Recorder::InProcess => {
-                let mut record = recorder_of(robot, task, size, out)?;
-                for &seed in &seeds {
-                    tally(record(seed)?);
-                }
+        let what =
+            Episodes::Corpus { robot: robot.id().into(), task: name.into(), image_size: size };
+        let (written, failed) = workers::record(recorder, &what, &seeds, out, &bar, |tally| {
+            let mut record = recorder_of(robot, task, size, out)?;
+            for &seed in &seeds {
+                tally(record(seed)?);
             }
-            Recorder::Processes { exe, workers } => {
-                let what = Episodes::Corpus {
-                    robot: robot.id().into(),
-                    task: name.into(),
-                    image_size: size,
-                };
-                workers::run(exe, WorkerSpec::shared(&what, &seeds, *workers, out), &tally)?;
-            }
-        }
+            Ok(())
+        })?;
         bar.finish();
-        let summary = CorpusSummary {
-            written: written.into_inner(),
-            failed: failed.into_inner(),
-            skipped_existing: episodes as usize - seeds.len(),
-        };
+        let summary =
+            CorpusSummary { written, failed, skipped_existing: episodes as usize - seeds.len() };
         println!(
             "{}: {name} {} written, {} failed (not kept), {} already there",
             robot.id(),

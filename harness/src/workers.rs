@@ -5,9 +5,11 @@
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
+use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use tasks::EnvConfig;
 
@@ -71,6 +73,32 @@ impl WorkerSpec {
             .map(|seeds| WorkerSpec { episodes: episodes.clone(), seeds, out: out.to_path_buf() })
             .collect()
     }
+}
+
+/// Records `seeds` of `episodes` into `out` where `recorder` says, advancing `bar` by one per
+/// episode: in this process by `here`, which calls the tally it is given with whether each
+/// seed's episode was kept, or in worker processes. Returns the episodes kept and the expert
+/// failures (not kept).
+pub fn record(
+    recorder: &Recorder,
+    episodes: &Episodes,
+    seeds: &[u64],
+    out: &Path,
+    bar: &ProgressBar,
+    here: impl FnOnce(&(dyn Fn(bool) + Sync)) -> Result<()>,
+) -> Result<(usize, usize)> {
+    let (kept, failed) = (AtomicUsize::new(0), AtomicUsize::new(0));
+    let tally = |ok: bool| {
+        if ok { &kept } else { &failed }.fetch_add(1, Ordering::Relaxed);
+        bar.inc(1);
+    };
+    match recorder {
+        Recorder::InProcess => here(&tally)?,
+        Recorder::Processes { exe, workers } => {
+            run(exe, WorkerSpec::shared(episodes, seeds, *workers, out), &tally)?
+        }
+    }
+    Ok((kept.into_inner(), failed.into_inner()))
 }
 
 /// Runs one `record-demos` child per spec; each prints `kept SEED` or `failed SEED` per episode,
