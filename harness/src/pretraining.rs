@@ -4,11 +4,10 @@
 //!
 //! As with `tenma demos`, only successful episodes are kept, a re-run skips the files that
 //! exist, and the seeds of each (embodiment, task) are shared out to one worker process per core
-//! (`demos::Recorder`). Each embodiment's recorded vectors must add up to its standardizer
+//! (`workers::Recorder`). Each embodiment's recorded vectors must add up to its standardizer
 //! layout (`train::embodiment::pretraining`), checked before anything is written.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -17,9 +16,9 @@ use tasks::EpisodeMeta;
 use tasks::embodiment::Robot;
 use tasks::pretraining::PretrainingTask;
 
-use crate::dataset;
-use crate::demos::{Episodes, Recorder, WorkerSpec, run_workers, share_seeds};
+use crate::episodes;
 use crate::train::embodiment::pretraining;
+use crate::workers::{self, Episodes, Recorder};
 
 pub fn episode_path(dir: &Path, task: PretrainingTask, robot: Robot, seed: u64) -> PathBuf {
     dir.join(format!("{}_{}_{seed:06}.mcap", task.name(), robot.id()))
@@ -55,38 +54,18 @@ pub fn run(
             .with_style(style.clone())
             .with_prefix(format!("{}/{name}", robot.id()));
         bar.set_position(episodes - seeds.len() as u64);
-        let (written, failed) = (AtomicUsize::new(0), AtomicUsize::new(0));
-        let tally = |kept: bool| {
-            if kept { &written } else { &failed }.fetch_add(1, Ordering::Relaxed);
-            bar.inc(1);
-        };
-        match recorder {
-            Recorder::InProcess => {
-                let mut record = recorder_of(robot, task, size, out)?;
-                for &seed in &seeds {
-                    tally(record(seed)?);
-                }
+        let what =
+            Episodes::Corpus { robot: robot.id().into(), task: name.into(), image_size: size };
+        let (written, failed) = workers::record(recorder, &what, &seeds, out, &bar, |tally| {
+            let mut record = recorder_of(robot, task, size, out)?;
+            for &seed in &seeds {
+                tally(record(seed)?);
             }
-            Recorder::Processes { exe, workers } => {
-                let what = Episodes::Corpus {
-                    robot: robot.id().into(),
-                    task: name.into(),
-                    image_size: size,
-                };
-                let specs = share_seeds(&seeds, *workers).into_iter().map(|seeds| WorkerSpec {
-                    episodes: what.clone(),
-                    seeds,
-                    out: out.to_path_buf(),
-                });
-                run_workers(exe, specs.collect(), &tally)?;
-            }
-        }
+            Ok(())
+        })?;
         bar.finish();
-        let summary = CorpusSummary {
-            written: written.into_inner(),
-            failed: failed.into_inner(),
-            skipped_existing: episodes as usize - seeds.len(),
-        };
+        let summary =
+            CorpusSummary { written, failed, skipped_existing: episodes as usize - seeds.len() };
         println!(
             "{}: {name} {} written, {} failed (not kept), {} already there",
             robot.id(),
@@ -123,7 +102,7 @@ pub fn recorder_of(
             record.frames.first().map_or((0, 0), |f| (f.proprio.len(), f.action.len())),
         )?;
         if record.meta.success {
-            dataset::write_episode(&episode_path(&out, task, robot, seed), &record)?;
+            episodes::write_episode(&episode_path(&out, task, robot, seed), &record)?;
         }
         Ok(record.meta.success)
     })
@@ -169,7 +148,7 @@ mod tests {
                 robot.id(),
                 task.name()
             );
-            let episode = dataset::read_episode(&episode_path(&dir, *task, *robot, 0))?;
+            let episode = episodes::read_episode(&episode_path(&dir, *task, *robot, 0))?;
             let spec = robot.spec();
             assert_eq!(
                 (episode.meta.embodiment.as_str(), episode.meta.task.as_str()),

@@ -24,7 +24,7 @@ use tasks::{EpisodeRecord, Image};
 
 use super::parquet::{Column, TableWriter};
 use super::stats::{Moments, sample_indices};
-use crate::dataset::read_episode;
+use crate::episodes::read_episode;
 
 /// The format version LeRobot checks before loading (`CODEBASE_VERSION`).
 const CODEBASE_VERSION: &str = "v3.0";

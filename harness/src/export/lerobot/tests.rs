@@ -29,7 +29,7 @@ fn demos() -> &'static Path {
                 0,
                 &cfg,
                 &dir,
-                &crate::demos::Recorder::InProcess,
+                &crate::workers::Recorder::InProcess,
             )
             .unwrap();
         }

@@ -21,8 +21,6 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tasks::Image;
 
-use super::dataset::to_chw;
-
 /// Where the DINOv2-S weights are looked up (else the Hugging Face cache).
 pub const DINOV2_ENV: &str = "TENMA_DINOV2";
 /// Where the converted EfficientNet-Lite0 weights are looked up (else `just setup`'s copy).
@@ -119,11 +117,11 @@ pub struct EfficientNetLite0Encoder {
 
 impl EfficientNetLite0Encoder {
     pub fn load() -> Result<Self> {
-        let unpacked = || {
-            crate::profiles::configs_dir()
-                .join("../third_party/efficientnet/efficientnet_lite0.safetensors")
+        let file = match std::env::var_os(EFFICIENTNET_ENV) {
+            Some(file) => PathBuf::from(file),
+            None => crate::checkout::root()?
+                .join("third_party/efficientnet/efficientnet_lite0.safetensors"),
         };
-        let file = std::env::var_os(EFFICIENTNET_ENV).map(PathBuf::from).unwrap_or_else(unpacked);
         if !file.is_file() {
             bail!(
                 "the frozen image encoder: no EfficientNet-Lite0 weights at {} (run `just setup`, or set {EFFICIENTNET_ENV})",
@@ -193,7 +191,7 @@ pub fn encode_frames(encoder: &dyn FrozenImageEncoder, images: &[Vec<Image>]) ->
             if (img.width, img.height) != (w, h) {
                 bail!("images of different sizes in one episode");
             }
-            to_chw(img, dst);
+            img.write_chw(dst);
         }
         out.push(encoder.encode(&Tensor::from_vec(px, (chunk.len(), 3, h, w), &Device::Cpu)?)?);
     }
