@@ -46,8 +46,7 @@ pub fn configs() -> Result<PathBuf> {
     Ok(root()?.join("configs"))
 }
 
-/// The source tree's revision: the commit, and whether the tree has uncommitted changes to
-/// tracked files.
+/// A source revision: the commit, and whether there were uncommitted changes on top of it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Revision {
     /// `git rev-parse --short=10 HEAD`, or "unknown" outside a git checkout.
@@ -56,38 +55,67 @@ pub struct Revision {
 }
 
 impl Revision {
-    /// The revision of the checkout the binary reads its configs from.
+    /// The code that runs: the commit the binary was compiled from (`harness/build.rs`), dirty
+    /// when that code had uncommitted changes or the checkout the binary reads its
+    /// configuration from has them now.
     pub fn current() -> Self {
-        let home = root().ok();
+        let built = Self::parse(env!("TENMA_BUILD_REVISION"));
+        let checkout_dirty = Self::of_checkout().is_some_and(|c| c.dirty);
+        Self { dirty: built.dirty || checkout_dirty, ..built }
+    }
+
+    /// `<commit>` or `<commit>-dirty`.
+    fn parse(text: &str) -> Self {
+        match text.strip_suffix("-dirty") {
+            Some(commit) => Self { commit: commit.into(), dirty: true },
+            None => Self { commit: text.into(), dirty: false },
+        }
+    }
+
+    /// The checkout's own revision (any tracked file changed counts), `None` outside git.
+    fn of_checkout() -> Option<Self> {
+        let home = root().ok()?;
         let git = |args: &[&str]| {
             std::process::Command::new("git")
                 .args(args)
-                .current_dir(home.as_ref()?)
+                .current_dir(&home)
                 .output()
                 .ok()
                 .filter(|o| o.status.success())
                 .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
         };
-        match git(&["rev-parse", "--short=10", "HEAD"]) {
-            Some(commit) => {
-                let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
-                    .is_some_and(|s| !s.is_empty());
-                Self { commit, dirty }
-            }
-            None => Self { commit: "unknown".into(), dirty: false },
+        let commit = git(&["rev-parse", "--short=10", "HEAD"])?;
+        let dirty =
+            git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+        Some(Self { commit, dirty })
+    }
+
+    /// Refuses, unless the caller allows it, uncommitted changes in the code or configuration,
+    /// and a binary built from another commit than the checkout's (its configuration would not
+    /// be the one committed with its code): a committed table must name the code that made it.
+    pub fn require_clean(&self, allow_dirty: bool) -> Result<()> {
+        match self.refusal(Self::of_checkout().as_ref()) {
+            Some(why) if !allow_dirty => bail!(
+                "{why}, or pass --allow-dirty (recorded in every episode row) for a run that is not a committed result"
+            ),
+            _ => Ok(()),
         }
     }
 
-    /// Refuses a tree with uncommitted changes unless the caller allows it: a committed table
-    /// must name the code that made it.
-    pub fn require_clean(&self, allow_dirty: bool) -> Result<()> {
-        if self.dirty && !allow_dirty {
-            bail!(
-                "the source tree at {} has uncommitted changes: commit them, or pass --allow-dirty (recorded in every episode row) for a run that is not a committed result",
+    /// Why a run from this revision, with the checkout at `checkout`, is not a committed result.
+    fn refusal(&self, checkout: Option<&Self>) -> Option<String> {
+        if self.dirty {
+            return Some(format!(
+                "the source tree at {} has uncommitted changes: commit them and rebuild",
                 self.commit
-            );
+            ));
         }
-        Ok(())
+        checkout.filter(|c| c.commit != self.commit).map(|c| {
+            format!(
+                "this tenma was built from {}, the checkout is at {}: rebuild it (`just build`)",
+                self.commit, c.commit
+            )
+        })
     }
 }
 
@@ -103,10 +131,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_dirty_tree_is_refused_unless_allowed() {
+    fn a_dirty_tree_or_a_stale_binary_is_refused_unless_allowed() {
         let clean = Revision { commit: "abc".into(), dirty: false };
         let dirty = Revision { commit: "abc".into(), dirty: true };
-        assert!(clean.require_clean(false).is_ok());
+        let moved = Revision { commit: "def".into(), dirty: false };
+        assert_eq!(clean.refusal(Some(&clean)), None);
+        assert_eq!(clean.refusal(None), None);
+        assert!(dirty.refusal(None).unwrap().contains("uncommitted changes"));
+        assert!(
+            clean.refusal(Some(&moved)).unwrap().contains("built from abc, the checkout is at def")
+        );
         assert!(dirty.require_clean(true).is_ok());
         let err = dirty.require_clean(false).unwrap_err().to_string();
         assert!(err.contains("--allow-dirty"), "{err}");
@@ -114,5 +148,21 @@ mod tests {
             (clean.to_string(), dirty.to_string()),
             ("abc".to_string(), "abc-dirty".to_string())
         );
+        assert_eq!((Revision::parse("abc"), Revision::parse("abc-dirty")), (clean, dirty));
+    }
+
+    #[test]
+    fn the_binary_names_the_commit_it_was_built_from() {
+        let built = Revision::parse(env!("TENMA_BUILD_REVISION"));
+        let head = std::process::Command::new("git")
+            .args(["rev-parse", "--short=10", "HEAD"])
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+        if let Some(head) = head {
+            assert_eq!(built.commit, head);
+        }
+        assert_eq!(Revision::current().commit, built.commit);
     }
 }
