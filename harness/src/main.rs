@@ -276,6 +276,10 @@ enum Command {
         seed_start: u64,
         #[arg(long, default_value_t = 10)]
         episodes: u64,
+        /// Let the scripted expert drive until the episode reaches this stage of the task (one
+        /// of its stage names, e.g. stirring's `tip_in_bowl`), then the policy.
+        #[arg(long)]
+        handover: Option<String>,
     },
     /// What a trained Tenma's camera tokens and encoder output hold at every demo's first frame,
     /// for a linear read-out (`scripts/first_frame_side.py --features FILE`).
@@ -417,6 +421,7 @@ fn main() -> ExitCode {
             variant,
             seed_start,
             episodes,
+            handover,
         } => experiment::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
             eval::probe::run(
                 &exp,
@@ -426,6 +431,7 @@ fn main() -> ExitCode {
                 task,
                 variant,
                 seed_start..seed_start + episodes,
+                handover.as_deref(),
             )
         }),
         Command::Readout { profile, config, checkpoint, demos, task, out, same_proprio } => {

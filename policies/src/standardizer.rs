@@ -217,7 +217,84 @@ fn map_rows(
 pub struct EmbodimentStats {
     pub embodiment: Embodiment,
     pub state: Scaler,
+    /// Scales actions as [`Self::frame`] expresses them.
     pub action: Scaler,
+    /// Absent in files written before relative actions existed, which were absolute.
+    #[serde(default)]
+    pub frame: ActionFrame,
+}
+
+/// Where an action chunk's end-effector positions are measured from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionFrame {
+    /// World coordinates, as recorded (the paper).
+    #[default]
+    Absolute,
+    /// Each arm's `ee_pos` actions minus that arm's `ee_pos` state at the observation the
+    /// chunk is predicted from (UMI's relative trajectories; orientation and gripper stay
+    /// absolute). Why: a motion that repeats wherever it happens, such as stirring's circle
+    /// about a bowl that stands somewhere new in every scene, is then the same chunk
+    /// everywhere, where in world coordinates the model must first place the bowl to within
+    /// millimetres.
+    Relative,
+}
+
+impl EmbodimentStats {
+    /// (action index, state index) of every `ee_pos` entry, in the embodiment's own layouts:
+    /// what [`ActionFrame::Relative`] subtracts. An action `ee_pos` without its state
+    /// counterpart is an error.
+    pub fn relative_pairs(embodiment: &Embodiment) -> Result<Vec<(usize, usize)>> {
+        let start = |fields: &[Field], arm: usize| {
+            let mut at = 0;
+            for f in fields {
+                if f.arm == arm && f.kind == SlotKind::EePos {
+                    return Some((at, f.count));
+                }
+                at += f.count;
+            }
+            None
+        };
+        let mut pairs = Vec::new();
+        for arm in 0..MAX_ARMS {
+            let Some((a, count)) = start(&embodiment.action, arm) else { continue };
+            match start(&embodiment.state, arm) {
+                Some((s, n)) if n == count => pairs.extend((0..count).map(|k| (a + k, s + k))),
+                _ => {
+                    return Err(invalid(
+                        "relative actions",
+                        format!(
+                            "{}: arm {arm}'s ee_pos actions have no ee_pos state of the same size to be relative to",
+                            embodiment.id
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(pairs)
+    }
+
+    /// A raw action in [`Self::frame`]'s terms, from the raw state it is predicted from.
+    pub fn to_frame(&self, action: &[f32], state: &[f32]) -> Result<Vec<f32>> {
+        self.shift(action, state, -1.0)
+    }
+
+    /// The inverse of [`Self::to_frame`]: the raw world-frame action to execute.
+    pub fn from_frame(&self, action: &[f32], state: &[f32]) -> Result<Vec<f32>> {
+        self.shift(action, state, 1.0)
+    }
+
+    fn shift(&self, action: &[f32], state: &[f32], sign: f32) -> Result<Vec<f32>> {
+        check_len(action.len(), self.action.slots.len(), "action in its frame")?;
+        check_len(state.len(), self.state.slots.len(), "state an action is relative to")?;
+        let mut out = action.to_vec();
+        if self.frame == ActionFrame::Relative {
+            for (a, s) in Self::relative_pairs(&self.embodiment)? {
+                out[a] += sign * state[s];
+            }
+        }
+        Ok(out)
+    }
 }
 
 /// Whose data one set of statistics is fitted over.
@@ -263,19 +340,25 @@ impl Standardizer {
     }
 
     /// Computes and stores the min/max of `states` and `actions` (rows in the embodiment's own
-    /// layouts) under `key` ([`Self::key`]), replacing earlier statistics there.
+    /// layouts, the actions already in `frame`'s terms: [`EmbodimentStats::to_frame`]) under
+    /// `key` ([`Self::key`]), replacing earlier statistics there.
     pub fn fit<'a, 'b>(
         &mut self,
         key: &str,
         embodiment: Embodiment,
+        frame: ActionFrame,
         states: impl IntoIterator<Item = &'a [f32]>,
         actions: impl IntoIterator<Item = &'b [f32]>,
     ) -> Result<&EmbodimentStats> {
+        if frame == ActionFrame::Relative {
+            EmbodimentStats::relative_pairs(&embodiment)?;
+        }
         let state =
             Scaler::fit(slots_of(&embodiment.state, "state layout")?, states, "state data")?;
         let action =
             Scaler::fit(slots_of(&embodiment.action, "action layout")?, actions, "action data")?;
-        self.embodiments.insert(key.to_string(), EmbodimentStats { embodiment, state, action });
+        self.embodiments
+            .insert(key.to_string(), EmbodimentStats { embodiment, state, action, frame });
         Ok(&self.embodiments[key])
     }
 
@@ -349,6 +432,7 @@ mod tests {
         let stats = st.fit(
             "bimanual",
             bimanual(),
+            ActionFrame::Absolute,
             states.iter().map(|r| r.as_slice()),
             actions.iter().map(|r| r.as_slice()),
         )?;
@@ -391,6 +475,7 @@ mod tests {
             .fit(
                 "bimanual",
                 bimanual(),
+                ActionFrame::Absolute,
                 states.iter().map(|r| r.as_slice()),
                 actions.iter().map(|r| r.as_slice()),
             )?
@@ -416,6 +501,7 @@ mod tests {
         st.fit(
             "bimanual",
             bimanual(),
+            ActionFrame::Absolute,
             states.iter().map(|r| r.as_slice()),
             actions.iter().map(|r| r.as_slice()),
         )?;
@@ -434,7 +520,11 @@ mod tests {
             state: vec![Field { arm: 0, kind: SlotKind::JointPos, count: 8 }],
             action: vec![],
         };
-        assert!(Standardizer::default().fit("x", bad, [[0f32; 8].as_slice()], []).is_err());
+        assert!(
+            Standardizer::default()
+                .fit("x", bad, ActionFrame::Absolute, [[0f32; 8].as_slice()], [])
+                .is_err()
+        );
         Ok(())
     }
 
@@ -448,6 +538,7 @@ mod tests {
             st.fit(
                 &key,
                 bimanual(),
+                ActionFrame::Absolute,
                 states.iter().map(|r| r.as_slice()),
                 actions.iter().map(|r| r.as_slice()),
             )?;
@@ -468,6 +559,68 @@ mod tests {
             (old.scope, old.key("bimanual", "pour")),
             (StatsScope::Embodiment, "bimanual".to_string())
         );
+        Ok(())
+    }
+
+    #[test]
+    fn relative_actions_are_measured_from_each_arms_own_state_and_back() -> Result<()> {
+        let arm = |arm| {
+            vec![
+                Field { arm, kind: SlotKind::JointPos, count: 2 },
+                Field { arm, kind: SlotKind::EePos, count: 3 },
+            ]
+        };
+        let action = |arm| {
+            vec![
+                Field { arm, kind: SlotKind::EePos, count: 3 },
+                Field { arm, kind: SlotKind::Gripper, count: 1 },
+            ]
+        };
+        let body = Embodiment {
+            id: "two".into(),
+            state: [arm(0), arm(1)].concat(),
+            action: [action(0), action(1)].concat(),
+        };
+        // State: [q0 q1 x y z] per arm; action: [x y z gripper] per arm.
+        assert_eq!(
+            EmbodimentStats::relative_pairs(&body)?,
+            vec![(0, 2), (1, 3), (2, 4), (4, 7), (5, 8), (6, 9)]
+        );
+        let state = [9.0, 9.0, 0.1, 0.2, 0.3, 9.0, 9.0, -0.1, -0.2, -0.3];
+        let act = [0.15, 0.2, 0.25, 1.0, -0.1, -0.1, -0.1, 0.0];
+        let mut st = Standardizer::default();
+        let stats = st.fit(
+            "two",
+            body.clone(),
+            ActionFrame::Relative,
+            [state.as_slice()],
+            [act.as_slice()],
+        )?;
+        let rel = stats.to_frame(&act, &state)?;
+        let want = [0.05, 0.0, -0.05, 1.0, 0.0, 0.1, 0.2, 0.0];
+        assert!(rel.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6), "{rel:?}");
+        let back = stats.from_frame(&rel, &state)?;
+        assert!(back.iter().zip(act).all(|(a, b)| (a - b).abs() < 1e-6), "{back:?}");
+        // Absolute statistics leave actions as they are; files without the field are absolute.
+        let mut abs = stats.clone();
+        abs.frame = ActionFrame::Absolute;
+        assert_eq!(abs.to_frame(&act, &state)?, act.to_vec());
+        let mut json: serde_json::Value = serde_json::to_value(&abs).unwrap();
+        json.as_object_mut().unwrap().remove("frame");
+        assert_eq!(
+            serde_json::from_value::<EmbodimentStats>(json).unwrap().frame,
+            ActionFrame::Absolute
+        );
+        // An arm whose actions are positions but whose state has none cannot be relative.
+        let blind = Embodiment {
+            state: vec![Field { arm: 0, kind: SlotKind::JointPos, count: 2 }],
+            ..body
+        };
+        let err = Standardizer::default()
+            .fit("blind", blind, ActionFrame::Relative, [[0f32; 2].as_slice()], [act.as_slice()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("arm 0") && err.contains("ee_pos"), "{err}");
         Ok(())
     }
 }

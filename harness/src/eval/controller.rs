@@ -54,6 +54,8 @@ pub struct PolicyController<'a> {
     /// The last h observations: per camera [3, H, W] pixels or [N, D] tokens (`None`: a frame
     /// no chunk will be planned from), and standardized proprio.
     history: VecDeque<(Option<Vec<Tensor>>, Vec<f32>)>,
+    /// The latest observation's raw proprio: what a relative chunk is measured from.
+    state: Vec<f32>,
     queue: VecDeque<Vec<f32>>,
     plan: Option<Vec<Vec<f32>>>,
     seconds: f64,
@@ -79,6 +81,7 @@ impl<'a> PolicyController<'a> {
             device: Device::Cpu,
             prompt: None,
             history: VecDeque::new(),
+            state: Vec::new(),
             queue: VecDeque::new(),
             plan: None,
             seconds: 0.0,
@@ -112,6 +115,7 @@ impl<'a> PolicyController<'a> {
             ),
         };
         let proprio = self.stats.state.standardize(&ts.observation.proprio)?;
+        self.state.clone_from(&ts.observation.proprio);
         if self.history.is_empty() {
             for _ in 1..self.obs_horizon {
                 self.history.push_back((cameras.clone(), proprio.clone()));
@@ -164,7 +168,9 @@ impl<'a> PolicyController<'a> {
         let rows = chunk.squeeze(0)?.to_vec2::<f32>()?;
         let actions = rows
             .iter()
-            .map(|r| Ok(self.stats.action.destandardize(r)?))
+            .map(|r| {
+                Ok(self.stats.from_frame(&self.stats.action.destandardize(r)?, &self.state)?)
+            })
             .collect::<Result<Vec<_>>>()?;
         if let Some((index, value)) =
             actions.iter().flatten().enumerate().find(|(_, v)| !v.is_finite())
@@ -181,6 +187,14 @@ fn chw(img: &Image) -> Vec<f32> {
     let mut v = vec![0f32; 3 * img.width * img.height];
     img.write_chw(&mut v);
     v
+}
+
+impl PolicyController<'_> {
+    /// Adds `ts` to the observation history without acting, as if the policy had been in
+    /// control: a [`HandoverController`] keeps it watching while the expert drives.
+    pub fn watch(&mut self, ts: &TimeStep) -> Result<()> {
+        self.observe(ts)
+    }
 }
 
 impl Controller for PolicyController<'_> {
@@ -225,6 +239,52 @@ impl Controller for ExpertController {
 
     fn act(&mut self, _env: &TaskEnv, _ts: &TimeStep) -> Result<Vec<f32>> {
         Ok(self.expert.as_mut().context("reset before act")?.act())
+    }
+}
+
+/// The scripted expert until the episode first reaches stage `stage` of its task, then the
+/// policy, which has watched every frame: the policy's part is measured from states the
+/// demonstrations pass through (`tenma probe --handover`), apart from how it gets there.
+pub struct HandoverController<'a> {
+    expert: ExpertController,
+    policy: PolicyController<'a>,
+    stage: usize,
+    steps: usize,
+    /// The step the policy took over at, once it has.
+    pub handed_at: Option<usize>,
+}
+
+impl<'a> HandoverController<'a> {
+    pub fn new(policy: PolicyController<'a>, stage: usize) -> Self {
+        Self { expert: ExpertController::default(), policy, stage, steps: 0, handed_at: None }
+    }
+}
+
+impl Controller for HandoverController<'_> {
+    fn reset(&mut self, env: &TaskEnv, prompt: &str, seed: u64) -> Result<()> {
+        (self.steps, self.handed_at) = (0, None);
+        self.expert.reset(env, prompt, seed)?;
+        self.policy.reset(env, prompt, seed)
+    }
+
+    fn act(&mut self, env: &TaskEnv, ts: &TimeStep) -> Result<Vec<f32>> {
+        if self.handed_at.is_none() && env.progress().stages[self.stage] {
+            self.handed_at = Some(self.steps);
+        }
+        self.steps += 1;
+        if self.handed_at.is_some() {
+            return self.policy.act(env, ts);
+        }
+        self.policy.watch(ts)?;
+        self.expert.act(env, ts)
+    }
+
+    fn take_plan(&mut self) -> Option<Vec<Vec<f32>>> {
+        self.policy.take_plan()
+    }
+
+    fn inference(&self) -> (f64, usize) {
+        self.policy.inference()
     }
 }
 

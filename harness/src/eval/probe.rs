@@ -10,7 +10,13 @@
 //!   grasp point, for the tasks that grasp);
 //! - a scene-blind reference for the first-chunk error: the mean of the other probed seeds'
 //!   expert chunks for the same arm. A policy no closer than that knows which arm to move but
-//!   is not reading where the object stands.
+//!   is not reading where the object stands;
+//! - the task's own measures at the end of each episode (stirring: revolutions swept).
+//!
+//! With `--handover STAGE` the expert drives until the episode reaches that stage of the task
+//! and the policy takes over from there (`HandoverController`): the later phases of a task are
+//! then measured from the states the demonstrations pass through, apart from whether the policy
+//! gets there, and "first chunk" is the policy's first chunk after the handover.
 
 use std::path::Path;
 
@@ -19,7 +25,7 @@ use tasks::arm::Side;
 use tasks::layout::{self, ActionMode};
 use tasks::task::{Catalog, TaskEnv, TaskName, Variant};
 
-use super::controller::{ExpertController, PolicyController};
+use super::controller::{ExpertController, HandoverController, PolicyController};
 use super::recording::Trace;
 use super::{Checkpoint, rollout};
 use crate::experiment::Experiment;
@@ -40,6 +46,11 @@ pub struct SeedProbe {
     pub expert_chunk: Vec<[f64; 3]>,
     /// Closest the policy's tool centre point (expert's arm) came to the expert's grasp point.
     pub closest_to_grasp: Option<f64>,
+    /// The step the policy took over at, under `--handover`.
+    pub handed_at: Option<usize>,
+    /// The task's measures at the end of the policy's and of the expert's episode.
+    pub measures: Vec<(&'static str, f64)>,
+    pub expert_measures: Vec<(&'static str, f64)>,
 }
 
 fn index(names: &[String], name: &str) -> usize {
@@ -83,13 +94,23 @@ fn busier_arm(proprio: &[Vec<f32>]) -> Side {
     }
 }
 
-/// Compares `checkpoint`'s rollouts with the expert's on `seeds` of (task, variant).
+/// The index of stage `name` of `task`, or an error listing its stages.
+pub fn stage_index(task: TaskName, name: &str) -> Result<usize> {
+    let stages = task.create().stages();
+    stages.iter().position(|s| *s == name).with_context(|| {
+        format!("--handover: {} has no stage '{name}' (its stages: {stages:?})", task.name())
+    })
+}
+
+/// Compares `checkpoint`'s rollouts with the expert's on `seeds` of (task, variant); with
+/// `handover` (a stage index) the expert drives each episode until that stage is reached.
 pub fn probe(
     exp: &Experiment,
     checkpoint: &Checkpoint,
     task: TaskName,
     variant: Variant,
     seeds: std::ops::Range<u64>,
+    handover: Option<usize>,
 ) -> Result<Vec<SeedProbe>> {
     let mut env = TaskEnv::new(task, variant, exp.config.demos.env(), Catalog::builtin())?;
     let model = checkpoint.load()?;
@@ -99,8 +120,9 @@ pub fn probe(
         let mut expert = Trace::default();
         rollout(&mut env, &mut ExpertController::default(), seed, Some(&mut expert))
             .with_context(|| format!("expert on seed {seed}"))?;
+        let expert_measures = env.task().measures();
         let mut policy = Trace::default();
-        let mut ctl = PolicyController::new(
+        let ctl = PolicyController::new(
             model.as_ref(),
             checkpoint.stats(task)?,
             &checkpoint.prompts,
@@ -108,17 +130,27 @@ pub fn probe(
             h,
             execute,
         );
-        let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy))
-            .with_context(|| format!("policy on seed {seed}"))?;
+        let (ended, handed_at) = match handover {
+            Some(stage) => {
+                let mut ctl = HandoverController::new(ctl, stage);
+                let ended = rollout(&mut env, &mut ctl, seed, Some(&mut policy));
+                (ended, ctl.handed_at)
+            }
+            None => {
+                let mut ctl = ctl;
+                (rollout(&mut env, &mut ctl, seed, Some(&mut policy)), None)
+            }
+        };
+        let ended = ended.with_context(|| format!("policy on seed {seed}"))?;
         let (expert_actions, expert_proprio, policy_proprio) =
             (expert.actions(), expert.proprio(), policy.proprio());
         let arm = busier_arm(&expert_proprio);
-        let chunk = policy
+        let (from, chunk) = policy
             .plans()
             .first()
-            .map(|(_, c)| target(c, arm))
+            .map(|(k, c)| (*k, target(c, arm)))
             .context("the policy planned no chunk")?;
-        let expected = target(&expert_actions, arm);
+        let expected = target(&expert_actions[from.min(expert_actions.len())..], arm);
         let errors: Vec<f64> = chunk.iter().zip(&expected).map(|(a, b)| dist(*a, *b)).collect();
         let grasp = gripper(&expert_actions, arm)
             .iter()
@@ -137,6 +169,9 @@ pub fn probe(
             first_chunk_end: errors.last().copied().unwrap_or(f64::NAN),
             expert_chunk: expected[..errors.len()].to_vec(),
             closest_to_grasp: closest,
+            handed_at,
+            measures: env.task().measures(),
+            expert_measures,
         });
     }
     Ok(out)
@@ -175,6 +210,7 @@ fn scene_blind_errors(rows: &[SeedProbe]) -> Vec<Option<f64>> {
 }
 
 /// `tenma probe`: prints one row per seed and the means.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     exp: &Experiment,
     policy: &str,
@@ -183,45 +219,82 @@ pub fn run(
     task: TaskName,
     variant: Variant,
     seeds: std::ops::Range<u64>,
+    handover: Option<&str>,
 ) -> Result<()> {
+    let stage = handover.map(|name| stage_index(task, name)).transpose()?;
     let mut ckpt = Checkpoint::open(policy, checkpoint)?;
     if let Some(over) = over {
         ckpt = ckpt.with_override(over)?;
     }
-    let rows = probe(exp, &ckpt, task, variant, seeds)?;
+    let rows = probe(exp, &ckpt, task, variant, seeds, stage)?;
     let cm = |m: f64| format!("{:.1}", 100.0 * m);
     let with = over.map_or(String::new(), |o| format!(" with {o}"));
+    let from = handover.map_or(String::new(), |s| format!(", the expert driving until '{s}'"));
     println!(
-        "{policy} vs expert on {} / {} ({}{with}); distances in cm",
+        "{policy} vs expert on {} / {} ({}{with}{from}); distances in cm",
         task.name(),
         variant.name(),
         checkpoint.display()
     );
-    println!(
-        "| seed | success | failed stage | expert arm | policy arm | first chunk | scene-blind chunk | first chunk end | closest to grasp |"
-    );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    let measures: Vec<&str> =
+        rows.first().map_or(vec![], |r| r.measures.iter().map(|(name, _)| *name).collect());
+    let mut header = vec![
+        "seed",
+        "success",
+        "failed stage",
+        "expert arm",
+        "policy arm",
+        "first chunk",
+        "scene-blind chunk",
+        "first chunk end",
+        "closest to grasp",
+    ];
+    if handover.is_some() {
+        header.push("handed over at step");
+    }
+    let named: Vec<String> =
+        measures.iter().flat_map(|m| [m.to_string(), format!("expert {m}")]).collect();
+    header.extend(named.iter().map(String::as_str));
+    println!("| {} |", header.join(" | "));
+    println!("|{}", "---|".repeat(header.len()));
     let blind = scene_blind_errors(&rows);
     for (r, b) in rows.iter().zip(&blind) {
-        println!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-            r.seed,
-            r.success,
-            r.failed_stage.as_deref().unwrap_or("-"),
-            r.expert_arm.name(),
-            r.policy_arm.name(),
+        let mut cells = vec![
+            r.seed.to_string(),
+            r.success.to_string(),
+            r.failed_stage.as_deref().unwrap_or("-").to_string(),
+            r.expert_arm.name().to_string(),
+            r.policy_arm.name().to_string(),
             cm(r.first_chunk),
             b.map_or("-".into(), cm),
             cm(r.first_chunk_end),
-            r.closest_to_grasp.map_or("-".into(), cm)
-        );
+            r.closest_to_grasp.map_or("-".into(), cm),
+        ];
+        if handover.is_some() {
+            cells.push(r.handed_at.map_or("-".into(), |k| k.to_string()));
+        }
+        for ((_, v), (_, e)) in r.measures.iter().zip(&r.expert_measures) {
+            cells.extend([format!("{v:.2}"), format!("{e:.2}")]);
+        }
+        println!("| {} |", cells.join(" | "));
     }
     let k = rows.len().max(1) as f64;
     let mean = |f: &dyn Fn(&SeedProbe) -> f64| rows.iter().map(f).sum::<f64>() / k;
     let grasps: Vec<f64> = rows.iter().filter_map(|r| r.closest_to_grasp).collect();
     let blind: Vec<f64> = blind.into_iter().flatten().collect();
+    let means: Vec<String> = measures
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            format!(
+                ", {m} {:.2} (expert {:.2})",
+                mean(&|r| r.measures[i].1),
+                mean(&|r| r.expert_measures[i].1)
+            )
+        })
+        .collect();
     println!(
-        "mean over {} seeds: success {}/{}, same arm as the expert {}/{}, first chunk {} cm (scene-blind: {}), first chunk end {} cm, closest to grasp {}",
+        "mean over {} seeds: success {}/{}, same arm as the expert {}/{}, first chunk {} cm (scene-blind: {}), first chunk end {} cm, closest to grasp {}{}",
         rows.len(),
         rows.iter().filter(|r| r.success).count(),
         rows.len(),
@@ -238,7 +311,8 @@ pub fn run(
             "-".into()
         } else {
             format!("{} cm", cm(grasps.iter().sum::<f64>() / grasps.len() as f64))
-        }
+        },
+        means.concat()
     );
     Ok(())
 }
@@ -272,6 +346,9 @@ mod tests {
             first_chunk_end: 0.0,
             expert_chunk: chunk,
             closest_to_grasp: None,
+            handed_at: None,
+            measures: vec![],
+            expert_measures: vec![],
         };
         let rows = [
             row(Side::Left, vec![[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 use policies::diffusion::DiffusionRecipe;
 use policies::inputs::FrozenEncoder;
-use policies::standardizer::StatsScope;
+use policies::standardizer::{ActionFrame, StatsScope};
 use serde::{Deserialize, Serialize};
 use tasks::EnvConfig;
 use tasks::scene::CameraPose;
@@ -174,6 +174,11 @@ pub struct TrainConfig {
     /// evaluated task at inference; `policies::standardizer::StatsScope` says why). The
     /// pretraining corpus is always per embodiment.
     pub stats_scope: StatsScope,
+    /// Where action chunks' end-effector positions are measured from: `absolute` (world
+    /// coordinates, the paper) or `relative` (from the tool centre point at the observation
+    /// the chunk is predicted from; `policies::standardizer::ActionFrame` says why), in the
+    /// pretraining corpus as in the demos (joint-space actions have no positions to move).
+    pub action_frame: ActionFrame,
     /// Each step's batch is split into this many equal parts whose forward and backward passes
     /// run in parallel, one per core, and whose gradients are averaged (`Trainer::
     /// sharded_gradients`); 1 = one pass over the whole batch. A fixed number rather than the
@@ -284,6 +289,7 @@ impl Default for TrainConfig {
             first_frames: 0.0,
             task_weights: BTreeMap::new(),
             stats_scope: StatsScope::Embodiment,
+            action_frame: ActionFrame::Absolute,
             shards: 1,
             checkpoint_every: 5_000,
         }

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use policies::policy::{ActionHistory, Batch, Camera, ObsWindow};
-use policies::standardizer::{EmbodimentStats, NUM_SLOTS, Standardizer, StatsScope};
+use policies::standardizer::{ActionFrame, EmbodimentStats, NUM_SLOTS, Standardizer, StatsScope};
 use rand::Rng;
 use rayon::prelude::*;
 use tasks::pretraining::PretrainingTask;
@@ -106,8 +106,12 @@ struct Episode {
     prompts: [&'static str; 10],
     /// `images[frame][camera]`, as recorded.
     images: Vec<Vec<Image>>,
-    /// Standardized [NUM_SLOTS] vectors per frame.
+    /// Standardized [NUM_SLOTS] state vectors per frame.
     proprio: Vec<Vec<f32>>,
+    /// The recorded state and action per frame, in the embodiment's own layouts: actions are
+    /// standardized per window, where a relative action frame depends on the window's last
+    /// observation ([`Dataset::with_action_frame`]).
+    state: Vec<Vec<f32>>,
     action: Vec<Vec<f32>>,
     /// Frozen-encoder tokens [frames, cameras, N, D] (f16), once attached: batches carry these
     /// instead of pixels.
@@ -286,6 +290,7 @@ impl Dataset {
                 standardizer.fit(
                     key,
                     layout.clone(),
+                    ActionFrame::Absolute,
                     frames().map(|f| f.proprio.as_slice()),
                     frames().map(|f| f.action.as_slice()),
                 )?;
@@ -313,10 +318,13 @@ impl Dataset {
                         format!("{}_{}_{:06}", r.meta.task, r.meta.embodiment, r.meta.seed)
                     }
                 };
-                let (mut images, mut proprio, mut action) = (vec![], vec![], vec![]);
+                let (mut images, mut proprio, mut state, mut action) =
+                    (vec![], vec![], vec![], vec![]);
                 for f in r.frames {
                     proprio.push(stats.state.standardize(&f.proprio)?);
-                    action.push(stats.action.standardize(&f.action)?);
+                    stats.action.standardize(&f.action)?;
+                    state.push(f.proprio);
+                    action.push(f.action);
                     images.push(f.images);
                 }
                 Ok(Episode {
@@ -326,6 +334,7 @@ impl Dataset {
                     prompts: task.prompts(),
                     images,
                     proprio,
+                    state,
                     action,
                     tokens: None,
                 })
@@ -412,6 +421,44 @@ impl Dataset {
         &self.groups[ids[k]]
     }
 
+    /// Expresses the action chunks in `frame` ([`ActionFrame`]): under `Relative` each
+    /// statistics key's action scale is fitted anew over every window's n-step chunk measured
+    /// from that window's last state, so a chunk of `n` steps spans [-1, 1]. Main-robot and
+    /// corpus datasets alike; `Absolute` keeps the recorded frame.
+    pub fn with_action_frame(mut self, frame: ActionFrame, n: usize) -> Result<Self> {
+        if frame == ActionFrame::Absolute {
+            return Ok(self);
+        }
+        let keys: Vec<String> = self.standardizer.embodiments.keys().cloned().collect();
+        for key in keys {
+            let old = EmbodimentStats { frame, ..self.standardizer.get(&key)?.clone() };
+            EmbodimentStats::relative_pairs(&old.embodiment)
+                .with_context(|| format!("[train] action_frame = \"relative\" for {key}"))?;
+            let mut states: Vec<&[f32]> = Vec::new();
+            let mut actions: Vec<Vec<f32>> = Vec::new();
+            for ep in self.episodes.iter().filter(|ep| self.stats_key(ep) == key) {
+                let len = ep.action.len();
+                for t in 0..len {
+                    states.push(&ep.state[t]);
+                    for f in window(len, t, 1, n).actions {
+                        actions.push(old.to_frame(&ep.action[f], &ep.state[t])?);
+                    }
+                }
+            }
+            let mut fitted = Standardizer::new(self.standardizer.scope);
+            let stats = fitted.fit(
+                &key,
+                old.embodiment.clone(),
+                frame,
+                states,
+                actions.iter().map(Vec::as_slice),
+            )?;
+            let stats = EmbodimentStats { state: old.state, ..stats.clone() };
+            self.standardizer.embodiments.insert(key, stats);
+        }
+        Ok(self)
+    }
+
     /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
     /// when missing); batches then carry `Camera::Tokens`.
     pub fn attach_tokens(&mut self, cache: &FeatureCache) -> Result<()> {
@@ -441,9 +488,6 @@ impl Dataset {
             );
             for row in &mut ep.proprio {
                 *row = new.state.standardize(&old.state.destandardize(row)?)?;
-            }
-            for row in &mut ep.action {
-                *row = new.action.standardize(&old.action.destandardize(row)?)?;
             }
         }
         self.standardizer = standardizer;
@@ -650,10 +694,18 @@ impl Dataset {
         for &s in samples {
             let ep = &self.episodes[self.windows[s.window].0];
             let win = self.window_of(s, h, n);
+            let (stats, now) = (self.stats(ep), &ep.state[*win.obs.last().expect("h >= 1")]);
+            let scaled = |f: usize| -> Result<Vec<f32>> {
+                Ok(stats.action.standardize(&stats.to_frame(&ep.action[f], now)?)?)
+            };
             win.obs.iter().for_each(|&f| proprio.extend_from_slice(&ep.proprio[f]));
-            win.actions.iter().for_each(|&f| action.extend_from_slice(&ep.action[f]));
+            for &f in &win.actions {
+                action.extend(scaled(f)?);
+            }
             pad.extend_from_slice(&win.pad);
-            win.history.iter().for_each(|&f| history.extend_from_slice(&ep.action[f]));
+            for &f in &win.history {
+                history.extend(scaled(f)?);
+            }
             history_pad.extend_from_slice(&win.history_pad);
         }
         // A one-step window has no earlier frames.

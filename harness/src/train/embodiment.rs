@@ -133,6 +133,7 @@ pub fn check_layout(meta: &EpisodeMeta) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use policies::standardizer::ActionFrame;
 
     #[test]
     fn embodiments_are_numbered_main_robot_first() {
@@ -196,6 +197,7 @@ mod tests {
             standardizer.fit(
                 spec.robot.id(),
                 pretraining(&spec),
+                ActionFrame::Absolute,
                 states.iter().map(Vec::as_slice),
                 actions.iter().map(Vec::as_slice),
             )?;

@@ -13,7 +13,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use policies::optim::{LrDecay, OptimConfig, Trainer};
-use policies::standardizer::Standardizer;
+use policies::standardizer::{ActionFrame, Standardizer};
 use policies::zoo::{BoxedPolicy, PolicyConfig};
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
@@ -95,6 +95,9 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     }
     if c.train.shards > 1 {
         doc["shards"] = json!(c.train.shards);
+    }
+    if c.train.action_frame != ActionFrame::Absolute {
+        doc["action_frame"] = json!(c.train.action_frame);
     }
     fnv_hex(&doc.to_string())
 }
@@ -225,7 +228,8 @@ pub fn train_with(
             Dataset::load(demos, &c.demos.seeds_of(&c.tasks), c.train.stats_scope)?
                 .with_task_weights(&c.train.task_weights)?
         }
-    };
+    }
+    .with_action_frame(c.train.action_frame, model_cfg.action_horizon())?;
     let (w, h) = data.image_size();
     if (w, h) != (c.demos.image_size, c.demos.image_size) {
         bail!(

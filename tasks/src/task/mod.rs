@@ -108,6 +108,11 @@ pub trait Task {
     fn update(&mut self, sim: &Sim) -> Progress;
     /// The scripted expert's plan for this episode, from privileged state at reset.
     fn expert_plan(&self, sim: &Sim) -> Plan;
+    /// Named quantities of the episode so far that say how near it came to success where the
+    /// stages cannot (stirring: revolutions swept), for `tenma probe`; none by default.
+    fn measures(&self) -> Vec<(&'static str, f64)> {
+        Vec::new()
+    }
 }
 
 /// Per-(task, variant) seed stream, so seed 0 of two tasks gives unrelated episodes.

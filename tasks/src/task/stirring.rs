@@ -231,6 +231,10 @@ impl Task for Stirring {
         }
         plan
     }
+
+    fn measures(&self) -> Vec<(&'static str, f64)> {
+        vec![("revolutions", self.revolutions())]
+    }
 }
 
 #[cfg(test)]

@@ -326,8 +326,9 @@ fn per_task_statistics_scale_each_task_over_its_own_range() -> Result<()> {
     );
     for ep in &ds.episodes {
         // Each task is one episode here, so each of its action slots spans exactly [-1, 1].
+        let rows = standardized_actions(&ds, ep)?;
         for &k in &ds.stats(ep).action.slots {
-            let column = ep.action.iter().map(|row| row[k]);
+            let column = rows.iter().map(|row| row[k]);
             let (lo, hi) = column
                 .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
             assert!(
@@ -343,10 +344,14 @@ fn per_task_statistics_scale_each_task_over_its_own_range() -> Result<()> {
         StatsScope::Embodiment,
     )?;
     let pick = &shared.episodes[0];
-    assert!(
-        shared.stats(pick).action.slots.iter().any(|&k| pick.action.iter().all(|row| row[k] < 0.9))
-    );
+    let rows = standardized_actions(&shared, pick)?;
+    assert!(shared.stats(pick).action.slots.iter().any(|&k| rows.iter().all(|row| row[k] < 0.9)));
     Ok(())
+}
+
+/// An episode's recorded actions in its statistics' standardized units, frame by frame.
+fn standardized_actions(ds: &Dataset, ep: &Episode) -> Result<Vec<Vec<f32>>> {
+    ep.action.iter().map(|a| Ok(ds.stats(ep).action.standardize(a)?)).collect()
 }
 
 #[test]
@@ -418,7 +423,7 @@ fn batches_carry_the_actions_before_the_chunk() -> Result<()> {
     assert_eq!(history.action.dims(), &[3, 2, NUM_SLOTS]);
     assert_eq!(history.pad.to_vec2::<f32>()?, vec![vec![1.0, 1.0], vec![0.0, 0.0], vec![0.0, 1.0]]);
     let rows = history.action.to_vec3::<f32>()?;
-    let action = &ds.episodes[0].action;
+    let action = standardized_actions(&ds, &ds.episodes[0])?;
     assert_eq!(rows[0], vec![action[2].clone(), action[3].clone()], "frames 2 and 3 before t = 4");
     assert_eq!(
         rows[1],
@@ -468,6 +473,7 @@ fn standardizer_round_trips_the_dataset() -> Result<()> {
     assert_eq!(&json, ds.standardizer());
     for (r, ep) in records.iter().zip(&ds.episodes) {
         for (f, (p, a)) in r.frames.iter().zip(ep.proprio.iter().zip(&ep.action)) {
+            let a = &stats.action.standardize(a)?;
             assert!(
                 p.iter().chain(a).all(|v| (-1.0 - 1e-5..=1.0 + 1e-5).contains(v)),
                 "outside [-1, 1]"
@@ -584,4 +590,52 @@ fn episodes_in_another_layout_are_refused() {
     r.meta.action_mode = "joint".into();
     let err = Dataset::from_records(vec![r], StatsScope::Embodiment).err().unwrap();
     assert!(format!("{err:#}").contains("pick_cup seed 0: action_mode 'joint'"), "{err:#}");
+}
+
+#[test]
+fn relative_chunks_are_measured_from_the_windows_last_state() -> Result<()> {
+    let records =
+        vec![synthetic(TaskName::Stirring, 0, 9, 8), synthetic(TaskName::Stirring, 1, 7, 8)];
+    let (h, n) = (2, 4);
+    let ds = Dataset::from_records(records.clone(), StatsScope::Task)?
+        .with_action_frame(ActionFrame::Relative, n)?;
+    let stats = ds.standardizer().for_task(EMBODIMENT, "stirring")?;
+    assert_eq!(stats.frame, ActionFrame::Relative);
+    let prompts = PromptEncoder::words_of_tasks();
+    let names = layout::action_spec(ActionMode::EndEffector).element_names;
+    let state_names = layout::proprio_spec().element_names;
+    let at = |names: &[String], name: &str| names.iter().position(|n| n == name).unwrap();
+    let mut spans = vec![];
+    for window in 0..ds.num_windows() {
+        let batch = ds.batch(&[Sample { window, prompt: 0 }], h, n, &prompts, &Device::Cpu)?;
+        let chunk = batch.action.to_vec3::<f32>()?.remove(0);
+        let (e, t) = ds.windows[window];
+        let win = window_of_episode(&ds, e, t, h, n);
+        let now = &records[e].frames[t].proprio;
+        for (row, &f) in chunk.iter().zip(&win) {
+            assert!(row.iter().all(|v| (-1.0 - 1e-5..=1.0 + 1e-5).contains(v)), "{row:?}");
+            // Back through the statistics and the window's last state: the recorded action.
+            let back = stats.from_frame(&stats.action.destandardize(row)?, now)?;
+            let raw = &records[e].frames[f].action;
+            assert!(back.iter().zip(raw).all(|(a, b)| (a - b).abs() < 1e-5), "{back:?} vs {raw:?}");
+            // In the relative frame a position is the recorded one minus the tool centre point.
+            let x = stats.action.destandardize(row)?[at(&names, "left.ee_pos.x")];
+            let want = raw[at(&names, "left.ee_pos.x")] - now[at(&state_names, "left.ee_pos.x")];
+            assert!((x - want).abs() < 1e-5);
+            spans.push(x);
+        }
+    }
+    // The fitted range is the relative positions' own: its ends are reached.
+    let (lo, hi) = spans.iter().fold((f32::MAX, f32::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+    let i = at(&names, "left.ee_pos.x");
+    assert!((stats.action.min[i] - lo).abs() < 1e-5 && (stats.action.max[i] - hi).abs() < 1e-5);
+    // Absolute statistics are left as they were.
+    let plain = Dataset::from_records(records, StatsScope::Task)?;
+    let before = plain.standardizer().clone();
+    assert_eq!(&before, plain.with_action_frame(ActionFrame::Absolute, n)?.standardizer());
+    Ok(())
+}
+
+fn window_of_episode(ds: &Dataset, e: usize, t: usize, h: usize, n: usize) -> Vec<usize> {
+    window(ds.episodes[e].action.len(), t, h, n).actions
 }
