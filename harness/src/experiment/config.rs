@@ -157,6 +157,9 @@ pub struct TrainConfig {
     /// Random-shift augmentation: each training window's camera images move by up to this many
     /// pixels in x and y (`augment::shift_images`); 0 = none (the paper).
     pub image_shift: usize,
+    /// Colour, shift and erasing augmentation of the camera images, before a frozen image
+    /// encoder as well as for pixel inputs (`train::image_augment`); off by default (the paper).
+    pub image_augment: ImageAugmentConfig,
     /// Probability that a training window is drawn at its episode's first frame instead of
     /// uniformly (`Dataset::sample`); 0 = uniform (the paper). At the first frame the cameras
     /// alone say which arm goes where: from the second on, the moving arm's velocity in the
@@ -181,6 +184,39 @@ pub struct TrainConfig {
     pub shards: usize,
     /// A checkpoint every this many steps (and always at the last step).
     pub checkpoint_every: usize,
+}
+
+/// `[train.image_augment]`: K augmented copies of every recorded frame beside the frame itself.
+/// The scene-shift eval changes colours, lighting, the camera and adds distractors, none of which
+/// frozen-encoder tokens of the recorded frames ever show; these are generic image-space ranges,
+/// not the eval's. Every range is a maximum; each copy of each camera of an episode takes one draw
+/// of them, the same at every frame (`train::image_augment` says how it is drawn and applied).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageAugmentConfig {
+    /// K: augmented copies per recorded frame, each training window showing one of the K + 1
+    /// (the recorded frames included) drawn uniformly. With frozen-encoder tokens each copy is
+    /// encoded once into the feature cache (K + 1 times the fill's time and the tokens' memory);
+    /// with pixel inputs a window drawn as a copy gets a fresh draw instead. 0 = off.
+    pub copies: usize,
+    /// The image times a factor from [1 - x, 1 + x] (torchvision `ColorJitter`); x in [0, 1].
+    pub brightness: f64,
+    /// The image blended with its mean grey level by a factor from [1 - x, 1 + x]; x in [0, 1].
+    pub contrast: f64,
+    /// Each pixel blended with its own grey level by a factor from [1 - x, 1 + x] (0 = grey);
+    /// x in [0, 1].
+    pub saturation: f64,
+    /// The hue turned by a shift from [-x, x], as a fraction of the hue circle; x in [0, 0.5].
+    pub hue: f64,
+    /// Translation by up to this many pixels in x and in y, the edge pixels repeated into the
+    /// gap (DrQ; Diffusion Policy's random crop); below half the image size.
+    pub shift: usize,
+    /// Probability that a copy's camera has a rectangle erased (random erasing) and filled
+    /// with one random colour: a stand-in for distractors and occlusion; in [0, 1].
+    pub erase_prob: f64,
+    /// [min, max]: the erased rectangle's area as a fraction of the image, drawn uniformly
+    /// (its aspect ratio log-uniformly from [1/3, 3]); 0 < min <= max <= 1.
+    pub erase_area: [f64; 2],
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -281,11 +317,28 @@ impl Default for TrainConfig {
             proprio_dropout: 0.0,
             proprio_noise: 0.0,
             image_shift: 0,
+            image_augment: ImageAugmentConfig::default(),
             first_frames: 0.0,
             task_weights: BTreeMap::new(),
             stats_scope: StatsScope::Embodiment,
             shards: 1,
             checkpoint_every: 5_000,
+        }
+    }
+}
+
+impl Default for ImageAugmentConfig {
+    /// Off, with torchvision `RandomErasing`'s area range for when erasing is turned on.
+    fn default() -> Self {
+        Self {
+            copies: 0,
+            brightness: 0.0,
+            contrast: 0.0,
+            saturation: 0.0,
+            hue: 0.0,
+            shift: 0,
+            erase_prob: 0.0,
+            erase_area: [0.02, 0.33],
         }
     }
 }

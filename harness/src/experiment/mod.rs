@@ -200,6 +200,7 @@ impl Experiment {
                 c.train.image_shift
             );
         }
+        self.validate_image_augment()?;
         if c.train.shards == 0 || !c.train.batch_size.is_multiple_of(c.train.shards) {
             bail!(
                 "{file}: train.shards must be at least 1 and divide train.batch_size ({}), got {}",
@@ -251,6 +252,49 @@ impl Experiment {
                     c.demos.image_size
                 );
             }
+        }
+        Ok(())
+    }
+
+    fn validate_image_augment(&self) -> Result<()> {
+        let (a, file) = (&self.config.train.image_augment, self.path.display());
+        let key = "train.image_augment";
+        for (name, x) in [
+            ("brightness", a.brightness),
+            ("contrast", a.contrast),
+            ("saturation", a.saturation),
+            ("erase_prob", a.erase_prob),
+        ] {
+            if !(0.0..=1.0).contains(&x) {
+                bail!("{file}: {key}.{name} must be a number in [0, 1], got {x}");
+            }
+        }
+        if !(0.0..=0.5).contains(&a.hue) {
+            bail!(
+                "{file}: {key}.hue must be a number in [0, 0.5] (a fraction of the hue circle), got {}",
+                a.hue
+            );
+        }
+        let size = self.config.demos.image_size;
+        if 2 * a.shift >= size {
+            bail!(
+                "{file}: {key}.shift must be below half of demos.image_size ({size}), got {}",
+                a.shift
+            );
+        }
+        let [min, max] = a.erase_area;
+        if !(min > 0.0 && min <= max && max <= 1.0) {
+            bail!(
+                "{file}: {key}.erase_area must be [min, max] fractions of the image with 0 < min <= max <= 1, got {:?}",
+                a.erase_area
+            );
+        }
+        let changes = a.brightness + a.contrast + a.saturation + a.hue + a.erase_prob;
+        if a.copies > 0 && changes == 0.0 && a.shift == 0 {
+            bail!(
+                "{file}: {key}.copies is {}, but every augmentation is off (brightness, contrast, saturation, hue, shift and erase_prob are 0): set one, or copies = 0",
+                a.copies
+            );
         }
         Ok(())
     }

@@ -203,6 +203,16 @@ fn defaults_fill_missing_keys() {
     )
     .unwrap();
     assert_eq!(controlled.config.controlled.map(|c| c.tokens_per_camera), Some(4));
+    assert_eq!(exp.config.train.image_augment.copies, 0, "off unless asked for");
+    // The ranges' limits are allowed.
+    let text = "[demos]\nimage_size = 32\n[train.image_augment]\ncopies = 2\nbrightness = 1.0\nhue = 0.5\nshift = 15\nerase_prob = 1.0\nerase_area = [0.1, 0.1]\n";
+    let a = Experiment::parse(text, Path::new("smoke.toml"), "smoke")
+        .unwrap()
+        .config
+        .train
+        .image_augment;
+    assert_eq!((a.copies, a.brightness, a.contrast, a.hue, a.shift), (2, 1.0, 0.0, 0.5, 15));
+    assert_eq!((a.erase_prob, a.erase_area), (1.0, [0.1, 0.1]));
 }
 
 #[test]
@@ -271,6 +281,16 @@ fn a_misspelt_key_names_the_file_and_key() {
             "fov",
         ),
         ("[train]\nbatch_size = 16\nshards = 3\n", "train.shards"),
+        ("[train.image_augment]\nbrightnes = 0.2\n", "brightnes"),
+        ("[train.image_augment]\nbrightness = 1.5\n", "train.image_augment.brightness"),
+        ("[train.image_augment]\ncontrast = -0.1\n", "train.image_augment.contrast"),
+        ("[train.image_augment]\nsaturation = nan\n", "train.image_augment.saturation"),
+        ("[train.image_augment]\nhue = 0.6\n", "train.image_augment.hue"),
+        ("[train.image_augment]\nshift = 48\n", "train.image_augment.shift"),
+        ("[train.image_augment]\nerase_prob = 1.5\n", "train.image_augment.erase_prob"),
+        ("[train.image_augment]\nerase_area = [0.4, 0.2]\n", "train.image_augment.erase_area"),
+        ("[train.image_augment]\nerase_area = [0.0, 0.2]\n", "train.image_augment.erase_area"),
+        ("[train.image_augment]\ncopies = 2\n", "train.image_augment.copies"),
         ("model_profile = \"quick\"\n[model.tenma]\nnoise_sample = 1\n", "noise_sample"),
         ("model_profile = \"quick\"\n[model.octo]\nnoise_samples = 1\n", "model.octo"),
     ] {
