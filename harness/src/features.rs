@@ -5,8 +5,11 @@
 //! The key is (encoder, its code's output revision, weights hash, episode, frame). One
 //! safetensors file per episode holds `tokens` [frames, cameras, N, D] in f16 (row = frame), at
 //! `<root>/<encoder>-r<revision>-<weights sha256, 16 hex>/<task>_<variant>_<seed>-<images sha256, 16 hex>.safetensors`:
-//! changed encoder code, new weights or re-recorded images get new files instead of stale tokens. Each file is written
-//! under a temporary name and renamed, so an interrupted fill resumes at the first missing episode.
+//! changed encoder code, new weights or re-recorded images get new files instead of stale tokens.
+//! Augmented copies of the images ([`ImageCopies`]) have one file each beside it, its name
+//! followed by the copy's tag (`-<tag>`: a digest of what shapes the copy, and k). Each file is
+//! written under a temporary name and renamed, so an interrupted fill resumes at the first
+//! missing file.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -200,25 +203,61 @@ pub fn encode_frames(encoder: &dyn FrozenImageEncoder, images: &[Vec<Image>]) ->
     Ok(tokens.reshape((frames, cameras, n, d))?)
 }
 
+/// Augmented copies 1..=K of every episode's images, whose tokens the cache keeps beside those
+/// of the recorded images (copy 0).
+pub trait ImageCopies: Sync {
+    /// K.
+    fn copies(&self) -> usize;
+    /// Names copy `k`'s files: it changes with everything that shapes that copy's images.
+    fn tag(&self, k: usize) -> String;
+    /// Copy `k` (1..=K) of the images `[frame][camera]` of the episode named `episode`.
+    fn images(&self, episode: &str, k: usize, images: &[Vec<Image>]) -> Vec<Vec<Image>>;
+}
+
 /// Cached tokens of one encoder under a root folder.
 pub struct FeatureCache<'a> {
     encoder: &'a dyn FrozenImageEncoder,
     dir: PathBuf,
+    copies: Option<&'a dyn ImageCopies>,
 }
 
 impl<'a> FeatureCache<'a> {
     pub fn new(root: &Path, encoder: &'a dyn FrozenImageEncoder) -> Self {
-        Self { dir: encoder.spec().dir(root), encoder }
+        Self { dir: encoder.spec().dir(root), encoder, copies: None }
     }
 
-    fn path(&self, episode: &str, images: &[Vec<Image>]) -> PathBuf {
-        self.dir.join(format!("{episode}-{}.safetensors", &images_sha256(images)[..16]))
+    /// The same cache, also holding the tokens of `copies`' augmented images.
+    pub fn with_copies(self, copies: &'a dyn ImageCopies) -> Self {
+        Self { copies: Some(copies), ..self }
     }
 
-    /// Tokens [frames, cameras, N, D] (f16) of the episode named `episode` with these images:
-    /// read from the cache, or computed and stored.
-    pub fn tokens(&self, episode: &str, images: &[Vec<Image>]) -> Result<Tensor> {
-        let path = self.path(episode, images);
+    /// K: augmented copies per episode besides its recorded images.
+    pub fn copies(&self) -> usize {
+        self.copies.map_or(0, |c| c.copies())
+    }
+
+    /// The file of copy `k` of an episode (0: its recorded images).
+    pub(crate) fn path(&self, episode: &str, images: &[Vec<Image>], k: usize) -> Result<PathBuf> {
+        let stem = format!("{episode}-{}", &images_sha256(images)[..16]);
+        Ok(self.dir.join(match k {
+            0 => format!("{stem}.safetensors"),
+            k => format!("{stem}-{}.safetensors", self.copy_source(k)?.tag(k)),
+        }))
+    }
+
+    fn copy_source(&self, k: usize) -> Result<&'a dyn ImageCopies> {
+        match self.copies {
+            Some(c) if k <= c.copies() => Ok(c),
+            _ => {
+                bail!("copy {k} of the images: this cache holds {} augmented copies", self.copies())
+            }
+        }
+    }
+
+    /// Tokens [frames, cameras, N, D] (f16) of copy `k` of the episode named `episode` with
+    /// these images (0: the images themselves): read from the cache, or computed and stored.
+    pub fn tokens(&self, episode: &str, images: &[Vec<Image>], k: usize) -> Result<Tensor> {
+        let path = self.path(episode, images, k)?;
         if path.is_file() {
             let mut t = candle_core::safetensors::load(&path, &Device::Cpu)
                 .with_context(|| format!("reading cached tokens {}", path.display()))?;
@@ -236,7 +275,11 @@ impl<'a> FeatureCache<'a> {
                 ),
             }
         }
-        let tokens = encode_frames(self.encoder, images)?.to_dtype(DType::F16)?;
+        let tokens = match k {
+            0 => encode_frames(self.encoder, images)?,
+            k => encode_frames(self.encoder, &self.copy_source(k)?.images(episode, k, images))?,
+        }
+        .to_dtype(DType::F16)?;
         crate::fsutil::save_safetensors_atomic(
             &path,
             &std::collections::HashMap::from([("tokens".to_string(), tokens.clone())]),
@@ -244,32 +287,42 @@ impl<'a> FeatureCache<'a> {
         Ok(tokens)
     }
 
-    /// Tokens of every episode, `(name, images)`, in order, with a progress bar over episodes.
-    /// Episodes are encoded in parallel: training sets candle's element-wise ops to run in the
-    /// calling thread (`CANDLE_NUM_THREADS=1`, harness/src/main.rs), so one episode at a time
-    /// would leave a core idle.
+    /// Tokens of every episode, `(name, images)`, in order, each as copies 0..=K, with a
+    /// progress bar over (episode, copy) pairs. They are encoded in parallel: training sets
+    /// candle's element-wise ops to run in the calling thread (`CANDLE_NUM_THREADS=1`,
+    /// harness/src/main.rs), so one at a time would leave a core idle.
     pub fn fill<'e>(
         &self,
         episodes: impl ExactSizeIterator<Item = (&'e str, &'e [Vec<Image>])>,
-    ) -> Result<Vec<Tensor>> {
-        let bar = ProgressBar::new(episodes.len() as u64).with_style(
-            ProgressStyle::with_template(
-                "features {prefix} [{bar:30}] {pos}/{len} episodes {elapsed} eta {eta}",
-            )
+    ) -> Result<Vec<Vec<Tensor>>> {
+        let per_episode = self.copies() + 1;
+        let jobs: Vec<(&str, &[Vec<Image>], usize)> = episodes
+            .flat_map(|(name, images)| (0..per_episode).map(move |k| (name, images, k)))
+            .collect();
+        let unit = match per_episode {
+            1 => "episodes".to_string(),
+            n => format!("episode copies ({n} per episode)"),
+        };
+        let bar = ProgressBar::new(jobs.len() as u64).with_style(
+            ProgressStyle::with_template(&format!(
+                "features {{prefix}} [{{bar:30}}] {{pos}}/{{len}} {unit} {{elapsed}} eta {{eta}}"
+            ))
             .expect("valid template"),
         );
         bar.set_prefix(self.encoder.spec().name.clone());
-        let episodes: Vec<_> = episodes.collect();
-        let out = episodes
+        let out = jobs
             .par_iter()
-            .map(|&(name, images)| {
-                let t = self.tokens(name, images);
+            .map(|&(name, images, k)| {
+                let t = self.tokens(name, images, k);
                 bar.inc(1);
                 t
             })
             .collect::<Result<Vec<_>>>();
         bar.finish_and_clear();
-        out
+        let mut out = out?.into_iter();
+        Ok((0..jobs.len() / per_episode)
+            .map(|_| out.by_ref().take(per_episode).collect())
+            .collect())
     }
 }
 
@@ -329,7 +382,7 @@ pub(crate) mod tests {
         let enc = PoolEncoder::new(1.0);
         let cache = FeatureCache::new(&root, &enc);
         let ep = frames(40, 2, 0);
-        let first = cache.tokens("pick_cup_in_distribution_000001", &ep)?;
+        let first = cache.tokens("pick_cup_in_distribution_000001", &ep, 0)?;
         assert_eq!(first.dims(), &[40, 2, 4, 3]);
         // Frame 7, camera 1: every pixel is 71/255, so every token is that value in f16.
         let v = first.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
@@ -341,7 +394,7 @@ pub(crate) mod tests {
         );
 
         // The same episode again: read back, the encoder not called.
-        let again = cache.tokens("pick_cup_in_distribution_000001", &ep)?;
+        let again = cache.tokens("pick_cup_in_distribution_000001", &ep, 0)?;
         assert_eq!(enc.calls.load(std::sync::atomic::Ordering::SeqCst), 3);
         assert_eq!(
             (first.to_dtype(DType::F32)? - again.to_dtype(DType::F32)?)?
@@ -352,7 +405,7 @@ pub(crate) mod tests {
         );
 
         // Re-recorded images or other weights: new entries, never the stale tokens.
-        let changed = cache.tokens("pick_cup_in_distribution_000001", &frames(40, 2, 1))?;
+        let changed = cache.tokens("pick_cup_in_distribution_000001", &frames(40, 2, 1), 0)?;
         assert_eq!(enc.calls.load(std::sync::atomic::Ordering::SeqCst), 6);
         assert!(
             changed.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?[0]
@@ -360,13 +413,13 @@ pub(crate) mod tests {
         );
         let other = PoolEncoder::new(2.0);
         let doubled =
-            FeatureCache::new(&root, &other).tokens("pick_cup_in_distribution_000001", &ep)?;
+            FeatureCache::new(&root, &other).tokens("pick_cup_in_distribution_000001", &ep, 0)?;
         let d = doubled.get(7)?.get(1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         assert!((d[0] - 2.0 * v[0]).abs() < 1e-3);
         // The same weights through changed encoder code: a new entry too.
         let mut revised = PoolEncoder::new(1.0);
         revised.spec.revision = 2;
-        FeatureCache::new(&root, &revised).tokens("pick_cup_in_distribution_000001", &ep)?;
+        FeatureCache::new(&root, &revised).tokens("pick_cup_in_distribution_000001", &ep, 0)?;
         assert_eq!(
             revised.calls.load(std::sync::atomic::Ordering::SeqCst),
             3,
@@ -382,7 +435,7 @@ pub(crate) mod tests {
         Ok(())
     }
 
-    fn walk(dir: &Path) -> Vec<PathBuf> {
+    pub fn walk(dir: &Path) -> Vec<PathBuf> {
         std::fs::read_dir(dir)
             .unwrap()
             .flat_map(|e| {

@@ -109,16 +109,22 @@ struct Episode {
     /// Standardized [NUM_SLOTS] vectors per frame.
     proprio: Vec<Vec<f32>>,
     action: Vec<Vec<f32>>,
-    /// Frozen-encoder tokens [frames, cameras, N, D] (f16), once attached: batches carry these
-    /// instead of pixels.
-    tokens: Option<Tensor>,
+    /// Frozen-encoder tokens [frames, cameras, N, D] (f16), once attached (empty before): of
+    /// the recorded images at 0, of augmented copy k at k. Batches carry these instead of
+    /// pixels.
+    tokens: Vec<Tensor>,
 }
 
-/// Which window, and which of its task's paraphrases is its prompt.
+/// Which window, which of its task's paraphrases is its prompt, and which copy of its images
+/// it shows.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sample {
     pub window: usize,
     pub prompt: usize,
+    /// 0: the images as recorded; k > 0: augmented copy k (`[train.image_augment]`), whose
+    /// tokens are attached beside the recorded ones. Pixel batches carry the recorded images
+    /// whatever the copy; `image_augment::augment_pixel_windows` augments them.
+    pub copy: usize,
 }
 
 /// The windows of one task on one embodiment.
@@ -327,7 +333,7 @@ impl Dataset {
                     images,
                     proprio,
                     action,
-                    tokens: None,
+                    tokens: Vec::new(),
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -413,17 +419,18 @@ impl Dataset {
     }
 
     /// Gives every camera of every frame its frozen-encoder tokens, from `cache` (computed there
-    /// when missing); batches then carry `Camera::Tokens`.
+    /// when missing), and those of each of the cache's augmented copies; batches then carry
+    /// `Camera::Tokens` of each sample's copy.
     pub fn attach_tokens(&mut self, cache: &FeatureCache) -> Result<()> {
         let tokens =
             cache.fill(self.episodes.iter().map(|e| (e.id.as_str(), e.images.as_slice())))?;
-        self.episodes.iter_mut().zip(tokens).for_each(|(e, t)| e.tokens = Some(t));
+        self.episodes.iter_mut().zip(tokens).for_each(|(e, t)| e.tokens = t);
         Ok(())
     }
 
     /// The width D of the attached tokens, if any.
     pub fn token_dim(&self) -> Option<usize> {
-        self.episodes.first()?.tokens.as_ref().and_then(|t| t.dims().last().copied())
+        self.episodes.first()?.tokens.first().and_then(|t| t.dims().last().copied())
     }
 
     /// Re-expresses every frame in `standardizer`'s units instead of the statistics fitted to
@@ -514,8 +521,10 @@ impl Dataset {
             .iter()
             .map(|&s| {
                 let ep = &self.episodes[self.windows[s.window].0];
-                let tokens =
-                    ep.tokens.as_ref().context("every episode has tokens once attached")?;
+                let tokens = ep
+                    .tokens
+                    .get(s.copy)
+                    .with_context(|| format!("{}: no tokens of copy {} attached", ep.id, s.copy))?;
                 let frames: Vec<u32> =
                     self.window_of(s, h, 1).obs.iter().map(|&f| f as u32).collect();
                 Ok(tokens.index_select(&Tensor::new(frames, tokens.device())?, 0)?)
@@ -555,6 +564,7 @@ impl Dataset {
                 Sample {
                     window: from[rng.random_range(0..from.len())],
                     prompt: rng.random_range(0..10),
+                    copy: 0,
                 }
             })
             .collect()
@@ -572,7 +582,10 @@ impl Dataset {
             .iter()
             .flat_map(|g| &g.starts)
             .map(|&w| {
-                (self.episodes[self.windows[w].0].id.as_str(), Sample { window: w, prompt: 0 })
+                (
+                    self.episodes[self.windows[w].0].id.as_str(),
+                    Sample { window: w, prompt: 0, copy: 0 },
+                )
             })
             .collect()
     }
@@ -665,7 +678,7 @@ impl Dataset {
         } else {
             None
         };
-        let cameras = if self.episodes.first().is_some_and(|e| e.tokens.is_some()) {
+        let cameras = if self.episodes.first().is_some_and(|e| !e.tokens.is_empty()) {
             self.token_cameras(samples, h, dev)?
         } else {
             self.pixel_cameras(samples, h, dev)?

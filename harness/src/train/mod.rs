@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod dataset;
 pub mod embodiment;
 pub mod fit;
+pub mod image_augment;
 pub mod language;
 pub mod trainer;
 

@@ -21,14 +21,15 @@ use serde_json::json;
 
 use super::augment;
 use super::checkpoint::{self, LogRow, Snapshot, TrainState};
-use super::dataset::Dataset;
+use super::dataset::{Dataset, Sample};
 use super::fit::{self, FitError};
+use super::image_augment::{self, ImageAugment};
 use super::language::{self, PromptEncoder};
 use crate::checkout::Revision;
 use crate::experiment::Experiment;
-use crate::experiment::config::LrSchedule;
+use crate::experiment::config::{LrSchedule, TrainConfig};
 use crate::experiment::model::{frozen_encoder_of, inputs_of};
-use crate::features::{self, EncoderSpec, FeatureCache, FrozenImageEncoder};
+use crate::features::{self, EncoderSpec, FeatureCache, FrozenImageEncoder, ImageCopies};
 use crate::fsutil::write_atomic;
 
 /// What a call to [`train`] did.
@@ -87,6 +88,9 @@ pub fn config_hash(exp: &Experiment, policy: &str, model: &PolicyConfig) -> Stri
     if c.train.image_shift > 0 {
         doc["image_shift"] = json!(c.train.image_shift);
     }
+    if c.train.image_augment.copies > 0 {
+        doc["image_augment"] = json!(c.train.image_augment);
+    }
     if c.train.first_frames > 0.0 {
         doc["first_frames"] = json!(c.train.first_frames);
     }
@@ -143,6 +147,17 @@ fn shard_seed(seed: u64, i: usize) -> u64 {
 /// Step `k`'s random stream (batch, prompts, diffusion noise).
 fn step_seed(seed: u64, step: usize) -> u64 {
     seed ^ (step as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+}
+
+/// A step's windows, first from its stream: `batch_size` of them, each with the copy of its
+/// images it shows when `[train.image_augment]` is on.
+fn step_samples(data: &Dataset, t: &TrainConfig, rng: &mut SmallRng) -> Vec<Sample> {
+    let mut samples = data.sample(rng, t.batch_size, t.first_frames);
+    // Drawn only when on: off, a step draws what it drew before the option existed.
+    if t.image_augment.copies > 0 {
+        image_augment::draw_copies(&mut samples, t.image_augment.copies, rng);
+    }
+    samples
 }
 
 fn finite(step: usize, what: &str, value: f32) -> Result<()> {
@@ -239,10 +254,16 @@ pub fn train_with(
     {
         bail!("{w}x{h} images do not split into the model's {p}-pixel patches");
     }
+    let augment =
+        (c.train.image_augment.copies > 0).then(|| ImageAugment::new(&c.train.image_augment));
     let vision = match (model_cfg.token_dim(), encoder) {
         (Some(dim), Some(enc)) => {
             let cache = demos.join(features::DIR);
-            data.attach_tokens(&FeatureCache::new(&cache, enc))
+            let mut tokens = FeatureCache::new(&cache, enc);
+            if let Some(aug) = &augment {
+                tokens = tokens.with_copies(aug);
+            }
+            data.attach_tokens(&tokens)
                 .with_context(|| format!("frozen-encoder tokens under {}", cache.display()))?;
             match data.token_dim() {
                 Some(d) if d != dim => bail!(
@@ -264,6 +285,14 @@ pub fn train_with(
         counts.join(", "),
         data.num_windows()
     );
+    if let Some(aug) = &augment {
+        let how = if vision.is_some() { "cached tokens" } else { "drawn per window" };
+        tracing::info!(
+            "image augmentation: {} copies of every frame ({how}) beside the recorded one, {:?}",
+            aug.copies(),
+            c.train.image_augment
+        );
+    }
 
     let hash = stage_hash(config_hash(exp, policy, model_cfg), exp, stage, model_cfg)?;
     let model = model_cfg.build(&dev)?;
@@ -386,7 +415,7 @@ pub fn train_with(
         let t0 = Instant::now();
         let seed = step_seed(c.seed, step);
         let mut rng = SmallRng::seed_from_u64(seed);
-        let samples = data.sample(&mut rng, b, c.train.first_frames);
+        let samples = step_samples(&data, &c.train, &mut rng);
         // Shard 0's noise comes from the step's seed: with one shard a step is what it was
         // before sharding existed.
         let shards = samples
@@ -394,6 +423,9 @@ pub fn train_with(
             .enumerate()
             .map(|(i, part)| {
                 let mut batch = data.batch(part, oh, an, &prompts, &dev)?;
+                if let Some(aug) = &augment {
+                    image_augment::augment_pixel_windows(&mut batch, part, aug, &mut rng)?;
+                }
                 if c.train.proprio_dropout > 0.0 {
                     augment::hide_proprio(&mut batch, c.train.proprio_dropout, &mut rng)?;
                 }

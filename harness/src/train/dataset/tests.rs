@@ -156,8 +156,10 @@ fn corpus_batches_hold_one_embodiment_each() -> Result<()> {
     assert!(!ids.flatten_all()?.to_vec1::<u32>()?.contains(&1));
     assert_eq!(seen.len(), 4, "every embodiment is drawn");
     // Mixing embodiments in one batch is refused; so is an embodiment nobody knows.
-    let mixed =
-        [Sample { window: 0, prompt: 0 }, Sample { window: ds.num_windows() - 1, prompt: 0 }];
+    let mixed = [
+        Sample { window: 0, prompt: 0, copy: 0 },
+        Sample { window: ds.num_windows() - 1, prompt: 0, copy: 0 },
+    ];
     assert!(ds.batch(&mixed, 2, 4, &prompts, &Device::Cpu).is_err());
     let mut stranger = synthetic_reach(Robot::FrankaPanda, 0, 3, 8);
     stranger.meta.embodiment = "baxter".into();
@@ -294,7 +296,7 @@ fn restandardized_episodes_read_as_under_the_given_statistics() -> Result<()> {
     let mut alone =
         Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
     let prompts = PromptEncoder::words_of_tasks();
-    let window = [Sample { window: 3, prompt: 0 }];
+    let window = [Sample { window: 3, prompt: 0, copy: 0 }];
     let before = alone.batch(&window, 2, 4, &prompts, &Device::Cpu)?;
     alone.restandardize(both.standardizer().clone())?;
     let (got, want) = (
@@ -383,7 +385,8 @@ fn batches_carry_the_window_frames_and_masks() -> Result<()> {
     )?;
     assert_eq!((ds.num_episodes(), ds.num_windows()), (2, 11));
     // Window 5 is frame 5 of episode 0 (its last), window 6 frame 0 of episode 1.
-    let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
+    let samples =
+        [Sample { window: 5, prompt: 3, copy: 0 }, Sample { window: 6, prompt: 0, copy: 0 }];
     let prompts = PromptEncoder::words_of_tasks();
     let batch = ds.batch(&samples, 2, 4, &prompts, &Device::Cpu)?;
     assert_eq!(batch.action_pad.to_vec2::<f32>()?, vec![vec![1.0, 0.0, 0.0, 0.0], vec![1.0; 4]]);
@@ -412,7 +415,7 @@ fn batches_carry_the_actions_before_the_chunk() -> Result<()> {
         Dataset::from_records(vec![synthetic(TaskName::PickCup, 0, 6, 8)], StatsScope::Embodiment)?;
     let prompts = PromptEncoder::words_of_tasks();
     // Windows at frames 4, 0 and 1 of the episode, h = 3.
-    let samples = [4, 0, 1].map(|window| Sample { window, prompt: 0 });
+    let samples = [4, 0, 1].map(|window| Sample { window, prompt: 0, copy: 0 });
     let batch = ds.batch(&samples, 3, 2, &prompts, &Device::Cpu)?;
     let history = batch.action_history.as_ref().expect("h = 3 has a history");
     assert_eq!(history.action.dims(), &[3, 2, NUM_SLOTS]);
@@ -445,7 +448,8 @@ fn attached_tokens_replace_the_pixels_frame_for_frame() -> Result<()> {
     let root = std::env::temp_dir().join(format!("tenma-dataset-tokens-{}", std::process::id()));
     let encoder = crate::features::tests::PoolEncoder::new(1.0);
     ds.attach_tokens(&FeatureCache::new(&root, &encoder))?;
-    let samples = [Sample { window: 5, prompt: 3 }, Sample { window: 6, prompt: 0 }];
+    let samples =
+        [Sample { window: 5, prompt: 3, copy: 0 }, Sample { window: 6, prompt: 0, copy: 0 }];
     let batch = ds.batch(&samples, 2, 4, &PromptEncoder::words_of_tasks(), &Device::Cpu)?;
     let Camera::Tokens(t) = &batch.obs.cameras[1] else { panic!("tokens once attached") };
     assert_eq!(t.dims(), &[2, 2, 4, 3]);

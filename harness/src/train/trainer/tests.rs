@@ -40,6 +40,56 @@ fn the_hash_ignores_the_run_length_but_not_the_scene() -> Result<()> {
 }
 
 #[test]
+fn the_hash_covers_the_image_augmentation_when_on() -> Result<()> {
+    use crate::experiment::config::ImageAugmentConfig;
+    let mut exp = Experiment::load("smoke")?;
+    let model = exp.policy_config("tenma")?;
+    exp.config.train.image_augment = ImageAugmentConfig::default();
+    let off = config_hash(&exp, "tenma", &model);
+    // Ranges without copies do nothing, so runs from before the option still resume.
+    exp.config.train.image_augment.brightness = 0.2;
+    assert_eq!(config_hash(&exp, "tenma", &model), off);
+    exp.config.train.image_augment.copies = 1;
+    let on = config_hash(&exp, "tenma", &model);
+    assert_ne!(on, off);
+    exp.config.train.image_augment.hue = 0.1;
+    assert_ne!(config_hash(&exp, "tenma", &model), on, "another range, another run");
+    exp.config.train.image_augment.hue = 0.0;
+    exp.config.train.image_augment.copies = 2;
+    assert_ne!(config_hash(&exp, "tenma", &model), on, "more copies, another run");
+    Ok(())
+}
+
+/// A step's windows and their copies follow from (seed, step) alone; with the augmentation off
+/// they are the windows drawn before it existed.
+#[test]
+fn a_windows_copy_follows_the_seed_and_step() -> Result<()> {
+    use crate::train::dataset::tests::synthetic;
+    use policies::standardizer::StatsScope;
+    let records = vec![synthetic(TaskName::PickCup, 0, 30, 8), synthetic(TaskName::Pour, 1, 30, 8)];
+    let data = Dataset::from_records(records, StatsScope::Embodiment)?;
+    let mut t = TrainConfig { batch_size: 64, ..Default::default() };
+    t.image_augment.copies = 3;
+    let draw = |t: &TrainConfig, seed: u64, step: usize| {
+        step_samples(&data, t, &mut SmallRng::seed_from_u64(step_seed(seed, step)))
+    };
+    let copies = |s: &[Sample]| s.iter().map(|s| s.copy).collect::<Vec<_>>();
+    let step5 = draw(&t, 0, 5);
+    assert_eq!(draw(&t, 0, 5), step5);
+    assert_ne!(copies(&draw(&t, 0, 6)), copies(&step5), "steps 5 and 6 drew the same copies");
+    assert_ne!(copies(&draw(&t, 1, 5)), copies(&step5), "seeds 0 and 1 drew the same copies");
+    let seen: std::collections::BTreeSet<usize> = copies(&step5).into_iter().collect();
+    assert_eq!(seen, (0..=3).collect(), "each of the recorded images and copies 1..=3");
+    t.image_augment.copies = 0;
+    let plain = data.sample(&mut SmallRng::seed_from_u64(step_seed(0, 5)), 64, 0.0);
+    assert_eq!(draw(&t, 0, 5), plain);
+    assert!(plain.iter().all(|s| s.copy == 0));
+    // The windows are those the augmentation draws copies for.
+    assert!(plain.iter().zip(&step5).all(|(a, b)| (a.window, a.prompt) == (b.window, b.prompt)));
+    Ok(())
+}
+
+#[test]
 fn divergence_names_the_step() {
     assert!(finite(3, "the loss", 0.5).is_ok());
     let msg = finite(17, "the loss", f32::NAN).unwrap_err().to_string();
@@ -145,6 +195,14 @@ fn trains_on_cached_tokens_and_acts_through_the_encoder() -> Result<()> {
         ..base
     });
     let encoder = PoolEncoder::new(1.0);
+    // One augmented copy of every frame, encoded and cached beside it.
+    let mut exp = exp;
+    exp.config.train.image_augment = crate::experiment::config::ImageAugmentConfig {
+        copies: 1,
+        brightness: 0.3,
+        erase_prob: 0.5,
+        ..Default::default()
+    };
     let frames: usize = std::fs::read_dir(&demos)?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
@@ -156,9 +214,14 @@ fn trains_on_cached_tokens_and_acts_through_the_encoder() -> Result<()> {
     train_with(&exp, "tenma", model, &demos, &run, Some(2), Stage::Scratch)?;
     let calls = encoder.calls.load(Ordering::SeqCst);
     assert!(
-        calls > 0 && calls <= (frames * 4).div_ceil(32) + 2,
-        "{calls} encoder calls for {frames} frames"
+        calls > 0 && calls <= 2 * ((frames * 4).div_ceil(32) + 2),
+        "{calls} encoder calls for {frames} frames and their copies"
     );
+    let episodes = std::fs::read_dir(&demos)?
+        .filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "mcap")))
+        .count();
+    let cached = crate::features::tests::walk(&demos.join(features::DIR));
+    assert_eq!(cached.len(), 2 * episodes, "recorded and augmented tokens: {cached:?}");
     assert_eq!(EncoderSpec::read(&run.join("final"))?.as_ref(), Some(encoder.spec()));
     // A second run reads the cache instead of encoding again.
     train_with(&exp, "tenma", model, &demos, &root.join("again"), Some(1), Stage::Scratch)?;
