@@ -9,10 +9,10 @@
 //! (the ranges' digest, episode, k, camera) through sha256 and ChaCha8, so a copy's images are the
 //! same on every machine and in every run, and the cache can hold them.
 //!
-//! Per image, in this fixed order (torchvision's `ColorJitter` may shuffle the colour ops; one
-//! order keeps a draw's image a function of the draw alone): brightness, contrast, saturation, hue
-//! on [0, 1] floats, each clamped to [0, 1] as torchvision does, rounded to 8 bits once at the end;
-//! then the translation; then the erased rectangle, which so lands where it was drawn.
+//! Per image, in this fixed order (torchvision's `ColorJitter` shuffles the colour ops; one order
+//! keeps a draw's image a function of the draw alone): brightness, contrast, saturation, hue on
+//! [0, 1] floats, each clamped to [0, 1] as torchvision does, rounded to 8 bits once at the end;
+//! then the translation; last the erased rectangle, so that it lands where it was drawn.
 
 use anyhow::{Result, bail};
 use candle_core::Tensor;

@@ -29,7 +29,7 @@ use crate::checkout::Revision;
 use crate::experiment::Experiment;
 use crate::experiment::config::{LrSchedule, TrainConfig};
 use crate::experiment::model::{frozen_encoder_of, inputs_of};
-use crate::features::{self, EncoderSpec, FeatureCache, FrozenImageEncoder, ImageCopies};
+use crate::features::{self, EncoderSpec, FeatureCache, FrozenImageEncoder};
 use crate::fsutil::write_atomic;
 
 /// What a call to [`train`] did.
@@ -285,13 +285,9 @@ pub fn train_with(
         counts.join(", "),
         data.num_windows()
     );
-    if let Some(aug) = &augment {
-        let how = if vision.is_some() { "cached tokens" } else { "drawn per window" };
-        tracing::info!(
-            "image augmentation: {} copies of every frame ({how}) beside the recorded one, {:?}",
-            aug.copies(),
-            c.train.image_augment
-        );
+    if augment.is_some() {
+        let how = if vision.is_some() { "copies in the feature cache" } else { "drawn per window" };
+        tracing::info!("image augmentation ({how}): {:?}", c.train.image_augment);
     }
 
     let hash = stage_hash(config_hash(exp, policy, model_cfg), exp, stage, model_cfg)?;
