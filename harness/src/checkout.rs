@@ -91,10 +91,12 @@ impl Revision {
     }
 
     /// Refuses, unless the caller allows it, uncommitted changes in the code or configuration,
-    /// and a binary built from another commit than the checkout's (its configuration would not
-    /// be the one committed with its code): a committed table must name the code that made it.
+    /// and a binary built from a commit whose code or configuration differ from the checkout's
+    /// (the configuration read would not be the one committed with its code): a committed table
+    /// must name the code that made it. A checkout that moved on by results or documents alone
+    /// is the binary's commit as far as a run can tell.
     pub fn require_clean(&self, allow_dirty: bool) -> Result<()> {
-        match self.refusal(Self::of_checkout().as_ref()) {
+        match self.refusal(Self::of_checkout().as_ref(), inputs_differ) {
             Some(why) if !allow_dirty => bail!(
                 "{why}, or pass --allow-dirty (recorded in every episode row) for a run that is not a committed result"
             ),
@@ -102,21 +104,41 @@ impl Revision {
         }
     }
 
-    /// Why a run from this revision, with the checkout at `checkout`, is not a committed result.
-    fn refusal(&self, checkout: Option<&Self>) -> Option<String> {
+    /// Why a run from this revision, with the checkout at `checkout`, is not a committed result;
+    /// `differ(a, b)` says whether commits a and b hold different code or configuration.
+    fn refusal(
+        &self,
+        checkout: Option<&Self>,
+        differ: impl Fn(&str, &str) -> bool,
+    ) -> Option<String> {
         if self.dirty {
             return Some(format!(
                 "the source tree at {} has uncommitted changes: commit them and rebuild",
                 self.commit
             ));
         }
-        checkout.filter(|c| c.commit != self.commit).map(|c| {
+        checkout.filter(|c| c.commit != self.commit && differ(&self.commit, &c.commit)).map(|c| {
             format!(
-                "this tenma was built from {}, the checkout is at {}: rebuild it (`just build`)",
+                "this tenma was built from {}, the checkout is at {} with other code or configs: rebuild it (`just build`)",
                 self.commit, c.commit
             )
         })
     }
+}
+
+/// What a run reads from the checkout besides results: the code and the configuration.
+const INPUTS: [&str; 7] =
+    ["harness", "policies", "tasks", "build", "configs", "Cargo.toml", "Cargo.lock"];
+
+/// Whether commits `a` and `b` of the checkout differ in [`INPUTS`] (an unknown commit counts
+/// as differing).
+fn inputs_differ(a: &str, b: &str) -> bool {
+    let Ok(home) = root() else { return true };
+    !std::process::Command::new("git")
+        .args([&["diff", "--quiet", a, b, "--"], &INPUTS[..]].concat())
+        .current_dir(home)
+        .status()
+        .is_ok_and(|s| s.success())
 }
 
 impl std::fmt::Display for Revision {
@@ -135,12 +157,18 @@ mod tests {
         let clean = Revision { commit: "abc".into(), dirty: false };
         let dirty = Revision { commit: "abc".into(), dirty: true };
         let moved = Revision { commit: "def".into(), dirty: false };
-        assert_eq!(clean.refusal(Some(&clean)), None);
-        assert_eq!(clean.refusal(None), None);
-        assert!(dirty.refusal(None).unwrap().contains("uncommitted changes"));
+        let (always, never) = (|_: &str, _: &str| true, |_: &str, _: &str| false);
+        assert_eq!(clean.refusal(Some(&clean), always), None);
+        assert_eq!(clean.refusal(None, always), None);
+        assert!(dirty.refusal(None, never).unwrap().contains("uncommitted changes"));
         assert!(
-            clean.refusal(Some(&moved)).unwrap().contains("built from abc, the checkout is at def")
+            clean
+                .refusal(Some(&moved), always)
+                .unwrap()
+                .contains("built from abc, the checkout is at def")
         );
+        // Moved on by results or documents alone: the same inputs, so no refusal.
+        assert_eq!(clean.refusal(Some(&moved), never), None);
         assert!(dirty.require_clean(true).is_ok());
         let err = dirty.require_clean(false).unwrap_err().to_string();
         assert!(err.contains("--allow-dirty"), "{err}");
@@ -149,6 +177,36 @@ mod tests {
             ("abc".to_string(), "abc-dirty".to_string())
         );
         assert_eq!((Revision::parse("abc"), Revision::parse("abc-dirty")), (clean, dirty));
+    }
+
+    #[test]
+    fn commits_differ_by_code_or_configuration_not_by_results() {
+        let git = |args: &[&str]| {
+            std::process::Command::new("git")
+                .args(args)
+                .current_dir(root().unwrap())
+                .output()
+                .ok()
+                .filter(|o| o.status.success())
+                .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        };
+        let Some(history) = git(&["rev-list", "--first-parent", "--max-count=40", "HEAD"]) else {
+            return;
+        };
+        let commits: Vec<&str> = history.lines().collect();
+        assert!(!inputs_differ(commits[0], commits[0]));
+        assert!(inputs_differ(commits[0], "not-a-commit"));
+        // Against the files each step of this repository's own history changed.
+        let (mut code, mut other) = (0, 0);
+        for pair in commits.windows(2) {
+            let files = git(&["diff", "--name-only", pair[1], pair[0]]).unwrap_or_default();
+            let reads = files
+                .lines()
+                .any(|f| INPUTS.iter().any(|i| f == *i || f.starts_with(&format!("{i}/"))));
+            assert_eq!(inputs_differ(pair[1], pair[0]), reads, "{} -> {}", pair[1], pair[0]);
+            if reads { code += 1 } else { other += 1 }
+        }
+        assert!(commits.len() < 40 || (code > 0 && other > 0), "{code} {other}");
     }
 
     #[test]
