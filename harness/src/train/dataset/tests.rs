@@ -611,7 +611,8 @@ fn relative_chunks_are_measured_from_the_windows_last_state() -> Result<()> {
     let at = |names: &[String], name: &str| names.iter().position(|n| n == name).unwrap();
     let mut spans = vec![];
     for window in 0..ds.num_windows() {
-        let batch = ds.batch(&[Sample { window, prompt: 0, copy: 0 }], h, n, &prompts, &Device::Cpu)?;
+        let batch =
+            ds.batch(&[Sample { window, prompt: 0, copy: 0 }], h, n, &prompts, &Device::Cpu)?;
         let chunk = batch.action.to_vec3::<f32>()?.remove(0);
         let (e, t) = ds.windows[window];
         let win = window_of_episode(&ds, e, t, h, n);
