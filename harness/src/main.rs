@@ -73,6 +73,31 @@ struct Cli {
     command: Command,
 }
 
+/// Which experiment a command runs: a profile's shipped file or another, with `--set` changes.
+#[derive(clap::Args)]
+struct ExperimentArgs {
+    #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
+    profile: String,
+    /// An experiment file to use instead of configs/experiment/<profile>.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Change one key of the experiment after its files are read, e.g. `--set seed=1`,
+    /// `--set train.steps=800`, `--set 'tasks=["stirring"]'` (TOML values; a bare word is a
+    /// string). Repeatable; later ones win.
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_override)]
+    set: Vec<experiment::Override>,
+}
+
+impl ExperimentArgs {
+    fn load(&self) -> anyhow::Result<experiment::Experiment> {
+        experiment::Experiment::resolve(&self.profile, self.config.as_deref(), &self.set)
+    }
+}
+
+fn parse_override(s: &str) -> Result<experiment::Override, String> {
+    experiment::Override::parse(s).map_err(|e| e.to_string())
+}
+
 #[derive(Subcommand)]
 #[allow(clippy::large_enum_variant)] // one value per process, parsed once
 enum Command {
@@ -163,14 +188,17 @@ enum Command {
     },
     /// Print what a recorded MCAP episode holds (read back with the project's reader).
     Inspect { file: PathBuf },
+    /// Print the experiment a command given the same options runs: the files read, the `--set`
+    /// changes, and every resolved value, as an experiment file.
+    Config {
+        #[command(flatten)]
+        experiment: ExperimentArgs,
+    },
     /// Train a policy on recorded demonstrations (`tenma demos`) into OUT: checkpoints every K
     /// steps under OUT/checkpoints/, resumed from the latest when re-run; EMA weights in OUT/final/.
     Train {
-        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
-        profile: String,
-        /// An experiment file to use instead of configs/experiment/<profile>.toml.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        experiment: ExperimentArgs,
         #[arg(long, default_value = "tenma", value_parser = policies::zoo::POLICIES)]
         policy: String,
         /// Folder of MCAP episodes.
@@ -193,12 +221,10 @@ enum Command {
     /// scripted expert and a no-op bound) -> report (SR table, chart). Re-run the same command
     /// to resume after an interruption.
     EvalAll {
-        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
-        profile: String,
-        /// An experiment file to use instead of configs/experiment/<profile>.toml.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Run folder (default: results/runs/<profile>-<date>-<rev>, reused for the same revision).
+        #[command(flatten)]
+        experiment: ExperimentArgs,
+        /// Run folder (default: results/runs/<profile>[-<--set changes>]-<date>-<rev>, reused for
+        /// the same revision).
         #[arg(long)]
         out: Option<PathBuf>,
         /// Run from a source tree with uncommitted changes (refused otherwise); every episode
@@ -218,11 +244,8 @@ enum Command {
         policy: Option<String>,
         /// The experiment whose environment (image size, reset noise, cameras), replanning and
         /// default cells and seeds the episodes use.
-        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
-        profile: String,
-        /// An experiment file to use instead of configs/experiment/<profile>.toml.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        experiment: ExperimentArgs,
         /// Tasks, comma-separated (default: the experiment's).
         #[arg(long, value_parser = parse_task, value_delimiter = ',')]
         tasks: Vec<TaskName>,
@@ -253,11 +276,9 @@ enum Command {
     /// Why a trained policy fails: its rollouts against the scripted expert's on the same seeds
     /// (first-chunk error, arm choice, closest approach to the expert's grasp point).
     Probe {
-        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
-        profile: String,
-        /// The experiment file the policy was trained with (default: the profile's).
-        #[arg(long)]
-        config: Option<PathBuf>,
+        /// The experiment the policy was trained with.
+        #[command(flatten)]
+        experiment: ExperimentArgs,
         #[arg(long, default_value = "tenma", value_parser = policies::zoo::POLICIES)]
         policy: String,
         /// A checkpoint folder: a run's `train/<policy>/final` or `checkpoints/step_<k>`.
@@ -284,11 +305,9 @@ enum Command {
     /// What a trained Tenma's camera tokens and encoder output hold at every demo's first frame,
     /// for a linear read-out (`scripts/first_frame_side.py --features FILE`).
     Readout {
-        #[arg(long, default_value = "quick", value_parser = profiles::PROFILES)]
-        profile: String,
-        /// The experiment file the policy was trained with (default: the profile's).
-        #[arg(long)]
-        config: Option<PathBuf>,
+        /// The experiment the policy was trained with.
+        #[command(flatten)]
+        experiment: ExperimentArgs,
         /// A Tenma checkpoint folder: a run's `train/tenma/final` or `checkpoints/step_<k>`.
         #[arg(long)]
         checkpoint: PathBuf,
@@ -364,23 +383,24 @@ fn main() -> ExitCode {
         },
         Command::Bench { what } => bench::run(what),
         Command::Export { what } => export::run(what),
-        Command::Train { profile, config, policy, demos, out, steps, pretrain, from } => {
+        Command::Config { experiment } => {
+            experiment.load().and_then(|exp| exp.resolved_toml()).map(|t| print!("{t}"))
+        }
+        Command::Train { experiment, policy, demos, out, steps, pretrain, from } => {
             let stage = match (&from, pretrain) {
                 (Some(dir), _) => train::trainer::Stage::FineTune { from: dir },
                 (None, true) => train::trainer::Stage::Pretrain,
                 (None, false) => train::trainer::Stage::Scratch,
             };
-            train::run(&profile, config.as_deref(), &policy, &demos, &out, steps, stage)
+            experiment.load().and_then(|exp| train::run(exp, &policy, &demos, &out, steps, stage))
         }
-        Command::EvalAll { profile, config, out, allow_dirty } => {
-            experiment::Experiment::resolve(&profile, config.as_deref())
-                .and_then(|exp| pipeline::run(&exp, out.as_deref(), allow_dirty).map(|_| ()))
-        }
+        Command::EvalAll { experiment, out, allow_dirty } => experiment
+            .load()
+            .and_then(|exp| pipeline::run(&exp, out.as_deref(), allow_dirty).map(|_| ())),
         Command::Eval {
             checkpoint,
             policy,
-            profile,
-            config,
+            experiment,
             tasks,
             variants,
             seed_start,
@@ -388,7 +408,7 @@ fn main() -> ExitCode {
             bounds,
             out,
             allow_dirty,
-        } => experiment::Experiment::resolve(&profile, config.as_deref()).and_then(|mut exp| {
+        } => experiment.load().and_then(|mut exp| {
             let e = &mut exp.config;
             if !tasks.is_empty() {
                 e.tasks = tasks;
@@ -412,8 +432,7 @@ fn main() -> ExitCode {
             .and_then(|home| report::rebuild(&run.join("report"), &home.join("results/paper")))
             .map(|t| println!("{}", t.markdown())),
         Command::Probe {
-            profile,
-            config,
+            experiment,
             policy,
             checkpoint,
             over,
@@ -422,7 +441,7 @@ fn main() -> ExitCode {
             seed_start,
             episodes,
             handover,
-        } => experiment::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
+        } => experiment.load().and_then(|exp| {
             eval::probe::run(
                 &exp,
                 &policy,
@@ -434,8 +453,8 @@ fn main() -> ExitCode {
                 handover.as_deref(),
             )
         }),
-        Command::Readout { profile, config, checkpoint, demos, task, out, same_proprio } => {
-            experiment::Experiment::resolve(&profile, config.as_deref()).and_then(|exp| {
+        Command::Readout { experiment, checkpoint, demos, task, out, same_proprio } => {
+            experiment.load().and_then(|exp| {
                 eval::readout::run(&exp, &checkpoint, &demos, task, &out, same_proprio)
             })
         }

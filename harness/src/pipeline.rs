@@ -57,7 +57,7 @@ pub fn run(exp: &Experiment, out: Option<&Path>, allow_dirty: bool) -> Result<Pa
     let rev = revision.to_string();
     let root = match out {
         Some(p) => p.to_path_buf(),
-        None => default_root(&exp.profile, &rev)?,
+        None => default_root(&exp.run_name(), &rev)?,
     };
     let layout = Layout { root: root.clone() };
     snapshot(exp, &root, &rev)?;
@@ -229,20 +229,29 @@ fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
             read(base)?,
         ));
     }
+    // Always written (empty without --set), so a resume with other changes is refused.
+    let overrides: String = exp.overrides.iter().map(|o| format!("--set {o}\n")).collect();
+    files.push(("overrides.txt".to_string(), overrides));
     for p in &exp.config.policies {
         let path = policies_dir.join(format!("{p}.toml"));
         files.push((format!("{p}.toml"), read(&path)?));
     }
     let dir = root.join("config");
+    // A folder from before `--set` existed was started without changes.
+    let started = dir.join("experiment.toml").exists();
     for (name, text) in &files {
         let path = dir.join(name);
-        match std::fs::read_to_string(&path) {
+        let old = match std::fs::read_to_string(&path) {
+            Err(_) if started && name == "overrides.txt" => Ok(String::new()),
+            old => old,
+        };
+        match old {
             Ok(old) if &old != text => bail!(
                 "{} was started with another {name} than now: re-run with the configuration it holds, or use another --out",
                 path.display()
             ),
-            Ok(_) => {}
-            Err(_) => write_atomic(&path, text.as_bytes())?,
+            Ok(_) if path.exists() => {}
+            _ => write_atomic(&path, text.as_bytes())?,
         }
     }
     // One line per start at another revision than the last: a resumed run says which code made
@@ -263,22 +272,26 @@ fn snapshot(exp: &Experiment, root: &Path, rev: &str) -> Result<()> {
 
 /// `results/runs/<profile>-<date>-<rev>`: the newest existing folder of this profile and
 /// revision (to resume it), else a new one dated today (UTC).
-fn default_root(profile: &str, rev: &str) -> Result<PathBuf> {
+fn default_root(name: &str, rev: &str) -> Result<PathBuf> {
     let runs = checkout::root()?.join("results/runs");
     let suffix = format!("-{rev}");
     let mut existing: Vec<PathBuf> = std::fs::read_dir(&runs)
         .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
         .unwrap_or_default();
+    // `<name>-YYYY-MM-DD-<rev>`: the date's length tells `quick` from `quick-seed1`.
     existing.retain(|p| {
-        p.file_name()
-            .and_then(|n| n.to_str())
-            .is_some_and(|n| n.starts_with(&format!("{profile}-")) && n.ends_with(&suffix))
+        p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+            n.strip_prefix(name)
+                .and_then(|n| n.strip_prefix('-'))
+                .and_then(|n| n.strip_suffix(suffix.as_str()))
+                .is_some_and(|date| date.len() == 10)
+        })
     });
     existing.sort();
     if let Some(last) = existing.pop() {
         return Ok(last);
     }
-    Ok(runs.join(format!("{profile}-{}{suffix}", today()?)))
+    Ok(runs.join(format!("{name}-{}{suffix}", today()?)))
 }
 
 /// Today's date (UTC) as YYYY-MM-DD.

@@ -126,6 +126,7 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
         "report/sr_chart.png",
         "report/model_size.csv",
         "config/experiment.toml",
+        "config/overrides.txt",
         "stage_seconds.csv",
     ] {
         assert!(out.join(f).is_file(), "{f}");
@@ -214,6 +215,12 @@ fn killed_eval_resumes_without_losing_or_doubling_episodes() {
     assert!(!refused.status.success());
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(err.contains("experiment.toml") && err.contains("another"), "{err}");
+    // So is the same file with a `--set` change the run did not start with.
+    std::fs::write(&config, EXPERIMENT).unwrap();
+    let refused = eval_all(&config, &out).args(["--set", "seed=5"]).output().unwrap();
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("overrides.txt") && err.contains("another"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -25,7 +25,60 @@ pub struct Experiment {
     pub path: PathBuf,
     /// The files the configuration was read from: the ones `path` extends, then `path`.
     pub sources: Vec<PathBuf>,
+    /// The command line's `--set` changes over those files, in the order given.
+    pub overrides: Vec<Override>,
     pub config: ExperimentConfig,
+}
+
+/// One `--set KEY=VALUE`: a key of the experiment file, dotted for a table's key
+/// (`train.steps`), and its new value in TOML (`800`, `"relative"`, `["stirring"]`); a value
+/// that is not TOML is taken as a string, so `--set model_profile=quick` needs no quotes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    pub key: Vec<String>,
+    pub value: toml::Value,
+}
+
+impl Override {
+    /// Parses `KEY=VALUE` (clap's value parser).
+    pub fn parse(text: &str) -> Result<Self> {
+        let Some((key, value)) = text.split_once('=') else {
+            bail!("--set must be KEY=VALUE (e.g. train.steps=800), got {text:?}");
+        };
+        let key: Vec<String> = key.trim().split('.').map(|k| k.trim().to_string()).collect();
+        let word =
+            |k: &String| !k.is_empty() && k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+        if !key.iter().all(word) {
+            bail!(
+                "--set's key must be dotted names of letters, digits and _ (e.g. train.image_augment.copies), got {:?}",
+                text.split_once('=').map_or(text, |(k, _)| k)
+            );
+        }
+        if key[0] == "extends" {
+            bail!("--set cannot change extends: pass the file to start from as --config");
+        }
+        let value = value.trim();
+        let value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        Ok(Self { key, value })
+    }
+
+    /// `{"a": {"b": value}}` for the key `a.b`.
+    fn as_json(&self) -> Result<serde_json::Value> {
+        let mut doc = serde_json::to_value(&self.value)?;
+        for k in self.key.iter().rev() {
+            doc = serde_json::json!({ k.as_str(): doc });
+        }
+        Ok(doc)
+    }
+}
+
+impl std::fmt::Display for Override {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}={}", self.key.join("."), self.value)
+    }
 }
 
 impl Experiment {
@@ -67,26 +120,45 @@ impl Experiment {
 
     /// The profile's shipped file, `configs/experiment/<profile>.toml`.
     pub fn load(profile: &str) -> Result<Self> {
-        Self::from_file(&checkout::configs()?.join("experiment").join(format!("{profile}.toml")))
+        Self::from_file(&shipped(profile)?)
     }
 
-    /// `config` if given, else the profile's shipped file.
-    pub fn resolve(profile: &str, config: Option<&Path>) -> Result<Self> {
+    /// `config` if given, else the profile's shipped file, with `overrides` over its values.
+    pub fn resolve(profile: &str, config: Option<&Path>, overrides: &[Override]) -> Result<Self> {
         match config {
-            Some(path) => Self::from_file(path),
-            None => Self::load(profile),
+            Some(path) => Self::with_overrides(path, overrides),
+            None => Self::with_overrides(&shipped(profile)?, overrides),
         }
     }
 
     /// Any experiment file; its stem is the profile name. With `extends`, the files it
     /// extends are read first and this one's values merged over theirs.
     pub fn from_file(path: &Path) -> Result<Self> {
+        Self::with_overrides(path, &[])
+    }
+
+    /// [`Self::from_file`], then each of `overrides` over the result, in order.
+    pub fn with_overrides(path: &Path, overrides: &[Override]) -> Result<Self> {
         let profile =
             path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-        let (merged, sources) = read_extended(path)?;
-        let config: ExperimentConfig = serde_json::from_value(merged)
-            .with_context(|| format!("{}: invalid experiment config", path.display()))?;
-        let exp = Self { profile, path: path.to_path_buf(), sources, config };
+        let (mut merged, sources) = read_extended(path)?;
+        let invalid = || format!("{}: invalid experiment config", path.display());
+        serde_json::from_value::<ExperimentConfig>(merged.clone()).with_context(invalid)?;
+        for o in overrides {
+            profiles::merge(&mut merged, &o.as_json()?, "", profiles::NewKeys::Add)?;
+            // Checked one at a time, so the error names the --set that broke it.
+            serde_json::from_value::<ExperimentConfig>(merged.clone()).with_context(|| {
+                format!("{} with --set {o}: invalid experiment config", path.display())
+            })?;
+        }
+        let config: ExperimentConfig = serde_json::from_value(merged).with_context(invalid)?;
+        let exp = Self {
+            profile,
+            path: path.to_path_buf(),
+            sources,
+            overrides: overrides.to_vec(),
+            config,
+        };
         exp.validate()?;
         Ok(exp)
     }
@@ -98,14 +170,24 @@ impl Experiment {
             profile: profile.to_string(),
             path: path.to_path_buf(),
             sources: vec![path.to_path_buf()],
+            overrides: Vec::new(),
             config,
         };
         exp.validate()?;
         Ok(exp)
     }
 
+    /// The file, and the `--set` changes over it, that an error about a value blames.
+    fn origin(&self) -> String {
+        let sets: String = self.overrides.iter().map(|o| format!(" --set {o}")).collect();
+        match sets.is_empty() {
+            true => self.path.display().to_string(),
+            false => format!("{} with{sets}", self.path.display()),
+        }
+    }
+
     fn validate(&self) -> Result<()> {
-        let (c, file) = (&self.config, self.path.display());
+        let (c, file) = (&self.config, self.origin());
         let positive = [
             ("train.steps", c.train.steps),
             ("train.batch_size", c.train.batch_size),
@@ -257,7 +339,7 @@ impl Experiment {
     }
 
     fn validate_image_augment(&self) -> Result<()> {
-        let (a, file) = (&self.config.train.image_augment, self.path.display());
+        let (a, file) = (&self.config.train.image_augment, self.origin());
         let key = "train.image_augment";
         for (name, x) in [
             ("brightness", a.brightness),
@@ -299,6 +381,37 @@ impl Experiment {
         Ok(())
     }
 
+    /// The profile name and each `--set` change, as a folder name: `quick-seed1`,
+    /// `quick-train.steps800`.
+    pub fn run_name(&self) -> String {
+        let mut name = self.profile.clone();
+        for o in &self.overrides {
+            let text = format!("{}{}", o.key.join("."), o.value);
+            name.push('-');
+            name.extend(text.chars().filter(|c| c.is_ascii_alphanumeric() || "._".contains(*c)));
+        }
+        name
+    }
+
+    /// The experiment as one file that needs no other: the files it was read from and the
+    /// `--set` changes as comments, then every value (defaults included) as TOML.
+    pub fn resolved_toml(&self) -> Result<String> {
+        let mut out = String::new();
+        for file in &self.sources {
+            out += &format!("# read from {}\n", file.display());
+        }
+        for o in &self.overrides {
+            out += &format!("# --set {o}\n");
+        }
+        out += &format!("# model profile: {}\n", self.model_profile());
+        let mut config = self.config.clone();
+        config.model_profile = Some(self.model_profile().to_string());
+        let values = toml::to_string(&config).with_context(|| {
+            format!("{}: writing the resolved config as TOML", self.path.display())
+        })?;
+        Ok(out + &values)
+    }
+
     /// `policy`'s model configuration: its profile's, with this experiment's `[model.<policy>]`
     /// changes.
     pub fn policy_config(&self, policy: &str) -> Result<PolicyConfig> {
@@ -319,6 +432,11 @@ impl Experiment {
         };
         self.config.model_profile.as_deref().or(base).unwrap_or(&self.profile)
     }
+}
+
+/// `configs/experiment/<profile>.toml`.
+fn shipped(profile: &str) -> Result<PathBuf> {
+    Ok(checkout::configs()?.join("experiment").join(format!("{profile}.toml")))
 }
 
 /// One experiment file on its own; every key has a default, so this checks each file of a

@@ -12,28 +12,39 @@ fn shipped_experiments_load() {
         assert_eq!(exp.model_profile(), p);
         assert!(exp.config.train.warmup_steps < exp.config.train.steps, "{p}");
     }
+    // Ablations, one folder per study.
     let ablations = checkout::configs().unwrap().join("experiment/ablations");
-    for entry in std::fs::read_dir(&ablations).unwrap() {
-        let path = entry.unwrap().path();
-        let exp = Experiment::from_file(&path).unwrap();
-        assert!(profiles::PROFILES.contains(&exp.model_profile()), "{}", path.display());
+    let mut files = 0;
+    for study in std::fs::read_dir(&ablations).unwrap() {
+        for entry in std::fs::read_dir(study.unwrap().path()).unwrap() {
+            let path = entry.unwrap().path();
+            let exp = Experiment::from_file(&path).unwrap();
+            assert!(profiles::PROFILES.contains(&exp.model_profile()), "{}", path.display());
+            files += 1;
+        }
     }
+    assert!(files > 20, "{files} ablation files under {}", ablations.display());
     // The pretraining comparison's scratch row is the quick profile's Tenma.
     let quick = Experiment::load("quick").unwrap().config;
     let tenma_alone = ExperimentConfig { policies: vec!["tenma".into()], ..quick.clone() };
-    let mut pretraining =
-        Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config;
+    let pretraining = Experiment::from_file(&ablations.join("pretraining/quick_pretraining.toml"));
+    let pretraining = pretraining.unwrap();
+    assert_eq!(pretraining.model_profile(), "quick");
+    let mut pretraining = pretraining.config;
     assert!(pretraining.pretraining.take().is_some());
-    assert_eq!(pretraining.model_profile.take().as_deref(), Some("quick"));
     assert_eq!(pretraining, tenma_alone);
     // The second training seed changes the seed and nothing else.
-    let mut seed1 = Experiment::from_file(&ablations.join("quick_seed1.toml")).unwrap().config;
-    assert_eq!((seed1.seed, seed1.model_profile.take().as_deref()), (1, Some("quick")));
+    let tenma = ablations.join("quick/quick_tenma.toml");
+    let seed1 = Experiment::with_overrides(&tenma, &[Override::parse("seed=1").unwrap()]);
+    let seed1 = seed1.unwrap();
+    assert_eq!((seed1.config.seed, seed1.model_profile()), (1, "quick"));
+    let mut seed1 = seed1.config;
     seed1.seed = 0;
     assert_eq!(seed1, tenma_alone);
     // The projector variant's comparison: the pretraining one with a projector set per
     // embodiment the harness numbers.
-    let projectors = Experiment::from_file(&ablations.join("quick_projectors.toml")).unwrap();
+    let projectors =
+        Experiment::from_file(&ablations.join("pretraining/quick_projectors.toml")).unwrap();
     let PolicyConfig::Tenma(tenma) = projectors.policy_config("tenma").unwrap() else {
         panic!("tenma's config is Tenma's")
     };
@@ -43,7 +54,9 @@ fn shipped_experiments_load() {
     without.model.retain(|_, table| !table.is_empty());
     assert_eq!(
         without,
-        Experiment::from_file(&ablations.join("quick_pretraining.toml")).unwrap().config
+        Experiment::from_file(&ablations.join("pretraining/quick_pretraining.toml"))
+            .unwrap()
+            .config
     );
 }
 
@@ -165,6 +178,51 @@ fn a_bad_chain_names_the_file_at_fault() {
         let err = Experiment::from_file(&dir.join("a.toml")).unwrap_err();
         assert!(format!("{err:#}").contains(want), "{err:#}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+/// `--set` changes the keys it names and nothing else, and the resolved file it prints
+/// reads back, on its own, to the same experiment.
+#[test]
+fn set_changes_one_key_and_names_itself_when_wrong() {
+    let smoke = checkout::configs().unwrap().join("experiment/smoke.toml");
+    let args = [
+        "seed=4",
+        "train.steps = 9",
+        "tasks=[\"stirring\"]",
+        "train.action_frame=relative",
+        "train.image_augment.copies=0",
+        "train.steps=11",
+    ];
+    let sets: Vec<Override> = args.iter().map(|a| Override::parse(a).unwrap()).collect();
+    let exp = Experiment::with_overrides(&smoke, &sets).unwrap();
+    let mut want = Experiment::from_file(&smoke).unwrap().config;
+    want.seed = 4;
+    want.train.steps = 11;
+    want.tasks = vec![TaskName::Stirring];
+    want.train.action_frame = policies::standardizer::ActionFrame::Relative;
+    want.train.image_augment.copies = 0;
+    assert_eq!(exp.config, want);
+    assert_eq!(
+        exp.run_name(),
+        "smoke-seed4-train.steps9-tasksstirring-train.action_framerelative-train.image_augment.copies0-train.steps11"
+    );
+    let text = exp.resolved_toml().unwrap();
+    assert!(text.contains("# --set train.image_augment.copies=0\n"), "{text}");
+    let back: ExperimentConfig = toml::from_str(&text).unwrap();
+    assert_eq!(back, ExperimentConfig { model_profile: Some("smoke".into()), ..want });
+    for (arg, blame) in [
+        ("train.stepz=1", "with --set train.stepz=1: invalid experiment config"),
+        ("train.steps=x", "with --set train.steps=\"x\": invalid"),
+        ("train.steps=0", "with --set train.steps=0: train.steps must be at least 1"),
+        ("seed", "KEY=VALUE"),
+        ("extends=a.toml", "cannot change extends"),
+        ("train..steps=1", "dotted names"),
+    ] {
+        let err = Override::parse(arg)
+            .and_then(|o| Experiment::with_overrides(&smoke, &[o]))
+            .unwrap_err();
+        assert!(format!("{err:#}").contains(blame), "{arg}: {err:#}");
     }
 }
 

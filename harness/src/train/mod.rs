@@ -16,18 +16,16 @@ use anyhow::{Context, Result};
 
 use crate::experiment::Experiment;
 
-/// The CLI entry: trains `policy` of the experiment `config` (a file) or else `profile` (a
-/// shipped one) and prints where it went.
+/// The CLI entry: trains `policy` of `exp` (its `[pretraining]` stage for `Stage::Pretrain`)
+/// and prints where it went.
 pub fn run(
-    profile: &str,
-    config: Option<&Path>,
+    mut exp: Experiment,
     policy: &str,
     demos: &Path,
     out: &Path,
     steps: Option<usize>,
     stage: trainer::Stage,
 ) -> Result<()> {
-    let mut exp = Experiment::resolve(profile, config)?;
     if let trainer::Stage::Pretrain = stage {
         exp = exp.pretraining_stage().with_context(|| {
             format!("{}: --pretrain needs a [pretraining] table", exp.path.display())
