@@ -74,16 +74,6 @@ impl Revision {
 
     /// The checkout's own revision (any tracked file changed counts), `None` outside git.
     fn of_checkout() -> Option<Self> {
-        let home = root().ok()?;
-        let git = |args: &[&str]| {
-            std::process::Command::new("git")
-                .args(args)
-                .current_dir(&home)
-                .output()
-                .ok()
-                .filter(|o| o.status.success())
-                .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        };
         let commit = git(&["rev-parse", "--short=10", "HEAD"])?;
         let dirty =
             git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
@@ -133,12 +123,18 @@ const INPUTS: [&str; 7] =
 /// Whether commits `a` and `b` of the checkout differ in [`INPUTS`] (an unknown commit counts
 /// as differing).
 fn inputs_differ(a: &str, b: &str) -> bool {
-    let Ok(home) = root() else { return true };
-    !std::process::Command::new("git")
-        .args([&["diff", "--quiet", a, b, "--"], &INPUTS[..]].concat())
-        .current_dir(home)
-        .status()
-        .is_ok_and(|s| s.success())
+    git(&[&["diff", "--quiet", a, b, "--"], &INPUTS[..]].concat()).is_none()
+}
+
+/// `git ARGS` in the checkout: its trimmed output, `None` if git fails or there is no checkout.
+fn git(args: &[&str]) -> Option<String> {
+    std::process::Command::new("git")
+        .args(args)
+        .current_dir(root().ok()?)
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
 }
 
 impl std::fmt::Display for Revision {
@@ -181,15 +177,6 @@ mod tests {
 
     #[test]
     fn commits_differ_by_code_or_configuration_not_by_results() {
-        let git = |args: &[&str]| {
-            std::process::Command::new("git")
-                .args(args)
-                .current_dir(root().unwrap())
-                .output()
-                .ok()
-                .filter(|o| o.status.success())
-                .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        };
         let Some(history) = git(&["rev-list", "--first-parent", "--max-count=40", "HEAD"]) else {
             return;
         };
@@ -212,13 +199,7 @@ mod tests {
     #[test]
     fn the_binary_names_the_commit_it_was_built_from() {
         let built = Revision::parse(env!("TENMA_BUILD_REVISION"));
-        let head = std::process::Command::new("git")
-            .args(["rev-parse", "--short=10", "HEAD"])
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
-        if let Some(head) = head {
+        if let Some(head) = git(&["rev-parse", "--short=10", "HEAD"]) {
             assert_eq!(built.commit, head);
         }
         assert_eq!(Revision::current().commit, built.commit);

@@ -303,7 +303,7 @@ enum Command {
         handover: Option<String>,
     },
     /// What a trained Tenma's camera tokens and encoder output hold at every demo's first frame,
-    /// for a linear read-out (`scripts/first_frame_side.py --features FILE`).
+    /// for a linear read-out (`scripts/analysis/first_frame_side.py --features FILE`).
     Readout {
         /// The experiment the policy was trained with.
         #[command(flatten)]
@@ -374,6 +374,14 @@ fn main() -> ExitCode {
         // per image (3.3-3.5 vs 3.0-3.3), as our own workers already keep the cores busy.
         // SAFETY: no other thread exists yet.
         unsafe { std::env::set_var("LP_NUM_THREADS", "0") };
+    }
+    if std::env::var_os("TENMA_ROBOTS").is_none()
+        && let Ok(root) = checkout::root()
+    {
+        // The pretraining robots' models in this checkout, not in the tree the binary was
+        // built from (`tasks::embodiment::robots_dir`'s fallback).
+        // SAFETY: no other thread exists yet.
+        unsafe { std::env::set_var("TENMA_ROBOTS", root.join("third_party/robots")) };
     }
     let result = match cli.command {
         Command::Render { scene, task, variant, seed, size, out } => match (task, scene.as_str()) {

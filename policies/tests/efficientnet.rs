@@ -1,6 +1,6 @@
 //! The frozen EfficientNet-Lite0 on its real ImageNet weights (`just setup` converts them)
 //! against an independent NumPy implementation of the same architecture
-//! (scripts/efficientnet_reference.py: BatchNorm unfolded, padding by explicit im2col).
+//! (scripts/analysis/efficientnet_reference.py: BatchNorm unfolded, padding by explicit im2col).
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -36,7 +36,7 @@ fn tokens_match_the_numpy_reference_on_the_real_weights() -> Result<(), Box<dyn 
     let (input, output) = (dir.join("in.npy"), dir.join("out.npy"));
     pixels.write_npy(&input)?;
     let status = Command::new("python3")
-        .arg(root().join("scripts/efficientnet_reference.py"))
+        .arg(root().join("scripts/analysis/efficientnet_reference.py"))
         .args(["tokens".as_ref(), weights.as_os_str(), input.as_os_str(), output.as_os_str()])
         .status()?;
     assert!(status.success(), "the NumPy reference failed");

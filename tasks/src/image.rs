@@ -16,7 +16,14 @@ impl Image {
         Image { width, height, rgb: vec![0; width * height * 3] }
     }
 
-    /// The image as the policies take it, CHW f32 in [0, 1], written into `dst`.
+    /// The image as the policies take it, CHW f32 in [0, 1].
+    pub fn to_chw(&self) -> Vec<f32> {
+        let mut v = vec![0f32; 3 * self.width * self.height];
+        self.write_chw(&mut v);
+        v
+    }
+
+    /// [`Self::to_chw`] written into `dst`.
     pub fn write_chw(&self, dst: &mut [f32]) {
         let plane = self.width * self.height;
         for (p, px) in self.rgb.chunks_exact(3).enumerate() {

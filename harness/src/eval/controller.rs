@@ -11,10 +11,10 @@ use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use policies::policy::{Camera, ObsWindow, Policy, Prompt};
 use policies::standardizer::{EmbodimentStats, NUM_SLOTS};
+use tasks::TimeStep;
 use tasks::arm::FINGER_TRAVEL;
 use tasks::layout::PROPRIO_PER_ARM;
 use tasks::task::{ScriptedExpert, TaskEnv};
-use tasks::{Image, TimeStep};
 
 use crate::features::{FrozenImageEncoder, encode_frames};
 use crate::train::language::PromptEncoder;
@@ -89,6 +89,12 @@ impl<'a> PolicyController<'a> {
         }
     }
 
+    /// Adds `ts` to the observation history without acting, as if the policy had been in
+    /// control: a [`HandoverController`] keeps it watching while the expert drives.
+    pub fn watch(&mut self, ts: &TimeStep) -> Result<()> {
+        self.observe(ts)
+    }
+
     fn observe(&mut self, ts: &TimeStep) -> Result<()> {
         let images = &ts.observation.images;
         // The next chunk is planned in `queue.len()` steps from the last h frames: a frame that
@@ -109,7 +115,11 @@ impl<'a> PolicyController<'a> {
                 images
                     .iter()
                     .map(|img| {
-                        Ok(Tensor::from_vec(chw(img), (3, img.height, img.width), &self.device)?)
+                        Ok(Tensor::from_vec(
+                            img.to_chw(),
+                            (3, img.height, img.width),
+                            &self.device,
+                        )?)
                     })
                     .collect::<Result<_>>()?,
             ),
@@ -180,20 +190,6 @@ impl<'a> PolicyController<'a> {
         self.queue = actions.iter().take(self.execute).cloned().collect();
         self.plan = Some(actions);
         Ok(())
-    }
-}
-
-fn chw(img: &Image) -> Vec<f32> {
-    let mut v = vec![0f32; 3 * img.width * img.height];
-    img.write_chw(&mut v);
-    v
-}
-
-impl PolicyController<'_> {
-    /// Adds `ts` to the observation history without acting, as if the policy had been in
-    /// control: a [`HandoverController`] keeps it watching while the expert drives.
-    pub fn watch(&mut self, ts: &TimeStep) -> Result<()> {
-        self.observe(ts)
     }
 }
 

@@ -1,7 +1,7 @@
 //! `tenma readout`: what a trained Tenma holds, at its first decision, about the scene. For
 //! every demo episode's first-frame window it writes each camera's tokens as they enter the
 //! encoder and the encoder's output at the same tokens (last observation step, flattened over
-//! the camera's tokens) to one safetensors file; `scripts/first_frame_side.py --features` fits
+//! the camera's tokens) to one safetensors file; `scripts/analysis/first_frame_side.py --features` fits
 //! the same cross-validated linear read-out on them as on the raw pixels. Where the read-out of
 //! the arm falls below the pixels' is where the model loses the cup's side. Beside them it
 //! writes the chunk the model samples from each of these windows and the demonstrated one (env

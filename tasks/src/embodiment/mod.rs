@@ -24,7 +24,9 @@ mod robot_sim;
 
 pub use robot_sim::RobotSim;
 
-/// Where `just setup` unpacks the robot models (overridden by `$TENMA_ROBOTS`).
+/// Where `just setup` unpacks the robot models: `$TENMA_ROBOTS` (the `tenma` binary sets it to
+/// its checkout's `third_party/robots`), else that folder of the source tree this crate was
+/// built from.
 pub fn robots_dir() -> PathBuf {
     std::env::var_os("TENMA_ROBOTS")
         .map(PathBuf::from)

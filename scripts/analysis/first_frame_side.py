@@ -8,7 +8,7 @@ first-frame pixels, and on all four, with 5-fold cross-validation over episodes.
 model reads the arm from a held-out scene's first frame, the information a policy needs for
 its first decision is in the images.
 
-    scripts/first_frame_side.py DEMOS_DIR [--features FILE]
+    scripts/analysis/first_frame_side.py DEMOS_DIR [--features FILE]
 
 With `--features FILE` (written by `tenma readout`) it fits the same read-out on a trained
 Tenma's tokens at those first frames instead: each camera's tokens as they enter the encoder

@@ -9,7 +9,7 @@ Tenma's tokens) predicts it with 5-fold cross-validation over episodes; its held
 compared with aiming at the mean grasp point of the episodes with the same arm. A read-out no
 better than that means the input does not hold the cup's position linearly.
 
-    scripts/first_frame_grasp.py DEMOS_DIR [--features FILE]
+    scripts/analysis/first_frame_grasp.py DEMOS_DIR [--features FILE]
 """
 
 import sys
