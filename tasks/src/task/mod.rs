@@ -18,10 +18,11 @@ use serde::{Deserialize, Serialize};
 use crate::arm::Side;
 use crate::env::{Env, EnvConfig, StepType, TimeStep};
 use crate::error::Result;
+use crate::rotation::Vec3;
 use crate::scene::{SceneXml, TABLE_HEIGHT};
 use crate::sim::Sim;
 pub use expert::{Plan, ScriptedExpert};
-pub use variant::{Catalog, Variant};
+pub use variant::{Catalog, Family, Variant};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
 #[serde(rename_all = "snake_case")]
@@ -86,22 +87,33 @@ impl Progress {
     }
 }
 
-pub trait Task {
-    fn name(&self) -> TaskName;
+/// What a task is apart from any episode.
+pub struct TaskSpec {
+    pub name: TaskName,
     /// Ten paraphrases of the instruction; one is sampled per episode or training window.
-    fn prompts(&self) -> [&'static str; 10];
+    pub prompts: [&'static str; 10],
     /// Control steps before the episode is cut off.
-    fn max_steps(&self) -> usize;
+    pub max_steps: usize,
     /// Names of the stages, in order; the last is the success condition itself.
-    fn stages(&self) -> &'static [&'static str];
+    pub stages: &'static [&'static str],
+}
+
+pub trait Task {
+    fn spec(&self) -> &'static TaskSpec;
+    fn name(&self) -> TaskName {
+        self.spec().name
+    }
+    fn prompts(&self) -> [&'static str; 10] {
+        self.spec().prompts
+    }
+    fn max_steps(&self) -> usize {
+        self.spec().max_steps
+    }
+    fn stages(&self) -> &'static [&'static str] {
+        self.spec().stages
+    }
     /// Samples this episode's objects and layout (from the variant's instances) into the scene.
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    );
+    fn build(&mut self, scene: &mut SceneXml, draw: &mut Draw<'_>);
     /// Called on the compiled, reset scene: look up ids, clear timers and counters.
     fn bind(&mut self, sim: &Sim) -> Result<()>;
     /// Checks the simulator state after a control step and updates the stage flags.
@@ -161,7 +173,8 @@ impl TaskEnv {
         let params = self.catalog.scene(self.variant, &cfg.scene, &mut rng);
         let mut scene = SceneXml::new(params, [cfg.image_width, cfg.image_height]);
         scene.add_body(self.catalog.distractors(self.variant, &mut rng));
-        self.task.build(&mut scene, &self.catalog, self.variant, &mut rng);
+        let mut draw = Draw { catalog: &self.catalog, variant: self.variant, rng: &mut rng };
+        self.task.build(&mut scene, &mut draw);
         self.env.load_scene(&scene)?;
         let ts = self.env.reset(seed)?;
         self.task.bind(self.env.sim())?;
@@ -223,9 +236,34 @@ pub struct Outcome {
     pub prompt: &'static str,
 }
 
-/// The arm that does this episode's task, and the sign of y on its half of the table.
-pub fn random_side(rng: &mut ChaCha8Rng) -> (Side, f64) {
-    if rng.random_bool(0.5) { (Side::Left, 1.0) } else { (Side::Right, -1.0) }
+/// One episode's random draws for a task's `build`, taken in the order it asks for them (that
+/// order is part of what a seed means).
+pub struct Draw<'a> {
+    pub catalog: &'a Catalog,
+    variant: Variant,
+    rng: &'a mut ChaCha8Rng,
+}
+
+impl Draw<'_> {
+    /// One of the variant's instances of a catalog family (`|c| &c.cup`).
+    pub fn instance<T: Clone>(&mut self, family: impl FnOnce(&Catalog) -> &Family<T>) -> T {
+        family(self.catalog).sample(self.variant, self.rng).clone()
+    }
+
+    /// The arm that does this episode's task, and the sign of y on its half of the table.
+    pub fn side(&mut self) -> (Side, f64) {
+        if self.rng.random_bool(0.5) { (Side::Left, 1.0) } else { (Side::Right, -1.0) }
+    }
+
+    /// How far the scene shift moves the whole layout (zero in the other variants).
+    pub fn layout_offset(&mut self) -> Vec3 {
+        self.catalog.layout_offset(self.variant, self.rng)
+    }
+
+    /// A uniform draw from `range`.
+    pub fn uniform(&mut self, range: std::ops::Range<f64>) -> f64 {
+        self.rng.random_range(range)
+    }
 }
 
 /// Height of a point above the table top.

@@ -4,12 +4,10 @@
 //! top-down grasp around the cup's body while the other arm stays clear.
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
-use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset, yaw_of};
 use super::objects::{Cup, Profile};
-use super::{Catalog, Progress, Task, TaskName, Variant, above_table, random_side};
+use super::{Draw, Progress, Task, TaskName, TaskSpec, above_table};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::ik::tool_down;
@@ -21,7 +19,23 @@ pub const LIFT_HEIGHT: f64 = 0.10;
 /// Control steps (at 10 Hz) the lifted grasp must last.
 pub const HOLD_STEPS: usize = 10;
 
-const STAGES: &[&str] = &["reach", "grasp", "lift", "hold"];
+const SPEC: TaskSpec = TaskSpec {
+    name: TaskName::PickCup,
+    prompts: [
+        "pick up the cup",
+        "grab the cup and lift it",
+        "lift the cup off the table",
+        "pick the mug up",
+        "take the cup and raise it",
+        "grasp the cup and hold it up",
+        "pick up the mug from the table",
+        "raise the cup above the table",
+        "get the cup and lift it up",
+        "hold the cup up in the air",
+    ],
+    max_steps: 120,
+    stages: &["reach", "grasp", "lift", "hold"],
+};
 
 #[derive(Default)]
 pub struct PickCup {
@@ -54,49 +68,20 @@ impl PickCup {
 }
 
 impl Task for PickCup {
-    fn name(&self) -> TaskName {
-        TaskName::PickCup
+    fn spec(&self) -> &'static TaskSpec {
+        &SPEC
     }
 
-    fn prompts(&self) -> [&'static str; 10] {
-        [
-            "pick up the cup",
-            "grab the cup and lift it",
-            "lift the cup off the table",
-            "pick the mug up",
-            "take the cup and raise it",
-            "grasp the cup and hold it up",
-            "pick up the mug from the table",
-            "raise the cup above the table",
-            "get the cup and lift it up",
-            "hold the cup up in the air",
-        ]
-    }
-
-    fn max_steps(&self) -> usize {
-        120
-    }
-
-    fn stages(&self) -> &'static [&'static str] {
-        STAGES
-    }
-
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    ) {
-        let cup = catalog.cup.sample(variant, rng).clone();
-        let (side, sign) = random_side(rng);
-        let offset = catalog.layout_offset(variant, rng);
+    fn build(&mut self, scene: &mut SceneXml, d: &mut Draw<'_>) {
+        let cup = d.instance(|c| &c.cup);
+        let (side, sign) = d.side();
+        let offset = d.layout_offset();
         let pos = [
-            rng.random_range(-0.08..0.12) + offset[0],
-            sign * rng.random_range(0.06..0.17) + offset[1],
+            d.uniform(-0.08..0.12) + offset[0],
+            sign * d.uniform(0.06..0.17) + offset[1],
             TABLE_HEIGHT + cup.half_height,
         ];
-        self.yaw = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+        self.yaw = d.uniform(-std::f64::consts::PI..std::f64::consts::PI);
         scene.add_body(cup.mjcf("cup", pos, self.yaw));
         self.cup = Some(cup);
         self.side = Some(side);

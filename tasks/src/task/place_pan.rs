@@ -2,12 +2,10 @@
 //! (centre over the rack top, upright, released, still) for 1 s.
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
-use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::{Pan, Rack};
-use super::{Catalog, Progress, Task, TaskName, Variant, above_table, random_side};
+use super::{Draw, Progress, Task, TaskName, TaskSpec, above_table};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{column, mul_vec, norm, sub};
@@ -22,7 +20,23 @@ const TILT_TOLERANCE: f64 = 0.2;
 /// "Still": the pan's centre moved less than this in one control step (metres).
 const STILL: f64 = 0.002;
 
-const STAGES: &[&str] = &["grasp", "lift", "over_rack", "placed"];
+const SPEC: TaskSpec = TaskSpec {
+    name: TaskName::PlacePan,
+    prompts: [
+        "place the pan on the rack",
+        "put the pan onto the rack",
+        "pick up the pan by its handle and set it on the rack",
+        "move the frying pan to the rack",
+        "set the pan down on the rack",
+        "grab the pan handle and place the pan on the rack",
+        "lift the pan and put it on the dish rack",
+        "transfer the pan to the rack",
+        "put the skillet on the rack",
+        "take the pan and rest it on the rack",
+    ],
+    max_steps: 150,
+    stages: &["grasp", "lift", "over_rack", "placed"],
+};
 
 #[derive(Default)]
 pub struct PlacePan {
@@ -65,56 +79,21 @@ impl PlacePan {
 }
 
 impl Task for PlacePan {
-    fn name(&self) -> TaskName {
-        TaskName::PlacePan
+    fn spec(&self) -> &'static TaskSpec {
+        &SPEC
     }
 
-    fn prompts(&self) -> [&'static str; 10] {
-        [
-            "place the pan on the rack",
-            "put the pan onto the rack",
-            "pick up the pan by its handle and set it on the rack",
-            "move the frying pan to the rack",
-            "set the pan down on the rack",
-            "grab the pan handle and place the pan on the rack",
-            "lift the pan and put it on the dish rack",
-            "transfer the pan to the rack",
-            "put the skillet on the rack",
-            "take the pan and rest it on the rack",
-        ]
-    }
-
-    fn max_steps(&self) -> usize {
-        150
-    }
-
-    fn stages(&self) -> &'static [&'static str] {
-        STAGES
-    }
-
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    ) {
-        let pan = catalog.pan.sample(variant, rng).clone();
-        let rack = catalog.rack.sample(variant, rng).clone();
-        let (side, sign) = random_side(rng);
-        let o = catalog.layout_offset(variant, rng);
+    fn build(&mut self, scene: &mut SceneXml, d: &mut Draw<'_>) {
+        let pan = d.instance(|c| &c.pan);
+        let rack = d.instance(|c| &c.rack);
+        let (side, sign) = d.side();
+        let o = d.layout_offset();
         // The handle points toward the operator (-x), turned a little, so it is in easy reach.
-        self.yaw = std::f64::consts::PI + rng.random_range(-0.35..0.35);
-        let pan_pos = [
-            rng.random_range(0.02..0.1) + o[0],
-            sign * rng.random_range(0.12..0.17) + o[1],
-            TABLE_HEIGHT,
-        ];
-        let rack_pos = [
-            rng.random_range(0.05..0.12) + o[0],
-            -sign * rng.random_range(0.1..0.15) + o[1],
-            TABLE_HEIGHT,
-        ];
+        self.yaw = std::f64::consts::PI + d.uniform(-0.35..0.35);
+        let pan_pos =
+            [d.uniform(0.02..0.1) + o[0], sign * d.uniform(0.12..0.17) + o[1], TABLE_HEIGHT];
+        let rack_pos =
+            [d.uniform(0.05..0.12) + o[0], -sign * d.uniform(0.1..0.15) + o[1], TABLE_HEIGHT];
         scene.add_body(rack.mjcf("rack", rack_pos));
         scene.add_body(pan.mjcf("pan", pan_pos, self.yaw));
         self.pan = Some(pan);

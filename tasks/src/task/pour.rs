@@ -7,13 +7,11 @@
 //! fell to 73-90%.)
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
-use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset};
 use super::objects::Vessel;
 use super::variant::Beans;
-use super::{Catalog, Progress, Task, TaskName, Variant, above_table, random_side};
+use super::{Draw, Progress, Task, TaskName, TaskSpec, above_table};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{axis_angle, column, cross, dot, mul, mul_vec, normalize, sub, transpose};
@@ -27,7 +25,23 @@ pub const SETTLE_STEPS: usize = 5;
 /// How far the expert tips the container (radians): well past horizontal so beans slide out.
 const TILT: f64 = 2.5;
 
-const STAGES: &[&str] = &["grasp", "lift", "tilt", "beans_in_bowl"];
+const SPEC: TaskSpec = TaskSpec {
+    name: TaskName::Pour,
+    prompts: [
+        "pour the beans into the bowl",
+        "empty the container into the bowl",
+        "pour the contents of the tin into the bowl",
+        "pick up the container and pour it into the bowl",
+        "tip the beans into the bowl",
+        "transfer the beans to the bowl by pouring",
+        "pour everything from the cup into the bowl",
+        "grab the container and empty it over the bowl",
+        "fill the bowl with the beans from the container",
+        "lift the tin and pour the beans into the bowl",
+    ],
+    max_steps: 170,
+    stages: &["grasp", "lift", "tilt", "beans_in_bowl"],
+};
 
 #[derive(Default)]
 pub struct Pour {
@@ -95,62 +109,27 @@ fn bean_mjcf(k: usize, beans: &Beans, pos: [f64; 3]) -> String {
 }
 
 impl Task for Pour {
-    fn name(&self) -> TaskName {
-        TaskName::Pour
+    fn spec(&self) -> &'static TaskSpec {
+        &SPEC
     }
 
-    fn prompts(&self) -> [&'static str; 10] {
-        [
-            "pour the beans into the bowl",
-            "empty the container into the bowl",
-            "pour the contents of the tin into the bowl",
-            "pick up the container and pour it into the bowl",
-            "tip the beans into the bowl",
-            "transfer the beans to the bowl by pouring",
-            "pour everything from the cup into the bowl",
-            "grab the container and empty it over the bowl",
-            "fill the bowl with the beans from the container",
-            "lift the tin and pour the beans into the bowl",
-        ]
-    }
-
-    fn max_steps(&self) -> usize {
-        170
-    }
-
-    fn stages(&self) -> &'static [&'static str] {
-        STAGES
-    }
-
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    ) {
-        let container = catalog.container.sample(variant, rng).clone();
-        let bowl = catalog.bowl.sample(variant, rng).clone();
-        let (side, sign) = random_side(rng);
-        let o = catalog.layout_offset(variant, rng);
-        let c_pos = [
-            rng.random_range(-0.14..-0.06) + o[0],
-            sign * rng.random_range(0.1..0.16) + o[1],
-            TABLE_HEIGHT,
-        ];
-        let b_pos = [
-            rng.random_range(0.06..0.12) + o[0],
-            sign * rng.random_range(-0.04..0.04) + o[1],
-            TABLE_HEIGHT,
-        ];
+    fn build(&mut self, scene: &mut SceneXml, d: &mut Draw<'_>) {
+        let container = d.instance(|c| &c.container);
+        let bowl = d.instance(|c| &c.bowl);
+        let (side, sign) = d.side();
+        let o = d.layout_offset();
+        let c_pos =
+            [d.uniform(-0.14..-0.06) + o[0], sign * d.uniform(0.1..0.16) + o[1], TABLE_HEIGHT];
+        let b_pos =
+            [d.uniform(0.06..0.12) + o[0], sign * d.uniform(-0.04..0.04) + o[1], TABLE_HEIGHT];
         scene.add_body(container.mjcf("container", c_pos, true));
         scene.add_body(bowl.mjcf("bowl", b_pos, true));
         for (k, p) in
-            Self::bean_positions(&container, &catalog.beans, c_pos).into_iter().enumerate()
+            Self::bean_positions(&container, &d.catalog.beans, c_pos).into_iter().enumerate()
         {
-            scene.add_body(bean_mjcf(k, &catalog.beans, p));
+            scene.add_body(bean_mjcf(k, &d.catalog.beans, p));
         }
-        self.beans = catalog.beans.count;
+        self.beans = d.catalog.beans.count;
         self.container = Some(container);
         self.bowl = Some(bowl);
         self.side = Some(side);

@@ -7,12 +7,10 @@
 //! while the other arm steadies the bowl by pressing on its far rim.
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
-use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 
 use super::expert::{ArmTarget, Plan, jaw_across, offset, steady_bowl};
 use super::objects::{Spoon, Vessel};
-use super::{Catalog, Progress, Task, TaskName, Variant, random_side};
+use super::{Draw, Progress, Task, TaskName, TaskSpec};
 use crate::arm::Side;
 use crate::error::Result;
 use crate::rotation::{
@@ -28,7 +26,23 @@ const GRIP_AT: f64 = 0.7;
 /// Height of the block the handle rests on.
 const PROP_HEIGHT: f64 = 0.04;
 
-const STAGES: &[&str] = &["grasp", "tip_in_bowl", "stir_once", "stirred"];
+const SPEC: TaskSpec = TaskSpec {
+    name: TaskName::Stirring,
+    prompts: [
+        "stir the bowl with the spoon",
+        "pick up the spoon and stir",
+        "use the spoon to stir in the bowl",
+        "grab the spoon and stir the bowl twice",
+        "stir inside the bowl",
+        "take the spoon, put it in the bowl and stir",
+        "mix the bowl with the spoon",
+        "stir the contents of the bowl",
+        "hold the spoon in the bowl and stir around",
+        "pick up the utensil and stir in the bowl",
+    ],
+    max_steps: 220,
+    stages: &["grasp", "tip_in_bowl", "stir_once", "stirred"],
+};
 
 #[derive(Default)]
 pub struct Stirring {
@@ -96,49 +110,20 @@ impl Stirring {
 }
 
 impl Task for Stirring {
-    fn name(&self) -> TaskName {
-        TaskName::Stirring
+    fn spec(&self) -> &'static TaskSpec {
+        &SPEC
     }
 
-    fn prompts(&self) -> [&'static str; 10] {
-        [
-            "stir the bowl with the spoon",
-            "pick up the spoon and stir",
-            "use the spoon to stir in the bowl",
-            "grab the spoon and stir the bowl twice",
-            "stir inside the bowl",
-            "take the spoon, put it in the bowl and stir",
-            "mix the bowl with the spoon",
-            "stir the contents of the bowl",
-            "hold the spoon in the bowl and stir around",
-            "pick up the utensil and stir in the bowl",
-        ]
-    }
-
-    fn max_steps(&self) -> usize {
-        220
-    }
-
-    fn stages(&self) -> &'static [&'static str] {
-        STAGES
-    }
-
-    fn build(
-        &mut self,
-        scene: &mut SceneXml,
-        catalog: &Catalog,
-        variant: Variant,
-        rng: &mut ChaCha8Rng,
-    ) {
-        let spoon = catalog.spoon.sample(variant, rng).clone();
-        let bowl = catalog.bowl.sample(variant, rng).clone();
-        let (side, sign) = random_side(rng);
-        let o = catalog.layout_offset(variant, rng);
+    fn build(&mut self, scene: &mut SceneXml, d: &mut Draw<'_>) {
+        let spoon = d.instance(|c| &c.spoon);
+        let bowl = d.instance(|c| &c.bowl);
+        let (side, sign) = d.side();
+        let o = d.layout_offset();
         // The spoon lies along x with its tip toward the far side and its head flat on the
         // table; the handle rises by `slope` to rest on the prop at 0.9 of its length.
         let tip = [
-            rng.random_range(0.02..0.08) + o[0],
-            sign * rng.random_range(0.12..0.17) + o[1],
+            d.uniform(0.02..0.08) + o[0],
+            sign * d.uniform(0.12..0.17) + o[1],
             TABLE_HEIGHT + 0.0045,
         ];
         let slope = (PROP_HEIGHT / (0.9 * spoon.length)).asin();
@@ -153,11 +138,8 @@ impl Task for Stirring {
             TABLE_HEIGHT + prop_half,
         ));
         scene.add_body(spoon.mjcf("spoon", tip, quat));
-        let bowl_pos = [
-            rng.random_range(0.1..0.15) + o[0],
-            -sign * rng.random_range(0.0..0.05) + o[1],
-            TABLE_HEIGHT,
-        ];
+        let bowl_pos =
+            [d.uniform(0.1..0.15) + o[0], -sign * d.uniform(0.0..0.05) + o[1], TABLE_HEIGHT];
         scene.add_body(bowl.mjcf("bowl", bowl_pos, true));
         self.spoon = Some(spoon);
         self.bowl = Some(bowl);
@@ -240,6 +222,7 @@ impl Task for Stirring {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::task::Catalog;
 
     fn circle(counter: &mut RevolutionCounter, turns: f64, radius: f64, z: f64, bowl: &Vessel) {
         let n = (turns * 24.0) as usize;
