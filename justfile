@@ -17,11 +17,13 @@ setup:
     @bash scripts/setup.sh
 
 # Check formatting and lints, run every test (unit and integration tests against the real
-# MuJoCo, renderer and files), then `eval-all smoke` end to end with the test build's binary.
+# MuJoCo, renderer and files), then `eval-all smoke` end to end with the test build's binary,
+# whose bounds' episodes must end as results/smoke/episodes.csv's.
 test: setup lint-format
     just _with-clippy cargo test --workspace
     rm -rf {{target}}/eval-all-smoke
     just _eval-all {{target}}/debug/tenma smoke {{target}}/eval-all-smoke --allow-dirty
+    python3 scripts/check_episodes.py results/smoke/episodes.csv {{target}}/eval-all-smoke/eval/episodes.jsonl
 
 # rustfmt with the workspace's rustfmt.toml (max width 100); `cargo fmt --all` applies it.
 lint-format:
