@@ -170,21 +170,32 @@ impl PolicyConfig {
         }
     }
 
-    /// The width of the frozen-encoder tokens the policy takes instead of pixels, if it does.
-    pub fn token_dim(&self) -> Option<usize> {
+    /// The frozen image encoder whose tokens the policy takes instead of pixels, and their
+    /// width, if it takes tokens.
+    pub fn frozen_tokens(&self) -> Option<(FrozenEncoder, usize)> {
         let baseline = |v: BaselineVision| match v {
-            BaselineVision::Tokens { dim, .. } => Some(dim),
+            BaselineVision::Tokens { encoder, dim, .. } => Some((encoder, dim)),
             BaselineVision::Own => None,
         };
         match self {
             PolicyConfig::Tenma(c) => match c.vision {
-                VisionInput::Tokens { dim, .. } => Some(dim),
+                VisionInput::Tokens { encoder, dim, .. } => Some((encoder, dim)),
                 VisionInput::Patch { .. } | VisionInput::Stem { .. } => None,
             },
             PolicyConfig::DitPolicy(c) => baseline(c.vision),
             PolicyConfig::DiffusionPolicy(c) => baseline(c.vision),
             PolicyConfig::Octo(c) => baseline(c.vision),
         }
+    }
+
+    /// The width of the frozen-encoder tokens the policy takes, if it does.
+    pub fn token_dim(&self) -> Option<usize> {
+        self.frozen_tokens().map(|(_, dim)| dim)
+    }
+
+    /// The frozen image encoder whose tokens the policy takes, if it takes tokens.
+    pub fn frozen_encoder(&self) -> Option<FrozenEncoder> {
+        self.frozen_tokens().map(|(encoder, _)| encoder)
     }
 
     /// The side of the square images the policy is built for, where it fixes one: Octo's own
@@ -194,23 +205,6 @@ impl PolicyConfig {
         match self {
             PolicyConfig::Octo(c) if c.vision == BaselineVision::Own => Some(c.image_size),
             _ => None,
-        }
-    }
-
-    /// The frozen image encoder whose tokens the policy takes, if it takes tokens.
-    pub fn frozen_encoder(&self) -> Option<FrozenEncoder> {
-        let baseline = |v: BaselineVision| match v {
-            BaselineVision::Tokens { encoder, .. } => Some(encoder),
-            BaselineVision::Own => None,
-        };
-        match self {
-            PolicyConfig::Tenma(c) => match c.vision {
-                VisionInput::Tokens { encoder, .. } => Some(encoder),
-                VisionInput::Patch { .. } | VisionInput::Stem { .. } => None,
-            },
-            PolicyConfig::DitPolicy(c) => baseline(c.vision),
-            PolicyConfig::DiffusionPolicy(c) => baseline(c.vision),
-            PolicyConfig::Octo(c) => baseline(c.vision),
         }
     }
 

@@ -58,7 +58,6 @@ pub const PLACE_PROMPTS: [&str; 10] = [
 /// Pick or place with arm 0.
 pub struct Carry {
     task: PretrainingTask,
-    sim: RobotSim,
     /// The cube's centre at reset, and where place puts it (pick: where the lift ends).
     start: [f64; 3],
     goal: [f64; 3],
@@ -69,15 +68,20 @@ pub struct Carry {
 
 impl Carry {
     /// `task` is `Pick` or `Place`.
-    pub fn new(task: PretrainingTask, sim: RobotSim) -> Self {
-        Carry { task, sim, start: [0.0; 3], goal: [0.0; 3], plan: Vec::new() }
+    pub fn new(task: PretrainingTask) -> Self {
+        Carry { task, start: [0.0; 3], goal: [0.0; 3], plan: Vec::new() }
     }
 
     /// The expert's segments for a cube at `cube` and a goal at `goal`: (tool position, control
     /// steps, gripper opening).
-    fn segments(&self, cube: [f64; 3], goal: [f64; 3]) -> Vec<([f64; 3], usize, f64)> {
+    fn segments(
+        &self,
+        sim: &RobotSim,
+        cube: [f64; 3],
+        goal: [f64; 3],
+    ) -> Vec<([f64; 3], usize, f64)> {
         let up = |p: [f64; 3], h: f64| [p[0], p[1], p[2] + h];
-        let grasp = up(cube, -self.sim.spec().robot.grasp_depth());
+        let grasp = up(cube, -sim.spec().robot.grasp_depth());
         let mut s = vec![
             (up(cube, ABOVE), 30, 1.0),
             (grasp, 20, 1.0),
@@ -101,23 +105,15 @@ impl TabletopTask for Carry {
         self.task
     }
 
-    fn sim(&self) -> &RobotSim {
-        &self.sim
-    }
-
-    fn sim_mut(&mut self) -> &mut RobotSim {
-        &mut self.sim
-    }
-
     /// The cube at rest where `seed` draws it in front of the arm (for place, the marker beside
     /// it on the table; for pick, where the lift ends), and the expert's path planned with the
     /// tool kept as it is at home, tipped down by the embodiment's `grasp_tip`, where IK can,
     /// else by position only (a draw neither can follow is drawn again).
-    fn reset(&mut self, seed: u64) -> Result<()> {
+    fn reset(&mut self, sim: &mut RobotSim, seed: u64) -> Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let tip = self.sim.spec().robot.grasp_tip();
+        let tip = sim.spec().robot.grasp_tip();
         for _ in 0..50 {
-            let cube = reset_with_cube(&mut self.sim, &mut rng)?;
+            let cube = reset_with_cube(sim, &mut rng)?;
             let goal = match self.task {
                 PretrainingTask::Place => {
                     let side = rng.random_range(PLACE_SIDE[0]..PLACE_SIDE[1])
@@ -130,10 +126,10 @@ impl TabletopTask for Carry {
                 }
                 _ => [cube[0], cube[1], cube[2] + LIFT],
             };
-            self.sim.set_target(goal);
-            let segments = self.segments(cube, goal);
+            sim.set_target(goal);
+            let segments = self.segments(sim, cube, goal);
             let lines: Vec<_> = segments.iter().map(|&(to, n, _)| (to, n)).collect();
-            if let Some((plan, _)) = plan_segments(&mut self.sim, &lines, tip) {
+            if let Some((plan, _)) = plan_segments(sim, &lines, tip) {
                 let openings =
                     segments.iter().flat_map(|&(_, n, open)| std::iter::repeat_n(open, n));
                 (self.start, self.goal, self.plan) =
@@ -143,18 +139,18 @@ impl TabletopTask for Carry {
         }
         Err(SimError::Config(format!(
             "{}: no cube to {} in 50 draws of seed {seed}",
-            self.sim.spec().robot.id(),
+            sim.spec().robot.id(),
             self.task.name()
         )))
     }
 
     /// The planned step; after the plan, its last one held.
-    fn expert_command(&mut self, t: usize) -> Command {
+    fn expert_command(&mut self, _sim: &mut RobotSim, t: usize) -> Command {
         self.plan.get(t).or(self.plan.last()).expect("a plan from reset").clone()
     }
 
-    fn outcome(&self) -> Outcome {
-        let cube = self.sim.object_pos().expect("the cube's world has its cube");
+    fn outcome(&self, sim: &RobotSim) -> Outcome {
+        let cube = sim.object_pos().expect("the cube's world has its cube");
         if self.task == PretrainingTask::Place {
             let distance =
                 ((cube[0] - self.goal[0]).powi(2) + (cube[1] - self.goal[1]).powi(2)).sqrt();

@@ -1,6 +1,6 @@
 //! Tabletop pretraining tasks on the other embodiments (`embodiment`), each one readable unit
-//! (scene, reset, success from the simulator, scripted expert) behind [`TabletopTask`], which
-//! recording and the expert check use: `reach` (bring the tool to a red marker over the table),
+//! (scene, reset, success from the simulator, scripted expert) behind [`TabletopTask`], run on its world by
+//! [`Tabletop`], which recording and the expert check use: `reach` (bring the tool to a red marker over the table),
 //! `push` (slide a blue cube along the table onto a red marker), `pick` (lift the cube) and
 //! `place` (put it on a red marker on the table). Arm 0 does the task; any other arm holds home.
 
@@ -75,24 +75,27 @@ impl PretrainingTask {
         }
     }
 
-    /// The task on `robot`; fails for an embodiment whose arm 0 has no tool site or whose model
-    /// cannot be built.
-    pub fn create(self, robot: Robot) -> Result<Box<dyn TabletopTask>> {
+    /// The task on `robot`, with its world; fails for an embodiment whose arm 0 has no tool site
+    /// or whose model cannot be built.
+    pub fn create(self, robot: Robot) -> Result<Tabletop> {
         if robot.spec().arms[0].tcp_site.is_none() {
             return Err(SimError::MissingElement {
                 kind: "tool site",
                 name: format!("{} arm 0", robot.id()),
             });
         }
-        Ok(match self {
-            PretrainingTask::Reach => Box::new(Reach::new(RobotSim::new(robot, &robots_dir())?)),
+        let (sim, task): (_, Box<dyn TabletopTask>) = match self {
+            PretrainingTask::Reach => {
+                (RobotSim::new(robot, &robots_dir())?, Box::new(Reach::default()))
+            }
             PretrainingTask::Push => {
-                Box::new(Push::new(RobotSim::with_object(robot, &robots_dir())?))
+                (RobotSim::with_object(robot, &robots_dir())?, Box::new(Push::default()))
             }
             task @ (PretrainingTask::Pick | PretrainingTask::Place) => {
-                Box::new(Carry::new(task, RobotSim::with_object(robot, &robots_dir())?))
+                (RobotSim::with_object(robot, &robots_dir())?, Box::new(Carry::new(task)))
             }
-        })
+        };
+        Ok(Tabletop { sim, task })
     }
 }
 
@@ -129,26 +132,59 @@ pub struct Outcome {
 /// One command of arm 0: joint targets and gripper opening (0 closed, 1 open).
 pub type Command = (Vec<f64>, f64);
 
-/// A pretraining task on one embodiment.
+/// A pretraining task on one embodiment: its draws, success check and scripted expert, on the
+/// world it is handed (as a `Task` is on its `Sim`).
 pub trait TabletopTask {
     fn task(&self) -> PretrainingTask;
-    fn sim(&self) -> &RobotSim;
-    fn sim_mut(&mut self) -> &mut RobotSim;
     /// The arms at home, grippers open, and the scene drawn from `seed`.
-    fn reset(&mut self, seed: u64) -> Result<()>;
+    fn reset(&mut self, sim: &mut RobotSim, seed: u64) -> Result<()>;
     /// The scripted expert's command at control step `t` of the episode (called once per step,
     /// in order, from reset).
-    fn expert_command(&mut self, t: usize) -> Command;
-    fn outcome(&self) -> Outcome;
+    fn expert_command(&mut self, sim: &mut RobotSim, t: usize) -> Command;
+    fn outcome(&self, sim: &RobotSim) -> Outcome;
+}
+
+/// A pretraining task with its world, as `TaskEnv` holds a task with its env.
+pub struct Tabletop {
+    sim: RobotSim,
+    task: Box<dyn TabletopTask>,
+}
+
+impl Tabletop {
+    pub fn task(&self) -> PretrainingTask {
+        self.task.task()
+    }
+
+    pub fn sim(&self) -> &RobotSim {
+        &self.sim
+    }
+
+    pub fn sim_mut(&mut self) -> &mut RobotSim {
+        &mut self.sim
+    }
+
+    /// The arms at home, grippers open, and the scene drawn from `seed`.
+    pub fn reset(&mut self, seed: u64) -> Result<()> {
+        self.task.reset(&mut self.sim, seed)
+    }
+
+    /// The scripted expert's command at control step `t` (once per step, in order, from reset).
+    pub fn expert_command(&mut self, t: usize) -> Command {
+        self.task.expert_command(&mut self.sim, t)
+    }
+
+    pub fn outcome(&self) -> Outcome {
+        self.task.outcome(&self.sim)
+    }
 
     /// One control step towards arm 0's `command`, any other arm held where it is.
-    fn step(&mut self, command: &Command) {
-        let (targets, open) = commands(self.sim(), command);
-        self.sim_mut().step_toward(&targets, &open);
+    pub fn step(&mut self, command: &Command) {
+        let (targets, open) = commands(&self.sim, command);
+        self.sim.step_toward(&targets, &open);
     }
 
     /// Resets to `seed` and runs the expert to the episode's end.
-    fn run_expert(&mut self, seed: u64) -> Result<Outcome> {
+    pub fn run_expert(&mut self, seed: u64) -> Result<Outcome> {
         self.reset(seed)?;
         for t in 0..self.task().steps() {
             let command = self.expert_command(t);
@@ -160,20 +196,20 @@ pub trait TabletopTask {
     /// The expert's episode of `seed` as a demonstration: per control step the cameras of `rig`
     /// (made by `self.sim().camera_rig`), the proprioception, and the action in the
     /// embodiment's own action space.
-    fn record(&mut self, seed: u64, rig: &mut CameraRig) -> Result<EpisodeRecord> {
+    pub fn record(&mut self, seed: u64, rig: &mut CameraRig) -> Result<EpisodeRecord> {
         self.reset(seed)?;
         let steps = self.task().steps();
         let mut frames = Vec::with_capacity(steps);
         for t in 0..steps {
             let command = self.expert_command(t);
-            let (targets, open) = commands(self.sim(), &command);
-            let sim = self.sim_mut();
+            let (targets, open) = commands(&self.sim, &command);
+            let sim = &mut self.sim;
             let images = rig.render(sim.data_mut())?;
             let action = sim.action_for(&targets, &open);
             frames.push(Frame { time: sim.data().time(), images, proprio: sim.proprio(), action });
             sim.step_toward(&targets, &open);
         }
-        let (task, spec) = (self.task(), self.sim().spec());
+        let (task, spec) = (self.task(), self.sim.spec());
         let meta = EpisodeMeta {
             task: task.name().into(),
             variant: "in_distribution".into(),

@@ -58,8 +58,8 @@ pub const PUSH_PROMPTS: [&str; 10] = [
 ];
 
 /// Push with arm 0: the cube goes [`PUSH_DISTANCE`] straight ahead, onto the marker.
+#[derive(Default)]
 pub struct Push {
-    sim: RobotSim,
     /// Where the cube should end: the marker's position.
     goal: [f64; 3],
     /// Arm 0's joint targets over and down to the standoff point, planned at reset.
@@ -73,31 +73,9 @@ pub struct Push {
     arrived: bool,
 }
 
-impl Push {
-    pub fn new(sim: RobotSim) -> Self {
-        Push {
-            sim,
-            goal: [0.0; 3],
-            plan: Vec::new(),
-            aim: [0.0; 3],
-            q: Vec::new(),
-            rot: [0.0; 9],
-            arrived: false,
-        }
-    }
-}
-
 impl TabletopTask for Push {
     fn task(&self) -> PretrainingTask {
         PretrainingTask::Push
-    }
-
-    fn sim(&self) -> &RobotSim {
-        &self.sim
-    }
-
-    fn sim_mut(&mut self) -> &mut RobotSim {
-        &mut self.sim
     }
 
     /// The cube at rest where `seed` draws it in front of the arm, the marker [`PUSH_DISTANCE`]
@@ -105,17 +83,16 @@ impl TabletopTask for Push {
     /// or, where it cannot be, by position only (the 2F-85 on the UR5e pushed the cube down and
     /// rode over it when its orientation was left free); a draw neither can follow is drawn
     /// again.
-    fn reset(&mut self, seed: u64) -> Result<()> {
+    fn reset(&mut self, sim: &mut RobotSim, seed: u64) -> Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         for _ in 0..50 {
-            let cube = reset_with_cube(&mut self.sim, &mut rng)?;
+            let cube = reset_with_cube(sim, &mut rng)?;
             self.goal = [cube[0] + PUSH_DISTANCE, cube[1], cube[2]];
-            self.sim.set_target(self.goal);
+            sim.set_target(self.goal);
             let start = [cube[0] - STANDOFF, cube[1], cube[2] + PUSH_LIFT];
             let above = [start[0], start[1], start[2] + 0.1];
             let [approach, lower] = PUSH_SEGMENTS;
-            if let Some((plan, rot)) =
-                plan_segments(&mut self.sim, &[(above, approach), (start, lower)], 0.0)
+            if let Some((plan, rot)) = plan_segments(sim, &[(above, approach), (start, lower)], 0.0)
             {
                 self.q = plan.last().expect("segments of at least one step").clone();
                 (self.plan, self.rot, self.aim, self.arrived) = (plan, rot, start, false);
@@ -124,7 +101,7 @@ impl TabletopTask for Push {
         }
         Err(SimError::Config(format!(
             "{}: no pushable cube in 50 draws of seed {seed}",
-            self.sim.spec().robot.id()
+            sim.spec().robot.id()
         )))
     }
 
@@ -132,33 +109,32 @@ impl TabletopTask for Push {
     /// (planned), then forward at [`PUSH_SPEED`], steered sideways by the cube's drift
     /// ([`STEER`]), the tool held in the orientation it arrived in, until the cube has arrived;
     /// then backing off and holding still.
-    fn expert_command(&mut self, t: usize) -> Command {
+    fn expert_command(&mut self, sim: &mut RobotSim, t: usize) -> Command {
         if let Some(q) = self.plan.get(t) {
             return (q.clone(), 0.0);
         }
-        let cube = self.sim.object_pos().expect("push's world has its cube");
+        let cube = sim.object_pos().expect("push's world has its cube");
         if self.arrived || cube[0] > self.goal[0] - ARRIVED {
             if !self.arrived {
                 self.arrived = true;
                 // Back off from the cube, so the tool does not keep pressing on it.
-                let tool = self.sim.tool_pose(0).expect("checked at creation").pos;
-                let q = self.sim.arm_q(0);
+                let tool = sim.tool_pose(0).expect("checked at creation").pos;
+                let q = sim.arm_q(0);
                 self.q =
-                    solve(&mut self.sim, [tool[0] - BACK_OFF, tool[1], tool[2]], &self.rot, &q)
-                        .unwrap_or(q);
+                    solve(sim, [tool[0] - BACK_OFF, tool[1], tool[2]], &self.rot, &q).unwrap_or(q);
             }
             return (self.q.clone(), 0.0);
         }
         self.aim =
             [self.aim[0] + PUSH_SPEED, cube[1] + STEER * (cube[1] - self.goal[1]), self.aim[2]];
-        if let Some(q) = solve(&mut self.sim, self.aim, &self.rot, &self.q) {
+        if let Some(q) = solve(sim, self.aim, &self.rot, &self.q) {
             self.q = q;
         }
         (self.q.clone(), 0.0)
     }
 
-    fn outcome(&self) -> Outcome {
-        let cube = self.sim.object_pos().expect("push's world has its cube");
+    fn outcome(&self, sim: &RobotSim) -> Outcome {
+        let cube = sim.object_pos().expect("push's world has its cube");
         let distance = ((cube[0] - self.goal[0]).powi(2) + (cube[1] - self.goal[1]).powi(2)).sqrt();
         let resting = (cube[2] - self.goal[2]).abs() < 0.01;
         Outcome { success: distance < PUSH_TOLERANCE && resting, distance }

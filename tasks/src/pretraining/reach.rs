@@ -36,8 +36,8 @@ pub const REACH_PROMPTS: [&str; 10] = [
 ];
 
 /// Reach with arm 0.
+#[derive(Default)]
 pub struct Reach {
-    sim: RobotSim,
     marker: [f64; 3],
     /// Arm 0's joint angles at reset, and those that put the tool at the marker (found when the
     /// marker was drawn).
@@ -45,65 +45,45 @@ pub struct Reach {
     goal: Vec<f64>,
 }
 
-impl Reach {
-    pub fn new(sim: RobotSim) -> Self {
-        Reach { sim, marker: [0.0; 3], start: Vec::new(), goal: Vec::new() }
-    }
-
-    pub fn marker(&self) -> [f64; 3] {
-        self.marker
-    }
-}
-
 impl TabletopTask for Reach {
     fn task(&self) -> PretrainingTask {
         PretrainingTask::Reach
     }
 
-    fn sim(&self) -> &RobotSim {
-        &self.sim
-    }
-
-    fn sim_mut(&mut self) -> &mut RobotSim {
-        &mut self.sim
-    }
-
     /// A marker drawn from `seed` where the arm can put its tool (a draw that position-only IK
     /// from home cannot reach is drawn again).
-    fn reset(&mut self, seed: u64) -> Result<()> {
+    fn reset(&mut self, sim: &mut RobotSim, seed: u64) -> Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        self.sim.reset_home();
-        let home = self.sim.spec().arms[0].home.clone();
+        sim.reset_home();
+        let home = sim.spec().arms[0].home.clone();
         for _ in 0..50 {
-            let marker = draw_near_origin(&self.sim, &mut rng, MARKER_BOX);
+            let marker = draw_near_origin(sim, &mut rng, MARKER_BOX);
             let target =
-                Pose { pos: marker, rot: self.sim.tool_pose(0).expect("checked at creation").rot };
-            let solution = self
-                .sim
+                Pose { pos: marker, rot: sim.tool_pose(0).expect("checked at creation").rot };
+            let solution = sim
                 .solve_ik(0, Goal::Position, &target, &home, &IkParams::default())
                 .expect("checked at creation");
             if solution.converged {
                 (self.marker, self.start, self.goal) = (marker, home, solution.q);
-                self.sim.set_target(marker);
+                sim.set_target(marker);
                 return Ok(());
             }
         }
         Err(SimError::Config(format!(
             "{}: no reachable marker in 50 draws of seed {seed} (reach's marker box is out of this arm's reach)",
-            self.sim.spec().robot.id()
+            sim.spec().robot.id()
         )))
     }
 
     /// The position-only IK solution for the marker (found at reset), reached along a
     /// minimum-jerk path in joint space with the gripper open, then held.
-    fn expert_command(&mut self, t: usize) -> Command {
+    fn expert_command(&mut self, _sim: &mut RobotSim, t: usize) -> Command {
         let blend = min_jerk(t + 1, EXPERT_MOVE_STEPS);
         (self.start.iter().zip(&self.goal).map(|(a, b)| a + blend * (b - a)).collect(), 1.0)
     }
 
-    fn outcome(&self) -> Outcome {
-        let distance =
-            norm(sub(self.sim.tool_pose(0).expect("checked at creation").pos, self.marker));
+    fn outcome(&self, sim: &RobotSim) -> Outcome {
+        let distance = norm(sub(sim.tool_pose(0).expect("checked at creation").pos, self.marker));
         Outcome { success: distance < REACH_TOLERANCE, distance }
     }
 }
