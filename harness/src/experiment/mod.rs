@@ -42,16 +42,15 @@ pub struct Override {
 impl Override {
     /// Parses `KEY=VALUE` (clap's value parser).
     pub fn parse(text: &str) -> Result<Self> {
-        let Some((key, value)) = text.split_once('=') else {
+        let Some((raw_key, value)) = text.split_once('=') else {
             bail!("--set must be KEY=VALUE (e.g. train.steps=800), got {text:?}");
         };
-        let key: Vec<String> = key.trim().split('.').map(|k| k.trim().to_string()).collect();
+        let key: Vec<String> = raw_key.trim().split('.').map(|k| k.trim().to_string()).collect();
         let word =
             |k: &String| !k.is_empty() && k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
         if !key.iter().all(word) {
             bail!(
-                "--set's key must be dotted names of letters, digits and _ (e.g. train.image_augment.copies), got {:?}",
-                text.split_once('=').map_or(text, |(k, _)| k)
+                "--set's key must be dotted names of letters, digits and _ (e.g. train.image_augment.copies), got {raw_key:?}"
             );
         }
         if key[0] == "extends" {
@@ -142,16 +141,15 @@ impl Experiment {
         let profile =
             path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let (mut merged, sources) = read_extended(path)?;
-        let invalid = || format!("{}: invalid experiment config", path.display());
-        serde_json::from_value::<ExperimentConfig>(merged.clone()).with_context(invalid)?;
+        let mut config: ExperimentConfig = serde_json::from_value(merged.clone())
+            .with_context(|| format!("{}: invalid experiment config", path.display()))?;
         for o in overrides {
             profiles::merge(&mut merged, &o.as_json()?, "", profiles::NewKeys::Add)?;
-            // Checked one at a time, so the error names the --set that broke it.
-            serde_json::from_value::<ExperimentConfig>(merged.clone()).with_context(|| {
+            // Read after each one, so the error names the --set that broke it.
+            config = serde_json::from_value(merged.clone()).with_context(|| {
                 format!("{} with --set {o}: invalid experiment config", path.display())
             })?;
         }
-        let config: ExperimentConfig = serde_json::from_value(merged).with_context(invalid)?;
         let exp = Self {
             profile,
             path: path.to_path_buf(),
